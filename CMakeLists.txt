@@ -1,0 +1,61 @@
+cmake_minimum_required(VERSION 3.25)
+project(recurrent_depth VERSION 0.1.0 LANGUAGES CXX)
+
+# ---------------------------------------------------------------------------------------------
+# Build options
+option(DEPTH_BUILD_TESTS "Build the GoogleTest suite" ON)
+option(DEPTH_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
+
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+
+# A warm ccache hit is ~0.1 s against ~17 s for each file that includes <torch/torch.h>.
+find_program(CCACHE_PROGRAM ccache)
+if(CCACHE_PROGRAM)
+  set(CMAKE_CXX_COMPILER_LAUNCHER "${CCACHE_PROGRAM}")
+endif()
+
+list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
+
+# ---------------------------------------------------------------------------------------------
+# Dependencies (all from Debian 12's archive; scripts/install-deps.sh installs them)
+find_package(Threads REQUIRED)
+find_package(Torch REQUIRED)
+find_package(Protobuf REQUIRED)          # Debian ships no protobuf CMake config: CMake's module.
+find_package(absl CONFIG REQUIRED)
+find_package(OpenCVModules REQUIRED)     # cmake/FindOpenCVModules.cmake: only the modules we use.
+
+# ---------------------------------------------------------------------------------------------
+# Common compile options: C++17 and warnings, for every target of ours.
+add_library(depth_options INTERFACE)
+add_library(depth::options ALIAS depth_options)
+target_compile_features(depth_options INTERFACE cxx_std_17)
+target_compile_options(depth_options INTERFACE -Wall -Wextra -Wno-unused-parameter)
+if(DEPTH_SANITIZE)
+  target_compile_options(depth_options INTERFACE -fsanitize=address,undefined -fno-omit-frame-pointer)
+  target_link_options(depth_options INTERFACE -fsanitize=address,undefined)
+endif()
+
+# tcmalloc for every binary and test: with glibc malloc LibTorch is erratic and several times
+# slower here. Debian ships no unversioned .so symlink, so link the full path, and keep the linker
+# from dropping it (nothing references its symbols directly).
+set(DEPTH_TCMALLOC "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4" CACHE FILEPATH "tcmalloc")
+add_library(depth_tcmalloc INTERFACE)
+add_library(depth::tcmalloc ALIAS depth_tcmalloc)
+if(EXISTS "${DEPTH_TCMALLOC}" AND NOT DEPTH_SANITIZE)
+  target_link_libraries(depth_tcmalloc INTERFACE "-Wl,--no-as-needed" "${DEPTH_TCMALLOC}" "-Wl,--as-needed")
+else()
+  message(WARNING "tcmalloc not linked (${DEPTH_TCMALLOC}); LibTorch will be slower")
+endif()
+
+add_subdirectory(proto)
+add_subdirectory(core)
+add_subdirectory(tools)
+
+if(DEPTH_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest REQUIRED)
+  add_subdirectory(tests)
+endif()

@@ -1,0 +1,31 @@
+# depth_core: the library everything else is built on (model, geometry, losses, eval; data and
+# serving follow). No gRPC here.
+add_library(depth_core STATIC
+  util/crc32.cc
+  util/threads.cc
+  model/model_config.cc
+  model/resnet_encoder.cc
+  model/conv_lstm.cc
+  model/depth_decoder.cc
+  model/pose_net.cc
+  model/depth_net.cc
+  model/checkpoint.cc
+  geometry/camera.cc
+  geometry/pose.cc
+  losses/photometric.cc
+  losses/berhu.cc
+  losses/objectives.cc
+  eval/metrics.cc
+)
+add_library(depth::core ALIAS depth_core)
+target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")
+target_compile_options(depth_core PUBLIC ${TORCH_CXX_FLAGS})
+target_link_libraries(depth_core
+  PUBLIC
+    depth::proto
+    ${TORCH_LIBRARIES}
+    absl::status absl::statusor absl::strings
+    Threads::Threads
+  PRIVATE
+    depth::options)
+target_compile_definitions(depth_core PUBLIC DEPTH_VERSION="${PROJECT_VERSION}")

@@ -1,0 +1,21 @@
+#include "core/losses/berhu.h"
+
+#include <algorithm>
+
+namespace depth {
+
+torch::Tensor BerHuLoss(const torch::Tensor& predicted, const torch::Tensor& target, const torch::Tensor& mask) {
+  const torch::Tensor valid = mask.to(torch::kBool);
+  const torch::Tensor r = (predicted - target).masked_select(valid).abs();
+  if (r.numel() == 0) return predicted.sum() * 0.0;
+  // The clamp keeps the quadratic branch finite when every residual is zero.
+  const torch::Tensor c = (0.2 * r.max()).detach().clamp_min(1e-6);
+  const torch::Tensor quadratic = (r * r + c * c) / (2 * c);
+  return torch::where(r <= c, r, quadratic).mean();
+}
+
+double SparseBerHuWeight(int64_t iteration) {
+  return 1e-2 * std::min(1.0, 1e-3 * static_cast<double>(std::max<int64_t>(iteration, 0)));
+}
+
+}  // namespace depth

@@ -1,0 +1,80 @@
+#include "core/losses/objectives.h"
+
+#include "core/geometry/camera.h"
+#include "core/losses/berhu.h"
+#include "core/losses/photometric.h"
+
+namespace depth {
+
+torch::Tensor ResizeBilinear(const torch::Tensor& x, int64_t height, int64_t width) {
+  if (x.size(2) == height && x.size(3) == width) return x;
+  return torch::upsample_bilinear2d(x, {height, width}, /*align_corners=*/false);
+}
+
+namespace {
+
+// Depth berHu over the scales, each upsampled to the target's resolution, averaged.
+torch::Tensor MultiScaleBerHu(const std::vector<torch::Tensor>& disparities, const torch::Tensor& target,
+                              const LossOptions& options) {
+  const torch::Tensor mask = target > 0;
+  torch::Tensor total;
+  for (const auto& disp : disparities) {
+    const torch::Tensor depth =
+        DisparityToDepth(ResizeBilinear(disp, target.size(2), target.size(3)), options.min_depth, options.max_depth);
+    const torch::Tensor term = BerHuLoss(depth, target, mask);
+    total = total.defined() ? total + term : term;
+  }
+  return total / static_cast<double>(disparities.size());
+}
+
+}  // namespace
+
+LossBreakdown SupervisedLoss(const std::vector<torch::Tensor>& disparities, const torch::Tensor& ground_truth,
+                             const LossOptions& options) {
+  LossBreakdown out;
+  out.berhu = MultiScaleBerHu(disparities, ground_truth, options);
+  out.total = out.berhu;
+  return out;
+}
+
+LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, const ViewSynthesisBatch& batch,
+                                 const LossOptions& options) {
+  TORCH_CHECK(!batch.sources.empty() && batch.sources.size() == batch.target_to_source.size(),
+              "view synthesis needs one pose per source frame");
+  const int64_t h = batch.target.size(2), w = batch.target.size(3);
+  torch::Tensor photometric, smoothness, automask;
+  for (size_t scale = 0; scale < disparities.size(); ++scale) {
+    const torch::Tensor& disp = disparities[scale];
+    const torch::Tensor depth = DisparityToDepth(ResizeBilinear(disp, h, w), options.min_depth, options.max_depth);
+    std::vector<torch::Tensor> warped;
+    for (size_t s = 0; s < batch.sources.size(); ++s) {
+      warped.push_back(WarpWithDepth(batch.sources[s], depth, batch.K, batch.inv_K, batch.target_to_source[s]));
+    }
+    const MinReprojection reprojection =
+        MinReprojectionError(batch.target, warped, batch.sources, options.automask, options.ssim_weight);
+    const torch::Tensor vs = reprojection.loss.mean();
+    const torch::Tensor image = ResizeBilinear(batch.target, disp.size(2), disp.size(3));
+    const torch::Tensor smooth = EdgeAwareSmoothness(disp, image) * (options.smoothness_weight / double(1 << scale));
+    photometric = photometric.defined() ? photometric + vs : vs;
+    smoothness = smoothness.defined() ? smoothness + smooth : smooth;
+    if (scale == 0) automask = reprojection.automask_ratio;
+  }
+  const double n = static_cast<double>(disparities.size());
+  LossBreakdown out;
+  out.photometric = photometric / n;
+  out.smoothness = smoothness / n;
+  out.automask_ratio = automask;
+  out.total = out.photometric + out.smoothness;
+  return out;
+}
+
+LossBreakdown CompletionLoss(const std::vector<torch::Tensor>& disparities, const ViewSynthesisBatch& batch,
+                             const torch::Tensor& sparse_depth, int64_t iteration, const LossOptions& options) {
+  LossBreakdown out = SelfSupervisedLoss(disparities, batch, options);
+  out.sparse_berhu = MultiScaleBerHu(disparities, sparse_depth, options);
+  out.sparse_weight = SparseBerHuWeight(iteration);
+  out.total = out.total + out.sparse_weight * out.sparse_berhu;
+  return out;
+}
+
+}  // namespace depth

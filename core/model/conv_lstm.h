@@ -1,0 +1,52 @@
+// ConvLSTM cell on the encoder bottleneck (paper Eq. 11): one convolution over concat(X_t, H_{t-1})
+// gives the four gates. The activations a standard LSTM takes as tanh (candidate g and the cell
+// output) are configurable; the paper uses ELU to match the scale of the encoder's ReLU features.
+//
+// Parameters: (input + hidden) * 4 * hidden * k^2 + 4 * hidden. With the paper-like default
+// (512 input, 512 hidden, 3x3) that is 18,876,416 parameters (18.9M): more than the ResNet-18
+// encoder itself. Choose hidden channels and kernel to fit a size budget.
+//
+// The module keeps no state: forward(x, state) returns (output, new state), like
+// torch::nn::LSTMCell. The caller (a training loop or a serving session) owns the state.
+#pragma once
+
+#include <torch/torch.h>
+
+#include <utility>
+
+#include "depth/v1/model.pb.h"
+
+namespace depth {
+
+// Hidden and cell state, [B, hidden, h, w] each. Undefined tensors mean "no state" (image-based).
+struct LstmState {
+  torch::Tensor h;
+  torch::Tensor c;
+  bool defined() const { return h.defined() && c.defined(); }
+  // The same state cut from the autograd graph (truncated BPTT, serving).
+  LstmState Detached() const { return {h.detach(), c.detach()}; }
+};
+
+class ConvLstmCellImpl : public torch::nn::Module {
+ public:
+  ConvLstmCellImpl(int64_t input_channels, int64_t hidden_channels, int64_t kernel_size,
+                   v1::LstmActivation activation);
+
+  // x: [B, input, h, w]; state: [B, hidden, h, w] each. Returns (H_t, {H_t, C_t}).
+  std::pair<torch::Tensor, LstmState> forward(const torch::Tensor& x, const LstmState& state);
+
+  int64_t hidden_channels() const { return hidden_channels_; }
+  int64_t Macs(int64_t h, int64_t w) const { return conv_->weight.numel() * h * w; }
+  // The gate convolution, in the order i, f, o, g along its output channels.
+  const torch::nn::Conv2d& gate_conv() const { return conv_; }
+
+ private:
+  torch::Tensor Activate(const torch::Tensor& x) const;
+
+  int64_t hidden_channels_;
+  v1::LstmActivation activation_;
+  torch::nn::Conv2d conv_{nullptr};
+};
+TORCH_MODULE(ConvLstmCell);
+
+}  // namespace depth

@@ -1,0 +1,64 @@
+#include "core/model/depth_decoder.h"
+
+#include <string>
+
+namespace depth {
+namespace {
+constexpr int64_t kDecoderChannels[5] = {16, 32, 64, 128, 256};
+}  // namespace
+
+ConvBlockImpl::ConvBlockImpl(int64_t in_channels, int64_t out_channels, bool elu) : elu_(elu) {
+  conv_ = register_module("conv", torch::nn::Conv2d(torch::nn::Conv2dOptions(in_channels, out_channels, 3)));
+}
+
+torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) {
+  torch::Tensor y = conv_(torch::reflection_pad2d(x, {1, 1, 1, 1}));
+  return elu_ ? torch::elu(y) : y;
+}
+
+DepthDecoderImpl::DepthDecoderImpl(std::array<int64_t, 5> enc) {
+  for (int i = 4; i >= 0; --i) {
+    const int64_t in0 = (i == 4) ? enc[4] : kDecoderChannels[i + 1];
+    upconv0_[i] = register_module("upconv_" + std::to_string(i) + "_0", ConvBlock(in0, kDecoderChannels[i]));
+    const int64_t in1 = kDecoderChannels[i] + (i > 0 ? enc[i - 1] : 0);
+    upconv1_[i] = register_module("upconv_" + std::to_string(i) + "_1", ConvBlock(in1, kDecoderChannels[i]));
+  }
+  for (int s = 0; s < kNumScales; ++s) {
+    dispconv_[s] = register_module("dispconv_" + std::to_string(s), ConvBlock(kDecoderChannels[s], 1, /*elu=*/false));
+  }
+  // He initialisation (the paper initialises everything but the pretrained encoder this way).
+  torch::NoGradGuard no_grad;
+  for (auto& p : named_parameters()) {
+    if (p.key().find("weight") != std::string::npos) {
+      torch::nn::init::kaiming_normal_(p.value(), 0.0, torch::kFanIn, torch::kReLU);
+    } else {
+      p.value().zero_();
+    }
+  }
+}
+
+std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Tensor>& features) {
+  TORCH_CHECK(features.size() == 5, "decoder expects 5 feature levels, got ", features.size());
+  std::vector<torch::Tensor> disparities(kNumScales);
+  torch::Tensor x = features[4];
+  for (int i = 4; i >= 0; --i) {
+    x = upconv0_[i]->forward(x);
+    x = torch::upsample_nearest2d(x, {x.size(2) * 2, x.size(3) * 2});
+    if (i > 0) x = torch::cat({x, features[i - 1]}, 1);
+    x = upconv1_[i]->forward(x);
+    if (i < kNumScales) disparities[i] = torch::sigmoid(dispconv_[i]->forward(x));
+  }
+  return disparities;
+}
+
+int64_t DepthDecoderImpl::Macs(int64_t h, int64_t w) const {
+  int64_t macs = 0;
+  for (int i = 4; i >= 0; --i) {
+    const int64_t in_div = int64_t{1} << (i + 1), out_div = int64_t{1} << i;
+    macs += upconv0_[i]->Macs(h / in_div, w / in_div) + upconv1_[i]->Macs(h / out_div, w / out_div);
+    if (i < kNumScales) macs += dispconv_[i]->Macs(h / out_div, w / out_div);
+  }
+  return macs;
+}
+
+}  // namespace depth

@@ -1,0 +1,48 @@
+// Monodepth2-style depth decoder: five up-convolution stages (channels 256, 128, 64, 32, 16),
+// each a reflection-padded 3x3 conv + ELU, nearest x2 upsampling, concatenation with the encoder
+// skip feature, another conv + ELU; sigmoid disparity heads at scales 0-3 (full, 1/2, 1/4, 1/8).
+// With a 512-channel bottleneck it has 3,152,724 parameters.
+#pragma once
+
+#include <torch/torch.h>
+
+#include <array>
+#include <vector>
+
+namespace depth {
+
+// Reflection-padded 3x3 convolution followed (optionally) by ELU.
+class ConvBlockImpl : public torch::nn::Module {
+ public:
+  ConvBlockImpl(int64_t in_channels, int64_t out_channels, bool elu = true);
+  torch::Tensor forward(const torch::Tensor& x);
+  int64_t Macs(int64_t h, int64_t w) const { return conv_->weight.numel() * h * w; }
+
+ private:
+  bool elu_;
+  torch::nn::Conv2d conv_{nullptr};
+};
+TORCH_MODULE(ConvBlock);
+
+class DepthDecoderImpl : public torch::nn::Module {
+ public:
+  static constexpr int kNumScales = 4;
+
+  // encoder_channels: the five feature levels' channels; the last is the bottleneck (the ConvLSTM
+  // hidden size in the recurrent variant).
+  explicit DepthDecoderImpl(std::array<int64_t, 5> encoder_channels);
+
+  // features: the five levels, finest first. Returns sigmoid disparities, index = scale
+  // (0: full input resolution, 3: 1/8).
+  std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& features);
+
+  int64_t Macs(int64_t h, int64_t w) const;
+
+ private:
+  std::array<ConvBlock, 5> upconv0_{nullptr, nullptr, nullptr, nullptr, nullptr};
+  std::array<ConvBlock, 5> upconv1_{nullptr, nullptr, nullptr, nullptr, nullptr};
+  std::array<ConvBlock, kNumScales> dispconv_{nullptr, nullptr, nullptr, nullptr};
+};
+TORCH_MODULE(DepthDecoder);
+
+}  // namespace depth

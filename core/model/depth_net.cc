@@ -1,0 +1,74 @@
+#include "core/model/depth_net.h"
+
+#include "core/geometry/camera.h"
+#include "core/model/model_config.h"
+
+namespace depth {
+
+DepthNetImpl::DepthNetImpl(const v1::ModelConfig& config) : config_(config) {
+  const bool completion = TakesSparseDepth(config);
+  encoder_ = register_module("encoder", ResNetEncoder(3, completion ? config.sparse_stem_channels() : 0));
+  std::array<int64_t, 5> channels{};
+  for (int i = 0; i < 5; ++i) channels[i] = kEncoderChannels[i];
+  if (IsRecurrent(config)) {
+    const int64_t hidden = config.lstm_hidden_channels();
+    lstm_ = register_module("lstm", ConvLstmCell(kEncoderChannels[4], hidden, config.lstm_kernel_size(),
+                                                 config.lstm_activation()));
+    // The learned initial state starts at zero (paper Sec. IV-B, stage 1).
+    const std::vector<int64_t> shape = {1, hidden, config.input_height() / 32, config.input_width() / 32};
+    h0_ = register_parameter("initial_hidden", torch::zeros(shape));
+    c0_ = register_parameter("initial_cell", torch::zeros(shape));
+    channels[4] = hidden;
+  }
+  decoder_ = register_module("decoder", DepthDecoder(channels));
+}
+
+DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Tensor& sparse_depth,
+                                     const LstmState& state) {
+  TORCH_CHECK(image.dim() == 4 && image.size(1) == 3, "DepthNet expects [B, 3, H, W] images, got ", image.sizes());
+  TORCH_CHECK(image.size(2) == config_.input_height() && image.size(3) == config_.input_width(),
+              "DepthNet expects ", config_.input_height(), "x", config_.input_width(), " input, got ",
+              image.size(2), "x", image.size(3));
+  torch::Tensor sparse;
+  if (TakesSparseDepth(config_)) {
+    TORCH_CHECK(sparse_depth.defined(), "the completion setting needs sparse depth");
+    TORCH_CHECK(sparse_depth.dim() == 4 && sparse_depth.size(1) == 1, "sparse depth must be [B, 1, H, W], got ",
+                sparse_depth.sizes());
+    const torch::Tensor valid = (sparse_depth > 0).to(image.dtype());
+    sparse = torch::cat({sparse_depth.to(image.dtype()) / config_.sparse_depth_scale_m() * valid, valid}, 1);
+  }
+  std::vector<torch::Tensor> features = encoder_->forward(image, sparse);
+  DepthNetOutput out;
+  if (recurrent()) {
+    TORCH_CHECK(state.defined(), "a recurrent DepthNet needs a state: pass InitialState(batch) for a new sequence");
+    auto [h, new_state] = lstm_->forward(features[4], state);
+    features[4] = h;
+    out.state = std::move(new_state);
+  }
+  out.disparities = decoder_->forward(features);
+  return out;
+}
+
+LstmState DepthNetImpl::InitialState(int64_t batch) const {
+  if (!recurrent()) return {};
+  return {h0_.expand({batch, -1, -1, -1}), c0_.expand({batch, -1, -1, -1})};
+}
+
+torch::Tensor DepthNetImpl::ToDepth(const torch::Tensor& disparity) const {
+  return DisparityToDepth(disparity, config_.min_depth_m(), config_.max_depth_m());
+}
+
+int64_t DepthNetImpl::Macs() const {
+  const int64_t h = config_.input_height(), w = config_.input_width();
+  int64_t macs = encoder_->Macs(h, w) + decoder_->Macs(h, w);
+  if (recurrent()) macs += lstm_->Macs(h / 32, w / 32);
+  return macs;
+}
+
+int64_t CountParameters(const torch::nn::Module& module) {
+  int64_t n = 0;
+  for (const auto& p : module.parameters()) n += p.numel();
+  return n;
+}
+
+}  // namespace depth

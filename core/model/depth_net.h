@@ -1,0 +1,68 @@
+// DepthNet: one facade for the paper's three settings (supervised, self-supervised, completion)
+// times two variants (image-based: encoder -> decoder; recurrent: encoder -> ConvLSTM -> decoder).
+// One Step takes a batch of frames (plus sparse depth in completion) and a recurrent state and
+// returns multi-scale disparities and the new state. Training and serving share this code path;
+// it runs on whatever device and dtype the module and inputs are moved to.
+#pragma once
+
+#include <torch/torch.h>
+
+#include <vector>
+
+#include "core/model/conv_lstm.h"
+#include "core/model/depth_decoder.h"
+#include "core/model/resnet_encoder.h"
+#include "depth/v1/model.pb.h"
+
+namespace depth {
+
+struct DepthNetOutput {
+  // Sigmoid disparities, index = decoder scale (0: full input resolution ... 3: 1/8).
+  std::vector<torch::Tensor> disparities;
+  // State after this frame; undefined for image-based models.
+  LstmState state;
+};
+
+class DepthNetImpl : public torch::nn::Module {
+ public:
+  // `config` must have passed ValidateModelConfig (after WithDefaults).
+  explicit DepthNetImpl(const v1::ModelConfig& config);
+
+  // image: [B, 3, H, W] RGB in [0, 1] at the configured resolution.
+  // sparse_depth: [B, 1, H, W] metres, 0 = missing; required for COMPLETION, ignored otherwise.
+  // state: the previous state (InitialState(B) for a new sequence); ignored if image-based.
+  DepthNetOutput forward(const torch::Tensor& image, const torch::Tensor& sparse_depth = {},
+                         const LstmState& state = {});
+
+  // The learned initial state (H0, C0) broadcast to a batch of `batch` sequences. Gradients flow
+  // into H0/C0 (training stage 1). Undefined for image-based models.
+  LstmState InitialState(int64_t batch) const;
+
+  // Depth in metres from sigmoid disparity, with the configured depth range.
+  torch::Tensor ToDepth(const torch::Tensor& disparity) const;
+
+  const v1::ModelConfig& config() const { return config_; }
+  bool recurrent() const { return !lstm_.is_empty(); }
+
+  ResNetEncoder& encoder() { return encoder_; }
+  ConvLstmCell& lstm() { return lstm_; }
+  DepthDecoder& decoder() { return decoder_; }
+  // [1, hidden, H/32, W/32] each; undefined for image-based models.
+  torch::Tensor& initial_hidden() { return h0_; }
+  torch::Tensor& initial_cell() { return c0_; }
+
+  int64_t Macs() const;
+
+ private:
+  v1::ModelConfig config_;
+  ResNetEncoder encoder_{nullptr};
+  ConvLstmCell lstm_{nullptr};
+  torch::Tensor h0_, c0_;
+  DepthDecoder decoder_{nullptr};
+};
+TORCH_MODULE(DepthNet);
+
+// Number of elements over all parameters of a module (buffers excluded).
+int64_t CountParameters(const torch::nn::Module& module);
+
+}  // namespace depth

@@ -1,0 +1,37 @@
+// Defaults and validation for depth::v1::ModelConfig (proto/depth/v1/model.proto). Torch-free,
+// so tools and the server can reason about a model without compiling LibTorch headers.
+#pragma once
+
+#include <string>
+
+#include "absl/status/status.h"
+#include "depth/v1/model.pb.h"
+
+namespace depth {
+
+// Channels of the five encoder feature levels (H/2, H/4, H/8, H/16, H/32).
+inline constexpr int kEncoderChannels[5] = {64, 64, 128, 256, 512};
+
+// Returns `config` with every zero/unspecified field set to its documented default
+// (192 x 640, 512 hidden channels, 3x3 kernel, ELU, 16 sparse stem channels, 10 m sparse scale,
+// depth range 0.1-100 m). Setting and variant have no default and are left alone.
+v1::ModelConfig WithDefaults(v1::ModelConfig config);
+
+// Checks a config (after WithDefaults): setting and variant given, resolution a positive multiple
+// of 32, odd kernel, sane channel counts and depth range. The message names the field and value.
+absl::Status ValidateModelConfig(const v1::ModelConfig& config);
+
+bool IsRecurrent(const v1::ModelConfig& config);
+bool TakesSparseDepth(const v1::ModelConfig& config);
+
+// Short human-readable names ("self_supervised", "recurrent", "elu").
+std::string SettingName(v1::Setting setting);
+std::string VariantName(v1::Variant variant);
+std::string ActivationName(v1::LstmActivation activation);
+
+// Parses the names above (case-insensitive); INVALID_ARGUMENT listing the choices otherwise.
+absl::Status ParseSetting(const std::string& name, v1::Setting* out);
+absl::Status ParseVariant(const std::string& name, v1::Variant* out);
+absl::Status ParseActivation(const std::string& name, v1::LstmActivation* out);
+
+}  // namespace depth

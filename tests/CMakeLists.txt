@@ -1,0 +1,20 @@
+# One GoogleTest binary per unit, linking the libraries (never recompiling their sources).
+# tests/test_main.cc sets LibTorch's thread count and the data directory for every binary.
+add_library(depth_test_main STATIC test_main.cc)
+target_link_libraries(depth_test_main PUBLIC depth::core GTest::gtest GTest::gmock PRIVATE depth::options)
+target_compile_definitions(depth_test_main PUBLIC
+  DEPTH_SHARED_DATA_DEFAULT="${PROJECT_SOURCE_DIR}/../shared/data")
+
+function(depth_add_test name)
+  add_executable(${name} ${ARGN})
+  target_link_libraries(${name} PRIVATE depth_test_main depth::options depth::tcmalloc)
+  add_test(NAME ${name} COMMAND ${name})
+  set_tests_properties(${name} PROPERTIES TIMEOUT 600)
+endfunction()
+
+depth_add_test(model_test core/model_test.cc)
+depth_add_test(conv_lstm_test core/conv_lstm_test.cc)
+depth_add_test(checkpoint_test core/checkpoint_test.cc)
+depth_add_test(geometry_test core/geometry_test.cc)
+depth_add_test(losses_test core/losses_test.cc)
+depth_add_test(metrics_test core/metrics_test.cc)

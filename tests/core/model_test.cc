@@ -1,0 +1,145 @@
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+
+#include "core/model/depth_net.h"
+#include "core/model/model_config.h"
+#include "core/model/pose_net.h"
+#include "core/model/resnet_encoder.h"
+
+namespace depth {
+namespace {
+
+v1::ModelConfig SmallConfig(v1::Setting setting, v1::Variant variant) {
+  v1::ModelConfig c;
+  c.set_setting(setting);
+  c.set_variant(variant);
+  c.set_input_height(64);
+  c.set_input_width(128);
+  c.set_lstm_hidden_channels(32);
+  return WithDefaults(c);
+}
+
+TEST(ResNetEncoder, HasTorchvisionParameterCountWithoutClassifier) {
+  ResNetEncoder encoder;
+  EXPECT_EQ(CountParameters(*encoder), 11176512);
+}
+
+TEST(ResNetEncoder, MacsMatchResNet18At224) {
+  // Torchvision's ResNet-18 is 1.8136 GMACs at 224x224 with the classifier (0.5M of them).
+  ResNetEncoder encoder;
+  EXPECT_EQ(encoder->Macs(224, 224), 1813561344);
+}
+
+TEST(ResNetEncoder, GivesFiveFeatureLevels) {
+  ResNetEncoder encoder;
+  encoder->eval();
+  const auto features = encoder->forward(torch::rand({2, 3, 64, 96}));
+  ASSERT_EQ(features.size(), 5u);
+  const int64_t channels[5] = {64, 64, 128, 256, 512};
+  for (int i = 0; i < 5; ++i) {
+    EXPECT_EQ(features[i].sizes(), (std::vector<int64_t>{2, channels[i], 64 >> (i + 1), 96 >> (i + 1)})) << "level " << i;
+  }
+}
+
+TEST(ResNetEncoder, SparseStemFusesToSixtyFourChannels) {
+  ResNetEncoder encoder(3, 16);
+  encoder->eval();
+  const auto features = encoder->forward(torch::rand({1, 3, 64, 64}), torch::rand({1, 2, 64, 64}));
+  EXPECT_EQ(features[0].size(1), 64);
+  EXPECT_THROW(encoder->forward(torch::rand({1, 3, 64, 64})), c10::Error);
+}
+
+TEST(DepthDecoder, HasMonodepth2ParameterCount) {
+  DepthDecoder decoder(std::array<int64_t, 5>{64, 64, 128, 256, 512});
+  EXPECT_EQ(CountParameters(*decoder), 3152724);
+}
+
+TEST(ConvLstm, PaperSizedCellHas18Point9MParameters) {
+  ConvLstmCell cell(512, 512, 3, v1::LSTM_ELU);
+  EXPECT_EQ(CountParameters(*cell), (512 + 512) * 4 * 512 * 9 + 4 * 512);
+  EXPECT_EQ(CountParameters(*cell), 18876416);
+}
+
+TEST(PoseNet, SixChannelEncoderAndPoseDecoder) {
+  PoseNet pose;
+  // Encoder with a 6-channel first convolution (+3 * 64 * 7 * 7), squeeze, two 3x3, 1x1 to 6.
+  const int64_t decoder = (512 * 256 + 256) + 2 * (256 * 256 * 9 + 256) + (256 * 6 + 6);
+  EXPECT_EQ(CountParameters(*pose), 11176512 + 3 * 64 * 49 + decoder);
+  pose->eval();
+  const torch::Tensor a = torch::rand({2, 3, 64, 96}), b = torch::rand({2, 3, 64, 96});
+  const torch::Tensor T = pose->TargetToSource(a, b, +1);
+  EXPECT_EQ(T.sizes(), (std::vector<int64_t>{2, 4, 4}));
+  // The previous-frame transform is the inverse of the one the network predicts for (b, a).
+  const torch::Tensor T_prev = pose->TargetToSource(b, a, -1);
+  EXPECT_TRUE(torch::allclose(torch::matmul(T, T_prev), torch::eye(4).expand({2, 4, 4}), 1e-5, 1e-5));
+}
+
+class DepthNetShapes : public testing::TestWithParam<std::tuple<v1::Setting, v1::Variant>> {};
+
+TEST_P(DepthNetShapes, OutputsFourDisparityScalesAndState) {
+  const auto [setting, variant] = GetParam();
+  const v1::ModelConfig config = SmallConfig(setting, variant);
+  ASSERT_TRUE(ValidateModelConfig(config).ok());
+  DepthNet net(config);
+  net->eval();
+  const int64_t b = 2;
+  const torch::Tensor image = torch::rand({b, 3, 64, 128});
+  torch::Tensor sparse;
+  if (setting == v1::COMPLETION) sparse = torch::rand({b, 1, 64, 128}) * (torch::rand({b, 1, 64, 128}) > 0.95) * 50;
+  const DepthNetOutput out = net->forward(image, sparse, net->InitialState(b));
+  ASSERT_EQ(out.disparities.size(), 4u);
+  for (int s = 0; s < 4; ++s) {
+    EXPECT_EQ(out.disparities[s].sizes(), (std::vector<int64_t>{b, 1, 64 >> s, 128 >> s})) << "scale " << s;
+    EXPECT_GT(out.disparities[s].min().item<float>(), 0.0f);
+    EXPECT_LT(out.disparities[s].max().item<float>(), 1.0f);
+  }
+  if (variant == v1::RECURRENT) {
+    ASSERT_TRUE(out.state.defined());
+    EXPECT_EQ(out.state.h.sizes(), (std::vector<int64_t>{b, 32, 2, 4}));
+    EXPECT_EQ(out.state.c.sizes(), (std::vector<int64_t>{b, 32, 2, 4}));
+  } else {
+    EXPECT_FALSE(out.state.defined());
+  }
+  const torch::Tensor depth = net->ToDepth(out.disparities[0]);
+  EXPECT_GE(depth.min().item<float>(), 0.1f);
+  EXPECT_LE(depth.max().item<float>(), 100.0f);
+}
+
+INSTANTIATE_TEST_SUITE_P(AllSettingsAndVariants, DepthNetShapes,
+                         testing::Combine(testing::Values(v1::SUPERVISED, v1::SELF_SUPERVISED, v1::COMPLETION),
+                                          testing::Values(v1::IMAGE_BASED, v1::RECURRENT)));
+
+TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
+  DepthNet net(SmallConfig(v1::COMPLETION, v1::RECURRENT));
+  net->eval();
+  EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 96}), torch::zeros({1, 1, 64, 96}), net->InitialState(1)), c10::Error);
+  EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), {}, net->InitialState(1)), c10::Error);
+  EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), torch::zeros({1, 1, 64, 128}), {}), c10::Error);
+}
+
+TEST(DepthNet, PaperSizedRecurrentModelCountsAddUp) {
+  v1::ModelConfig c;
+  c.set_setting(v1::SELF_SUPERVISED);
+  c.set_variant(v1::RECURRENT);
+  DepthNet net(WithDefaults(c));
+  const int64_t state = 2 * 512 * 6 * 20;  // H0 and C0 at 192/32 x 640/32
+  EXPECT_EQ(CountParameters(*net), 11176512 + 18876416 + 3152724 + state);
+  EXPECT_EQ(net->initial_hidden().sizes(), (std::vector<int64_t>{1, 512, 6, 20}));
+}
+
+TEST(ModelConfig, ValidationNamesTheBadField) {
+  v1::ModelConfig c = SmallConfig(v1::SUPERVISED, v1::RECURRENT);
+  c.set_input_width(100);
+  absl::Status s = ValidateModelConfig(c);
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("multiples of 32"), std::string::npos) << s;
+  c = SmallConfig(v1::SUPERVISED, v1::RECURRENT);
+  c.set_lstm_kernel_size(4);
+  EXPECT_NE(ValidateModelConfig(c).message().find("lstm_kernel_size"), std::string::npos);
+  c = SmallConfig(v1::SUPERVISED, v1::RECURRENT);
+  c.clear_setting();
+  EXPECT_NE(ValidateModelConfig(c).message().find("setting"), std::string::npos);
+}
+
+}  // namespace
+}  // namespace depth

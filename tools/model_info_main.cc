@@ -1,0 +1,105 @@
+// depth_model_info: parameter counts of each component and FLOPs per frame of a model, built from
+// flags or read from a checkpoint.
+//   depth_model_info --setting=self_supervised --variant=recurrent --height=192 --width=640
+//   depth_model_info --checkpoint=models/selfsup.ckpt
+#include <cstdio>
+#include <string>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "core/model/checkpoint.h"
+#include "core/model/depth_net.h"
+#include "core/model/model_config.h"
+#include "core/model/pose_net.h"
+#include "core/util/threads.h"
+
+ABSL_FLAG(std::string, checkpoint, "", "Describe this checkpoint instead of a model built from flags");
+ABSL_FLAG(std::string, setting, "self_supervised", "supervised | self_supervised | completion");
+ABSL_FLAG(std::string, variant, "recurrent", "image_based | recurrent");
+ABSL_FLAG(int, height, 192, "Input height (multiple of 32)");
+ABSL_FLAG(int, width, 640, "Input width (multiple of 32)");
+ABSL_FLAG(int, hidden, 512, "ConvLSTM hidden channels");
+ABSL_FLAG(int, kernel, 3, "ConvLSTM kernel size");
+ABSL_FLAG(std::string, activation, "elu", "ConvLSTM activation: none | tanh | relu | elu");
+
+namespace {
+
+void PrintRow(const char* name, int64_t params, int64_t macs) {
+  if (macs >= 0) {
+    std::printf("  %-22s %12lld params  %8.2f GFLOPs/frame\n", name, static_cast<long long>(params), 2.0 * macs / 1e9);
+  } else {
+    std::printf("  %-22s %12lld params\n", name, static_cast<long long>(params));
+  }
+}
+
+int Run() {
+  depth::v1::ModelConfig config;
+  std::string source = "flags";
+  if (const std::string path = absl::GetFlag(FLAGS_checkpoint); !path.empty()) {
+    absl::StatusOr<depth::v1::CheckpointHeader> header = depth::ReadCheckpointHeader(path);
+    if (!header.ok()) {
+      std::fprintf(stderr, "depth_model_info: %s\n", std::string(header.status().message()).c_str());
+      return 1;
+    }
+    config = header->model();
+    source = path;
+    std::printf("checkpoint %s: model version '%s', written by %s, step %lld, stage %d, data '%s' (%s)\n",
+                path.c_str(), header->training().model_version().c_str(), header->training().software_version().c_str(),
+                static_cast<long long>(header->training().step()), header->training().stage(),
+                header->training().dataset().c_str(), header->training().data_licence().c_str());
+  } else {
+    depth::v1::Setting setting;
+    depth::v1::Variant variant;
+    depth::v1::LstmActivation activation;
+    for (absl::Status s : {depth::ParseSetting(absl::GetFlag(FLAGS_setting), &setting),
+                           depth::ParseVariant(absl::GetFlag(FLAGS_variant), &variant),
+                           depth::ParseActivation(absl::GetFlag(FLAGS_activation), &activation)}) {
+      if (!s.ok()) {
+        std::fprintf(stderr, "depth_model_info: %s\n", std::string(s.message()).c_str());
+        return 2;
+      }
+    }
+    config.set_setting(setting);
+    config.set_variant(variant);
+    config.set_lstm_activation(activation);
+    config.set_input_height(absl::GetFlag(FLAGS_height));
+    config.set_input_width(absl::GetFlag(FLAGS_width));
+    config.set_lstm_hidden_channels(absl::GetFlag(FLAGS_hidden));
+    config.set_lstm_kernel_size(absl::GetFlag(FLAGS_kernel));
+  }
+  config = depth::WithDefaults(config);
+  if (absl::Status s = depth::ValidateModelConfig(config); !s.ok()) {
+    std::fprintf(stderr, "depth_model_info: %s\n", std::string(s.message()).c_str());
+    return 2;
+  }
+
+  depth::DepthNet net(config);
+  depth::PoseNet pose;
+  const int64_t h = config.input_height(), w = config.input_width();
+  std::printf("%s %s model at %lldx%lld (from %s)\n", depth::SettingName(config.setting()).c_str(),
+              depth::VariantName(config.variant()).c_str(), static_cast<long long>(h), static_cast<long long>(w),
+              source.c_str());
+  PrintRow("encoder (ResNet-18)", depth::CountParameters(*net->encoder()), net->encoder()->Macs(h, w));
+  if (net->recurrent()) {
+    char name[64];
+    std::snprintf(name, sizeof(name), "ConvLSTM %dch %dx%d %s", config.lstm_hidden_channels(), config.lstm_kernel_size(),
+                  config.lstm_kernel_size(), depth::ActivationName(config.lstm_activation()).c_str());
+    PrintRow(name, depth::CountParameters(*net->lstm()), net->lstm()->Macs(h / 32, w / 32));
+    PrintRow("learned initial state", net->initial_hidden().numel() + net->initial_cell().numel(), -1);
+  }
+  PrintRow("decoder", depth::CountParameters(*net->decoder()), net->decoder()->Macs(h, w));
+  PrintRow("depth network total", depth::CountParameters(*net), net->Macs());
+  PrintRow("pose network", depth::CountParameters(*pose), pose->Macs(h, w));
+  std::printf("  (FLOPs = 2 x multiply-accumulates of the convolutions; BN, activations and resampling not counted)\n");
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("Prints parameter counts and FLOPs per frame of a depth model.");
+  absl::ParseCommandLine(argc, argv);
+  depth::ConfigureTorchThreads(1);
+  return Run();
+}
