@@ -1,0 +1,9 @@
+# Build image for the project on Debian 12 (the same packages scripts/install-deps.sh installs on
+# a developer machine). The serving image (depth_server + default models) is added with the
+# server and container issues; this stage builds the libraries and tools.
+FROM debian:bookworm AS build
+COPY scripts/install-deps.sh /src/scripts/install-deps.sh
+RUN bash /src/scripts/install-deps.sh && rm -rf /var/lib/apt/lists/*
+COPY . /src
+RUN cmake -S /src -B /build -DCMAKE_BUILD_TYPE=Release -DDEPTH_BUILD_TESTS=OFF \
+ && cmake --build /build -j "$(nproc)"
