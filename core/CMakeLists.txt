@@ -16,6 +16,7 @@ add_library(depth_core STATIC
   losses/berhu.cc
   losses/objectives.cc
   eval/metrics.cc
+  data/frame.cc
 )
 add_library(depth::core ALIAS depth_core)
 target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")
@@ -24,6 +25,7 @@ target_link_libraries(depth_core
   PUBLIC
     depth::proto
     ${TORCH_LIBRARIES}
+    OpenCV::opencv
     absl::status absl::statusor absl::strings
     Threads::Threads
   PRIVATE
