@@ -17,6 +17,9 @@ add_library(depth_core STATIC
   losses/objectives.cc
   eval/metrics.cc
   data/frame.cc
+  data/depth_io.cc
+  data/kitti_raw.cc
+  data/sparse_pattern.cc
 )
 add_library(depth::core ALIAS depth_core)
 target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")

@@ -1,0 +1,119 @@
+// KITTI raw drives: calibration, Velodyne scans, Monodepth2-convention ground truth and laser-ring
+// recovery. A drive is <root>/<date>/<date>_drive_<name>_sync with image_02/data/*.png and
+// (optionally) velodyne_points/data/*.bin; calibration lives one level up in <date>/.
+// The synthetic generator writes the same layout plus a dense ground-truth folder, so one reader
+// serves both.
+#pragma once
+
+#include <opencv2/core.hpp>
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/data/frame.h"
+
+namespace depth {
+
+// One Velodyne return in the sensor frame (x forward, y left, z up, metres) and its reflectance.
+struct LidarPoint {
+  float x = 0, y = 0, z = 0, reflectance = 0;
+};
+
+struct KittiCalibration {
+  cv::Matx34d p_rect_02;    // rectified projection of the left colour camera
+  cv::Matx33d r_rect_00;    // rectifying rotation of the reference camera
+  cv::Matx44d velo_to_cam;  // Velodyne -> reference camera
+  int width = 0, height = 0;  // S_rect_02 (rectified image size), 0 when absent
+
+  // P_rect_02 * R_rect_00 * velo_to_cam: Velodyne point -> homogeneous pixel.
+  cv::Matx34d VeloToImage() const;
+  // Velodyne -> rectified camera 02 coordinates (metres, x right, y down, z forward).
+  cv::Matx44d VeloToRectifiedCamera() const;
+  // The intrinsics of P_rect_02 for a width x height image.
+  CameraIntrinsics Camera(int image_width, int image_height) const;
+};
+
+// Parses calib_cam_to_cam.txt and calib_velo_to_cam.txt. Takes the keys it needs and ignores the
+// rest; a missing key or a malformed line is an error naming the file and the key.
+absl::StatusOr<KittiCalibration> ReadKittiCalibration(const std::string& cam_to_cam_path,
+                                                      const std::string& velo_to_cam_path);
+
+// Writes the two calibration files for a synthetic camera: R_rect_00 = I, P_rect_02 = K [I | 0].
+absl::Status WriteKittiCalibration(const std::string& date_dir, const CameraIntrinsics& camera,
+                                   const cv::Matx44d& velo_to_cam);
+
+// Reads a .bin scan of float32 (x, y, z, reflectance) records. A missing or empty file, or one whose
+// size is not a whole number of records, is an error naming the file.
+absl::StatusOr<std::vector<LidarPoint>> ReadVelodyneScan(const std::string& path);
+absl::Status WriteVelodyneScan(const std::string& path, const std::vector<LidarPoint>& scan);
+
+// Recovers each point's laser ring from the order of the records. A scan runs ring by ring, each ring
+// one sweep of increasing azimuth atan2(y, x) that starts near the azimuth of the scan's first point;
+// the sweep wraps from +180 to -180 degrees once, and a cropped (forward-only) scan jumps back by about
+// 180 degrees where the rear half was removed. So: count the backward jumps (< -90 degrees) seen so far,
+// and a point whose azimuth lies below the first point's belongs to the ring before the latest jump.
+// Works on full 360-degree scans and on forward-cropped ones; returns one ring index per point.
+std::vector<int16_t> RecoverRings(const std::vector<LidarPoint>& scan);
+
+// How a projected point's depth is measured.
+enum class LidarDepth {
+  kVelodyneForward,  // the Velodyne x coordinate: Monodepth2's generate_depth_map convention
+  kCameraZ,          // depth along the camera's optical axis (matches rendered dense depth)
+};
+
+// Projects the scan into a width x height image (the resolution P_rect_02 is for). Keeps points with
+// Velodyne x >= 0 that land inside the image. With `monodepth2_pixels`, u and v are shifted by -1 so
+// that rounding reproduces Monodepth2's "round(uv) - 1" pixel; see KittiGroundTruth for the exact map.
+std::vector<ProjectedPoint> ProjectScan(const std::vector<LidarPoint>& scan, const std::vector<int16_t>& rings,
+                                        const KittiCalibration& calib, int width, int height, LidarDepth depth,
+                                        bool monodepth2_pixels);
+
+// Monodepth2's ground truth: pixel = round(uv) - 1 (round half to even, like numpy), inside the image,
+// nearest point wins, depth = Velodyne x. CV_32FC1, 0 = missing.
+cv::Mat KittiGroundTruth(const std::vector<LidarPoint>& scan, const KittiCalibration& calib, int width, int height);
+
+struct KittiDriveOptions {
+  // Drop frames whose files fail the cheap checks at open (missing image, missing, empty or
+  // malformed scan) with a warning on stderr, instead of failing Open.
+  bool skip_invalid_frames = false;
+  // Load LiDAR points and ground truth (when the drive has scans).
+  bool load_lidar = true;
+};
+
+// A drive as a SequenceSource. Frame rgb at native resolution; depth is the dense ground-truth folder
+// when present (synthetic drives), otherwise Monodepth2 ground truth from the scan.
+class KittiDrive final : public SequenceSource {
+ public:
+  static absl::StatusOr<std::unique_ptr<KittiDrive>> Open(const std::string& drive_dir,
+                                                          const KittiDriveOptions& options = {});
+
+  const std::string& name() const override { return name_; }
+  int num_frames() const override { return static_cast<int>(stems_.size()); }
+  absl::StatusOr<Frame> LoadFrame(int index) const override;
+
+  const KittiCalibration& calibration() const { return calib_; }
+  const std::string& drive_dir() const { return drive_dir_; }
+  bool has_lidar() const { return has_lidar_; }
+  bool has_dense_depth() const { return has_dense_depth_; }
+  std::string ImagePath(int index) const;
+  std::string ScanPath(int index) const;
+  // Reads just the scan of a frame.
+  absl::StatusOr<std::vector<LidarPoint>> LoadScan(int index) const;
+
+ private:
+  KittiDrive() = default;
+  std::string drive_dir_, name_;
+  KittiDriveOptions options_;
+  KittiCalibration calib_;
+  std::vector<std::string> stems_;  // file names without extension, in temporal order
+  std::vector<double> timestamps_;  // seconds from the first frame
+  std::vector<std::optional<cv::Matx44d>> poses_;  // camera-to-world, from poses.txt when present
+  bool has_lidar_ = false, has_dense_depth_ = false;
+};
+
+// All drives under a KITTI raw root (<root>/<date>/*_sync), sorted by path.
+absl::StatusOr<std::vector<std::string>> FindKittiDrives(const std::string& root);
+
+}  // namespace depth

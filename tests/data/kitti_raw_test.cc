@@ -1,0 +1,243 @@
+#include <gtest/gtest.h>
+
+#include <opencv2/imgcodecs.hpp>
+
+#include <filesystem>
+#include <fstream>
+#include <set>
+
+#include "core/data/depth_io.h"
+#include "core/data/kitti_raw.h"
+#include "core/data/sparse_pattern.h"
+#include "tests/test_data.h"
+
+namespace depth {
+namespace {
+namespace fs = std::filesystem;
+using testing_data::SharedDriveDir;
+
+class SharedDrive : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    auto d = KittiDrive::Open(SharedDriveDir());
+    ASSERT_TRUE(d.ok()) << d.status();
+    drive_ = std::move(d).value().release();
+  }
+  static void TearDownTestSuite() { delete drive_; }
+  static KittiDrive* drive_;
+};
+KittiDrive* SharedDrive::drive_ = nullptr;
+
+TEST_F(SharedDrive, CalibrationMatchesPublishedValues) {
+  const KittiCalibration& c = drive_->calibration();
+  EXPECT_DOUBLE_EQ(c.p_rect_02(0, 0), 721.5377);
+  EXPECT_DOUBLE_EQ(c.p_rect_02(1, 2), 172.854);
+  EXPECT_DOUBLE_EQ(c.p_rect_02(0, 3), 44.85728);
+  EXPECT_DOUBLE_EQ(c.velo_to_cam(2, 3), -0.2717806);
+  EXPECT_EQ(c.width, 1242);
+  EXPECT_EQ(c.height, 375);
+}
+
+TEST_F(SharedDrive, EveryFrameLoadsWithPlausibleGroundTruth) {
+  ASSERT_EQ(drive_->num_frames(), 78);
+  for (int i = 0; i < drive_->num_frames(); ++i) {
+    absl::StatusOr<Frame> f = drive_->LoadFrame(i);
+    ASSERT_TRUE(f.ok()) << f.status();
+    EXPECT_EQ(f->rgb.cols, 1242);
+    EXPECT_EQ(f->rgb.rows, 375);
+    EXPECT_NEAR(f->timestamp_s, 0.1 * i, 1e-9);
+    const int gt = cv::countNonZero(f->depth);
+    // Protocol: roughly 14,600 to 17,400 ground-truth pixels per frame, fewest in truncated scan 77.
+    EXPECT_GT(gt, 14000) << f->id;
+    EXPECT_LT(gt, 18000) << f->id;
+    double lo = 0, hi = 0;
+    cv::minMaxLoc(f->depth, nullptr, &hi);
+    cv::Mat valid = f->depth > 0;
+    cv::minMaxLoc(f->depth, &lo, nullptr, nullptr, nullptr, valid);
+    EXPECT_GT(lo, 1.0) << f->id;   // nothing closer than the car's bonnet
+    EXPECT_GT(hi, 20.0) << f->id;  // a city street reaches well beyond 20 m
+    EXPECT_LT(hi, 120.0) << f->id; // HDL-64E range
+    // Every projected point rounds to a ground-truth pixel holding it or a nearer point (up to a
+    // handful whose float-stored position sits on a rounding boundary).
+    int checked = 0, off = 0;
+    for (const ProjectedPoint& p : f->lidar) {
+      const int u = static_cast<int>(std::nearbyint(p.u)), v = static_cast<int>(std::nearbyint(p.v));
+      if (u < 0 || v < 0 || u >= 1242 || v >= 375) continue;
+      const float d = f->depth.at<float>(v, u);
+      if (!(d > 0 && d <= p.depth + 1e-6)) ++off;
+      ++checked;
+    }
+    EXPECT_GT(checked, gt);  // several points per pixel in places
+    EXPECT_LT(off, 10) << f->id;
+  }
+}
+
+TEST_F(SharedDrive, RingsRecoveredOnCompleteAndTruncatedScans) {
+  for (int i : {0, 40, 76}) {
+    auto scan = drive_->LoadScan(i);
+    ASSERT_TRUE(scan.ok());
+    const std::vector<int16_t> rings = RecoverRings(*scan);
+    EXPECT_EQ(*std::max_element(rings.begin(), rings.end()), 63) << "scan " << i;
+    EXPECT_TRUE(std::is_sorted(rings.begin(), rings.end())) << "records run ring by ring";
+  }
+  auto truncated = drive_->LoadScan(77);
+  ASSERT_TRUE(truncated.ok());
+  EXPECT_EQ(truncated->size(), 37176u);
+  const std::vector<int16_t> rings = RecoverRings(*truncated);
+  EXPECT_EQ(*std::max_element(rings.begin(), rings.end()) + 1, 39);  // "about 39 of the 64 rings"
+}
+
+TEST_F(SharedDrive, LinePatternsKeepTheExpectedRings) {
+  absl::StatusOr<Frame> f = drive_->LoadFrame(10);
+  ASSERT_TRUE(f.ok());
+  // The camera sees the upper rings only: the lowest HDL-64E beams hit the road below the image.
+  const int in_image = CountRings(f->lidar);
+  EXPECT_GE(in_image, 40);
+  EXPECT_LE(in_image, 50);
+  auto lines8 = MakeSparseDepth(*f, *SparsePattern::Parse("lines8"), 0);
+  auto lines64 = MakeSparseDepth(*f, *SparsePattern::Parse("lines64"), 0);
+  ASSERT_TRUE(lines8.ok() && lines64.ok());
+  // lines64 re-rasterises every point: the ground truth itself (Monodepth2 pixels at native size),
+  // up to float rounding-boundary pixels.
+  EXPECT_LT(cv::countNonZero(*lines64 != f->depth), 10);
+  const int n8 = cv::countNonZero(*lines8), n64 = cv::countNonZero(*lines64);
+  EXPECT_GT(n8, n64 / 10);
+  EXPECT_LT(n8, n64 / 6);
+  // Over the whole scan the 8-line pattern keeps rings 0, 8, ..., 56; in the image, those among the
+  // visible rings 0 .. in_image-1.
+  auto scan = drive_->LoadScan(10);
+  ASSERT_TRUE(scan.ok());
+  std::set<int> kept_in_scan;
+  for (int16_t r : RecoverRings(*scan)) {
+    if (r % 8 == 0) kept_in_scan.insert(r);
+  }
+  EXPECT_EQ(kept_in_scan.size(), 8u);
+  std::vector<ProjectedPoint> kept;
+  for (const ProjectedPoint& p : f->lidar) {
+    if (p.ring % 8 == 0) kept.push_back(p);
+  }
+  EXPECT_EQ(CountRings(kept), (in_image + 7) / 8);
+
+  absl::StatusOr<Frame> last = drive_->LoadFrame(77);
+  ASSERT_TRUE(last.ok());
+  std::vector<ProjectedPoint> kept77;
+  for (const ProjectedPoint& p : last->lidar) {
+    if (p.ring % 8 == 0) kept77.push_back(p);
+  }
+  EXPECT_EQ(CountRings(kept77), 5);  // rings 0..38 present: 0, 8, 16, 24, 32
+
+  auto rand500 = MakeSparseDepth(*f, *SparsePattern::Parse("rand500"), 7);
+  ASSERT_TRUE(rand500.ok());
+  EXPECT_EQ(cv::countNonZero(*rand500), 500);
+  EXPECT_EQ(cv::countNonZero((*rand500 != f->depth) & (*rand500 > 0)), 0);  // drawn from ground truth
+}
+
+TEST(SparsePattern, ParsesAndRejects) {
+  EXPECT_EQ(SparsePattern::Parse("rand500")->count, 500);
+  EXPECT_EQ(SparsePattern::Parse("lines16")->kind, SparsePattern::Kind::kLines);
+  EXPECT_EQ(SparsePattern::Parse("full")->kind, SparsePattern::Kind::kFull);
+  EXPECT_FALSE(SparsePattern::Parse("lines7").ok());
+  EXPECT_FALSE(SparsePattern::Parse("rand").ok());
+  EXPECT_FALSE(SparsePattern::Parse("dense").ok());
+}
+
+// A scratch copy of the shared drive's calibration and two frames, to break in different ways.
+class BrokenDrive : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    root_ = fs::temp_directory_path() / ("broken_drive_" + std::to_string(::getpid()) + "_" +
+                                         ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(root_);
+    drive_ = root_ / "2011_09_26" / "2011_09_26_drive_x_sync";
+    fs::create_directories(drive_ / "image_02" / "data");
+    fs::create_directories(drive_ / "velodyne_points" / "data");
+    const fs::path src = SharedDriveDir();
+    for (const char* f : {"calib_cam_to_cam.txt", "calib_velo_to_cam.txt"}) {
+      fs::copy_file(src.parent_path() / f, root_ / "2011_09_26" / f);
+    }
+    for (const char* stem : {"0000000000", "0000000001"}) {
+      fs::copy_file(src / "image_02" / "data" / (std::string(stem) + ".png"),
+                    drive_ / "image_02" / "data" / (std::string(stem) + ".png"));
+      fs::copy_file(src / "velodyne_points" / "data" / (std::string(stem) + ".bin"),
+                    drive_ / "velodyne_points" / "data" / (std::string(stem) + ".bin"));
+    }
+  }
+  void TearDown() override { fs::remove_all(root_); }
+  fs::path root_, drive_;
+};
+
+TEST_F(BrokenDrive, EmptyScanFailsNamingTheFileOrIsSkipped) {
+  std::ofstream(drive_ / "velodyne_points" / "data" / "0000000001.bin", std::ios::trunc).close();
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("0000000001.bin"), std::string::npos) << d.status();
+  KittiDriveOptions skip;
+  skip.skip_invalid_frames = true;
+  d = KittiDrive::Open(drive_.string(), skip);
+  ASSERT_TRUE(d.ok()) << d.status();
+  EXPECT_EQ((*d)->num_frames(), 1);
+}
+
+TEST_F(BrokenDrive, MissingAndRaggedScansFail) {
+  fs::resize_file(drive_ / "velodyne_points" / "data" / "0000000000.bin", 16 * 1000 + 5);
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("0000000000.bin"), std::string::npos);
+  EXPECT_FALSE(ReadVelodyneScan((drive_ / "velodyne_points" / "data" / "0000000000.bin").string()).ok());
+  fs::remove(drive_ / "velodyne_points" / "data" / "0000000000.bin");
+  d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("missing Velodyne scan"), std::string::npos) << d.status();
+}
+
+TEST_F(BrokenDrive, WrongSizeImageFailsNamingTheFile) {
+  cv::Mat small(100, 200, CV_8UC3, cv::Scalar(1, 2, 3));
+  cv::imwrite((drive_ / "image_02" / "data" / "0000000001.png").string(), small);
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_TRUE(d.ok());
+  EXPECT_TRUE((*d)->LoadFrame(0).ok());
+  absl::StatusOr<Frame> f = (*d)->LoadFrame(1);
+  ASSERT_FALSE(f.ok());
+  EXPECT_NE(f.status().message().find("0000000001.png"), std::string::npos) << f.status();
+  EXPECT_NE(f.status().message().find("200x100"), std::string::npos) << f.status();
+  EXPECT_FALSE((*d)->LoadFrame(2).ok());
+  EXPECT_FALSE((*d)->LoadFrame(-1).ok());
+}
+
+TEST_F(BrokenDrive, MalformedCalibrationLineFailsNamingFileAndKey) {
+  std::ofstream(root_ / "2011_09_26" / "calib_velo_to_cam.txt", std::ios::trunc)
+      << "R: 1 0 0 0 1 0 0 0 x\nT: 0 0 0\n";
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("calib_velo_to_cam.txt"), std::string::npos) << d.status();
+  EXPECT_NE(d.status().message().find("'R'"), std::string::npos) << d.status();
+  std::ofstream(root_ / "2011_09_26" / "calib_velo_to_cam.txt", std::ios::trunc) << "R: 1 0 0 0 1 0 0 0 1\n";
+  d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("missing key 'T'"), std::string::npos) << d.status();
+}
+
+TEST(DepthPng, RoundTripsToKittiPrecision) {
+  cv::Mat depth(4, 5, CV_32FC1, cv::Scalar(0));
+  depth.at<float>(0, 0) = 1.5f;
+  depth.at<float>(1, 2) = 80.123f;
+  depth.at<float>(3, 4) = 0.002f;  // below 1/256: still valid, stored as the smallest code
+  const std::string path = (fs::temp_directory_path() / "depth_png_roundtrip.png").string();
+  ASSERT_TRUE(WriteKittiDepthPng(path, depth).ok());
+  cv::Mat raw = cv::imread(path, cv::IMREAD_ANYDEPTH);
+  ASSERT_EQ(raw.type(), CV_16UC1);
+  EXPECT_EQ(raw.at<uint16_t>(0, 0), 384);
+  auto back = ReadKittiDepthPng(path);
+  ASSERT_TRUE(back.ok());
+  EXPECT_FLOAT_EQ(back->at<float>(0, 0), 1.5f);
+  EXPECT_NEAR(back->at<float>(1, 2), 80.123f, 1.0f / 512);
+  EXPECT_GT(back->at<float>(3, 4), 0);
+  EXPECT_EQ(back->at<float>(2, 2), 0);
+  cv::imwrite(path, cv::Mat(4, 5, CV_8UC3, cv::Scalar(0)));
+  EXPECT_FALSE(ReadKittiDepthPng(path).ok());
+  fs::remove(path);
+  EXPECT_FALSE(ReadKittiDepthPng(path).ok());
+}
+
+}  // namespace
+}  // namespace depth
