@@ -20,6 +20,8 @@ add_library(depth_core STATIC
   data/depth_io.cc
   data/kitti_raw.cc
   data/sparse_pattern.cc
+  data/synthetic.cc
+  data/tensors.cc
 )
 add_library(depth::core ALIAS depth_core)
 target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")

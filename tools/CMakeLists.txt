@@ -2,3 +2,7 @@
 add_executable(depth_model_info model_info_main.cc)
 target_link_libraries(depth_model_info PRIVATE depth::core depth::options depth::tcmalloc
   absl::flags absl::flags_parse absl::flags_usage)
+
+add_executable(depth_data data_main.cc)
+target_link_libraries(depth_data PRIVATE depth::core depth::options depth::tcmalloc
+  absl::flags absl::flags_parse absl::flags_usage)

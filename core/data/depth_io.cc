@@ -42,14 +42,16 @@ absl::StatusOr<cv::Mat> ReadKittiDepthPng(const std::string& path) {
 }
 
 cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options) {
-  const float inv_near = 1.0f / options.min_depth, inv_far = 1.0f / options.max_depth;
+  // Log scale: equal colour steps per depth ratio, so near and far structure both stay visible.
+  const float log_far = std::log(options.max_depth), log_range = log_far - std::log(options.min_depth);
+  auto level_of = [&](float d) { return std::clamp((log_far - std::log(d)) / log_range, 0.0f, 1.0f); };
   cv::Mat level(depth_m.size(), CV_8UC1, cv::Scalar(0));
   cv::Mat valid(depth_m.size(), CV_8UC1, cv::Scalar(0));
   for (int y = 0; y < depth_m.rows; ++y) {
     for (int x = 0; x < depth_m.cols; ++x) {
       const float d = depth_m.at<float>(y, x);
       if (!(d > 0) || !std::isfinite(d)) continue;
-      const float t = std::clamp((1.0f / d - inv_far) / (inv_near - inv_far), 0.0f, 1.0f);
+      const float t = level_of(d);
       level.at<uint8_t>(y, x) = static_cast<uint8_t>(std::lround(t * 255));
       valid.at<uint8_t>(y, x) = 255;
     }
@@ -60,7 +62,7 @@ cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options) {
   black.copyTo(colour, ~valid);
   if (!options.colour_bar) return colour;
 
-  // Bar: inverse-depth ramp from near (top) to far (bottom), labelled in metres.
+  // Bar: log-depth ramp from near (top) to far (bottom), labelled in metres.
   const int bar_w = std::max(60, depth_m.cols / 12), h = depth_m.rows;
   cv::Mat bar(h, bar_w, CV_8UC3, cv::Scalar(255, 255, 255));
   cv::Mat ramp(h, 1, CV_8UC1);
@@ -72,9 +74,9 @@ cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options) {
   }
   const double scale = std::clamp(h / 400.0, 0.3, 1.0);
   int last_label_y = -1000;  // labels closer than a text line to the previous one are dropped
-  for (float d : {options.min_depth, 2.0f, 5.0f, 10.0f, 20.0f, 40.0f, options.max_depth}) {
+  for (float d : {options.min_depth, 3.0f, 5.0f, 10.0f, 20.0f, 40.0f, options.max_depth}) {
     if (d < options.min_depth || d > options.max_depth) continue;
-    const float t = (1.0f / d - inv_far) / (inv_near - inv_far);
+    const float t = level_of(d);
     const int y = std::clamp(static_cast<int>((1.0f - t) * (h - 1)), 8, h - 3);
     if (std::abs(y - last_label_y) < 12) continue;
     last_label_y = y;

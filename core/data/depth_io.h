@@ -18,10 +18,10 @@ absl::Status WriteKittiDepthPng(const std::string& path, const cv::Mat& depth_m)
 absl::StatusOr<cv::Mat> ReadKittiDepthPng(const std::string& path);
 
 struct ColorizeOptions {
-  float min_depth = 1.0f, max_depth = 80.0f;  // colour range, metres (inverse-depth scale between)
+  float min_depth = 2.0f, max_depth = 80.0f;  // colour range, metres (log scale between)
   bool colour_bar = true;                     // append a labelled bar on the right
 };
-// CV_32FC1 metres -> CV_8UC3 BGR preview: magma on inverse depth (near = bright), invalid = black.
+// CV_32FC1 metres -> CV_8UC3 BGR preview: magma on log depth (near = bright), invalid = black.
 cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options = {});
 
 }  // namespace depth

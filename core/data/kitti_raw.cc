@@ -58,6 +58,10 @@ absl::StatusOr<std::vector<double>> ParseNumbers(const KeyValues& kv, const std:
   return values;
 }
 
+// Within a ring the azimuth moves forward by fractions of a degree (plus noise well below 1 degree); a
+// fall of more than this marks the start of the next ring.
+constexpr double kRingRestartDeg = 10.0;
+
 // Azimuth in degrees, in (-180, 180].
 double AzimuthDeg(const LidarPoint& p) { return std::atan2(p.y, p.x) * 180.0 / M_PI; }
 
@@ -166,14 +170,19 @@ absl::Status WriteVelodyneScan(const std::string& path, const std::vector<LidarP
 std::vector<int16_t> RecoverRings(const std::vector<LidarPoint>& scan) {
   std::vector<int16_t> rings(scan.size(), 0);
   if (scan.empty()) return rings;
-  const double cut = AzimuthDeg(scan[0]);
-  int jumps = 0;
-  double previous = cut;
+  // Position within the revolution, measured from where the scan starts: it grows through a ring
+  // (the +-180 wrap and a cropped rear half only skip ahead) and falls back where the next ring begins.
+  const double start = AzimuthDeg(scan[0]);
+  // A ring's first return sits at the start azimuth up to rounding: count a hair below it as 0, not 360.
+  constexpr double kSlack = 0.05;
+  auto position = [start](double az) { return std::fmod(az - start + kSlack + 720.0, 360.0) - kSlack; };
+  int ring = 0;
+  double previous = 0;
   for (size_t i = 0; i < scan.size(); ++i) {
-    const double az = AzimuthDeg(scan[i]);
-    if (az - previous < -90.0) ++jumps;
-    previous = az;
-    rings[i] = static_cast<int16_t>(std::max(0, jumps - (az < cut ? 1 : 0)));
+    const double a = position(AzimuthDeg(scan[i]));
+    if (a < previous - kRingRestartDeg) ++ring;
+    previous = a;
+    rings[i] = static_cast<int16_t>(std::min(ring, 32767));
   }
   return rings;
 }

@@ -50,11 +50,11 @@ absl::StatusOr<std::vector<LidarPoint>> ReadVelodyneScan(const std::string& path
 absl::Status WriteVelodyneScan(const std::string& path, const std::vector<LidarPoint>& scan);
 
 // Recovers each point's laser ring from the order of the records. A scan runs ring by ring, each ring
-// one sweep of increasing azimuth atan2(y, x) that starts near the azimuth of the scan's first point;
-// the sweep wraps from +180 to -180 degrees once, and a cropped (forward-only) scan jumps back by about
-// 180 degrees where the rear half was removed. So: count the backward jumps (< -90 degrees) seen so far,
-// and a point whose azimuth lies below the first point's belongs to the ring before the latest jump.
-// Works on full 360-degree scans and on forward-cropped ones; returns one ring index per point.
+// one sweep of increasing azimuth atan2(y, x) over one revolution that starts near the azimuth of the
+// scan's first point. Measured from that start (modulo 360), a point's position in the revolution grows
+// through a ring, even across the +-180 wrap or a cropped-away rear half, and falls back where the next
+// ring begins: each fall of more than 10 degrees starts a new ring. Works on full 360-degree scans, on
+// forward-cropped ones and on rings with gaps (sky); returns one ring index per point.
 std::vector<int16_t> RecoverRings(const std::vector<LidarPoint>& scan);
 
 // How a projected point's depth is measured.
