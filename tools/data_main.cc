@@ -201,9 +201,12 @@ int Export() {
     // Sparse LiDAR ground truth is hard to see: dilate it for the preview only.
     cv::Mat shown = f->depth;
     if (!f->dense_depth) {
-      cv::Mat inverted = -f->depth;  // nearest wins under max-dilation of negated depth
-      cv::dilate(inverted, shown, cv::getStructuringElement(cv::MORPH_RECT, {3, 3}));
+      // Max-dilation of negated depth with missing pixels at -inf: each pixel takes its nearest neighbour.
+      cv::Mat negated(f->depth.size(), CV_32FC1, cv::Scalar(-1e9));
+      cv::Mat(-f->depth).copyTo(negated, f->depth > 0);
+      cv::dilate(negated, shown, cv::getStructuringElement(cv::MORPH_RECT, {5, 5}));
       shown = -shown;
+      shown.setTo(0, shown > 1e8);
     }
     cv::Mat colour = depth::ColorizeDepth(shown), bgr, top(colour.rows, colour.cols, CV_8UC3, cv::Scalar(255, 255, 255));
     cv::cvtColor(f->rgb, bgr, cv::COLOR_RGB2BGR);

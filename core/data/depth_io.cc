@@ -77,7 +77,7 @@ cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options) {
   for (float d : {options.min_depth, 3.0f, 5.0f, 10.0f, 20.0f, 40.0f, options.max_depth}) {
     if (d < options.min_depth || d > options.max_depth) continue;
     const float t = level_of(d);
-    const int y = std::clamp(static_cast<int>((1.0f - t) * (h - 1)), 8, h - 3);
+    const int y = std::clamp(static_cast<int>((1.0f - t) * (h - 1)) + 4, 12, h - 3);
     if (std::abs(y - last_label_y) < 12) continue;
     last_label_y = y;
     cv::putText(bar, absl::StrFormat("%gm", d), {bar_w / 3 + 3, y}, cv::FONT_HERSHEY_SIMPLEX, 0.8 * scale,
