@@ -22,6 +22,9 @@ add_library(depth_core STATIC
   data/sparse_pattern.cc
   data/synthetic.cc
   data/tensors.cc
+  data/sampler.cc
+  data/augment.cc
+  data/batch_loader.cc
 )
 add_library(depth::core ALIAS depth_core)
 target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")

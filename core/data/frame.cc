@@ -35,6 +35,9 @@ cv::Mat RasterizePoints(const std::vector<ProjectedPoint>& points, const CameraI
 Frame ResizeFrame(const Frame& frame, int width, int height) {
   if (frame.rgb.cols == width && frame.rgb.rows == height) return frame;
   Frame out = frame;
+  out.rgb = cv::Mat();  // fresh buffers (the copy shares pixels with `frame`)
+  out.depth = cv::Mat();
+  out.moving_mask = cv::Mat();
   cv::resize(frame.rgb, out.rgb, cv::Size(width, height), 0, 0, cv::INTER_AREA);
   out.camera = frame.camera.Resized(width, height);
   if (!frame.moving_mask.empty()) {

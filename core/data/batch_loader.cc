@@ -1,0 +1,201 @@
+#include "core/data/batch_loader.h"
+
+#include "absl/strings/str_cat.h"
+#include "core/data/tensors.h"
+#include "core/util/status.h"
+
+namespace depth {
+
+torch::Tensor IntrinsicsTensor(const CameraIntrinsics& k) {
+  torch::Tensor K = torch::eye(4);
+  K[0][0] = k.fx;
+  K[1][1] = k.fy;
+  K[0][2] = k.cx;
+  K[1][2] = k.cy;
+  return K;
+}
+
+std::vector<BatchSpec> Stage1Batches(const std::vector<int>& lengths, int batch_size, const LoaderOptions& options,
+                                     int epoch) {
+  const std::vector<FrameRef> refs = Stage1Epoch(lengths, options.neighbours, options.seed, epoch);
+  std::vector<BatchSpec> batches;
+  for (size_t i = 0; i + static_cast<size_t>(batch_size) <= refs.size(); i += static_cast<size_t>(batch_size)) {
+    BatchSpec spec;
+    for (size_t j = i; j < i + static_cast<size_t>(batch_size); ++j) {
+      const uint64_t s = MixSeed(options.seed, 10 + static_cast<uint64_t>(epoch), static_cast<uint64_t>(refs[j].sequence),
+                                 static_cast<uint64_t>(refs[j].frame));
+      spec.items.push_back({refs[j], DrawAugmentParams(options.augment, s), MixSeed(s, 1)});
+    }
+    batches.push_back(std::move(spec));
+  }
+  return batches;
+}
+
+std::vector<BatchSpec> Stage2Batches(const Stage2Epoch& plan, const LoaderOptions& options, int epoch) {
+  std::vector<BatchSpec> batches;
+  for (const std::vector<SubSequence>& group : plan.groups) {
+    std::vector<AugmentParams> params;
+    for (const SubSequence& sub : group) {
+      params.push_back(DrawAugmentParams(options.augment,
+                                         MixSeed(options.seed, 20 + static_cast<uint64_t>(epoch),
+                                                 static_cast<uint64_t>(sub.sequence), static_cast<uint64_t>(sub.start))));
+    }
+    const int length = group.front().length;
+    for (int step = 0; step < length; ++step) {
+      BatchSpec spec;
+      spec.sequence_start = step == 0;
+      spec.step = step;
+      for (size_t b = 0; b < group.size(); ++b) {
+        const FrameRef ref{group[b].sequence, group[b].start + step};
+        spec.items.push_back({ref, params[b],
+                              MixSeed(options.seed, 30 + static_cast<uint64_t>(epoch), static_cast<uint64_t>(ref.sequence),
+                                      static_cast<uint64_t>(ref.frame))});
+      }
+      batches.push_back(std::move(spec));
+    }
+  }
+  return batches;
+}
+
+absl::StatusOr<std::unique_ptr<BatchLoader>> BatchLoader::Start(Sources sources, std::vector<BatchSpec> plan,
+                                                                const LoaderOptions& options) {
+  if (options.width % 32 != 0 || options.height % 32 != 0 || options.width <= 0 || options.height <= 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("network resolution ", options.width, "x", options.height, " must be positive multiples of 32"));
+  }
+  for (const BatchSpec& spec : plan) {
+    if (spec.items.empty()) return absl::InvalidArgumentError("empty batch in the plan");
+    for (const BatchItem& item : spec.items) {
+      if (item.ref.sequence < 0 || item.ref.sequence >= static_cast<int>(sources.size())) {
+        return absl::InvalidArgumentError(absl::StrCat("plan refers to sequence ", item.ref.sequence, " of ", sources.size()));
+      }
+    }
+  }
+  std::unique_ptr<BatchLoader> loader(new BatchLoader());
+  loader->sources_ = std::move(sources);
+  loader->plan_ = std::move(plan);
+  loader->options_ = options;
+  for (int i = 0; i < std::max(1, options.workers); ++i) loader->workers_.emplace_back([l = loader.get()] { l->Work(); });
+  return loader;
+}
+
+BatchLoader::~BatchLoader() {
+  {
+    std::lock_guard<std::mutex> lock(mutex_);
+    stopping_ = true;
+  }
+  space_.notify_all();
+  ready_.notify_all();
+  for (std::thread& t : workers_) t.join();
+}
+
+void BatchLoader::Work() {
+  for (;;) {
+    int index;
+    {
+      std::unique_lock<std::mutex> lock(mutex_);
+      space_.wait(lock, [&] {
+        return stopping_ || next_to_build_ >= size() || next_to_build_ < next_to_return_ + std::max(1, options_.prefetch_batches);
+      });
+      if (stopping_ || next_to_build_ >= size()) return;
+      index = next_to_build_++;
+    }
+    absl::StatusOr<Batch> batch = Build(plan_[static_cast<size_t>(index)]);
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      done_.emplace(index, std::move(batch));
+    }
+    ready_.notify_all();
+  }
+}
+
+absl::StatusOr<std::optional<Batch>> BatchLoader::Next() {
+  std::unique_lock<std::mutex> lock(mutex_);
+  if (next_to_return_ >= size()) return std::optional<Batch>();
+  ready_.wait(lock, [&] { return done_.count(next_to_return_) > 0; });
+  auto it = done_.find(next_to_return_);
+  absl::StatusOr<Batch> batch = std::move(it->second);
+  done_.erase(it);
+  ++next_to_return_;
+  lock.unlock();
+  space_.notify_all();
+  if (!batch.ok()) return batch.status();
+  return std::optional<Batch>(std::move(batch).value());
+}
+
+absl::StatusOr<std::shared_ptr<const Frame>> BatchLoader::LoadResized(FrameRef ref) {
+  const auto key = std::make_pair(ref.sequence, ref.frame);
+  {
+    std::lock_guard<std::mutex> lock(cache_mutex_);
+    if (auto it = cache_.find(key); it != cache_.end()) {
+      it->second.second = ++cache_clock_;
+      return it->second.first;
+    }
+  }
+  const SequenceSource& source = *sources_[static_cast<size_t>(ref.sequence)];
+  DEPTH_ASSIGN_OR_RETURN(Frame frame, source.LoadFrame(ref.frame));
+  auto resized = std::make_shared<const Frame>(ResizeFrame(frame, options_.width, options_.height));
+  std::lock_guard<std::mutex> lock(cache_mutex_);
+  cache_[key] = {resized, ++cache_clock_};
+  while (cache_.size() > static_cast<size_t>(std::max(1, options_.cache_frames))) {
+    auto oldest = cache_.begin();
+    for (auto it = cache_.begin(); it != cache_.end(); ++it)
+      if (it->second.second < oldest->second.second) oldest = it;
+    cache_.erase(oldest);
+  }
+  return resized;
+}
+
+absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
+  std::vector<torch::Tensor> image, target, prev, next, prev_t, next_t, depth, sparse, moving, K;
+  Batch batch;
+  const int h = options_.height, w = options_.width;
+  auto image_pair = [&](const Frame& f, const AugmentParams& a, std::vector<torch::Tensor>* in,
+                        std::vector<torch::Tensor>* clean) {
+    clean->push_back(ImageToTensor(f.rgb));
+    in->push_back(a.jitter ? ImageToTensor(ApplyColorJitter(f.rgb, a)) : clean->back());
+  };
+  for (const BatchItem& item : spec.items) {
+    const SequenceSource& source = *sources_[static_cast<size_t>(item.ref.sequence)];
+    if (item.ref.frame < 0 || item.ref.frame >= source.num_frames() ||
+        (options_.neighbours && (item.ref.frame < 1 || item.ref.frame + 1 >= source.num_frames()))) {
+      return absl::OutOfRangeError(absl::StrCat("frame ", item.ref.frame, " of ", source.name(),
+                                                " has no room for the requested neighbours"));
+    }
+    DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> centre, LoadResized(item.ref));
+    Frame f = item.augment.flip ? FlipFrame(*centre) : *centre;
+    image_pair(f, item.augment, &image, &target);
+    depth.push_back(f.depth.empty() ? torch::zeros({1, h, w}) : MapToTensor(f.depth));
+    moving.push_back(f.moving_mask.empty() ? torch::zeros({1, h, w}) : MapToTensor(f.moving_mask));
+    K.push_back(IntrinsicsTensor(f.camera));
+    if (options_.sparse) {
+      DEPTH_ASSIGN_OR_RETURN(cv::Mat s, MakeSparseDepth(f, *options_.sparse, item.sparse_seed));
+      sparse.push_back(MapToTensor(s));
+    }
+    if (options_.neighbours) {
+      for (int offset : {-1, 1}) {
+        DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> n, LoadResized({item.ref.sequence, item.ref.frame + offset}));
+        const Frame nf = item.augment.flip ? FlipFrame(*n) : *n;
+        image_pair(nf, item.augment, offset < 0 ? &prev : &next, offset < 0 ? &prev_t : &next_t);
+      }
+    }
+    batch.ids.push_back(f.id);
+  }
+  batch.image = torch::stack(image);
+  batch.target = torch::stack(target);
+  batch.depth = torch::stack(depth);
+  batch.moving = torch::stack(moving);
+  batch.K = torch::stack(K);
+  if (!sparse.empty()) batch.sparse = torch::stack(sparse);
+  if (options_.neighbours) {
+    batch.prev = torch::stack(prev);
+    batch.next = torch::stack(next);
+    batch.prev_target = torch::stack(prev_t);
+    batch.next_target = torch::stack(next_t);
+  }
+  batch.sequence_start = spec.sequence_start;
+  batch.step = spec.step;
+  return batch;
+}
+
+}  // namespace depth

@@ -1,0 +1,204 @@
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+
+#include <chrono>
+#include <set>
+
+#include "core/data/augment.h"
+#include "core/data/batch_loader.h"
+#include "core/data/sampler.h"
+#include "core/data/synthetic.h"
+#include "core/data/tensors.h"
+
+namespace depth {
+namespace {
+
+TEST(Stage1, EveryFrameWithBothNeighboursOncePerEpochShuffled) {
+  const std::vector<int> lengths = {10, 3, 25};
+  const std::vector<FrameRef> e0 = Stage1Epoch(lengths, true, 7, 0);
+  ASSERT_EQ(e0.size(), 8u + 1u + 23u);
+  std::set<std::pair<int, int>> seen;
+  for (const FrameRef& r : e0) {
+    EXPECT_GE(r.frame, 1);
+    EXPECT_LE(r.frame, lengths[static_cast<size_t>(r.sequence)] - 2);
+    seen.insert({r.sequence, r.frame});
+  }
+  EXPECT_EQ(seen.size(), e0.size());
+  const std::vector<FrameRef> again = Stage1Epoch(lengths, true, 7, 0), e1 = Stage1Epoch(lengths, true, 7, 1);
+  bool same_order = true, all_same = true;
+  for (size_t i = 0; i < e0.size(); ++i) {
+    same_order &= e0[i].sequence == again[i].sequence && e0[i].frame == again[i].frame;
+    all_same &= e0[i].sequence == e1[i].sequence && e0[i].frame == e1[i].frame;
+  }
+  EXPECT_TRUE(same_order) << "deterministic";
+  EXPECT_FALSE(all_same) << "reshuffled each epoch";
+  EXPECT_EQ(Stage1Epoch(lengths, false, 7, 0).size(), 38u);
+}
+
+TEST(Stage2, OrderedNonOverlappingSubsequencesCoveringTheData) {
+  const std::vector<int> lengths = {95, 40, 62, 31, 200};  // varying lengths
+  Stage2Options o;
+  o.length = 30;
+  o.batch_size = 2;
+  std::set<int> offsets_seen;
+  for (int epoch = 0; epoch < 6; ++epoch) {
+    absl::StatusOr<Stage2Epoch> plan = PlanStage2Epoch(lengths, o, 3, epoch);
+    ASSERT_TRUE(plan.ok()) << plan.status();
+    // usable frames 93, 38, 60, 29, 198 -> 3 + 1 + 2 + 0 + 6 = 12 sub-sequences, 6 groups of 2.
+    ASSERT_EQ(plan->groups.size(), 6u);
+    EXPECT_EQ(plan->dropped_subsequences, 0);
+    std::vector<std::vector<int>> covered(lengths.size());
+    for (const auto& group : plan->groups) {
+      ASSERT_EQ(group.size(), 2u);
+      for (const SubSequence& s : group) {
+        EXPECT_EQ(s.length, 30);
+        EXPECT_GE(s.start, 1);
+        EXPECT_LE(s.start + s.length, lengths[static_cast<size_t>(s.sequence)] - 1);  // t+1 exists for the last
+        for (int f = s.start; f < s.start + s.length; ++f) covered[static_cast<size_t>(s.sequence)].push_back(f);
+        if (s.sequence == 0) offsets_seen.insert((s.start - 1) % 30);
+      }
+    }
+    for (size_t q = 0; q < lengths.size(); ++q) {
+      std::set<int> unique(covered[q].begin(), covered[q].end());
+      EXPECT_EQ(unique.size(), covered[q].size()) << "non-overlapping";
+      const int usable = lengths[q] - 2;
+      EXPECT_EQ(static_cast<int>(covered[q].size()), usable - usable % 30) << "covers all but the remainder";
+    }
+    // Batches step each lane forward one frame at a time, in order.
+    LoaderOptions lo;
+    const std::vector<BatchSpec> batches = Stage2Batches(*plan, lo, epoch);
+    ASSERT_EQ(batches.size(), 6u * 30u);
+    for (size_t b = 0; b < batches.size(); ++b) {
+      EXPECT_EQ(batches[b].step, static_cast<int>(b % 30));
+      EXPECT_EQ(batches[b].sequence_start, b % 30 == 0);
+      if (b % 30 != 0) {
+        for (size_t lane = 0; lane < 2; ++lane) {
+          EXPECT_EQ(batches[b].items[lane].ref.sequence, batches[b - 1].items[lane].ref.sequence);
+          EXPECT_EQ(batches[b].items[lane].ref.frame, batches[b - 1].items[lane].ref.frame + 1);
+          // One augmentation per sub-sequence.
+          EXPECT_TRUE(batches[b].items[lane].augment == batches[b - 1].items[lane].augment);
+        }
+      }
+    }
+  }
+  EXPECT_GT(offsets_seen.size(), 1u) << "the remainder moves between epochs";
+  o.batch_size = 13;
+  EXPECT_FALSE(PlanStage2Epoch(lengths, o, 3, 0).ok()) << "too few sub-sequences for the batch";
+}
+
+TEST(Augment, ParametersFollowMonodepth2Ranges) {
+  AugmentOptions o;
+  int jitter = 0, flip = 0;
+  for (uint64_t s = 0; s < 2000; ++s) {
+    const AugmentParams p = DrawAugmentParams(o, s);
+    jitter += p.jitter;
+    flip += p.flip;
+    if (p.jitter) {
+      EXPECT_GE(p.brightness, 0.8f);
+      EXPECT_LE(p.brightness, 1.2f);
+      EXPECT_GE(p.hue, -0.1f);
+      EXPECT_LE(p.hue, 0.1f);
+    } else {
+      EXPECT_EQ(p.brightness, 1.0f);
+    }
+  }
+  EXPECT_NEAR(jitter / 2000.0, 0.5, 0.05);
+  EXPECT_NEAR(flip / 2000.0, 0.5, 0.05);
+  AugmentParams p;
+  p.jitter = true;
+  p.brightness = 1.2f;
+  cv::Mat grey(4, 4, CV_8UC3, cv::Scalar(100, 100, 100));
+  EXPECT_EQ(ApplyColorJitter(grey, p).at<cv::Vec3b>(0, 0), cv::Vec3b(120, 120, 120));
+  p.brightness = 1;
+  p.hue = 0.5f;  // half a turn: pure red -> cyan
+  cv::Mat red(2, 2, CV_8UC3, cv::Scalar(200, 0, 0));
+  const cv::Vec3b cyan = ApplyColorJitter(red, p).at<cv::Vec3b>(0, 0);
+  EXPECT_LE(cyan[0], 1);
+  EXPECT_NEAR(cyan[1], 200, 1);
+  EXPECT_NEAR(cyan[2], 200, 1);
+}
+
+class LoaderTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    for (uint64_t seed : {1, 2}) {
+      SyntheticOptions o;
+      o.seed = seed;
+      o.num_frames = 12;
+      o.width = 320;
+      o.height = 96;
+      sources_.push_back(std::shared_ptr<const SequenceSource>(SyntheticSequence::Create(o).value().release()));
+    }
+  }
+  BatchLoader::Sources sources_;
+};
+
+TEST_F(LoaderTest, BatchesArriveInPlanOrderWithShapesAndOneAugmentationPerSample) {
+  LoaderOptions lo;
+  lo.width = 320;
+  lo.height = 96;
+  lo.sparse = SparsePattern::Parse("lines8").value();
+  lo.workers = 2;
+  Stage2Options so;
+  so.length = 4;
+  so.batch_size = 2;
+  auto plan = PlanStage2Epoch({12, 12}, so, 1, 0);
+  ASSERT_TRUE(plan.ok());
+  std::vector<BatchSpec> specs = Stage2Batches(*plan, lo, 0);
+  // Force a flipped, jittered lane to check the augmentation contract.
+  for (BatchSpec& s : specs) {
+    s.items[0].augment.flip = true;
+    s.items[0].augment.jitter = true;
+    s.items[0].augment.brightness = 1.15f;
+  }
+  auto loader = BatchLoader::Start(sources_, specs, lo);
+  ASSERT_TRUE(loader.ok()) << loader.status();
+  size_t n = 0;
+  for (;; ++n) {
+    auto b = (*loader)->Next();
+    ASSERT_TRUE(b.ok()) << b.status();
+    if (!b->has_value()) break;
+    const Batch& batch = **b;
+    ASSERT_LT(n, specs.size());
+    EXPECT_EQ(batch.image.sizes(), (std::vector<int64_t>{2, 3, 96, 320}));
+    EXPECT_EQ(batch.prev.sizes(), batch.image.sizes());
+    EXPECT_EQ(batch.sparse.sizes(), (std::vector<int64_t>{2, 1, 96, 320}));
+    EXPECT_EQ(batch.K.sizes(), (std::vector<int64_t>{2, 4, 4}));
+    EXPECT_EQ(batch.step, specs[n].step);
+    const FrameRef ref = specs[n].items[1].ref;
+    EXPECT_EQ(batch.ids[1], sources_[static_cast<size_t>(ref.sequence)]->LoadFrame(ref.frame)->id);
+    // Lane 1: no jitter -> the input is the loss image. Lane 0: jittered input, clean flipped target.
+    if (!specs[n].items[1].augment.jitter) {
+      EXPECT_TRUE(torch::equal(batch.image[1], batch.target[1]));
+    }
+    EXPECT_FALSE(torch::allclose(batch.image[0], batch.target[0]));
+    const FrameRef r0 = specs[n].items[0].ref;
+    auto raw = sources_[static_cast<size_t>(r0.sequence)]->LoadFrame(r0.frame);
+    EXPECT_TRUE(torch::equal(batch.target[0], ImageToTensor(raw->rgb).flip({2})));
+    EXPECT_TRUE(torch::equal(batch.depth[0], MapToTensor(raw->depth).flip({2})));
+    EXPECT_NEAR(batch.K[0][0][2].item<float>(), 319 - raw->camera.cx, 1e-4);
+    EXPECT_GT(batch.sparse[0].gt(0).sum().item<int64_t>(), 100);
+    // Sparse input lies on ground truth (LiDAR returns grazing a silhouette may land on a sky pixel).
+    EXPECT_LE(batch.sparse[0].gt(0).logical_and(batch.depth[0].eq(0)).sum().item<int64_t>(),
+              batch.sparse[0].gt(0).sum().item<int64_t>() / 200);
+  }
+  EXPECT_EQ(n, specs.size());
+}
+
+TEST_F(LoaderTest, LoadErrorsReachTheConsumer) {
+  LoaderOptions lo;
+  BatchSpec bad;
+  bad.items.push_back({{0, 11}, {}, 0});  // frame 11 has no t+1
+  auto loader = BatchLoader::Start(sources_, {bad}, lo);
+  ASSERT_TRUE(loader.ok());
+  auto b = (*loader)->Next();
+  EXPECT_FALSE(b.ok());
+  BatchSpec wrong;
+  wrong.items.push_back({{5, 1}, {}, 0});
+  EXPECT_FALSE(BatchLoader::Start(sources_, {wrong}, lo).ok());
+  lo.width = 100;
+  EXPECT_FALSE(BatchLoader::Start(sources_, {}, lo).ok());
+}
+
+}  // namespace
+}  // namespace depth
