@@ -3,6 +3,7 @@
 add_library(depth_core STATIC
   util/crc32.cc
   util/threads.cc
+  util/random.cc
   model/model_config.cc
   model/resnet_encoder.cc
   model/conv_lstm.cc

@@ -6,3 +6,6 @@ target_link_libraries(depth_model_info PRIVATE depth::core depth::options depth:
 add_executable(depth_data data_main.cc)
 target_link_libraries(depth_data PRIVATE depth::core depth::options depth::tcmalloc
   absl::flags absl::flags_parse absl::flags_usage)
+
+add_executable(depth_bench_data bench_data_main.cc)
+target_link_libraries(depth_bench_data PRIVATE depth::core depth::options depth::tcmalloc absl::flags absl::flags_parse)

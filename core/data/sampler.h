@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "core/util/random.h"
 
 namespace depth {
 
@@ -46,15 +47,5 @@ struct Stage2Epoch {
 };
 absl::StatusOr<Stage2Epoch> PlanStage2Epoch(const std::vector<int>& sequence_lengths, const Stage2Options& options,
                                             uint64_t seed, int epoch);
-
-// splitmix64: the project's portable seeded generator (std distributions differ between libraries).
-struct SplitMix64 {
-  uint64_t state;
-  uint64_t Next();
-  double Uniform(double lo = 0, double hi = 1);  // [lo, hi)
-  uint64_t Below(uint64_t n);                    // [0, n)
-};
-// A seed derived from a base seed and labels (epoch, sequence, ...), for independent streams.
-uint64_t MixSeed(uint64_t seed, uint64_t a, uint64_t b = 0, uint64_t c = 0);
 
 }  // namespace depth

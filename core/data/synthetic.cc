@@ -12,6 +12,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/data/depth_io.h"
+#include "core/util/random.h"
 #include "core/util/status.h"
 
 namespace depth {
@@ -44,18 +45,7 @@ inline M3 operator*(const M3& a, const M3& b) {
   return r;
 }
 
-// Deterministic random numbers, identical on every platform (std distributions are not).
-struct Rng {
-  uint64_t state;
-  uint64_t Next() {
-    uint64_t z = (state += 0x9E3779B97F4A7C15ull);
-    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
-    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
-    return z ^ (z >> 31);
-  }
-  double Uniform(double lo = 0, double hi = 1) { return lo + (hi - lo) * static_cast<double>(Next() >> 11) * 0x1.0p-53; }
-  bool Chance(double p) { return Uniform() < p; }
-};
+using Rng = SplitMix64;
 
 inline uint32_t Hash(int32_t x, int32_t y, uint32_t seed) {
   uint32_t h = static_cast<uint32_t>(x) * 0x8DA6B343u ^ static_cast<uint32_t>(y) * 0xD8163841u ^ seed * 0xCB1AB31Fu;
