@@ -17,6 +17,8 @@ add_library(depth_core STATIC
   losses/berhu.cc
   losses/objectives.cc
   eval/metrics.cc
+  eval/evaluator.cc
+  eval/plot.cc
   data/frame.cc
   data/depth_io.cc
   data/kitti_raw.cc
@@ -26,6 +28,9 @@ add_library(depth_core STATIC
   data/sampler.cc
   data/augment.cc
   data/batch_loader.cc
+  data/sources.cc
+  train/training_config.cc
+  train/trainer.cc
 )
 add_library(depth::core ALIAS depth_core)
 target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")

@@ -3,6 +3,7 @@
 set(DEPTH_PROTO_FILES
   depth/v1/model.proto
   depth/v1/checkpoint.proto
+  depth/v1/training.proto
 )
 add_library(depth_proto STATIC)
 add_library(depth::proto ALIAS depth_proto)

@@ -9,3 +9,11 @@ target_link_libraries(depth_data PRIVATE depth::core depth::options depth::tcmal
 
 add_executable(depth_bench_data bench_data_main.cc)
 target_link_libraries(depth_bench_data PRIVATE depth::core depth::options depth::tcmalloc absl::flags absl::flags_parse)
+
+add_executable(depth_trainer trainer_main.cc)
+target_link_libraries(depth_trainer PRIVATE depth::core depth::options depth::tcmalloc
+  absl::flags absl::flags_parse absl::flags_usage)
+
+add_executable(depth_eval eval_main.cc)
+target_link_libraries(depth_eval PRIVATE depth::core depth::options depth::tcmalloc
+  absl::flags absl::flags_parse absl::flags_usage)

@@ -26,6 +26,7 @@ v1::TensorDType ToProtoDType(torch::ScalarType t) {
     case torch::kFloat16: return v1::FLOAT16;
     case torch::kBFloat16: return v1::BFLOAT16;
     case torch::kInt64: return v1::INT64;
+    case torch::kUInt8: return v1::UINT8;
     default: return v1::DTYPE_UNSPECIFIED;
   }
 }
@@ -36,6 +37,7 @@ absl::StatusOr<torch::ScalarType> FromProtoDType(v1::TensorDType t) {
     case v1::FLOAT16: return torch::kFloat16;
     case v1::BFLOAT16: return torch::kBFloat16;
     case v1::INT64: return torch::kInt64;
+    case v1::UINT8: return torch::kUInt8;
     default: return absl::DataLossError(absl::StrCat("unknown tensor dtype ", t));
   }
 }

@@ -1,0 +1,104 @@
+#include "core/data/sources.h"
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include <algorithm>
+#include <filesystem>
+
+#include "absl/strings/str_cat.h"
+
+namespace depth {
+namespace fs = std::filesystem;
+
+absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string& path, const VideoSourceOptions& options) {
+  std::unique_ptr<VideoSource> source(new VideoSource());
+  source->name_ = fs::path(path).filename().string();
+  auto keep = [&](const cv::Mat& bgr) {
+    cv::Mat rgb;
+    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+    if (options.resize_width > 0 && options.resize_height > 0 &&
+        (rgb.cols != options.resize_width || rgb.rows != options.resize_height)) {
+      cv::resize(rgb, rgb, cv::Size(options.resize_width, options.resize_height), 0, 0, cv::INTER_AREA);
+    }
+    source->frames_.push_back(rgb);
+  };
+  auto full = [&] { return options.max_frames > 0 && static_cast<int>(source->frames_.size()) >= options.max_frames; };
+  std::error_code ec;
+  if (fs::is_directory(path, ec)) {
+    std::vector<std::string> files;
+    for (const auto& e : fs::directory_iterator(path, ec)) {
+      const std::string ext = e.path().extension().string();
+      if (ext == ".png" || ext == ".jpg" || ext == ".jpeg") files.push_back(e.path().string());
+    }
+    std::sort(files.begin(), files.end());
+    if (files.empty()) return absl::NotFoundError(absl::StrCat(path, " holds no .png or .jpg images"));
+    for (const std::string& f : files) {
+      if (full()) break;
+      cv::Mat bgr = cv::imread(f, cv::IMREAD_COLOR);
+      if (bgr.empty()) return absl::DataLossError(absl::StrCat("cannot decode image ", f));
+      if (!source->frames_.empty() && options.resize_width == 0 && bgr.size() != source->frames_[0].size()) {
+        return absl::InvalidArgumentError(absl::StrCat("image ", f, " is ", bgr.cols, "x", bgr.rows, ", unlike the first"));
+      }
+      keep(bgr);
+    }
+    source->fps_ = options.fps > 0 ? options.fps : 10.0;
+  } else {
+    if (!fs::exists(path, ec)) return absl::NotFoundError(absl::StrCat("video ", path, " does not exist"));
+    cv::VideoCapture capture(path);
+    if (!capture.isOpened()) return absl::InvalidArgumentError(absl::StrCat("cannot open video ", path));
+    const double fps = capture.get(cv::CAP_PROP_FPS);
+    source->fps_ = options.fps > 0 ? options.fps : (fps > 0 ? fps : 10.0);
+    cv::Mat bgr;
+    while (!full() && capture.read(bgr)) keep(bgr);
+    if (source->frames_.empty()) return absl::DataLossError(absl::StrCat("video ", path, " has no decodable frames"));
+  }
+  const cv::Mat& first = source->frames_[0];
+  source->camera_.width = first.cols;
+  source->camera_.height = first.rows;
+  source->camera_.fx = options.fx_norm * first.cols;
+  source->camera_.cx = options.cx_norm * first.cols;
+  source->camera_.fy = options.fy_norm * first.rows;
+  source->camera_.cy = options.cy_norm * first.rows;
+  return source;
+}
+
+absl::StatusOr<Frame> VideoSource::LoadFrame(int index) const {
+  if (index < 0 || index >= num_frames()) {
+    return absl::OutOfRangeError(absl::StrCat(name_, ": frame ", index, " out of range [0, ", num_frames(), ")"));
+  }
+  Frame f;
+  f.id = absl::StrCat(name_, "/", index);
+  f.index = index;
+  f.timestamp_s = index / fps_;
+  f.rgb = frames_[static_cast<size_t>(index)];
+  f.camera = camera_;
+  return f;
+}
+
+absl::StatusOr<std::unique_ptr<FrameRangeSource>> FrameRangeSource::Create(std::shared_ptr<const SequenceSource> base,
+                                                                           int first, int last) {
+  if (last <= 0) last = base->num_frames();
+  if (first < 0 || first >= last || last > base->num_frames()) {
+    return absl::InvalidArgumentError(absl::StrCat("frame range [", first, ", ", last, ") invalid for ", base->name(),
+                                                   " with ", base->num_frames(), " frames"));
+  }
+  std::unique_ptr<FrameRangeSource> s(new FrameRangeSource());
+  s->name_ = absl::StrCat(base->name(), "[", first, ":", last, "]");
+  s->base_ = std::move(base);
+  s->first_ = first;
+  s->last_ = last;
+  return s;
+}
+
+absl::StatusOr<Frame> FrameRangeSource::LoadFrame(int index) const {
+  if (index < 0 || index >= num_frames()) {
+    return absl::OutOfRangeError(absl::StrCat(name_, ": frame ", index, " out of range [0, ", num_frames(), ")"));
+  }
+  absl::StatusOr<Frame> f = base_->LoadFrame(first_ + index);
+  if (f.ok()) f->index = index;
+  return f;
+}
+
+}  // namespace depth

@@ -1,0 +1,52 @@
+// More SequenceSources: frames from a video file or image folder with given intrinsics (no ground
+// truth; self-supervised training and the client), and a frame range of another source (splits).
+#pragma once
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/data/frame.h"
+
+namespace depth {
+
+struct VideoSourceOptions {
+  // Normalised intrinsics (fx, cx by width; fy, cy by height): KITTI-like defaults.
+  double fx_norm = 0.58, fy_norm = 1.92, cx_norm = 0.5, cy_norm = 0.5;
+  int resize_width = 0, resize_height = 0;  // keep frames in memory at this size (0: native)
+  int max_frames = 0;                       // 0 = all
+  double fps = 0;                           // 0: the container's rate (10 Hz for image folders)
+};
+
+// Decodes the whole clip into memory at open (training re-reads frames in random order).
+class VideoSource final : public SequenceSource {
+ public:
+  static absl::StatusOr<std::unique_ptr<VideoSource>> Open(const std::string& path, const VideoSourceOptions& options = {});
+  const std::string& name() const override { return name_; }
+  int num_frames() const override { return static_cast<int>(frames_.size()); }
+  absl::StatusOr<Frame> LoadFrame(int index) const override;
+
+ private:
+  std::string name_;
+  std::vector<cv::Mat> frames_;  // RGB
+  CameraIntrinsics camera_;
+  double fps_ = 10;
+};
+
+// Frames [first, last) of another source, re-indexed from 0.
+class FrameRangeSource final : public SequenceSource {
+ public:
+  static absl::StatusOr<std::unique_ptr<FrameRangeSource>> Create(std::shared_ptr<const SequenceSource> base, int first,
+                                                                 int last);
+  const std::string& name() const override { return name_; }
+  int num_frames() const override { return last_ - first_; }
+  absl::StatusOr<Frame> LoadFrame(int index) const override;
+
+ private:
+  std::shared_ptr<const SequenceSource> base_;
+  int first_ = 0, last_ = 0;
+  std::string name_;
+};
+
+}  // namespace depth

@@ -1,0 +1,139 @@
+#include "core/eval/evaluator.h"
+
+#include <opencv2/imgproc.hpp>
+
+#include <chrono>
+
+#include "absl/strings/str_cat.h"
+#include "core/data/tensors.h"
+#include "core/util/status.h"
+
+namespace depth {
+
+DepthPredictor::DepthPredictor(DepthNet net, torch::Device device) : net_(std::move(net)), device_(device) {
+  net_->to(device_);
+  net_->eval();
+}
+
+absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Mat& sparse) {
+  const v1::ModelConfig& config = net_->config();
+  if (frame.rgb.cols != config.input_width() || frame.rgb.rows != config.input_height()) {
+    return absl::InvalidArgumentError(absl::StrCat("frame is ", frame.rgb.cols, "x", frame.rgb.rows, ", the model takes ",
+                                                   config.input_width(), "x", config.input_height()));
+  }
+  if (config.setting() == v1::COMPLETION && sparse.empty()) {
+    return absl::InvalidArgumentError("a completion model needs sparse depth");
+  }
+  cv::Mat out;
+  DEPTH_RETURN_IF_ERROR(CallGuarded("depth inference", [&] {
+    torch::NoGradGuard no_grad;
+    torch::Tensor image = ImageToTensor(frame.rgb).unsqueeze(0).to(device_);
+    torch::Tensor sparse_t = sparse.empty() ? torch::Tensor() : MapToTensor(sparse).unsqueeze(0).to(device_);
+    LstmState state = state_;
+    if (net_->recurrent() && !state.h.defined()) state = net_->InitialState(1);
+    DepthNetOutput o = net_->forward(image, sparse_t, state);
+    state_ = o.state;
+    out = TensorToMap(net_->ToDepth(o.disparities[0])[0]);
+  }));
+  return out;
+}
+
+cv::Mat HeldOutGroundTruth(const Frame& native, const SparsePattern& pattern, const cv::Mat& sparse_at_native) {
+  cv::Mat held = native.depth.clone();
+  if (pattern.kind == SparsePattern::Kind::kLines && !native.lidar.empty()) {
+    // Pixels reached by a kept ring are in the input; the rest of the ground truth is held out.
+    const int stride = kLidarRings / pattern.count;
+    std::vector<ProjectedPoint> kept;
+    for (const ProjectedPoint& p : native.lidar)
+      if (p.ring % stride == 0) kept.push_back(p);
+    cv::Mat covered = RasterizePoints(kept, native.camera, native.depth.cols, native.depth.rows);
+    held.setTo(0, covered > 0);
+  } else {
+    held.setTo(0, sparse_at_native > 0);
+  }
+  return held;
+}
+
+absl::StatusOr<cv::Mat> MedianDepthBaseline::Predict(const Frame& frame, const cv::Mat&) {
+  std::vector<float> valid;
+  for (int y = 0; y < frame.depth.rows; ++y)
+    for (int x = 0; x < frame.depth.cols; ++x)
+      if (float d = frame.depth.at<float>(y, x); d > 0) valid.push_back(d);
+  if (valid.empty()) return absl::FailedPreconditionError(absl::StrCat(frame.id, ": no ground truth for the median"));
+  std::nth_element(valid.begin(), valid.begin() + static_cast<long>(valid.size() / 2), valid.end());
+  return cv::Mat(frame.rgb.rows, frame.rgb.cols, CV_32FC1, cv::Scalar(valid[valid.size() / 2]));
+}
+
+absl::StatusOr<cv::Mat> NearestFillBaseline::Predict(const Frame& frame, const cv::Mat& sparse) {
+  if (sparse.empty() || cv::countNonZero(sparse) == 0) {
+    return absl::FailedPreconditionError(absl::StrCat(frame.id, ": no sparse input to fill from"));
+  }
+  // distanceTransform labels each zero pixel with its nearest non-zero pixel of the source mask.
+  cv::Mat empty = sparse == 0, distance, labels;
+  cv::distanceTransform(empty, distance, labels, cv::DIST_L2, cv::DIST_MASK_5, cv::DIST_LABEL_PIXEL);
+  std::vector<float> value_of_label(static_cast<size_t>(sparse.total()) + 1, 0.0f);
+  for (int y = 0; y < sparse.rows; ++y)
+    for (int x = 0; x < sparse.cols; ++x)
+      if (float d = sparse.at<float>(y, x); d > 0) value_of_label[static_cast<size_t>(labels.at<int>(y, x))] = d;
+  cv::Mat out(sparse.size(), CV_32FC1);
+  for (int y = 0; y < sparse.rows; ++y)
+    for (int x = 0; x < sparse.cols; ++x) out.at<float>(y, x) = value_of_label[static_cast<size_t>(labels.at<int>(y, x))];
+  return out;
+}
+
+absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const SequenceSource& source,
+                                                const EvalOptions& options, const FrameCallback& callback) {
+  const int last = options.last_frame > 0 ? std::min(options.last_frame, source.num_frames()) : source.num_frames();
+  if (options.first_frame < 0 || options.first_frame >= last) {
+    return absl::InvalidArgumentError(absl::StrCat("frame range [", options.first_frame, ", ", last, ") is empty for ",
+                                                   source.name()));
+  }
+  if (predictor.needs_sparse() && !options.sparse) {
+    return absl::InvalidArgumentError("evaluating a completion model needs a sparse pattern");
+  }
+  SequenceEvaluator all(options.metrics);
+  SequenceEvaluator held(options.metrics);
+  SequenceReport report;
+  report.name = source.name();
+  predictor.Reset();
+  for (int i = options.first_frame; i < last; ++i) {
+    DEPTH_ASSIGN_OR_RETURN(Frame native, source.LoadFrame(i));
+    if (native.depth.empty()) return absl::FailedPreconditionError(absl::StrCat(native.id, " has no ground truth"));
+    const Frame input = ResizeFrame(native, predictor.width(), predictor.height());
+    cv::Mat sparse;
+    if (options.sparse) {
+      DEPTH_ASSIGN_OR_RETURN(sparse, MakeSparseDepth(input, *options.sparse, options.seed + static_cast<uint64_t>(i)));
+    }
+    const auto start = std::chrono::steady_clock::now();
+    DEPTH_ASSIGN_OR_RETURN(cv::Mat depth, predictor.Predict(input, sparse));
+    FrameResult r;
+    r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    cv::Mat prediction;
+    cv::resize(depth, prediction, native.depth.size(), 0, 0, cv::INTER_LINEAR);
+    r.id = native.id;
+    r.index = i;
+    const DepthView gt{native.depth.ptr<float>(), native.depth.rows, native.depth.cols};
+    const DepthView pred{prediction.ptr<float>(), prediction.rows, prediction.cols};
+    DEPTH_ASSIGN_OR_RETURN(r.metrics, all.AddFrame(gt, pred));
+    if (!all.arte_pairs().empty() && i > options.first_frame) r.arte = all.arte_pairs().back();
+    r.accumulated_rmse = all.accumulated_rmse().back();
+    if (options.sparse) {
+      cv::Mat sparse_native;
+      cv::resize(sparse, sparse_native, native.depth.size(), 0, 0, cv::INTER_NEAREST);
+      cv::Mat held_gt = HeldOutGroundTruth(native, *options.sparse, sparse_native);
+      if (cv::countNonZero(held_gt) > 0) {
+        DEPTH_ASSIGN_OR_RETURN(DepthMetrics h, held.AddFrame({held_gt.ptr<float>(), held_gt.rows, held_gt.cols}, pred));
+        r.held_out = h;
+      }
+    }
+    report.frames.push_back(r);
+    if (callback) callback(r, native, prediction);
+  }
+  report.mean = all.Mean();
+  if (!held.per_frame().empty()) report.mean_held_out = held.Mean();
+  report.arte = all.MeanArte();
+  report.accumulated_rmse = all.accumulated_rmse();
+  return report;
+}
+
+}  // namespace depth

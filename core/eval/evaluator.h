@@ -1,0 +1,115 @@
+// Runs a depth network over whole sequences in order (recurrent state carried from the first frame)
+// and scores it against ground truth with core/eval/metrics: per-frame KITTI metrics, ARTE, the
+// accumulated average RMSE, and for completion the held-out pixels (ground truth the sparse input
+// did not contain). Predictions are bilinearly upsampled to the ground-truth resolution.
+#pragma once
+
+#include <opencv2/core.hpp>
+#include <torch/torch.h>
+
+#include <functional>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/data/frame.h"
+#include "core/data/sparse_pattern.h"
+#include "core/eval/metrics.h"
+#include "core/model/depth_net.h"
+#include "depth/v1/model.pb.h"
+
+namespace depth {
+
+// What EvaluateSequence runs: Reset() at a sequence start, then Predict() frame by frame with the
+// frame at the predictor's resolution. A network, or a baseline.
+class Predictor {
+ public:
+  virtual ~Predictor() = default;
+  virtual void Reset() {}
+  // sparse: CV_32FC1 metres at the same resolution (completion), else empty. Returns depth, CV_32FC1.
+  virtual absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) = 0;
+  virtual int width() const = 0;
+  virtual int height() const = 0;
+  virtual bool needs_sparse() const { return false; }
+};
+
+// A DepthNet, its recurrent state carried from frame to frame.
+class DepthPredictor final : public Predictor {
+ public:
+  DepthPredictor(DepthNet net, torch::Device device);
+  void Reset() override { state_ = {}; }
+  absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) override;
+  int width() const override { return net_->config().input_width(); }
+  int height() const override { return net_->config().input_height(); }
+  bool needs_sparse() const override { return net_->config().setting() == v1::COMPLETION; }
+  DepthNet& net() { return net_; }
+
+ private:
+  DepthNet net_;
+  torch::Device device_;
+  LstmState state_;
+};
+
+// Baseline: a constant depth, the frame's median ground truth (an oracle for scale, not for shape).
+class MedianDepthBaseline final : public Predictor {
+ public:
+  MedianDepthBaseline(int width, int height) : width_(width), height_(height) {}
+  absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) override;
+  int width() const override { return width_; }
+  int height() const override { return height_; }
+
+ private:
+  int width_, height_;
+};
+
+// Baseline for completion: each pixel takes the depth of the nearest sparse input pixel.
+class NearestFillBaseline final : public Predictor {
+ public:
+  NearestFillBaseline(int width, int height) : width_(width), height_(height) {}
+  absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) override;
+  int width() const override { return width_; }
+  int height() const override { return height_; }
+  bool needs_sparse() const override { return true; }
+
+ private:
+  int width_, height_;
+};
+
+struct EvalOptions {
+  MetricsOptions metrics;                 // median scaling on for self-supervised models
+  std::optional<SparsePattern> sparse;    // completion input (required for completion models)
+  uint64_t seed = 0;                      // for rand-N inputs
+  int first_frame = 0, last_frame = 0;    // [first, last); last 0 = to the end
+};
+
+struct FrameResult {
+  std::string id;
+  int index = 0;
+  DepthMetrics metrics;
+  std::optional<DepthMetrics> held_out;   // completion: on ground truth not in the input
+  std::optional<ArtePair> arte;           // with the previous frame
+  double accumulated_rmse = 0;
+  double seconds = 0;                     // inference time
+};
+
+struct SequenceReport {
+  std::string name;
+  std::vector<FrameResult> frames;
+  DepthMetrics mean;
+  std::optional<DepthMetrics> mean_held_out;
+  ArtePair arte;
+  std::vector<double> accumulated_rmse;
+};
+
+// Called after each frame with the result, the native frame and the prediction at its resolution.
+using FrameCallback = std::function<void(const FrameResult&, const Frame&, const cv::Mat& prediction)>;
+
+absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const SequenceSource& source,
+                                                const EvalOptions& options, const FrameCallback& callback = {});
+
+// The frame's ground truth restricted to pixels the sparse input did not cover: for lines patterns the
+// ground truth of the dropped rings; for rand-N and full, ground truth minus the input pixels.
+cv::Mat HeldOutGroundTruth(const Frame& native, const SparsePattern& pattern, const cv::Mat& sparse_at_native);
+
+}  // namespace depth

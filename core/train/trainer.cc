@@ -1,0 +1,396 @@
+#include "core/train/trainer.h"
+
+#include <ATen/CPUGeneratorImpl.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <ctime>
+#include <filesystem>
+#include <sstream>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "core/eval/evaluator.h"
+#include "core/model/checkpoint.h"
+#include "core/util/status.h"
+
+namespace depth {
+namespace fs = std::filesystem;
+namespace {
+
+std::string UtcNow() {
+  const std::time_t t = std::time(nullptr);
+  char buf[32];
+  std::strftime(buf, sizeof(buf), "%Y-%m-%dT%H:%M:%SZ", std::gmtime(&t));
+  return buf;
+}
+
+torch::Tensor BytesToTensor(const std::string& bytes) {
+  torch::Tensor t = torch::empty({static_cast<int64_t>(bytes.size())}, torch::kUInt8);
+  std::memcpy(t.data_ptr(), bytes.data(), bytes.size());
+  return t;
+}
+
+std::string TensorToBytes(const torch::Tensor& t) {
+  torch::Tensor c = t.contiguous();
+  return std::string(static_cast<const char*>(c.data_ptr()), static_cast<size_t>(c.numel()));
+}
+
+std::string FormatDuration(double s) {
+  const int64_t total = static_cast<int64_t>(s);
+  return total >= 3600 ? absl::StrFormat("%dh%02dm", total / 3600, (total / 60) % 60)
+                       : absl::StrFormat("%dm%02ds", total / 60, total % 60);
+}
+
+double Item(const torch::Tensor& t) { return t.defined() ? t.item<double>() : 0.0; }
+
+}  // namespace
+
+absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfig& config, SourceList train,
+                                                         SourceList validation) {
+  DEPTH_RETURN_IF_ERROR(ValidateTrainingConfig(config));
+  std::unique_ptr<Trainer> t(new Trainer());
+  t->config_ = config;
+  t->train_ = std::move(train);
+  t->validation_ = std::move(validation);
+  for (const auto& s : t->train_) t->train_lengths_.push_back(s->num_frames());
+  DEPTH_RETURN_IF_ERROR(CallGuarded("device", [&] { t->device_ = torch::Device(config.device()); }));
+  if (t->device_.is_cuda() && !torch::cuda::is_available()) {
+    return absl::FailedPreconditionError(absl::StrCat("device ", config.device(), " requested but CUDA is not available"));
+  }
+  DEPTH_RETURN_IF_ERROR(CallGuarded("building the networks", [&] {
+    torch::manual_seed(config.seed());
+    t->net_ = DepthNet(config.model());
+    t->net_->to(t->device_);
+    if (config.model().setting() != v1::SUPERVISED) {
+      t->pose_ = PoseNet();
+      t->pose_->to(t->device_);
+    }
+  }));
+  t->loss_options_.ssim_weight = config.ssim_weight();
+  t->loss_options_.smoothness_weight = config.smoothness_weight();
+  t->loss_options_.automask = !config.disable_automask();
+  t->loss_options_.min_depth = config.model().min_depth_m();
+  t->loss_options_.max_depth = config.model().max_depth_m();
+  t->BuildOptimizer();
+  // Check that every epoch has batches before spending time on the first one.
+  for (int stage : {1, 2}) {
+    if ((stage == 1 ? t->Stage1EpochCount() : t->Stage2EpochCount()) == 0) continue;
+    DEPTH_ASSIGN_OR_RETURN(std::vector<BatchSpec> plan, t->EpochPlan(stage, 0));
+    if (plan.empty()) {
+      return absl::FailedPreconditionError(absl::StrCat("stage ", stage, " has no batches: too few frames for batch size ",
+                                                        config.batch_size(), stage == 2 ? " and sub-sequence length" : ""));
+    }
+  }
+  return t;
+}
+
+void Trainer::BuildOptimizer() {
+  std::vector<torch::Tensor> params = net_->parameters();
+  if (!pose_.is_empty()) {
+    for (const torch::Tensor& p : pose_->parameters()) params.push_back(p);
+  }
+  optimizer_ = std::make_unique<torch::optim::Adam>(params, torch::optim::AdamOptions(config_.learning_rate()));
+}
+
+void Trainer::SetInitialStateTrainable(bool trainable) {
+  if (!net_->recurrent()) return;
+  for (torch::Tensor* p : {&net_->initial_hidden(), &net_->initial_cell()}) {
+    p->set_requires_grad(trainable);
+    // No gradient at all (not a zero one): Adam would otherwise keep moving it on stage-1 momentum.
+    if (!trainable) p->mutable_grad() = torch::Tensor();
+  }
+}
+
+int Trainer::Stage1EpochCount() const {
+  return config_.model().variant() == v1::RECURRENT ? config_.stage1_epochs()
+                                                    : config_.stage1_epochs() + config_.stage2_epochs();
+}
+
+int Trainer::Stage2EpochCount() const {
+  return config_.model().variant() == v1::RECURRENT ? config_.stage2_epochs() : 0;
+}
+
+LoaderOptions Trainer::loader_options() const {
+  LoaderOptions o;
+  o.width = config_.model().input_width();
+  o.height = config_.model().input_height();
+  o.neighbours = config_.model().setting() != v1::SUPERVISED;
+  if (config_.model().setting() == v1::COMPLETION) o.sparse = SparsePattern::Parse(config_.sparse_pattern()).value();
+  o.augment.enabled = !config_.disable_augmentation();
+  o.seed = config_.seed();
+  o.workers = config_.workers();
+  o.cache_frames = std::max(96, 4 * config_.batch_size());
+  return o;
+}
+
+absl::StatusOr<std::vector<BatchSpec>> Trainer::EpochPlan(int stage, int epoch) const {
+  const LoaderOptions lo = loader_options();
+  std::vector<BatchSpec> plan;
+  const int cap = config_.max_steps_per_epoch();
+  if (stage == 1) {
+    plan = Stage1Batches(train_lengths_, config_.batch_size(), lo, epoch);
+    if (cap > 0 && static_cast<int>(plan.size()) > cap) plan.resize(static_cast<size_t>(cap));
+  } else {
+    Stage2Options so;
+    so.length = config_.subsequence_length();
+    so.batch_size = config_.batch_size();
+    so.neighbours = lo.neighbours;
+    DEPTH_ASSIGN_OR_RETURN(Stage2Epoch e, PlanStage2Epoch(train_lengths_, so, config_.seed(), epoch));
+    plan = Stage2Batches(e, lo, epoch);
+    if (cap > 0 && static_cast<int>(plan.size()) > cap) {
+      // Whole sub-sequences only (at least one group).
+      const int l = config_.subsequence_length();
+      plan.resize(static_cast<size_t>(std::max(l, (cap / l) * l)));
+    }
+  }
+  return plan;
+}
+
+int64_t Trainer::TotalSteps() const {
+  int64_t total = 0;
+  for (int stage : {1, 2}) {
+    const int epochs = stage == 1 ? Stage1EpochCount() : Stage2EpochCount();
+    for (int e = 0; e < epochs; ++e) {
+      auto plan = EpochPlan(stage, e);
+      if (plan.ok()) total += static_cast<int64_t>(plan->size());
+    }
+  }
+  return total;
+}
+
+absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
+  LossBreakdown loss;
+  if (stage == 2 && net_->recurrent() && net_->initial_hidden().requires_grad()) SetInitialStateTrainable(false);
+  if (stage == 1 && net_->recurrent() && !net_->initial_hidden().requires_grad()) SetInitialStateTrainable(true);
+  DEPTH_RETURN_IF_ERROR(CallGuarded("training step", [&] {
+    net_->train();
+    if (!pose_.is_empty()) pose_->train();
+    const v1::Setting setting = config_.model().setting();
+    const torch::Tensor image = batch.image.to(device_);
+    const int64_t b = image.size(0);
+    torch::Tensor sparse = batch.sparse.defined() ? batch.sparse.to(device_) : torch::Tensor();
+    LstmState state;
+    if (net_->recurrent()) {
+      if (stage == 1 || batch.sequence_start || !carried_.h.defined() || carried_.h.size(0) != b) {
+        state = net_->InitialState(b);
+        if (stage == 2) state = {state.h.detach(), state.c.detach()};  // H0/C0 stay fixed in stage 2
+      } else {
+        state = carried_;
+      }
+    }
+    DepthNetOutput out = net_->forward(image, sparse, state);
+    if (stage == 2 && net_->recurrent()) carried_ = {out.state.h.detach(), out.state.c.detach()};
+
+    if (setting == v1::SUPERVISED) {
+      loss = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_);
+    } else {
+      ViewSynthesisBatch vs;
+      vs.target = batch.target.to(device_);
+      vs.sources = {batch.prev_target.to(device_), batch.next_target.to(device_)};
+      const torch::Tensor prev = batch.prev.to(device_), next = batch.next.to(device_);
+      vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next, +1)};
+      vs.K = batch.K.to(device_);
+      vs.inv_K = torch::inverse(vs.K);
+      loss = setting == v1::SELF_SUPERVISED ? SelfSupervisedLoss(out.disparities, vs, loss_options_)
+                                            : CompletionLoss(out.disparities, vs, sparse, step_, loss_options_);
+    }
+    optimizer_->zero_grad();
+    loss.total.backward();
+    optimizer_->step();
+  }));
+  ++step_;
+  return loss;
+}
+
+absl::Status Trainer::Save(const std::string& path) {
+  v1::TrainingMetadata meta;
+  meta.set_software_version(DEPTH_VERSION);
+  meta.set_model_version(config_.model_version());
+  // Intrinsics of the training data (first source), normalised.
+  if (!train_.empty()) {
+    auto f = train_[0]->LoadFrame(0);
+    if (f.ok()) {
+      meta.set_fx_norm(static_cast<float>(f->camera.fx_norm()));
+      meta.set_fy_norm(static_cast<float>(f->camera.fy_norm()));
+      meta.set_cx_norm(static_cast<float>(f->camera.cx_norm()));
+      meta.set_cy_norm(static_cast<float>(f->camera.cy_norm()));
+    }
+  }
+  meta.set_step(step_);
+  meta.set_stage(net_->recurrent() ? position_.stage : 0);
+  meta.set_epoch(position_.epoch);
+  std::string licence;
+  meta.set_dataset(DescribeData(config_.train(), &licence));
+  meta.set_data_licence(licence);
+  meta.set_created_utc(UtcNow());
+  (*meta.mutable_notes())["position"] = absl::StrCat(position_.stage, " ", position_.epoch, " ", position_.batch);
+  std::string config_text;
+  config_.SerializeToString(&config_text);
+  CheckpointWriteOptions options;
+  if (!pose_.is_empty()) options.pose = &pose_;
+  DEPTH_RETURN_IF_ERROR(CallGuarded("serialising trainer state", [&] {
+    std::ostringstream opt;
+    torch::serialize::OutputArchive archive;
+    optimizer_->save(archive);
+    archive.save_to(opt);
+    options.extra["optimizer"] = BytesToTensor(opt.str());
+    auto gen = at::detail::getDefaultCPUGenerator();
+    std::lock_guard<std::mutex> lock(gen.mutex());
+    options.extra["rng_cpu"] = gen.get_state();
+    options.extra["config"] = BytesToTensor(config_text);
+    if (carried_.h.defined()) {
+      options.extra["carried_h"] = carried_.h;
+      options.extra["carried_c"] = carried_.c;
+    }
+  }));
+  return SaveCheckpoint(path, net_, meta, options);
+}
+
+absl::Status Trainer::Resume(const std::string& path) {
+  DEPTH_ASSIGN_OR_RETURN(LoadedCheckpoint ck, LoadCheckpoint(path, device_));
+  if (ck.header.model().SerializeAsString() != config_.model().SerializeAsString()) {
+    return absl::FailedPreconditionError(absl::StrCat(path, " holds a different model configuration than the config"));
+  }
+  if (!pose_.is_empty() && ck.pose.is_empty()) return absl::FailedPreconditionError(absl::StrCat(path, " has no pose network"));
+  for (const char* key : {"optimizer", "rng_cpu"}) {
+    if (!ck.extra.count(key)) return absl::FailedPreconditionError(absl::StrCat(path, " is not a training checkpoint (no ", key, ")"));
+  }
+  net_ = ck.net;
+  if (!pose_.is_empty()) pose_ = ck.pose;
+  BuildOptimizer();
+  DEPTH_RETURN_IF_ERROR(CallGuarded("restoring trainer state", [&] {
+    std::istringstream opt(TensorToBytes(ck.extra["optimizer"]));
+    torch::serialize::InputArchive archive;
+    archive.load_from(opt, device_);
+    optimizer_->load(archive);
+    auto gen = at::detail::getDefaultCPUGenerator();
+    std::lock_guard<std::mutex> lock(gen.mutex());
+    gen.set_state(ck.extra["rng_cpu"]);
+  }));
+  carried_ = {};
+  if (ck.extra.count("carried_h")) carried_ = {ck.extra["carried_h"].to(device_), ck.extra["carried_c"].to(device_)};
+  step_ = ck.header.training().step();
+  int stage = 1, epoch = 0, batch = 0;
+  const auto it = ck.header.training().notes().find("position");
+  if (it == ck.header.training().notes().end() || std::sscanf(it->second.c_str(), "%d %d %d", &stage, &epoch, &batch) != 3) {
+    return absl::DataLossError(absl::StrCat(path, ": no schedule position"));
+  }
+  position_ = {stage, epoch, batch};
+  return absl::OkStatus();
+}
+
+absl::StatusOr<ValidationSummary> Trainer::Validate() {
+  ValidationSummary summary;
+  if (validation_.empty()) return summary;
+  DepthPredictor predictor(net_, device_);
+  EvalOptions eo;
+  eo.metrics.median_scaling = config_.model().setting() == v1::SELF_SUPERVISED;
+  if (config_.model().setting() == v1::COMPLETION) eo.sparse = SparsePattern::Parse(config_.sparse_pattern()).value();
+  std::vector<DepthMetrics> per_frame;
+  for (const auto& source : validation_) {
+    DEPTH_ASSIGN_OR_RETURN(SequenceReport r, EvaluateSequence(predictor, *source, eo));
+    for (const FrameResult& f : r.frames) per_frame.push_back(f.metrics);
+  }
+  summary.metrics = MeanMetrics(per_frame);
+  summary.frames = static_cast<int>(per_frame.size());
+  net_->train();
+  return summary;
+}
+
+absl::Status Trainer::Run(const std::function<bool()>& stop) {
+  std::error_code ec;
+  fs::create_directories(config_.out_dir(), ec);
+  if (ec) return absl::InternalError(absl::StrCat("cannot create ", config_.out_dir(), ": ", ec.message()));
+  const bool fresh_logs = step_ == 0;
+  loss_csv_.open(fs::path(config_.out_dir()) / "losses.csv", fresh_logs ? std::ios::trunc : std::ios::app);
+  validation_csv_.open(fs::path(config_.out_dir()) / "validation.csv", fresh_logs ? std::ios::trunc : std::ios::app);
+  if (fresh_logs) {
+    loss_csv_ << "step,stage,epoch,total,photometric,smoothness,berhu,sparse_berhu,sparse_weight,automask_ratio,seconds\n";
+    validation_csv_ << "step,stage,epoch,frames,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3\n";
+  }
+  const bool tty = isatty(fileno(stderr));
+  const int64_t total = TotalSteps();
+  const auto run_start = std::chrono::steady_clock::now();
+  const int64_t first_step = step_;
+  double smoothed = -1;
+
+  auto validate = [&]() -> absl::Status {
+    if (validation_.empty()) return absl::OkStatus();
+    DEPTH_ASSIGN_OR_RETURN(ValidationSummary v, Validate());
+    const DepthMetrics& m = v.metrics;
+    validation_csv_ << absl::StrFormat("%d,%d,%d,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f\n", step_, position_.stage,
+                                       position_.epoch, v.frames, m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3);
+    validation_csv_.flush();
+    std::fprintf(stderr, "%svalidation at step %lld: %d frames, abs_rel %.4f rmse %.3f a1 %.3f\n", tty ? "\n" : "",
+                 static_cast<long long>(step_), v.frames, m.abs_rel, m.rmse, m.a1);
+    return absl::OkStatus();
+  };
+
+  for (int stage = position_.stage; stage <= 2; ++stage) {
+    const int epochs = stage == 1 ? Stage1EpochCount() : Stage2EpochCount();
+    if (stage == 2 && net_->recurrent() && epochs > 0) SetInitialStateTrainable(false);
+    if (stage == 1) SetInitialStateTrainable(true);
+    for (int epoch = (stage == position_.stage ? position_.epoch : 0); epoch < epochs; ++epoch) {
+      DEPTH_ASSIGN_OR_RETURN(std::vector<BatchSpec> plan, EpochPlan(stage, epoch));
+      const int skip = (stage == position_.stage && epoch == position_.epoch) ? position_.batch : 0;
+      const int epoch_batches = static_cast<int>(plan.size());
+      plan.erase(plan.begin(), plan.begin() + std::min<long>(skip, static_cast<long>(plan.size())));
+      DEPTH_ASSIGN_OR_RETURN(auto loader, BatchLoader::Start(train_, plan, loader_options()));
+      position_ = {stage, epoch, skip};
+      for (;;) {
+        if (stop && stop()) {
+          const std::string path = (fs::path(config_.out_dir()) / "last.ckpt").string();
+          DEPTH_RETURN_IF_ERROR(Save(path));
+          std::fprintf(stderr, "\ninterrupted at step %lld: saved %s (resume with --resume=%s)\n",
+                       static_cast<long long>(step_), path.c_str(), path.c_str());
+          return absl::CancelledError("training interrupted");
+        }
+        DEPTH_ASSIGN_OR_RETURN(std::optional<Batch> batch, loader->Next());
+        if (!batch) break;
+        const auto step_start = std::chrono::steady_clock::now();
+        DEPTH_ASSIGN_OR_RETURN(LossBreakdown loss, Step(*batch, stage));
+        ++position_.batch;
+        const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - step_start).count();
+        const double value = Item(loss.total);
+        if (!std::isfinite(value)) return absl::InternalError(absl::StrCat("loss became ", value, " at step ", step_));
+        smoothed = smoothed < 0 ? value : 0.9 * smoothed + 0.1 * value;
+        if (step_ % config_.log_every() == 0) {
+          loss_csv_ << absl::StrFormat("%d,%d,%d,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.4f,%.3f\n", step_, stage, epoch, value,
+                                       Item(loss.photometric), Item(loss.smoothness), Item(loss.berhu),
+                                       Item(loss.sparse_berhu), loss.sparse_weight, Item(loss.automask_ratio), seconds);
+          loss_csv_.flush();
+        }
+        const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - run_start).count();
+        const double per_step = elapsed / static_cast<double>(step_ - first_step);
+        const double eta = per_step * static_cast<double>(std::max<int64_t>(0, total - step_));
+        const int bar = total > 0 ? static_cast<int>(30 * step_ / total) : 0;
+        const std::string line = absl::StrFormat(
+            "[stage %d epoch %d/%d] %d/%d [%s%s] step %lld/%lld loss %.4f (avg %.4f) %.2f s/step ETA %s", stage,
+            epoch + 1, epochs, position_.batch, epoch_batches, std::string(static_cast<size_t>(std::min(bar, 30)), '#'),
+            std::string(static_cast<size_t>(30 - std::min(bar, 30)), '.'), static_cast<long long>(step_),
+            static_cast<long long>(total), value, smoothed, per_step, FormatDuration(eta));
+        if (tty) {
+          std::fprintf(stderr, "\r%s", line.c_str());
+        } else if (step_ % 10 == 0 || step_ == first_step + 1) {
+          std::fprintf(stderr, "%s\n", line.c_str());
+        }
+        if (config_.validate_every() > 0 && step_ % config_.validate_every() == 0) DEPTH_RETURN_IF_ERROR(validate());
+        if (config_.checkpoint_every() > 0 && step_ % config_.checkpoint_every() == 0) {
+          DEPTH_RETURN_IF_ERROR(Save((fs::path(config_.out_dir()) / "last.ckpt").string()));
+        }
+      }
+      position_ = {stage, epoch + 1, 0};
+      if (config_.validate_every() == 0) DEPTH_RETURN_IF_ERROR(validate());
+      if (config_.checkpoint_every() == 0) DEPTH_RETURN_IF_ERROR(Save((fs::path(config_.out_dir()) / "last.ckpt").string()));
+    }
+    position_ = {stage + 1, 0, 0};
+  }
+  const std::string final_path = (fs::path(config_.out_dir()) / "final.ckpt").string();
+  DEPTH_RETURN_IF_ERROR(Save(final_path));
+  std::fprintf(stderr, "%sdone: %lld steps, saved %s\n", tty ? "\n" : "", static_cast<long long>(step_), final_path.c_str());
+  return absl::OkStatus();
+}
+
+}  // namespace depth

@@ -1,0 +1,186 @@
+#include "core/train/training_config.h"
+
+#include <google/protobuf/io/tokenizer.h>
+#include <google/protobuf/text_format.h>
+
+#include <fstream>
+#include <sstream>
+
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "core/data/kitti_raw.h"
+#include "core/data/sources.h"
+#include "core/data/sparse_pattern.h"
+#include "core/data/synthetic.h"
+#include "core/model/model_config.h"
+#include "core/util/status.h"
+
+namespace depth {
+namespace {
+
+class CollectErrors : public google::protobuf::io::ErrorCollector {
+ public:
+  void AddError(int line, int column, const std::string& message) override {
+    absl::StrAppend(&errors_, errors_.empty() ? "" : "; ", "line ", line + 1, ":", column + 1, ": ", message);
+  }
+  std::string errors_;
+};
+
+}  // namespace
+
+absl::StatusOr<v1::TrainingConfig> ParseTrainingConfig(const std::string& text, const std::string& origin) {
+  v1::TrainingConfig config;
+  google::protobuf::TextFormat::Parser parser;
+  CollectErrors errors;
+  parser.RecordErrorsTo(&errors);
+  if (!parser.ParseFromString(text, &config)) {
+    return absl::InvalidArgumentError(absl::StrCat(origin, ": ", errors.errors_));
+  }
+  return config;
+}
+
+absl::StatusOr<v1::TrainingConfig> ReadTrainingConfig(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) return absl::NotFoundError(absl::StrCat("cannot open training config ", path));
+  std::stringstream text;
+  text << in.rdbuf();
+  return ParseTrainingConfig(text.str(), path);
+}
+
+v1::TrainingConfig WithDefaults(v1::TrainingConfig c) {
+  *c.mutable_model() = WithDefaults(c.model());
+  if (c.batch_size() == 0) c.set_batch_size(12);
+  if (c.stage1_epochs() == 0) c.set_stage1_epochs(10);
+  if (c.stage2_epochs() == 0 && c.model().variant() == v1::RECURRENT) c.set_stage2_epochs(20);
+  if (c.subsequence_length() == 0) c.set_subsequence_length(30);
+  if (c.learning_rate() == 0) c.set_learning_rate(1e-4);
+  if (c.sparse_pattern().empty() && c.model().setting() == v1::COMPLETION) c.set_sparse_pattern("lines8");
+  if (c.smoothness_weight() == 0) c.set_smoothness_weight(1e-3);
+  if (c.ssim_weight() == 0) c.set_ssim_weight(0.85);
+  if (c.log_every() == 0) c.set_log_every(1);
+  if (c.seed() == 0) c.set_seed(1);
+  if (c.device().empty()) c.set_device("cpu");
+  if (c.workers() == 0) c.set_workers(2);
+  if (c.model_version().empty()) {
+    c.set_model_version(absl::StrCat(SettingName(c.model().setting()), "-", VariantName(c.model().variant())));
+  }
+  for (auto* list : {c.mutable_train(), c.mutable_validation()}) {
+    for (v1::DataSource& s : *list) {
+      if (s.has_synthetic()) {
+        v1::SyntheticData* d = s.mutable_synthetic();
+        if (d->sequences() == 0) d->set_sequences(8);
+        if (d->frames() == 0) d->set_frames(60);
+        if (d->seed() == 0) d->set_seed(1);
+      }
+    }
+  }
+  return c;
+}
+
+absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
+  DEPTH_RETURN_IF_ERROR(ValidateModelConfig(c.model()));
+  if (c.train().empty()) return absl::InvalidArgumentError("config has no training data (train { ... })");
+  for (const auto* list : {&c.train(), &c.validation()}) {
+    for (const v1::DataSource& s : *list) {
+      if (s.kind_case() == v1::DataSource::KIND_NOT_SET) {
+        return absl::InvalidArgumentError("a data source needs one of synthetic, kitti_drive or video");
+      }
+      if (s.first_frame() < 0 || s.last_frame() < 0 || (s.last_frame() > 0 && s.last_frame() <= s.first_frame())) {
+        return absl::InvalidArgumentError(absl::StrCat("bad frame range [", s.first_frame(), ", ", s.last_frame(), ")"));
+      }
+      if (s.has_video() && c.model().setting() != v1::SELF_SUPERVISED) {
+        return absl::InvalidArgumentError("video sources have no ground truth or LiDAR: self-supervised only");
+      }
+    }
+  }
+  if (c.batch_size() < 1) return absl::InvalidArgumentError("batch_size must be >= 1");
+  if (c.stage1_epochs() < 0 || c.stage2_epochs() < 0) return absl::InvalidArgumentError("epochs must be >= 0");
+  if (c.stage2_epochs() > 0 && c.model().variant() != v1::RECURRENT) {
+    return absl::InvalidArgumentError("stage2_epochs applies to recurrent models only");
+  }
+  if (c.subsequence_length() < 1) return absl::InvalidArgumentError("subsequence_length must be >= 1");
+  if (!(c.learning_rate() > 0)) return absl::InvalidArgumentError("learning_rate must be > 0");
+  if (c.out_dir().empty()) return absl::InvalidArgumentError("out_dir is required");
+  if (c.model().setting() == v1::COMPLETION) {
+    DEPTH_RETURN_IF_ERROR(SparsePattern::Parse(c.sparse_pattern()).status());
+  } else if (!c.sparse_pattern().empty()) {
+    return absl::InvalidArgumentError("sparse_pattern applies to the completion setting only");
+  }
+  if (c.device() != "cpu" && !absl::StartsWith(c.device(), "cuda")) {
+    return absl::InvalidArgumentError(absl::StrCat("device '", c.device(), "' (expected cpu, cuda or cuda:N)"));
+  }
+  if (c.workers() < 1 || c.threads() < 0) return absl::InvalidArgumentError("workers >= 1 and threads >= 0");
+  return absl::OkStatus();
+}
+
+absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<v1::DataSource>& sources,
+                                       const v1::ModelConfig& model) {
+  SourceList out;
+  for (const v1::DataSource& s : sources) {
+    SourceList opened;
+    if (s.has_synthetic()) {
+      for (int k = 0; k < s.synthetic().sequences(); ++k) {
+        SyntheticOptions o;
+        o.width = model.input_width();
+        o.height = model.input_height();
+        o.num_frames = s.synthetic().frames();
+        o.seed = s.synthetic().seed() + static_cast<uint64_t>(k);
+        // LiDAR only where something reads it (completion input); supervised uses dense depth.
+        o.lidar = model.setting() == v1::COMPLETION;
+        DEPTH_ASSIGN_OR_RETURN(auto seq, SyntheticSequence::Create(o));
+        opened.push_back(std::move(seq));
+      }
+    } else if (s.has_video()) {
+      VideoSourceOptions o;
+      if (s.video().fx_norm() > 0) o.fx_norm = s.video().fx_norm();
+      if (s.video().fy_norm() > 0) o.fy_norm = s.video().fy_norm();
+      if (s.video().cx_norm() > 0) o.cx_norm = s.video().cx_norm();
+      if (s.video().cy_norm() > 0) o.cy_norm = s.video().cy_norm();
+      o.resize_width = model.input_width();
+      o.resize_height = model.input_height();
+      if (s.last_frame() > 0) o.max_frames = s.last_frame();
+      DEPTH_ASSIGN_OR_RETURN(auto video, VideoSource::Open(s.video().path(), o));
+      opened.push_back(std::move(video));
+    } else {
+      DEPTH_ASSIGN_OR_RETURN(auto drive, KittiDrive::Open(s.kitti_drive()));
+      opened.push_back(std::move(drive));
+    }
+    for (auto& source : opened) {
+      if (s.first_frame() > 0 || s.last_frame() > 0) {
+        DEPTH_ASSIGN_OR_RETURN(auto range, FrameRangeSource::Create(source, s.first_frame(),
+                                                                    std::min(s.last_frame(), source->num_frames())));
+        source = std::move(range);
+      }
+      out.push_back(std::move(source));
+    }
+  }
+  return out;
+}
+
+std::string DescribeData(const google::protobuf::RepeatedPtrField<v1::DataSource>& sources, std::string* licence) {
+  std::vector<std::string> parts;
+  bool kitti = false, video = false;
+  for (const v1::DataSource& s : sources) {
+    std::string range = (s.first_frame() > 0 || s.last_frame() > 0)
+                            ? absl::StrCat(" frames [", s.first_frame(), ", ", s.last_frame(), ")")
+                            : "";
+    if (s.has_synthetic()) {
+      parts.push_back(absl::StrCat("synthetic ", s.synthetic().sequences(), "x", s.synthetic().frames(), " seed ",
+                                   s.synthetic().seed(), range));
+    } else if (s.has_video()) {
+      parts.push_back(absl::StrCat("video ", s.video().path(), range));
+      video = true;
+    } else {
+      parts.push_back(absl::StrCat("KITTI raw ", s.kitti_drive(), range));
+      kitti = true;
+    }
+  }
+  if (licence != nullptr) {
+    *licence = kitti ? "CC BY-NC-SA 3.0 (trained on KITTI raw frames)"
+                     : (video ? "as the training video's licence" : "project synthetic data (no third-party licence)");
+  }
+  return absl::StrJoin(parts, "; ");
+}
+
+}  // namespace depth

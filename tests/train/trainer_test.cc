@@ -1,0 +1,175 @@
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+#include "core/model/checkpoint.h"
+#include "core/train/trainer.h"
+#include "core/train/training_config.h"
+
+namespace depth {
+namespace {
+namespace fs = std::filesystem;
+
+fs::path Scratch(const std::string& name) {
+  const fs::path p = fs::temp_directory_path() / ("trainer_test_" + std::to_string(::getpid()) + "_" + name);
+  fs::remove_all(p);
+  return p;
+}
+
+v1::TrainingConfig TinyConfig(v1::Setting setting, v1::Variant variant, const fs::path& out) {
+  auto c = ParseTrainingConfig(R"(
+    model { input_height: 64 input_width: 96 lstm_hidden_channels: 16 }
+    train { synthetic { sequences: 2 frames: 10 seed: 40 } }
+    batch_size: 2
+    stage1_epochs: 1
+    subsequence_length: 3
+    max_steps_per_epoch: 4
+    learning_rate: 0.0005
+    disable_augmentation: true
+    workers: 1
+  )");
+  EXPECT_TRUE(c.ok()) << c.status();
+  c->mutable_model()->set_setting(setting);
+  c->mutable_model()->set_variant(variant);
+  if (variant == v1::RECURRENT) c->set_stage2_epochs(1);
+  c->set_out_dir(out.string());
+  return WithDefaults(*c);
+}
+
+std::unique_ptr<Trainer> MakeTrainer(const v1::TrainingConfig& c) {
+  auto train = OpenSources(c.train(), c.model());
+  EXPECT_TRUE(train.ok()) << train.status();
+  auto t = Trainer::Create(c, *train, {});
+  EXPECT_TRUE(t.ok()) << t.status();
+  return std::move(t).value();
+}
+
+Batch FirstBatch(Trainer& t, int stage) {
+  auto plan = t.EpochPlan(stage, 0);
+  EXPECT_TRUE(plan.ok());
+  auto loader = BatchLoader::Start(t.train_sources(), {plan->front()}, t.loader_options());
+  EXPECT_TRUE(loader.ok());
+  auto b = (*loader)->Next();
+  EXPECT_TRUE(b.ok() && b->has_value());
+  return std::move(**b);
+}
+
+class EverySetting : public ::testing::TestWithParam<v1::Setting> {};
+
+TEST_P(EverySetting, AFewIterationsReduceTheTrainingLoss) {
+  torch::manual_seed(0);
+  auto t = MakeTrainer(TinyConfig(GetParam(), v1::RECURRENT, Scratch("loss")));
+  const Batch batch = FirstBatch(*t, 1);
+  std::vector<double> losses;
+  for (int i = 0; i < 8; ++i) {
+    auto loss = t->Step(batch, 1);
+    ASSERT_TRUE(loss.ok()) << loss.status();
+    losses.push_back(loss->total.item<double>());
+  }
+  EXPECT_LT(losses.back(), losses.front()) << "setting " << GetParam() << ": first " << losses.front() << " last "
+                                           << losses.back();
+}
+INSTANTIATE_TEST_SUITE_P(Settings, EverySetting,
+                         ::testing::Values(v1::SUPERVISED, v1::SELF_SUPERVISED, v1::COMPLETION));
+
+TEST(Trainer, Stage1TrainsTheInitialStateStage2KeepsItAndTrainsTheLstm) {
+  auto t = MakeTrainer(TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("stages")));
+  const torch::Tensor h0 = t->net()->initial_hidden().detach().clone();
+  EXPECT_EQ(h0.abs().sum().item<double>(), 0.0) << "starts at zero";
+  const Batch b1 = FirstBatch(*t, 1);
+  ASSERT_TRUE(t->Step(b1, 1).ok());
+  ASSERT_TRUE(t->Step(b1, 1).ok());
+  const torch::Tensor h0_after_stage1 = t->net()->initial_hidden().detach().clone();
+  EXPECT_GT((h0_after_stage1 - h0).abs().max().item<double>(), 0.0) << "stage 1 learns H0";
+
+  const torch::Tensor lstm_before = t->net()->lstm()->gate_conv()->weight.detach().clone();
+  const Batch b2 = FirstBatch(*t, 2);
+  ASSERT_TRUE(b2.sequence_start);
+  ASSERT_TRUE(t->Step(b2, 2).ok());
+  ASSERT_TRUE(t->Step(b2, 2).ok());
+  EXPECT_TRUE(torch::equal(t->net()->initial_hidden(), h0_after_stage1)) << "stage 2 keeps H0";
+  EXPECT_FALSE(t->net()->initial_hidden().requires_grad());
+  EXPECT_FALSE(torch::equal(t->net()->lstm()->gate_conv()->weight, lstm_before)) << "stage 2 trains the ConvLSTM";
+}
+
+std::vector<std::string> LossRows(const fs::path& csv) {
+  std::ifstream in(csv);
+  std::vector<std::string> rows;
+  std::string line;
+  std::getline(in, line);
+  while (std::getline(in, line)) rows.push_back(line.substr(0, line.rfind(',')));  // drop the timing column
+  return rows;
+}
+
+TEST(Trainer, ResumeContinuesBitIdentically) {
+  // Recurrent self-supervised: stage 1 then stage 2, interrupted in the middle of stage 2 (carried state).
+  v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("resume_a"));
+  c.set_max_steps_per_epoch(3);
+  c.set_checkpoint_every(1000);
+  auto uninterrupted = MakeTrainer(c);
+  ASSERT_TRUE(uninterrupted->Run().ok());
+  const std::vector<std::string> expected = LossRows(fs::path(c.out_dir()) / "losses.csv");
+  ASSERT_EQ(expected.size(), 6u);  // 3 stage-1 steps + one 3-frame sub-sequence
+
+  v1::TrainingConfig c2 = c;
+  c2.set_out_dir(Scratch("resume_b").string());
+  auto first = MakeTrainer(c2);
+  Trainer* raw = first.get();
+  EXPECT_TRUE(absl::IsCancelled(first->Run([raw] { return raw->step() >= 4; })));
+  auto second = MakeTrainer(c2);
+  ASSERT_TRUE(second->Resume((fs::path(c2.out_dir()) / "last.ckpt").string()).ok());
+  EXPECT_EQ(second->step(), 4);
+  EXPECT_EQ(second->position().stage, 2);
+  ASSERT_TRUE(second->Run().ok());
+  const std::vector<std::string> resumed = LossRows(fs::path(c2.out_dir()) / "losses.csv");
+  EXPECT_EQ(resumed, expected);
+  fs::remove_all(c.out_dir());
+  fs::remove_all(c2.out_dir());
+}
+
+TEST(Trainer, ConfigErrorsAreClear) {
+  auto bad = ParseTrainingConfig("model { setting: SUPERVISED }\nbatch_size: \"x\"\n", "cfg.textproto");
+  ASSERT_FALSE(bad.ok());
+  EXPECT_NE(bad.status().message().find("cfg.textproto: line 2"), std::string::npos) << bad.status();
+  v1::TrainingConfig c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, "/tmp/x");
+  c.set_sparse_pattern("lines8");
+  EXPECT_FALSE(ValidateTrainingConfig(c).ok());
+  c = TinyConfig(v1::COMPLETION, v1::RECURRENT, "/tmp/x");
+  c.set_sparse_pattern("lines7");
+  EXPECT_FALSE(ValidateTrainingConfig(c).ok());
+  c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, "/tmp/x");
+  c.set_stage2_epochs(3);
+  EXPECT_FALSE(ValidateTrainingConfig(c).ok()) << "stage 2 is for recurrent models";
+  c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, "");
+  EXPECT_FALSE(ValidateTrainingConfig(c).ok()) << "out_dir required";
+}
+
+TEST(DepthEval, TinyCheckpointGivesMetricsCsvAndPlot) {
+  v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("eval"));
+  c.set_max_steps_per_epoch(1);
+  c.set_subsequence_length(2);
+  auto t = MakeTrainer(c);
+  ASSERT_TRUE(t->Run().ok());
+  const fs::path out = fs::path(c.out_dir()) / "eval";
+  const std::string cmd = std::string(DEPTH_EVAL_BINARY) + " --checkpoints=" + (fs::path(c.out_dir()) / "final.ckpt").string() +
+                          " --labels=tiny --synthetic_seeds=77 --synthetic_frames=5 --threads=2 --out_dir=" + out.string() +
+                          " > " + (fs::path(c.out_dir()) / "eval.txt").string() + " 2>&1";
+  ASSERT_EQ(std::system(cmd.c_str()), 0) << cmd;
+  std::ifstream text(fs::path(c.out_dir()) / "eval.txt");
+  std::stringstream all;
+  all << text.rdbuf();
+  EXPECT_NE(all.str().find("abs_rel"), std::string::npos) << all.str();
+  EXPECT_NE(all.str().find("tiny (median)"), std::string::npos) << all.str();
+  EXPECT_NE(all.str().find("baseline: median depth"), std::string::npos);
+  EXPECT_TRUE(fs::exists(out / "seed0077__accumulated_rmse.png"));
+  const std::vector<std::string> rows = LossRows(out / "seed0077__tiny__median_.csv");
+  EXPECT_EQ(rows.size(), 5u);
+  fs::remove_all(c.out_dir());
+}
+
+}  // namespace
+}  // namespace depth

@@ -1,0 +1,260 @@
+// depth_eval: scores checkpoints over whole sequences in order (recurrent state carried from the first
+// frame) on KITTI raw drives (LiDAR ground truth, Garg crop) and synthetic sequences (dense truth).
+//   depth_eval --checkpoints=a.ckpt,b.ckpt --labels=image,recurrent
+//              --kitti_drive=../shared/data/kitti_raw/2011_09_26/2011_09_26_drive_sfnd_sync --out_dir=out/eval
+// Prints the seven KITTI metrics and ARTE per model (plus baselines), writes per-frame CSVs, an
+// accumulated-average-RMSE plot over frames (accumulated_rmse.png) and colourised previews.
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_split.h"
+#include "core/data/depth_io.h"
+#include "core/data/kitti_raw.h"
+#include "core/data/synthetic.h"
+#include "core/eval/evaluator.h"
+#include "core/eval/plot.h"
+#include "core/model/checkpoint.h"
+#include "core/model/model_config.h"
+#include "core/util/threads.h"
+
+ABSL_FLAG(std::string, checkpoints, "", "Comma-separated checkpoints to evaluate");
+ABSL_FLAG(std::string, labels, "", "Comma-separated labels (default: file names)");
+ABSL_FLAG(std::string, kitti_drive, "", "A KITTI raw drive (LiDAR ground truth)");
+ABSL_FLAG(std::string, synthetic_seeds, "", "Comma-separated seeds of synthetic test sequences");
+ABSL_FLAG(int, synthetic_frames, 60, "Frames per synthetic test sequence");
+ABSL_FLAG(std::string, frames, "", "Frame range a:b (b exclusive) of every sequence; default all");
+ABSL_FLAG(std::string, sparse, "", "Sparse pattern for completion models (default: the one they trained with: lines8)");
+ABSL_FLAG(std::string, median_scaling, "auto", "auto (self-supervised only) | on | off | both");
+ABSL_FLAG(std::string, garg_crop, "auto", "auto (KITTI only) | on | off");
+ABSL_FLAG(bool, baselines, true, "Also score the median-depth baseline (and nearest fill for completion)");
+ABSL_FLAG(std::string, out_dir, "", "Write per-frame CSVs, accumulated_rmse.png and previews here");
+ABSL_FLAG(int, preview_every, 10, "Write a preview every N frames (0 = none)");
+ABSL_FLAG(std::string, export_depth, "", "Write predicted depth as KITTI uint16 PNGs under DIR/<label>/");
+ABSL_FLAG(std::string, device, "cpu", "cpu | cuda | cuda:N");
+ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0 = all cores)");
+ABSL_FLAG(uint64_t, seed, 0, "Seed for rand-N sparse inputs");
+
+namespace fs = std::filesystem;
+
+namespace {
+
+int Fail(const absl::Status& s) {
+  std::fprintf(stderr, "depth_eval: %s\n", std::string(s.message()).c_str());
+  return 1;
+}
+
+struct Model {
+  std::string label, path;
+  std::unique_ptr<depth::Predictor> predictor;
+  depth::v1::Setting setting = depth::v1::SELF_SUPERVISED;
+  bool baseline = false;
+};
+
+struct Test {
+  std::shared_ptr<const depth::SequenceSource> source;
+  bool kitti = false;
+};
+
+void PrintHeader() {
+  std::printf("%-36s %-9s %7s %7s %7s %7s %6s %6s %6s %7s %9s %6s\n", "model", "pixels", "abs_rel", "sq_rel", "rmse",
+              "rmse_lg", "a1", "a2", "a3", "ARTE", "ARTE_lit", "frames");
+}
+
+void PrintRow(const std::string& label, const std::string& which, const depth::DepthMetrics& m, const depth::ArtePair* arte,
+              size_t frames) {
+  std::printf("%-36s %-9s %7.4f %7.4f %7.3f %7.4f %6.3f %6.3f %6.3f %7s %9s %6zu\n", label.c_str(), which.c_str(),
+              m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3,
+              arte ? absl::StrFormat("%.4f", arte->arte).c_str() : "-",
+              arte ? absl::StrFormat("%.3f", arte->literal).c_str() : "-", frames);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("depth_eval --checkpoints=A[,B..] (--kitti_drive=DIR | --synthetic_seeds=S,..) [--out_dir=DIR]");
+  absl::ParseCommandLine(argc, argv);
+  depth::ConfigureTorchThreads(absl::GetFlag(FLAGS_threads));
+  torch::Device device(torch::kCPU);
+  try {
+    device = torch::Device(absl::GetFlag(FLAGS_device));
+  } catch (const std::exception& e) {
+    return Fail(absl::InvalidArgumentError(e.what()));
+  }
+
+  // Test sequences.
+  std::vector<Test> tests;
+  if (const std::string d = absl::GetFlag(FLAGS_kitti_drive); !d.empty()) {
+    auto drive = depth::KittiDrive::Open(d);
+    if (!drive.ok()) return Fail(drive.status());
+    tests.push_back({std::shared_ptr<const depth::SequenceSource>(std::move(drive).value()), true});
+  }
+  std::vector<std::string> seed_list;
+  if (!absl::GetFlag(FLAGS_synthetic_seeds).empty()) seed_list = absl::StrSplit(absl::GetFlag(FLAGS_synthetic_seeds), ',');
+  std::vector<std::pair<int, int>> pending_synthetic;  // created once the model resolution is known
+  if (tests.empty() && seed_list.empty()) return Fail(absl::InvalidArgumentError("give --kitti_drive and/or --synthetic_seeds"));
+
+  // Models.
+  std::vector<std::string> paths = absl::StrSplit(absl::GetFlag(FLAGS_checkpoints), ',', absl::SkipEmpty());
+  std::vector<std::string> labels = absl::StrSplit(absl::GetFlag(FLAGS_labels), ',', absl::SkipEmpty());
+  if (paths.empty()) return Fail(absl::InvalidArgumentError("--checkpoints is required"));
+  std::vector<Model> models;
+  int width = 0, height = 0;
+  bool any_completion = false;
+  std::string trained_pattern = "lines8";
+  for (size_t i = 0; i < paths.size(); ++i) {
+    auto ck = depth::LoadCheckpoint(paths[i], device);
+    if (!ck.ok()) return Fail(ck.status());
+    Model m;
+    m.path = paths[i];
+    m.label = i < labels.size() ? labels[i] : fs::path(paths[i]).stem().string();
+    m.setting = ck->header.model().setting();
+    width = ck->header.model().input_width();
+    height = ck->header.model().input_height();
+    any_completion |= m.setting == depth::v1::COMPLETION;
+    m.predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
+    std::printf("%s: %s (%s, %s, %dx%d, step %lld, data: %s; licence: %s)\n", m.label.c_str(), paths[i].c_str(),
+                depth::SettingName(m.setting).c_str(), depth::VariantName(ck->header.model().variant()).c_str(), width,
+                height, static_cast<long long>(ck->header.training().step()), ck->header.training().dataset().c_str(),
+                ck->header.training().data_licence().c_str());
+    models.push_back(std::move(m));
+  }
+  if (absl::GetFlag(FLAGS_baselines)) {
+    Model b;
+    b.label = "baseline: median depth";
+    b.setting = depth::v1::SUPERVISED;
+    b.baseline = true;
+    b.predictor = std::make_unique<depth::MedianDepthBaseline>(width, height);
+    models.push_back(std::move(b));
+    if (any_completion) {
+      Model nn;
+      nn.label = "baseline: nearest fill";
+      nn.setting = depth::v1::COMPLETION;
+      nn.baseline = true;
+      nn.predictor = std::make_unique<depth::NearestFillBaseline>(width, height);
+      models.push_back(std::move(nn));
+    }
+  }
+  for (const std::string& s : seed_list) {
+    uint64_t seed = 0;
+    if (!absl::SimpleAtoi(s, &seed)) return Fail(absl::InvalidArgumentError("bad seed '" + s + "'"));
+    depth::SyntheticOptions o;
+    o.seed = seed;
+    o.num_frames = absl::GetFlag(FLAGS_synthetic_frames);
+    o.width = width;
+    o.height = height;
+    o.lidar = any_completion;
+    auto seq = depth::SyntheticSequence::Create(o);
+    if (!seq.ok()) return Fail(seq.status());
+    tests.push_back({std::shared_ptr<const depth::SequenceSource>(std::move(seq).value()), false});
+  }
+
+  depth::EvalOptions base;
+  if (const std::string r = absl::GetFlag(FLAGS_frames); !r.empty()) {
+    std::vector<std::string> ab = absl::StrSplit(r, ':');
+    if (ab.size() != 2 || !absl::SimpleAtoi(ab[0], &base.first_frame) || !absl::SimpleAtoi(ab[1], &base.last_frame)) {
+      return Fail(absl::InvalidArgumentError("--frames must be a:b"));
+    }
+  }
+  base.seed = absl::GetFlag(FLAGS_seed);
+  const std::string pattern_text = absl::GetFlag(FLAGS_sparse).empty() ? trained_pattern : absl::GetFlag(FLAGS_sparse);
+  auto pattern = depth::SparsePattern::Parse(pattern_text);
+  if (!pattern.ok()) return Fail(pattern.status());
+
+  const std::string out_dir = absl::GetFlag(FLAGS_out_dir), export_dir = absl::GetFlag(FLAGS_export_depth);
+  if (!out_dir.empty()) fs::create_directories(fs::path(out_dir) / "previews");
+  const std::string ms = absl::GetFlag(FLAGS_median_scaling);
+
+  for (const Test& test : tests) {
+    std::printf("\n== %s (%s ground truth, %d frames%s%s) ==\n", test.source->name().c_str(),
+                test.kitti ? "LiDAR" : "dense synthetic", test.source->num_frames(),
+                any_completion ? ", sparse input " : "", any_completion ? pattern->ToString().c_str() : "");
+    std::printf("ARTE: the project's convention (docs/EVALUATION.md); ARTE_lit: the literal per-pixel mean.\n");
+    PrintHeader();
+    std::vector<depth::PlotSeries> curves;
+    for (Model& m : models) {
+      std::vector<bool> scalings;
+      const bool self_sup = m.setting == depth::v1::SELF_SUPERVISED;
+      if (ms == "both") scalings = {true, false};
+      else if (ms == "on") scalings = {true};
+      else if (ms == "off") scalings = {false};
+      else scalings = {self_sup};
+      if (m.baseline) scalings = {false};  // the median baseline is already at ground-truth scale
+      for (bool scaling : scalings) {
+        depth::EvalOptions eo = base;
+        eo.metrics.median_scaling = scaling;
+        const std::string gc = absl::GetFlag(FLAGS_garg_crop);
+        eo.metrics.garg_crop = gc == "on" || (gc == "auto" && test.kitti);
+        if (m.setting == depth::v1::COMPLETION) eo.sparse = *pattern;
+        const std::string label = m.label + (scalings.size() > 1 || scaling ? (scaling ? " (median)" : " (no scaling)") : "");
+        std::ofstream csv;
+        if (!out_dir.empty()) {
+          std::string file = label;
+          for (char& c : file)
+            if (!std::isalnum(static_cast<unsigned char>(c))) c = '_';
+          csv.open(fs::path(out_dir) / (test.source->name() + "__" + file + ".csv"));
+          csv << "frame,index,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3,scale,arte,arte_literal,accumulated_rmse,held_out_rmse,seconds\n";
+        }
+        int frame_count = 0;
+        auto report = depth::EvaluateSequence(
+            *m.predictor, *test.source, eo, [&](const depth::FrameResult& r, const depth::Frame& native, const cv::Mat& pred) {
+              ++frame_count;
+              if (csv.is_open()) {
+                csv << absl::StrFormat("%s,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f,%.4f,%s,%s,%.4f,%s,%.4f\n", r.id, r.index,
+                                       r.metrics.abs_rel, r.metrics.sq_rel, r.metrics.rmse, r.metrics.rmse_log, r.metrics.a1,
+                                       r.metrics.a2, r.metrics.a3, r.metrics.scale,
+                                       r.arte ? absl::StrFormat("%.5f", r.arte->arte) : "",
+                                       r.arte ? absl::StrFormat("%.4f", r.arte->literal) : "", r.accumulated_rmse,
+                                       r.held_out ? absl::StrFormat("%.4f", r.held_out->rmse) : "", r.seconds);
+              }
+              const std::string stem = absl::StrFormat("%010d", r.index);
+              if (!export_dir.empty() && !m.baseline) {
+                fs::create_directories(fs::path(export_dir) / m.label);
+                cv::Mat scaled = pred * r.metrics.scale;
+                (void)depth::WriteKittiDepthPng((fs::path(export_dir) / m.label / (stem + ".png")).string(),
+                                                scaling ? scaled : pred);
+              }
+              const int every = absl::GetFlag(FLAGS_preview_every);
+              if (!out_dir.empty() && every > 0 && r.index % every == 0 && !m.baseline) {
+                cv::Mat shown = scaling ? cv::Mat(pred * r.metrics.scale) : pred;
+                cv::Mat bgr, colour = depth::ColorizeDepth(shown), top(colour.rows, colour.cols, CV_8UC3, cv::Scalar::all(255));
+                cv::cvtColor(native.rgb, bgr, cv::COLOR_RGB2BGR);
+                bgr.copyTo(top(cv::Rect(0, 0, bgr.cols, bgr.rows)));
+                cv::Mat preview;
+                cv::vconcat(top, colour, preview);
+                std::string file = m.label;
+                for (char& c : file)
+                  if (!std::isalnum(static_cast<unsigned char>(c))) c = '_';
+                cv::imwrite((fs::path(out_dir) / "previews" / (test.source->name() + "__" + file + "__" + stem + ".png")).string(),
+                            preview);
+              }
+              std::fprintf(stderr, "\r  %s: frame %d", label.c_str(), frame_count);
+            });
+        std::fprintf(stderr, "\r%80s\r", "");
+        if (!report.ok()) return Fail(report.status());
+        PrintRow(label, "all", report->mean, &report->arte, report->frames.size());
+        if (report->mean_held_out) PrintRow(label, "held-out", *report->mean_held_out, nullptr, report->frames.size());
+        curves.push_back({label, report->accumulated_rmse});
+      }
+    }
+    if (!out_dir.empty()) {
+      cv::Mat plot = depth::LinePlot(curves, "Accumulated average RMSE: " + test.source->name(), "frame", "RMSE (m)");
+      const std::string path = (fs::path(out_dir) / (test.source->name() + "__accumulated_rmse.png")).string();
+      cv::imwrite(path, plot);
+      std::printf("wrote %s and per-frame CSVs to %s\n", path.c_str(), out_dir.c_str());
+    }
+  }
+  return 0;
+}
