@@ -25,6 +25,7 @@ find_package(Threads REQUIRED)
 find_package(Torch REQUIRED)
 find_package(Protobuf REQUIRED)          # Debian ships no protobuf CMake config: CMake's module.
 find_package(absl CONFIG REQUIRED)
+find_package(gRPC CONFIG REQUIRED)       # gRPC::grpc++ (server/ and client/ only)
 find_package(OpenCVModules REQUIRED)     # cmake/FindOpenCVModules.cmake: only the modules we use.
 
 # ---------------------------------------------------------------------------------------------
@@ -53,6 +54,7 @@ endif()
 add_subdirectory(proto)
 add_subdirectory(core)
 add_subdirectory(tools)
+add_subdirectory(server)
 
 if(DEPTH_BUILD_TESTS)
   enable_testing()

@@ -45,3 +45,12 @@ target_link_libraries(depth_core
   PRIVATE
     depth::options)
 target_compile_definitions(depth_core PUBLIC DEPTH_VERSION="${PROJECT_VERSION}")
+
+# Serving: sessions, model registry and the batching engine (no gRPC: server/ wraps them).
+add_library(depth_serving STATIC
+  serving/model_registry.cc
+  serving/session.cc
+  serving/batcher.cc
+)
+add_library(depth::serving ALIAS depth_serving)
+target_link_libraries(depth_serving PUBLIC depth::core absl::time PRIVATE depth::options)

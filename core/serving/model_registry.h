@@ -1,0 +1,66 @@
+// The models a server serves: every checkpoint in a model directory, by name (the file stem up to an
+// optional "@version" suffix) and version (from the checkpoint's metadata). Rescan() loads new files;
+// the newest version of a name serves new sessions while sessions pinned to older versions keep theirs
+// (they hold a shared_ptr to the version they opened on).
+#pragma once
+
+#include <torch/torch.h>
+
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/model/depth_net.h"
+#include "depth/v1/checkpoint.pb.h"
+
+namespace depth {
+
+struct ServedModel {
+  std::string name, version, path;
+  v1::CheckpointHeader header;
+  // Eval mode, on the serving device. Mutable: forward() is non-const in LibTorch, but in eval mode
+  // under NoGradGuard it changes nothing, so concurrent batches may share it.
+  mutable DepthNet net{nullptr};
+  torch::Device device{torch::kCPU};
+  bool metric() const { return header.model().setting() != v1::SELF_SUPERVISED; }
+  int width() const { return header.model().input_width(); }
+  int height() const { return header.model().input_height(); }
+};
+
+class ModelRegistry {
+ public:
+  ModelRegistry(std::string directory, torch::Device device) : directory_(std::move(directory)), device_(device) {}
+
+  // Loads checkpoints not seen before (by path and modification time). Returns how many were added.
+  // A file that fails to load is reported and skipped, unless nothing at all is loadable.
+  absl::StatusOr<int> Rescan();
+  // Adds a model directly (tests, tools).
+  void Add(std::shared_ptr<const ServedModel> model);
+
+  // The newest version of `name` ("" = the default model: the first name in sorted order, or the one
+  // set with SetDefault).
+  absl::StatusOr<std::shared_ptr<const ServedModel>> Latest(const std::string& name) const;
+  // A specific version (for imported sessions).
+  absl::StatusOr<std::shared_ptr<const ServedModel>> Find(const std::string& name, const std::string& version) const;
+  std::vector<std::shared_ptr<const ServedModel>> LatestOfEach() const;
+  std::vector<std::string> Versions(const std::string& name) const;
+  void SetDefault(const std::string& name);
+  std::string DefaultName() const;
+
+ private:
+  std::string directory_;
+  torch::Device device_;
+  mutable std::mutex mutex_;
+  std::map<std::string, std::vector<std::shared_ptr<const ServedModel>>> models_;  // name -> versions, oldest first
+  std::map<std::string, int64_t> seen_;  // path -> mtime
+  std::string default_;
+};
+
+// Loads one checkpoint as a served model.
+absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::string& path, const std::string& name,
+                                                                   torch::Device device);
+
+}  // namespace depth

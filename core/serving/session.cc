@@ -1,0 +1,264 @@
+#include "core/serving/session.h"
+
+#include <cstring>
+#include <random>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "core/util/crc32.h"
+#include "core/util/status.h"
+#include "depth/v1/session_state.pb.h"
+
+namespace depth {
+
+std::string RandomHex128() {
+  thread_local std::random_device device;
+  std::string out;
+  for (int i = 0; i < 4; ++i) absl::StrAppend(&out, absl::StrFormat("%08x", static_cast<uint32_t>(device())));
+  return out;
+}
+
+Session::Session(std::string id, std::string resume_token, std::string owner, std::shared_ptr<const ServedModel> model,
+                 SessionCamera camera)
+    : id_(std::move(id)), resume_token_(std::move(resume_token)), owner_(std::move(owner)), model_(std::move(model)),
+      camera_(camera) {}
+
+SessionManager::SessionManager(SessionLimits limits, Clock clock) : limits_(limits), clock_(std::move(clock)) {}
+
+std::string SessionManager::NewId() {
+  for (;;) {
+    std::string id = RandomHex128();
+    if (!sessions_.count(id) && !gone_.count(id)) return id;
+  }
+}
+
+int SessionManager::EvictExpiredLocked(absl::Time now) {
+  int evicted = 0;
+  for (auto it = sessions_.begin(); it != sessions_.end();) {
+    const Entry& e = it->second;
+    std::string reason;
+    if (e.attached == 0 && e.was_attached && now - e.detached_at > limits_.resume_ttl) {
+      reason = "resume TTL expired";
+    } else if (now - e.last_active > limits_.idle_timeout) {
+      reason = "idle";
+    }
+    if (reason.empty()) {
+      ++it;
+      continue;
+    }
+    gone_[it->first] = "evicted: " + reason;
+    ++evictions_[reason];
+    it = sessions_.erase(it);
+    ++evicted;
+  }
+  return evicted;
+}
+
+int SessionManager::EvictExpired() {
+  std::lock_guard<std::mutex> lock(mutex_);
+  return EvictExpiredLocked(clock_());
+}
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::Create(std::shared_ptr<const ServedModel> model,
+                                                                const std::string& owner, SessionCamera camera) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  const absl::Time now = clock_();
+  EvictExpiredLocked(now);
+  if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
+    return absl::ResourceExhaustedError(absl::StrCat("session limit reached (", limits_.max_sessions,
+                                                     " sessions); close one or retry later"));
+  }
+  auto s = std::make_shared<Session>(NewId(), RandomHex128(), owner, std::move(model), camera);
+  sessions_[s->id()] = Entry{s, now, 0, false, now};
+  return s;
+}
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::GetLocked(const std::string& id, const std::string& owner) {
+  EvictExpiredLocked(clock_());
+  auto it = sessions_.find(id);
+  if (it == sessions_.end()) {
+    auto gone = gone_.find(id);
+    return absl::NotFoundError(gone != gone_.end() ? absl::StrCat("session ", id, " ", gone->second)
+                                                   : absl::StrCat("unknown session ", id));
+  }
+  if (it->second.session->owner() != owner) {
+    return absl::PermissionDeniedError(absl::StrCat("session ", id, " belongs to another identity"));
+  }
+  return it->second.session;
+}
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::Get(const std::string& id, const std::string& owner) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  return GetLocked(id, owner);
+}
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::Resume(const std::string& id, const std::string& token,
+                                                                const std::string& owner) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, GetLocked(id, owner));
+  if (s->resume_token() != token) return absl::PermissionDeniedError(absl::StrCat("wrong resume token for session ", id));
+  return s;
+}
+
+absl::Status SessionManager::Reset(const std::string& id, const std::string& owner) {
+  DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, Get(id, owner));
+  std::lock_guard<std::mutex> lock(s->mutex());
+  s->state = {};
+  return absl::OkStatus();
+}
+
+absl::StatusOr<bool> SessionManager::Close(const std::string& id, const std::string& owner) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  auto it = sessions_.find(id);
+  if (it == sessions_.end()) return false;
+  if (it->second.session->owner() != owner) {
+    return absl::PermissionDeniedError(absl::StrCat("session ", id, " belongs to another identity"));
+  }
+  sessions_.erase(it);
+  gone_[id] = "closed";
+  return true;
+}
+
+void SessionManager::Attach(const std::string& id) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  if (auto it = sessions_.find(id); it != sessions_.end()) {
+    ++it->second.attached;
+    it->second.was_attached = true;
+    it->second.last_active = clock_();
+  }
+}
+
+void SessionManager::Detach(const std::string& id) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  if (auto it = sessions_.find(id); it != sessions_.end()) {
+    it->second.attached = std::max(0, it->second.attached - 1);
+    it->second.detached_at = clock_();
+  }
+}
+
+void SessionManager::Touch(const std::string& id) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  if (auto it = sessions_.find(id); it != sessions_.end()) it->second.last_active = clock_();
+}
+
+int SessionManager::size() const {
+  std::lock_guard<std::mutex> lock(mutex_);
+  return static_cast<int>(sessions_.size());
+}
+
+std::vector<std::string> SessionManager::Ids() const {
+  std::lock_guard<std::mutex> lock(mutex_);
+  std::vector<std::string> ids;
+  for (const auto& [id, e] : sessions_) ids.push_back(id);
+  return ids;
+}
+
+std::map<std::string, int64_t> SessionManager::EvictionCounts() const {
+  std::lock_guard<std::mutex> lock(mutex_);
+  return evictions_;
+}
+
+int64_t SessionManager::StateBytes() const {
+  std::lock_guard<std::mutex> lock(mutex_);
+  int64_t bytes = 0;
+  for (const auto& [id, e] : sessions_) {
+    std::lock_guard<std::mutex> s(e.session->mutex());
+    if (e.session->state.h.defined()) bytes += 2 * e.session->state.h.numel() * 4;
+  }
+  return bytes;
+}
+
+namespace {
+std::string TensorBytes(const torch::Tensor& t) {
+  torch::Tensor c = t.detach().to(torch::kCPU, torch::kFloat32).contiguous();
+  return std::string(static_cast<const char*>(c.data_ptr()), static_cast<size_t>(c.numel()) * 4);
+}
+}  // namespace
+
+absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const std::string& owner) {
+  DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, Get(id, owner));
+  v1::SessionState st;
+  std::lock_guard<std::mutex> lock(s->mutex());
+  st.set_session_id(s->id());
+  st.set_model_name(s->model()->name);
+  st.set_model_version(s->model()->version);
+  st.set_next_frame_index(s->next_frame_index);
+  st.set_frames_processed(s->frames_processed);
+  st.set_owner(s->owner());
+  st.set_fx_norm(s->camera().fx_norm);
+  st.set_fy_norm(s->camera().fy_norm);
+  st.set_cx_norm(s->camera().cx_norm);
+  st.set_cy_norm(s->camera().cy_norm);
+  st.set_at_initial_state(!s->state.h.defined());
+  if (s->state.h.defined()) {
+    for (int64_t d : s->state.h.sizes()) st.add_state_shape(d);
+    st.set_hidden(TensorBytes(s->state.h));
+    st.set_cell(TensorBytes(s->state.c));
+  }
+  v1::SessionSnapshotBlob blob;
+  blob.set_state(st.SerializeAsString());
+  blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
+  return blob.SerializeAsString();
+}
+
+std::vector<std::string> SessionManager::ExportAll() {
+  std::vector<std::string> blobs;
+  for (const std::string& id : Ids()) {
+    std::shared_ptr<Session> s;
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      auto it = sessions_.find(id);
+      if (it == sessions_.end()) continue;
+      s = it->second.session;
+    }
+    absl::StatusOr<std::string> blob = Export(id, s->owner());
+    if (blob.ok()) blobs.push_back(*blob);
+  }
+  return blobs;
+}
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::string& bytes, const ModelRegistry& registry,
+                                                                const std::optional<std::string>& owner_opt) {
+  v1::SessionSnapshotBlob blob;
+  if (!blob.ParseFromString(bytes)) return absl::InvalidArgumentError("session snapshot is not a SessionSnapshotBlob");
+  if (Crc32(blob.state().data(), blob.state().size()) != blob.crc32()) {
+    return absl::DataLossError("session snapshot checksum mismatch (corrupted in transit?)");
+  }
+  v1::SessionState st;
+  if (!st.ParseFromString(blob.state())) return absl::DataLossError("session snapshot state does not parse");
+  if (owner_opt && st.owner() != *owner_opt) return absl::PermissionDeniedError("session snapshot belongs to another identity");
+  const std::string owner = st.owner();
+  DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry.Find(st.model_name(), st.model_version()));
+  LstmState state;
+  if (!st.at_initial_state()) {
+    std::vector<int64_t> shape(st.state_shape().begin(), st.state_shape().end());
+    int64_t n = 1;
+    for (int64_t d : shape) n *= d;
+    if (shape.size() != 4 || shape[0] != 1 || st.hidden().size() != static_cast<size_t>(n) * 4 ||
+        st.cell().size() != static_cast<size_t>(n) * 4) {
+      return absl::DataLossError("session snapshot state has inconsistent shape and size");
+    }
+    torch::Tensor h0 = model->net->InitialState(1).h;
+    if (h0.sizes() != torch::IntArrayRef(shape)) {
+      return absl::FailedPreconditionError("session snapshot state does not fit the model");
+    }
+    state.h = torch::from_blob(const_cast<char*>(st.hidden().data()), shape, torch::kFloat32).clone().to(model->device);
+    state.c = torch::from_blob(const_cast<char*>(st.cell().data()), shape, torch::kFloat32).clone().to(model->device);
+  }
+  std::lock_guard<std::mutex> lock(mutex_);
+  EvictExpiredLocked(clock_());
+  if (sessions_.count(st.session_id())) return absl::AlreadyExistsError(absl::StrCat("session ", st.session_id(), " is already live here"));
+  if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
+    return absl::ResourceExhaustedError(absl::StrCat("session limit reached (", limits_.max_sessions, " sessions)"));
+  }
+  auto s = std::make_shared<Session>(st.session_id(), RandomHex128(), owner, model,
+                                     SessionCamera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()});
+  s->state = state;
+  s->next_frame_index = st.next_frame_index();
+  s->frames_processed = st.frames_processed();
+  gone_.erase(st.session_id());
+  sessions_[s->id()] = Entry{s, clock_(), 0, false, clock_()};
+  return s;
+}
+
+}  // namespace depth

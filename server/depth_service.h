@@ -1,0 +1,95 @@
+// The gRPC layer of the depth service (callback API) over core/serving: it decodes requests, maps
+// absl::Status to gRPC statuses and hands all inference to the Batcher, so no forward pass ever runs
+// on a gRPC reactor thread. Decoding and encoding run on a small worker pool.
+#pragma once
+
+#include <grpcpp/grpcpp.h>
+
+#include <atomic>
+#include <condition_variable>
+#include <deque>
+#include <functional>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "core/serving/batcher.h"
+#include "core/serving/model_registry.h"
+#include "core/serving/session.h"
+#include "depth/v1/depth_service.grpc.pb.h"
+#include "server/frame_codec.h"
+
+namespace depth::server {
+
+// A fixed set of threads running posted tasks in order of posting.
+class WorkPool {
+ public:
+  explicit WorkPool(int threads);
+  ~WorkPool();
+  void Post(std::function<void()> task);
+
+ private:
+  std::mutex mutex_;
+  std::condition_variable wake_;
+  std::deque<std::function<void()>> tasks_;
+  bool stopping_ = false;
+  std::vector<std::thread> threads_;
+};
+
+struct ServiceOptions {
+  CodecLimits limits;
+  v1::QueuePolicy default_policy = v1::BLOCK;
+  int drop_queue_frames = 2;
+  std::map<std::string, std::string> tokens;  // bearer token -> identity; empty = no auth
+  int decode_threads = 2;
+};
+
+grpc::Status ToGrpc(const absl::Status& status);
+
+class DepthServiceImpl final : public v1::DepthService::CallbackService {
+ public:
+  DepthServiceImpl(ModelRegistry& registry, SessionManager& sessions, Batcher& batcher, ServiceOptions options);
+
+  // Refuse new sessions (SIGTERM drain); existing streams continue.
+  void StartDraining() { draining_ = true; }
+  bool draining() const { return draining_; }
+  int active_streams() const { return active_streams_; }
+
+  grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* StreamDepth(grpc::CallbackServerContext* ctx) override;
+  grpc::ServerUnaryReactor* CreateSession(grpc::CallbackServerContext*, const v1::CreateSessionRequest*, v1::SessionInfo*) override;
+  grpc::ServerUnaryReactor* GetSession(grpc::CallbackServerContext*, const v1::GetSessionRequest*, v1::SessionInfo*) override;
+  grpc::ServerUnaryReactor* ResetSession(grpc::CallbackServerContext*, const v1::ResetSessionRequest*, v1::SessionInfo*) override;
+  grpc::ServerUnaryReactor* CloseSession(grpc::CallbackServerContext*, const v1::CloseSessionRequest*,
+                                         v1::CloseSessionResponse*) override;
+  grpc::ServerUnaryReactor* ExportSession(grpc::CallbackServerContext*, const v1::ExportSessionRequest*,
+                                          v1::SessionSnapshot*) override;
+  grpc::ServerUnaryReactor* ImportSession(grpc::CallbackServerContext*, const v1::ImportSessionRequest*, v1::SessionInfo*) override;
+  grpc::ServerUnaryReactor* ListModels(grpc::CallbackServerContext*, const v1::ListModelsRequest*, v1::ListModelsResponse*) override;
+  grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext*, const v1::GetModelInfoRequest*, v1::ModelInfo*) override;
+  grpc::ServerUnaryReactor* Predict(grpc::CallbackServerContext*, const v1::PredictRequest*, v1::DepthFrame*) override;
+
+  // Used by the stream reactor (and Predict).
+  struct Prepared {
+    torch::Tensor image, sparse;
+    int width = 0, height = 0;  // the decoded image
+    int64_t decode_us = 0;
+  };
+  absl::StatusOr<Prepared> Prepare(const v1::Frame& frame, const ServedModel& model) const;
+  absl::Status Encode(const cv::Mat& depth_at_model, int out_w, int out_h, v1::DepthFormat format, v1::DepthFrame* out) const;
+  absl::StatusOr<std::string> Identity(grpc::CallbackServerContext* ctx) const;
+  absl::StatusOr<std::shared_ptr<Session>> OpenFromOptions(const v1::SessionOptions& options, const std::string& owner);
+  void FillInfo(const Session& s, bool with_token, v1::SessionInfo* info) const;
+
+  ModelRegistry& registry_;
+  SessionManager& sessions_;
+  Batcher& batcher_;
+  ServiceOptions options_;
+  WorkPool pool_;
+  std::atomic<bool> draining_{false};
+  std::atomic<int> active_streams_{0};
+};
+
+}  // namespace depth::server

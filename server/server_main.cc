@@ -1,0 +1,67 @@
+// depth_server: the gRPC depth service.
+//   depth_server --config=deploy/server.textproto [--listen=0.0.0.0:50051] [--model_dir=models]
+// SIGTERM / SIGINT drain: stop accepting sessions, finish in-flight frames, snapshot sessions to
+// state_dir (restored at the next start), exit before drain_deadline_s.
+#include <csignal>
+#include <cstdio>
+#include <iostream>
+#include <string>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "core/util/threads.h"
+#include "server/server_runtime.h"
+
+ABSL_FLAG(std::string, config, "", "ServerConfig text proto");
+ABSL_FLAG(std::string, listen, "", "Override listen address");
+ABSL_FLAG(std::string, model_dir, "", "Override model directory");
+ABSL_FLAG(std::string, state_dir, "", "Override state directory");
+ABSL_FLAG(int, threads, -1, "Override LibTorch intra-op threads");
+ABSL_FLAG(int, max_batch, 0, "Override max_batch");
+
+namespace {
+volatile std::sig_atomic_t g_stop = 0;
+void OnSignal(int) { g_stop = 1; }
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("depth_server --config=FILE [overrides]; see README.md");
+  absl::ParseCommandLine(argc, argv);
+  depth::v1::ServerConfig config;
+  if (const std::string path = absl::GetFlag(FLAGS_config); !path.empty()) {
+    auto c = depth::server::ReadServerConfig(path);
+    if (!c.ok()) {
+      std::fprintf(stderr, "depth_server: %s\n", std::string(c.status().message()).c_str());
+      return 2;
+    }
+    config = *c;
+  }
+  if (!absl::GetFlag(FLAGS_listen).empty()) config.set_listen(absl::GetFlag(FLAGS_listen));
+  if (!absl::GetFlag(FLAGS_model_dir).empty()) config.set_model_dir(absl::GetFlag(FLAGS_model_dir));
+  if (!absl::GetFlag(FLAGS_state_dir).empty()) config.set_state_dir(absl::GetFlag(FLAGS_state_dir));
+  if (absl::GetFlag(FLAGS_threads) >= 0) config.set_threads(absl::GetFlag(FLAGS_threads));
+  if (absl::GetFlag(FLAGS_max_batch) > 0) config.set_max_batch(absl::GetFlag(FLAGS_max_batch));
+  config = depth::server::WithDefaults(config);
+  if (absl::Status s = depth::server::ValidateServerConfig(config); !s.ok()) {
+    std::fprintf(stderr, "depth_server: config: %s\n", std::string(s.message()).c_str());
+    return 2;
+  }
+  const int threads = depth::ConfigureTorchThreads(config.threads());
+  std::signal(SIGTERM, OnSignal);
+  std::signal(SIGINT, OnSignal);
+  auto server = depth::server::DepthServer::Start(config);
+  if (!server.ok()) {
+    std::fprintf(stderr, "depth_server: %s\n", std::string(server.status().message()).c_str());
+    return 1;
+  }
+  std::fprintf(stderr, "depth_server: listening on port %d (%d LibTorch threads, max_batch %d), models:", (*server)->port(),
+               threads, config.max_batch());
+  for (const auto& m : (*server)->registry().LatestOfEach()) std::fprintf(stderr, " %s@%s", m->name.c_str(), m->version.c_str());
+  std::fprintf(stderr, "\n");
+  while (!g_stop) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  std::fprintf(stderr, "depth_server: draining (deadline %d s)\n", config.drain_deadline_s());
+  auto saved = (*server)->Drain(absl::Seconds(config.drain_deadline_s()));
+  if (saved.ok()) std::fprintf(stderr, "depth_server: snapshotted %d sessions; bye\n", *saved);
+  return 0;
+}

@@ -1,0 +1,188 @@
+#include "server/server_runtime.h"
+
+#include <google/protobuf/text_format.h>
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/health_check_service_interface.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <sstream>
+
+#include "absl/strings/str_cat.h"
+#include "core/util/status.h"
+
+namespace depth::server {
+namespace fs = std::filesystem;
+namespace {
+
+absl::StatusOr<std::string> ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::NotFoundError(absl::StrCat("cannot read ", path));
+  std::stringstream s;
+  s << in.rdbuf();
+  return s.str();
+}
+
+}  // namespace
+
+absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path) {
+  DEPTH_ASSIGN_OR_RETURN(std::string text, ReadFile(path));
+  v1::ServerConfig config;
+  if (!google::protobuf::TextFormat::ParseFromString(text, &config)) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": not a valid ServerConfig text proto"));
+  }
+  return config;
+}
+
+v1::ServerConfig WithDefaults(v1::ServerConfig c) {
+  if (c.listen().empty()) c.set_listen("0.0.0.0:50051");
+  if (c.device().empty()) c.set_device("cpu");
+  if (c.max_batch() == 0) c.set_max_batch(8);
+  if (c.max_queue_delay_us() == 0) c.set_max_queue_delay_us(2000);
+  if (c.max_sessions() == 0) c.set_max_sessions(256);
+  if (c.idle_timeout_s() == 0) c.set_idle_timeout_s(300);
+  if (c.resume_ttl_s() == 0) c.set_resume_ttl_s(60);
+  if (c.max_image_dimension() == 0) c.set_max_image_dimension(4096);
+  if (c.max_sparse_points() == 0) c.set_max_sparse_points(500000);
+  if (c.max_message_bytes() == 0) c.set_max_message_bytes(64 << 20);
+  if (c.default_queue_policy().empty()) c.set_default_queue_policy("block");
+  if (c.drop_queue_frames() == 0) c.set_drop_queue_frames(2);
+  if (c.drain_deadline_s() == 0) c.set_drain_deadline_s(20);
+  if (c.decode_threads() == 0) c.set_decode_threads(2);
+  return c;
+}
+
+absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
+  if (c.model_dir().empty()) return absl::InvalidArgumentError("model_dir is required");
+  if (c.max_batch() < 1 || c.max_sessions() < 1 || c.max_queue_delay_us() < 0) {
+    return absl::InvalidArgumentError("max_batch and max_sessions must be >= 1, max_queue_delay_us >= 0");
+  }
+  if (c.default_queue_policy() != "block" && c.default_queue_policy() != "drop_oldest") {
+    return absl::InvalidArgumentError(absl::StrCat("default_queue_policy '", c.default_queue_policy(), "' (block or drop_oldest)"));
+  }
+  if (c.tls_cert().empty() != c.tls_key().empty()) return absl::InvalidArgumentError("tls_cert and tls_key go together");
+  if (!c.tls_client_ca().empty() && c.tls_cert().empty()) return absl::InvalidArgumentError("tls_client_ca needs tls_cert/tls_key");
+  for (const auto& t : c.tokens()) {
+    if (t.token().empty() || t.identity().empty()) return absl::InvalidArgumentError("every token needs a token and an identity");
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::ServerConfig& raw) {
+  const v1::ServerConfig config = WithDefaults(raw);
+  DEPTH_RETURN_IF_ERROR(ValidateServerConfig(config));
+  std::unique_ptr<DepthServer> s(new DepthServer());
+  s->config_ = config;
+  torch::Device device(torch::kCPU);
+  DEPTH_RETURN_IF_ERROR(CallGuarded("device", [&] { device = torch::Device(config.device()); }));
+  s->registry_ = std::make_unique<ModelRegistry>(config.model_dir(), device);
+  DEPTH_RETURN_IF_ERROR(s->registry_->Rescan().status());
+  if (!config.default_model().empty()) {
+    DEPTH_RETURN_IF_ERROR(s->registry_->Latest(config.default_model()).status());
+    s->registry_->SetDefault(config.default_model());
+  }
+  SessionLimits limits;
+  limits.max_sessions = config.max_sessions();
+  limits.idle_timeout = absl::Seconds(config.idle_timeout_s());
+  limits.resume_ttl = absl::Seconds(config.resume_ttl_s());
+  s->sessions_ = std::make_unique<SessionManager>(limits);
+  BatcherOptions bo;
+  bo.max_batch = config.max_batch();
+  bo.max_queue_delay = absl::Microseconds(config.max_queue_delay_us());
+  s->batcher_ = std::make_unique<Batcher>(bo);
+  ServiceOptions so;
+  so.limits.max_image_dimension = config.max_image_dimension();
+  so.limits.max_sparse_points = config.max_sparse_points();
+  so.default_policy = config.default_queue_policy() == "drop_oldest" ? v1::DROP_OLDEST : v1::BLOCK;
+  so.drop_queue_frames = config.drop_queue_frames();
+  so.decode_threads = config.decode_threads();
+  for (const auto& t : config.tokens()) so.tokens[t.token()] = t.identity();
+  s->service_ = std::make_unique<DepthServiceImpl>(*s->registry_, *s->sessions_, *s->batcher_, so);
+
+  // Sessions snapshotted by a previous drain.
+  if (!config.state_dir().empty() && fs::is_directory(config.state_dir())) {
+    int restored = 0;
+    for (const auto& e : fs::directory_iterator(config.state_dir())) {
+      if (e.path().extension() != ".session") continue;
+      absl::StatusOr<std::string> blob = ReadFile(e.path().string());
+      absl::StatusOr<std::shared_ptr<Session>> session =
+          blob.ok() ? s->sessions_->Import(*blob, *s->registry_, std::nullopt) : blob.status();
+      if (session.ok()) ++restored;
+      else std::cerr << "depth_server: cannot restore " << e.path() << ": " << session.status() << "\n";
+      fs::remove(e.path());
+    }
+    if (restored > 0) std::cerr << "depth_server: restored " << restored << " sessions from " << config.state_dir() << "\n";
+  }
+
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  std::shared_ptr<grpc::ServerCredentials> creds = grpc::InsecureServerCredentials();
+  if (!config.tls_cert().empty()) {
+    grpc::SslServerCredentialsOptions ssl(config.tls_client_ca().empty()
+                                              ? GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE
+                                              : GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
+    DEPTH_ASSIGN_OR_RETURN(std::string cert, ReadFile(config.tls_cert()));
+    DEPTH_ASSIGN_OR_RETURN(std::string key, ReadFile(config.tls_key()));
+    ssl.pem_key_cert_pairs.push_back({key, cert});
+    if (!config.tls_client_ca().empty()) {
+      DEPTH_ASSIGN_OR_RETURN(ssl.pem_root_certs, ReadFile(config.tls_client_ca()));
+    }
+    creds = grpc::SslServerCredentials(ssl);
+  }
+  builder.AddListeningPort(config.listen(), creds, &s->port_);
+  builder.SetMaxReceiveMessageSize(config.max_message_bytes());
+  builder.SetMaxSendMessageSize(config.max_message_bytes());
+  builder.RegisterService(s->service_.get());
+  s->server_ = builder.BuildAndStart();
+  if (!s->server_ || s->port_ == 0) return absl::UnavailableError(absl::StrCat("cannot listen on ", config.listen()));
+  s->server_->GetHealthCheckService()->SetServingStatus(true);
+
+  // Housekeeping: evict expired sessions every second, rescan models when configured.
+  s->housekeeping_ = std::thread([srv = s.get()] {
+    auto last_reload = std::chrono::steady_clock::now();
+    while (!srv->stop_housekeeping_) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(200));
+      srv->sessions_->EvictExpired();
+      const int every = srv->config_.reload_interval_s();
+      if (every > 0 && std::chrono::steady_clock::now() - last_reload > std::chrono::seconds(every)) {
+        last_reload = std::chrono::steady_clock::now();
+        absl::StatusOr<int> added = srv->registry_->Rescan();
+        if (added.ok() && *added > 0) std::cerr << "depth_server: loaded " << *added << " new model version(s)\n";
+      }
+    }
+  });
+  return s;
+}
+
+absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
+  if (drained_) return 0;
+  drained_ = true;
+  const absl::Time until = absl::Now() + deadline;
+  service_->StartDraining();
+  server_->GetHealthCheckService()->SetServingStatus(false);
+  // Let open streams finish their in-flight frames; clients see the stream end and resume elsewhere.
+  while (service_->active_streams() > 0 && absl::Now() < until) std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  server_->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(std::max<int64_t>(0, absl::ToInt64Milliseconds(until - absl::Now()))));
+  int saved = 0;
+  if (!config_.state_dir().empty()) {
+    fs::create_directories(config_.state_dir());
+    for (const std::string& blob : sessions_->ExportAll()) {
+      std::ofstream out(fs::path(config_.state_dir()) / absl::StrCat(saved, ".session"), std::ios::binary);
+      out << blob;
+      ++saved;
+    }
+  }
+  return saved;
+}
+
+DepthServer::~DepthServer() {
+  stop_housekeeping_ = true;
+  if (housekeeping_.joinable()) housekeeping_.join();
+  if (server_ && !drained_) server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
+  batcher_.reset();
+}
+
+}  // namespace depth::server

@@ -1,0 +1,57 @@
+// A running depth server: configuration, model registry, sessions, batcher, the gRPC service with
+// health checking and reflection, optional TLS/mTLS and bearer tokens, periodic model reload and
+// eviction, and the SIGTERM drain (refuse new sessions, finish in-flight frames, snapshot sessions).
+#pragma once
+
+#include <grpcpp/grpcpp.h>
+
+#include <atomic>
+#include <memory>
+#include <string>
+#include <thread>
+
+#include "absl/status/statusor.h"
+#include "absl/time/time.h"
+#include "core/serving/batcher.h"
+#include "core/serving/model_registry.h"
+#include "core/serving/session.h"
+#include "depth/v1/server_config.pb.h"
+#include "server/depth_service.h"
+
+namespace depth::server {
+
+absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path);
+v1::ServerConfig WithDefaults(v1::ServerConfig config);
+absl::Status ValidateServerConfig(const v1::ServerConfig& config);
+
+class DepthServer {
+ public:
+  // Loads models (and session snapshots from state_dir), binds, starts serving.
+  static absl::StatusOr<std::unique_ptr<DepthServer>> Start(const v1::ServerConfig& config);
+  ~DepthServer();
+
+  int port() const { return port_; }
+  // Refuses new sessions, marks health NOT_SERVING, waits for streams to end (up to the deadline),
+  // snapshots live sessions to state_dir, shuts down. Returns how many sessions were snapshotted.
+  absl::StatusOr<int> Drain(absl::Duration deadline);
+  void Wait() { server_->Wait(); }
+
+  SessionManager& sessions() { return *sessions_; }
+  ModelRegistry& registry() { return *registry_; }
+  Batcher& batcher() { return *batcher_; }
+
+ private:
+  DepthServer() = default;
+  v1::ServerConfig config_;
+  std::unique_ptr<ModelRegistry> registry_;
+  std::unique_ptr<SessionManager> sessions_;
+  std::unique_ptr<Batcher> batcher_;
+  std::unique_ptr<DepthServiceImpl> service_;
+  std::unique_ptr<grpc::Server> server_;
+  int port_ = 0;
+  std::atomic<bool> stop_housekeeping_{false};
+  std::thread housekeeping_;
+  bool drained_ = false;
+};
+
+}  // namespace depth::server

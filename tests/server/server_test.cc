@@ -1,0 +1,543 @@
+// In-process depth server on port 0, a real gRPC client and a real (small, freshly initialised) network.
+#include <gtest/gtest.h>
+#include <grpcpp/generic/generic_stub.h>
+#include <grpcpp/grpcpp.h>
+#include <torch/torch.h>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <cmath>
+#include <cstring>
+#include <filesystem>
+#include <thread>
+
+#include "core/data/synthetic.h"
+#include "core/model/checkpoint.h"
+#include "core/model/model_config.h"
+#include "core/serving/batcher.h"
+#include "depth/v1/depth_service.grpc.pb.h"
+#include "server/server_runtime.h"
+
+namespace depth {
+namespace {
+namespace fs = std::filesystem;
+
+// A tiny recurrent model with a non-trivial learned initial state, written as <dir>/<name>.ckpt.
+void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version) {
+  v1::ModelConfig c;
+  c.set_setting(setting);
+  c.set_variant(v1::RECURRENT);
+  c.set_input_height(64);
+  c.set_input_width(96);
+  c.set_lstm_hidden_channels(8);
+  torch::manual_seed(3);
+  DepthNet net(WithDefaults(c));
+  {
+    torch::NoGradGuard g;
+    net->initial_hidden().uniform_(-0.5, 0.5);
+    net->initial_cell().uniform_(-0.5, 0.5);
+  }
+  v1::TrainingMetadata meta;
+  meta.set_model_version(version);
+  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
+}
+
+std::string Png(const cv::Mat& rgb) {
+  cv::Mat bgr;
+  cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
+  std::vector<uchar> out;
+  cv::imencode(".png", bgr, out);
+  return std::string(out.begin(), out.end());
+}
+
+class ServerTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    dir_ = new fs::path(fs::temp_directory_path() / ("server_test_" + std::to_string(::getpid())));
+    fs::remove_all(*dir_);
+    fs::create_directories(*dir_ / "models");
+    WriteModel(*dir_ / "models", "selfsup", v1::SELF_SUPERVISED, "v1");
+    WriteModel(*dir_ / "models", "completion", v1::COMPLETION, "c1");
+    SyntheticOptions o;
+    o.width = 192;
+    o.height = 64;
+    o.num_frames = 6;
+    o.seed = 4;
+    auto seq = SyntheticSequence::Create(o).value();
+    frames_ = new std::vector<std::string>;
+    for (int i = 0; i < 6; ++i) frames_->push_back(Png(seq->LoadFrame(i)->rgb));
+  }
+  static void TearDownTestSuite() {
+    fs::remove_all(*dir_);
+    delete dir_;
+    delete frames_;
+  }
+
+  void StartServer(v1::ServerConfig extra = {}) {
+    v1::ServerConfig c = extra;
+    c.set_listen("127.0.0.1:0");
+    c.set_model_dir((*dir_ / "models").string());
+    c.set_default_model("selfsup");
+    auto s = server::DepthServer::Start(c);
+    ASSERT_TRUE(s.ok()) << s.status();
+    server_ = std::move(s).value();
+    channel_ = grpc::CreateChannel("127.0.0.1:" + std::to_string(server_->port()), grpc::InsecureChannelCredentials());
+    stub_ = v1::DepthService::NewStub(channel_);
+  }
+  void TearDown() override { server_.reset(); }
+
+  using Stream = grpc::ClientReaderWriter<v1::StreamRequest, v1::StreamResponse>;
+
+  static v1::StreamRequest Open(const std::string& model = "") {
+    v1::StreamRequest r;
+    r.mutable_open()->mutable_options()->set_model(model);
+    return r;
+  }
+  static v1::StreamRequest FrameRequest(int64_t index, const std::string& png) {
+    v1::StreamRequest r;
+    r.mutable_frame()->set_frame_index(index);
+    r.mutable_frame()->mutable_image()->set_png(png);
+    return r;
+  }
+  static std::vector<float> Floats(const v1::DepthFrame& d) {
+    std::vector<float> v(d.data().size() / 4);
+    std::memcpy(v.data(), d.data().data(), v.size() * 4);
+    return v;
+  }
+
+  // Streams frames [first, last) on a stream already opened; returns their depth maps.
+  std::vector<std::vector<float>> Send(Stream* s, int first, int last) {
+    std::vector<std::vector<float>> out;
+    for (int i = first; i < last; ++i) {
+      EXPECT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i)])));
+      v1::StreamResponse r;
+      EXPECT_TRUE(s->Read(&r));
+      EXPECT_TRUE(r.has_depth());
+      EXPECT_EQ(r.depth().frame_index(), i);
+      out.push_back(Floats(r.depth()));
+    }
+    return out;
+  }
+
+  std::unique_ptr<Stream> OpenStream(grpc::ClientContext* ctx, v1::SessionInfo* info, const v1::StreamRequest& first = Open()) {
+    auto s = stub_->StreamDepth(ctx);
+    EXPECT_TRUE(s->Write(first));
+    v1::StreamResponse r;
+    EXPECT_TRUE(s->Read(&r));
+    EXPECT_TRUE(r.has_session());
+    *info = r.session();
+    return s;
+  }
+
+  // Expects the stream to end with `code` and a message containing `text` after writing `bad`.
+  void ExpectStreamError(Stream* s, grpc::ClientContext*, const v1::StreamRequest& bad, grpc::StatusCode code,
+                         const std::string& text) {
+    s->Write(bad);
+    v1::StreamResponse r;
+    while (s->Read(&r)) {
+    }
+    grpc::Status st = s->Finish();
+    EXPECT_EQ(st.error_code(), code) << st.error_message();
+    EXPECT_NE(st.error_message().find(text), std::string::npos) << st.error_message();
+  }
+
+  static fs::path* dir_;
+  static std::vector<std::string>* frames_;
+  std::unique_ptr<server::DepthServer> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::DepthService::Stub> stub_;
+};
+fs::path* ServerTest::dir_ = nullptr;
+std::vector<std::string>* ServerTest::frames_ = nullptr;
+
+double MaxDiff(const std::vector<float>& a, const std::vector<float>& b) {
+  double m = 0;
+  for (size_t i = 0; i < a.size(); ++i) m = std::max(m, static_cast<double>(std::abs(a[i] - b[i])));
+  return m;
+}
+
+TEST_F(ServerTest, OpenStreamCloseAndStateContinuity) {
+  StartServer();
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info);
+  EXPECT_EQ(info.session_id().size(), 32u);
+  EXPECT_FALSE(info.resume_token().empty());
+  EXPECT_EQ(info.model(), "selfsup");
+  EXPECT_FALSE(info.metric());
+  const auto first = Send(s.get(), 0, 3);
+  ASSERT_EQ(first[0].size(), 192u * 64u) << "depth at the image size";
+  for (float d : first[0]) ASSERT_TRUE(std::isfinite(d) && d > 0);
+  // The same frame 0 again, now with memory of frames 0-2, differs from the fresh answer.
+  const auto again = Send(s.get(), 3, 4);
+  // (frame 3 is a different image; compare frame 0 through a continued session instead)
+  s->Write(FrameRequest(4, (*frames_)[0]));
+  v1::StreamResponse r;
+  ASSERT_TRUE(s->Read(&r));
+  EXPECT_GT(MaxDiff(Floats(r.depth()), first[0]), 1e-4) << "state carried across frames";
+  // ResetSession restores the fresh behaviour exactly.
+  grpc::ClientContext rc;
+  v1::ResetSessionRequest reset;
+  reset.set_session_id(info.session_id());
+  v1::SessionInfo after;
+  ASSERT_TRUE(stub_->ResetSession(&rc, reset, &after).ok());
+  EXPECT_EQ(after.frames_processed(), 5);
+  s->Write(FrameRequest(5, (*frames_)[0]));
+  ASSERT_TRUE(s->Read(&r));
+  EXPECT_EQ(MaxDiff(Floats(r.depth()), first[0]), 0.0);
+  EXPECT_GT(r.depth().timing().infer_us(), 0);
+  s->WritesDone();
+  EXPECT_TRUE(s->Finish().ok());
+  grpc::ClientContext cc;
+  v1::CloseSessionRequest close;
+  close.set_session_id(info.session_id());
+  v1::CloseSessionResponse closed;
+  ASSERT_TRUE(stub_->CloseSession(&cc, close, &closed).ok());
+  EXPECT_TRUE(closed.existed());
+  grpc::ClientContext cc2;
+  ASSERT_TRUE(stub_->CloseSession(&cc2, close, &closed).ok()) << "idempotent";
+  EXPECT_FALSE(closed.existed());
+  grpc::ClientContext gc;
+  v1::GetSessionRequest get;
+  get.set_session_id(info.session_id());
+  grpc::Status st = stub_->GetSession(&gc, get, &after);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::NOT_FOUND);
+  EXPECT_NE(st.error_message().find("closed"), std::string::npos);
+}
+
+TEST_F(ServerTest, ResumeAfterDroppedStreamMatchesAnUnbrokenStream) {
+  StartServer();
+  std::vector<std::vector<float>> unbroken;
+  {
+    grpc::ClientContext ctx;
+    v1::SessionInfo info;
+    auto s = OpenStream(&ctx, &info);
+    unbroken = Send(s.get(), 0, 6);
+    s->WritesDone();
+    s->Finish();
+  }
+  std::vector<std::vector<float>> pieces;
+  v1::SessionInfo info;
+  {
+    grpc::ClientContext ctx;
+    auto s = OpenStream(&ctx, &info);
+    pieces = Send(s.get(), 0, 3);
+    ctx.TryCancel();  // the connection drops
+    s->Finish();
+  }
+  grpc::ClientContext ctx;
+  v1::StreamRequest resume;
+  resume.mutable_resume()->set_session_id(info.session_id());
+  resume.mutable_resume()->set_resume_token(info.resume_token());
+  v1::SessionInfo resumed;
+  auto s = OpenStream(&ctx, &resumed, resume);
+  EXPECT_EQ(resumed.next_frame_index(), 3);
+  for (auto& d : Send(s.get(), 3, 6)) pieces.push_back(d);
+  for (size_t i = 0; i < 6; ++i) EXPECT_EQ(MaxDiff(pieces[i], unbroken[i]), 0.0) << "frame " << i;
+  s->WritesDone();
+  EXPECT_TRUE(s->Finish().ok());
+  // A wrong token is refused.
+  grpc::ClientContext bad_ctx;
+  auto bad = stub_->StreamDepth(&bad_ctx);
+  resume.mutable_resume()->set_resume_token("nope");
+  ExpectStreamError(bad.get(), &bad_ctx, resume, grpc::StatusCode::PERMISSION_DENIED, "resume token");
+}
+
+TEST_F(ServerTest, ExportImportMovesASession) {
+  StartServer();
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info);
+  Send(s.get(), 0, 2);
+  s->WritesDone();
+  s->Finish();
+  grpc::ClientContext ec;
+  v1::ExportSessionRequest ex;
+  ex.set_session_id(info.session_id());
+  v1::SessionSnapshot snap;
+  ASSERT_TRUE(stub_->ExportSession(&ec, ex, &snap).ok());
+  EXPECT_EQ(snap.model_version(), "v1");
+  // Corrupted blobs are refused with a clear error.
+  grpc::ClientContext ic0;
+  v1::ImportSessionRequest im;
+  im.set_blob(snap.blob().substr(0, snap.blob().size() / 2));
+  v1::SessionInfo imported;
+  EXPECT_FALSE(stub_->ImportSession(&ic0, im, &imported).ok());
+  // Importing while the session is live here: ALREADY_EXISTS; after closing it: a working session.
+  im.set_blob(snap.blob());
+  grpc::ClientContext ic1;
+  EXPECT_EQ(stub_->ImportSession(&ic1, im, &imported).error_code(), grpc::StatusCode::ALREADY_EXISTS);
+  grpc::ClientContext cc;
+  v1::CloseSessionRequest close;
+  close.set_session_id(info.session_id());
+  v1::CloseSessionResponse closed;
+  ASSERT_TRUE(stub_->CloseSession(&cc, close, &closed).ok());
+  grpc::ClientContext ic2;
+  ASSERT_TRUE(stub_->ImportSession(&ic2, im, &imported).ok());
+  EXPECT_EQ(imported.session_id(), info.session_id());
+  EXPECT_EQ(imported.next_frame_index(), 2);
+}
+
+TEST_F(ServerTest, EvictionAndCap) {
+  v1::ServerConfig c;
+  c.set_idle_timeout_s(1);
+  c.set_max_sessions(2);
+  StartServer(c);
+  v1::CreateSessionRequest create;
+  v1::SessionInfo a, b, x;
+  grpc::ClientContext c1, c2, c3;
+  ASSERT_TRUE(stub_->CreateSession(&c1, create, &a).ok());
+  ASSERT_TRUE(stub_->CreateSession(&c2, create, &b).ok());
+  grpc::Status st = stub_->CreateSession(&c3, create, &x);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << st.error_message();
+  std::this_thread::sleep_for(std::chrono::milliseconds(1600));
+  grpc::ClientContext g;
+  v1::GetSessionRequest get;
+  get.set_session_id(a.session_id());
+  st = stub_->GetSession(&g, get, &x);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::NOT_FOUND);
+  EXPECT_NE(st.error_message().find("evicted: idle"), std::string::npos) << st.error_message();
+  EXPECT_EQ(server_->sessions().EvictionCounts()["idle"], 2);
+}
+
+TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
+  StartServer();
+  struct Case {
+    std::function<v1::StreamRequest()> make;
+    grpc::StatusCode code;
+    std::string text;
+  };
+  cv::Mat small(32, 48, CV_8UC3, cv::Scalar(10, 20, 30));
+  const std::vector<Case> cases = {
+      {[] {
+         auto r = FrameRequest(1, "");
+         r.mutable_frame()->mutable_image()->set_jpeg("not a jpeg");
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "cannot decode"},
+      {[&] { return FrameRequest(1, Png(small)); }, grpc::StatusCode::INVALID_ARGUMENT, "this session's frames are 192x64"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         auto* p = r.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
+         p->set_u(3);
+         p->set_v(3);
+         p->set_depth_m(std::nanf(""));
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "must be finite"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         auto* p = r.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
+         p->set_u(500);
+         p->set_v(3);
+         p->set_depth_m(5);
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "outside"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         cv::Mat u16(10, 10, CV_16UC1, cv::Scalar(256));
+         std::vector<uchar> png;
+         cv::imencode(".png", u16, png);
+         r.mutable_frame()->mutable_sparse()->set_kitti_png(std::string(png.begin(), png.end()));
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "sparse depth map is 10x10"},
+      {[] { return FrameRequest(0, (*frames_)[0]); }, grpc::StatusCode::INVALID_ARGUMENT, "goes backwards"},
+      {[] { return Open(); }, grpc::StatusCode::FAILED_PRECONDITION, "second open"},
+  };
+  for (const Case& c : cases) {
+    grpc::ClientContext ctx;
+    v1::SessionInfo info;
+    auto s = OpenStream(&ctx, &info);
+    Send(s.get(), 0, 1);
+    ExpectStreamError(s.get(), &ctx, c.make(), c.code, c.text);
+    // The session survives: resume it and continue.
+    grpc::ClientContext ctx2;
+    v1::StreamRequest resume;
+    resume.mutable_resume()->set_session_id(info.session_id());
+    resume.mutable_resume()->set_resume_token(info.resume_token());
+    v1::SessionInfo resumed;
+    auto s2 = OpenStream(&ctx2, &resumed, resume);
+    Send(s2.get(), 1, 2);
+    s2->WritesDone();
+    EXPECT_TRUE(s2->Finish().ok()) << c.text;
+  }
+  {  // a frame before the session is opened
+    grpc::ClientContext ctx;
+    auto s = stub_->StreamDepth(&ctx);
+    ExpectStreamError(s.get(), &ctx, FrameRequest(0, (*frames_)[0]), grpc::StatusCode::FAILED_PRECONDITION, "before the session");
+  }
+  {  // unknown session
+    grpc::ClientContext ctx;
+    auto s = stub_->StreamDepth(&ctx);
+    v1::StreamRequest resume;
+    resume.mutable_resume()->set_session_id("0123456789abcdef0123456789abcdef");
+    ExpectStreamError(s.get(), &ctx, resume, grpc::StatusCode::NOT_FOUND, "unknown session");
+  }
+  {  // unknown model
+    grpc::ClientContext ctx;
+    auto s = stub_->StreamDepth(&ctx);
+    ExpectStreamError(s.get(), &ctx, Open("nope"), grpc::StatusCode::NOT_FOUND, "unknown model");
+  }
+  {  // a completion model without sparse input
+    grpc::ClientContext ctx;
+    v1::SessionInfo info;
+    auto s = OpenStream(&ctx, &info, Open("completion"));
+    EXPECT_TRUE(info.metric());
+    ExpectStreamError(s.get(), &ctx, FrameRequest(0, (*frames_)[0]), grpc::StatusCode::INVALID_ARGUMENT, "needs sparse depth");
+  }
+}
+
+TEST_F(ServerTest, OversizedMessageIsRefused) {
+  v1::ServerConfig c;
+  c.set_max_message_bytes(20000);
+  StartServer(c);
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info);
+  v1::StreamRequest big = FrameRequest(0, std::string(50000, 'x'));
+  s->Write(big);
+  v1::StreamResponse r;
+  while (s->Read(&r)) {
+  }
+  EXPECT_EQ(s->Finish().error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+}
+
+TEST_F(ServerTest, AuthRejectsMissingAndUnknownTokensAndSessionsBelongToTheirCreator) {
+  v1::ServerConfig c;
+  auto* t = c.add_tokens();
+  t->set_token("secret-a");
+  t->set_identity("alice");
+  t = c.add_tokens();
+  t->set_token("secret-b");
+  t->set_identity("bob");
+  StartServer(c);
+  v1::CreateSessionRequest create;
+  v1::SessionInfo info;
+  grpc::ClientContext none;
+  EXPECT_EQ(stub_->CreateSession(&none, create, &info).error_code(), grpc::StatusCode::UNAUTHENTICATED);
+  grpc::ClientContext wrong;
+  wrong.AddMetadata("authorization", "Bearer guess");
+  EXPECT_EQ(stub_->CreateSession(&wrong, create, &info).error_code(), grpc::StatusCode::UNAUTHENTICATED);
+  grpc::ClientContext alice;
+  alice.AddMetadata("authorization", "Bearer secret-a");
+  ASSERT_TRUE(stub_->CreateSession(&alice, create, &info).ok());
+  grpc::ClientContext bob;
+  bob.AddMetadata("authorization", "Bearer secret-b");
+  v1::GetSessionRequest get;
+  get.set_session_id(info.session_id());
+  v1::SessionInfo seen;
+  EXPECT_EQ(stub_->GetSession(&bob, get, &seen).error_code(), grpc::StatusCode::PERMISSION_DENIED);
+}
+
+TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
+  v1::ServerConfig c;
+  c.set_state_dir((*dir_ / "state").string());
+  StartServer(c);
+  // grpc.health.v1.Health/Check with an empty service name: SERVING is field 1 = 1.
+  grpc::GenericStub generic(channel_);
+  auto health = [&]() -> int {
+    grpc::ClientContext ctx;
+    grpc::ByteBuffer request, response;
+    grpc::Slice empty("");
+    request = grpc::ByteBuffer(&empty, 1);
+    std::mutex m;
+    std::condition_variable cv;
+    bool done = false;
+    grpc::Status status;
+    generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response, [&](grpc::Status s) {
+      std::lock_guard<std::mutex> l(m);
+      status = s;
+      done = true;
+      cv.notify_one();
+    });
+    std::unique_lock<std::mutex> l(m);
+    cv.wait(l, [&] { return done; });
+    if (!status.ok()) return -1;
+    std::vector<grpc::Slice> slices;
+    response.Dump(&slices);
+    std::string bytes;
+    for (auto& s : slices) bytes += std::string(reinterpret_cast<const char*>(s.begin()), s.size());
+    return bytes.size() == 2 && bytes[0] == 0x08 ? bytes[1] : 0;
+  };
+  EXPECT_EQ(health(), 1) << "SERVING";
+  grpc::ClientContext lc;
+  v1::ListModelsResponse models;
+  ASSERT_TRUE(stub_->ListModels(&lc, v1::ListModelsRequest(), &models).ok());
+  EXPECT_EQ(models.models_size(), 2);
+  EXPECT_EQ(models.default_model(), "selfsup");
+
+  std::vector<std::vector<float>> before;
+  v1::SessionInfo info;
+  {
+    grpc::ClientContext ctx;
+    auto s = OpenStream(&ctx, &info);
+    before = Send(s.get(), 0, 6);
+    s->WritesDone();
+    s->Finish();
+  }
+  // Continue the reference on a second session that lives through nothing.
+  auto saved = server_->Drain(absl::Seconds(5));
+  ASSERT_TRUE(saved.ok());
+  EXPECT_EQ(*saved, 1);
+  server_.reset();
+  StartServer(c);  // restores the snapshot
+  grpc::ClientContext gc;
+  v1::GetSessionRequest get;
+  get.set_session_id(info.session_id());
+  v1::SessionInfo restored;
+  ASSERT_TRUE(stub_->GetSession(&gc, get, &restored).ok());
+  EXPECT_EQ(restored.next_frame_index(), 6);
+  EXPECT_EQ(restored.frames_processed(), 6);
+}
+
+TEST(Batcher, BatchedEqualsUnbatched) {
+  const fs::path dir = fs::temp_directory_path() / ("batcher_test_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  WriteModel(dir, "m", v1::SELF_SUPERVISED, "v");
+  auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
+  fs::remove_all(dir);
+  SessionManager sessions({});
+  Batcher batcher({});
+  std::vector<std::shared_ptr<Session>> batched, single;
+  for (int i = 0; i < 4; ++i) {
+    batched.push_back(sessions.Create(model, "").value());
+    single.push_back(sessions.Create(model, "").value());
+  }
+  torch::manual_seed(1);
+  for (int step = 0; step < 3; ++step) {
+    std::vector<torch::Tensor> images;
+    for (int i = 0; i < 4; ++i) images.push_back(torch::rand({3, 64, 96}));
+    std::vector<torch::Tensor> out_b(4), out_s(4);
+    std::vector<InferenceRequest> batch;
+    for (int i = 0; i < 4; ++i) {
+      InferenceRequest r;
+      r.session = batched[static_cast<size_t>(i)];
+      r.image = images[static_cast<size_t>(i)];
+      r.done = [&out_b, i](absl::StatusOr<InferenceResult> res) { out_b[static_cast<size_t>(i)] = res->depth; };
+      batch.push_back(std::move(r));
+    }
+    batcher.RunBatch(std::move(batch));
+    for (int i = 0; i < 4; ++i) {
+      InferenceRequest r;
+      r.session = single[static_cast<size_t>(i)];
+      r.image = images[static_cast<size_t>(i)];
+      r.done = [&out_s, i](absl::StatusOr<InferenceResult> res) {
+        EXPECT_EQ(res->batch_size, 1);
+        out_s[static_cast<size_t>(i)] = res->depth;
+      };
+      std::vector<InferenceRequest> one;
+      one.push_back(std::move(r));
+      batcher.RunBatch(std::move(one));
+    }
+    for (int i = 0; i < 4; ++i) {
+      EXPECT_LT((out_b[static_cast<size_t>(i)] - out_s[static_cast<size_t>(i)]).abs().max().item<double>(), 1e-5)
+          << "step " << step << " session " << i;
+    }
+  }
+}
+
+}  // namespace
+}  // namespace depth
