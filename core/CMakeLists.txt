@@ -51,6 +51,7 @@ add_library(depth_serving STATIC
   serving/model_registry.cc
   serving/session.cc
   serving/batcher.cc
+  serving/metrics.cc
 )
 add_library(depth::serving ALIAS depth_serving)
 target_link_libraries(depth_serving PUBLIC depth::core absl::time PRIVATE depth::options)

@@ -103,7 +103,13 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry_.Latest(o.model()));
   SessionCamera camera{o.camera().fx_norm(), o.camera().fy_norm(), o.camera().cx_norm(), o.camera().cy_norm()};
   if (camera.fx_norm < 0 || camera.fy_norm < 0) return absl::InvalidArgumentError("camera intrinsics must be positive");
-  return sessions_.Create(model, owner, camera);
+  absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera);
+  if (s.ok()) {
+    ++metrics_.sessions_opened;
+    std::cerr << "session " << (*s)->id() << " opened on " << model->name << "@" << model->version
+              << (owner.empty() ? "" : " for " + owner) << "\n";
+  }
+  return s;
 }
 
 void DepthServiceImpl::FillInfo(const Session& s, bool with_token, v1::SessionInfo* info) const {
@@ -228,6 +234,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
           queued_.push_back(request_.frame());
           while (static_cast<int>(queued_.size()) > std::max(1, service_->options_.drop_queue_frames)) {
             dropped_.push_back(queued_.front().frame_index());
+            ++service_->metrics_.dropped_frames;
             queued_.pop_front();
           }
         }
@@ -302,6 +309,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   void FailLocked(const absl::Status& status) {
     if (finished_) return;
     finished_ = true;
+    ++service_->metrics_.stream_errors;
     std::cerr << "stream" << (session_ ? " session " + session_->id() : "") << ": " << status << "\n";
     Finish(ToGrpc(status));
   }
@@ -344,10 +352,18 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       request.sparse = p->sparse;
       const int width = p->width, height = p->height;
       const int64_t decode_us = p->decode_us;
-      request.done = [this, shared_frame, session, width, height, decode_us](absl::StatusOr<InferenceResult> r) {
-        service_->pool_.Post([this, shared_frame, session, width, height, decode_us, r = std::move(r)]() mutable {
+      request.done = [this, shared_frame, session, width, height, decode_us, received](absl::StatusOr<InferenceResult> r) {
+        service_->pool_.Post([this, shared_frame, session, width, height, decode_us, received, r = std::move(r)]() mutable {
           std::unique_lock<std::mutex> lock(mutex_);
           Respond(*shared_frame, *session, width, height, decode_us, r);
+          if (r.ok()) {
+            ServingMetrics& m = service_->metrics_;
+            ++m.frames;
+            m.frame_latency_ms.Observe(MicrosSince(received) / 1000.0);
+            m.infer_ms.Observe(r->infer_us / 1000.0);
+            m.queue_ms.Observe(r->queue_us / 1000.0);
+            m.batch_size.Observe(r->batch_size);
+          }
           TaskDone(lock);
         });
       };

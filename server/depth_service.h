@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "core/serving/batcher.h"
+#include "core/serving/metrics.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"
 #include "depth/v1/depth_service.grpc.pb.h"
@@ -57,6 +58,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   void StartDraining() { draining_ = true; }
   bool draining() const { return draining_; }
   int active_streams() const { return active_streams_; }
+  const ServingMetrics& metrics() const { return metrics_; }
 
   grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* StreamDepth(grpc::CallbackServerContext* ctx) override;
   grpc::ServerUnaryReactor* CreateSession(grpc::CallbackServerContext*, const v1::CreateSessionRequest*, v1::SessionInfo*) override;
@@ -90,6 +92,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   WorkPool pool_;
   std::atomic<bool> draining_{false};
   std::atomic<int> active_streams_{0};
+  ServingMetrics metrics_;
 };
 
 }  // namespace depth::server

@@ -139,6 +139,11 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   s->server_ = builder.BuildAndStart();
   if (!s->server_ || s->port_ == 0) return absl::UnavailableError(absl::StrCat("cannot listen on ", config.listen()));
   s->server_->GetHealthCheckService()->SetServingStatus(true);
+  if (!config.metrics_listen().empty()) {
+    DEPTH_ASSIGN_OR_RETURN(s->metrics_, MetricsHttpServer::Start(config.metrics_listen(), [srv = s.get()] {
+                             return srv->service_->metrics().Render(*srv->sessions_);
+                           }));
+  }
 
   // Housekeeping: evict expired sessions every second, rescan models when configured.
   s->housekeeping_ = std::thread([srv = s.get()] {
@@ -179,6 +184,7 @@ absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
 }
 
 DepthServer::~DepthServer() {
+  metrics_.reset();
   stop_housekeeping_ = true;
   if (housekeeping_.joinable()) housekeeping_.join();
   if (server_ && !drained_) server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));

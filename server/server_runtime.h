@@ -17,6 +17,7 @@
 #include "core/serving/session.h"
 #include "depth/v1/server_config.pb.h"
 #include "server/depth_service.h"
+#include "server/metrics_http.h"
 
 namespace depth::server {
 
@@ -31,6 +32,8 @@ class DepthServer {
   ~DepthServer();
 
   int port() const { return port_; }
+  int metrics_port() const { return metrics_ ? metrics_->port() : 0; }
+  const DepthServiceImpl& service() const { return *service_; }
   // Refuses new sessions, marks health NOT_SERVING, waits for streams to end (up to the deadline),
   // snapshots live sessions to state_dir, shuts down. Returns how many sessions were snapshotted.
   absl::StatusOr<int> Drain(absl::Duration deadline);
@@ -48,6 +51,7 @@ class DepthServer {
   std::unique_ptr<Batcher> batcher_;
   std::unique_ptr<DepthServiceImpl> service_;
   std::unique_ptr<grpc::Server> server_;
+  std::unique_ptr<MetricsHttpServer> metrics_;
   int port_ = 0;
   std::atomic<bool> stop_housekeeping_{false};
   std::thread housekeeping_;

@@ -7,6 +7,11 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
+#include <unistd.h>
+
 #include <cmath>
 #include <cstring>
 #include <filesystem>
@@ -77,7 +82,7 @@ class ServerTest : public ::testing::Test {
   void StartServer(v1::ServerConfig extra = {}) {
     v1::ServerConfig c = extra;
     c.set_listen("127.0.0.1:0");
-    c.set_model_dir((*dir_ / "models").string());
+    if (c.model_dir().empty()) c.set_model_dir((*dir_ / "models").string());
     c.set_default_model("selfsup");
     auto s = server::DepthServer::Start(c);
     ASSERT_TRUE(s.ok()) << s.status();
@@ -491,6 +496,102 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   ASSERT_TRUE(stub_->GetSession(&gc, get, &restored).ok());
   EXPECT_EQ(restored.next_frame_index(), 6);
   EXPECT_EQ(restored.frames_processed(), 6);
+}
+
+std::string HttpGet(int port, const std::string& path) {
+  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(static_cast<uint16_t>(port));
+  ::inet_pton(AF_INET, "127.0.0.1", &addr.sin_addr);
+  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) return "";
+  const std::string req = "GET " + path + " HTTP/1.0\r\n\r\n";
+  ::send(fd, req.data(), req.size(), 0);
+  std::string out;
+  char buf[4096];
+  for (ssize_t n; (n = ::recv(fd, buf, sizeof(buf), 0)) > 0;) out.append(buf, static_cast<size_t>(n));
+  ::close(fd);
+  return out;
+}
+
+TEST_F(ServerTest, PrometheusMetricsCountFramesAndSessions) {
+  v1::ServerConfig c;
+  c.set_metrics_listen("127.0.0.1:0");
+  StartServer(c);
+  ASSERT_GT(server_->metrics_port(), 0);
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info);
+  Send(s.get(), 0, 3);
+  const std::string text = HttpGet(server_->metrics_port(), "/metrics");
+  EXPECT_NE(text.find("200 OK"), std::string::npos);
+  EXPECT_NE(text.find("depth_frames_total 3"), std::string::npos) << text;
+  EXPECT_NE(text.find("depth_active_sessions 1"), std::string::npos) << text;
+  EXPECT_NE(text.find("depth_batch_size_count 3"), std::string::npos) << text;
+  EXPECT_NE(text.find("depth_frame_latency_ms_bucket{le=\"+Inf\"} 3"), std::string::npos) << text;
+  EXPECT_NE(HttpGet(server_->metrics_port(), "/other").find("404"), std::string::npos);
+  s->WritesDone();
+  s->Finish();
+}
+
+TEST_F(ServerTest, HotReloadServesNewSessionsWhileOldOnesKeepTheirVersion) {
+  const fs::path models = *dir_ / "reload_models";
+  fs::create_directories(models);
+  fs::copy_file(*dir_ / "models" / "selfsup.ckpt", models / "selfsup.ckpt", fs::copy_options::overwrite_existing);
+  v1::ServerConfig c;
+  c.set_model_dir(models.string());
+  StartServer(c);
+  grpc::ClientContext ctx;
+  v1::SessionInfo old_session;
+  auto s = OpenStream(&ctx, &old_session);
+  const auto before = Send(s.get(), 0, 1);
+  EXPECT_EQ(old_session.model_version(), "v1");
+  WriteModel(models, "selfsup@v2", v1::SELF_SUPERVISED, "v2");
+  ASSERT_EQ(server_->registry().Rescan().value(), 1);
+  grpc::ClientContext nc;
+  v1::SessionInfo fresh;
+  ASSERT_TRUE(stub_->CreateSession(&nc, v1::CreateSessionRequest(), &fresh).ok());
+  EXPECT_EQ(fresh.model_version(), "v2");
+  // The old session still answers, on v1.
+  Send(s.get(), 1, 2);
+  grpc::ClientContext gc;
+  v1::GetSessionRequest get;
+  get.set_session_id(old_session.session_id());
+  v1::SessionInfo now;
+  ASSERT_TRUE(stub_->GetSession(&gc, get, &now).ok());
+  EXPECT_EQ(now.model_version(), "v1");
+  grpc::ClientContext mc;
+  v1::GetModelInfoRequest mi;
+  mi.set_model("selfsup");
+  v1::ModelInfo info;
+  ASSERT_TRUE(stub_->GetModelInfo(&mc, mi, &info).ok());
+  EXPECT_EQ(info.version(), "v2");
+  EXPECT_EQ(info.loaded_versions_size(), 2);
+  s->WritesDone();
+  s->Finish();
+}
+
+TEST_F(ServerTest, DropOldestKeepsTheNewestFramesAndReportsDrops) {
+  StartServer();
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  v1::StreamRequest open = Open();
+  open.mutable_open()->mutable_options()->set_queue_policy(v1::DROP_OLDEST);
+  auto s = OpenStream(&ctx, &info, open);
+  for (int i = 0; i < 8; ++i) ASSERT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i % 6)])));
+  s->WritesDone();
+  std::vector<int64_t> answered, dropped;
+  v1::StreamResponse r;
+  while (s->Read(&r)) {
+    ASSERT_TRUE(r.has_depth());
+    answered.push_back(r.depth().frame_index());
+    for (int64_t d : r.depth().dropped_frame_indices()) dropped.push_back(d);
+  }
+  EXPECT_TRUE(s->Finish().ok());
+  EXPECT_EQ(answered.size() + dropped.size(), 8u);
+  EXPECT_TRUE(std::is_sorted(answered.begin(), answered.end()));
+  EXPECT_EQ(answered.back(), 7) << "the newest frame is always answered";
+  EXPECT_GE(dropped.size(), 1u);
 }
 
 TEST(Batcher, BatchedEqualsUnbatched) {
