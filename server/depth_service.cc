@@ -207,10 +207,15 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
                                 : service_->sessions_.Resume(request_.resume().session_id(), request_.resume().resume_token(), identity_);
         if (!s.ok()) return FailLocked(s.status());
         session_ = *s;
-        if (request_.has_open()) {
-          options_ = request_.open().options();
-        } else {
-          options_.set_format(v1::DEPTH_FLOAT32);
+        {
+          // A resumed stream keeps the options the session was opened with.
+          std::lock_guard<std::mutex> session_lock(session_->mutex());
+          if (request_.has_open()) {
+            options_ = request_.open().options();
+            session_->client_options = options_.SerializeAsString();
+          } else if (!options_.ParseFromString(session_->client_options)) {
+            options_.Clear();
+          }
         }
         policy_ = Resolve(options_.queue_policy(), service_->options_.default_policy);
         service_->sessions_.Attach(session_->id());

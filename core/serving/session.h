@@ -43,6 +43,7 @@ class Session {
   int64_t next_frame_index = 0;
   int64_t frames_processed = 0;
   int image_width = 0, image_height = 0;  // fixed by the first frame
+  std::string client_options;             // opaque to core: the server layer's serialised stream options
 
  private:
   std::string id_, resume_token_, owner_;

@@ -238,6 +238,7 @@ TEST_F(ServerTest, ResumeAfterDroppedStreamMatchesAnUnbrokenStream) {
   v1::SessionInfo resumed;
   auto s = OpenStream(&ctx, &resumed, resume);
   EXPECT_EQ(resumed.next_frame_index(), 3);
+  EXPECT_EQ(resumed.frames_processed(), 3);
   for (auto& d : Send(s.get(), 3, 6)) pieces.push_back(d);
   for (size_t i = 0; i < 6; ++i) EXPECT_EQ(MaxDiff(pieces[i], unbroken[i]), 0.0) << "frame " << i;
   s->WritesDone();
@@ -468,6 +469,36 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
     return bytes.size() == 2 && bytes[0] == 0x08 ? bytes[1] : 0;
   };
   EXPECT_EQ(health(), 1) << "SERVING";
+  {  // Server reflection lists the service: ServerReflectionRequest{list_services: ""} = 0x3a 0x00.
+    grpc::CompletionQueue cq;
+    grpc::ClientContext rctx;
+    auto call = generic.PrepareCall(&rctx, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo", &cq);
+    void* tag;
+    bool ok = false;
+    call->StartCall(reinterpret_cast<void*>(1));
+    ASSERT_TRUE(cq.Next(&tag, &ok) && ok);
+    const char request_bytes[] = {0x3a, 0x00};
+    grpc::Slice slice(request_bytes, 2);
+    grpc::ByteBuffer request(&slice, 1);
+    call->Write(request, reinterpret_cast<void*>(2));
+    ASSERT_TRUE(cq.Next(&tag, &ok) && ok);
+    grpc::ByteBuffer response;
+    call->Read(&response, reinterpret_cast<void*>(3));
+    ASSERT_TRUE(cq.Next(&tag, &ok) && ok);
+    std::vector<grpc::Slice> slices;
+    response.Dump(&slices);
+    std::string bytes;
+    for (auto& sl : slices) bytes += std::string(reinterpret_cast<const char*>(sl.begin()), sl.size());
+    EXPECT_NE(bytes.find("depth.v1.DepthService"), std::string::npos);
+    rctx.TryCancel();
+    grpc::Status fs;
+    call->Finish(&fs, reinterpret_cast<void*>(4));
+    while (cq.Next(&tag, &ok) && tag != reinterpret_cast<void*>(4)) {
+    }
+    cq.Shutdown();
+    while (cq.Next(&tag, &ok)) {
+    }
+  }
   grpc::ClientContext lc;
   v1::ListModelsResponse models;
   ASSERT_TRUE(stub_->ListModels(&lc, v1::ListModelsRequest(), &models).ok());
@@ -483,10 +514,25 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
     s->WritesDone();
     s->Finish();
   }
-  // Continue the reference on a second session that lives through nothing.
-  auto saved = server_->Drain(absl::Seconds(5));
+  // Drain while a second stream is still open: health says NOT_SERVING, new sessions are refused, the
+  // open stream can still finish its frames.
+  grpc::ClientContext open_ctx;
+  v1::SessionInfo second;
+  auto open_stream = OpenStream(&open_ctx, &second);
+  absl::StatusOr<int> saved;
+  std::thread drain([&] { saved = server_->Drain(absl::Seconds(10)); });
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  EXPECT_EQ(health(), 2) << "NOT_SERVING while draining";
+  grpc::ClientContext refused;
+  v1::SessionInfo none;
+  grpc::Status st = stub_->CreateSession(&refused, v1::CreateSessionRequest(), &none);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::UNAVAILABLE) << st.error_message();
+  Send(open_stream.get(), 0, 1);
+  open_stream->WritesDone();
+  EXPECT_TRUE(open_stream->Finish().ok());
+  drain.join();
   ASSERT_TRUE(saved.ok());
-  EXPECT_EQ(*saved, 1);
+  EXPECT_EQ(*saved, 2);
   server_.reset();
   StartServer(c);  // restores the snapshot
   grpc::ClientContext gc;
