@@ -15,6 +15,8 @@ PACKAGES=(
   # Image and video I/O.
   libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev
   libabsl-dev libgtest-dev libgmock-dev
+  # Test-time certificates for the TLS tests.
+  openssl
 )
 
 missing=()

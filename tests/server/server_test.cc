@@ -15,6 +15,8 @@
 #include <cmath>
 #include <cstring>
 #include <filesystem>
+#include <fstream>
+#include <sstream>
 #include <thread>
 
 #include "core/data/synthetic.h"
@@ -638,6 +640,82 @@ TEST_F(ServerTest, DropOldestKeepsTheNewestFramesAndReportsDrops) {
   EXPECT_TRUE(std::is_sorted(answered.begin(), answered.end()));
   EXPECT_EQ(answered.back(), 7) << "the newest frame is always answered";
   EXPECT_GE(dropped.size(), 1u);
+}
+
+// TLS with a throw-away self-signed certificate for localhost (openssl CLI, Debian's openssl package).
+TEST_F(ServerTest, TlsServesEncryptedClientsAndRefusesPlaintext) {
+  const fs::path tls = *dir_ / "tls";
+  fs::create_directories(tls);
+  const std::string cmd = "openssl req -x509 -newkey rsa:2048 -nodes -days 1 -subj /CN=localhost -addext "
+                          "subjectAltName=DNS:localhost -keyout " + (tls / "key.pem").string() + " -out " +
+                          (tls / "cert.pem").string() + " > /dev/null 2>&1";
+  ASSERT_EQ(std::system(cmd.c_str()), 0) << "openssl is needed for this test: " << cmd;
+  v1::ServerConfig c;
+  c.set_tls_cert((tls / "cert.pem").string());
+  c.set_tls_key((tls / "key.pem").string());
+  StartServer(c);
+  std::ifstream in(tls / "cert.pem");
+  std::stringstream pem;
+  pem << in.rdbuf();
+  grpc::SslCredentialsOptions ssl;
+  ssl.pem_root_certs = pem.str();
+  grpc::ChannelArguments args;
+  args.SetSslTargetNameOverride("localhost");
+  auto secure = grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(server_->port()), grpc::SslCredentials(ssl), args);
+  auto secure_stub = v1::DepthService::NewStub(secure);
+  grpc::ClientContext ok_ctx;
+  v1::ListModelsResponse models;
+  EXPECT_TRUE(secure_stub->ListModels(&ok_ctx, v1::ListModelsRequest(), &models).ok());
+  grpc::ClientContext plain_ctx;
+  plain_ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(3));
+  EXPECT_FALSE(stub_->ListModels(&plain_ctx, v1::ListModelsRequest(), &models).ok()) << "plaintext refused";
+}
+
+TEST_F(ServerTest, MutualTlsRequiresAClientCertificateSignedByTheCa) {
+  const fs::path d = *dir_ / "mtls";
+  fs::create_directories(d);
+  auto p = [&](const char* f) { return (d / f).string(); };
+  const std::string q = " > /dev/null 2>&1";
+  const std::vector<std::string> cmds = {
+      "openssl req -x509 -newkey rsa:2048 -nodes -days 1 -subj /CN=test-ca -keyout " + p("ca.key") + " -out " + p("ca.pem") + q,
+      "openssl req -newkey rsa:2048 -nodes -subj /CN=localhost -addext subjectAltName=DNS:localhost -keyout " + p("server.key") +
+          " -out " + p("server.csr") + q,
+      "openssl x509 -req -in " + p("server.csr") + " -CA " + p("ca.pem") + " -CAkey " + p("ca.key") +
+          " -CAcreateserial -days 1 -copy_extensions copy -out " + p("server.pem") + q,
+      "openssl req -newkey rsa:2048 -nodes -subj /CN=vehicle -keyout " + p("client.key") + " -out " + p("client.csr") + q,
+      "openssl x509 -req -in " + p("client.csr") + " -CA " + p("ca.pem") + " -CAkey " + p("ca.key") +
+          " -CAcreateserial -days 1 -out " + p("client.pem") + q,
+  };
+  for (const std::string& c : cmds) ASSERT_EQ(std::system(c.c_str()), 0) << c;
+  auto read = [](const std::string& f) {
+    std::ifstream in(f);
+    std::stringstream s;
+    s << in.rdbuf();
+    return s.str();
+  };
+  v1::ServerConfig c;
+  c.set_tls_cert(p("server.pem"));
+  c.set_tls_key(p("server.key"));
+  c.set_tls_client_ca(p("ca.pem"));
+  StartServer(c);
+  grpc::ChannelArguments args;
+  args.SetSslTargetNameOverride("localhost");
+  const std::string target = "127.0.0.1:" + std::to_string(server_->port());
+  grpc::SslCredentialsOptions with_cert;
+  with_cert.pem_root_certs = read(p("ca.pem"));
+  with_cert.pem_private_key = read(p("client.key"));
+  with_cert.pem_cert_chain = read(p("client.pem"));
+  auto good = v1::DepthService::NewStub(grpc::CreateCustomChannel(target, grpc::SslCredentials(with_cert), args));
+  grpc::ClientContext ok_ctx;
+  v1::ListModelsResponse models;
+  grpc::Status st = good->ListModels(&ok_ctx, v1::ListModelsRequest(), &models);
+  EXPECT_TRUE(st.ok()) << st.error_message();
+  grpc::SslCredentialsOptions no_cert;
+  no_cert.pem_root_certs = with_cert.pem_root_certs;
+  auto bad = v1::DepthService::NewStub(grpc::CreateCustomChannel(target, grpc::SslCredentials(no_cert), args));
+  grpc::ClientContext bad_ctx;
+  bad_ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(3));
+  EXPECT_FALSE(bad->ListModels(&bad_ctx, v1::ListModelsRequest(), &models).ok()) << "no client certificate";
 }
 
 TEST(Batcher, BatchedEqualsUnbatched) {
