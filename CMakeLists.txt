@@ -55,6 +55,7 @@ add_subdirectory(proto)
 add_subdirectory(core)
 add_subdirectory(tools)
 add_subdirectory(server)
+add_subdirectory(client)
 
 if(DEPTH_BUILD_TESTS)
   enable_testing()

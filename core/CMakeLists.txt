@@ -1,9 +1,26 @@
+# depth_data_lib (depth::data): the torch-free part of core/data (readers, generator, samplers, depth I/O), so that
+# tools and clients that never run a network can use it without LibTorch.
+add_library(depth_data_lib STATIC
+  util/crc32.cc
+  util/random.cc
+  data/frame.cc
+  data/depth_io.cc
+  data/kitti_raw.cc
+  data/sparse_pattern.cc
+  data/synthetic.cc
+  data/sampler.cc
+  data/augment.cc
+  data/sources.cc
+)
+add_library(depth::data ALIAS depth_data_lib)
+target_include_directories(depth_data_lib PUBLIC "${PROJECT_SOURCE_DIR}")
+target_link_libraries(depth_data_lib PUBLIC OpenCV::opencv absl::status absl::statusor absl::strings absl::str_format
+  PRIVATE depth::options)
+
 # depth_core: the library everything else is built on (model, geometry, losses, eval; data and
 # serving follow). No gRPC here.
 add_library(depth_core STATIC
-  util/crc32.cc
   util/threads.cc
-  util/random.cc
   model/model_config.cc
   model/resnet_encoder.cc
   model/conv_lstm.cc
@@ -19,16 +36,8 @@ add_library(depth_core STATIC
   eval/metrics.cc
   eval/evaluator.cc
   eval/plot.cc
-  data/frame.cc
-  data/depth_io.cc
-  data/kitti_raw.cc
-  data/sparse_pattern.cc
-  data/synthetic.cc
   data/tensors.cc
-  data/sampler.cc
-  data/augment.cc
   data/batch_loader.cc
-  data/sources.cc
   train/training_config.cc
   train/trainer.cc
 )
@@ -37,6 +46,7 @@ target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")
 target_compile_options(depth_core PUBLIC ${TORCH_CXX_FLAGS})
 target_link_libraries(depth_core
   PUBLIC
+    depth::data
     depth::proto
     ${TORCH_LIBRARIES}
     OpenCV::opencv

@@ -213,8 +213,12 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
           if (request_.has_open()) {
             options_ = request_.open().options();
             session_->client_options = options_.SerializeAsString();
-          } else if (!options_.ParseFromString(session_->client_options)) {
-            options_.Clear();
+          } else {
+            if (!options_.ParseFromString(session_->client_options)) options_.Clear();
+            if (request_.resume().has_awaiting_frame_index() &&
+                request_.resume().awaiting_frame_index() == session_->last_answered_index) {
+              replay_ = session_->last_response;
+            }
           }
         }
         policy_ = Resolve(options_.queue_policy(), service_->options_.default_policy);
@@ -259,6 +263,13 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     if (!ok) return FailLocked(absl::CancelledError("client stopped reading"));
     const bool was_depth = wrote_depth_;
     wrote_depth_ = false;
+    if (!was_depth && !replay_.empty()) {  // the answer a broken stream lost, after the SessionInfo
+      response_.Clear();
+      response_.mutable_depth()->ParseFromString(replay_);
+      replay_.clear();
+      StartWriteLocked();
+      return;
+    }
     if (was_depth) {
       in_flight_ = false;
       if (!queued_.empty()) {
@@ -410,6 +421,11 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
           out->mutable_timing()->set_encode_us(MicrosSince(encode_start));
           for (int64_t d : dropped_) out->add_dropped_frame_indices(d);
           dropped_.clear();
+          {
+            std::lock_guard<std::mutex> s(session.mutex());
+            session.last_response = out->SerializeAsString();
+            session.last_answered_index = frame.frame_index();
+          }
           wrote_depth_ = true;
           StartWriteLocked();
         }
@@ -428,6 +444,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   v1::StreamResponse response_;
   std::deque<v1::Frame> queued_;
   std::vector<int64_t> dropped_;
+  std::string replay_;
   int64_t next_index_ = 0;
   bool reading_ = false, writing_ = false, wrote_depth_ = false, in_flight_ = false;
   bool read_closed_ = false, finished_ = false, cancelled_ = false, done_ = false;

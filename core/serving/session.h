@@ -44,6 +44,8 @@ class Session {
   int64_t frames_processed = 0;
   int image_width = 0, image_height = 0;  // fixed by the first frame
   std::string client_options;             // opaque to core: the server layer's serialised stream options
+  std::string last_response;              // opaque to core: the last answer, for replay after a broken stream
+  int64_t last_answered_index = -1;
 
  private:
   std::string id_, resume_token_, owner_;

@@ -1,0 +1,371 @@
+// depth_client: the CLI over the client library.
+//   depth_client stream --server=HOST:PORT --input=VIDEO|IMAGE_DIR|KITTI_DRIVE --out=DIR [--model=NAME]
+//                       [--sparse=lines:64|lines:8|rand:500] [--max_frames=N] [--realtime]
+//   depth_client health --server=HOST:PORT
+//   depth_client models --server=HOST:PORT
+//   depth_client bench  --server=HOST:PORT --input=VIDEO --sessions=N --frames=M
+// Options for every command: --token, --tls_ca, --tls_cert, --tls_key, --tls_server_name.
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include <algorithm>
+#include <condition_variable>
+#include <optional>
+#include <grpcpp/generic/generic_stub.h>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_split.h"
+#include "client/depth_stream.h"
+#include "core/data/depth_io.h"
+#include "core/data/kitti_raw.h"
+#include "core/data/sparse_pattern.h"
+
+ABSL_FLAG(std::string, server, "127.0.0.1:50051", "Server address host:port");
+ABSL_FLAG(std::string, input, "", "Video file, image folder or KITTI raw drive directory");
+ABSL_FLAG(std::string, out, "", "Output directory (stream)");
+ABSL_FLAG(std::string, model, "", "Model name (default: the server's default)");
+ABSL_FLAG(std::string, sparse, "", "KITTI inputs: sparse depth from the scans, lines:L or rand:N");
+ABSL_FLAG(int, max_frames, 0, "Stop after this many frames (0 = all)");
+ABSL_FLAG(bool, realtime, false, "Pace frames at the input's frame rate");
+ABSL_FLAG(int, sessions, 4, "bench: concurrent sessions");
+ABSL_FLAG(int, frames, 50, "bench: frames per session");
+ABSL_FLAG(std::string, token, "", "Bearer token");
+ABSL_FLAG(std::string, tls_ca, "", "PEM file of the server's CA (enables TLS)");
+ABSL_FLAG(std::string, tls_cert, "", "Client certificate (mutual TLS)");
+ABSL_FLAG(std::string, tls_key, "", "Client key (mutual TLS)");
+ABSL_FLAG(std::string, tls_server_name, "", "Name to expect in the server certificate");
+
+namespace fs = std::filesystem;
+using depth::client::ConnectionOptions;
+using depth::client::DepthStream;
+
+namespace {
+
+int Usage(const std::string& why) {
+  std::fprintf(stderr, "depth_client: %s\nusage: depth_client stream|health|models|bench [flags]; --help for flags\n", why.c_str());
+  return 2;
+}
+
+int Fail(const absl::Status& s) {
+  std::fprintf(stderr, "depth_client: %s\n", std::string(s.message()).c_str());
+  return 1;
+}
+
+ConnectionOptions Connection() {
+  ConnectionOptions o;
+  o.target = absl::GetFlag(FLAGS_server);
+  o.token = absl::GetFlag(FLAGS_token);
+  o.tls_ca = absl::GetFlag(FLAGS_tls_ca);
+  o.tls_cert = absl::GetFlag(FLAGS_tls_cert);
+  o.tls_key = absl::GetFlag(FLAGS_tls_key);
+  o.tls_server_name = absl::GetFlag(FLAGS_tls_server_name);
+  return o;
+}
+
+// Frames from a video, an image folder or a KITTI drive, one at a time.
+class Input {
+ public:
+  static absl::StatusOr<std::unique_ptr<Input>> Open(const std::string& path, const std::string& sparse) {
+    auto in = std::unique_ptr<Input>(new Input());
+    std::error_code ec;
+    if (fs::is_directory(fs::path(path) / "image_02" / "data", ec)) {
+      auto drive = depth::KittiDrive::Open(path);
+      if (!drive.ok()) return drive.status();
+      in->drive_ = std::move(drive).value();
+      in->count_ = in->drive_->num_frames();
+      in->fps_ = 10;
+    } else if (fs::is_directory(path, ec)) {
+      for (const auto& e : fs::directory_iterator(path)) {
+        const std::string x = e.path().extension().string();
+        if (x == ".png" || x == ".jpg" || x == ".jpeg") in->files_.push_back(e.path().string());
+      }
+      std::sort(in->files_.begin(), in->files_.end());
+      if (in->files_.empty()) return absl::NotFoundError(path + " holds no .png or .jpg images");
+      in->count_ = static_cast<int>(in->files_.size());
+      in->fps_ = 10;
+    } else {
+      if (!fs::exists(path, ec)) return absl::NotFoundError("input " + path + " does not exist");
+      in->video_.open(path);
+      if (!in->video_.isOpened()) return absl::InvalidArgumentError("cannot open video " + path);
+      in->count_ = static_cast<int>(in->video_.get(cv::CAP_PROP_FRAME_COUNT));
+      in->fps_ = in->video_.get(cv::CAP_PROP_FPS) > 0 ? in->video_.get(cv::CAP_PROP_FPS) : 25;
+    }
+    if (!sparse.empty()) {
+      if (!in->drive_) return absl::InvalidArgumentError("--sparse needs a KITTI drive input (its Velodyne scans)");
+      std::string text = sparse;
+      text.erase(std::remove(text.begin(), text.end(), ':'), text.end());
+      auto pattern = depth::SparsePattern::Parse(text);
+      if (!pattern.ok()) return pattern.status();
+      in->pattern_ = *pattern;
+    }
+    return in;
+  }
+
+  // BGR image and (KITTI with --sparse) the sparse depth at the image size; false at the end.
+  absl::StatusOr<bool> Next(cv::Mat* bgr, cv::Mat* sparse) {
+    if (drive_) {
+      if (index_ >= count_) return false;
+      auto f = drive_->LoadFrame(index_);
+      if (!f.ok()) return f.status();
+      cv::cvtColor(f->rgb, *bgr, cv::COLOR_RGB2BGR);
+      if (pattern_) {
+        auto s = depth::MakeSparseDepth(*f, *pattern_, static_cast<uint64_t>(index_));
+        if (!s.ok()) return s.status();
+        *sparse = *s;
+      }
+    } else if (!files_.empty()) {
+      if (index_ >= count_) return false;
+      *bgr = cv::imread(files_[static_cast<size_t>(index_)], cv::IMREAD_COLOR);
+      if (bgr->empty()) return absl::DataLossError("cannot decode " + files_[static_cast<size_t>(index_)]);
+    } else if (!video_.read(*bgr)) {
+      return false;
+    }
+    ++index_;
+    return true;
+  }
+  int count() const { return count_; }
+  double fps() const { return fps_; }
+
+ private:
+  std::unique_ptr<depth::KittiDrive> drive_;
+  std::vector<std::string> files_;
+  cv::VideoCapture video_;
+  std::optional<depth::SparsePattern> pattern_;
+  int count_ = 0, index_ = 0;
+  double fps_ = 10;
+};
+
+std::string Encode(const cv::Mat& image, const char* ext) {
+  std::vector<uchar> out;
+  cv::imencode(ext, image, out);
+  return std::string(out.begin(), out.end());
+}
+
+double Percentile(std::vector<double> v, double p) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  return v[std::min(v.size() - 1, static_cast<size_t>(p / 100.0 * static_cast<double>(v.size())))];
+}
+
+int Stream() {
+  const std::string input_path = absl::GetFlag(FLAGS_input), out = absl::GetFlag(FLAGS_out);
+  if (input_path.empty()) return Usage("stream needs --input");
+  if (out.empty()) return Usage("stream needs --out");
+  auto input = Input::Open(input_path, absl::GetFlag(FLAGS_sparse));
+  if (!input.ok()) return Fail(input.status());
+  auto channel = depth::client::MakeChannel(Connection());
+  if (!channel.ok()) return Fail(channel.status());
+  DepthStream stream(*channel, Connection());
+  depth::v1::SessionOptions options;
+  options.set_model(absl::GetFlag(FLAGS_model));
+  options.set_format(depth::v1::DEPTH_KITTI_PNG);
+  auto info = stream.Open(options);
+  if (!info.ok()) return Fail(info.status());
+  std::printf("session %s on %s@%s (%s depth, network %dx%d)\n", info->session_id().c_str(), info->model().c_str(),
+              info->model_version().c_str(), info->metric() ? "metric" : "relative", info->input_width(), info->input_height());
+  fs::create_directories(fs::path(out) / "depth");
+  std::ofstream csv(fs::path(out) / "frames.csv");
+  csv << "frame,roundtrip_ms,queue_us,decode_us,infer_us,encode_us,batch_size\n";
+  cv::VideoWriter video;
+  std::vector<double> latencies;
+  const int max_frames = absl::GetFlag(FLAGS_max_frames);
+  const int total = max_frames > 0 ? (*input)->count() > 0 ? std::min(max_frames, (*input)->count()) : max_frames : (*input)->count();
+  const auto start = std::chrono::steady_clock::now();
+  int sent = 0;
+  for (;;) {
+    if (max_frames > 0 && sent >= max_frames) break;
+    cv::Mat bgr, sparse;
+    absl::StatusOr<bool> more = (*input)->Next(&bgr, &sparse);
+    if (!more.ok()) return Fail(more.status());
+    if (!*more) break;
+    if (absl::GetFlag(FLAGS_realtime)) {
+      std::this_thread::sleep_until(start + std::chrono::microseconds(static_cast<int64_t>(1e6 * sent / (*input)->fps())));
+    }
+    depth::v1::Frame frame;
+    frame.set_frame_index(sent);
+    frame.set_timestamp_s(sent / (*input)->fps());
+    frame.mutable_image()->set_jpeg(Encode(bgr, ".jpg"));
+    if (!sparse.empty()) {
+      cv::Mat u16;
+      sparse.convertTo(u16, CV_16UC1, 256.0);
+      frame.mutable_sparse()->set_kitti_png(Encode(u16, ".png"));
+    }
+    const auto t0 = std::chrono::steady_clock::now();
+    auto depth = stream.Send(frame);
+    if (!depth.ok()) return Fail(depth.status());
+    const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    latencies.push_back(ms);
+    const std::string stem = absl::StrFormat("%010d", sent);
+    std::ofstream(fs::path(out) / "depth" / (stem + ".png"), std::ios::binary) << depth->data();
+    cv::Mat raw = cv::imdecode(cv::Mat(1, static_cast<int>(depth->data().size()), CV_8UC1,
+                                       const_cast<char*>(depth->data().data())), cv::IMREAD_ANYDEPTH);
+    cv::Mat metres;
+    raw.convertTo(metres, CV_32FC1, 1.0 / 256.0);
+    depth::ColorizeOptions co;
+    if (!depth->metric()) {  // relative depth: colour its own range
+      double lo = 0, hi = 0;
+      cv::minMaxLoc(metres, &lo, &hi, nullptr, nullptr, metres > 0);
+      co.min_depth = static_cast<float>(std::max(lo, 1e-3));
+      co.max_depth = static_cast<float>(std::max(hi, lo * 1.01 + 1e-3));
+    }
+    cv::Mat side;
+    cv::hconcat(bgr, depth::ColorizeDepth(metres, co), side);
+    if (!video.isOpened()) {
+      video.open((fs::path(out) / "depth_video.avi").string(), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), (*input)->fps(),
+                 side.size());
+      if (!video.isOpened()) return Fail(absl::InternalError("cannot write " + out + "/depth_video.avi"));
+    }
+    video.write(side);
+    const auto& t = depth->timing();
+    csv << absl::StrFormat("%d,%.3f,%d,%d,%d,%d,%d\n", sent, ms, t.queue_us(), t.decode_us(), t.infer_us(), t.encode_us(),
+                           t.batch_size());
+    ++sent;
+    const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    std::fprintf(stderr, "\r  frame %d/%d  %.1f fps  last %.0f ms", sent, total, sent / elapsed, ms);
+  }
+  const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  std::fprintf(stderr, "\n");
+  (void)stream.Close(true);
+  std::printf("%d frames in %.1f s (%.2f fps); round trip p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; reconnects %d, replays %d\n",
+              sent, elapsed, sent / std::max(elapsed, 1e-9), Percentile(latencies, 50), Percentile(latencies, 95),
+              Percentile(latencies, 99), stream.reconnects(), stream.replays());
+  std::printf("wrote %s/depth/*.png (KITTI uint16), %s/depth_video.avi, %s/frames.csv\n", out.c_str(), out.c_str(), out.c_str());
+  return sent > 0 ? 0 : Fail(absl::DataLossError("the input had no frames"));
+}
+
+int Health() {
+  auto channel = depth::client::MakeChannel(Connection());
+  if (!channel.ok()) return Fail(channel.status());
+  grpc::GenericStub generic(*channel);
+  grpc::ClientContext ctx;
+  depth::client::Prepare(&ctx, Connection(), std::chrono::milliseconds(5000));
+  grpc::Slice empty("");
+  grpc::ByteBuffer request(&empty, 1), response;
+  std::mutex m;
+  std::condition_variable cv;
+  bool done = false;
+  grpc::Status status;
+  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response, [&](grpc::Status s) {
+    std::lock_guard<std::mutex> l(m);
+    status = s;
+    done = true;
+    cv.notify_one();
+  });
+  std::unique_lock<std::mutex> l(m);
+  cv.wait(l, [&] { return done; });
+  if (!status.ok()) return Fail(depth::client::FromGrpc(status));
+  std::vector<grpc::Slice> slices;
+  response.Dump(&slices);
+  std::string bytes;
+  for (auto& s : slices) bytes += std::string(reinterpret_cast<const char*>(s.begin()), s.size());
+  const int code = bytes.size() == 2 ? bytes[1] : 0;
+  std::printf("%s\n", code == 1 ? "SERVING" : code == 2 ? "NOT_SERVING" : "UNKNOWN");
+  return code == 1 ? 0 : 1;
+}
+
+int Models() {
+  auto channel = depth::client::MakeChannel(Connection());
+  if (!channel.ok()) return Fail(channel.status());
+  auto stub = depth::v1::DepthService::NewStub(*channel);
+  grpc::ClientContext ctx;
+  depth::client::Prepare(&ctx, Connection(), std::chrono::milliseconds(5000));
+  depth::v1::ListModelsResponse r;
+  grpc::Status s = stub->ListModels(&ctx, depth::v1::ListModelsRequest(), &r);
+  if (!s.ok()) return Fail(depth::client::FromGrpc(s));
+  for (const auto& m : r.models()) {
+    std::printf("%s%s  version %s  %s %s  %dx%d  %s  licence: %s\n", m.name().c_str(), m.name() == r.default_model() ? " (default)" : "",
+                m.version().c_str(), m.setting().c_str(), m.variant().c_str(), m.input_width(), m.input_height(),
+                m.metric() ? "metric" : "relative", m.data_licence().c_str());
+  }
+  return 0;
+}
+
+int Bench() {
+  const std::string input_path = absl::GetFlag(FLAGS_input);
+  if (input_path.empty()) return Usage("bench needs --input (a video or image folder)");
+  const int sessions = absl::GetFlag(FLAGS_sessions), frames = absl::GetFlag(FLAGS_frames);
+  if (sessions < 1 || frames < 1) return Usage("--sessions and --frames must be >= 1");
+  auto input = Input::Open(input_path, "");
+  if (!input.ok()) return Fail(input.status());
+  std::vector<std::string> jpegs;
+  cv::Mat bgr, sparse;
+  while (static_cast<int>(jpegs.size()) < frames) {
+    auto more = (*input)->Next(&bgr, &sparse);
+    if (!more.ok()) return Fail(more.status());
+    if (!*more) break;
+    jpegs.push_back(Encode(bgr, ".jpg"));
+  }
+  if (jpegs.empty()) return Fail(absl::DataLossError("no frames in the input"));
+  auto channel = depth::client::MakeChannel(Connection());
+  if (!channel.ok()) return Fail(channel.status());
+  std::mutex m;
+  std::vector<double> latencies, batch_sizes;
+  std::string error;
+  const auto start = std::chrono::steady_clock::now();
+  std::vector<std::thread> threads;
+  for (int k = 0; k < sessions; ++k) {
+    threads.emplace_back([&] {
+      DepthStream stream(*channel, Connection());
+      depth::v1::SessionOptions o;
+      o.set_model(absl::GetFlag(FLAGS_model));
+      if (auto info = stream.Open(o); !info.ok()) {
+        std::lock_guard<std::mutex> l(m);
+        error = std::string(info.status().message());
+        return;
+      }
+      for (int i = 0; i < frames; ++i) {
+        depth::v1::Frame f;
+        f.set_frame_index(i);
+        f.mutable_image()->set_jpeg(jpegs[static_cast<size_t>(i) % jpegs.size()]);
+        const auto t0 = std::chrono::steady_clock::now();
+        auto d = stream.Send(f);
+        const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+        std::lock_guard<std::mutex> l(m);
+        if (!d.ok()) {
+          error = std::string(d.status().message());
+          return;
+        }
+        latencies.push_back(ms);
+        batch_sizes.push_back(d->timing().batch_size());
+      }
+      (void)stream.Close(true);
+    });
+  }
+  for (auto& t : threads) t.join();
+  if (!error.empty()) return Fail(absl::InternalError(error));
+  const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  double mean_batch = 0;
+  for (double b : batch_sizes) mean_batch += b / static_cast<double>(batch_sizes.size());
+  std::printf("%d sessions x %d frames: %.2f frames/s total; latency p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; mean batch %.2f\n",
+              sessions, frames, static_cast<double>(latencies.size()) / elapsed, Percentile(latencies, 50),
+              Percentile(latencies, 95), Percentile(latencies, 99), mean_batch);
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("depth_client stream|health|models|bench [flags]");
+  std::vector<char*> args = absl::ParseCommandLine(argc, argv);
+  if (args.size() != 2) return Usage(args.size() < 2 ? "missing command" : "one command at a time");
+  const std::string command = args[1];
+  if (command == "stream") return Stream();
+  if (command == "health") return Health();
+  if (command == "models") return Models();
+  if (command == "bench") return Bench();
+  return Usage("unknown command '" + command + "'");
+}

@@ -1,0 +1,190 @@
+#include "client/depth_stream.h"
+
+#include <fstream>
+#include <sstream>
+#include <thread>
+
+#include "absl/strings/str_cat.h"
+
+namespace depth::client {
+namespace {
+
+absl::StatusOr<std::string> ReadPem(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) return absl::NotFoundError(absl::StrCat("cannot read ", path));
+  std::stringstream s;
+  s << in.rdbuf();
+  return s.str();
+}
+
+bool Retryable(const absl::Status& s) {
+  return absl::IsUnavailable(s) || absl::IsDeadlineExceeded(s) || absl::IsAborted(s) ||
+         (absl::IsCancelled(s) && s.message().find("draining") == std::string::npos);
+}
+
+}  // namespace
+
+absl::Status FromGrpc(const grpc::Status& s) {
+  if (s.ok()) return absl::OkStatus();
+  return absl::Status(static_cast<absl::StatusCode>(static_cast<int>(s.error_code())), s.error_message());
+}
+
+absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ConnectionOptions& o) {
+  grpc::ChannelArguments args;
+  args.SetInt(GRPC_ARG_KEEPALIVE_TIME_MS, 20000);
+  args.SetInt(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 10000);
+  args.SetInt(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  args.SetMaxReceiveMessageSize(64 << 20);
+  args.SetMaxSendMessageSize(64 << 20);
+  std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
+  if (!o.tls_ca.empty()) {
+    grpc::SslCredentialsOptions ssl;
+    auto ca = ReadPem(o.tls_ca);
+    if (!ca.ok()) return ca.status();
+    ssl.pem_root_certs = *ca;
+    if (!o.tls_cert.empty()) {
+      auto cert = ReadPem(o.tls_cert);
+      auto key = ReadPem(o.tls_key);
+      if (!cert.ok()) return cert.status();
+      if (!key.ok()) return key.status();
+      ssl.pem_cert_chain = *cert;
+      ssl.pem_private_key = *key;
+    }
+    if (!o.tls_server_name.empty()) args.SetSslTargetNameOverride(o.tls_server_name);
+    creds = grpc::SslCredentials(ssl);
+  }
+  return grpc::CreateCustomChannel(o.target, creds, args);
+}
+
+void Prepare(grpc::ClientContext* ctx, const ConnectionOptions& o, std::chrono::milliseconds deadline) {
+  if (!o.token.empty()) ctx->AddMetadata("authorization", "Bearer " + o.token);
+  if (deadline.count() > 0) ctx->set_deadline(std::chrono::system_clock::now() + deadline);
+}
+
+DepthStream::DepthStream(std::shared_ptr<grpc::Channel> channel, ConnectionOptions options)
+    : channel_(std::move(channel)), options_(std::move(options)), stub_(v1::DepthService::NewStub(channel_)) {}
+
+DepthStream::~DepthStream() { DropStream(); }
+
+void DepthStream::DropStream() {
+  if (stream_) {
+    ctx_->TryCancel();
+    stream_->Finish();
+  }
+  stream_.reset();
+  ctx_.reset();
+}
+
+absl::Status DepthStream::Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting, v1::DepthFrame* replayed,
+                                  bool* got_replay) {
+  DropStream();
+  ctx_ = std::make_unique<grpc::ClientContext>();
+  // Streams live long: no overall deadline, frames are bounded by keepalive and the server.
+  Prepare(ctx_.get(), options_, std::chrono::milliseconds(0));
+  stream_ = stub_->StreamDepth(ctx_.get());
+  v1::StreamResponse response;
+  if (!stream_->Write(first) || !stream_->Read(&response)) {
+    absl::Status s = FromGrpc(stream_->Finish());
+    stream_.reset();
+    ctx_.reset();
+    return s.ok() ? absl::UnavailableError("stream closed during open") : s;
+  }
+  if (!response.has_session()) return absl::InternalError("server did not answer the open with session info");
+  session_ = response.session();
+  if (got_replay) *got_replay = false;
+  // The server replays a lost answer only when it had already processed that frame.
+  if (awaiting && session_.next_frame_index() > *awaiting) {
+    if (!stream_->Read(&response) || !response.has_depth() || response.depth().frame_index() != *awaiting) {
+      return absl::DataLossError(absl::StrCat("frame ", *awaiting, " was processed but its answer could not be replayed"));
+    }
+    *replayed = response.depth();
+    if (got_replay) *got_replay = true;
+    ++replays_;
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<v1::SessionInfo> DepthStream::Open(const v1::SessionOptions& options) {
+  v1::StreamRequest r;
+  *r.mutable_open()->mutable_options() = options;
+  absl::Status s = Connect(r, std::nullopt, nullptr, nullptr);
+  if (!s.ok()) return s;
+  return session_;
+}
+
+absl::StatusOr<v1::SessionInfo> DepthStream::Resume(const std::string& id, const std::string& token) {
+  v1::StreamRequest r;
+  r.mutable_resume()->set_session_id(id);
+  r.mutable_resume()->set_resume_token(token);
+  absl::Status s = Connect(r, std::nullopt, nullptr, nullptr);
+  if (!s.ok()) return s;
+  return session_;
+}
+
+absl::Status DepthStream::Reconnect(int64_t awaiting, v1::DepthFrame* replayed, bool* got_replay) {
+  const std::string id = session_.session_id(), token = session_.resume_token();
+  auto backoff = options_.first_backoff;
+  absl::Status last;
+  for (int attempt = 0; attempt < options_.max_reconnects; ++attempt) {
+    std::this_thread::sleep_for(backoff);
+    backoff = std::min(backoff * 2, std::chrono::milliseconds(5000));
+    v1::StreamRequest r;
+    r.mutable_resume()->set_session_id(id);
+    r.mutable_resume()->set_resume_token(token);
+    r.mutable_resume()->set_awaiting_frame_index(awaiting);
+    last = Connect(r, awaiting, replayed, got_replay);
+    ++reconnects_;
+    if (last.ok()) {
+      session_.set_resume_token(token);  // resume answers carry the token too; keep ours if not
+      return last;
+    }
+    if (!Retryable(last)) return last;
+  }
+  return absl::UnavailableError(absl::StrCat("could not resume session ", id, " after ", options_.max_reconnects,
+                                             " attempts: ", last.message()));
+}
+
+absl::StatusOr<v1::DepthFrame> DepthStream::Send(const v1::Frame& frame) {
+  if (!stream_) return absl::FailedPreconditionError("open or resume a session first");
+  v1::StreamRequest request;
+  *request.mutable_frame() = frame;
+  for (int round = 0; round <= options_.max_reconnects; ++round) {
+    v1::StreamResponse response;
+    if (stream_->Write(request) && stream_->Read(&response)) {
+      if (!response.has_depth()) return absl::InternalError("unexpected message on the stream");
+      return response.depth();
+    }
+    absl::Status s = FromGrpc(stream_->Finish());
+    stream_.reset();
+    ctx_.reset();
+    if (s.ok()) s = absl::UnavailableError("stream ended");
+    if (!Retryable(s)) return s;  // a bad frame: the server named the problem
+    v1::DepthFrame replayed;
+    bool got_replay = false;
+    absl::Status r = Reconnect(frame.frame_index(), &replayed, &got_replay);
+    if (!r.ok()) return r;
+    if (got_replay) return replayed;
+  }
+  return absl::UnavailableError("too many reconnects");
+}
+
+absl::Status DepthStream::Close(bool close_session) {
+  if (stream_) {
+    stream_->WritesDone();
+    grpc::Status st = stream_->Finish();
+    stream_.reset();
+    ctx_.reset();
+    if (!st.ok() && !close_session) return FromGrpc(st);
+  }
+  if (close_session && !session_.session_id().empty()) {
+    grpc::ClientContext ctx;
+    Prepare(&ctx, options_, options_.unary_deadline);
+    v1::CloseSessionRequest req;
+    req.set_session_id(session_.session_id());
+    v1::CloseSessionResponse resp;
+    return FromGrpc(stub_->CloseSession(&ctx, req, &resp));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace depth::client

@@ -1,0 +1,68 @@
+// Client library for vehicle code: a depth session over the generated stub. Opens or resumes a
+// session, sends frames one at a time and returns their answers in order; when the connection fails
+// (UNAVAILABLE, a server restart) it reconnects with exponential backoff, resumes the session by id
+// and token and either receives the answer the server already computed (replay) or resends the
+// frame, so no frame is lost or answered twice. No LibTorch here.
+#pragma once
+
+#include <grpcpp/grpcpp.h>
+
+#include <chrono>
+#include <optional>
+#include <memory>
+#include <string>
+
+#include "absl/status/statusor.h"
+#include "depth/v1/depth_service.grpc.pb.h"
+
+namespace depth::client {
+
+struct ConnectionOptions {
+  std::string target = "127.0.0.1:50051";
+  std::string token;          // bearer token (empty: none)
+  std::string tls_ca;         // PEM file of the server's CA: TLS when set
+  std::string tls_cert, tls_key;  // client certificate for mutual TLS
+  std::string tls_server_name;    // override the name checked in the server certificate
+  std::chrono::milliseconds unary_deadline{10000};
+  std::chrono::milliseconds frame_deadline{30000};  // per frame on a stream
+  int max_reconnects = 8;
+  std::chrono::milliseconds first_backoff{100};
+};
+
+// Channel with keepalive and the configured credentials.
+absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ConnectionOptions& options);
+// Adds the bearer token and a deadline to a context.
+void Prepare(grpc::ClientContext* ctx, const ConnectionOptions& options, std::chrono::milliseconds deadline);
+absl::Status FromGrpc(const grpc::Status& status);
+
+class DepthStream {
+ public:
+  DepthStream(std::shared_ptr<grpc::Channel> channel, ConnectionOptions options);
+  ~DepthStream();
+
+  absl::StatusOr<v1::SessionInfo> Open(const v1::SessionOptions& options);
+  absl::StatusOr<v1::SessionInfo> Resume(const std::string& session_id, const std::string& resume_token);
+  // Sends one frame and waits for its answer (reconnecting and resuming as needed).
+  absl::StatusOr<v1::DepthFrame> Send(const v1::Frame& frame);
+  // Ends the stream; with close_session also closes the session on the server.
+  absl::Status Close(bool close_session = true);
+
+  const v1::SessionInfo& session() const { return session_; }
+  int reconnects() const { return reconnects_; }
+  int replays() const { return replays_; }
+
+ private:
+  absl::Status Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting, v1::DepthFrame* replayed, bool* got_replay);
+  absl::Status Reconnect(int64_t awaiting_index, v1::DepthFrame* replayed, bool* got_replay);
+  void DropStream();
+
+  std::shared_ptr<grpc::Channel> channel_;
+  ConnectionOptions options_;
+  std::unique_ptr<v1::DepthService::Stub> stub_;
+  std::unique_ptr<grpc::ClientContext> ctx_;
+  std::unique_ptr<grpc::ClientReaderWriter<v1::StreamRequest, v1::StreamResponse>> stream_;
+  v1::SessionInfo session_;
+  int reconnects_ = 0, replays_ = 0;
+};
+
+}  // namespace depth::client
