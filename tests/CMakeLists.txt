@@ -26,3 +26,7 @@ target_compile_definitions(trainer_test PRIVATE DEPTH_EVAL_BINARY="$<TARGET_FILE
 add_dependencies(trainer_test depth_eval)
 depth_add_test(server_test server/server_test.cc)
 target_link_libraries(server_test PRIVATE depth::server)
+depth_add_test(client_test client/client_test.cc)
+target_link_libraries(client_test PRIVATE depth::server depth::client)
+target_compile_definitions(client_test PRIVATE DEPTH_CLIENT_BINARY="$<TARGET_FILE:depth_client>")
+add_dependencies(client_test depth_client)

@@ -175,7 +175,7 @@ std::string TensorBytes(const torch::Tensor& t) {
 }
 }  // namespace
 
-absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const std::string& owner) {
+absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const std::string& owner, bool with_resume_token) {
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, Get(id, owner));
   v1::SessionState st;
   std::lock_guard<std::mutex> lock(s->mutex());
@@ -190,6 +190,7 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
   st.set_cx_norm(s->camera().cx_norm);
   st.set_cy_norm(s->camera().cy_norm);
   st.set_at_initial_state(!s->state.h.defined());
+  if (with_resume_token) st.set_resume_token(s->resume_token());
   if (s->state.h.defined()) {
     for (int64_t d : s->state.h.sizes()) st.add_state_shape(d);
     st.set_hidden(TensorBytes(s->state.h));
@@ -211,7 +212,7 @@ std::vector<std::string> SessionManager::ExportAll() {
       if (it == sessions_.end()) continue;
       s = it->second.session;
     }
-    absl::StatusOr<std::string> blob = Export(id, s->owner());
+    absl::StatusOr<std::string> blob = Export(id, s->owner(), /*with_resume_token=*/true);
     if (blob.ok()) blobs.push_back(*blob);
   }
   return blobs;
@@ -251,7 +252,9 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
     return absl::ResourceExhaustedError(absl::StrCat("session limit reached (", limits_.max_sessions, " sessions)"));
   }
-  auto s = std::make_shared<Session>(st.session_id(), RandomHex128(), owner, model,
+  // A trusted snapshot (the server's own, from a drain) keeps the token its client holds.
+  const std::string token = !owner_opt && !st.resume_token().empty() ? st.resume_token() : RandomHex128();
+  auto s = std::make_shared<Session>(st.session_id(), token, owner, model,
                                      SessionCamera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()});
   s->state = state;
   s->next_frame_index = st.next_frame_index();

@@ -87,7 +87,7 @@ class SessionManager {
 
   // The session's state as a checksummed blob (session_state.proto), and back. Import keeps the id,
   // issues a new resume token, and needs the exact model version loaded.
-  absl::StatusOr<std::string> Export(const std::string& id, const std::string& owner);
+  absl::StatusOr<std::string> Export(const std::string& id, const std::string& owner, bool with_resume_token = false);
   // owner nullopt: trust the snapshot's owner (server restart from its own state directory).
   absl::StatusOr<std::shared_ptr<Session>> Import(const std::string& blob, const ModelRegistry& registry,
                                                   const std::optional<std::string>& owner);

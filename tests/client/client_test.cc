@@ -1,0 +1,209 @@
+// The client library and CLI against an in-process server with small fresh networks.
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+#include "client/depth_stream.h"
+#include "core/data/synthetic.h"
+#include "core/model/checkpoint.h"
+#include "core/model/model_config.h"
+#include "server/server_runtime.h"
+#include "tests/test_data.h"
+
+namespace depth {
+namespace {
+namespace fs = std::filesystem;
+
+void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting) {
+  v1::ModelConfig c;
+  c.set_setting(setting);
+  c.set_variant(v1::RECURRENT);
+  c.set_input_height(64);
+  c.set_input_width(96);
+  c.set_lstm_hidden_channels(8);
+  torch::manual_seed(5);
+  DepthNet net(WithDefaults(c));
+  {
+    torch::NoGradGuard g;
+    net->initial_hidden().uniform_(-0.5, 0.5);
+  }
+  v1::TrainingMetadata meta;
+  meta.set_model_version(name + "-test");
+  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
+}
+
+class ClientTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() / ("client_test_" + std::to_string(::getpid()) + "_" +
+                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_ / "models");
+    WriteModel(dir_ / "models", "selfsup", v1::SELF_SUPERVISED);
+    WriteModel(dir_ / "models", "completion", v1::COMPLETION);
+  }
+  void TearDown() override {
+    server_.reset();
+    fs::remove_all(dir_);
+  }
+  void Start(int port = 0) {
+    v1::ServerConfig c;
+    c.set_listen("127.0.0.1:" + std::to_string(port));
+    c.set_model_dir((dir_ / "models").string());
+    c.set_default_model("selfsup");
+    c.set_state_dir((dir_ / "state").string());
+    auto s = server::DepthServer::Start(c);
+    ASSERT_TRUE(s.ok()) << s.status();
+    server_ = std::move(s).value();
+  }
+  int Run(const std::string& args, std::string* output) {
+    const std::string log = (dir_ / "cli.txt").string();
+    const int rc = std::system((std::string(DEPTH_CLIENT_BINARY) + " " + args + " > " + log + " 2>&1").c_str());
+    std::ifstream in(log);
+    std::stringstream s;
+    s << in.rdbuf();
+    *output = s.str();
+    return WEXITSTATUS(rc);
+  }
+  std::string Target() const { return "127.0.0.1:" + std::to_string(server_->port()); }
+
+  fs::path dir_;
+  std::unique_ptr<server::DepthServer> server_;
+};
+
+TEST_F(ClientTest, StreamsTheDashcamClipToPngsAndAVideo) {
+  Start();
+  std::string out;
+  const fs::path o = dir_ / "dashcam";
+  ASSERT_EQ(Run("stream --server=" + Target() + " --input=" + testing_data::SharedDataDir() +
+                    "/video/solidWhiteRight.mp4 --max_frames=24 --out=" + o.string(),
+                &out),
+            0)
+      << out;
+  EXPECT_NE(out.find("24 frames"), std::string::npos) << out;
+  EXPECT_NE(out.find("p95"), std::string::npos);
+  int pngs = 0;
+  for (const auto& e : fs::directory_iterator(o / "depth")) pngs += e.path().extension() == ".png";
+  EXPECT_EQ(pngs, 24);
+  cv::VideoCapture video((o / "depth_video.avi").string());
+  ASSERT_TRUE(video.isOpened());
+  int frames = 0;
+  cv::Mat f, last;
+  while (video.read(f)) {
+    ++frames;
+    last = f.clone();
+  }
+  f = last;
+  EXPECT_EQ(frames, 24);
+  EXPECT_EQ(f.cols, 960 + 960 + std::max(60, 960 / 12)) << "input | depth | colour bar";
+  std::ifstream csv(o / "frames.csv");
+  int lines = 0;
+  for (std::string l; std::getline(csv, l);) ++lines;
+  EXPECT_EQ(lines, 25);
+}
+
+TEST_F(ClientTest, KittiDriveWithLinePatternSendsSparseDepthToACompletionModel) {
+  Start();
+  std::string out;
+  // A completion model refuses frames without sparse depth, so success means it was sent.
+  ASSERT_EQ(Run("stream --server=" + Target() + " --model=completion --input=" + testing_data::SharedDriveDir() +
+                    " --sparse=lines:64 --max_frames=3 --out=" + (dir_ / "kitti").string(),
+                &out),
+            0)
+      << out;
+  EXPECT_NE(out.find("metric depth"), std::string::npos) << out;
+  ASSERT_NE(Run("stream --server=" + Target() + " --model=completion --input=" + testing_data::SharedDriveDir() +
+                    " --max_frames=2 --out=" + (dir_ / "kitti2").string(),
+                &out),
+            0);
+  EXPECT_NE(out.find("needs sparse depth"), std::string::npos) << out;
+}
+
+TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
+  SyntheticOptions so;
+  so.width = 192;
+  so.height = 64;
+  so.num_frames = 6;
+  auto seq = SyntheticSequence::Create(so).value();
+  std::vector<v1::Frame> frames;
+  for (int i = 0; i < 6; ++i) {
+    cv::Mat bgr;
+    cv::cvtColor(seq->LoadFrame(i)->rgb, bgr, cv::COLOR_RGB2BGR);
+    std::vector<uchar> png;
+    cv::imencode(".png", bgr, png);
+    v1::Frame f;
+    f.set_frame_index(i);
+    f.mutable_image()->set_png(std::string(png.begin(), png.end()));
+    frames.push_back(f);
+  }
+  Start();
+  const int port = server_->port();
+  client::ConnectionOptions co;
+  co.target = Target();
+  auto channel = client::MakeChannel(co).value();
+  std::vector<std::string> reference;
+  {
+    client::DepthStream s(channel, co);
+    ASSERT_TRUE(s.Open({}).ok());
+    for (const auto& f : frames) reference.push_back(s.Send(f).value().data());
+    ASSERT_TRUE(s.Close().ok());
+  }
+  client::DepthStream s(channel, co);
+  ASSERT_TRUE(s.Open({}).ok());
+  std::vector<std::string> got;
+  for (int i = 0; i < 3; ++i) got.push_back(s.Send(frames[static_cast<size_t>(i)]).value().data());
+  // Restart: drain (snapshot) and start again on the same port while the client is mid-stream.
+  ASSERT_EQ(server_->Drain(absl::Milliseconds(300)).value(), 1);
+  server_.reset();
+  std::thread restart([&] {
+    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    Start(port);
+  });
+  for (int i = 3; i < 6; ++i) {
+    auto d = s.Send(frames[static_cast<size_t>(i)]);
+    ASSERT_TRUE(d.ok()) << d.status();
+    EXPECT_EQ(d->frame_index(), i);
+    got.push_back(d->data());
+  }
+  restart.join();
+  EXPECT_GE(s.reconnects(), 1);
+  ASSERT_EQ(got.size(), reference.size());
+  for (size_t i = 0; i < got.size(); ++i) EXPECT_EQ(got[i], reference[i]) << "frame " << i << " identical to an unbroken stream";
+  EXPECT_TRUE(s.Close().ok());
+}
+
+TEST_F(ClientTest, BadArgumentsGiveClearUsageErrors) {
+  std::string out;
+  EXPECT_EQ(Run("", &out), 2);
+  EXPECT_NE(out.find("usage"), std::string::npos);
+  EXPECT_EQ(Run("frobnicate", &out), 2);
+  EXPECT_NE(out.find("unknown command 'frobnicate'"), std::string::npos);
+  EXPECT_EQ(Run("stream --out=/tmp/x", &out), 2);
+  EXPECT_NE(out.find("needs --input"), std::string::npos);
+  EXPECT_EQ(Run("stream --input=/nonexistent.mp4 --out=/tmp/x", &out), 1);
+  EXPECT_NE(out.find("does not exist"), std::string::npos);
+  EXPECT_EQ(Run("stream --input=" + testing_data::SharedDataDir() + "/video/solidWhiteRight.mp4 --sparse=lines:8 --out=/tmp/x", &out), 1);
+  EXPECT_NE(out.find("--sparse needs a KITTI drive"), std::string::npos);
+  Start();
+  EXPECT_EQ(Run("health --server=" + Target(), &out), 0);
+  EXPECT_NE(out.find("SERVING"), std::string::npos);
+  EXPECT_EQ(Run("models --server=" + Target(), &out), 0);
+  EXPECT_NE(out.find("selfsup (default)"), std::string::npos) << out;
+  EXPECT_EQ(Run("bench --server=" + Target() + " --input=" + testing_data::SharedDataDir() +
+                    "/video/solidWhiteRight.mp4 --sessions=2 --frames=4",
+                &out),
+            0)
+      << out;
+  EXPECT_NE(out.find("2 sessions x 4 frames"), std::string::npos) << out;
+}
+
+}  // namespace
+}  // namespace depth
