@@ -17,6 +17,8 @@ PACKAGES=(
   libabsl-dev libgtest-dev libgmock-dev
   # Test-time certificates for the TLS tests.
   openssl
+  # The Python example client and its test.
+  python3-grpcio python3-protobuf
 )
 
 missing=()

@@ -22,6 +22,10 @@ ABSL_FLAG(int, width, 640, "Input width (multiple of 32)");
 ABSL_FLAG(int, hidden, 512, "ConvLSTM hidden channels");
 ABSL_FLAG(int, kernel, 3, "ConvLSTM kernel size");
 ABSL_FLAG(std::string, activation, "elu", "ConvLSTM activation: none | tanh | relu | elu");
+ABSL_FLAG(std::string, write_initialised, "",
+          "Also write the freshly initialised (untrained) model built from flags to this checkpoint path "
+          "(for smoke tests of the serving path; its depth is meaningless)");
+ABSL_FLAG(uint64_t, seed, 0, "Initialisation seed for --write_initialised");
 
 namespace {
 
@@ -74,8 +78,20 @@ int Run() {
     return 2;
   }
 
+  torch::manual_seed(absl::GetFlag(FLAGS_seed));
   depth::DepthNet net(config);
   depth::PoseNet pose;
+  if (const std::string out = absl::GetFlag(FLAGS_write_initialised); !out.empty()) {
+    depth::v1::TrainingMetadata meta;
+    meta.set_software_version(DEPTH_VERSION);
+    meta.set_model_version("untrained-" + depth::SettingName(config.setting()));
+    meta.set_dataset("none: freshly initialised, untrained");
+    if (absl::Status s = depth::SaveCheckpoint(out, net, meta); !s.ok()) {
+      std::fprintf(stderr, "depth_model_info: %s\n", std::string(s.message()).c_str());
+      return 1;
+    }
+    std::printf("wrote untrained checkpoint %s\n", out.c_str());
+  }
   const int64_t h = config.input_height(), w = config.input_width();
   std::printf("%s %s model at %lldx%lld (from %s)\n", depth::SettingName(config.setting()).c_str(),
               depth::VariantName(config.variant()).c_str(), static_cast<long long>(h), static_cast<long long>(w),
