@@ -1,5 +1,7 @@
 #include "client/depth_stream.h"
 
+#include <opencv2/imgcodecs.hpp>
+
 #include <fstream>
 #include <sstream>
 #include <thread>
@@ -166,6 +168,44 @@ absl::StatusOr<v1::DepthFrame> DepthStream::Send(const v1::Frame& frame) {
     if (got_replay) return replayed;
   }
   return absl::UnavailableError("too many reconnects");
+}
+
+absl::StatusOr<v1::DepthFrame> DepthStream::SendImage(int64_t frame_index, const cv::Mat& bgr, const cv::Mat& sparse_m) {
+  v1::Frame frame;
+  frame.set_frame_index(frame_index);
+  std::vector<uchar> bytes;
+  if (bgr.empty() || !cv::imencode(".jpg", bgr, bytes)) return absl::InvalidArgumentError("cannot JPEG-encode the image");
+  frame.mutable_image()->set_jpeg(std::string(bytes.begin(), bytes.end()));
+  if (!sparse_m.empty()) {
+    if (sparse_m.type() != CV_32FC1 || sparse_m.size() != bgr.size()) {
+      return absl::InvalidArgumentError("sparse depth must be CV_32FC1 metres at the image size");
+    }
+    cv::Mat u16;
+    sparse_m.convertTo(u16, CV_16UC1, 256.0);
+    cv::imencode(".png", u16, bytes);
+    frame.mutable_sparse()->set_kitti_png(std::string(bytes.begin(), bytes.end()));
+  }
+  return Send(frame);
+}
+
+absl::StatusOr<std::string> DepthStream::Export() {
+  grpc::ClientContext ctx;
+  Prepare(&ctx, options_, options_.unary_deadline);
+  v1::ExportSessionRequest req;
+  req.set_session_id(session_.session_id());
+  v1::SessionSnapshot snap;
+  if (grpc::Status s = stub_->ExportSession(&ctx, req, &snap); !s.ok()) return FromGrpc(s);
+  return snap.blob();
+}
+
+absl::StatusOr<v1::SessionInfo> DepthStream::Import(const std::string& blob) {
+  grpc::ClientContext ctx;
+  Prepare(&ctx, options_, options_.unary_deadline);
+  v1::ImportSessionRequest req;
+  req.set_blob(blob);
+  v1::SessionInfo info;
+  if (grpc::Status s = stub_->ImportSession(&ctx, req, &info); !s.ok()) return FromGrpc(s);
+  return Resume(info.session_id(), info.resume_token());
 }
 
 absl::Status DepthStream::Close(bool close_session) {

@@ -6,6 +6,7 @@
 #pragma once
 
 #include <grpcpp/grpcpp.h>
+#include <opencv2/core.hpp>
 
 #include <chrono>
 #include <optional>
@@ -44,6 +45,12 @@ class DepthStream {
   absl::StatusOr<v1::SessionInfo> Resume(const std::string& session_id, const std::string& resume_token);
   // Sends one frame and waits for its answer (reconnecting and resuming as needed).
   absl::StatusOr<v1::DepthFrame> Send(const v1::Frame& frame);
+  // Convenience: a BGR image (JPEG-encoded for the wire) and optional sparse depth (CV_32FC1 metres at
+  // the image size, sent as a KITTI PNG).
+  absl::StatusOr<v1::DepthFrame> SendImage(int64_t frame_index, const cv::Mat& bgr, const cv::Mat& sparse_m = {});
+  // The session's state as a checksummed blob (to move it to another replica), and back.
+  absl::StatusOr<std::string> Export();
+  absl::StatusOr<v1::SessionInfo> Import(const std::string& blob);
   // Ends the stream; with close_session also closes the session on the server.
   absl::Status Close(bool close_session = true);
 

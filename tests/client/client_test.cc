@@ -175,6 +175,18 @@ TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
   }
   restart.join();
   EXPECT_GE(s.reconnects(), 1);
+  // Move the session to "another replica" (here: export, close, import) and keep going.
+  auto blob = s.Export();
+  ASSERT_TRUE(blob.ok()) << blob.status();
+  ASSERT_TRUE(s.Close(true).ok());
+  auto imported = s.Import(*blob);
+  ASSERT_TRUE(imported.ok()) << imported.status();
+  EXPECT_EQ(imported->next_frame_index(), 6);
+  cv::Mat bgr;
+  cv::cvtColor(seq->LoadFrame(0)->rgb, bgr, cv::COLOR_RGB2BGR);
+  auto more = s.SendImage(6, bgr);
+  ASSERT_TRUE(more.ok()) << more.status();
+  EXPECT_EQ(more->frame_index(), 6);
   ASSERT_EQ(got.size(), reference.size());
   for (size_t i = 0; i < got.size(); ++i) EXPECT_EQ(got[i], reference[i]) << "frame " << i << " identical to an unbroken stream";
   EXPECT_TRUE(s.Close().ok());
