@@ -1,5 +1,6 @@
 #include "core/model/checkpoint.h"
 
+#include <cmath>
 #include <cstring>
 #include <fstream>
 #include <sstream>
@@ -27,6 +28,7 @@ v1::TensorDType ToProtoDType(torch::ScalarType t) {
     case torch::kBFloat16: return v1::BFLOAT16;
     case torch::kInt64: return v1::INT64;
     case torch::kUInt8: return v1::UINT8;
+    case torch::kInt8: return v1::INT8;
     default: return v1::DTYPE_UNSPECIFIED;
   }
 }
@@ -38,6 +40,7 @@ absl::StatusOr<torch::ScalarType> FromProtoDType(v1::TensorDType t) {
     case v1::BFLOAT16: return torch::kBFloat16;
     case v1::INT64: return torch::kInt64;
     case v1::UINT8: return torch::kUInt8;
+    case v1::INT8: return torch::kInt8;
     default: return absl::DataLossError(absl::StrCat("unknown tensor dtype ", t));
   }
 }
@@ -119,6 +122,12 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
   }
   torch::Tensor t = torch::empty(shape, torch::TensorOptions().dtype(dtype));
   std::memcpy(t.data_ptr(), bytes.data() + payload_offset + rec.offset(), rec.size_bytes());
+  if (dtype == torch::kInt8) {
+    if (!(rec.scale() > 0) || !std::isfinite(rec.scale())) {
+      return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has a bad INT8 scale"));
+    }
+    t = t.to(torch::kFloat32).mul_(rec.scale());
+  }
   return t;
 }
 
@@ -177,8 +186,15 @@ absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::Tr
     std::string payload;
     for (size_t i = 0; i < tensors.size(); ++i) {
       torch::Tensor t = tensors[i].second.detach().to(torch::kCPU).contiguous();
-      if (options.precision == StoragePrecision::kFloat16 && i < num_model_tensors && t.is_floating_point()) {
-        t = t.to(torch::kFloat16);
+      float scale = 0;
+      if (options.precision != StoragePrecision::kFloat32 && i < num_model_tensors && t.is_floating_point()) {
+        if (options.precision == StoragePrecision::kInt8 && t.numel() >= 4096) {
+          const float max_abs = t.abs().max().item<float>();
+          scale = max_abs > 0 ? max_abs / 127.0f : 1.0f;
+          t = t.div(scale).round().clamp(-127, 127).to(torch::kInt8).contiguous();
+        } else {
+          t = t.to(torch::kFloat16);
+        }
       }
       const v1::TensorDType dtype = ToProtoDType(t.scalar_type());
       if (dtype == v1::DTYPE_UNSPECIFIED) {
@@ -191,6 +207,7 @@ absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::Tr
       for (int64_t s : t.sizes()) rec->add_shape(s);
       rec->set_offset(payload.size());
       rec->set_size_bytes(t.numel() * t.element_size());
+      if (t.scalar_type() == torch::kInt8) rec->set_scale(scale);
       payload.append(static_cast<const char*>(t.data_ptr()), rec->size_bytes());
     }
 

@@ -130,6 +130,28 @@ TEST_F(CheckpointTest, Float16StorageHalvesTheFileAndRoundsWeights) {
   }
 }
 
+TEST_F(CheckpointTest, Int8StorageQuartersWeightsWithinOneQuantisationStep) {
+  CheckpointWriteOptions half_options, int8_options;
+  half_options.precision = StoragePrecision::kFloat16;
+  int8_options.precision = StoragePrecision::kInt8;
+  const std::string half = Path("half8.ckpt"), q8 = Path("q8.ckpt");
+  ASSERT_TRUE(SaveCheckpoint(half, net_, metadata_, half_options).ok());
+  ASSERT_TRUE(SaveCheckpoint(q8, net_, metadata_, int8_options).ok());
+  EXPECT_LT(fs::file_size(q8), fs::file_size(half) * 0.6);
+  absl::StatusOr<LoadedCheckpoint> loaded = LoadCheckpoint(q8);
+  ASSERT_TRUE(loaded.ok()) << loaded.status();
+  for (const auto& p : net_->named_parameters()) {
+    const torch::Tensor restored = loaded->net->named_parameters()[p.key()];
+    const double step = p.value().abs().max().item<double>() / 127.0;
+    const double err = (restored - p.value()).abs().max().item<double>();
+    if (p.value().numel() >= 4096) {
+      EXPECT_LE(err, 0.5 * step * 1.001) << p.key();  // float rounding of the division
+    } else {
+      EXPECT_TRUE(torch::equal(restored, p.value().to(torch::kFloat16).to(torch::kFloat32))) << p.key();
+    }
+  }
+}
+
 TEST_F(CheckpointTest, TruncatedFileGivesDataLoss) {
   const std::string path = SaveDefault("model.ckpt");
   const std::string bytes = ReadAll(path);
