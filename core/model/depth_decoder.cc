@@ -1,5 +1,7 @@
 #include "core/model/depth_decoder.h"
 
+#include <cmath>
+
 #include <string>
 
 namespace depth {
@@ -26,11 +28,15 @@ DepthDecoderImpl::DepthDecoderImpl(std::array<int64_t, 5> enc) {
   for (int s = 0; s < kNumScales; ++s) {
     dispconv_[s] = register_module("dispconv_" + std::to_string(s), ConvBlock(kDecoderChannels[s], 1, /*elu=*/false));
   }
-  // He initialisation (the paper initialises everything but the pretrained encoder this way).
+  // Initialisation as Monodepth2's decoder (PyTorch's default: Kaiming-uniform with a = sqrt(5),
+  // i.e. bound 1/sqrt(fan_in)). Full He initialisation here makes the ELU stack's activations grow so
+  // that the sigmoid heads start saturated (measured: 40-60 % of pixels at disparity < 0.01 or > 0.99),
+  // which starves the photometric loss of gradient and let self-supervised training collapse to a
+  // constant disparity.
   torch::NoGradGuard no_grad;
   for (auto& p : named_parameters()) {
     if (p.key().find("weight") != std::string::npos) {
-      torch::nn::init::kaiming_normal_(p.value(), 0.0, torch::kFanIn, torch::kReLU);
+      torch::nn::init::kaiming_uniform_(p.value(), std::sqrt(5.0), torch::kFanIn, torch::kLeakyReLU);
     } else {
       p.value().zero_();
     }
