@@ -250,31 +250,10 @@ int Stream() {
 int Health() {
   auto channel = depth::client::MakeChannel(Connection());
   if (!channel.ok()) return Fail(channel.status());
-  grpc::GenericStub generic(*channel);
-  grpc::ClientContext ctx;
-  depth::client::Prepare(&ctx, Connection(), std::chrono::milliseconds(5000));
-  grpc::Slice empty("");
-  grpc::ByteBuffer request(&empty, 1), response;
-  std::mutex m;
-  std::condition_variable cv;
-  bool done = false;
-  grpc::Status status;
-  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response, [&](grpc::Status s) {
-    std::lock_guard<std::mutex> l(m);
-    status = s;
-    done = true;
-    cv.notify_one();
-  });
-  std::unique_lock<std::mutex> l(m);
-  cv.wait(l, [&] { return done; });
-  if (!status.ok()) return Fail(depth::client::FromGrpc(status));
-  std::vector<grpc::Slice> slices;
-  response.Dump(&slices);
-  std::string bytes;
-  for (auto& s : slices) bytes += std::string(reinterpret_cast<const char*>(s.begin()), s.size());
-  const int code = bytes.size() == 2 ? bytes[1] : 0;
-  std::printf("%s\n", code == 1 ? "SERVING" : code == 2 ? "NOT_SERVING" : "UNKNOWN");
-  return code == 1 ? 0 : 1;
+  absl::StatusOr<int> code = depth::client::CheckHealth(*channel, Connection());
+  if (!code.ok()) return Fail(code.status());
+  std::printf("%s\n", *code == 1 ? "SERVING" : *code == 2 ? "NOT_SERVING" : "UNKNOWN");
+  return *code == 1 ? 0 : 1;
 }
 
 int Models() {

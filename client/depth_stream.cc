@@ -2,7 +2,11 @@
 
 #include <opencv2/imgcodecs.hpp>
 
+#include <grpcpp/generic/generic_stub.h>
+
+#include <condition_variable>
 #include <fstream>
+#include <mutex>
 #include <sstream>
 #include <thread>
 
@@ -61,6 +65,33 @@ absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ConnectionOptio
 void Prepare(grpc::ClientContext* ctx, const ConnectionOptions& o, std::chrono::milliseconds deadline) {
   if (!o.token.empty()) ctx->AddMetadata("authorization", "Bearer " + o.token);
   if (deadline.count() > 0) ctx->set_deadline(std::chrono::system_clock::now() + deadline);
+}
+
+absl::StatusOr<int> CheckHealth(const std::shared_ptr<grpc::Channel>& channel, const ConnectionOptions& options) {
+  grpc::GenericStub generic(channel);
+  grpc::ClientContext ctx;
+  Prepare(&ctx, options, options.unary_deadline);
+  grpc::Slice empty("");
+  grpc::ByteBuffer request(&empty, 1), response;
+  std::mutex m;
+  std::condition_variable cv;
+  bool done = false;
+  grpc::Status status;
+  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response, [&](grpc::Status s) {
+    std::lock_guard<std::mutex> l(m);
+    status = s;
+    done = true;
+    cv.notify_one();
+  });
+  std::unique_lock<std::mutex> l(m);
+  cv.wait(l, [&] { return done; });
+  if (!status.ok()) return FromGrpc(status);
+  std::vector<grpc::Slice> slices;
+  response.Dump(&slices);
+  std::string bytes;
+  for (auto& sl : slices) bytes += std::string(reinterpret_cast<const char*>(sl.begin()), sl.size());
+  // HealthCheckResponse{status = 1}: tag 0x08, then the enum value.
+  return bytes.size() == 2 && bytes[0] == 0x08 ? static_cast<int>(bytes[1]) : 0;
 }
 
 DepthStream::DepthStream(std::shared_ptr<grpc::Channel> channel, ConnectionOptions options)

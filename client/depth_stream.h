@@ -36,6 +36,10 @@ absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ConnectionOptio
 void Prepare(grpc::ClientContext* ctx, const ConnectionOptions& options, std::chrono::milliseconds deadline);
 absl::Status FromGrpc(const grpc::Status& status);
 
+// grpc.health.v1.Health/Check for the whole server (empty service name), through the generic stub
+// (Debian ships no C++ health stubs): 1 = SERVING, 2 = NOT_SERVING, 0 = unknown.
+absl::StatusOr<int> CheckHealth(const std::shared_ptr<grpc::Channel>& channel, const ConnectionOptions& options);
+
 class DepthStream {
  public:
   DepthStream(std::shared_ptr<grpc::Channel> channel, ConnectionOptions options);

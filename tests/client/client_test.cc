@@ -16,6 +16,7 @@
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
 #include "server/server_runtime.h"
+#include "tests/serving_test_util.h"
 #include "tests/test_data.h"
 
 namespace depth {
@@ -23,21 +24,7 @@ namespace {
 namespace fs = std::filesystem;
 
 void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting) {
-  v1::ModelConfig c;
-  c.set_setting(setting);
-  c.set_variant(v1::RECURRENT);
-  c.set_input_height(64);
-  c.set_input_width(96);
-  c.set_lstm_hidden_channels(8);
-  torch::manual_seed(5);
-  DepthNet net(WithDefaults(c));
-  {
-    torch::NoGradGuard g;
-    net->initial_hidden().uniform_(-0.5, 0.5);
-  }
-  v1::TrainingMetadata meta;
-  meta.set_model_version(name + "-test");
-  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
+  testing_util::WriteTinyModel(dir, name, setting, name + "-test", 5);
 }
 
 class ClientTest : public ::testing::Test {

@@ -24,30 +24,16 @@
 #include "core/model/model_config.h"
 #include "core/serving/batcher.h"
 #include "depth/v1/depth_service.grpc.pb.h"
+#include "client/depth_stream.h"
 #include "server/server_runtime.h"
+#include "tests/serving_test_util.h"
 
 namespace depth {
 namespace {
 namespace fs = std::filesystem;
 
-// A tiny recurrent model with a non-trivial learned initial state, written as <dir>/<name>.ckpt.
 void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version) {
-  v1::ModelConfig c;
-  c.set_setting(setting);
-  c.set_variant(v1::RECURRENT);
-  c.set_input_height(64);
-  c.set_input_width(96);
-  c.set_lstm_hidden_channels(8);
-  torch::manual_seed(3);
-  DepthNet net(WithDefaults(c));
-  {
-    torch::NoGradGuard g;
-    net->initial_hidden().uniform_(-0.5, 0.5);
-    net->initial_cell().uniform_(-0.5, 0.5);
-  }
-  v1::TrainingMetadata meta;
-  meta.set_model_version(version);
-  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
+  testing_util::WriteTinyModel(dir, name, setting, version, 3);
 }
 
 std::string Png(const cv::Mat& rgb) {
@@ -447,28 +433,8 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   // grpc.health.v1.Health/Check with an empty service name: SERVING is field 1 = 1.
   grpc::GenericStub generic(channel_);
   auto health = [&]() -> int {
-    grpc::ClientContext ctx;
-    grpc::ByteBuffer request, response;
-    grpc::Slice empty("");
-    request = grpc::ByteBuffer(&empty, 1);
-    std::mutex m;
-    std::condition_variable cv;
-    bool done = false;
-    grpc::Status status;
-    generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response, [&](grpc::Status s) {
-      std::lock_guard<std::mutex> l(m);
-      status = s;
-      done = true;
-      cv.notify_one();
-    });
-    std::unique_lock<std::mutex> l(m);
-    cv.wait(l, [&] { return done; });
-    if (!status.ok()) return -1;
-    std::vector<grpc::Slice> slices;
-    response.Dump(&slices);
-    std::string bytes;
-    for (auto& s : slices) bytes += std::string(reinterpret_cast<const char*>(s.begin()), s.size());
-    return bytes.size() == 2 && bytes[0] == 0x08 ? bytes[1] : 0;
+    client::ConnectionOptions co;
+    return client::CheckHealth(channel_, co).value_or(-1);
   };
   EXPECT_EQ(health(), 1) << "SERVING";
   {  // Server reflection lists the service: ServerReflectionRequest{list_services: ""} = 0x3a 0x00.

@@ -1,0 +1,36 @@
+// Shared by the server and client tests: a tiny recurrent model with a non-trivial learned initial
+// state, written as <dir>/<name>.ckpt.
+#pragma once
+
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+
+#include <filesystem>
+#include <string>
+
+#include "core/model/checkpoint.h"
+#include "core/model/model_config.h"
+
+namespace depth::testing_util {
+
+inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& name, v1::Setting setting,
+                           const std::string& version, uint64_t seed) {
+  v1::ModelConfig c;
+  c.set_setting(setting);
+  c.set_variant(v1::RECURRENT);
+  c.set_input_height(64);
+  c.set_input_width(96);
+  c.set_lstm_hidden_channels(8);
+  torch::manual_seed(seed);
+  DepthNet net(WithDefaults(c));
+  {
+    torch::NoGradGuard g;
+    net->initial_hidden().uniform_(-0.5, 0.5);
+    net->initial_cell().uniform_(-0.5, 0.5);
+  }
+  v1::TrainingMetadata meta;
+  meta.set_model_version(version);
+  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
+}
+
+}  // namespace depth::testing_util
