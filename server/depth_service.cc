@@ -389,48 +389,42 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
 
   void Respond(const v1::Frame& frame, Session& session, int width, int height, int64_t decode_us,
                const absl::StatusOr<InferenceResult>& r) {
-    {
-      {
-        {
-          if (finished_) return;
-          if (!r.ok()) {
-            in_flight_ = false;
-            return FailLocked(r.status());
-          }
-          {
-            std::lock_guard<std::mutex> s(session.mutex());
-            session.next_frame_index = frame.frame_index() + 1;
-            ++session.frames_processed;
-          }
-          const auto encode_start = std::chrono::steady_clock::now();
-          response_.Clear();
-          v1::DepthFrame* out = response_.mutable_depth();
-          const int out_w = options_.output_width() > 0 ? options_.output_width() : width;
-          const int out_h = options_.output_height() > 0 ? options_.output_height() : height;
-          absl::Status s = service_->Encode(TensorToMap(r->depth), out_w, out_h, options_.format(), out);
-          if (!s.ok()) {
-            in_flight_ = false;
-            return FailLocked(s);
-          }
-          out->set_frame_index(frame.frame_index());
-          out->set_metric(session.model()->metric());
-          out->mutable_timing()->set_queue_us(r->queue_us);
-          out->mutable_timing()->set_decode_us(decode_us);
-          out->mutable_timing()->set_infer_us(r->infer_us);
-          out->mutable_timing()->set_batch_size(r->batch_size);
-          out->mutable_timing()->set_encode_us(MicrosSince(encode_start));
-          for (int64_t d : dropped_) out->add_dropped_frame_indices(d);
-          dropped_.clear();
-          {
-            std::lock_guard<std::mutex> s(session.mutex());
-            session.last_response = out->SerializeAsString();
-            session.last_answered_index = frame.frame_index();
-          }
-          wrote_depth_ = true;
-          StartWriteLocked();
-        }
-      }
+    if (finished_) return;
+    if (!r.ok()) {
+      in_flight_ = false;
+      return FailLocked(r.status());
     }
+    {
+      std::lock_guard<std::mutex> s(session.mutex());
+      session.next_frame_index = frame.frame_index() + 1;
+      ++session.frames_processed;
+    }
+    const auto encode_start = std::chrono::steady_clock::now();
+    response_.Clear();
+    v1::DepthFrame* out = response_.mutable_depth();
+    const int out_w = options_.output_width() > 0 ? options_.output_width() : width;
+    const int out_h = options_.output_height() > 0 ? options_.output_height() : height;
+    absl::Status s = service_->Encode(TensorToMap(r->depth), out_w, out_h, options_.format(), out);
+    if (!s.ok()) {
+      in_flight_ = false;
+      return FailLocked(s);
+    }
+    out->set_frame_index(frame.frame_index());
+    out->set_metric(session.model()->metric());
+    out->mutable_timing()->set_queue_us(r->queue_us);
+    out->mutable_timing()->set_decode_us(decode_us);
+    out->mutable_timing()->set_infer_us(r->infer_us);
+    out->mutable_timing()->set_batch_size(r->batch_size);
+    out->mutable_timing()->set_encode_us(MicrosSince(encode_start));
+    for (int64_t d : dropped_) out->add_dropped_frame_indices(d);
+    dropped_.clear();
+    {
+      std::lock_guard<std::mutex> s(session.mutex());
+      session.last_response = out->SerializeAsString();
+      session.last_answered_index = frame.frame_index();
+    }
+    wrote_depth_ = true;
+    StartWriteLocked();
   }
 
   DepthServiceImpl* service_;
