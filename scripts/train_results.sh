@@ -10,7 +10,7 @@ settings=("$@")
 [ ${#settings[@]} -eq 0 ] && settings=(supervised selfsup completion)
 mkdir -p out/train out/eval
 for s in "${settings[@]}"; do
-  for v in image recurrent; do
+  for v in recurrent image; do
     if [ ! -f "out/train/${s}_${v}/final.ckpt" ]; then
       /usr/bin/time -f "%e s wall" "$BUILD/tools/depth_trainer" --config="configs/${s}_${v}.textproto" \
         2>&1 | tr '\r' '\n' | grep -v '^\[stage' | tee "out/train/${s}_${v}.log"

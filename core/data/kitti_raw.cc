@@ -80,6 +80,75 @@ cv::Matx44d KittiCalibration::VeloToRectifiedCamera() const {
   return rect * velo_to_cam;
 }
 
+cv::Matx44d KittiCalibration::VeloToCamera02() const {
+  // P_rect_02 = K [I | t]: t = K^-1 p4 with K upper triangular.
+  const double fx = p_rect_02(0, 0), s = p_rect_02(0, 1), cx = p_rect_02(0, 2);
+  const double fy = p_rect_02(1, 1), cy = p_rect_02(1, 2);
+  const double tz = p_rect_02(2, 3);
+  const double ty = (p_rect_02(1, 3) - cy * tz) / fy;
+  const double tx = (p_rect_02(0, 3) - s * ty - cx * tz) / fx;
+  cv::Matx44d shift = cv::Matx44d::eye();
+  shift(0, 3) = tx;
+  shift(1, 3) = ty;
+  shift(2, 3) = tz;
+  return shift * VeloToRectifiedCamera();
+}
+
+absl::StatusOr<OxtsRecord> ReadOxtsRecord(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) return absl::NotFoundError(absl::StrCat("cannot open OXTS file ", path));
+  std::string line;
+  std::getline(in, line);
+  std::vector<double> v;
+  for (absl::string_view token : absl::StrSplit(line, ' ', absl::SkipWhitespace())) {
+    double x = 0;
+    if (!absl::SimpleAtod(token, &x) || !std::isfinite(x)) {
+      return absl::InvalidArgumentError(absl::StrCat(path, ": malformed number '", token, "'"));
+    }
+    v.push_back(x);
+    if (v.size() == 6) break;
+  }
+  if (v.size() < 6) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": ", v.size(), " numbers, expected the 30 OXTS fields"));
+  }
+  if (std::abs(v[0]) > 90 || std::abs(v[1]) > 180) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": latitude/longitude out of range"));
+  }
+  return OxtsRecord{v[0], v[1], v[2], v[3], v[4], v[5]};
+}
+
+cv::Matx44d OxtsImuToWorld(const OxtsRecord& r, double mercator_scale) {
+  constexpr double kEarthRadiusM = 6378137.0;
+  const double tx = mercator_scale * r.lon_deg * M_PI * kEarthRadiusM / 180.0;
+  const double ty = mercator_scale * kEarthRadiusM * std::log(std::tan((90.0 + r.lat_deg) * M_PI / 360.0));
+  const double cr = std::cos(r.roll_rad), sr = std::sin(r.roll_rad);
+  const double cp = std::cos(r.pitch_rad), sp = std::sin(r.pitch_rad);
+  const double cy = std::cos(r.yaw_rad), sy = std::sin(r.yaw_rad);
+  const cv::Matx33d rx(1, 0, 0, 0, cr, -sr, 0, sr, cr);
+  const cv::Matx33d ry(cp, 0, sp, 0, 1, 0, -sp, 0, cp);
+  const cv::Matx33d rz(cy, -sy, 0, sy, cy, 0, 0, 0, 1);
+  const cv::Matx33d rot = rz * ry * rx;
+  cv::Matx44d m = cv::Matx44d::eye();
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) m(i, j) = rot(i, j);
+  m(0, 3) = tx;
+  m(1, 3) = ty;
+  m(2, 3) = r.alt_m;
+  return m;
+}
+
+std::vector<cv::Matx44d> OxtsCameraPoses(const std::vector<OxtsRecord>& records, const KittiCalibration& calib) {
+  std::vector<cv::Matx44d> poses;
+  if (records.empty()) return poses;
+  const double scale = std::cos(records.front().lat_deg * M_PI / 180.0);
+  const cv::Matx44d imu_to_cam = calib.VeloToCamera02() * calib.imu_to_velo.value_or(cv::Matx44d::eye());
+  const cv::Matx44d cam_to_imu = imu_to_cam.inv();
+  // World = camera 02 at the first record: cam_i -> imu_i -> oxts world -> imu_0 -> cam_0.
+  const cv::Matx44d oxts_to_cam0 = imu_to_cam * OxtsImuToWorld(records.front(), scale).inv();
+  for (const OxtsRecord& r : records) poses.push_back(oxts_to_cam0 * OxtsImuToWorld(r, scale) * cam_to_imu);
+  return poses;
+}
+
 cv::Matx34d KittiCalibration::VeloToImage() const { return p_rect_02 * VeloToRectifiedCamera(); }
 
 CameraIntrinsics KittiCalibration::Camera(int image_width, int image_height) const {
@@ -94,7 +163,8 @@ CameraIntrinsics KittiCalibration::Camera(int image_width, int image_height) con
 }
 
 absl::StatusOr<KittiCalibration> ReadKittiCalibration(const std::string& cam_to_cam_path,
-                                                      const std::string& velo_to_cam_path) {
+                                                      const std::string& velo_to_cam_path,
+                                                      const std::string& imu_to_velo_path) {
   DEPTH_ASSIGN_OR_RETURN(const KeyValues cam, ReadKeyValueFile(cam_to_cam_path));
   DEPTH_ASSIGN_OR_RETURN(const KeyValues velo, ReadKeyValueFile(velo_to_cam_path));
   KittiCalibration calib;
@@ -114,6 +184,15 @@ absl::StatusOr<KittiCalibration> ReadKittiCalibration(const std::string& cam_to_
     DEPTH_ASSIGN_OR_RETURN(const std::vector<double> s, ParseNumbers(cam, "S_rect_02", 2, cam_to_cam_path));
     calib.width = static_cast<int>(std::lround(s[0]));
     calib.height = static_cast<int>(std::lround(s[1]));
+  }
+  if (!imu_to_velo_path.empty() && fs::exists(imu_to_velo_path)) {
+    DEPTH_ASSIGN_OR_RETURN(const KeyValues imu, ReadKeyValueFile(imu_to_velo_path));
+    DEPTH_ASSIGN_OR_RETURN(const std::vector<double> ri, ParseNumbers(imu, "R", 9, imu_to_velo_path));
+    DEPTH_ASSIGN_OR_RETURN(const std::vector<double> ti, ParseNumbers(imu, "T", 3, imu_to_velo_path));
+    cv::Matx44d m = cv::Matx44d::eye();
+    for (int i = 0; i < 9; ++i) m(i / 3, i % 3) = ri[i];
+    for (int i = 0; i < 3; ++i) m(i, 3) = ti[i];
+    calib.imu_to_velo = m;
   }
   return calib;
 }
@@ -267,7 +346,8 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
   drive->options_ = options;
   const fs::path date_dir = fs::absolute(dir).lexically_normal().parent_path();
   DEPTH_ASSIGN_OR_RETURN(drive->calib_, ReadKittiCalibration((date_dir / "calib_cam_to_cam.txt").string(),
-                                                            (date_dir / "calib_velo_to_cam.txt").string()));
+                                                            (date_dir / "calib_velo_to_cam.txt").string(),
+                                                            (date_dir / "calib_imu_to_velo.txt").string()));
   drive->has_lidar_ = options.load_lidar && fs::is_directory(dir / "velodyne_points" / "data");
   drive->has_dense_depth_ = fs::is_directory(dir / "dense_depth" / "data");
 
@@ -296,6 +376,15 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
       poses[i] = m;
     }
   }
+  const bool use_oxts = !fs::exists(dir / "poses.txt") && fs::is_directory(dir / "oxts" / "data");
+  if (use_oxts && !drive->calib_.imu_to_velo) {
+    const std::string problem = absl::StrCat(drive_dir, " has oxts/ but ", (date_dir / "calib_imu_to_velo.txt").string(),
+                                             " is missing: the camera cannot be placed on the IMU trajectory");
+    if (!options.skip_invalid_frames) return absl::NotFoundError(problem);
+    std::cerr << "warning: " << problem << "; frames have no poses\n";
+  }
+  std::vector<std::optional<OxtsRecord>> oxts(stems.size());
+  std::vector<OxtsRecord> kept_oxts;  // of the frames kept, in order
 
   for (size_t i = 0; i < stems.size(); ++i) {
     std::string problem;
@@ -306,6 +395,11 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
       if (ec) problem = absl::StrCat("missing Velodyne scan ", scan.string());
       else if (size == 0) problem = absl::StrCat("Velodyne scan ", scan.string(), " is empty");
       else if (size % sizeof(LidarPoint) != 0) problem = absl::StrCat("Velodyne scan ", scan.string(), " has ", size, " bytes, not a whole number of 16-byte records");
+    }
+    if (use_oxts && drive->calib_.imu_to_velo && problem.empty()) {
+      absl::StatusOr<OxtsRecord> record = ReadOxtsRecord((dir / "oxts" / "data" / (stems[i] + ".txt")).string());
+      if (record.ok()) oxts[i] = *record;
+      else problem = std::string(record.status().message());
     }
     if (drive->has_dense_depth_ && !fs::exists(dir / "dense_depth" / "data" / (stems[i] + ".png"))) {
       problem = absl::StrCat("missing dense depth ", (dir / "dense_depth" / "data" / (stems[i] + ".png")).string());
@@ -318,8 +412,13 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
     drive->stems_.push_back(stems[i]);
     drive->timestamps_.push_back(stamps.empty() ? 0.1 * static_cast<double>(i) : stamps[i] - stamps[0]);
     drive->poses_.push_back(poses[i]);
+    if (oxts[i]) kept_oxts.push_back(*oxts[i]);
   }
   if (drive->stems_.empty()) return absl::DataLossError(absl::StrCat(drive_dir, ": no usable frames"));
+  if (!kept_oxts.empty()) {
+    const std::vector<cv::Matx44d> camera_poses = OxtsCameraPoses(kept_oxts, drive->calib_);
+    for (size_t i = 0; i < camera_poses.size(); ++i) drive->poses_[i] = camera_poses[i];
+  }
   return drive;
 }
 

@@ -8,6 +8,7 @@
 #include <opencv2/core.hpp>
 
 #include <cstdint>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -25,20 +26,44 @@ struct KittiCalibration {
   cv::Matx34d p_rect_02;    // rectified projection of the left colour camera
   cv::Matx33d r_rect_00;    // rectifying rotation of the reference camera
   cv::Matx44d velo_to_cam;  // Velodyne -> reference camera
+  std::optional<cv::Matx44d> imu_to_velo;  // GPS/IMU -> Velodyne, from calib_imu_to_velo.txt when present
   int width = 0, height = 0;  // S_rect_02 (rectified image size), 0 when absent
 
   // P_rect_02 * R_rect_00 * velo_to_cam: Velodyne point -> homogeneous pixel.
   cv::Matx34d VeloToImage() const;
   // Velodyne -> rectified camera 02 coordinates (metres, x right, y down, z forward).
   cv::Matx44d VeloToRectifiedCamera() const;
+  // Velodyne -> camera 02 itself: the rectified frame moved to camera 02's optical centre (the
+  // translation K^-1 P_rect_02[:, 3]), for poses.
+  cv::Matx44d VeloToCamera02() const;
   // The intrinsics of P_rect_02 for a width x height image.
   CameraIntrinsics Camera(int image_width, int image_height) const;
 };
 
-// Parses calib_cam_to_cam.txt and calib_velo_to_cam.txt. Takes the keys it needs and ignores the
+// One OXTS (GPS/IMU) record of a KITTI raw drive, oxts/data/<frame>.txt: the first six of its 30
+// fields (the rest are velocities, accelerations and fix quality).
+struct OxtsRecord {
+  double lat_deg = 0, lon_deg = 0, alt_m = 0;
+  double roll_rad = 0, pitch_rad = 0, yaw_rad = 0;
+};
+
+// Reads one OXTS file; a missing file, fewer than six numbers or a non-number is an error naming it.
+absl::StatusOr<OxtsRecord> ReadOxtsRecord(const std::string& path);
+
+// The IMU-to-world pose of a record as the KITTI devkit defines it: a Mercator projection with scale
+// cos(lat0) of the drive's first record (x east, y north, z up, metres), rotation Rz(yaw) Ry(pitch)
+// Rx(roll).
+cv::Matx44d OxtsImuToWorld(const OxtsRecord& record, double mercator_scale);
+
+// Camera-02-to-world poses from a drive's OXTS records, world = camera 02 at the first record.
+std::vector<cv::Matx44d> OxtsCameraPoses(const std::vector<OxtsRecord>& records, const KittiCalibration& calib);
+
+// Parses calib_cam_to_cam.txt and calib_velo_to_cam.txt, and calib_imu_to_velo.txt when
+// `imu_to_velo_path` names an existing file. Takes the keys it needs and ignores the
 // rest; a missing key or a malformed line is an error naming the file and the key.
 absl::StatusOr<KittiCalibration> ReadKittiCalibration(const std::string& cam_to_cam_path,
-                                                      const std::string& velo_to_cam_path);
+                                                      const std::string& velo_to_cam_path,
+                                                      const std::string& imu_to_velo_path = "");
 
 // Writes the two calibration files for a synthetic camera: R_rect_00 = I, P_rect_02 = K [I | 0].
 absl::Status WriteKittiCalibration(const std::string& date_dir, const CameraIntrinsics& camera,
@@ -83,7 +108,9 @@ struct KittiDriveOptions {
 };
 
 // A drive as a SequenceSource. Frame rgb at native resolution; depth is the dense ground-truth folder
-// when present (synthetic drives), otherwise Monodepth2 ground truth from the scan.
+// when present (synthetic drives), otherwise Monodepth2 ground truth from the scan. camera_to_world
+// comes from poses.txt (KITTI odometry format) when present, else from oxts/data/*.txt with
+// calib_imu_to_velo.txt; timestamps from image_02/timestamps.txt, else 10 Hz.
 class KittiDrive final : public SequenceSource {
  public:
   static absl::StatusOr<std::unique_ptr<KittiDrive>> Open(const std::string& drive_dir,
@@ -109,7 +136,7 @@ class KittiDrive final : public SequenceSource {
   KittiCalibration calib_;
   std::vector<std::string> stems_;  // file names without extension, in temporal order
   std::vector<double> timestamps_;  // seconds from the first frame
-  std::vector<std::optional<cv::Matx44d>> poses_;  // camera-to-world, from poses.txt when present
+  std::vector<std::optional<cv::Matx44d>> poses_;  // camera-to-world, from poses.txt or oxts/ when present
   bool has_lidar_ = false, has_dense_depth_ = false;
 };
 

@@ -14,8 +14,9 @@ torch::Tensor BerHuLoss(const torch::Tensor& predicted, const torch::Tensor& tar
   return torch::where(r <= c, r, quadratic).mean();
 }
 
-double SparseBerHuWeight(int64_t iteration) {
-  return 1e-2 * std::min(1.0, 1e-3 * static_cast<double>(std::max<int64_t>(iteration, 0)));
+double SparseBerHuWeight(int64_t iteration, int64_t ramp_steps) {
+  const double ramp = static_cast<double>(std::max<int64_t>(ramp_steps, 1));
+  return 1e-2 * std::min(1.0, static_cast<double>(std::max<int64_t>(iteration, 0)) / ramp);
 }
 
 }  // namespace depth

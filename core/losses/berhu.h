@@ -14,7 +14,7 @@ namespace depth {
 torch::Tensor BerHuLoss(const torch::Tensor& predicted, const torch::Tensor& target, const torch::Tensor& mask);
 
 // The sparse-term weight of completion, ramped up so the network does not learn the identity on
-// the few input points: lambda(i) = 1e-2 * min(1, 1e-3 * i).
-double SparseBerHuWeight(int64_t iteration);
+// the few input points: lambda(i) = 1e-2 * min(1, i / ramp_steps); the paper ramps over 1000 iterations.
+double SparseBerHuWeight(int64_t iteration, int64_t ramp_steps = 1000);
 
 }  // namespace depth

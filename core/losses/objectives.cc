@@ -72,7 +72,7 @@ LossBreakdown CompletionLoss(const std::vector<torch::Tensor>& disparities, cons
                              const torch::Tensor& sparse_depth, int64_t iteration, const LossOptions& options) {
   LossBreakdown out = SelfSupervisedLoss(disparities, batch, options);
   out.sparse_berhu = MultiScaleBerHu(disparities, sparse_depth, options);
-  out.sparse_weight = SparseBerHuWeight(iteration);
+  out.sparse_weight = SparseBerHuWeight(iteration, options.sparse_ramp_steps);
   out.total = out.total + out.sparse_weight * out.sparse_berhu;
   return out;
 }

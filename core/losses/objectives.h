@@ -20,6 +20,7 @@ struct LossOptions {
   bool automask = true;             // Monodepth2's auto-masking (mu)
   double min_depth = 0.1;           // disparity-to-depth range, metres
   double max_depth = 100.0;
+  int64_t sparse_ramp_steps = 1000;  // completion: lambda reaches 1e-2 after this many iterations
 };
 
 // What the loss functions return: the total to backpropagate and each term for logging.

@@ -58,6 +58,7 @@ v1::TrainingConfig WithDefaults(v1::TrainingConfig c) {
   if (c.sparse_pattern().empty() && c.model().setting() == v1::COMPLETION) c.set_sparse_pattern("lines8");
   if (c.smoothness_weight() == 0) c.set_smoothness_weight(1e-3);
   if (c.ssim_weight() == 0) c.set_ssim_weight(0.85);
+  if (c.sparse_ramp_steps() == 0) c.set_sparse_ramp_steps(1000);
   if (c.log_every() == 0) c.set_log_every(1);
   if (c.seed() == 0) c.set_seed(1);
   if (c.device().empty()) c.set_device("cpu");
@@ -99,6 +100,7 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
   if (c.stage2_epochs() > 0 && c.model().variant() != v1::RECURRENT) {
     return absl::InvalidArgumentError("stage2_epochs applies to recurrent models only");
   }
+  if (c.sparse_ramp_steps() < 0) return absl::InvalidArgumentError("sparse_ramp_steps must be >= 0");
   if (c.subsequence_length() < 1) return absl::InvalidArgumentError("subsequence_length must be >= 1");
   if (!(c.learning_rate() > 0)) return absl::InvalidArgumentError("learning_rate must be > 0");
   if (c.out_dir().empty()) return absl::InvalidArgumentError("out_dir is required");

@@ -49,6 +49,8 @@ TEST(BerHu, SparseWeightRampsLinearlyOverTheFirstThousandIterations) {
   EXPECT_DOUBLE_EQ(SparseBerHuWeight(500), 5e-3);
   EXPECT_DOUBLE_EQ(SparseBerHuWeight(1000), 1e-2);
   EXPECT_DOUBLE_EQ(SparseBerHuWeight(100000), 1e-2);
+  EXPECT_DOUBLE_EQ(SparseBerHuWeight(50, 100), 5e-3);
+  EXPECT_DOUBLE_EQ(SparseBerHuWeight(200, 100), 1e-2);
 }
 
 TEST(AutoMask, StaticPixelsAreMaskedOut) {

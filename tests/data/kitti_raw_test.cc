@@ -2,6 +2,7 @@
 
 #include <opencv2/imgcodecs.hpp>
 
+#include <cmath>
 #include <filesystem>
 #include <fstream>
 #include <set>
@@ -215,6 +216,94 @@ TEST_F(BrokenDrive, MalformedCalibrationLineFailsNamingFileAndKey) {
   d = KittiDrive::Open(drive_.string());
   ASSERT_FALSE(d.ok());
   EXPECT_NE(d.status().message().find("missing key 'T'"), std::string::npos) << d.status();
+}
+
+// OXTS fixture: the shared drive ships no oxts/, so the test writes records for a known motion
+// (IMU/Velodyne calibration: the published 2011_09_26 values).
+class OxtsDrive : public BrokenDrive {
+ protected:
+  void SetUp() override {
+    BrokenDrive::SetUp();
+    std::ofstream(root_ / "2011_09_26" / "calib_imu_to_velo.txt")
+        << "calib_time: 25-May-2012 16:47:16\n"
+        << "R: 9.999976e-01 7.553071e-04 -2.035826e-03 -7.854027e-04 9.998898e-01 -1.482298e-02 "
+           "2.024406e-03 1.482454e-02 9.998881e-01\n"
+        << "T: -8.086759e-01 3.195559e-01 -7.997231e-01\n";
+    fs::create_directories(drive_ / "oxts" / "data");
+  }
+  // Writes a record with the 30 fields of the format (the 24 after the pose are irrelevant here).
+  void WriteOxts(const char* stem, double lat, double lon, double alt, double yaw) {
+    std::ofstream out(drive_ / "oxts" / "data" / (std::string(stem) + ".txt"));
+    out.precision(15);
+    out << lat << " " << lon << " " << alt << " 0 0 " << yaw;
+    for (int i = 6; i < 30; ++i) out << " 0";
+    out << "\n";
+  }
+  static constexpr double kLat = 49.011, kLon = 8.4237;
+  // Degrees of longitude that are `metres` east at kLat (Mercator with scale cos(lat0)).
+  static double EastDeg(double metres) { return metres * 180.0 / (M_PI * 6378137.0 * std::cos(kLat * M_PI / 180.0)); }
+};
+
+TEST_F(OxtsDrive, DrivingForwardMovesTheCameraAlongItsOpticalAxis) {
+  WriteOxts("0000000000", kLat, kLon, 110.0, 0.0);             // heading east
+  WriteOxts("0000000001", kLat, kLon + EastDeg(1.0), 110.0, 0.0);  // 1 m further east
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_TRUE(d.ok()) << d.status();
+  absl::StatusOr<Frame> f0 = (*d)->LoadFrame(0), f1 = (*d)->LoadFrame(1);
+  ASSERT_TRUE(f0.ok() && f1.ok());
+  ASSERT_TRUE(f0->camera_to_world && f1->camera_to_world);
+  const cv::Matx44d p0 = *f0->camera_to_world, p1 = *f1->camera_to_world;
+  EXPECT_LT(cv::norm(p0 - cv::Matx44d::eye()), 1e-9);  // world = camera 02 at the first frame
+  // Camera: x right, y down, z forward. The mounting is within a degree of level, so 1 m forward
+  // along the IMU's x axis is ~(0, 0, 1) in camera coordinates.
+  EXPECT_NEAR(p1(0, 3), 0.0, 0.03);
+  EXPECT_NEAR(p1(1, 3), 0.0, 0.03);
+  EXPECT_NEAR(p1(2, 3), 1.0, 0.01);
+  for (int i = 0; i < 3; ++i) EXPECT_NEAR(p1(i, i), 1.0, 1e-6);  // no rotation
+}
+
+TEST_F(OxtsDrive, TurningLeftRotatesTheCameraAboutItsVerticalAxis) {
+  WriteOxts("0000000000", kLat, kLon, 110.0, 0.0);
+  WriteOxts("0000000001", kLat, kLon, 110.0, M_PI / 2);  // now heading north: turned left in place
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_TRUE(d.ok()) << d.status();
+  absl::StatusOr<Frame> f1 = (*d)->LoadFrame(1);
+  ASSERT_TRUE(f1.ok() && f1->camera_to_world);
+  const cv::Matx44d p = *f1->camera_to_world;
+  // The camera's forward axis now points to the first frame's left (-x); its down axis stays down.
+  EXPECT_NEAR(p(0, 2), -1.0, 0.03);
+  EXPECT_NEAR(p(1, 1), 1.0, 0.03);
+  // The IMU turned in place, so the camera swung about it: the IMU's origin (fixed in camera
+  // coordinates by the calibration, about 1.1 m behind the camera) is where it was.
+  const KittiCalibration& calib = (*d)->calibration();
+  ASSERT_TRUE(calib.imu_to_velo.has_value());
+  const cv::Vec4d imu_in_camera = calib.VeloToCamera02() * (*calib.imu_to_velo) * cv::Vec4d(0, 0, 0, 1);
+  EXPECT_GT(cv::norm(cv::Vec3d(imu_in_camera[0], imu_in_camera[1], imu_in_camera[2])), 0.9);
+  const cv::Vec4d imu_now = p * imu_in_camera;
+  for (int i = 0; i < 3; ++i) EXPECT_NEAR(imu_now[i], imu_in_camera[i], 1e-6);
+  EXPECT_GT(std::hypot(p(0, 3), p(2, 3)), 1.0);  // so the camera itself moved
+}
+
+TEST_F(OxtsDrive, BadRecordsAndMissingCalibrationFailNamingTheFile) {
+  WriteOxts("0000000000", kLat, kLon, 110.0, 0.0);
+  std::ofstream(drive_ / "oxts" / "data" / "0000000001.txt") << "49.0 8.4 nan-ish 0 0\n";
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("0000000001.txt"), std::string::npos) << d.status();
+  KittiDriveOptions skip;
+  skip.skip_invalid_frames = true;
+  d = KittiDrive::Open(drive_.string(), skip);
+  ASSERT_TRUE(d.ok()) << d.status();
+  EXPECT_EQ((*d)->num_frames(), 1);
+  fs::remove(drive_ / "oxts" / "data" / "0000000001.txt");
+  d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("cannot open OXTS file"), std::string::npos) << d.status();
+  WriteOxts("0000000001", kLat, kLon, 110.0, 0.0);
+  fs::remove(root_ / "2011_09_26" / "calib_imu_to_velo.txt");
+  d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("calib_imu_to_velo.txt"), std::string::npos) << d.status();
 }
 
 TEST(DepthPng, RoundTripsToKittiPrecision) {
