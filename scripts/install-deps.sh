@@ -18,7 +18,7 @@ PACKAGES=(
   # Test-time certificates for the TLS tests.
   openssl
   # The Python example client and its test.
-  python3-grpcio python3-protobuf
+  python3-grpcio python3-protobuf python3-opencv
 )
 
 missing=()

@@ -31,5 +31,5 @@ target_link_libraries(client_test PRIVATE depth::server depth::client)
 target_compile_definitions(client_test PRIVATE DEPTH_CLIENT_BINARY="$<TARGET_FILE:depth_client>")
 add_dependencies(client_test depth_client)
 add_test(NAME python_client_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/client/python_client_test.sh"
-         "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}")
+         "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}" "${PROJECT_SOURCE_DIR}/../shared/data")
 set_tests_properties(python_client_test PROPERTIES TIMEOUT 300)

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The Python example client against a spawned depth_server with an untrained tiny model.
-# Args: BUILD_DIR SOURCE_DIR
+# Args: BUILD_DIR SOURCE_DIR [SHARED_DATA_DIR]
 set -euo pipefail
-build=$1 src=$2
+build=$1 src=$2 shared=${3:-${DEPTH_SHARED_DATA:-$2/../shared/data}}
 tmp=$(mktemp -d)
 server=""
 trap '[ -n "$server" ] && kill $server 2>/dev/null; rm -rf "$tmp"' EXIT
@@ -18,12 +18,27 @@ for _ in $(seq 100); do
   sleep 0.1
 done
 [ -n "$port" ] || { echo "server did not start:"; cat "$tmp/server.log"; exit 1; }
-PYTHONPATH="$build/python" /usr/bin/python3 "$src/client/python/stream_frames.py" --server="127.0.0.1:$port" \
+PYTHONPATH="$build/python" /usr/bin/python3 "$src/client/python/stream_depth.py" --server="127.0.0.1:$port" \
   --input="$tmp/syn/synthetic/synthetic_drive_seed0001_sync/image_02/data" --out="$tmp/depth"
 n=$(ls "$tmp/depth" | wc -l)
-[ "$n" -eq 5 ] || { echo "expected 5 depth PNGs, got $n"; exit 1; }
+[ "$n" -eq 5 ] || { echo "expected 5 depth PNGs from the folder, got $n"; exit 1; }
+# A video file: the real dashcam clip, first 12 frames, one depth PNG each.
+PYTHONPATH="$build/python" /usr/bin/python3 "$src/client/python/stream_depth.py" --server="127.0.0.1:$port" \
+  --input="$shared/video/solidWhiteRight.mp4" --max_frames=12 --out="$tmp/video_depth"
+nv=$(ls "$tmp/video_depth"/*.png | wc -l)
+[ "$nv" -eq 12 ] || { echo "expected 12 depth PNGs from the video, got $nv"; exit 1; }
+/usr/bin/python3 - "$tmp/video_depth/000011.png" <<'PY'
+import sys, cv2
+d = cv2.imread(sys.argv[1], cv2.IMREAD_ANYDEPTH)
+assert d is not None and d.dtype.name == "uint16" and d.shape == (540, 960), (None if d is None else (d.dtype, d.shape))
+assert (d > 0).mean() > 0.5, "depth PNG is mostly invalid"
+PY
 # Bad input is reported, not a crash.
-if PYTHONPATH="$build/python" /usr/bin/python3 "$src/client/python/stream_frames.py" --server="127.0.0.1:$port" \
+if PYTHONPATH="$build/python" /usr/bin/python3 "$src/client/python/stream_depth.py" --server="127.0.0.1:$port" \
   --input=/nonexistent --out="$tmp/x" 2> "$tmp/err.txt"; then echo "expected a usage error"; exit 1; fi
-grep -q "is not a directory" "$tmp/err.txt"
-echo "python client: OK ($n frames)"
+grep -q "neither a video file nor a directory" "$tmp/err.txt"
+echo "not a video" > "$tmp/fake.mp4"
+if PYTHONPATH="$build/python" /usr/bin/python3 "$src/client/python/stream_depth.py" --server="127.0.0.1:$port" \
+  --input="$tmp/fake.mp4" --out="$tmp/x" 2> "$tmp/err.txt"; then echo "expected a usage error"; exit 1; fi
+grep -q "cannot read it as a video" "$tmp/err.txt"
+echo "python client: OK ($n folder frames, $nv video frames)"
