@@ -4,7 +4,7 @@ BUILD_DIR ?= build
 BUILD_TYPE ?= Release
 JOBS ?= $(shell nproc)
 
-.PHONY: all deps configure build test clean
+.PHONY: all deps configure build test demo clean
 
 all: build
 
@@ -21,6 +21,11 @@ build: deps configure
 
 test: build
 	cd $(BUILD_DIR) && ctest --output-on-failure -j 1
+
+# Starts the server with the shipped models, streams a clip (VIDEO=path or KITTI=drive to choose),
+# writes out/demo and stops the server.
+demo: build
+	VIDEO="$(VIDEO)" KITTI="$(KITTI)" bash scripts/demo.sh
 
 clean:
 	rm -rf $(BUILD_DIR)

@@ -19,6 +19,7 @@ ABSL_FLAG(std::string, model_dir, "", "Override model directory");
 ABSL_FLAG(std::string, state_dir, "", "Override state directory");
 ABSL_FLAG(int, threads, -1, "Override LibTorch intra-op threads");
 ABSL_FLAG(int, max_batch, 0, "Override max_batch");
+ABSL_FLAG(std::string, metrics_listen, "", "Override metrics_listen (host:port, or 'off')");
 
 namespace {
 volatile std::sig_atomic_t g_stop = 0;
@@ -41,6 +42,9 @@ int main(int argc, char** argv) {
   if (!absl::GetFlag(FLAGS_model_dir).empty()) config.set_model_dir(absl::GetFlag(FLAGS_model_dir));
   if (!absl::GetFlag(FLAGS_state_dir).empty()) config.set_state_dir(absl::GetFlag(FLAGS_state_dir));
   if (absl::GetFlag(FLAGS_threads) >= 0) config.set_threads(absl::GetFlag(FLAGS_threads));
+  if (const std::string m = absl::GetFlag(FLAGS_metrics_listen); !m.empty()) {
+    config.set_metrics_listen(m == "off" ? "" : m);
+  }
   if (absl::GetFlag(FLAGS_max_batch) > 0) config.set_max_batch(absl::GetFlag(FLAGS_max_batch));
   config = depth::server::WithDefaults(config);
   if (absl::Status s = depth::server::ValidateServerConfig(config); !s.ok()) {

@@ -2,7 +2,9 @@
 // flags or read from a checkpoint.
 //   depth_model_info --setting=self_supervised --variant=recurrent --height=192 --width=640
 //   depth_model_info --checkpoint=models/selfsup.ckpt
+//   depth_model_info --checkpoint=out/train/x/final.ckpt --export_serving=deploy/models/x.ckpt --precision=int8
 #include <cstdio>
+#include <filesystem>
 #include <string>
 
 #include "absl/flags/flag.h"
@@ -26,6 +28,11 @@ ABSL_FLAG(std::string, write_initialised, "",
           "Also write the freshly initialised (untrained) model built from flags to this checkpoint path "
           "(for smoke tests of the serving path; its depth is meaningless)");
 ABSL_FLAG(uint64_t, seed, 0, "Initialisation seed for --write_initialised");
+ABSL_FLAG(std::string, export_serving, "",
+          "With --checkpoint: write the depth network alone (no pose network, no optimizer state) here, "
+          "for depth_server");
+ABSL_FLAG(std::string, model_version, "", "--export_serving: set this model version (default: keep the checkpoint's)");
+ABSL_FLAG(std::string, precision, "int8", "--export_serving storage: float32 | float16 | int8");
 
 namespace {
 
@@ -37,7 +44,45 @@ void PrintRow(const char* name, int64_t params, int64_t macs) {
   }
 }
 
+// Rewrites a training checkpoint as a serving one: the depth network (with its learned initial state)
+// at the chosen storage precision, with the training metadata kept.
+int ExportServing(const std::string& in, const std::string& out) {
+  const std::string p = absl::GetFlag(FLAGS_precision);
+  depth::CheckpointWriteOptions options;
+  if (p == "float32") options.precision = depth::StoragePrecision::kFloat32;
+  else if (p == "float16") options.precision = depth::StoragePrecision::kFloat16;
+  else if (p == "int8") options.precision = depth::StoragePrecision::kInt8;
+  else {
+    std::fprintf(stderr, "depth_model_info: --precision '%s' (expected float32, float16 or int8)\n", p.c_str());
+    return 2;
+  }
+  absl::StatusOr<depth::LoadedCheckpoint> loaded = depth::LoadCheckpoint(in);
+  if (!loaded.ok()) {
+    std::fprintf(stderr, "depth_model_info: %s\n", std::string(loaded.status().message()).c_str());
+    return 1;
+  }
+  depth::v1::TrainingMetadata meta = loaded->header.training();
+  if (!absl::GetFlag(FLAGS_model_version).empty()) meta.set_model_version(absl::GetFlag(FLAGS_model_version));
+  (*meta.mutable_notes())["storage_precision"] = p;
+  (*meta.mutable_notes())["exported_from"] = in;
+  if (absl::Status s = depth::SaveCheckpoint(out, loaded->net, meta, options); !s.ok()) {
+    std::fprintf(stderr, "depth_model_info: %s\n", std::string(s.message()).c_str());
+    return 1;
+  }
+  std::printf("wrote %s (%s, %.1f MB; from %s, %.1f MB)\n", out.c_str(), p.c_str(),
+              static_cast<double>(std::filesystem::file_size(out)) / 1e6, in.c_str(),
+              static_cast<double>(std::filesystem::file_size(in)) / 1e6);
+  return 0;
+}
+
 int Run() {
+  if (const std::string out = absl::GetFlag(FLAGS_export_serving); !out.empty()) {
+    if (absl::GetFlag(FLAGS_checkpoint).empty()) {
+      std::fprintf(stderr, "depth_model_info: --export_serving needs --checkpoint\n");
+      return 2;
+    }
+    if (int rc = ExportServing(absl::GetFlag(FLAGS_checkpoint), out); rc != 0) return rc;
+  }
   depth::v1::ModelConfig config;
   std::string source = "flags";
   if (const std::string path = absl::GetFlag(FLAGS_checkpoint); !path.empty()) {

@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# make demo: starts depth_server with the shipped default models (deploy/models), streams a clip
+# through depth_client and writes the depth maps, a side-by-side depth video and a latency summary
+# under out/demo, then stops the server.
+#   make demo                     a synthetic clip rendered by our generator, through both models
+#   make demo VIDEO=clip.mp4      a video file, self-supervised model (relative depth, no LiDAR)
+#   make demo KITTI=drive_dir     a KITTI raw drive, completion model with 8 LiDAR lines
+# FRAMES=N limits the frames streamed (default 60).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BUILD=${BUILD:-build}
+OUT=${OUT:-out/demo}
+FRAMES=${FRAMES:-60}
+VIDEO=${VIDEO:-}
+KITTI=${KITTI:-}
+SELFSUP_MODEL=selfsup-recurrent
+COMPLETION_MODEL=completion-recurrent
+MODELS=${MODELS:-deploy/models}
+
+for m in "$SELFSUP_MODEL" "$COMPLETION_MODEL"; do
+  [ -f "$MODELS/$m.ckpt" ] || { echo "demo: $MODELS/$m.ckpt is missing (see deploy/models/README.md)"; exit 1; }
+done
+[ -z "$VIDEO" ] || [ -f "$VIDEO" ] || { echo "demo: VIDEO=$VIDEO is not a file"; exit 2; }
+[ -z "$KITTI" ] || [ -d "$KITTI/image_02/data" ] || { echo "demo: KITTI=$KITTI is not a KITTI raw drive (no image_02/data)"; exit 2; }
+
+rm -rf "$OUT"
+mkdir -p "$OUT"
+server_log="$OUT/server.log"
+"$BUILD/server/depth_server" --config=deploy/server.textproto --model_dir="$MODELS" --listen=127.0.0.1:0 \
+  --state_dir="$OUT/server_state" --metrics_listen=off > "$server_log" 2>&1 &
+server=$!
+trap 'kill -TERM $server 2>/dev/null || true; wait $server 2>/dev/null || true' EXIT
+port=""
+for _ in $(seq 300); do
+  port=$(sed -n 's/.*listening on port \([0-9]*\).*/\1/p' "$server_log")
+  [ -n "$port" ] && break
+  kill -0 $server 2>/dev/null || break
+  sleep 0.1
+done
+[ -n "$port" ] || { echo "demo: depth_server did not start:"; cat "$server_log"; exit 1; }
+echo "demo: $(grep 'listening on port' "$server_log" | sed 's/^depth_server: //')"
+
+stream() {  # name input model [extra flags]
+  local name=$1 input=$2 model=$3
+  shift 3
+  echo "demo: streaming $input through $model -> $OUT/$name"
+  "$BUILD/client/depth_client" stream --server="127.0.0.1:$port" --input="$input" --model="$model" \
+    --max_frames="$FRAMES" --out="$OUT/$name" "$@"
+}
+
+if [ -n "$VIDEO" ]; then
+  stream video "$VIDEO" "$SELFSUP_MODEL"
+elif [ -n "$KITTI" ]; then
+  stream kitti "$KITTI" "$COMPLETION_MODEL" --sparse=lines:8
+else
+  echo "demo: rendering a synthetic clip ($FRAMES frames, 640x192, seed 4242) -> $OUT/clip"
+  "$BUILD/tools/depth_data" render --out="$OUT/clip" --count=1 --frames="$FRAMES" --width=640 --height=192 \
+    --seed=4242 > /dev/null
+  drive=$(ls -d "$OUT"/clip/*/*_sync | head -1)
+  stream selfsup "$drive" "$SELFSUP_MODEL"
+  stream completion "$drive" "$COMPLETION_MODEL" --sparse=lines:8
+fi
+
+kill -TERM $server
+wait $server 2>/dev/null || true
+trap - EXIT
+echo "demo: server stopped. Outputs:"
+for d in "$OUT"/*/; do
+  [ -f "$d/depth_video.avi" ] && echo "  $d: depth/*.png ($(ls "$d/depth" | wc -l) KITTI uint16 PNGs), depth_video.avi, frames.csv"
+done
