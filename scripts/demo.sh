@@ -66,5 +66,7 @@ wait $server 2>/dev/null || true
 trap - EXIT
 echo "demo: server stopped. Outputs:"
 for d in "$OUT"/*/; do
-  [ -f "$d/depth_video.avi" ] && echo "  $d: depth/*.png ($(ls "$d/depth" | wc -l) KITTI uint16 PNGs), depth_video.avi, frames.csv"
+  if [ -f "$d/depth_video.avi" ]; then
+    echo "  $d: depth/*.png ($(ls "$d/depth" | wc -l) KITTI uint16 PNGs), depth_video.avi, frames.csv"
+  fi
 done

@@ -34,3 +34,7 @@ add_test(NAME python_client_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/client/pyt
          "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}" "${PROJECT_SOURCE_DIR}/../shared/data")
 set_tests_properties(python_client_test PROPERTIES TIMEOUT 300)
 
+
+# make demo with the shipped models (deploy/models): server, synthetic clip, both streams.
+add_test(NAME demo_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/demo_test.sh" "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}")
+set_tests_properties(demo_test PROPERTIES TIMEOUT 300)

@@ -123,10 +123,20 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
   torch::Tensor t = torch::empty(shape, torch::TensorOptions().dtype(dtype));
   std::memcpy(t.data_ptr(), bytes.data() + payload_offset + rec.offset(), rec.size_bytes());
   if (dtype == torch::kInt8) {
-    if (!(rec.scale() > 0) || !std::isfinite(rec.scale())) {
-      return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has a bad INT8 scale"));
+    const auto bad_scale = [](float s) { return !(s > 0) || !std::isfinite(s); };
+    const bool per_channel = rec.channel_scales_size() > 0;
+    bool ok = per_channel ? (!shape.empty() && rec.channel_scales_size() == shape[0]) : !bad_scale(rec.scale());
+    for (float s : rec.channel_scales()) ok = ok && !bad_scale(s);
+    if (!ok) return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has bad INT8 scales"));
+    if (per_channel) {
+      std::vector<int64_t> scale_shape(shape.size(), 1);
+      scale_shape[0] = shape[0];
+      const torch::Tensor scales =
+          torch::tensor(std::vector<float>(rec.channel_scales().begin(), rec.channel_scales().end())).view(scale_shape);
+      t = t.to(torch::kFloat32).mul_(scales);
+    } else {
+      t = t.to(torch::kFloat32).mul_(rec.scale());
     }
-    t = t.to(torch::kFloat32).mul_(rec.scale());
   }
   return t;
 }
@@ -186,12 +196,17 @@ absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::Tr
     std::string payload;
     for (size_t i = 0; i < tensors.size(); ++i) {
       torch::Tensor t = tensors[i].second.detach().to(torch::kCPU).contiguous();
-      float scale = 0;
+      std::vector<float> channel_scales;
       if (options.precision != StoragePrecision::kFloat32 && i < num_model_tensors && t.is_floating_point()) {
-        if (options.precision == StoragePrecision::kInt8 && t.numel() >= 4096) {
-          const float max_abs = t.abs().max().item<float>();
-          scale = max_abs > 0 ? max_abs / 127.0f : 1.0f;
-          t = t.div(scale).round().clamp(-127, 127).to(torch::kInt8).contiguous();
+        if (options.precision == StoragePrecision::kInt8 && t.numel() >= 4096 && t.dim() >= 1) {
+          // One step per output channel: channels differ in range by orders of magnitude, and a
+          // per-tensor step loses the small ones (measured in docs/RESULTS.md).
+          const torch::Tensor max_abs = t.abs().reshape({t.size(0), -1}).amax(1).to(torch::kFloat32);
+          const torch::Tensor scales = torch::where(max_abs > 0, max_abs / 127.0, torch::ones_like(max_abs)).contiguous();
+          channel_scales.assign(scales.data_ptr<float>(), scales.data_ptr<float>() + scales.numel());
+          std::vector<int64_t> scale_shape(static_cast<size_t>(t.dim()), 1);
+          scale_shape[0] = t.size(0);
+          t = t.div(scales.view(scale_shape)).round().clamp(-127, 127).to(torch::kInt8).contiguous();
         } else {
           t = t.to(torch::kFloat16);
         }
@@ -207,7 +222,7 @@ absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::Tr
       for (int64_t s : t.sizes()) rec->add_shape(s);
       rec->set_offset(payload.size());
       rec->set_size_bytes(t.numel() * t.element_size());
-      if (t.scalar_type() == torch::kInt8) rec->set_scale(scale);
+      for (float s : channel_scales) rec->add_channel_scales(s);
       payload.append(static_cast<const char*>(t.data_ptr()), rec->size_bytes());
     }
 

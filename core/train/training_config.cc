@@ -51,8 +51,9 @@ absl::StatusOr<v1::TrainingConfig> ReadTrainingConfig(const std::string& path) {
 v1::TrainingConfig WithDefaults(v1::TrainingConfig c) {
   *c.mutable_model() = WithDefaults(c.model());
   if (c.batch_size() == 0) c.set_batch_size(12);
-  if (c.stage1_epochs() == 0) c.set_stage1_epochs(10);
-  if (c.stage2_epochs() == 0 && c.model().variant() == v1::RECURRENT) c.set_stage2_epochs(20);
+  // Unset, not zero, takes the paper's schedule: "stage2_epochs: 0" means stage 1 only.
+  if (!c.has_stage1_epochs()) c.set_stage1_epochs(10);
+  if (!c.has_stage2_epochs() && c.model().variant() == v1::RECURRENT) c.set_stage2_epochs(20);
   if (c.subsequence_length() == 0) c.set_subsequence_length(30);
   if (c.learning_rate() == 0) c.set_learning_rate(1e-4);
   if (c.sparse_pattern().empty() && c.model().setting() == v1::COMPLETION) c.set_sparse_pattern("lines8");
@@ -97,6 +98,7 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
   }
   if (c.batch_size() < 1) return absl::InvalidArgumentError("batch_size must be >= 1");
   if (c.stage1_epochs() < 0 || c.stage2_epochs() < 0) return absl::InvalidArgumentError("epochs must be >= 0");
+  if (c.stage1_epochs() + c.stage2_epochs() == 0) return absl::InvalidArgumentError("no epochs to train");
   if (c.stage2_epochs() > 0 && c.model().variant() != v1::RECURRENT) {
     return absl::InvalidArgumentError("stage2_epochs applies to recurrent models only");
   }

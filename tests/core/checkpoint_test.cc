@@ -130,7 +130,7 @@ TEST_F(CheckpointTest, Float16StorageHalvesTheFileAndRoundsWeights) {
   }
 }
 
-TEST_F(CheckpointTest, Int8StorageQuartersWeightsWithinOneQuantisationStep) {
+TEST_F(CheckpointTest, Int8StorageQuartersWeightsWithinHalfAStepOfEachChannel) {
   CheckpointWriteOptions half_options, int8_options;
   half_options.precision = StoragePrecision::kFloat16;
   int8_options.precision = StoragePrecision::kInt8;
@@ -142,10 +142,12 @@ TEST_F(CheckpointTest, Int8StorageQuartersWeightsWithinOneQuantisationStep) {
   ASSERT_TRUE(loaded.ok()) << loaded.status();
   for (const auto& p : net_->named_parameters()) {
     const torch::Tensor restored = loaded->net->named_parameters()[p.key()];
-    const double step = p.value().abs().max().item<double>() / 127.0;
-    const double err = (restored - p.value()).abs().max().item<double>();
     if (p.value().numel() >= 4096) {
-      EXPECT_LE(err, 0.5 * step * 1.001) << p.key();  // float rounding of the division
+      // Within half a step of each output channel's own range (per-channel scales).
+      const torch::Tensor w = p.value().reshape({p.value().size(0), -1});
+      const torch::Tensor step = w.abs().amax(1, /*keepdim=*/true) / 127.0;
+      const torch::Tensor err = (restored.reshape_as(w) - w).abs();
+      EXPECT_TRUE((err <= 0.5 * step * 1.001 + 1e-12).all().item<bool>()) << p.key();  // float rounding of the division
     } else {
       EXPECT_TRUE(torch::equal(restored, p.value().to(torch::kFloat16).to(torch::kFloat32))) << p.key();
     }

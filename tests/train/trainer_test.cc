@@ -148,6 +148,22 @@ TEST(Trainer, ConfigErrorsAreClear) {
   EXPECT_FALSE(ValidateTrainingConfig(c).ok()) << "out_dir required";
 }
 
+TEST(Trainer, ZeroEpochsAreKeptUnsetEpochsTakeThePaperSchedule) {
+  auto c = ParseTrainingConfig("model { setting: SUPERVISED variant: RECURRENT }\nstage2_epochs: 0\n", "cfg");
+  ASSERT_TRUE(c.ok()) << c.status();
+  EXPECT_EQ(WithDefaults(*c).stage1_epochs(), 10);
+  EXPECT_EQ(WithDefaults(*c).stage2_epochs(), 0) << "stage 1 only, as written";
+  c = ParseTrainingConfig("model { setting: SUPERVISED variant: RECURRENT }\n", "cfg");
+  ASSERT_TRUE(c.ok());
+  EXPECT_EQ(WithDefaults(*c).stage2_epochs(), 20);
+  c = ParseTrainingConfig("model { setting: SUPERVISED variant: RECURRENT }\nstage1_epochs: 0 stage2_epochs: 0\n", "cfg");
+  ASSERT_TRUE(c.ok());
+  v1::TrainingConfig none = WithDefaults(*c);
+  none.set_out_dir("/tmp/x");
+  none.add_train()->mutable_synthetic();
+  EXPECT_FALSE(ValidateTrainingConfig(none).ok());
+}
+
 TEST(DepthEval, TinyCheckpointGivesMetricsCsvAndPlot) {
   v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("eval"));
   c.set_max_steps_per_epoch(1);
