@@ -216,7 +216,8 @@ int Stream() {
     cv::Mat metres;
     raw.convertTo(metres, CV_32FC1, 1.0 / 256.0);
     depth::ColorizeOptions co;
-    if (!depth->metric()) {  // relative depth: colour its own range
+    if (!depth->metric()) {  // relative depth: colour its own range, label the bar near / far
+      co.relative = true;
       double lo = 0, hi = 0;
       cv::minMaxLoc(metres, &lo, &hi, nullptr, nullptr, metres > 0);
       co.min_depth = static_cast<float>(std::max(lo, 1e-3));

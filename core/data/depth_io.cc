@@ -73,6 +73,13 @@ cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options) {
     cv::line(bar, {0, y}, {bar_w / 3, y}, ramp_colour.at<cv::Vec3b>(y), 1);
   }
   const double scale = std::clamp(h / 400.0, 0.3, 1.0);
+  if (options.relative) {
+    cv::putText(bar, "near", {bar_w / 3 + 3, 14}, cv::FONT_HERSHEY_SIMPLEX, 0.8 * scale, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
+    cv::putText(bar, "far", {bar_w / 3 + 3, h - 4}, cv::FONT_HERSHEY_SIMPLEX, 0.8 * scale, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
+    cv::Mat out;
+    cv::hconcat(colour, bar, out);
+    return out;
+  }
   int last_label_y = -1000;  // labels closer than a text line to the previous one are dropped
   for (float d : {options.min_depth, 3.0f, 5.0f, 10.0f, 20.0f, 40.0f, options.max_depth}) {
     if (d < options.min_depth || d > options.max_depth) continue;
