@@ -199,8 +199,8 @@ absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::Tr
       std::vector<float> channel_scales;
       if (options.precision != StoragePrecision::kFloat32 && i < num_model_tensors && t.is_floating_point()) {
         if (options.precision == StoragePrecision::kInt8 && t.numel() >= 4096 && t.dim() >= 1) {
-          // One step per output channel: channels differ in range by orders of magnitude, and a
-          // per-tensor step loses the small ones (measured in docs/RESULTS.md).
+          // One step per output channel: a tensor-wide step is set by the widest channel and
+          // rounds narrow channels coarsely (docs/RESULTS.md compares the two).
           const torch::Tensor max_abs = t.abs().reshape({t.size(0), -1}).amax(1).to(torch::kFloat32);
           const torch::Tensor scales = torch::where(max_abs > 0, max_abs / 127.0, torch::ones_like(max_abs)).contiguous();
           channel_scales.assign(scales.data_ptr<float>(), scales.data_ptr<float>() + scales.numel());
