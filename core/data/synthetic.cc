@@ -655,7 +655,11 @@ std::vector<LidarPoint> SyntheticSequence::RenderScan(int index, std::vector<int
   return scan;
 }
 
-absl::StatusOr<Frame> SyntheticSequence::LoadFrame(int index) const {
+absl::StatusOr<Frame> SyntheticSequence::LoadFrame(int index) const { return RenderFrame(index, options_.lidar); }
+
+absl::StatusOr<Frame> SyntheticSequence::LoadCameraFrame(int index) const { return RenderFrame(index, false); }
+
+absl::StatusOr<Frame> SyntheticSequence::RenderFrame(int index, bool with_lidar) const {
   if (index < 0 || index >= options_.num_frames) {
     return absl::OutOfRangeError(absl::StrCat(name_, ": frame ", index, " out of range [0, ", options_.num_frames, ")"));
   }
@@ -743,7 +747,7 @@ absl::StatusOr<Frame> SyntheticSequence::LoadFrame(int index) const {
       rgb[u] = cv::Vec3b(ToByte(colour.x), ToByte(colour.y), ToByte(colour.z));
     }
   }
-  if (options_.lidar) {
+  if (with_lidar) {
     std::vector<int16_t> rings;
     const std::vector<LidarPoint> scan = RenderScan(index, &rings);
     frame.lidar = ProjectScan(scan, rings, calib_, w, h, LidarDepth::kCameraZ, /*monodepth2_pixels=*/false);
@@ -776,7 +780,8 @@ absl::StatusOr<std::string> WriteSyntheticDrive(const SyntheticSequence& sequenc
   }
   std::ofstream poses(drive / "poses.txt");
   for (int i = 0; i < sequence.num_frames(); ++i) {
-    DEPTH_ASSIGN_OR_RETURN(const Frame frame, sequence.LoadFrame(i));
+    // The drive stores the raw scan; its projection is redone by whoever reads the drive.
+    DEPTH_ASSIGN_OR_RETURN(const Frame frame, sequence.LoadCameraFrame(i));
     const std::string stem = absl::StrFormat("%010d", i);
     cv::Mat bgr;
     cv::cvtColor(frame.rgb, bgr, cv::COLOR_RGB2BGR);

@@ -51,6 +51,8 @@ class SyntheticSequence final : public SequenceSource {
   // RGB, dense depth (camera z, metres; 0 = sky or beyond 200 m), moving mask, pose, intrinsics and the
   // LiDAR scan projected with known rings.
   absl::StatusOr<Frame> LoadFrame(int index) const override;
+  // The same frame without the projected scan (for writers that need the raw scan instead).
+  absl::StatusOr<Frame> LoadCameraFrame(int index) const;
 
   // The full 360-degree scan of frame `index` in the Velodyne frame, ring by ring (ring 0 first), each
   // ring one sweep of increasing azimuth starting just left of straight ahead; `rings` gets the beam
@@ -68,6 +70,7 @@ class SyntheticSequence final : public SequenceSource {
 
  private:
   SyntheticSequence() = default;
+  absl::StatusOr<Frame> RenderFrame(int index, bool with_lidar) const;
   SyntheticOptions options_;
   std::string name_;
   SyntheticSceneSummary summary_;
