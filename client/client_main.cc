@@ -32,6 +32,7 @@
 #include "client/depth_stream.h"
 #include "core/data/depth_io.h"
 #include "core/data/kitti_raw.h"
+#include "core/data/sources.h"
 #include "core/data/sparse_pattern.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "Server address host:port");
@@ -89,12 +90,9 @@ class Input {
       in->count_ = in->drive_->num_frames();
       in->fps_ = 10;
     } else if (fs::is_directory(path, ec)) {
-      for (const auto& e : fs::directory_iterator(path)) {
-        const std::string x = e.path().extension().string();
-        if (x == ".png" || x == ".jpg" || x == ".jpeg") in->files_.push_back(e.path().string());
-      }
-      std::sort(in->files_.begin(), in->files_.end());
-      if (in->files_.empty()) return absl::NotFoundError(path + " holds no .png or .jpg images");
+      auto files = depth::ListImageFiles(path);
+      if (!files.ok()) return files.status();
+      in->files_ = std::move(files).value();
       in->count_ = static_cast<int>(in->files_.size());
       in->fps_ = 10;
     } else {

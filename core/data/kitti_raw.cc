@@ -58,6 +58,16 @@ absl::StatusOr<std::vector<double>> ParseNumbers(const KeyValues& kv, const std:
   return values;
 }
 
+// The rigid transform [R | T] of a calibration file's "R" (9 values, row-major) and "T" (3) keys.
+absl::StatusOr<cv::Matx44d> ParseRigid(const KeyValues& kv, const std::string& path) {
+  DEPTH_ASSIGN_OR_RETURN(const std::vector<double> r, ParseNumbers(kv, "R", 9, path));
+  DEPTH_ASSIGN_OR_RETURN(const std::vector<double> t, ParseNumbers(kv, "T", 3, path));
+  cv::Matx44d m = cv::Matx44d::eye();
+  for (int i = 0; i < 9; ++i) m(i / 3, i % 3) = r[i];
+  for (int i = 0; i < 3; ++i) m(i, 3) = t[i];
+  return m;
+}
+
 // Within a ring the azimuth moves forward by fractions of a degree (plus noise well below 1 degree); a
 // fall of more than this marks the start of the next ring.
 constexpr double kRingRestartDeg = 10.0;
@@ -170,13 +180,9 @@ absl::StatusOr<KittiCalibration> ReadKittiCalibration(const std::string& cam_to_
   KittiCalibration calib;
   DEPTH_ASSIGN_OR_RETURN(const std::vector<double> p, ParseNumbers(cam, "P_rect_02", 12, cam_to_cam_path));
   DEPTH_ASSIGN_OR_RETURN(const std::vector<double> r, ParseNumbers(cam, "R_rect_00", 9, cam_to_cam_path));
-  DEPTH_ASSIGN_OR_RETURN(const std::vector<double> rv, ParseNumbers(velo, "R", 9, velo_to_cam_path));
-  DEPTH_ASSIGN_OR_RETURN(const std::vector<double> tv, ParseNumbers(velo, "T", 3, velo_to_cam_path));
   for (int i = 0; i < 12; ++i) calib.p_rect_02(i / 4, i % 4) = p[i];
   for (int i = 0; i < 9; ++i) calib.r_rect_00(i / 3, i % 3) = r[i];
-  calib.velo_to_cam = cv::Matx44d::eye();
-  for (int i = 0; i < 9; ++i) calib.velo_to_cam(i / 3, i % 3) = rv[i];
-  for (int i = 0; i < 3; ++i) calib.velo_to_cam(i, 3) = tv[i];
+  DEPTH_ASSIGN_OR_RETURN(calib.velo_to_cam, ParseRigid(velo, velo_to_cam_path));
   if (!(calib.p_rect_02(0, 0) > 0 && calib.p_rect_02(1, 1) > 0)) {
     return absl::InvalidArgumentError(absl::StrCat(cam_to_cam_path, ": P_rect_02 has non-positive focal lengths"));
   }
@@ -187,12 +193,7 @@ absl::StatusOr<KittiCalibration> ReadKittiCalibration(const std::string& cam_to_
   }
   if (!imu_to_velo_path.empty() && fs::exists(imu_to_velo_path)) {
     DEPTH_ASSIGN_OR_RETURN(const KeyValues imu, ReadKeyValueFile(imu_to_velo_path));
-    DEPTH_ASSIGN_OR_RETURN(const std::vector<double> ri, ParseNumbers(imu, "R", 9, imu_to_velo_path));
-    DEPTH_ASSIGN_OR_RETURN(const std::vector<double> ti, ParseNumbers(imu, "T", 3, imu_to_velo_path));
-    cv::Matx44d m = cv::Matx44d::eye();
-    for (int i = 0; i < 9; ++i) m(i / 3, i % 3) = ri[i];
-    for (int i = 0; i < 3; ++i) m(i, 3) = ti[i];
-    calib.imu_to_velo = m;
+    DEPTH_ASSIGN_OR_RETURN(calib.imu_to_velo, ParseRigid(imu, imu_to_velo_path));
   }
   return calib;
 }
@@ -383,7 +384,6 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
     if (!options.skip_invalid_frames) return absl::NotFoundError(problem);
     std::cerr << "warning: " << problem << "; frames have no poses\n";
   }
-  std::vector<std::optional<OxtsRecord>> oxts(stems.size());
   std::vector<OxtsRecord> kept_oxts;  // of the frames kept, in order
 
   for (size_t i = 0; i < stems.size(); ++i) {
@@ -396,9 +396,10 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
       else if (size == 0) problem = absl::StrCat("Velodyne scan ", scan.string(), " is empty");
       else if (size % sizeof(LidarPoint) != 0) problem = absl::StrCat("Velodyne scan ", scan.string(), " has ", size, " bytes, not a whole number of 16-byte records");
     }
+    std::optional<OxtsRecord> oxts;
     if (use_oxts && drive->calib_.imu_to_velo && problem.empty()) {
       absl::StatusOr<OxtsRecord> record = ReadOxtsRecord((dir / "oxts" / "data" / (stems[i] + ".txt")).string());
-      if (record.ok()) oxts[i] = *record;
+      if (record.ok()) oxts = *record;
       else problem = std::string(record.status().message());
     }
     if (drive->has_dense_depth_ && !fs::exists(dir / "dense_depth" / "data" / (stems[i] + ".png"))) {
@@ -412,7 +413,7 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
     drive->stems_.push_back(stems[i]);
     drive->timestamps_.push_back(stamps.empty() ? 0.1 * static_cast<double>(i) : stamps[i] - stamps[0]);
     drive->poses_.push_back(poses[i]);
-    if (oxts[i]) kept_oxts.push_back(*oxts[i]);
+    if (oxts) kept_oxts.push_back(*oxts);
   }
   if (drive->stems_.empty()) return absl::DataLossError(absl::StrCat(drive_dir, ": no usable frames"));
   if (!kept_oxts.empty()) {

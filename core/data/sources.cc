@@ -8,9 +8,22 @@
 #include <filesystem>
 
 #include "absl/strings/str_cat.h"
+#include "core/util/status.h"
 
 namespace depth {
 namespace fs = std::filesystem;
+
+absl::StatusOr<std::vector<std::string>> ListImageFiles(const std::string& dir) {
+  std::vector<std::string> files;
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator(dir, ec)) {
+    const std::string ext = e.path().extension().string();
+    if (ext == ".png" || ext == ".jpg" || ext == ".jpeg") files.push_back(e.path().string());
+  }
+  std::sort(files.begin(), files.end());
+  if (files.empty()) return absl::NotFoundError(absl::StrCat(dir, " holds no .png or .jpg images"));
+  return files;
+}
 
 absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string& path, const VideoSourceOptions& options) {
   std::unique_ptr<VideoSource> source(new VideoSource());
@@ -27,13 +40,7 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
   auto full = [&] { return options.max_frames > 0 && static_cast<int>(source->frames_.size()) >= options.max_frames; };
   std::error_code ec;
   if (fs::is_directory(path, ec)) {
-    std::vector<std::string> files;
-    for (const auto& e : fs::directory_iterator(path, ec)) {
-      const std::string ext = e.path().extension().string();
-      if (ext == ".png" || ext == ".jpg" || ext == ".jpeg") files.push_back(e.path().string());
-    }
-    std::sort(files.begin(), files.end());
-    if (files.empty()) return absl::NotFoundError(absl::StrCat(path, " holds no .png or .jpg images"));
+    DEPTH_ASSIGN_OR_RETURN(const std::vector<std::string> files, ListImageFiles(path));
     for (const std::string& f : files) {
       if (full()) break;
       cv::Mat bgr = cv::imread(f, cv::IMREAD_COLOR);

@@ -11,6 +11,10 @@
 
 namespace depth {
 
+// The .png/.jpg/.jpeg files of a folder, sorted by name (the frame order of an image-folder clip);
+// NOT_FOUND when there are none.
+absl::StatusOr<std::vector<std::string>> ListImageFiles(const std::string& dir);
+
 struct VideoSourceOptions {
   // Normalised intrinsics (fx, cx by width; fy, cy by height): KITTI-like defaults.
   double fx_norm = 0.58, fy_norm = 1.92, cx_norm = 0.5, cy_norm = 0.5;

@@ -18,8 +18,8 @@
 namespace depth {
 
 // How floating-point weights are stored. FLOAT16 halves the file; INT8 quarters it (weights with
-// at least 4096 elements quantised symmetrically per tensor, the rest in float16) for shipped models
-// that must fit a size budget. Both are widened back to float32 on load.
+// at least 4096 elements quantised symmetrically with one step per output channel, the rest in
+// float16) for shipped models that must fit a size budget. Both are widened back to float32 on load.
 enum class StoragePrecision { kFloat32, kFloat16, kInt8 };
 
 struct CheckpointWriteOptions {
