@@ -7,6 +7,7 @@ add_library(depth_data_lib STATIC
   data/depth_io.cc
   data/kitti_raw.cc
   data/sparse_pattern.cc
+  data/depth_fill.cc
   data/synthetic.cc
   data/sampler.cc
   data/augment.cc

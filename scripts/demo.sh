@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # make demo: starts depth_server with the shipped default models (deploy/models), streams a clip
 # through depth_client and writes the depth maps, a side-by-side depth video and a latency summary
-# under out/demo, then stops the server.
+# under out/demo (DEMO_OUT=dir to choose), then stops the server.
 #   make demo                     a synthetic clip rendered by our generator, through both models
 #   make demo VIDEO=clip.mp4      a video file, self-supervised model (relative depth, no LiDAR)
 #   make demo KITTI=drive_dir     a KITTI raw drive, completion model with 8 LiDAR lines
@@ -9,7 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD=${BUILD:-build}
-OUT=${OUT:-out/demo}
+# Not $OUT: a generic variable a user may have set for something else.
+OUT=${DEMO_OUT:-out/demo}
 FRAMES=${FRAMES:-60}
 VIDEO=${VIDEO:-}
 KITTI=${KITTI:-}
@@ -23,8 +24,18 @@ done
 [ -z "$VIDEO" ] || [ -f "$VIDEO" ] || { echo "demo: VIDEO=$VIDEO is not a file"; exit 2; }
 [ -z "$KITTI" ] || [ -d "$KITTI/image_02/data" ] || { echo "demo: KITTI=$KITTI is not a KITTI raw drive (no image_02/data)"; exit 2; }
 
-rm -rf "$OUT"
+# Only ever delete what an earlier demo wrote: the folder must be new, empty or carry our marker,
+# and then only the entries this script creates are removed.
+MARKER="$OUT/.depth_demo_output"
+if [ -d "$OUT" ] && [ -n "$(ls -A "$OUT")" ] && [ ! -f "$MARKER" ]; then
+  echo "demo: $OUT exists, is not empty and was not written by the demo; choose another DEMO_OUT"
+  exit 2
+fi
 mkdir -p "$OUT"
+for entry in clip selfsup completion video kitti server_state server.log; do
+  rm -rf "${OUT:?}/$entry"
+done
+touch "$MARKER"
 server_log="$OUT/server.log"
 "$BUILD/server/depth_server" --config=deploy/server.textproto --model_dir="$MODELS" --listen=127.0.0.1:0 \
   --state_dir="$OUT/server_state" --metrics_listen=off > "$server_log" 2>&1 &

@@ -57,7 +57,15 @@ WorkPool::WorkPool(int threads) {
           task = std::move(tasks_.front());
           tasks_.pop_front();
         }
-        task();
+        // Tasks turn their own errors into statuses; this only keeps an escaped exception from
+        // terminating the process (and every session with it).
+        try {
+          task();
+        } catch (const std::exception& e) {
+          std::cerr << "depth_server: a worker task threw: " << e.what() << "\n";
+        } catch (...) {
+          std::cerr << "depth_server: a worker task threw a non-standard exception\n";
+        }
       }
     });
   }
@@ -100,9 +108,9 @@ absl::StatusOr<std::string> DepthServiceImpl::Identity(grpc::CallbackServerConte
 absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const v1::SessionOptions& o,
                                                                             const std::string& owner) {
   if (draining_) return absl::UnavailableError("server is draining: not accepting new sessions");
+  DEPTH_RETURN_IF_ERROR(ValidateSessionOptions(o, options_.limits));
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry_.Latest(o.model()));
   SessionCamera camera{o.camera().fx_norm(), o.camera().fy_norm(), o.camera().cx_norm(), o.camera().cy_norm()};
-  if (camera.fx_norm < 0 || camera.fy_norm < 0) return absl::InvalidArgumentError("camera intrinsics must be positive");
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera);
   if (s.ok()) {
     ++metrics_.sessions_opened;
@@ -126,6 +134,14 @@ void DepthServiceImpl::FillInfo(const Session& s, bool with_token, v1::SessionIn
 }
 
 absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::Frame& frame, const ServedModel& model) const {
+  absl::StatusOr<Prepared> p;
+  const absl::Status guarded = CallGuarded("preparing the frame", [&] { p = PrepareUnguarded(frame, model); });
+  if (!guarded.ok()) return guarded;
+  return p;
+}
+
+absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(const v1::Frame& frame,
+                                                                               const ServedModel& model) const {
   const auto start = std::chrono::steady_clock::now();
   Prepared p;
   DEPTH_ASSIGN_OR_RETURN(cv::Mat rgb, DecodeImage(frame.image(), options_.limits));
@@ -160,9 +176,13 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::F
 
 absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h, v1::DepthFormat format,
                                       v1::DepthFrame* out) const {
-  cv::Mat sized = depth;
-  if (depth.cols != out_w || depth.rows != out_h) cv::resize(depth, sized, cv::Size(out_w, out_h), 0, 0, cv::INTER_LINEAR);
-  DEPTH_ASSIGN_OR_RETURN(std::string data, EncodeDepth(sized, format));
+  std::string data;
+  DEPTH_RETURN_IF_ERROR(CallGuarded("encoding the depth map", [&]() -> absl::Status {
+    cv::Mat sized = depth;
+    if (depth.cols != out_w || depth.rows != out_h) cv::resize(depth, sized, cv::Size(out_w, out_h), 0, 0, cv::INTER_LINEAR);
+    DEPTH_ASSIGN_OR_RETURN(data, EncodeDepth(sized, format));
+    return absl::OkStatus();
+  }));
   out->set_width(out_w);
   out->set_height(out_h);
   out->set_format(format == v1::DEPTH_FORMAT_UNSPECIFIED ? v1::DEPTH_FLOAT32 : format);
@@ -231,6 +251,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       case v1::StreamRequest::kFrame: {
         if (!session_) return FailLocked(absl::FailedPreconditionError("frame before the session is opened (send open or resume first)"));
         const int64_t index = request_.frame().frame_index();
+        if (absl::Status valid = ValidateFrameIndex(index); !valid.ok()) return FailLocked(valid);
         const int64_t expected = std::max(next_index_, SessionNextIndex());
         if (index < expected) {
           return FailLocked(absl::InvalidArgumentError(absl::StrCat("frame index ", index, " goes backwards (expected >= ", expected, ")")));
@@ -545,6 +566,11 @@ grpc::ServerUnaryReactor* DepthServiceImpl::GetModelInfo(grpc::CallbackServerCon
 grpc::ServerUnaryReactor* DepthServiceImpl::Predict(grpc::CallbackServerContext* ctx, const v1::PredictRequest* req,
                                                     v1::DepthFrame* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
+  if (!v1::DepthFormat_IsValid(req->format())) {
+    reactor->Finish(ToGrpc(absl::InvalidArgumentError(
+        absl::StrCat("format ", static_cast<int>(req->format()), " is not a DepthFormat"))));
+    return reactor;
+  }
   absl::StatusOr<std::shared_ptr<const ServedModel>> model = registry_.Latest(req->model());
   if (!model.ok()) {
     reactor->Finish(ToGrpc(model.status()));

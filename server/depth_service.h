@@ -79,7 +79,9 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
     int width = 0, height = 0;  // the decoded image
     int64_t decode_us = 0;
   };
+  // Decode and resize; an exception anywhere (OpenCV, LibTorch) becomes a status for this frame only.
   absl::StatusOr<Prepared> Prepare(const v1::Frame& frame, const ServedModel& model) const;
+  absl::StatusOr<Prepared> PrepareUnguarded(const v1::Frame& frame, const ServedModel& model) const;
   absl::Status Encode(const cv::Mat& depth_at_model, int out_w, int out_h, v1::DepthFormat format, v1::DepthFrame* out) const;
   absl::StatusOr<std::string> Identity(grpc::CallbackServerContext* ctx) const;
   absl::StatusOr<std::shared_ptr<Session>> OpenFromOptions(const v1::SessionOptions& options, const std::string& owner);

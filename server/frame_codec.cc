@@ -5,11 +5,88 @@
 
 #include <cmath>
 #include <cstring>
+#include <limits>
 
 #include "absl/strings/str_cat.h"
 #include "core/data/depth_io.h"
+#include "core/util/status.h"
 
 namespace depth::server {
+namespace {
+
+uint32_t BigEndian32(const std::string& b, size_t at) {
+  return (uint32_t{static_cast<uint8_t>(b[at])} << 24) | (uint32_t{static_cast<uint8_t>(b[at + 1])} << 16) |
+         (uint32_t{static_cast<uint8_t>(b[at + 2])} << 8) | uint32_t{static_cast<uint8_t>(b[at + 3])};
+}
+
+uint32_t BigEndian16(const std::string& b, size_t at) {
+  return (uint32_t{static_cast<uint8_t>(b[at])} << 8) | uint32_t{static_cast<uint8_t>(b[at + 1])};
+}
+
+absl::Status CheckDimensions(const ImageHeader& h, const char* what, const CodecLimits& limits) {
+  if (h.width <= 0 || h.height <= 0 || h.width > limits.max_image_dimension || h.height > limits.max_image_dimension) {
+    return absl::InvalidArgumentError(absl::StrCat(what, " declares ", h.width, "x", h.height, " pixels: outside 1..",
+                                                   limits.max_image_dimension, " per side"));
+  }
+  return absl::OkStatus();
+}
+
+// imdecode of bytes whose header passed CheckDimensions; OpenCV errors become an empty Mat.
+cv::Mat DecodeBytes(const std::string& bytes, int flags) {
+  cv::Mat encoded(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<char*>(bytes.data()));
+  try {
+    return cv::imdecode(encoded, flags);
+  } catch (const cv::Exception&) {
+    return cv::Mat();
+  }
+}
+
+}  // namespace
+
+absl::StatusOr<ImageHeader> ReadPngHeader(const std::string& b) {
+  // Signature (8 bytes), then the IHDR chunk: length (4), "IHDR", width (4), height (4), big-endian.
+  static const char kSignature[] = "\x89PNG\r\n\x1a\n";
+  if (b.size() < 24 || b.compare(0, 8, kSignature, 8) != 0) return absl::InvalidArgumentError("not a PNG file");
+  if (b.compare(12, 4, "IHDR") != 0) return absl::InvalidArgumentError("PNG without an IHDR header");
+  const uint32_t w = BigEndian32(b, 16), h = BigEndian32(b, 20);
+  ImageHeader out;
+  out.width = w > 0x7fffffffu ? -1 : static_cast<int>(w);
+  out.height = h > 0x7fffffffu ? -1 : static_cast<int>(h);
+  return out;
+}
+
+absl::StatusOr<ImageHeader> ReadJpegHeader(const std::string& b) {
+  if (b.size() < 4 || static_cast<uint8_t>(b[0]) != 0xFF || static_cast<uint8_t>(b[1]) != 0xD8) {
+    return absl::InvalidArgumentError("not a JPEG file");
+  }
+  size_t at = 2;
+  while (at + 4 <= b.size()) {
+    if (static_cast<uint8_t>(b[at]) != 0xFF) return absl::InvalidArgumentError("malformed JPEG segment");
+    const uint8_t marker = static_cast<uint8_t>(b[at + 1]);
+    if (marker == 0xFF) {  // fill byte
+      ++at;
+      continue;
+    }
+    if (marker == 0x01 || (marker >= 0xD0 && marker <= 0xD7)) {  // no length field
+      at += 2;
+      continue;
+    }
+    if (marker == 0xD9 || marker == 0xDA) break;  // end of image / start of scan before any frame header
+    const uint32_t length = BigEndian16(b, at + 2);
+    if (length < 2) return absl::InvalidArgumentError("malformed JPEG segment length");
+    // SOF0..SOF15 except DHT (C4), JPG (C8) and DAC (CC): precision (1), height (2), width (2).
+    const bool frame_header = marker >= 0xC0 && marker <= 0xCF && marker != 0xC4 && marker != 0xC8 && marker != 0xCC;
+    if (frame_header) {
+      if (at + 9 > b.size() || length < 7) return absl::InvalidArgumentError("truncated JPEG frame header");
+      ImageHeader out;
+      out.height = static_cast<int>(BigEndian16(b, at + 5));
+      out.width = static_cast<int>(BigEndian16(b, at + 7));
+      return out;
+    }
+    at += 2 + length;
+  }
+  return absl::InvalidArgumentError("JPEG without a frame header");
+}
 
 absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& limits) {
   cv::Mat rgb;
@@ -31,17 +108,15 @@ absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& l
   }
   const std::string* bytes = image.has_jpeg() ? &image.jpeg() : image.has_png() ? &image.png() : nullptr;
   if (bytes == nullptr || bytes->empty()) return absl::InvalidArgumentError("frame has no image data");
-  cv::Mat encoded(1, static_cast<int>(bytes->size()), CV_8UC1, const_cast<char*>(bytes->data()));
-  cv::Mat bgr;
-  try {
-    bgr = cv::imdecode(encoded, cv::IMREAD_COLOR);
-  } catch (const cv::Exception&) {
-    bgr.release();
-  }
-  if (bgr.empty()) return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", image.has_jpeg() ? "JPEG" : "PNG", " image"));
-  if (bgr.cols > limits.max_image_dimension || bgr.rows > limits.max_image_dimension) {
-    return absl::InvalidArgumentError(absl::StrCat("image ", bgr.cols, "x", bgr.rows, " exceeds ", limits.max_image_dimension,
-                                                   " pixels per side"));
+  const char* kind = image.has_jpeg() ? "JPEG image" : "PNG image";
+  absl::StatusOr<ImageHeader> header = image.has_jpeg() ? ReadJpegHeader(*bytes) : ReadPngHeader(*bytes);
+  if (!header.ok()) return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind, ": ", header.status().message()));
+  DEPTH_RETURN_IF_ERROR(CheckDimensions(*header, kind, limits));
+  cv::Mat bgr = DecodeBytes(*bytes, cv::IMREAD_COLOR);
+  if (bgr.empty()) return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind));
+  if (bgr.cols != header->width || bgr.rows != header->height) {
+    return absl::InvalidArgumentError(absl::StrCat(kind, " decodes to ", bgr.cols, "x", bgr.rows, " but its header says ",
+                                                   header->width, "x", header->height));
   }
   cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
   return rgb;
@@ -50,17 +125,18 @@ absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& l
 absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, int height, const CodecLimits& limits) {
   if (sparse.has_kitti_png()) {
     const std::string& b = sparse.kitti_png();
-    cv::Mat encoded(1, static_cast<int>(b.size()), CV_8UC1, const_cast<char*>(b.data()));
-    cv::Mat raw;
-    try {
-      raw = cv::imdecode(encoded, cv::IMREAD_ANYDEPTH | cv::IMREAD_GRAYSCALE);
-    } catch (const cv::Exception&) {
-      raw.release();
+    absl::StatusOr<ImageHeader> header = ReadPngHeader(b);
+    if (!header.ok()) return absl::InvalidArgumentError("sparse depth is not a 16-bit KITTI PNG");
+    // The map must match the image exactly, so its header alone decides before any decoding.
+    if (header->width != width || header->height != height) {
+      return absl::InvalidArgumentError(absl::StrCat("sparse depth map is ", header->width, "x", header->height,
+                                                     ", the image is ", width, "x", height));
     }
+    cv::Mat raw = DecodeBytes(b, cv::IMREAD_ANYDEPTH | cv::IMREAD_GRAYSCALE);
     if (raw.empty() || raw.type() != CV_16UC1) return absl::InvalidArgumentError("sparse depth is not a 16-bit KITTI PNG");
     if (raw.cols != width || raw.rows != height) {
-      return absl::InvalidArgumentError(absl::StrCat("sparse depth map is ", raw.cols, "x", raw.rows, ", the image is ", width,
-                                                     "x", height));
+      return absl::InvalidArgumentError(absl::StrCat("sparse depth map decodes to ", raw.cols, "x", raw.rows,
+                                                     ", the image is ", width, "x", height));
     }
     cv::Mat depth;
     raw.convertTo(depth, CV_32FC1, 1.0 / 256.0);
@@ -78,6 +154,11 @@ absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, i
       return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " has depth ", p.depth_m(), " (must be finite and > 0)"));
     }
     if (!std::isfinite(p.u()) || !std::isfinite(p.v())) return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " has a non-finite position"));
+    // Bounds on the float position first: rounding 1e30 to an int is undefined behaviour.
+    if (p.u() < -0.5f || p.v() < -0.5f || p.u() >= width - 0.5f || p.v() >= height - 0.5f) {
+      return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " at (", p.u(), ", ", p.v(), ") lies outside the ",
+                                                     width, "x", height, " image"));
+    }
     const int u = static_cast<int>(std::lround(p.u())), v = static_cast<int>(std::lround(p.v()));
     if (u < 0 || v < 0 || u >= width || v >= height) {
       return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " at (", p.u(), ", ", p.v(), ") lies outside the ",
@@ -87,6 +168,53 @@ absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, i
     if (d == 0 || p.depth_m() < d) d = p.depth_m();
   }
   return depth;
+}
+
+absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimits& limits) {
+  const int max = limits.max_image_dimension;
+  if (o.output_width() < 0 || o.output_width() > max) {
+    return absl::InvalidArgumentError(absl::StrCat("options.output_width ", o.output_width(), " outside 0..", max));
+  }
+  if (o.output_height() < 0 || o.output_height() > max) {
+    return absl::InvalidArgumentError(absl::StrCat("options.output_height ", o.output_height(), " outside 0..", max));
+  }
+  if (!v1::DepthFormat_IsValid(o.format())) {
+    return absl::InvalidArgumentError(absl::StrCat("options.format ", static_cast<int>(o.format()), " is not a DepthFormat"));
+  }
+  if (!v1::QueuePolicy_IsValid(o.queue_policy())) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("options.queue_policy ", static_cast<int>(o.queue_policy()), " is not a QueuePolicy"));
+  }
+  const v1::CameraIntrinsics& c = o.camera();
+  if (c.fx_norm() == 0 && c.fy_norm() == 0 && c.cx_norm() == 0 && c.cy_norm() == 0) return absl::OkStatus();
+  const std::pair<const char*, float> fields[] = {
+      {"fx_norm", c.fx_norm()}, {"fy_norm", c.fy_norm()}, {"cx_norm", c.cx_norm()}, {"cy_norm", c.cy_norm()}};
+  for (const auto& [name, value] : fields) {
+    if (!std::isfinite(value)) return absl::InvalidArgumentError(absl::StrCat("options.camera.", name, " is not finite"));
+  }
+  // Normalised focal lengths of real cameras are O(0.1..10); beyond 1000 the image is a pinhole of a pixel.
+  if (!(c.fx_norm() > 0 && c.fx_norm() < 1000)) {
+    return absl::InvalidArgumentError(absl::StrCat("options.camera.fx_norm ", c.fx_norm(), " must be in (0, 1000)"));
+  }
+  if (!(c.fy_norm() > 0 && c.fy_norm() < 1000)) {
+    return absl::InvalidArgumentError(absl::StrCat("options.camera.fy_norm ", c.fy_norm(), " must be in (0, 1000)"));
+  }
+  if (!(c.cx_norm() > 0 && c.cx_norm() < 1)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("options.camera.cx_norm ", c.cx_norm(), " puts the principal point outside the image (0, 1)"));
+  }
+  if (!(c.cy_norm() > 0 && c.cy_norm() < 1)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("options.camera.cy_norm ", c.cy_norm(), " puts the principal point outside the image (0, 1)"));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ValidateFrameIndex(int64_t index) {
+  if (index < 0 || index == std::numeric_limits<int64_t>::max()) {
+    return absl::InvalidArgumentError(absl::StrCat("frame_index ", index, " outside 0..", std::numeric_limits<int64_t>::max() - 1));
+  }
+  return absl::OkStatus();
 }
 
 absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, v1::DepthFormat format) {

@@ -7,7 +7,7 @@ build=$(cd "$1" && pwd) src=$2
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 cd "$src"
-BUILD="$build" OUT="$tmp/demo" FRAMES=6 bash scripts/demo.sh > "$tmp/demo.log" 2>&1 || { cat "$tmp/demo.log"; exit 1; }
+BUILD="$build" DEMO_OUT="$tmp/demo" FRAMES=6 bash scripts/demo.sh > "$tmp/demo.log" 2>&1 || { cat "$tmp/demo.log"; exit 1; }
 for s in selfsup completion; do
   n=$(ls "$tmp/demo/$s/depth"/*.png | wc -l)
   [ "$n" -eq 6 ] || { echo "$s: expected 6 depth PNGs, got $n"; cat "$tmp/demo.log"; exit 1; }
@@ -29,4 +29,12 @@ med = float(np.median(d[d > 0]))
 assert 2.0 < med < 60.0, f"median depth {med:.2f} m"
 print(f"completion median depth {med:.1f} m")
 PY
+# A folder the demo did not write is refused and left as it was (OUT in the environment is ignored).
+mkdir -p "$tmp/user"
+echo keep > "$tmp/user/precious.txt"
+if OUT="$tmp/demo" DEMO_OUT="$tmp/user" BUILD="$build" FRAMES=1 bash scripts/demo.sh > "$tmp/refused.log" 2>&1; then
+  echo "demo overwrote a folder it did not create"; exit 1
+fi
+grep -q "was not written by the demo" "$tmp/refused.log"
+[ "$(cat "$tmp/user/precious.txt")" = keep ]
 echo "demo: OK"

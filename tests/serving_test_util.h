@@ -13,6 +13,7 @@
 
 namespace depth::testing_util {
 
+// The training camera is KITTI's (fx 0.58, fy 1.92 of the image size; principal point centred).
 inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& name, v1::Setting setting,
                            const std::string& version, uint64_t seed) {
   v1::ModelConfig c;
@@ -30,6 +31,10 @@ inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& 
   }
   v1::TrainingMetadata meta;
   meta.set_model_version(version);
+  meta.set_fx_norm(0.58f);
+  meta.set_fy_norm(1.92f);
+  meta.set_cx_norm(0.5f);
+  meta.set_cy_norm(0.5f);
   ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
 }
 

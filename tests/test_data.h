@@ -14,5 +14,7 @@ inline std::string SharedDataDir() {
 
 inline std::string KittiRawRoot() { return SharedDataDir() + "/kitti_raw"; }
 inline std::string SharedDriveDir() { return KittiRawRoot() + "/2011_09_26/2011_09_26_drive_sfnd_sync"; }
+// The real training drive (JPEG frames, full-elevation scans, OXTS).
+inline std::string TrainingDriveDir() { return KittiRawRoot() + "/2011_09_26/2011_09_26_drive_0005_sync"; }
 
 }  // namespace depth::testing_data

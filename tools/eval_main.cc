@@ -39,7 +39,7 @@ ABSL_FLAG(std::string, frames, "", "Frame range a:b (b exclusive) of every seque
 ABSL_FLAG(std::string, sparse, "", "Sparse pattern for completion models (default: the one they trained with: lines8)");
 ABSL_FLAG(std::string, median_scaling, "auto", "auto (self-supervised only) | on | off | both");
 ABSL_FLAG(std::string, garg_crop, "auto", "auto (KITTI only) | on | off");
-ABSL_FLAG(bool, baselines, true, "Also score the median-depth baseline (and nearest fill for completion)");
+ABSL_FLAG(bool, baselines, true, "Also score the median-depth baseline (and nearest and classical fills for completion)");
 ABSL_FLAG(std::string, out_dir, "", "Write per-frame CSVs, accumulated_rmse.png and previews here");
 ABSL_FLAG(int, preview_every, 10, "Write a preview every N frames (0 = none)");
 ABSL_FLAG(std::string, export_depth, "", "Write predicted depth as KITTI uint16 PNGs under DIR/<label>/");
@@ -139,12 +139,16 @@ int main(int argc, char** argv) {
     b.predictor = std::make_unique<depth::MedianDepthBaseline>(width, height);
     models.push_back(std::move(b));
     if (any_completion) {
-      Model nn;
-      nn.label = "baseline: nearest fill";
-      nn.setting = depth::v1::COMPLETION;
-      nn.baseline = true;
-      nn.predictor = std::make_unique<depth::NearestFillBaseline>(width, height);
-      models.push_back(std::move(nn));
+      using Method = depth::FillBaseline::Method;
+      for (const auto& [label, method] : {std::pair{"baseline: nearest fill", Method::kNearest},
+                                          std::pair{"baseline: classical fill (Ku et al.)", Method::kClassical}}) {
+        Model fill;
+        fill.label = label;
+        fill.setting = depth::v1::COMPLETION;
+        fill.baseline = true;
+        fill.predictor = std::make_unique<depth::FillBaseline>(method, width, height);
+        models.push_back(std::move(fill));
+      }
     }
   }
   for (const std::string& s : seed_list) {

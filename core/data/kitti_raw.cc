@@ -352,8 +352,19 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
   drive->has_lidar_ = options.load_lidar && fs::is_directory(dir / "velodyne_points" / "data");
   drive->has_dense_depth_ = fs::is_directory(dir / "dense_depth" / "data");
 
-  std::vector<std::string> stems = SortedStems(image_dir, ".png");
-  if (stems.empty()) return absl::NotFoundError(absl::StrCat(image_dir.string(), " holds no PNG images"));
+  // PNG (the KITTI originals) or JPEG (Monodepth2's convention for KITTI); one kind per drive.
+  std::vector<std::string> stems;
+  for (const char* extension : {".png", ".jpg", ".jpeg"}) {
+    std::vector<std::string> found = SortedStems(image_dir, extension);
+    if (found.empty()) continue;
+    if (!stems.empty()) {
+      return absl::InvalidArgumentError(absl::StrCat(image_dir.string(), " mixes ", drive->image_extension_, " and ",
+                                                     extension, " images"));
+    }
+    stems = std::move(found);
+    drive->image_extension_ = extension;
+  }
+  if (stems.empty()) return absl::NotFoundError(absl::StrCat(image_dir.string(), " holds no PNG or JPEG images"));
 
   // Optional timestamps (one line per image, same order).
   std::vector<double> stamps;
@@ -424,7 +435,7 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
 }
 
 std::string KittiDrive::ImagePath(int index) const {
-  return absl::StrCat(drive_dir_, "/image_02/data/", stems_.at(static_cast<size_t>(index)), ".png");
+  return absl::StrCat(drive_dir_, "/image_02/data/", stems_.at(static_cast<size_t>(index)), image_extension_);
 }
 
 std::string KittiDrive::ScanPath(int index) const {

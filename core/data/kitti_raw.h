@@ -1,5 +1,5 @@
 // KITTI raw drives: calibration, Velodyne scans, Monodepth2-convention ground truth and laser-ring
-// recovery. A drive is <root>/<date>/<date>_drive_<name>_sync with image_02/data/*.png and
+// recovery. A drive is <root>/<date>/<date>_drive_<name>_sync with image_02/data/*.png (or *.jpg) and
 // (optionally) velodyne_points/data/*.bin; calibration lives one level up in <date>/.
 // The synthetic generator writes the same layout plus a dense ground-truth folder, so one reader
 // serves both.
@@ -135,6 +135,7 @@ class KittiDrive final : public SequenceSource {
   KittiDriveOptions options_;
   KittiCalibration calib_;
   std::vector<std::string> stems_;  // file names without extension, in temporal order
+  std::string image_extension_;     // ".png", ".jpg" or ".jpeg"
   std::vector<double> timestamps_;  // seconds from the first frame
   std::vector<std::optional<cv::Matx44d>> poses_;  // camera-to-world, from poses.txt or oxts/ when present
   bool has_lidar_ = false, has_dense_depth_ = false;

@@ -1,5 +1,6 @@
 #include "core/data/sparse_pattern.h"
 
+#include <cmath>
 #include <random>
 #include <set>
 
@@ -17,6 +18,11 @@ absl::StatusOr<SparsePattern> SparsePattern::Parse(const std::string& text) {
     p.count = 0;
     return p;
   }
+  if (text == "mix") {
+    p.kind = Kind::kMix;
+    p.count = 0;
+    return p;
+  }
   if (absl::StartsWith(text, "rand") && absl::SimpleAtoi(text.substr(4), &n) && n > 0) {
     p.kind = Kind::kRandom;
     p.count = n;
@@ -31,7 +37,7 @@ absl::StatusOr<SparsePattern> SparsePattern::Parse(const std::string& text) {
     return p;
   }
   return absl::InvalidArgumentError(
-      absl::StrCat("unknown sparse pattern '", text, "' (expected randN, linesL with L dividing 64, or full)"));
+      absl::StrCat("unknown sparse pattern '", text, "' (expected randN, linesL with L dividing 64, full or mix)"));
 }
 
 std::string SparsePattern::ToString() const {
@@ -39,6 +45,7 @@ std::string SparsePattern::ToString() const {
     case Kind::kRandom: return absl::StrCat("rand", count);
     case Kind::kLines: return absl::StrCat("lines", count);
     case Kind::kFull: return "full";
+    case Kind::kMix: return "mix";
   }
   return "?";
 }
@@ -46,6 +53,19 @@ std::string SparsePattern::ToString() const {
 absl::StatusOr<cv::Mat> MakeSparseDepth(const Frame& frame, const SparsePattern& pattern, uint64_t seed) {
   const int w = frame.rgb.cols, h = frame.rgb.rows;
   switch (pattern.kind) {
+    case SparsePattern::Kind::kMix: {
+      std::mt19937_64 rng(seed ^ 0x9e3779b97f4a7c15ull);
+      SparsePattern drawn;
+      if (std::uniform_int_distribution<int>(0, 1)(rng) == 0 && !frame.lidar.empty()) {
+        static constexpr int kLines[] = {4, 8, 16, 32, 64};
+        drawn.kind = SparsePattern::Kind::kLines;
+        drawn.count = kLines[std::uniform_int_distribution<int>(0, 4)(rng)];
+      } else {
+        drawn.kind = SparsePattern::Kind::kRandom;
+        drawn.count = static_cast<int>(std::lround(std::exp(std::uniform_real_distribution<double>(std::log(100.0), std::log(2000.0))(rng))));
+      }
+      return MakeSparseDepth(frame, drawn, seed);
+    }
     case SparsePattern::Kind::kFull:
       if (frame.depth.empty()) return absl::FailedPreconditionError(absl::StrCat(frame.id, ": no ground truth"));
       return frame.depth.clone();

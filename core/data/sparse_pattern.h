@@ -13,11 +13,13 @@
 namespace depth {
 
 struct SparsePattern {
-  enum class Kind { kRandom, kLines, kFull };
+  // kMix (training): each sample draws its own pattern, half the time randN with N log-uniform in
+  // [100, 2000], otherwise linesL with L one of 4, 8, 16, 32, 64 (randN where a frame has no LiDAR).
+  enum class Kind { kRandom, kLines, kFull, kMix };
   Kind kind = Kind::kRandom;
   int count = 500;  // pixels for kRandom, scan lines for kLines (a divisor of 64)
 
-  // "rand500", "lines8", "lines64", "full".
+  // "rand500", "lines8", "lines64", "full", "mix".
   static absl::StatusOr<SparsePattern> Parse(const std::string& text);
   std::string ToString() const;
 };

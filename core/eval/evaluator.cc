@@ -5,6 +5,7 @@
 #include <chrono>
 
 #include "absl/strings/str_cat.h"
+#include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
 #include "core/util/status.h"
 
@@ -64,21 +65,11 @@ absl::StatusOr<cv::Mat> MedianDepthBaseline::Predict(const Frame& frame, const c
   return cv::Mat(frame.rgb.rows, frame.rgb.cols, CV_32FC1, cv::Scalar(valid[valid.size() / 2]));
 }
 
-absl::StatusOr<cv::Mat> NearestFillBaseline::Predict(const Frame& frame, const cv::Mat& sparse) {
+absl::StatusOr<cv::Mat> FillBaseline::Predict(const Frame& frame, const cv::Mat& sparse) {
   if (sparse.empty() || cv::countNonZero(sparse) == 0) {
     return absl::FailedPreconditionError(absl::StrCat(frame.id, ": no sparse input to fill from"));
   }
-  // distanceTransform labels each zero pixel with its nearest non-zero pixel of the source mask.
-  cv::Mat empty = sparse == 0, distance, labels;
-  cv::distanceTransform(empty, distance, labels, cv::DIST_L2, cv::DIST_MASK_5, cv::DIST_LABEL_PIXEL);
-  std::vector<float> value_of_label(static_cast<size_t>(sparse.total()) + 1, 0.0f);
-  for (int y = 0; y < sparse.rows; ++y)
-    for (int x = 0; x < sparse.cols; ++x)
-      if (float d = sparse.at<float>(y, x); d > 0) value_of_label[static_cast<size_t>(labels.at<int>(y, x))] = d;
-  cv::Mat out(sparse.size(), CV_32FC1);
-  for (int y = 0; y < sparse.rows; ++y)
-    for (int x = 0; x < sparse.cols; ++x) out.at<float>(y, x) = value_of_label[static_cast<size_t>(labels.at<int>(y, x))];
-  return out;
+  return method_ == Method::kNearest ? NearestFill(sparse) : ClassicalFill(sparse);
 }
 
 absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const SequenceSource& source,

@@ -63,16 +63,18 @@ class MedianDepthBaseline final : public Predictor {
   int width_, height_;
 };
 
-// Baseline for completion: each pixel takes the depth of the nearest sparse input pixel.
-class NearestFillBaseline final : public Predictor {
+// Baselines for completion: a classical dense fill of the sparse input (core/data/depth_fill.h).
+class FillBaseline final : public Predictor {
  public:
-  NearestFillBaseline(int width, int height) : width_(width), height_(height) {}
+  enum class Method { kNearest, kClassical };
+  FillBaseline(Method method, int width, int height) : method_(method), width_(width), height_(height) {}
   absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) override;
   int width() const override { return width_; }
   int height() const override { return height_; }
   bool needs_sparse() const override { return true; }
 
  private:
+  Method method_;
   int width_, height_;
 };
 

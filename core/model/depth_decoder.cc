@@ -43,7 +43,14 @@ DepthDecoderImpl::DepthDecoderImpl(std::array<int64_t, 5> enc) {
   }
 }
 
-std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Tensor>& features) {
+void DepthDecoderImpl::ZeroHeads() {
+  torch::NoGradGuard no_grad;
+  for (auto& head : dispconv_)
+    for (auto& p : head->parameters()) p.zero_();
+}
+
+std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Tensor>& features,
+                                                     const torch::Tensor& prior_logit) {
   TORCH_CHECK(features.size() == 5, "decoder expects 5 feature levels, got ", features.size());
   std::vector<torch::Tensor> disparities(kNumScales);
   torch::Tensor x = features[4];
@@ -52,7 +59,13 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
     x = torch::upsample_nearest2d(x, {x.size(2) * 2, x.size(3) * 2});
     if (i > 0) x = torch::cat({x, features[i - 1]}, 1);
     x = upconv1_[i]->forward(x);
-    if (i < kNumScales) disparities[i] = torch::sigmoid(dispconv_[i]->forward(x));
+    if (i < kNumScales) {
+      torch::Tensor logit = dispconv_[i]->forward(x);
+      if (prior_logit.defined()) {
+        logit = logit + (i == 0 ? prior_logit : torch::adaptive_avg_pool2d(prior_logit, {logit.size(2), logit.size(3)}));
+      }
+      disparities[i] = torch::sigmoid(logit);
+    }
   }
   return disparities;
 }

@@ -33,8 +33,13 @@ class DepthDecoderImpl : public torch::nn::Module {
   explicit DepthDecoderImpl(std::array<int64_t, 5> encoder_channels);
 
   // features: the five levels, finest first. Returns sigmoid disparities, index = scale
-  // (0: full input resolution, 3: 1/8).
-  std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& features);
+  // (0: full input resolution, 3: 1/8). prior_logit ([B, 1, H, W] at full resolution), when given,
+  // is added (resized) to each head's logit before the sigmoid.
+  std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& features,
+                                     const torch::Tensor& prior_logit = {});
+
+  // Zeroes the heads' last convolutions, so that with a prior the untrained decoder answers it.
+  void ZeroHeads();
 
   int64_t Macs(int64_t h, int64_t w) const;
 

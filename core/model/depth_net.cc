@@ -1,5 +1,7 @@
 #include "core/model/depth_net.h"
 
+#include "core/data/depth_fill.h"
+#include "core/data/tensors.h"
 #include "core/geometry/camera.h"
 #include "core/model/model_config.h"
 
@@ -7,7 +9,8 @@ namespace depth {
 
 DepthNetImpl::DepthNetImpl(const v1::ModelConfig& config) : config_(config) {
   const bool completion = TakesSparseDepth(config);
-  encoder_ = register_module("encoder", ResNetEncoder(3, completion ? config.sparse_stem_channels() : 0));
+  const bool prior = completion && config.classical_fill_prior();
+  encoder_ = register_module("encoder", ResNetEncoder(3, completion ? config.sparse_stem_channels() : 0, prior ? 3 : 2));
   std::array<int64_t, 5> channels{};
   for (int i = 0; i < 5; ++i) channels[i] = kEncoderChannels[i];
   if (IsRecurrent(config)) {
@@ -21,6 +24,23 @@ DepthNetImpl::DepthNetImpl(const v1::ModelConfig& config) : config_(config) {
     channels[4] = hidden;
   }
   decoder_ = register_module("decoder", DepthDecoder(channels));
+  if (prior) decoder_->ZeroHeads();
+}
+
+torch::Tensor DepthNetImpl::ClassicalFillPrior(const torch::Tensor& sparse_depth) const {
+  torch::NoGradGuard no_grad;
+  const torch::Tensor cpu = sparse_depth.detach().to(torch::kCPU, torch::kFloat32);
+  std::vector<torch::Tensor> filled;
+  for (int64_t b = 0; b < cpu.size(0); ++b) filled.push_back(MapToTensor(ClassicalFill(TensorToMap(cpu[b][0]))));
+  return torch::stack(filled).to(sparse_depth.device(), sparse_depth.scalar_type());
+}
+
+torch::Tensor DepthNetImpl::DepthToLogit(const torch::Tensor& depth) const {
+  // Inverse of DisparityToDepth followed by the sigmoid's inverse; a pixel without depth (0) gets
+  // logit 0, i.e. the network alone decides there.
+  const double min_disp = 1.0 / config_.max_depth_m(), max_disp = 1.0 / config_.min_depth_m();
+  const torch::Tensor scaled = ((1.0 / depth.clamp_min(1e-3) - min_disp) / (max_disp - min_disp)).clamp(1e-4, 1 - 1e-4);
+  return torch::where(depth > 0, torch::log(scaled / (1 - scaled)), torch::zeros_like(depth));
 }
 
 DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Tensor& sparse_depth,
@@ -29,13 +49,20 @@ DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Te
   TORCH_CHECK(image.size(2) == config_.input_height() && image.size(3) == config_.input_width(),
               "DepthNet expects ", config_.input_height(), "x", config_.input_width(), " input, got ",
               image.size(2), "x", image.size(3));
-  torch::Tensor sparse;
+  torch::Tensor sparse, prior_logit;
   if (TakesSparseDepth(config_)) {
     TORCH_CHECK(sparse_depth.defined(), "the completion setting needs sparse depth");
     TORCH_CHECK(sparse_depth.dim() == 4 && sparse_depth.size(1) == 1, "sparse depth must be [B, 1, H, W], got ",
                 sparse_depth.sizes());
     const torch::Tensor valid = (sparse_depth > 0).to(image.dtype());
-    sparse = torch::cat({sparse_depth.to(image.dtype()) / config_.sparse_depth_scale_m() * valid, valid}, 1);
+    const torch::Tensor scaled = sparse_depth.to(image.dtype()) / config_.sparse_depth_scale_m() * valid;
+    if (config_.classical_fill_prior()) {
+      const torch::Tensor fill = ClassicalFillPrior(sparse_depth).to(image.dtype());
+      prior_logit = DepthToLogit(fill);
+      sparse = torch::cat({scaled, valid, fill / config_.sparse_depth_scale_m()}, 1);
+    } else {
+      sparse = torch::cat({scaled, valid}, 1);
+    }
   }
   std::vector<torch::Tensor> features = encoder_->forward(image, sparse);
   DepthNetOutput out;
@@ -45,7 +72,7 @@ DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Te
     features[4] = h;
     out.state = std::move(new_state);
   }
-  out.disparities = decoder_->forward(features);
+  out.disparities = decoder_->forward(features, prior_logit);
   return out;
 }
 

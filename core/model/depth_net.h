@@ -53,6 +53,11 @@ class DepthNetImpl : public torch::nn::Module {
 
   int64_t Macs() const;
 
+  // Completion with classical_fill_prior: ClassicalFill of each sparse map ([B, 1, H, W] metres), on
+  // the CPU (OpenCV), returned on the input's device; and a depth map as the disparity heads' logit.
+  torch::Tensor ClassicalFillPrior(const torch::Tensor& sparse_depth) const;
+  torch::Tensor DepthToLogit(const torch::Tensor& depth) const;
+
  private:
   v1::ModelConfig config_;
   ResNetEncoder encoder_{nullptr};

@@ -49,13 +49,13 @@ int64_t BasicBlockImpl::Macs(int64_t h, int64_t w) const {
   return macs;
 }
 
-ResNetEncoderImpl::ResNetEncoderImpl(int64_t in_channels, int64_t sparse_stem_channels) {
+ResNetEncoderImpl::ResNetEncoderImpl(int64_t in_channels, int64_t sparse_stem_channels, int64_t sparse_inputs) {
   const int64_t rgb_stem = 64 - sparse_stem_channels;
   conv1_ = register_module("conv1", Conv(in_channels, rgb_stem, 7, 2, 3));
   bn1_ = register_module("bn1", nn::BatchNorm2d(rgb_stem));
   if (sparse_stem_channels > 0) {
     // A few convolutions of its own for (sparse depth, mask) before fusion (paper Sec. III-C).
-    sparse_conv1_ = register_module("sparse_conv1", Conv(2, sparse_stem_channels, 3, 1, 1));
+    sparse_conv1_ = register_module("sparse_conv1", Conv(sparse_inputs, sparse_stem_channels, 3, 1, 1));
     sparse_bn1_ = register_module("sparse_bn1", nn::BatchNorm2d(sparse_stem_channels));
     sparse_conv2_ = register_module("sparse_conv2", Conv(sparse_stem_channels, sparse_stem_channels, 3, 2, 1));
     sparse_bn2_ = register_module("sparse_bn2", nn::BatchNorm2d(sparse_stem_channels));
@@ -76,9 +76,9 @@ std::vector<torch::Tensor> ResNetEncoderImpl::forward(const torch::Tensor& image
   features.reserve(5);
   torch::Tensor x = torch::relu(bn1_(conv1_((image - 0.45) / 0.225)));
   if (has_sparse_stem()) {
-    TORCH_CHECK(sparse.defined() && sparse.dim() == 4 && sparse.size(1) == 2 &&
+    TORCH_CHECK(sparse.defined() && sparse.dim() == 4 && sparse.size(1) == sparse_conv1_->options.in_channels() &&
                     sparse.size(0) == image.size(0) && sparse.size(2) == image.size(2) && sparse.size(3) == image.size(3),
-                "sparse input must be [B, 2, H, W] matching the image ", image.sizes(), ", got ",
+                "sparse input must be [B, ", sparse_conv1_->options.in_channels(), ", H, W] matching the image ", image.sizes(), ", got ",
                 sparse.defined() ? sparse.sizes() : c10::IntArrayRef{});
     torch::Tensor s = torch::relu(sparse_bn1_(sparse_conv1_(sparse)));
     s = torch::relu(sparse_bn2_(sparse_conv2_(s)));

@@ -31,10 +31,12 @@ class ResNetEncoderImpl : public torch::nn::Module {
   // in_channels: 3 for one RGB frame, 6 for two stacked frames (pose network).
   // sparse_stem_channels > 0 adds the completion setting's sparse-depth stem: the RGB stem then
   // gives 64 - sparse_stem_channels channels and the sparse stem the rest, concatenated at H/2.
-  explicit ResNetEncoderImpl(int64_t in_channels = 3, int64_t sparse_stem_channels = 0);
+  // sparse_inputs: channels of the sparse input (2: scaled depth and mask; 3: plus a dense fill).
+  explicit ResNetEncoderImpl(int64_t in_channels = 3, int64_t sparse_stem_channels = 0, int64_t sparse_inputs = 2);
 
   // image: [B, in_channels, H, W], values in [0, 1] (normalised inside as (x - 0.45) / 0.225).
-  // sparse: [B, 2, H, W] (scaled depth, validity mask); required iff the sparse stem exists.
+  // sparse: [B, sparse_inputs, H, W] (scaled depth, validity mask[, scaled fill]); required iff the
+  // sparse stem exists.
   // Returns the five feature levels, finest first.
   std::vector<torch::Tensor> forward(const torch::Tensor& image, const torch::Tensor& sparse = {});
 

@@ -110,7 +110,9 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     const int64_t infer_us =
         std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - start).count();
     for (size_t i = 0; i < batch.size(); ++i) {
+      const double scale = batch[i].session ? CameraDepthScale(*model, batch[i].session->camera()) : 1.0;
       results[i].depth = depth[static_cast<int64_t>(i)][0].contiguous();
+      if (scale != 1.0) results[i].depth.mul_(scale);
       results[i].batch_size = static_cast<int>(batch.size());
       results[i].infer_us = infer_us;
       if (recurrent && batch[i].session) {

@@ -1,5 +1,7 @@
 #include "core/serving/session.h"
 
+#include <cmath>
+
 #include <cstring>
 #include <random>
 
@@ -10,6 +12,15 @@
 #include "depth/v1/session_state.pb.h"
 
 namespace depth {
+
+double CameraDepthScale(const ServedModel& model, const SessionCamera& camera) {
+  const v1::TrainingMetadata& trained = model.header.training();
+  if (model.header.model().setting() != v1::SUPERVISED) return 1.0;
+  if (camera.fx_norm <= 0 || camera.fy_norm <= 0 || trained.fx_norm() <= 0 || trained.fy_norm() <= 0) return 1.0;
+  return std::sqrt((static_cast<double>(camera.fx_norm) / trained.fx_norm()) *
+                   (static_cast<double>(camera.fy_norm) / trained.fy_norm()));
+}
+
 
 std::string RandomHex128() {
   thread_local std::random_device device;

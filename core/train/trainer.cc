@@ -196,6 +196,10 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
       vs.inv_K = torch::inverse(vs.K);
       loss = setting == v1::SELF_SUPERVISED ? SelfSupervisedLoss(out.disparities, vs, loss_options_)
                                             : CompletionLoss(out.disparities, vs, sparse, step_, loss_options_);
+      if (setting == v1::COMPLETION && config_.completion_supervision_weight() > 0) {
+        loss.berhu = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_).berhu;
+        loss.total = loss.total + config_.completion_supervision_weight() * loss.berhu;
+      }
     }
     optimizer_->zero_grad();
     loss.total.backward();
@@ -288,7 +292,9 @@ absl::StatusOr<ValidationSummary> Trainer::Validate() {
   DepthPredictor predictor(net_, device_);
   EvalOptions eo;
   eo.metrics.median_scaling = config_.model().setting() == v1::SELF_SUPERVISED;
-  if (config_.model().setting() == v1::COMPLETION) eo.sparse = SparsePattern::Parse(config_.sparse_pattern()).value();
+  if (config_.model().setting() == v1::COMPLETION) {
+    eo.sparse = SparsePattern::Parse(config_.validation_sparse_pattern()).value();
+  }
   std::vector<DepthMetrics> per_frame;
   for (const auto& source : validation_) {
     DEPTH_ASSIGN_OR_RETURN(SequenceReport r, EvaluateSequence(predictor, *source, eo));

@@ -60,6 +60,9 @@ v1::TrainingConfig WithDefaults(v1::TrainingConfig c) {
   if (c.smoothness_weight() == 0) c.set_smoothness_weight(1e-3);
   if (c.ssim_weight() == 0) c.set_ssim_weight(0.85);
   if (c.sparse_ramp_steps() == 0) c.set_sparse_ramp_steps(1000);
+  if (c.validation_sparse_pattern().empty()) {
+    c.set_validation_sparse_pattern(c.sparse_pattern() == "mix" ? "lines8" : c.sparse_pattern());
+  }
   if (c.log_every() == 0) c.set_log_every(1);
   if (c.seed() == 0) c.set_seed(1);
   if (c.device().empty()) c.set_device("cpu");
@@ -91,6 +94,7 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
       if (s.first_frame() < 0 || s.last_frame() < 0 || (s.last_frame() > 0 && s.last_frame() <= s.first_frame())) {
         return absl::InvalidArgumentError(absl::StrCat("bad frame range [", s.first_frame(), ", ", s.last_frame(), ")"));
       }
+      if (s.repeat() < 0) return absl::InvalidArgumentError(absl::StrCat("repeat must be >= 0, got ", s.repeat()));
       if (s.has_video() && c.model().setting() != v1::SELF_SUPERVISED) {
         return absl::InvalidArgumentError("video sources have no ground truth or LiDAR: self-supervised only");
       }
@@ -103,11 +107,16 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
     return absl::InvalidArgumentError("stage2_epochs applies to recurrent models only");
   }
   if (c.sparse_ramp_steps() < 0) return absl::InvalidArgumentError("sparse_ramp_steps must be >= 0");
+  if (c.completion_supervision_weight() < 0 ||
+      (c.completion_supervision_weight() > 0 && c.model().setting() != v1::COMPLETION)) {
+    return absl::InvalidArgumentError("completion_supervision_weight must be >= 0 and applies to completion only");
+  }
   if (c.subsequence_length() < 1) return absl::InvalidArgumentError("subsequence_length must be >= 1");
   if (!(c.learning_rate() > 0)) return absl::InvalidArgumentError("learning_rate must be > 0");
   if (c.out_dir().empty()) return absl::InvalidArgumentError("out_dir is required");
   if (c.model().setting() == v1::COMPLETION) {
     DEPTH_RETURN_IF_ERROR(SparsePattern::Parse(c.sparse_pattern()).status());
+    DEPTH_RETURN_IF_ERROR(SparsePattern::Parse(c.validation_sparse_pattern()).status());
   } else if (!c.sparse_pattern().empty()) {
     return absl::InvalidArgumentError("sparse_pattern applies to the completion setting only");
   }
@@ -156,6 +165,7 @@ absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<
                                                                     std::min(s.last_frame(), source->num_frames())));
         source = std::move(range);
       }
+      for (int r = 1; r < std::max(1, s.repeat()); ++r) out.push_back(source);
       out.push_back(std::move(source));
     }
   }
@@ -169,6 +179,7 @@ std::string DescribeData(const google::protobuf::RepeatedPtrField<v1::DataSource
     std::string range = (s.first_frame() > 0 || s.last_frame() > 0)
                             ? absl::StrCat(" frames [", s.first_frame(), ", ", s.last_frame(), ")")
                             : "";
+    if (s.repeat() > 1) absl::StrAppend(&range, " x", s.repeat());
     if (s.has_synthetic()) {
       parts.push_back(absl::StrCat("synthetic ", s.synthetic().sequences(), "x", s.synthetic().frames(), " seed ",
                                    s.synthetic().seed(), range));

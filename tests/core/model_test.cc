@@ -1,6 +1,8 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include "core/data/depth_fill.h"
+#include "core/data/tensors.h"
 #include "core/model/depth_net.h"
 #include "core/model/model_config.h"
 #include "core/model/pose_net.h"
@@ -115,6 +117,46 @@ TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
   EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 96}), torch::zeros({1, 1, 64, 96}), net->InitialState(1)), c10::Error);
   EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), {}, net->InitialState(1)), c10::Error);
   EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), torch::zeros({1, 1, 64, 128}), {}), c10::Error);
+}
+
+// The completion network with the classical-fill prior starts as good as the fill: untrained, it
+// answers ClassicalFill of its input (within float rounding of the disparity mapping), for both
+// variants; and a training step moves it away from the fill (the heads are not stuck at zero).
+TEST(DepthNet, CompletionWithFillPriorStartsAtTheClassicalFill) {
+  for (v1::Variant variant : {v1::IMAGE_BASED, v1::RECURRENT}) {
+    v1::ModelConfig c = SmallConfig(v1::COMPLETION, variant);
+    c.set_classical_fill_prior(true);
+    torch::manual_seed(5);
+    DepthNet net(c);
+    net->eval();
+    // Eight "scan lines" of depths between 4 and 40 m over a 64 x 128 image.
+    cv::Mat sparse(64, 128, CV_32FC1, cv::Scalar(0));
+    cv::RNG rng(3);
+    for (int line = 0; line < 8; ++line)
+      for (int x = 0; x < 128; x += 2) sparse.at<float>(4 + 8 * line, x) = static_cast<float>(rng.uniform(4.0, 40.0));
+    const cv::Mat fill = ClassicalFill(sparse);
+    const torch::Tensor image = torch::rand({1, 3, 64, 128});
+    torch::Tensor depth;
+    {
+      torch::NoGradGuard no_grad;
+      DepthNetOutput out = net->forward(image, MapToTensor(sparse).unsqueeze(0), net->InitialState(1));
+      depth = net->ToDepth(out.disparities[0])[0][0];
+    }
+    const torch::Tensor expected = MapToTensor(fill)[0];
+    const double rel = ((depth - expected).abs() / expected).max().item<double>();
+    EXPECT_LT(rel, 2e-3) << "variant " << variant;
+    // One optimiser step on a loss that disagrees with the fill changes the answer.
+    net->train();
+    torch::optim::Adam adam(net->parameters(), torch::optim::AdamOptions(1e-3));
+    DepthNetOutput out = net->forward(image, MapToTensor(sparse).unsqueeze(0), net->InitialState(1));
+    const torch::Tensor loss = (net->ToDepth(out.disparities[0]) - 10.0).abs().mean();
+    loss.backward();
+    adam.step();
+    net->eval();
+    torch::NoGradGuard no_grad;
+    DepthNetOutput after = net->forward(image, MapToTensor(sparse).unsqueeze(0), net->InitialState(1));
+    EXPECT_GT((net->ToDepth(after.disparities[0])[0][0] - depth).abs().max().item<double>(), 1e-3);
+  }
 }
 
 TEST(DepthNet, PaperSizedRecurrentModelCountsAddUp) {

@@ -1,6 +1,7 @@
 #include <gtest/gtest.h>
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include <cmath>
 #include <filesystem>
@@ -203,6 +204,52 @@ TEST_F(BrokenDrive, WrongSizeImageFailsNamingTheFile) {
   EXPECT_NE(f.status().message().find("200x100"), std::string::npos) << f.status();
   EXPECT_FALSE((*d)->LoadFrame(2).ok());
   EXPECT_FALSE((*d)->LoadFrame(-1).ok());
+}
+
+TEST_F(BrokenDrive, JpegFramesReadLikeTheirPngs) {
+  std::vector<cv::Mat> png;
+  for (const char* stem : {"0000000000", "0000000001"}) {
+    const fs::path p = drive_ / "image_02" / "data" / (std::string(stem) + ".png");
+    png.push_back(cv::imread(p.string(), cv::IMREAD_COLOR));
+    ASSERT_TRUE(cv::imwrite((drive_ / "image_02" / "data" / (std::string(stem) + ".jpg")).string(), png.back(),
+                            {cv::IMWRITE_JPEG_QUALITY, 92}));
+    fs::remove(p);
+  }
+  auto d = KittiDrive::Open(drive_.string());
+  ASSERT_TRUE(d.ok()) << d.status();
+  ASSERT_EQ((*d)->num_frames(), 2);
+  EXPECT_NE((*d)->ImagePath(1).find("0000000001.jpg"), std::string::npos);
+  for (int i = 0; i < 2; ++i) {
+    absl::StatusOr<Frame> f = (*d)->LoadFrame(i);
+    ASSERT_TRUE(f.ok()) << f.status();
+    cv::Mat rgb;
+    cv::cvtColor(png[static_cast<size_t>(i)], rgb, cv::COLOR_BGR2RGB);
+    // JPEG quality 92 stays within a few grey levels of the original on average (3.4 measured).
+    EXPECT_LT(cv::norm(f->rgb, rgb, cv::NORM_L1) / static_cast<double>(rgb.total() * 3), 5.0);
+    EXPECT_GT(cv::countNonZero(f->depth), 14000);
+  }
+  // One kind per drive: a PNG beside the JPEGs is an error naming both.
+  cv::imwrite((drive_ / "image_02" / "data" / "0000000002.png").string(), png[0]);
+  d = KittiDrive::Open(drive_.string());
+  ASSERT_FALSE(d.ok());
+  EXPECT_NE(d.status().message().find("mixes .png and .jpg"), std::string::npos) << d.status();
+}
+
+TEST(TrainingDrive, SharedJpegDriveLoadsWithOxtsPosesAndGroundTruth) {
+  auto d = KittiDrive::Open(testing_data::TrainingDriveDir());
+  ASSERT_TRUE(d.ok()) << d.status();
+  ASSERT_EQ((*d)->num_frames(), 154);
+  for (int i : {0, 77, 153}) {
+    absl::StatusOr<Frame> f = (*d)->LoadFrame(i);
+    ASSERT_TRUE(f.ok()) << f.status();
+    EXPECT_EQ(f->rgb.cols, 1242);
+    EXPECT_EQ(f->rgb.rows, 375);
+    ASSERT_TRUE(f->camera_to_world.has_value());
+    EXPECT_GT(cv::countNonZero(f->depth), 10000) << f->id;
+  }
+  // The car drives forward: camera 02 moves along its optical axis (+z) over the drive.
+  const cv::Matx44d last = *(*d)->LoadFrame(153)->camera_to_world;
+  EXPECT_GT(last(2, 3), 20.0);
 }
 
 TEST_F(BrokenDrive, MalformedCalibrationLineFailsNamingFileAndKey) {

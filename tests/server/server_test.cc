@@ -15,6 +15,7 @@
 #include <cmath>
 #include <cstring>
 #include <filesystem>
+#include <limits>
 #include <fstream>
 #include <sstream>
 #include <thread>
@@ -41,6 +42,33 @@ std::string Png(const cv::Mat& rgb) {
   cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
   std::vector<uchar> out;
   cv::imencode(".png", bgr, out);
+  return std::string(out.begin(), out.end());
+}
+
+// The PNG with its IHDR width and height replaced (the CRC no longer matches: a decoder that ran
+// would fail differently; the server must refuse from the header alone).
+std::string WithDeclaredSize(std::string png, uint32_t width, uint32_t height) {
+  for (int i = 0; i < 4; ++i) {
+    png[static_cast<size_t>(16 + i)] = static_cast<char>((width >> (24 - 8 * i)) & 0xFF);
+    png[static_cast<size_t>(20 + i)] = static_cast<char>((height >> (24 - 8 * i)) & 0xFF);
+  }
+  return png;
+}
+
+// A real small JPEG whose SOF segment is patched to declare width x height.
+std::string JpegDeclaring(uint16_t width, uint16_t height) {
+  cv::Mat img(16, 16, CV_8UC3, cv::Scalar(40, 80, 120));
+  std::vector<uchar> out;
+  cv::imencode(".jpg", img, out);
+  for (size_t i = 2; i + 9 < out.size(); ++i) {
+    if (out[i] == 0xFF && out[i + 1] == 0xC0) {
+      out[i + 5] = static_cast<uchar>(height >> 8);
+      out[i + 6] = static_cast<uchar>(height & 0xFF);
+      out[i + 7] = static_cast<uchar>(width >> 8);
+      out[i + 8] = static_cast<uchar>(width & 0xFF);
+      break;
+    }
+  }
   return std::string(out.begin(), out.end());
 }
 
@@ -340,6 +368,37 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
        },
        grpc::StatusCode::INVALID_ARGUMENT, "sparse depth map is 10x10"},
       {[] { return FrameRequest(0, (*frames_)[0]); }, grpc::StatusCode::INVALID_ARGUMENT, "goes backwards"},
+      // Overflow: INT64_MAX has no next index (it used to be accepted and wrap the expected index).
+      {[] { return FrameRequest(std::numeric_limits<int64_t>::max(), (*frames_)[1]); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "frame_index 9223372036854775807 outside"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         auto* p = r.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
+         p->set_u(1e30f);
+         p->set_v(1e30f);
+         p->set_depth_m(5);
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "lies outside"},
+      // Decompression bombs: the header declares 20000x20000, refused before any pixel is decoded.
+      {[] { return FrameRequest(1, WithDeclaredSize((*frames_)[1], 20000, 20000)); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "declares 20000x20000"},
+      {[] {
+         auto r = FrameRequest(1, "");
+         r.mutable_frame()->mutable_image()->set_jpeg(JpegDeclaring(20000, 20000));
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "declares 20000x20000"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         cv::Mat u16(10, 10, CV_16UC1, cv::Scalar(256));
+         std::vector<uchar> png;
+         cv::imencode(".png", u16, png);
+         r.mutable_frame()->mutable_sparse()->set_kitti_png(
+             WithDeclaredSize(std::string(png.begin(), png.end()), 20000, 20000));
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "sparse depth map is 20000x20000"},
       {[] { return Open(); }, grpc::StatusCode::FAILED_PRECONDITION, "second open"},
   };
   for (const Case& c : cases) {
@@ -383,6 +442,140 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
     EXPECT_TRUE(info.metric());
     ExpectStreamError(s.get(), &ctx, FrameRequest(0, (*frames_)[0]), grpc::StatusCode::INVALID_ARGUMENT, "needs sparse depth");
   }
+}
+
+// Every field of the open message is checked before a session exists, for streams and for
+// CreateSession; an output size that used to make the encoder throw on a worker thread (and abort
+// the process) is refused, and the server keeps serving.
+TEST_F(ServerTest, InvalidSessionOptionsAreRefusedBeforeTheSessionExists) {
+  StartServer();
+  struct Case {
+    std::function<void(v1::SessionOptions*)> edit;
+    std::string text;
+  };
+  const std::vector<Case> cases = {
+      {[](v1::SessionOptions* o) { o->set_output_width(1000000000); }, "options.output_width 1000000000"},
+      {[](v1::SessionOptions* o) { o->set_output_height(-3); }, "options.output_height -3"},
+      {[](v1::SessionOptions* o) { o->set_queue_policy(static_cast<v1::QueuePolicy>(9)); }, "options.queue_policy 9"},
+      {[](v1::SessionOptions* o) { o->set_format(static_cast<v1::DepthFormat>(99)); }, "options.format 99"},
+      {[](v1::SessionOptions* o) {
+         o->mutable_camera()->set_fx_norm(std::nanf(""));
+         o->mutable_camera()->set_fy_norm(1.9f);
+         o->mutable_camera()->set_cx_norm(0.5f);
+         o->mutable_camera()->set_cy_norm(0.5f);
+       },
+       "options.camera.fx_norm is not finite"},
+      {[](v1::SessionOptions* o) {
+         o->mutable_camera()->set_fx_norm(0.58f);
+         o->mutable_camera()->set_cx_norm(0.5f);
+         o->mutable_camera()->set_cy_norm(0.5f);
+       },
+       "options.camera.fy_norm 0"},
+      {[](v1::SessionOptions* o) {
+         o->mutable_camera()->set_fx_norm(-0.58f);
+         o->mutable_camera()->set_fy_norm(1.9f);
+         o->mutable_camera()->set_cx_norm(0.5f);
+         o->mutable_camera()->set_cy_norm(0.5f);
+       },
+       "options.camera.fx_norm -0.58"},
+      {[](v1::SessionOptions* o) {
+         o->mutable_camera()->set_fx_norm(0.58f);
+         o->mutable_camera()->set_fy_norm(1.9f);
+         o->mutable_camera()->set_cx_norm(1.5f);
+         o->mutable_camera()->set_cy_norm(0.5f);
+       },
+       "options.camera.cx_norm 1.5 puts the principal point outside"},
+  };
+  for (const Case& c : cases) {
+    v1::StreamRequest open = Open();
+    c.edit(open.mutable_open()->mutable_options());
+    grpc::ClientContext ctx;
+    auto s = stub_->StreamDepth(&ctx);
+    ExpectStreamError(s.get(), &ctx, open, grpc::StatusCode::INVALID_ARGUMENT, c.text);
+    grpc::ClientContext unary;
+    v1::CreateSessionRequest create;
+    *create.mutable_options() = open.open().options();
+    v1::SessionInfo info;
+    grpc::Status st = stub_->CreateSession(&unary, create, &info);
+    EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << c.text;
+    EXPECT_NE(st.error_message().find(c.text), std::string::npos) << st.error_message();
+  }
+  {  // Predict with an unknown format is refused before inference.
+    grpc::ClientContext ctx;
+    v1::PredictRequest req;
+    *req.mutable_frame() = FrameRequest(0, (*frames_)[0]).frame();
+    req.set_format(static_cast<v1::DepthFormat>(42));
+    v1::DepthFrame out;
+    grpc::Status st = stub_->Predict(&ctx, req, &out);
+    EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+    EXPECT_NE(st.error_message().find("format 42"), std::string::npos) << st.error_message();
+  }
+  // The largest allowed output size works, and the server still serves a plain stream.
+  v1::StreamRequest open = Open();
+  open.mutable_open()->mutable_options()->set_output_width(4096);
+  open.mutable_open()->mutable_options()->set_output_height(8);
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info, open);
+  ASSERT_TRUE(s->Write(FrameRequest(0, (*frames_)[0])));
+  v1::StreamResponse r;
+  ASSERT_TRUE(s->Read(&r));
+  EXPECT_EQ(r.depth().width(), 4096);
+  EXPECT_EQ(r.depth().height(), 8);
+  s->WritesDone();
+  EXPECT_TRUE(s->Finish().ok());
+}
+
+// SessionOptions.camera is used: a supervised (metric, monocular) model answering for a camera with
+// twice the training focal length in x and 1.5 times in y scales its depth by sqrt(2 * 1.5); the
+// completion model (scale from its sparse input) and the model's own camera leave depth unchanged.
+TEST_F(ServerTest, ClientCameraRescalesMonocularMetricDepth) {
+  const fs::path models = *dir_ / "models_camera";
+  fs::create_directories(models);
+  WriteModel(models, "selfsup", v1::SELF_SUPERVISED, "v1");
+  WriteModel(models, "completion", v1::COMPLETION, "c1");
+  WriteModel(models, "supervised", v1::SUPERVISED, "s1");
+  v1::ServerConfig config;
+  config.set_model_dir(models.string());
+  StartServer(config);
+  auto depth_for = [&](const std::string& model, float fx, float fy, bool sparse) {
+    v1::StreamRequest open = Open(model);
+    if (fx > 0) {
+      auto* cam = open.mutable_open()->mutable_options()->mutable_camera();
+      cam->set_fx_norm(fx);
+      cam->set_fy_norm(fy);
+      cam->set_cx_norm(0.5f);
+      cam->set_cy_norm(0.5f);
+    }
+    grpc::ClientContext ctx;
+    v1::SessionInfo info;
+    auto s = OpenStream(&ctx, &info, open);
+    v1::StreamRequest frame = FrameRequest(0, (*frames_)[0]);
+    if (sparse) {
+      auto* p = frame.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
+      p->set_u(20);
+      p->set_v(30);
+      p->set_depth_m(7);
+    }
+    EXPECT_TRUE(s->Write(frame));
+    v1::StreamResponse r;
+    EXPECT_TRUE(s->Read(&r));
+    s->WritesDone();
+    EXPECT_TRUE(s->Finish().ok());
+    return Floats(r.depth());
+  };
+  const std::vector<float> own = depth_for("supervised", 0, 0, false);
+  const std::vector<float> same = depth_for("supervised", 0.58f, 1.92f, false);
+  const std::vector<float> longer = depth_for("supervised", 1.16f, 2.88f, false);
+  ASSERT_EQ(own.size(), longer.size());
+  EXPECT_LT(MaxDiff(own, same), 1e-5);
+  const double k = std::sqrt(2.0 * 1.5);
+  double worst = 0;
+  for (size_t i = 0; i < own.size(); ++i) worst = std::max(worst, std::abs(longer[i] / (k * own[i]) - 1.0));
+  EXPECT_LT(worst, 1e-5);
+  const std::vector<float> completion_own = depth_for("completion", 0, 0, true);
+  const std::vector<float> completion_longer = depth_for("completion", 1.16f, 2.88f, true);
+  EXPECT_LT(MaxDiff(completion_own, completion_longer), 1e-5);
 }
 
 TEST_F(ServerTest, OversizedMessageIsRefused) {
