@@ -142,6 +142,7 @@ absl::StatusOr<v1::SessionInfo> DepthStream::Open(const v1::SessionOptions& opti
   *r.mutable_open()->mutable_options() = options;
   absl::Status s = Connect(r, std::nullopt, nullptr, nullptr);
   if (!s.ok()) return s;
+  open_options_ = options;
   return session_;
 }
 
@@ -170,6 +171,19 @@ absl::Status DepthStream::Reconnect(int64_t awaiting, v1::DepthFrame* replayed, 
     if (last.ok()) {
       session_.set_resume_token(token);  // resume answers carry the token too; keep ours if not
       return last;
+    }
+    if (absl::IsNotFound(last) && options_.continue_on_lost_session && open_options_) {
+      v1::StreamRequest open;
+      *open.mutable_open()->mutable_options() = *open_options_;
+      const std::string why(last.message());
+      last = Connect(open, std::nullopt, nullptr, nullptr);
+      if (last.ok()) {
+        ++lost_sessions_;
+        lost_session_note_ = absl::StrCat("session ", id.substr(0, 8), "... was lost (", why,
+                                          "); continuing on a fresh session ", session_.session_id().substr(0, 8),
+                                          "... from the learned initial state, frame ", awaiting, " onwards");
+        return last;
+      }
     }
     if (!Retryable(last)) return last;
   }

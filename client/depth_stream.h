@@ -28,6 +28,10 @@ struct ConnectionOptions {
   std::chrono::milliseconds frame_deadline{30000};  // per frame on a stream
   int max_reconnects = 8;
   std::chrono::milliseconds first_backoff{100};
+  // When a reconnect finds the session gone (NOT_FOUND: the server was killed without a drain, or
+  // the session expired), open a fresh session with the same options and carry on from the learned
+  // initial state instead of failing; lost_sessions() counts it and lost_session_note() says why.
+  bool continue_on_lost_session = true;
 };
 
 // Channel with keepalive and the configured credentials.
@@ -61,6 +65,8 @@ class DepthStream {
   const v1::SessionInfo& session() const { return session_; }
   int reconnects() const { return reconnects_; }
   int replays() const { return replays_; }
+  int lost_sessions() const { return lost_sessions_; }
+  const std::string& lost_session_note() const { return lost_session_note_; }
 
  private:
   absl::Status Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting, v1::DepthFrame* replayed, bool* got_replay);
@@ -73,7 +79,9 @@ class DepthStream {
   std::unique_ptr<grpc::ClientContext> ctx_;
   std::unique_ptr<grpc::ClientReaderWriter<v1::StreamRequest, v1::StreamResponse>> stream_;
   v1::SessionInfo session_;
-  int reconnects_ = 0, replays_ = 0;
+  std::optional<v1::SessionOptions> open_options_;  // what Open was given, for a fresh session
+  int reconnects_ = 0, replays_ = 0, lost_sessions_ = 0;
+  std::string lost_session_note_;
 };
 
 }  // namespace depth::client

@@ -114,7 +114,7 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera);
   if (s.ok()) {
     ++metrics_.sessions_opened;
-    std::cerr << "session " << (*s)->id() << " opened on " << model->name << "@" << model->version
+    std::cerr << "session " << ShortId((*s)->id()) << " opened on " << model->name << "@" << model->version
               << (owner.empty() ? "" : " for " + owner) << "\n";
   }
   return s;
@@ -347,7 +347,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     if (finished_) return;
     finished_ = true;
     ++service_->metrics_.stream_errors;
-    std::cerr << "stream" << (session_ ? " session " + session_->id() : "") << ": " << status << "\n";
+    std::cerr << "stream" << (session_ ? " session " + ShortId(session_->id()) : "") << ": " << status << "\n";
     Finish(ToGrpc(status));
   }
 

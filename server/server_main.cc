@@ -1,5 +1,5 @@
 // depth_server: the gRPC depth service.
-//   depth_server --config=deploy/server.textproto [--listen=0.0.0.0:50051] [--model_dir=models]
+//   depth_server --config=deploy/server.textproto [--listen=127.0.0.1:50051] [--model_dir=models]
 // SIGTERM / SIGINT drain: stop accepting sessions, finish in-flight frames, snapshot sessions to
 // state_dir (restored at the next start), exit before drain_deadline_s.
 #include <csignal>

@@ -4,12 +4,19 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/health_check_service_interface.h>
 
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <cerrno>
 #include <chrono>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <sstream>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "core/util/status.h"
 
@@ -25,6 +32,28 @@ absl::StatusOr<std::string> ReadFile(const std::string& path) {
   return s.str();
 }
 
+// Writes bytes to a new file with mode 0600 (replacing an existing one), checking every step.
+absl::Status WritePrivateFile(const std::string& path, const std::string& bytes) {
+  const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0600);
+  if (fd < 0) return absl::InternalError(absl::StrCat("cannot create ", path, ": ", std::strerror(errno)));
+  ::fchmod(fd, 0600);  // an existing file keeps its old mode through O_CREAT
+  size_t done = 0;
+  while (done < bytes.size()) {
+    const ssize_t n = ::write(fd, bytes.data() + done, bytes.size() - done);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) {
+      const int err = errno;
+      ::close(fd);
+      return absl::InternalError(absl::StrCat("cannot write ", path, ": ", std::strerror(err)));
+    }
+    done += static_cast<size_t>(n);
+  }
+  if (::fsync(fd) != 0 || ::close(fd) != 0) {
+    return absl::InternalError(absl::StrCat("cannot flush ", path, ": ", std::strerror(errno)));
+  }
+  return absl::OkStatus();
+}
+
 }  // namespace
 
 absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path) {
@@ -37,7 +66,7 @@ absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path) {
 }
 
 v1::ServerConfig WithDefaults(v1::ServerConfig c) {
-  if (c.listen().empty()) c.set_listen("0.0.0.0:50051");
+  if (c.listen().empty()) c.set_listen("127.0.0.1:50051");
   if (c.device().empty()) c.set_device("cpu");
   if (c.max_batch() == 0) c.set_max_batch(8);
   if (c.max_queue_delay_us() == 0) c.set_max_queue_delay_us(2000);
@@ -54,7 +83,22 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   return c;
 }
 
+bool IsLoopbackAddress(const std::string& listen) {
+  std::string host = listen.substr(0, listen.rfind(':'));
+  if (host.size() >= 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
+  return host == "localhost" || host == "::1" || absl::StartsWith(host, "127.");
+}
+
 absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
+  if (c.listen().rfind(':') == std::string::npos) {
+    return absl::InvalidArgumentError(absl::StrCat("listen '", c.listen(), "' is not host:port"));
+  }
+  const bool authenticated = !c.tokens().empty() || !c.tls_cert().empty();
+  if (!IsLoopbackAddress(c.listen()) && !authenticated && !c.insecure()) {
+    return absl::PermissionDeniedError(absl::StrCat(
+        "listen ", c.listen(), " is reachable from other machines but no tokens or TLS are configured; "
+        "configure tokens { } or tls_cert/tls_key, listen on 127.0.0.1, or set insecure: true"));
+  }
   if (c.model_dir().empty()) return absl::InvalidArgumentError("model_dir is required");
   if (c.max_batch() < 1 || c.max_sessions() < 1 || c.max_queue_delay_us() < 0) {
     return absl::InvalidArgumentError("max_batch and max_sessions must be >= 1, max_queue_delay_us >= 0");
@@ -116,8 +160,12 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
     if (restored > 0) std::cerr << "depth_server: restored " << restored << " sessions from " << config.state_dir() << "\n";
   }
 
+  if (!IsLoopbackAddress(config.listen()) && config.tokens().empty() && config.tls_cert().empty()) {
+    std::cerr << "depth_server: WARNING: insecure: true: " << config.listen()
+              << " serves every session to anyone who can reach it (no tokens, no TLS)\n";
+  }
   grpc::EnableDefaultHealthCheckService(true);
-  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  if (config.enable_reflection()) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
   std::shared_ptr<grpc::ServerCredentials> creds = grpc::InsecureServerCredentials();
   if (!config.tls_cert().empty()) {
@@ -173,10 +221,17 @@ absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
   server_->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(std::max<int64_t>(0, absl::ToInt64Milliseconds(until - absl::Now()))));
   int saved = 0;
   if (!config_.state_dir().empty()) {
-    fs::create_directories(config_.state_dir());
+    std::error_code ec;
+    fs::create_directories(config_.state_dir(), ec);
+    // Snapshots hold resume tokens: readable by the server's user only.
+    fs::permissions(config_.state_dir(), fs::perms::owner_all, fs::perm_options::replace, ec);
     for (const std::string& blob : sessions_->ExportAll()) {
-      std::ofstream out(fs::path(config_.state_dir()) / absl::StrCat(saved, ".session"), std::ios::binary);
-      out << blob;
+      const std::string path = (fs::path(config_.state_dir()) / absl::StrCat(saved, ".session")).string();
+      absl::Status written = WritePrivateFile(path, blob);
+      if (!written.ok()) {
+        std::cerr << "depth_server: drain: " << written << "\n";
+        continue;
+      }
       ++saved;
     }
   }

@@ -23,7 +23,10 @@ namespace depth::server {
 
 absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path);
 v1::ServerConfig WithDefaults(v1::ServerConfig config);
+// Also refuses a non-loopback listen address without tokens or TLS unless config.insecure.
 absl::Status ValidateServerConfig(const v1::ServerConfig& config);
+// Whether host:port names a loopback host (127.0.0.0/8, ::1, localhost).
+bool IsLoopbackAddress(const std::string& listen);
 
 class DepthServer {
  public:

@@ -13,6 +13,11 @@
 
 namespace depth {
 
+std::string ShortId(const std::string& id) {
+  // Enough to tell sessions apart in a log, too little to resume or steal one.
+  return id.size() <= 8 ? id : id.substr(0, 8) + "...";
+}
+
 double CameraDepthScale(const ServedModel& model, const SessionCamera& camera) {
   const v1::TrainingMetadata& trained = model.header.training();
   if (model.header.model().setting() != v1::SUPERVISED) return 1.0;
@@ -89,11 +94,11 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::GetLocked(const std::st
   auto it = sessions_.find(id);
   if (it == sessions_.end()) {
     auto gone = gone_.find(id);
-    return absl::NotFoundError(gone != gone_.end() ? absl::StrCat("session ", id, " ", gone->second)
-                                                   : absl::StrCat("unknown session ", id));
+    return absl::NotFoundError(gone != gone_.end() ? absl::StrCat("session ", ShortId(id), " ", gone->second)
+                                                   : absl::StrCat("unknown session ", ShortId(id)));
   }
   if (it->second.session->owner() != owner) {
-    return absl::PermissionDeniedError(absl::StrCat("session ", id, " belongs to another identity"));
+    return absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));
   }
   return it->second.session;
 }
@@ -123,7 +128,7 @@ absl::StatusOr<bool> SessionManager::Close(const std::string& id, const std::str
   auto it = sessions_.find(id);
   if (it == sessions_.end()) return false;
   if (it->second.session->owner() != owner) {
-    return absl::PermissionDeniedError(absl::StrCat("session ", id, " belongs to another identity"));
+    return absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));
   }
   sessions_.erase(it);
   gone_[id] = "closed";

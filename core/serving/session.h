@@ -129,6 +129,9 @@ class SessionManager {
   std::map<std::string, int64_t> evictions_;
 };
 
+// The first 8 characters of a session id, for logs and error messages (never the whole id).
+std::string ShortId(const std::string& id);
+
 // A 128-bit random identifier as 32 hex digits.
 std::string RandomHex128();
 

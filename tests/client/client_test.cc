@@ -179,6 +179,55 @@ TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
   EXPECT_TRUE(s.Close().ok());
 }
 
+// A server killed without a drain (no snapshot; here: shut down and started again with no state)
+// loses the session: the client opens a fresh one with the same options, says so, and every frame
+// is still answered once, in order; with continue_on_lost_session off it fails naming the session.
+TEST_F(ClientTest, SessionLostWithTheServerContinuesOnAFreshSession) {
+  SyntheticOptions so;
+  so.width = 192;
+  so.height = 64;
+  so.num_frames = 4;
+  auto seq = SyntheticSequence::Create(so).value();
+  std::vector<cv::Mat> frames;
+  for (int i = 0; i < 4; ++i) {
+    cv::Mat bgr;
+    cv::cvtColor(seq->LoadFrame(i)->rgb, bgr, cv::COLOR_RGB2BGR);
+    frames.push_back(bgr);
+  }
+  for (bool carry_on : {true, false}) {
+    Start();
+    const int port = server_->port();
+    client::ConnectionOptions co;
+    co.target = Target();
+    co.continue_on_lost_session = carry_on;
+    auto channel = client::MakeChannel(co).value();
+    client::DepthStream s(channel, co);
+    ASSERT_TRUE(s.Open({}).ok());
+    const std::string first_id = s.session().session_id();
+    for (int i = 0; i < 2; ++i) ASSERT_TRUE(s.SendImage(i, frames[static_cast<size_t>(i)]).ok());
+    server_.reset();  // no Drain: nothing is snapshotted, as after SIGKILL
+    Start(port);
+    for (int i = 2; i < 4; ++i) {
+      auto d = s.SendImage(i, frames[static_cast<size_t>(i)]);
+      if (!carry_on) {
+        ASSERT_FALSE(d.ok());
+        EXPECT_EQ(d.status().code(), absl::StatusCode::kNotFound) << d.status();
+        break;
+      }
+      ASSERT_TRUE(d.ok()) << d.status();
+      EXPECT_EQ(d->frame_index(), i);
+    }
+    if (carry_on) {
+      EXPECT_EQ(s.lost_sessions(), 1);
+      EXPECT_NE(s.session().session_id(), first_id);
+      EXPECT_NE(s.lost_session_note().find("fresh session"), std::string::npos) << s.lost_session_note();
+      EXPECT_EQ(s.session().next_frame_index(), 0);  // the fresh session had seen nothing before frame 2
+    }
+    s.Close().IgnoreError();
+    server_.reset();
+  }
+}
+
 TEST_F(ClientTest, BadArgumentsGiveClearUsageErrors) {
   std::string out;
   EXPECT_EQ(Run("", &out), 2);

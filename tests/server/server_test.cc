@@ -578,6 +578,33 @@ TEST_F(ServerTest, ClientCameraRescalesMonocularMetricDepth) {
   EXPECT_LT(MaxDiff(completion_own, completion_longer), 1e-5);
 }
 
+// Secure by default: loopback unless configured; another address needs tokens, TLS or an explicit
+// insecure: true.
+TEST(ServerConfig, NonLoopbackListenNeedsTokensTlsOrInsecure) {
+  EXPECT_TRUE(server::IsLoopbackAddress("127.0.0.1:0"));
+  EXPECT_TRUE(server::IsLoopbackAddress("[::1]:50051"));
+  EXPECT_TRUE(server::IsLoopbackAddress("localhost:1"));
+  EXPECT_FALSE(server::IsLoopbackAddress("0.0.0.0:50051"));
+  EXPECT_FALSE(server::IsLoopbackAddress("[::]:50051"));
+  v1::ServerConfig c;
+  c.set_model_dir("models");
+  EXPECT_EQ(server::WithDefaults(c).listen(), "127.0.0.1:50051");
+  EXPECT_TRUE(server::ValidateServerConfig(server::WithDefaults(c)).ok());
+  c.set_listen("0.0.0.0:50051");
+  absl::Status st = server::ValidateServerConfig(server::WithDefaults(c));
+  EXPECT_EQ(st.code(), absl::StatusCode::kPermissionDenied);
+  EXPECT_NE(st.message().find("insecure: true"), std::string::npos) << st;
+  v1::ServerConfig with_token = c;
+  auto* t = with_token.add_tokens();
+  t->set_token("t");
+  t->set_identity("vehicle");
+  EXPECT_TRUE(server::ValidateServerConfig(server::WithDefaults(with_token)).ok());
+  c.set_insecure(true);
+  EXPECT_TRUE(server::ValidateServerConfig(server::WithDefaults(c)).ok());
+  c.set_listen("50051");
+  EXPECT_FALSE(server::ValidateServerConfig(server::WithDefaults(c)).ok());
+}
+
 TEST_F(ServerTest, OversizedMessageIsRefused) {
   v1::ServerConfig c;
   c.set_max_message_bytes(20000);
@@ -623,6 +650,7 @@ TEST_F(ServerTest, AuthRejectsMissingAndUnknownTokensAndSessionsBelongToTheirCre
 TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   v1::ServerConfig c;
   c.set_state_dir((*dir_ / "state").string());
+  c.set_enable_reflection(true);
   StartServer(c);
   // grpc.health.v1.Health/Check with an empty service name: SERVING is field 1 = 1.
   grpc::GenericStub generic(channel_);
@@ -695,6 +723,11 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   drain.join();
   ASSERT_TRUE(saved.ok());
   EXPECT_EQ(*saved, 2);
+  // Snapshots hold resume tokens: the folder and files are the server user's only.
+  EXPECT_EQ(fs::status(*dir_ / "state").permissions() & fs::perms::all, fs::perms::owner_all);
+  for (const auto& e : fs::directory_iterator(*dir_ / "state")) {
+    EXPECT_EQ(e.status().permissions() & fs::perms::all, fs::perms::owner_read | fs::perms::owner_write) << e.path();
+  }
   server_.reset();
   StartServer(c);  // restores the snapshot
   grpc::ClientContext gc;
