@@ -2,12 +2,13 @@
 # Trains the real-data models of docs/RESULTS.md "Real frames" (configs/real/*.textproto: KITTI drive
 # 0005 + synthetic scenes, validated on drive 0009), one after another, resuming any run that was
 # interrupted (out/train/real/<name>/last.ckpt) and skipping finished ones (final.ckpt).
-# Usage: scripts/train_real.sh [name ...]   (names: completion_recurrent supervised_image ...)
+# Usage: scripts/train_real.sh [name ...]   (default: all of configs/real in the order below)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD=${BUILD:-build}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(completion_recurrent supervised_image supervised_recurrent completion_image)
+[ ${#names[@]} -eq 0 ] && names=(completion_recurrent supervised_image supervised_recurrent selfsup_image_gtpose
+                                 selfsup_image_posenet completion_image)
 mkdir -p out/train/real
 for n in "${names[@]}"; do
   dir="out/train/real/$n"

@@ -148,6 +148,8 @@ absl::StatusOr<std::shared_ptr<const Frame>> BatchLoader::LoadResized(FrameRef r
 
 absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
   std::vector<torch::Tensor> image, target, prev, next, prev_t, next_t, depth, sparse, moving, K;
+  std::vector<torch::Tensor> to_prev, to_next;
+  bool all_posed = options_.neighbours;
   Batch batch;
   const int h = options_.height, w = options_.width;
   auto image_pair = [&](const Frame& f, const AugmentParams& a, std::vector<torch::Tensor>* in,
@@ -177,6 +179,20 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
         DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> n, LoadResized({item.ref.sequence, item.ref.frame + offset}));
         const Frame nf = item.augment.flip ? FlipFrame(*n) : *n;
         image_pair(nf, item.augment, offset < 0 ? &prev : &next, offset < 0 ? &prev_t : &next_t);
+        if (centre->camera_to_world && n->camera_to_world) {
+          cv::Matx44d motion = n->camera_to_world->inv() * *centre->camera_to_world;
+          // A mirrored image pair moved by the mirrored motion S T S, S = diag(-1, 1, 1, 1).
+          if (item.augment.flip) {
+            const cv::Matx44d mirror(-1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1);
+            motion = mirror * motion * mirror;
+          }
+          torch::Tensor t = torch::empty({4, 4}, torch::kFloat32);
+          for (int r = 0; r < 4; ++r)
+            for (int c = 0; c < 4; ++c) t[r][c] = static_cast<float>(motion(r, c));
+          (offset < 0 ? to_prev : to_next).push_back(t);
+        } else {
+          all_posed = false;
+        }
       }
     }
     batch.ids.push_back(f.id);
@@ -192,6 +208,10 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
     batch.next = torch::stack(next);
     batch.prev_target = torch::stack(prev_t);
     batch.next_target = torch::stack(next_t);
+    if (all_posed) {
+      batch.target_to_prev = torch::stack(to_prev);
+      batch.target_to_next = torch::stack(to_next);
+    }
   }
   batch.sequence_start = spec.sequence_start;
   batch.step = spec.step;

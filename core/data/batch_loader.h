@@ -55,6 +55,9 @@ struct Batch {
   torch::Tensor sparse;        // [B, 1, H, W] sparse input, when configured
   torch::Tensor moving;        // [B, 1, H, W] 1 on independently moving objects (synthetic only)
   torch::Tensor K;             // [B, 4, 4] intrinsics at the network resolution
+  // [B, 4, 4] known target-to-neighbour camera motions (target camera coordinates -> neighbour's),
+  // mirrored for flipped samples; undefined unless every frame of the batch has a pose.
+  torch::Tensor target_to_prev, target_to_next;
   std::vector<std::string> ids;
   bool sequence_start = true;
   int step = 0;

@@ -191,7 +191,13 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
       vs.target = batch.target.to(device_);
       vs.sources = {batch.prev_target.to(device_), batch.next_target.to(device_)};
       const torch::Tensor prev = batch.prev.to(device_), next = batch.next.to(device_);
-      vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next, +1)};
+      if (config_.ground_truth_pose()) {
+        TORCH_CHECK(batch.target_to_prev.defined(),
+                    "ground_truth_pose: a frame of this batch or a neighbour has no pose (", batch.ids.front(), ", ...)");
+        vs.target_to_source = {batch.target_to_prev.to(device_), batch.target_to_next.to(device_)};
+      } else {
+        vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next, +1)};
+      }
       vs.K = batch.K.to(device_);
       vs.inv_K = torch::inverse(vs.K);
       loss = setting == v1::SELF_SUPERVISED ? SelfSupervisedLoss(out.disparities, vs, loss_options_)
@@ -297,6 +303,9 @@ absl::StatusOr<ValidationSummary> Trainer::Validate() {
   }
   std::vector<DepthMetrics> per_frame;
   for (const auto& source : validation_) {
+    // The evaluation protocol's Garg crop applies to LiDAR ground truth (real drives), as in depth_eval.
+    DEPTH_ASSIGN_OR_RETURN(const Frame first, source->LoadFrame(0));
+    eo.metrics.garg_crop = !first.dense_depth;
     DEPTH_ASSIGN_OR_RETURN(SequenceReport r, EvaluateSequence(predictor, *source, eo));
     for (const FrameResult& f : r.frames) per_frame.push_back(f.metrics);
   }

@@ -107,6 +107,9 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
     return absl::InvalidArgumentError("stage2_epochs applies to recurrent models only");
   }
   if (c.sparse_ramp_steps() < 0) return absl::InvalidArgumentError("sparse_ramp_steps must be >= 0");
+  if (c.ground_truth_pose() && c.model().setting() == v1::SUPERVISED) {
+    return absl::InvalidArgumentError("ground_truth_pose applies to the self-supervised and completion settings");
+  }
   if (c.completion_supervision_weight() < 0 ||
       (c.completion_supervision_weight() > 0 && c.model().setting() != v1::COMPLETION)) {
     return absl::InvalidArgumentError("completion_supervision_weight must be >= 0 and applies to completion only");

@@ -9,6 +9,7 @@
 #include "core/data/sampler.h"
 #include "core/data/synthetic.h"
 #include "core/data/tensors.h"
+#include "core/geometry/camera.h"
 
 namespace depth {
 namespace {
@@ -183,6 +184,50 @@ TEST_F(LoaderTest, BatchesArriveInPlanOrderWithShapesAndOneAugmentationPerSample
               batch.sparse[0].gt(0).sum().item<int64_t>() / 200);
   }
   EXPECT_EQ(n, specs.size());
+}
+
+// The known relative poses (ground_truth_pose diagnostics): warping each neighbour into the target
+// with the true depth and target_to_prev / target_to_next reproduces the target on static pixels
+// seen by both cameras far better than warping with the reversed motion, and a flipped sample
+// (mirrored images, mirrored motion) warps exactly as well as the plain one.
+TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
+  LoaderOptions lo;
+  lo.width = 320;
+  lo.height = 96;
+  lo.workers = 1;
+  lo.augment.enabled = false;
+  BatchSpec spec;
+  for (bool flip : {false, true}) {
+    BatchItem item;
+    item.ref = {0, 5};
+    item.augment.flip = flip;
+    spec.items.push_back(item);
+  }
+  auto loader = BatchLoader::Start(sources_, {spec}, lo);
+  ASSERT_TRUE(loader.ok()) << loader.status();
+  auto b = (*loader)->Next();
+  ASSERT_TRUE(b.ok() && b->has_value()) << b.status();
+  const Batch& batch = **b;
+  ASSERT_TRUE(batch.target_to_prev.defined());
+  ASSERT_EQ(batch.target_to_next.sizes(), (std::vector<int64_t>{2, 4, 4}));
+  const torch::Tensor inv_K = torch::inverse(batch.K);
+  const torch::Tensor points = BackprojectDepth(batch.depth, inv_K);
+  for (const auto& [source, motion] : {std::pair{batch.prev_target, batch.target_to_prev},
+                                       std::pair{batch.next_target, batch.target_to_next}}) {
+    const torch::Tensor grid = ProjectToGrid(points, batch.K, motion, 96, 320);  // [B, H, W, 2]
+    const torch::Tensor seen = grid.abs().le(0.98).all(3).unsqueeze(1);
+    const torch::Tensor valid = batch.depth.gt(0).logical_and(batch.moving.eq(0)).logical_and(seen).to(torch::kFloat32);
+    auto error = [&](const torch::Tensor& T, int64_t lane) {
+      const torch::Tensor warped = WarpWithDepth(source, batch.depth, batch.K, inv_K, T);
+      const torch::Tensor m = valid[lane];
+      return ((warped[lane] - batch.target[lane]).abs().mean(0, true) * m).sum().item<double>() / m.sum().item<double>();
+    };
+    const double plain = error(motion, 0), flipped = error(motion, 1);
+    const double reversed = error(torch::inverse(motion), 0);
+    EXPECT_GT(valid[0].sum().item<double>(), 0.3 * 96 * 320);
+    EXPECT_LT(plain, 0.5 * reversed) << "plain " << plain << " reversed " << reversed;
+    EXPECT_NEAR(flipped, plain, 0.1 * plain);
+  }
 }
 
 TEST_F(LoaderTest, LoadErrorsReachTheConsumer) {
