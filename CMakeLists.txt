@@ -22,6 +22,7 @@ list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
 # ---------------------------------------------------------------------------------------------
 # Dependencies (all from Debian 12's archive; scripts/install-deps.sh installs them)
 find_package(Threads REQUIRED)
+find_package(OpenSSL REQUIRED)           # libcrypto: HMAC-SHA256 of session snapshots (core/util/hmac.h)
 find_package(Torch REQUIRED)
 find_package(Protobuf REQUIRED)          # Debian ships no protobuf CMake config: CMake's module.
 find_package(absl CONFIG REQUIRED)

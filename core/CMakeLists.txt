@@ -63,6 +63,7 @@ add_library(depth_serving STATIC
   serving/session.cc
   serving/batcher.cc
   serving/metrics.cc
+  util/hmac.cc
 )
 add_library(depth::serving ALIAS depth_serving)
-target_link_libraries(depth_serving PUBLIC depth::core absl::time PRIVATE depth::options)
+target_link_libraries(depth_serving PUBLIC depth::core absl::time PRIVATE OpenSSL::Crypto depth::options)

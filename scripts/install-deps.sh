@@ -15,8 +15,8 @@ PACKAGES=(
   # Image and video I/O.
   libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev
   libabsl-dev libgtest-dev libgmock-dev
-  # Test-time certificates for the TLS tests.
-  openssl
+  # Test-time certificates for the TLS tests; libcrypto signs session snapshots (HMAC-SHA256).
+  openssl libssl-dev
   # The Python example client and its test.
   python3-grpcio python3-protobuf python3-opencv
 )

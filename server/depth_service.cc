@@ -40,6 +40,12 @@ void FillModelInfo(const ServedModel& m, const std::vector<std::string>& version
 
 }  // namespace
 
+std::string AnonymousIdentity(const std::string& peer) {
+  // "ipv4:127.0.0.1:54321" / "ipv6:[::1]:54321": the host, without the port that changes per connection.
+  const size_t colon = peer.rfind(':');
+  return "anonymous@" + (colon == std::string::npos ? peer : peer.substr(0, colon));
+}
+
 grpc::Status ToGrpc(const absl::Status& s) {
   if (s.ok()) return grpc::Status::OK;
   return grpc::Status(static_cast<grpc::StatusCode>(static_cast<int>(s.code())), std::string(s.message()));
@@ -94,7 +100,7 @@ DepthServiceImpl::DepthServiceImpl(ModelRegistry& registry, SessionManager& sess
       pool_(options_.decode_threads) {}
 
 absl::StatusOr<std::string> DepthServiceImpl::Identity(grpc::CallbackServerContext* ctx) const {
-  if (options_.tokens.empty()) return std::string();
+  if (options_.tokens.empty()) return AnonymousIdentity(ctx->peer());
   const auto& md = ctx->client_metadata();
   auto it = md.find("authorization");
   if (it == md.end()) return absl::UnauthenticatedError("missing 'authorization: Bearer <token>' metadata");
@@ -115,7 +121,7 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   if (s.ok()) {
     ++metrics_.sessions_opened;
     std::cerr << "session " << ShortId((*s)->id()) << " opened on " << model->name << "@" << model->version
-              << (owner.empty() ? "" : " for " + owner) << "\n";
+              << " for " << owner << "\n";
   }
   return s;
 }

@@ -49,6 +49,8 @@ struct ServiceOptions {
 };
 
 grpc::Status ToGrpc(const absl::Status& status);
+// Without tokens, a client is known by its host: sessions and quotas belong to "anonymous@<host>".
+std::string AnonymousIdentity(const std::string& peer);
 
 class DepthServiceImpl final : public v1::DepthService::CallbackService {
  public:

@@ -54,6 +54,39 @@ absl::Status WritePrivateFile(const std::string& path, const std::string& bytes)
   return absl::OkStatus();
 }
 
+// The configured snapshot keys, or <state_dir>/snapshot.key (created on first use), or none (the
+// session manager then makes a key of this process only).
+absl::StatusOr<SnapshotKeys> LoadSnapshotKeys(const v1::ServerConfig& config) {
+  SnapshotKeys keys;
+  std::vector<std::string> files(config.snapshot_key_files().begin(), config.snapshot_key_files().end());
+  if (files.empty() && !config.state_dir().empty()) {
+    const fs::path path = fs::path(config.state_dir()) / "snapshot.key";
+    if (!fs::exists(path)) {
+      std::error_code ec;
+      fs::create_directories(config.state_dir(), ec);
+      fs::permissions(config.state_dir(), fs::perms::owner_all, fs::perm_options::replace, ec);
+      std::string secret;
+      while (secret.size() < 32) secret += RandomHex128();
+      DEPTH_RETURN_IF_ERROR(WritePrivateFile(path.string(), secret));
+      std::cerr << "depth_server: created the snapshot signing key " << path.string() << "\n";
+    }
+    files.push_back(path.string());
+  }
+  for (const std::string& f : files) {
+    DEPTH_ASSIGN_OR_RETURN(std::string secret, ReadFile(f));
+    if (secret.size() < 32) {
+      return absl::InvalidArgumentError(absl::StrCat("snapshot key ", f, " has ", secret.size(), " bytes; at least 32 needed"));
+    }
+    std::error_code ec;
+    const fs::perms p = fs::status(f, ec).permissions();
+    if (!ec && (p & (fs::perms::group_all | fs::perms::others_all)) != fs::perms::none) {
+      std::cerr << "depth_server: WARNING: snapshot key " << f << " is readable by other users (chmod 600 it)\n";
+    }
+    keys.keys.push_back(std::move(secret));
+  }
+  return keys;
+}
+
 }  // namespace
 
 absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path) {
@@ -80,6 +113,8 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.drop_queue_frames() == 0) c.set_drop_queue_frames(2);
   if (c.drain_deadline_s() == 0) c.set_drain_deadline_s(20);
   if (c.decode_threads() == 0) c.set_decode_threads(2);
+  if (c.max_sessions_per_identity() == 0) c.set_max_sessions_per_identity(std::max(1, c.max_sessions() / 2));
+  if (!c.has_session_creations_per_second()) c.set_session_creations_per_second(50);
   return c;
 }
 
@@ -111,6 +146,9 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
   for (const auto& t : c.tokens()) {
     if (t.token().empty() || t.identity().empty()) return absl::InvalidArgumentError("every token needs a token and an identity");
   }
+  if (c.max_sessions_per_identity() < 0 || c.session_creations_per_second() < 0) {
+    return absl::InvalidArgumentError("max_sessions_per_identity and session_creations_per_second must be >= 0");
+  }
   return absl::OkStatus();
 }
 
@@ -131,7 +169,11 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   limits.max_sessions = config.max_sessions();
   limits.idle_timeout = absl::Seconds(config.idle_timeout_s());
   limits.resume_ttl = absl::Seconds(config.resume_ttl_s());
-  s->sessions_ = std::make_unique<SessionManager>(limits);
+  limits.max_sessions_per_identity = config.max_sessions_per_identity();
+  limits.creations_per_second = config.session_creations_per_second();
+  limits.creation_burst = std::max(1, static_cast<int>(2 * config.session_creations_per_second()));
+  DEPTH_ASSIGN_OR_RETURN(SnapshotKeys keys, LoadSnapshotKeys(config));
+  s->sessions_ = std::make_unique<SessionManager>(limits, [] { return absl::Now(); }, std::move(keys));
   BatcherOptions bo;
   bo.max_batch = config.max_batch();
   bo.max_queue_delay = absl::Microseconds(config.max_queue_delay_us());

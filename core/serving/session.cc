@@ -8,10 +8,22 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/util/crc32.h"
+#include "core/util/hmac.h"
 #include "core/util/status.h"
 #include "depth/v1/session_state.pb.h"
 
 namespace depth {
+
+bool IsSessionId(const std::string& id) {
+  if (id.size() != 32) return false;
+  for (char c : id)
+    if (!((c >= '0' && c <= '9') || (c >= 'a' && c <= 'f'))) return false;
+  return true;
+}
+
+namespace {
+std::string KeyId(const std::string& key) { return ToHex(Sha256(key)).substr(0, 16); }
+}  // namespace
 
 std::string ShortId(const std::string& id) {
   // Enough to tell sessions apart in a log, too little to resume or steal one.
@@ -39,7 +51,11 @@ Session::Session(std::string id, std::string resume_token, std::string owner, st
     : id_(std::move(id)), resume_token_(std::move(resume_token)), owner_(std::move(owner)), model_(std::move(model)),
       camera_(camera) {}
 
-SessionManager::SessionManager(SessionLimits limits, Clock clock) : limits_(limits), clock_(std::move(clock)) {}
+SessionManager::SessionManager(SessionLimits limits, Clock clock, SnapshotKeys keys)
+    : limits_(limits), clock_(std::move(clock)), keys_(std::move(keys)) {
+  // No configured secret: one of this process only (exports import back here, nowhere else).
+  if (keys_.keys.empty()) keys_.keys.push_back(RandomHex128() + RandomHex128());
+}
 
 std::string SessionManager::NewId() {
   for (;;) {
@@ -75,15 +91,38 @@ int SessionManager::EvictExpired() {
   return EvictExpiredLocked(clock_());
 }
 
+absl::Status SessionManager::AdmitLocked(const std::string& owner, absl::Time now) {
+  if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
+    return absl::ResourceExhaustedError(absl::StrCat("session limit reached (", limits_.max_sessions,
+                                                     " sessions); close one or retry later"));
+  }
+  const int quota = limits_.max_sessions_per_identity > 0 ? limits_.max_sessions_per_identity : limits_.max_sessions;
+  int held = 0;
+  for (const auto& [id, e] : sessions_) held += e.session->owner() == owner ? 1 : 0;
+  if (held >= quota) {
+    return absl::ResourceExhaustedError(absl::StrCat("this identity holds ", held, " sessions, its limit; close one first"));
+  }
+  if (limits_.creations_per_second > 0) {
+    const double burst = std::max(1, limits_.creation_burst);
+    auto [it, fresh] = creation_buckets_.try_emplace(owner, Bucket{burst, now});
+    Bucket& b = it->second;
+    b.tokens = std::min(burst, b.tokens + absl::ToDoubleSeconds(now - b.refilled) * limits_.creations_per_second);
+    b.refilled = now;
+    if (b.tokens < 1) {
+      return absl::ResourceExhaustedError(absl::StrCat("session creation rate limit (", limits_.creations_per_second,
+                                                       " per second, burst ", burst, "); retry later"));
+    }
+    b.tokens -= 1;
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<std::shared_ptr<Session>> SessionManager::Create(std::shared_ptr<const ServedModel> model,
                                                                 const std::string& owner, SessionCamera camera) {
   std::lock_guard<std::mutex> lock(mutex_);
   const absl::Time now = clock_();
   EvictExpiredLocked(now);
-  if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
-    return absl::ResourceExhaustedError(absl::StrCat("session limit reached (", limits_.max_sessions,
-                                                     " sessions); close one or retry later"));
-  }
+  DEPTH_RETURN_IF_ERROR(AdmitLocked(owner, now));
   auto s = std::make_shared<Session>(NewId(), RandomHex128(), owner, std::move(model), camera);
   sessions_[s->id()] = Entry{s, now, 0, false, now};
   return s;
@@ -112,7 +151,9 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Resume(const std::strin
                                                                 const std::string& owner) {
   std::lock_guard<std::mutex> lock(mutex_);
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, GetLocked(id, owner));
-  if (s->resume_token() != token) return absl::PermissionDeniedError(absl::StrCat("wrong resume token for session ", id));
+  if (!ConstantTimeEqual(s->resume_token(), token)) {
+    return absl::PermissionDeniedError(absl::StrCat("wrong resume token for session ", ShortId(id)));
+  }
   return s;
 }
 
@@ -215,6 +256,8 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
   v1::SessionSnapshotBlob blob;
   blob.set_state(st.SerializeAsString());
   blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
+  blob.set_key_id(KeyId(keys_.keys.front()));
+  blob.set_hmac_sha256(HmacSha256(keys_.keys.front(), blob.state()));
   return blob.SerializeAsString();
 }
 
@@ -241,8 +284,20 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   if (Crc32(blob.state().data(), blob.state().size()) != blob.crc32()) {
     return absl::DataLossError("session snapshot checksum mismatch (corrupted in transit?)");
   }
+  const std::string* key = nullptr;
+  for (const std::string& k : keys_.keys)
+    if (KeyId(k) == blob.key_id()) key = &k;
+  if (key == nullptr) {
+    return absl::PermissionDeniedError("session snapshot is not signed by a key this server holds");
+  }
+  if (!ConstantTimeEqual(HmacSha256(*key, blob.state()), blob.hmac_sha256())) {
+    return absl::PermissionDeniedError("session snapshot signature does not verify (forged or edited)");
+  }
   v1::SessionState st;
   if (!st.ParseFromString(blob.state())) return absl::DataLossError("session snapshot state does not parse");
+  if (!IsSessionId(st.session_id())) {
+    return absl::InvalidArgumentError("session snapshot id is not 32 hex digits");
+  }
   if (owner_opt && st.owner() != *owner_opt) return absl::PermissionDeniedError("session snapshot belongs to another identity");
   const std::string owner = st.owner();
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry.Find(st.model_name(), st.model_version()));
@@ -264,10 +319,10 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   }
   std::lock_guard<std::mutex> lock(mutex_);
   EvictExpiredLocked(clock_());
-  if (sessions_.count(st.session_id())) return absl::AlreadyExistsError(absl::StrCat("session ", st.session_id(), " is already live here"));
-  if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
-    return absl::ResourceExhaustedError(absl::StrCat("session limit reached (", limits_.max_sessions, " sessions)"));
+  if (sessions_.count(st.session_id())) {
+    return absl::AlreadyExistsError(absl::StrCat("session ", ShortId(st.session_id()), " is already live here"));
   }
+  DEPTH_RETURN_IF_ERROR(AdmitLocked(owner, clock_()));
   // A trusted snapshot (the server's own, from a drain) keeps the token its client holds.
   const std::string token = !owner_opt && !st.resume_token().empty() ? st.resume_token() : RandomHex128();
   auto s = std::make_shared<Session>(st.session_id(), token, owner, model,

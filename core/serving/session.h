@@ -66,12 +66,25 @@ struct SessionLimits {
   int max_sessions = 256;
   absl::Duration idle_timeout = absl::Minutes(5);  // no frames for this long: evicted ("idle")
   absl::Duration resume_ttl = absl::Minutes(1);    // stream dropped and not resumed within: evicted
+  // One identity (a token's, or an anonymous client's host) may hold at most this many sessions
+  // (0: max_sessions) and create them at most this fast: a token bucket refilled at
+  // creations_per_second (0: unlimited) holding up to creation_burst.
+  int max_sessions_per_identity = 0;
+  double creations_per_second = 0;
+  int creation_burst = 16;
+};
+
+// Secrets that sign session snapshots (HMAC-SHA256). The first signs; every one verifies, so a key
+// is rotated by putting the new one first and keeping the old until its snapshots are gone.
+struct SnapshotKeys {
+  std::vector<std::string> keys;  // each at least 32 bytes
 };
 
 class SessionManager {
  public:
   using Clock = std::function<absl::Time()>;
-  explicit SessionManager(SessionLimits limits, Clock clock = [] { return absl::Now(); });
+  // Without keys, snapshots are signed with a random key of this process only.
+  explicit SessionManager(SessionLimits limits, Clock clock = [] { return absl::Now(); }, SnapshotKeys keys = {});
 
   // RESOURCE_EXHAUSTED at the cap (after evicting what has expired).
   absl::StatusOr<std::shared_ptr<Session>> Create(std::shared_ptr<const ServedModel> model, const std::string& owner,
@@ -93,8 +106,10 @@ class SessionManager {
   void Detach(const std::string& id);
   void Touch(const std::string& id);  // a frame arrived
 
-  // The session's state as a checksummed blob (session_state.proto), and back. Import keeps the id,
-  // issues a new resume token, and needs the exact model version loaded.
+  // The session's state as a checksummed, signed blob (session_state.proto), and back. Import
+  // checks the signature (PERMISSION_DENIED for a forged or edited snapshot, DATA_LOSS for a
+  // corrupted one) and the id (32 hex digits), keeps the id, issues a new resume token, and needs the
+  // exact model version loaded.
   absl::StatusOr<std::string> Export(const std::string& id, const std::string& owner, bool with_resume_token = false);
   // owner nullopt: trust the snapshot's owner (server restart from its own state directory).
   absl::StatusOr<std::shared_ptr<Session>> Import(const std::string& blob, const ModelRegistry& registry,
@@ -119,6 +134,8 @@ class SessionManager {
   };
   std::string NewId();
   int EvictExpiredLocked(absl::Time now);
+  // RESOURCE_EXHAUSTED when `owner` may not add a session now (cap, per-identity quota, rate).
+  absl::Status AdmitLocked(const std::string& owner, absl::Time now);
   absl::StatusOr<std::shared_ptr<Session>> GetLocked(const std::string& id, const std::string& owner);
 
   SessionLimits limits_;
@@ -127,7 +144,16 @@ class SessionManager {
   std::map<std::string, Entry> sessions_;
   std::map<std::string, std::string> gone_;  // id -> why it is no longer here
   std::map<std::string, int64_t> evictions_;
+  struct Bucket {
+    double tokens = 0;
+    absl::Time refilled;
+  };
+  std::map<std::string, Bucket> creation_buckets_;  // by identity
+  SnapshotKeys keys_;
 };
+
+// Whether `id` has the form session ids take: 32 lower-case hex digits.
+bool IsSessionId(const std::string& id);
 
 // The first 8 characters of a session id, for logs and error messages (never the whole id).
 std::string ShortId(const std::string& id);

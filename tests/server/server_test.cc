@@ -24,6 +24,10 @@
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
 #include "core/serving/batcher.h"
+#include "core/serving/session.h"
+#include "core/util/crc32.h"
+#include "core/util/hmac.h"
+#include "depth/v1/session_state.pb.h"
 #include "depth/v1/depth_service.grpc.pb.h"
 #include "client/depth_stream.h"
 #include "server/server_runtime.h"
@@ -306,6 +310,7 @@ TEST_F(ServerTest, EvictionAndCap) {
   v1::ServerConfig c;
   c.set_idle_timeout_s(1);
   c.set_max_sessions(2);
+  c.set_max_sessions_per_identity(2);
   StartServer(c);
   v1::CreateSessionRequest create;
   v1::SessionInfo a, b, x;
@@ -603,6 +608,89 @@ TEST(ServerConfig, NonLoopbackListenNeedsTokensTlsOrInsecure) {
   EXPECT_TRUE(server::ValidateServerConfig(server::WithDefaults(c)).ok());
   c.set_listen("50051");
   EXPECT_FALSE(server::ValidateServerConfig(server::WithDefaults(c)).ok());
+}
+
+// Snapshots are signed: an edited one (even with a recomputed CRC) or one signed by a key the
+// server does not hold is refused; rotation keeps old keys verifying; ids are checked; sessions per
+// identity and their creation rate are bounded (fake clock, no sleeping).
+TEST(SessionManager, SignedSnapshotsQuotasAndCreationRate) {
+  const fs::path dir = fs::temp_directory_path() / ("session_manager_test_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v1", 3);
+  ModelRegistry registry(dir.string(), torch::kCPU);
+  ASSERT_TRUE(registry.Rescan().ok());
+  auto model = registry.Latest("m").value();
+  const std::string k1(40, 'a'), k2(40, 'b');
+  absl::Time now = absl::FromUnixSeconds(1000);
+  auto clock = [&now] { return now; };
+  SessionLimits limits;
+  SessionManager a(limits, clock, SnapshotKeys{{k1}});
+  auto s = a.Create(model, "alice");
+  ASSERT_TRUE(s.ok()) << s.status();
+  const std::string blob = a.Export((*s)->id(), "alice").value();
+
+  SessionManager rotated(limits, clock, SnapshotKeys{{k2, k1}});  // new key first, old one still verifies
+  EXPECT_TRUE(rotated.Import(blob, registry, "alice").ok());
+  SessionManager other(limits, clock, SnapshotKeys{{k2}});
+  absl::Status st = other.Import(blob, registry, "alice").status();
+  EXPECT_EQ(st.code(), absl::StatusCode::kPermissionDenied) << st;
+  EXPECT_NE(st.message().find("not signed by a key"), std::string::npos) << st;
+
+  // Edited state with a fresh CRC: the signature no longer verifies.
+  v1::SessionSnapshotBlob edited;
+  ASSERT_TRUE(edited.ParseFromString(blob));
+  v1::SessionState state;
+  ASSERT_TRUE(state.ParseFromString(edited.state()));
+  state.set_next_frame_index(0);
+  state.set_owner("mallory");
+  edited.set_state(state.SerializeAsString());
+  edited.set_crc32(Crc32(edited.state().data(), edited.state().size()));
+  SessionManager b(limits, clock, SnapshotKeys{{k1}});
+  st = b.Import(edited.SerializeAsString(), registry, "mallory").status();
+  EXPECT_EQ(st.code(), absl::StatusCode::kPermissionDenied) << st;
+  EXPECT_NE(st.message().find("does not verify"), std::string::npos) << st;
+  // Corruption in transit is told apart from forgery.
+  std::string corrupted = blob;
+  corrupted[corrupted.size() / 2] ^= 0x5a;
+  EXPECT_FALSE(b.Import(corrupted, registry, "alice").ok());
+
+  // A validly signed snapshot with an id that is not a session id (as if the key had leaked).
+  state.set_session_id("../../x");
+  v1::SessionSnapshotBlob bad_id;
+  bad_id.set_state(state.SerializeAsString());
+  bad_id.set_crc32(Crc32(bad_id.state().data(), bad_id.state().size()));
+  bad_id.set_key_id(edited.key_id());
+  bad_id.set_hmac_sha256(HmacSha256(k1, bad_id.state()));
+  st = b.Import(bad_id.SerializeAsString(), registry, std::nullopt).status();
+  EXPECT_EQ(st.code(), absl::StatusCode::kInvalidArgument) << st;
+  EXPECT_FALSE(IsSessionId("../../x"));
+  EXPECT_TRUE(IsSessionId((*s)->id()));
+
+  // Quota: two sessions per identity; another identity is not affected.
+  SessionLimits quota;
+  quota.max_sessions_per_identity = 2;
+  SessionManager q(quota, clock);
+  EXPECT_TRUE(q.Create(model, "alice").ok());
+  EXPECT_TRUE(q.Create(model, "alice").ok());
+  st = q.Create(model, "alice").status();
+  EXPECT_EQ(st.code(), absl::StatusCode::kResourceExhausted) << st;
+  EXPECT_NE(st.message().find("its limit"), std::string::npos) << st;
+  EXPECT_TRUE(q.Create(model, "bob").ok());
+
+  // Rate: 1 per second with a burst of 2.
+  SessionLimits rate;
+  rate.creations_per_second = 1;
+  rate.creation_burst = 2;
+  SessionManager r(rate, clock);
+  EXPECT_TRUE(r.Create(model, "alice").ok());
+  EXPECT_TRUE(r.Create(model, "alice").ok());
+  st = r.Create(model, "alice").status();
+  EXPECT_EQ(st.code(), absl::StatusCode::kResourceExhausted) << st;
+  EXPECT_NE(st.message().find("rate limit"), std::string::npos) << st;
+  EXPECT_TRUE(r.Create(model, "bob").ok());
+  now += absl::Seconds(1);
+  EXPECT_TRUE(r.Create(model, "alice").ok());
+  fs::remove_all(dir);
 }
 
 TEST_F(ServerTest, OversizedMessageIsRefused) {
