@@ -46,6 +46,9 @@ ABSL_FLAG(std::string, export_depth, "", "Write predicted depth as KITTI uint16 
 ABSL_FLAG(std::string, device, "cpu", "cpu | cuda | cuda:N");
 ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0 = all cores)");
 ABSL_FLAG(uint64_t, seed, 0, "Seed for rand-N sparse inputs");
+ABSL_FLAG(double, synthetic_focal_scale, 1.0, "Render the synthetic test sequences with this focal length factor");
+ABSL_FLAG(bool, rescale_to_camera, false,
+          "Scale each prediction for the test frame's camera as the server does for a session camera");
 
 namespace fs = std::filesystem;
 
@@ -124,7 +127,9 @@ int main(int argc, char** argv) {
     width = ck->header.model().input_width();
     height = ck->header.model().input_height();
     any_completion |= m.setting == depth::v1::COMPLETION;
-    m.predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
+    auto predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
+    if (absl::GetFlag(FLAGS_rescale_to_camera)) predictor->RescaleToFrameCamera(ck->header.training());
+    m.predictor = std::move(predictor);
     std::printf("%s: %s (%s, %s, %dx%d, step %lld, data: %s; licence: %s)\n", m.label.c_str(), paths[i].c_str(),
                 depth::SettingName(m.setting).c_str(), depth::VariantName(ck->header.model().variant()).c_str(), width,
                 height, static_cast<long long>(ck->header.training().step()), ck->header.training().dataset().c_str(),
@@ -160,6 +165,7 @@ int main(int argc, char** argv) {
     o.width = width;
     o.height = height;
     o.lidar = any_completion;
+    o.focal_scale = absl::GetFlag(FLAGS_synthetic_focal_scale);
     auto seq = depth::SyntheticSequence::Create(o);
     if (!seq.ok()) return Fail(seq.status());
     tests.push_back({std::shared_ptr<const depth::SequenceSource>(std::move(seq).value()), false});

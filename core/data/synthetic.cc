@@ -502,6 +502,9 @@ const std::vector<double>& SyntheticLidarElevationsDeg() {
 SyntheticSequence::~SyntheticSequence() = default;
 
 absl::StatusOr<std::unique_ptr<SyntheticSequence>> SyntheticSequence::Create(const SyntheticOptions& options) {
+  if (!(options.focal_scale > 0.05 && options.focal_scale < 20)) {
+    return absl::InvalidArgumentError(absl::StrCat("focal_scale ", options.focal_scale, " outside (0.05, 20)"));
+  }
   if (options.width < 16 || options.height < 16 || options.width > 8192 || options.height > 8192) {
     return absl::InvalidArgumentError(absl::StrCat("synthetic resolution ", options.width, "x", options.height,
                                                    " out of range (16..8192)"));
@@ -532,8 +535,8 @@ CameraIntrinsics SyntheticSequence::camera() const {
   CameraIntrinsics k;
   k.width = options_.width;
   k.height = options_.height;
-  k.fx = 0.58 * k.width;
-  k.fy = 1.92 * k.height;
+  k.fx = 0.58 * options_.focal_scale * k.width;
+  k.fy = 1.92 * options_.focal_scale * k.height;
   k.cx = 0.5 * k.width;
   k.cy = 0.5 * k.height;
   return k;

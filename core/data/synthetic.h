@@ -29,6 +29,8 @@ struct SyntheticOptions {
   double fps = 10.0;
   bool lidar = true;                // simulate the 64-beam scan (about a third of the render time)
   int lidar_azimuth_steps = 1800;   // returns per ring over 360 degrees (KITTI: about 1,750)
+  // Focal length relative to the KITTI-like default (fx 0.58 w, fy 1.92 h): 1.5 = a longer lens.
+  double focal_scale = 1.0;
 };
 
 // What the seed chose for a sequence (for logs and docs).

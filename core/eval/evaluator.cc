@@ -7,6 +7,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
+#include "core/model/model_config.h"
 #include "core/util/status.h"
 
 namespace depth {
@@ -36,6 +37,9 @@ absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Ma
     state_ = o.state;
     out = TensorToMap(net_->ToDepth(o.disparities[0])[0]);
   }));
+  if (trained_camera_) {
+    out *= CameraDepthScale(config, *trained_camera_, frame.camera.fx_norm(), frame.camera.fy_norm());
+  }
   return out;
 }
 

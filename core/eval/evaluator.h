@@ -44,11 +44,15 @@ class DepthPredictor final : public Predictor {
   int height() const override { return net_->config().input_height(); }
   bool needs_sparse() const override { return net_->config().setting() == v1::COMPLETION; }
   DepthNet& net() { return net_; }
+  // Multiply each prediction by CameraDepthScale for the frame's camera against `trained` (what a
+  // session with the client's camera gets from the server).
+  void RescaleToFrameCamera(const v1::TrainingMetadata& trained) { trained_camera_ = trained; }
 
  private:
   DepthNet net_;
   torch::Device device_;
   LstmState state_;
+  std::optional<v1::TrainingMetadata> trained_camera_;
 };
 
 // Baseline: a constant depth, the frame's median ground truth (an oracle for scale, not for shape).

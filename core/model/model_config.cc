@@ -1,5 +1,7 @@
 #include "core/model/model_config.h"
 
+#include <cmath>
+
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 
@@ -53,6 +55,13 @@ absl::Status ValidateModelConfig(const v1::ModelConfig& c) {
                                                    c.min_depth_m(), ", ", c.max_depth_m(), "]"));
   }
   return absl::OkStatus();
+}
+
+double CameraDepthScale(const v1::ModelConfig& model, const v1::TrainingMetadata& trained, double fx_norm,
+                        double fy_norm) {
+  if (model.setting() != v1::SUPERVISED) return 1.0;
+  if (fx_norm <= 0 || fy_norm <= 0 || trained.fx_norm() <= 0 || trained.fy_norm() <= 0) return 1.0;
+  return std::sqrt((fx_norm / trained.fx_norm()) * (fy_norm / trained.fy_norm()));
 }
 
 bool IsRecurrent(const v1::ModelConfig& c) { return c.variant() == v1::RECURRENT; }

@@ -21,6 +21,15 @@ v1::ModelConfig WithDefaults(v1::ModelConfig config);
 // of 32, odd kernel, sane channel counts and depth range. The message names the field and value.
 absl::Status ValidateModelConfig(const v1::ModelConfig& config);
 
+// The factor a model's depth is multiplied by for a camera other than its training camera. A
+// monocular metric model judges distance from apparent size: the same pixels seen through a lens of
+// k times the focal length (at equal image size) are k times as far. So supervised models scale by
+// the geometric mean of the fx and fy ratios (camera over training camera, both normalised by image
+// size); completion models take their scale from the sparse input and self-supervised ones have
+// none: 1 for them, for an unset camera (0) and for models that do not record their training camera.
+double CameraDepthScale(const v1::ModelConfig& model, const v1::TrainingMetadata& trained, double fx_norm,
+                        double fy_norm);
+
 bool IsRecurrent(const v1::ModelConfig& config);
 bool TakesSparseDepth(const v1::ModelConfig& config);
 

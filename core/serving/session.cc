@@ -7,6 +7,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "core/model/model_config.h"
 #include "core/util/crc32.h"
 #include "core/util/hmac.h"
 #include "core/util/status.h"
@@ -31,11 +32,7 @@ std::string ShortId(const std::string& id) {
 }
 
 double CameraDepthScale(const ServedModel& model, const SessionCamera& camera) {
-  const v1::TrainingMetadata& trained = model.header.training();
-  if (model.header.model().setting() != v1::SUPERVISED) return 1.0;
-  if (camera.fx_norm <= 0 || camera.fy_norm <= 0 || trained.fx_norm() <= 0 || trained.fy_norm() <= 0) return 1.0;
-  return std::sqrt((static_cast<double>(camera.fx_norm) / trained.fx_norm()) *
-                   (static_cast<double>(camera.fy_norm) / trained.fy_norm()));
+  return CameraDepthScale(model.header.model(), model.header.training(), camera.fx_norm, camera.fy_norm);
 }
 
 

@@ -25,12 +25,7 @@ struct SessionCamera {
   float fx_norm = 0, fy_norm = 0, cx_norm = 0, cy_norm = 0;  // 0 = the model's
 };
 
-// The factor a model's depth is multiplied by for a session's camera. A monocular metric model
-// judges distance from apparent size: the same pixels seen through a lens of k times the focal
-// length (at equal image size) are k times as far. So supervised models scale by the geometric mean
-// of the fx and fy ratios (client over training camera); completion models take their scale from
-// the sparse input and self-supervised ones have none: 1 for them, for the model's own camera and
-// for checkpoints that do not record their training intrinsics.
+// The session camera's depth factor for a model (core/model/model_config.h CameraDepthScale).
 double CameraDepthScale(const ServedModel& model, const SessionCamera& camera);
 
 class Session {

@@ -1,6 +1,8 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <opencv2/imgproc.hpp>
+
 #include <filesystem>
 
 #include "core/data/kitti_raw.h"
@@ -212,6 +214,42 @@ TEST(Synthetic, RejectsBadOptions) {
   auto s = Make(1, 2);
   EXPECT_FALSE(s->LoadFrame(2).ok());
   EXPECT_FALSE(s->LoadFrame(-1).ok());
+}
+
+}  // namespace
+}  // namespace depth
+
+namespace depth {
+namespace {
+
+// A longer lens (focal_scale 2) magnifies the same scene: intrinsics double, the ray through the
+// principal point is the same (same depth there), and the 2x render's centre looks like the 1x
+// render's centre region upsampled.
+TEST(Synthetic, FocalScaleRendersTheSameSceneThroughALongerLens) {
+  SyntheticOptions o;
+  o.width = 320;
+  o.height = 96;
+  o.num_frames = 3;
+  o.seed = 5;
+  o.lidar = false;
+  auto wide = SyntheticSequence::Create(o).value();
+  o.focal_scale = 2.0;
+  auto tele = SyntheticSequence::Create(o).value();
+  const Frame a = wide->LoadFrame(1).value(), b = tele->LoadFrame(1).value();
+  EXPECT_DOUBLE_EQ(b.camera.fx, 2 * a.camera.fx);
+  EXPECT_DOUBLE_EQ(b.camera.fy, 2 * a.camera.fy);
+  EXPECT_NEAR(b.depth.at<float>(48, 160), a.depth.at<float>(48, 160), 0.02 * a.depth.at<float>(48, 160));
+  cv::Mat centre, up;
+  cv::resize(a.rgb(cv::Rect(80, 24, 160, 48)), up, a.rgb.size(), 0, 0, cv::INTER_LINEAR);
+  cv::Mat diff_zoom, diff_raw;
+  cv::absdiff(up, b.rgb, diff_zoom);
+  cv::absdiff(a.rgb, b.rgb, diff_raw);
+  EXPECT_LT(cv::mean(diff_zoom)[0], 0.6 * cv::mean(diff_raw)[0]);
+  EXPECT_FALSE(SyntheticSequence::Create([&] {
+                 SyntheticOptions bad = o;
+                 bad.focal_scale = 0;
+                 return bad;
+               }()).ok());
 }
 
 }  // namespace
