@@ -177,6 +177,9 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   BatcherOptions bo;
   bo.max_batch = config.max_batch();
   bo.max_queue_delay = absl::Microseconds(config.max_queue_delay_us());
+  // Streams are the only source of waiting company (Predict calls are one-off): the batcher goes
+  // as soon as every open stream has a frame queued. The service exists by the time frames arrive.
+  bo.concurrency = [srv = s.get()] { return srv->service_ ? srv->service_->active_streams() : 1; };
   s->batcher_ = std::make_unique<Batcher>(bo);
   ServiceOptions so;
   so.limits.max_image_dimension = config.max_image_dimension();

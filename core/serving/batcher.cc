@@ -37,7 +37,11 @@ void Batcher::Work() {
       if (queue_.empty()) return;  // stopping and drained
       // Wait for company: up to max_queue_delay after the oldest request, or a full batch.
       const absl::Time deadline = queue_.front().enqueued + options_.max_queue_delay;
-      while (!stopping_ && static_cast<int>(queue_.size()) < options_.max_batch && absl::Now() < deadline) {
+      auto enough = [&] {
+        const int possible = options_.concurrency ? std::max(1, options_.concurrency()) : options_.max_batch;
+        return static_cast<int>(queue_.size()) >= std::min(options_.max_batch, possible);
+      };
+      while (!stopping_ && !enough() && absl::Now() < deadline) {
         wake_.wait_for(lock, std::chrono::microseconds(absl::ToInt64Microseconds(deadline - absl::Now()) + 1));
       }
       if (queue_.empty()) continue;

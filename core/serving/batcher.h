@@ -25,6 +25,10 @@ struct BatcherOptions {
   int max_batch = 8;
   absl::Duration max_queue_delay = absl::Milliseconds(2);
   int workers = 1;  // forward passes in parallel (each uses the intra-op thread pool)
+  // How many requests could be pending at most right now (the server: its open streams). A batch
+  // goes as soon as that many are queued, so a lone stream never waits max_queue_delay for company
+  // that cannot come. Unset: always wait up to max_queue_delay for a full batch.
+  std::function<int()> concurrency;
 };
 
 struct InferenceResult {

@@ -13,6 +13,8 @@
 #include <unistd.h>
 
 #include <cmath>
+#include <condition_variable>
+#include <mutex>
 #include <cstring>
 #include <filesystem>
 #include <limits>
@@ -997,6 +999,59 @@ TEST_F(ServerTest, MutualTlsRequiresAClientCertificateSignedByTheCa) {
   grpc::ClientContext bad_ctx;
   bad_ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(3));
   EXPECT_FALSE(bad->ListModels(&bad_ctx, v1::ListModelsRequest(), &models).ok()) << "no client certificate";
+}
+
+// The delay bound and the lone-frame rule: with a 200 ms max_queue_delay, a lone request whose
+// batcher knows only one stream is open goes at once; with 3 streams open, 2 queued requests wait
+// for the third up to the delay, and 3 queued go together as one batch.
+TEST(Batcher, LoneFrameGoesAtOnceAndBatchesFillUpToTheDelay) {
+  const fs::path dir = fs::temp_directory_path() / ("batcher_delay_test_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  WriteModel(dir, "m", v1::SELF_SUPERVISED, "v");
+  auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
+  fs::remove_all(dir);
+  SessionManager sessions({});
+  std::atomic<int> streams{1};
+  BatcherOptions bo;
+  bo.max_queue_delay = absl::Milliseconds(200);
+  bo.concurrency = [&] { return streams.load(); };
+  Batcher batcher(bo);
+  struct Answer {
+    std::mutex m;
+    std::condition_variable cv;
+    std::vector<InferenceResult> got;
+  } answer;
+  auto submit = [&] {
+    InferenceRequest r;
+    r.session = sessions.Create(model, "").value();
+    r.image = torch::rand({3, 64, 96});
+    r.done = [&answer](absl::StatusOr<InferenceResult> res) {
+      std::lock_guard<std::mutex> l(answer.m);
+      answer.got.push_back(*res);
+      answer.cv.notify_all();
+    };
+    batcher.Submit(std::move(r));
+  };
+  auto wait_for = [&](size_t n) {
+    std::unique_lock<std::mutex> l(answer.m);
+    answer.cv.wait(l, [&] { return answer.got.size() >= n; });
+  };
+  submit();
+  wait_for(1);
+  EXPECT_LT(answer.got[0].queue_us, 50000) << "a lone stream's frame waited for company";
+  EXPECT_EQ(answer.got[0].batch_size, 1);
+  streams = 3;
+  submit();
+  submit();
+  wait_for(3);
+  EXPECT_GE(answer.got[1].queue_us, 150000) << "two of three streams: waits up to the delay";
+  EXPECT_EQ(answer.got[1].batch_size, 2);
+  submit();
+  submit();
+  submit();
+  wait_for(6);
+  EXPECT_EQ(answer.got[5].batch_size, 3);
+  EXPECT_LT(answer.got[5].queue_us, 150000) << "a full set of streams goes without waiting out the delay";
 }
 
 TEST(Batcher, BatchedEqualsUnbatched) {
