@@ -50,7 +50,7 @@ void DepthDecoderImpl::ZeroHeads() {
 }
 
 std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Tensor>& features,
-                                                     const torch::Tensor& prior_logit) {
+                                                     const torch::Tensor& prior_logit, double correction_scale) {
   TORCH_CHECK(features.size() == 5, "decoder expects 5 feature levels, got ", features.size());
   std::vector<torch::Tensor> disparities(kNumScales);
   torch::Tensor x = features[4];
@@ -62,6 +62,7 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
     if (i < kNumScales) {
       torch::Tensor logit = dispconv_[i]->forward(x);
       if (prior_logit.defined()) {
+        if (correction_scale != 1.0) logit = logit * correction_scale;
         logit = logit + (i == 0 ? prior_logit : torch::adaptive_avg_pool2d(prior_logit, {logit.size(2), logit.size(3)}));
       }
       disparities[i] = torch::sigmoid(logit);

@@ -72,7 +72,8 @@ DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Te
     features[4] = h;
     out.state = std::move(new_state);
   }
-  out.disparities = decoder_->forward(features, prior_logit);
+  const double correction_scale = config_.fill_correction_scale() > 0 ? config_.fill_correction_scale() : 1.0;
+  out.disparities = decoder_->forward(features, prior_logit, correction_scale);
   return out;
 }
 

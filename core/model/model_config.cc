@@ -50,6 +50,9 @@ absl::Status ValidateModelConfig(const v1::ModelConfig& c) {
   if (!(c.sparse_depth_scale_m() > 0.0f)) {
     return absl::InvalidArgumentError(absl::StrCat("model.sparse_depth_scale_m must be > 0, got ", c.sparse_depth_scale_m()));
   }
+  if (!(c.fill_correction_scale() >= 0.0f) || c.fill_correction_scale() > 100.0f) {
+    return absl::InvalidArgumentError(absl::StrCat("model.fill_correction_scale must be in [0, 100], got ", c.fill_correction_scale()));
+  }
   if (!(c.min_depth_m() > 0.0f) || !(c.max_depth_m() > c.min_depth_m())) {
     return absl::InvalidArgumentError(absl::StrCat("model depth range must satisfy 0 < min < max, got [",
                                                    c.min_depth_m(), ", ", c.max_depth_m(), "]"));
