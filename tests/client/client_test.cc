@@ -27,6 +27,22 @@ void WriteModel(const fs::path& dir, const std::string& name, v1::Setting settin
   testing_util::WriteTinyModel(dir, name, setting, name + "-test", 5);
 }
 
+// The first n frames of a 192x64 synthetic clip as BGR images.
+std::vector<cv::Mat> SyntheticBgrFrames(int n) {
+  SyntheticOptions so;
+  so.width = 192;
+  so.height = 64;
+  so.num_frames = n;
+  auto seq = SyntheticSequence::Create(so).value();
+  std::vector<cv::Mat> out;
+  for (int i = 0; i < n; ++i) {
+    cv::Mat bgr;
+    cv::cvtColor(seq->LoadFrame(i)->rgb, bgr, cv::COLOR_RGB2BGR);
+    out.push_back(bgr);
+  }
+  return out;
+}
+
 class ClientTest : public ::testing::Test {
  protected:
   void SetUp() override {
@@ -115,17 +131,11 @@ TEST_F(ClientTest, KittiDriveWithLinePatternSendsSparseDepthToACompletionModel) 
 }
 
 TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
-  SyntheticOptions so;
-  so.width = 192;
-  so.height = 64;
-  so.num_frames = 6;
-  auto seq = SyntheticSequence::Create(so).value();
+  const std::vector<cv::Mat> images = SyntheticBgrFrames(6);
   std::vector<v1::Frame> frames;
   for (int i = 0; i < 6; ++i) {
-    cv::Mat bgr;
-    cv::cvtColor(seq->LoadFrame(i)->rgb, bgr, cv::COLOR_RGB2BGR);
     std::vector<uchar> png;
-    cv::imencode(".png", bgr, png);
+    cv::imencode(".png", images[static_cast<size_t>(i)], png);
     v1::Frame f;
     f.set_frame_index(i);
     f.mutable_image()->set_png(std::string(png.begin(), png.end()));
@@ -169,9 +179,7 @@ TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
   auto imported = s.Import(*blob);
   ASSERT_TRUE(imported.ok()) << imported.status();
   EXPECT_EQ(imported->next_frame_index(), 6);
-  cv::Mat bgr;
-  cv::cvtColor(seq->LoadFrame(0)->rgb, bgr, cv::COLOR_RGB2BGR);
-  auto more = s.SendImage(6, bgr);
+  auto more = s.SendImage(6, images[0]);
   ASSERT_TRUE(more.ok()) << more.status();
   EXPECT_EQ(more->frame_index(), 6);
   ASSERT_EQ(got.size(), reference.size());
@@ -183,17 +191,7 @@ TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
 // loses the session: the client opens a fresh one with the same options, says so, and every frame
 // is still answered once, in order; with continue_on_lost_session off it fails naming the session.
 TEST_F(ClientTest, SessionLostWithTheServerContinuesOnAFreshSession) {
-  SyntheticOptions so;
-  so.width = 192;
-  so.height = 64;
-  so.num_frames = 4;
-  auto seq = SyntheticSequence::Create(so).value();
-  std::vector<cv::Mat> frames;
-  for (int i = 0; i < 4; ++i) {
-    cv::Mat bgr;
-    cv::cvtColor(seq->LoadFrame(i)->rgb, bgr, cv::COLOR_RGB2BGR);
-    frames.push_back(bgr);
-  }
+  const std::vector<cv::Mat> frames = SyntheticBgrFrames(4);
   for (bool carry_on : {true, false}) {
     Start();
     const int port = server_->port();
