@@ -1,4 +1,5 @@
 #include <gtest/gtest.h>
+#include <torch/torch.h>
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -9,6 +10,8 @@
 #include <set>
 
 #include "core/data/depth_io.h"
+#include "core/data/tensors.h"
+#include "core/geometry/camera.h"
 #include "core/data/kitti_raw.h"
 #include "core/data/sparse_pattern.h"
 #include "tests/test_data.h"
@@ -373,6 +376,48 @@ TEST(DepthPng, RoundTripsToKittiPrecision) {
   EXPECT_FALSE(ReadKittiDepthPng(path).ok());
   fs::remove(path);
   EXPECT_FALSE(ReadKittiDepthPng(path).ok());
+}
+
+}  // namespace
+}  // namespace depth
+
+namespace depth {
+namespace {
+
+// The OXTS poses of the real training drive agree with its images: warping frame t+1 onto frame t
+// with the LiDAR depth and the OXTS motion (target -> source) reproduces frame t at the LiDAR pixels
+// better than not warping and than the reversed motion.
+TEST(TrainingDrive, OxtsMotionWarpsTheNextFrameOntoTheCurrentOne) {
+  auto d = KittiDrive::Open(testing_data::TrainingDriveDir());
+  ASSERT_TRUE(d.ok()) << d.status();
+  for (int t : {30, 100}) {
+    const Frame target = (*d)->LoadFrame(t).value(), source = (*d)->LoadFrame(t + 1).value();
+    ASSERT_TRUE(target.camera_to_world && source.camera_to_world);
+    const cv::Matx44d motion = source.camera_to_world->inv() * *target.camera_to_world;
+    torch::Tensor K = torch::eye(4).unsqueeze(0);
+    K[0][0][0] = target.camera.fx;
+    K[0][1][1] = target.camera.fy;
+    K[0][0][2] = target.camera.cx;
+    K[0][1][2] = target.camera.cy;
+    torch::Tensor T = torch::empty({1, 4, 4});
+    for (int r = 0; r < 4; ++r)
+      for (int c = 0; c < 4; ++c) T[0][r][c] = static_cast<float>(motion(r, c));
+    const torch::Tensor depth = MapToTensor(target.depth).unsqueeze(0);
+    const torch::Tensor img_t = ImageToTensor(target.rgb).unsqueeze(0), img_s = ImageToTensor(source.rgb).unsqueeze(0);
+    const torch::Tensor inv_K = torch::inverse(K);
+    const torch::Tensor grid = ProjectToGrid(BackprojectDepth(depth, inv_K), K, T, target.rgb.rows, target.rgb.cols);
+    const torch::Tensor mask =
+        depth.gt(0).logical_and(grid.abs().le(0.98).all(3).unsqueeze(1)).to(torch::kFloat32);
+    auto error = [&](const torch::Tensor& motion_t) {
+      const torch::Tensor warped = WarpWithDepth(img_s, depth, K, inv_K, motion_t);
+      return ((warped - img_t).abs().mean(1, true) * mask).sum().item<double>() / mask.sum().item<double>();
+    };
+    const double with_pose = error(T), identity = error(torch::eye(4).unsqueeze(0)), reversed = error(torch::inverse(T));
+    std::printf("frame %d: translation %.2f m; photometric error with OXTS motion %.4f, identity %.4f, reversed %.4f\n", t,
+                cv::norm(cv::Vec3d(motion(0, 3), motion(1, 3), motion(2, 3))), with_pose, identity, reversed);
+    EXPECT_LT(with_pose, 0.8 * identity) << "frame " << t;
+    EXPECT_LT(with_pose, 0.8 * reversed) << "frame " << t;
+  }
 }
 
 }  // namespace
