@@ -398,14 +398,15 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       request.done = [this, shared_frame, session, width, height, decode_us, received](absl::StatusOr<InferenceResult> r) {
         service_->pool_.Post([this, shared_frame, session, width, height, decode_us, received, r = std::move(r)]() mutable {
           std::unique_lock<std::mutex> lock(mutex_);
-          Respond(*shared_frame, *session, width, height, decode_us, r);
-          if (r.ok()) {
+          // Counted before the answer is written: a client that has its answer sees it in /metrics.
+          if (Respond(*shared_frame, *session, width, height, decode_us, r)) {
             ServingMetrics& m = service_->metrics_;
             ++m.frames;
             m.frame_latency_ms.Observe(MicrosSince(received) / 1000.0);
             m.infer_ms.Observe(r->infer_us / 1000.0);
             m.queue_ms.Observe(r->queue_us / 1000.0);
             m.batch_size.Observe(r->batch_size);
+            StartWriteLocked();
           }
           TaskDone(lock);
         });
@@ -414,12 +415,15 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     });
   }
 
-  void Respond(const v1::Frame& frame, Session& session, int width, int height, int64_t decode_us,
+  // Builds the answer into response_; true when the caller should write it (false: the stream
+  // failed or had already finished).
+  bool Respond(const v1::Frame& frame, Session& session, int width, int height, int64_t decode_us,
                const absl::StatusOr<InferenceResult>& r) {
-    if (finished_) return;
+    if (finished_) return false;
     if (!r.ok()) {
       in_flight_ = false;
-      return FailLocked(r.status());
+      FailLocked(r.status());
+      return false;
     }
     {
       std::lock_guard<std::mutex> s(session.mutex());
@@ -434,7 +438,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     absl::Status s = service_->Encode(TensorToMap(r->depth), out_w, out_h, options_.format(), out);
     if (!s.ok()) {
       in_flight_ = false;
-      return FailLocked(s);
+      FailLocked(s);
+      return false;
     }
     out->set_frame_index(frame.frame_index());
     out->set_metric(session.model()->metric());
@@ -451,7 +456,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       session.last_answered_index = frame.frame_index();
     }
     wrote_depth_ = true;
-    StartWriteLocked();
+    return true;
   }
 
   DepthServiceImpl* service_;
