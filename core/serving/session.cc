@@ -244,7 +244,11 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
   st.set_cx_norm(s->camera().cx_norm);
   st.set_cy_norm(s->camera().cy_norm);
   st.set_at_initial_state(!s->state.h.defined());
-  if (with_resume_token) st.set_resume_token(s->resume_token());
+  if (with_resume_token) {
+    st.set_resume_token(s->resume_token());
+    st.set_last_response(s->last_response);
+    st.set_last_answered_index(s->last_answered_index);
+  }
   if (s->state.h.defined()) {
     for (int64_t d : s->state.h.sizes()) st.add_state_shape(d);
     st.set_hidden(TensorBytes(s->state.h));
@@ -327,6 +331,10 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   s->state = state;
   s->next_frame_index = st.next_frame_index();
   s->frames_processed = st.frames_processed();
+  if (!owner_opt && !st.last_response().empty()) {  // the server's own drain snapshot
+    s->last_response = st.last_response();
+    s->last_answered_index = st.last_answered_index();
+  }
   gone_.erase(st.session_id());
   sessions_[s->id()] = Entry{s, clock_(), 0, false, clock_()};
   return s;

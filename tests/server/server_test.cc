@@ -827,6 +827,23 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   ASSERT_TRUE(stub_->GetSession(&gc, get, &restored).ok());
   EXPECT_EQ(restored.next_frame_index(), 6);
   EXPECT_EQ(restored.frames_processed(), 6);
+  // The last answer survived the restart: a client still waiting for frame 5 gets it replayed,
+  // identical to what the first server computed.
+  grpc::ClientContext rc;
+  rc.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));  // no replay: fail, not hang
+  v1::StreamRequest resume;
+  resume.mutable_resume()->set_session_id(info.session_id());
+  resume.mutable_resume()->set_resume_token(info.resume_token());
+  resume.mutable_resume()->set_awaiting_frame_index(5);
+  v1::SessionInfo resumed;
+  auto rs = OpenStream(&rc, &resumed, resume);
+  v1::StreamResponse replay;
+  ASSERT_TRUE(rs->Read(&replay));
+  ASSERT_TRUE(replay.has_depth());
+  EXPECT_EQ(replay.depth().frame_index(), 5);
+  EXPECT_EQ(Floats(replay.depth()), before[5]);
+  rs->WritesDone();
+  EXPECT_TRUE(rs->Finish().ok());
 }
 
 std::string HttpGet(int port, const std::string& path) {
