@@ -26,6 +26,11 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::st
   return m;
 }
 
+std::map<std::string, std::string> ModelRegistry::LoadErrors() const {
+  std::lock_guard<std::mutex> lock(mutex_);
+  return load_errors_;
+}
+
 absl::StatusOr<int> ModelRegistry::Rescan() {
   std::error_code ec;
   if (!fs::is_directory(directory_, ec)) return absl::NotFoundError(absl::StrCat("model directory ", directory_, " does not exist"));
@@ -49,9 +54,11 @@ absl::StatusOr<int> ModelRegistry::Rescan() {
     seen_[f.string()] = mtime;
     if (!m.ok()) {
       last_error = std::string(m.status().message());
+      load_errors_[f.string()] = last_error;
       std::cerr << "model registry: skipping " << f << ": " << last_error << "\n";
       continue;
     }
+    load_errors_.erase(f.string());
     models_[name].push_back(*m);
     ++added;
   }

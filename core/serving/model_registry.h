@@ -37,6 +37,9 @@ class ModelRegistry {
   // Loads checkpoints not seen before (by path and modification time). Returns how many were added.
   // A file that fails to load is reported and skipped, unless nothing at all is loadable.
   absl::StatusOr<int> Rescan();
+  // Files the last scans could not load, path -> why (a corrupted or truncated checkpoint offered for
+  // hot reload is skipped; the versions already loaded keep serving).
+  std::map<std::string, std::string> LoadErrors() const;
   // Adds a model directly (tests, tools).
   void Add(std::shared_ptr<const ServedModel> model);
 
@@ -56,6 +59,7 @@ class ModelRegistry {
   mutable std::mutex mutex_;
   std::map<std::string, std::vector<std::shared_ptr<const ServedModel>>> models_;  // name -> versions, oldest first
   std::map<std::string, int64_t> seen_;  // path -> mtime
+  std::map<std::string, std::string> load_errors_;  // path -> why it was skipped
   std::string default_;
 };
 

@@ -915,6 +915,22 @@ TEST_F(ServerTest, HotReloadServesNewSessionsWhileOldOnesKeepTheirVersion) {
   ASSERT_TRUE(stub_->GetModelInfo(&mc, mi, &info).ok());
   EXPECT_EQ(info.version(), "v2");
   EXPECT_EQ(info.loaded_versions_size(), 2);
+  // A truncated and a garbage checkpoint offered for reload are skipped, named, and v2 keeps serving.
+  {
+    std::ifstream in(models / "selfsup@v2.ckpt", std::ios::binary);
+    std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+    std::ofstream(models / "selfsup@v3.ckpt", std::ios::binary) << bytes.substr(0, bytes.size() / 2);
+    std::ofstream(models / "selfsup@v4.ckpt", std::ios::binary) << std::string(4096, '\x5a');
+  }
+  ASSERT_EQ(server_->registry().Rescan().value(), 0);
+  const auto errors = server_->registry().LoadErrors();
+  EXPECT_EQ(errors.count((models / "selfsup@v3.ckpt").string()), 1u);
+  EXPECT_EQ(errors.count((models / "selfsup@v4.ckpt").string()), 1u);
+  grpc::ClientContext after;
+  v1::SessionInfo still;
+  ASSERT_TRUE(stub_->CreateSession(&after, v1::CreateSessionRequest(), &still).ok());
+  EXPECT_EQ(still.model_version(), "v2");
+  Send(s.get(), 2, 3);
   s->WritesDone();
   s->Finish();
 }
