@@ -186,10 +186,9 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
             const cv::Matx44d mirror(-1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1);
             motion = mirror * motion * mirror;
           }
-          torch::Tensor t = torch::empty({4, 4}, torch::kFloat32);
-          for (int r = 0; r < 4; ++r)
-            for (int c = 0; c < 4; ++c) t[r][c] = static_cast<float>(motion(r, c));
-          (offset < 0 ? to_prev : to_next).push_back(t);
+          float values[16];
+          for (int k = 0; k < 16; ++k) values[k] = static_cast<float>(motion.val[k]);  // row-major
+          (offset < 0 ? to_prev : to_next).push_back(torch::from_blob(values, {4, 4}, torch::kFloat32).clone());
         } else {
           all_posed = false;
         }

@@ -460,38 +460,24 @@ TEST_F(ServerTest, InvalidSessionOptionsAreRefusedBeforeTheSessionExists) {
     std::function<void(v1::SessionOptions*)> edit;
     std::string text;
   };
+  // Intrinsics with the given fx, fy, cx (cy centred).
+  auto camera = [](float fx, float fy, float cx) {
+    return [=](v1::SessionOptions* o) {
+      o->mutable_camera()->set_fx_norm(fx);
+      o->mutable_camera()->set_fy_norm(fy);
+      o->mutable_camera()->set_cx_norm(cx);
+      o->mutable_camera()->set_cy_norm(0.5f);
+    };
+  };
   const std::vector<Case> cases = {
       {[](v1::SessionOptions* o) { o->set_output_width(1000000000); }, "options.output_width 1000000000"},
       {[](v1::SessionOptions* o) { o->set_output_height(-3); }, "options.output_height -3"},
       {[](v1::SessionOptions* o) { o->set_queue_policy(static_cast<v1::QueuePolicy>(9)); }, "options.queue_policy 9"},
       {[](v1::SessionOptions* o) { o->set_format(static_cast<v1::DepthFormat>(99)); }, "options.format 99"},
-      {[](v1::SessionOptions* o) {
-         o->mutable_camera()->set_fx_norm(std::nanf(""));
-         o->mutable_camera()->set_fy_norm(1.9f);
-         o->mutable_camera()->set_cx_norm(0.5f);
-         o->mutable_camera()->set_cy_norm(0.5f);
-       },
-       "options.camera.fx_norm is not finite"},
-      {[](v1::SessionOptions* o) {
-         o->mutable_camera()->set_fx_norm(0.58f);
-         o->mutable_camera()->set_cx_norm(0.5f);
-         o->mutable_camera()->set_cy_norm(0.5f);
-       },
-       "options.camera.fy_norm 0"},
-      {[](v1::SessionOptions* o) {
-         o->mutable_camera()->set_fx_norm(-0.58f);
-         o->mutable_camera()->set_fy_norm(1.9f);
-         o->mutable_camera()->set_cx_norm(0.5f);
-         o->mutable_camera()->set_cy_norm(0.5f);
-       },
-       "options.camera.fx_norm -0.58"},
-      {[](v1::SessionOptions* o) {
-         o->mutable_camera()->set_fx_norm(0.58f);
-         o->mutable_camera()->set_fy_norm(1.9f);
-         o->mutable_camera()->set_cx_norm(1.5f);
-         o->mutable_camera()->set_cy_norm(0.5f);
-       },
-       "options.camera.cx_norm 1.5 puts the principal point outside"},
+      {camera(std::nanf(""), 1.9f, 0.5f), "options.camera.fx_norm is not finite"},
+      {camera(0.58f, 0.0f, 0.5f), "options.camera.fy_norm 0"},
+      {camera(-0.58f, 1.9f, 0.5f), "options.camera.fx_norm -0.58"},
+      {camera(0.58f, 1.9f, 1.5f), "options.camera.cx_norm 1.5 puts the principal point outside"},
   };
   for (const Case& c : cases) {
     v1::StreamRequest open = Open();
