@@ -27,6 +27,7 @@ find_package(Torch REQUIRED)
 find_package(Protobuf REQUIRED)          # Debian ships no protobuf CMake config: CMake's module.
 find_package(absl CONFIG REQUIRED)
 find_package(gRPC CONFIG REQUIRED)       # gRPC::grpc++ (server/ and client/ only)
+find_package(prometheus-cpp CONFIG REQUIRED)  # prometheus-cpp::core: the serving metrics (core/serving/metrics.h)
 find_package(OpenCVModules REQUIRED)     # cmake/FindOpenCVModules.cmake: only the modules we use.
 
 # ---------------------------------------------------------------------------------------------

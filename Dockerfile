@@ -1,6 +1,6 @@
 # Build image for the project on Debian 12 (the same packages scripts/install-deps.sh installs on
-# a developer machine). The serving image (depth_server + default models) is added with the
-# server and container issues; this stage builds the libraries and tools.
+# a developer machine). It builds the libraries, tools, server and clients; it has no serving stage
+# (runtime image, health check, non-root user) yet: that is the open container/deployment issue.
 FROM debian:bookworm AS build
 COPY scripts/install-deps.sh /src/scripts/install-deps.sh
 RUN bash /src/scripts/install-deps.sh && rm -rf /var/lib/apt/lists/*

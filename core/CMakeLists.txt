@@ -61,9 +61,10 @@ target_compile_definitions(depth_core PUBLIC DEPTH_VERSION="${PROJECT_VERSION}")
 add_library(depth_serving STATIC
   serving/model_registry.cc
   serving/session.cc
+  serving/session_stream.cc
   serving/batcher.cc
   serving/metrics.cc
   util/hmac.cc
 )
 add_library(depth::serving ALIAS depth_serving)
-target_link_libraries(depth_serving PUBLIC depth::core absl::time PRIVATE OpenSSL::Crypto depth::options)
+target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core PRIVATE OpenSSL::Crypto depth::options)

@@ -15,6 +15,8 @@ PACKAGES=(
   # Image and video I/O.
   libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev
   libabsl-dev libgtest-dev libgmock-dev
+  # Serving metrics (prometheus-cpp core: counters, histograms, the text format).
+  prometheus-cpp-dev
   # Test-time certificates for the TLS tests; libcrypto signs session snapshots (HMAC-SHA256).
   openssl libssl-dev
   # The Python example client and its test.

@@ -4,11 +4,14 @@
 
 #include <chrono>
 #include <iostream>
+#include <optional>
+#include <utility>
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "core/data/tensors.h"
 #include "core/model/model_config.h"
+#include "core/serving/session_stream.h"
 #include "core/util/status.h"
 
 namespace depth::server {
@@ -16,10 +19,6 @@ namespace {
 
 int64_t MicrosSince(std::chrono::steady_clock::time_point t) {
   return std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - t).count();
-}
-
-v1::QueuePolicy Resolve(v1::QueuePolicy p, v1::QueuePolicy fallback) {
-  return p == v1::QUEUE_POLICY_UNSPECIFIED ? fallback : p;
 }
 
 void FillModelInfo(const ServedModel& m, const std::vector<std::string>& versions, v1::ModelInfo* info) {
@@ -97,7 +96,7 @@ void WorkPool::Post(std::function<void()> task) {
 DepthServiceImpl::DepthServiceImpl(ModelRegistry& registry, SessionManager& sessions, Batcher& batcher,
                                    ServiceOptions options)
     : registry_(registry), sessions_(sessions), batcher_(batcher), options_(std::move(options)),
-      pool_(options_.decode_threads) {}
+      metrics_(sessions), pool_(options_.decode_threads) {}
 
 absl::StatusOr<std::string> DepthServiceImpl::Identity(grpc::CallbackServerContext* ctx) const {
   if (options_.tokens.empty()) return AnonymousIdentity(ctx->peer());
@@ -117,9 +116,15 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   DEPTH_RETURN_IF_ERROR(ValidateSessionOptions(o, options_.limits));
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry_.Latest(o.model()));
   SessionCamera camera{o.camera().fx_norm(), o.camera().fy_norm(), o.camera().cx_norm(), o.camera().cy_norm()};
-  absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera);
+  StreamSettings settings;
+  const v1::QueuePolicy policy = o.queue_policy() == v1::QUEUE_POLICY_UNSPECIFIED ? options_.default_policy : o.queue_policy();
+  settings.queue_policy = policy == v1::DROP_OLDEST ? QueuePolicy::kDropOldest : QueuePolicy::kBlock;
+  settings.output_width = o.output_width();
+  settings.output_height = o.output_height();
+  settings.depth_format = o.format();
+  absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera, settings);
   if (s.ok()) {
-    ++metrics_.sessions_opened;
+    metrics_.CountSessionOpened();
     std::cerr << "session " << ShortId((*s)->id()) << " opened on " << model->name << "@" << model->version
               << " for " << owner << "\n";
   }
@@ -131,9 +136,9 @@ void DepthServiceImpl::FillInfo(const Session& s, bool with_token, v1::SessionIn
   if (with_token) info->set_resume_token(s.resume_token());
   info->set_model(s.model()->name);
   info->set_model_version(s.model()->version);
-  std::lock_guard<std::mutex> lock(s.mutex());
-  info->set_frames_processed(s.frames_processed);
-  info->set_next_frame_index(s.next_frame_index);
+  const Session::Progress progress = s.progress();  // the short lock: never waits for a forward pass
+  info->set_frames_processed(progress.frames_processed);
+  info->set_next_frame_index(progress.next_frame_index);
   info->set_metric(s.model()->metric());
   info->set_input_width(s.model()->width());
   info->set_input_height(s.model()->height());
@@ -153,29 +158,16 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
   DEPTH_ASSIGN_OR_RETURN(cv::Mat rgb, DecodeImage(frame.image(), options_.limits));
   p.width = rgb.cols;
   p.height = rgb.rows;
-  cv::Mat resized;
-  cv::resize(rgb, resized, cv::Size(model.width(), model.height()), 0, 0, cv::INTER_AREA);
-  p.image = ImageToTensor(resized);
-  if (model.header.model().setting() == v1::COMPLETION) {
-    if (!frame.has_sparse()) return absl::InvalidArgumentError("this completion model needs sparse depth with every frame");
-    DEPTH_ASSIGN_OR_RETURN(cv::Mat sparse, DecodeSparse(frame.sparse(), rgb.cols, rgb.rows, options_.limits));
-    // Nearest point wins when several input pixels fall on one network pixel.
-    cv::Mat small(model.height(), model.width(), CV_32FC1, cv::Scalar(0));
-    const double sx = static_cast<double>(model.width()) / rgb.cols, sy = static_cast<double>(model.height()) / rgb.rows;
-    for (int y = 0; y < sparse.rows; ++y) {
-      for (int x = 0; x < sparse.cols; ++x) {
-        const float d = sparse.at<float>(y, x);
-        if (d <= 0) continue;
-        const int u = std::min(model.width() - 1, static_cast<int>(x * sx)), v = std::min(model.height() - 1, static_cast<int>(y * sy));
-        float& t = small.at<float>(v, u);
-        if (t == 0 || d < t) t = d;
-      }
-    }
-    p.sparse = MapToTensor(small);
-  } else if (frame.has_sparse()) {
-    // Validate anyway: a malformed sparse map is a client bug worth reporting.
-    DEPTH_RETURN_IF_ERROR(DecodeSparse(frame.sparse(), rgb.cols, rgb.rows, options_.limits).status());
+  cv::Mat sparse;
+  if (frame.has_sparse()) {
+    // Decoded even where the model ignores it: a malformed sparse map is a client bug worth reporting.
+    DEPTH_ASSIGN_OR_RETURN(sparse, DecodeSparse(frame.sparse(), rgb.cols, rgb.rows, options_.limits));
   }
+  const bool completion = model.header.model().setting() == v1::COMPLETION;
+  if (completion && sparse.empty()) {
+    return absl::InvalidArgumentError("this completion model needs sparse depth with every frame");
+  }
+  p.input = PrepareModelInput(rgb, completion ? sparse : cv::Mat(), model.width(), model.height());
   p.decode_us = MicrosSince(start);
   return p;
 }
@@ -202,7 +194,7 @@ namespace {
 
 class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse> {
  public:
-  StreamReactor(DepthServiceImpl* service, grpc::CallbackServerContext* ctx) : service_(service), ctx_(ctx) {
+  StreamReactor(DepthServiceImpl* service, grpc::CallbackServerContext* ctx) : service_(service) {
     ++service_->active_streams_;
     absl::StatusOr<std::string> identity = service_->Identity(ctx);
     if (!identity.ok()) {
@@ -227,55 +219,30 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     switch (request_.kind_case()) {
       case v1::StreamRequest::kOpen:
       case v1::StreamRequest::kResume: {
-        if (session_) return FailLocked(absl::FailedPreconditionError("a second open/resume on this stream"));
+        if (stream_) return FailLocked(absl::FailedPreconditionError("a second open/resume on this stream"));
         absl::StatusOr<std::shared_ptr<Session>> s =
             request_.has_open() ? service_->OpenFromOptions(request_.open().options(), identity_)
                                 : service_->sessions_.Resume(request_.resume().session_id(), request_.resume().resume_token(), identity_);
         if (!s.ok()) return FailLocked(s.status());
-        session_ = *s;
-        {
-          // A resumed stream keeps the options the session was opened with.
-          std::lock_guard<std::mutex> session_lock(session_->mutex());
-          if (request_.has_open()) {
-            options_ = request_.open().options();
-            session_->client_options = options_.SerializeAsString();
-          } else {
-            if (!options_.ParseFromString(session_->client_options)) options_.Clear();
-            if (request_.resume().has_awaiting_frame_index() &&
-                request_.resume().awaiting_frame_index() == session_->last_answered_index) {
-              replay_ = session_->last_response;
-            }
-          }
+        stream_.emplace(*s, service_->options_.drop_queue_frames);
+        if (request_.has_resume() && request_.resume().has_awaiting_frame_index()) {
+          replay_ = stream_->ReplayFor(request_.resume().awaiting_frame_index());
         }
-        policy_ = Resolve(options_.queue_policy(), service_->options_.default_policy);
-        service_->sessions_.Attach(session_->id());
+        service_->sessions_.Attach((*s)->id());
         response_.Clear();
-        service_->FillInfo(*session_, true, response_.mutable_session());
+        service_->FillInfo(**s, true, response_.mutable_session());
         StartWriteLocked();
         return;
       }
       case v1::StreamRequest::kFrame: {
-        if (!session_) return FailLocked(absl::FailedPreconditionError("frame before the session is opened (send open or resume first)"));
+        if (!stream_) return FailLocked(absl::FailedPreconditionError("frame before the session is opened (send open or resume first)"));
         const int64_t index = request_.frame().frame_index();
-        if (absl::Status valid = ValidateFrameIndex(index); !valid.ok()) return FailLocked(valid);
-        const int64_t expected = std::max(next_index_, SessionNextIndex());
-        if (index < expected) {
-          return FailLocked(absl::InvalidArgumentError(absl::StrCat("frame index ", index, " goes backwards (expected >= ", expected, ")")));
-        }
-        next_index_ = index + 1;
-        service_->sessions_.Touch(session_->id());
-        if (!in_flight_) {
-          StartFrameLocked(request_.frame());
-        } else {
-          queued_.push_back(request_.frame());
-          while (static_cast<int>(queued_.size()) > std::max(1, service_->options_.drop_queue_frames)) {
-            dropped_.push_back(queued_.front().frame_index());
-            ++service_->metrics_.dropped_frames;
-            queued_.pop_front();
-          }
-        }
-        // BLOCK reads the next frame only after this one is answered (gRPC flow control does the rest).
-        if (policy_ == v1::DROP_OLDEST) StartReadLocked();
+        absl::StatusOr<SessionStream<v1::Frame>::Admission> admitted = stream_->Admit(index, std::move(*request_.mutable_frame()));
+        if (!admitted.ok()) return FailLocked(admitted.status());
+        service_->sessions_.Touch(stream_->session()->id());
+        service_->metrics_.CountDropped(admitted->dropped);
+        if (admitted->start) StartFrameLocked(std::move(*admitted->start));
+        if (stream_->ReadsAhead()) StartReadLocked();
         return;
       }
       default:
@@ -288,29 +255,23 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     writing_ = false;
     if (finished_) return;
     if (!ok) return FailLocked(absl::CancelledError("client stopped reading"));
-    const bool was_depth = wrote_depth_;
-    wrote_depth_ = false;
-    if (!was_depth && !replay_.empty()) {  // the answer a broken stream lost, after the SessionInfo
+    const bool was_depth = std::exchange(wrote_depth_, false);
+    if (!was_depth && replay_) {  // the answer a broken stream lost, after the SessionInfo
       response_.Clear();
-      response_.mutable_depth()->ParseFromString(replay_);
-      replay_.clear();
+      response_.mutable_depth()->ParseFromString(*replay_);
+      replay_.reset();
       StartWriteLocked();
       return;
     }
     if (was_depth) {
-      in_flight_ = false;
-      if (!queued_.empty()) {
-        v1::Frame next = std::move(queued_.front());
-        queued_.pop_front();
-        StartFrameLocked(next);
-      }
+      if (std::optional<v1::Frame> next = stream_->AnswerWritten()) StartFrameLocked(std::move(*next));
     }
     if (read_closed_) return MaybeFinishLocked();
-    if (!was_depth || policy_ == v1::BLOCK) StartReadLocked();
+    if (!was_depth || !stream_->ReadsAhead()) StartReadLocked();
   }
 
   void OnDone() override {
-    if (session_) service_->sessions_.Detach(session_->id());
+    if (stream_) service_->sessions_.Detach(stream_->session()->id());
     --service_->active_streams_;
     std::unique_lock<std::mutex> lock(mutex_);
     done_ = true;
@@ -319,23 +280,13 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     delete this;
   }
 
+ private:
   // Every frame task ends here, on all paths: the reactor outlives the tasks that point to it.
   void TaskDone(std::unique_lock<std::mutex>& lock) {
     if (--pending_tasks_ == 0 && done_) {
       lock.unlock();
       delete this;
     }
-  }
-
-  void OnCancel() override {
-    std::lock_guard<std::mutex> lock(mutex_);
-    cancelled_ = true;
-  }
-
- private:
-  int64_t SessionNextIndex() {
-    std::lock_guard<std::mutex> lock(session_->mutex());
-    return session_->next_frame_index;
   }
 
   void StartReadLocked() {
@@ -350,64 +301,46 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   }
 
   void FailLocked(const absl::Status& status) {
+    if (stream_) stream_->Abandon();
     if (finished_) return;
     finished_ = true;
-    ++service_->metrics_.stream_errors;
-    std::cerr << "stream" << (session_ ? " session " + ShortId(session_->id()) : "") << ": " << status << "\n";
+    service_->metrics_.CountStreamError();
+    std::cerr << "stream" << (stream_ ? " session " + ShortId(stream_->session()->id()) : "") << ": " << status << "\n";
     Finish(ToGrpc(status));
   }
 
   void MaybeFinishLocked() {
-    if (finished_ || in_flight_ || writing_ || !queued_.empty()) return;
+    if (finished_ || writing_ || (stream_ && !stream_->idle())) return;
     finished_ = true;
     Finish(grpc::Status::OK);
   }
 
   // Decodes on the pool, infers on the batcher, encodes on the pool, writes from there.
-  void StartFrameLocked(const v1::Frame& frame) {
-    in_flight_ = true;
+  void StartFrameLocked(v1::Frame frame) {
     ++pending_tasks_;
-    auto shared_frame = std::make_shared<v1::Frame>(frame);
-    std::shared_ptr<Session> session = session_;
-    const auto received = std::chrono::steady_clock::now();
-    service_->pool_.Post([this, shared_frame, session, received] {
+    auto shared_frame = std::make_shared<const v1::Frame>(std::move(frame));
+    std::shared_ptr<Session> session = stream_->session();
+    service_->pool_.Post([this, shared_frame, session] {
       absl::StatusOr<DepthServiceImpl::Prepared> p = service_->Prepare(*shared_frame, *session->model());
+      std::unique_lock<std::mutex> lock(mutex_);
       if (p.ok()) {
-        std::lock_guard<std::mutex> lock(session->mutex());
-        if (session->image_width == 0) {
-          session->image_width = p->width;
-          session->image_height = p->height;
-        } else if (session->image_width != p->width || session->image_height != p->height) {
-          p = absl::InvalidArgumentError(absl::StrCat("frame ", shared_frame->frame_index(), " is ", p->width, "x", p->height,
-                                                      " but this session's frames are ", session->image_width, "x",
-                                                      session->image_height));
-        }
+        if (absl::Status size = stream_->CheckImageSize(shared_frame->frame_index(), p->width, p->height); !size.ok()) p = size;
       }
       if (!p.ok()) {
-        std::unique_lock<std::mutex> lock(mutex_);
-        in_flight_ = false;
         FailLocked(p.status());
         return TaskDone(lock);
       }
+      lock.unlock();
       InferenceRequest request;
       request.session = session;
-      request.image = p->image;
-      request.sparse = p->sparse;
+      request.image = p->input.image;
+      request.sparse = p->input.sparse;
       const int width = p->width, height = p->height;
       const int64_t decode_us = p->decode_us;
-      request.done = [this, shared_frame, session, width, height, decode_us, received](absl::StatusOr<InferenceResult> r) {
-        service_->pool_.Post([this, shared_frame, session, width, height, decode_us, received, r = std::move(r)]() mutable {
+      request.done = [this, shared_frame, session, width, height, decode_us](absl::StatusOr<InferenceResult> r) {
+        service_->pool_.Post([this, shared_frame, session, width, height, decode_us, r = std::move(r)]() mutable {
           std::unique_lock<std::mutex> lock(mutex_);
-          // Counted before the answer is written: a client that has its answer sees it in /metrics.
-          if (Respond(*shared_frame, *session, width, height, decode_us, r)) {
-            ServingMetrics& m = service_->metrics_;
-            ++m.frames;
-            m.frame_latency_ms.Observe(MicrosSince(received) / 1000.0);
-            m.infer_ms.Observe(r->infer_us / 1000.0);
-            m.queue_ms.Observe(r->queue_us / 1000.0);
-            m.batch_size.Observe(r->batch_size);
-            StartWriteLocked();
-          }
+          if (Respond(*shared_frame, *session, width, height, decode_us, r)) StartWriteLocked();
           TaskDone(lock);
         });
       };
@@ -415,29 +348,25 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     });
   }
 
-  // Builds the answer into response_; true when the caller should write it (false: the stream
-  // failed or had already finished).
-  bool Respond(const v1::Frame& frame, Session& session, int width, int height, int64_t decode_us,
+  // Builds the answer into response_ and commits it; true when the caller should write it (false:
+  // the stream failed or had already finished).
+  bool Respond(const v1::Frame& frame, const Session& session, int width, int height, int64_t decode_us,
                const absl::StatusOr<InferenceResult>& r) {
     if (finished_) return false;
     if (!r.ok()) {
-      in_flight_ = false;
       FailLocked(r.status());
       return false;
     }
-    {
-      std::lock_guard<std::mutex> s(session.mutex());
-      session.next_frame_index = frame.frame_index() + 1;
-      ++session.frames_processed;
-    }
     const auto encode_start = std::chrono::steady_clock::now();
+    const StreamSettings& settings = session.settings();
     response_.Clear();
     v1::DepthFrame* out = response_.mutable_depth();
-    const int out_w = options_.output_width() > 0 ? options_.output_width() : width;
-    const int out_h = options_.output_height() > 0 ? options_.output_height() : height;
-    absl::Status s = service_->Encode(TensorToMap(r->depth), out_w, out_h, options_.format(), out);
+    const int out_w = settings.output_width > 0 ? settings.output_width : width;
+    const int out_h = settings.output_height > 0 ? settings.output_height : height;
+    absl::Status s = service_->Encode(TensorToMap(r->depth), out_w, out_h,
+                                      static_cast<v1::DepthFormat>(settings.depth_format), out);
     if (!s.ok()) {
-      in_flight_ = false;
+      stream_->Commit("");  // the state has advanced: so must the session's frame counter
       FailLocked(s);
       return false;
     }
@@ -448,32 +377,24 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     out->mutable_timing()->set_infer_us(r->infer_us);
     out->mutable_timing()->set_batch_size(r->batch_size);
     out->mutable_timing()->set_encode_us(MicrosSince(encode_start));
-    for (int64_t d : dropped_) out->add_dropped_frame_indices(d);
-    dropped_.clear();
-    {
-      std::lock_guard<std::mutex> s(session.mutex());
-      session.last_response = out->SerializeAsString();
-      session.last_answered_index = frame.frame_index();
-    }
+    for (int64_t d : stream_->TakeDropped()) out->add_dropped_frame_indices(d);
+    const absl::Duration latency = stream_->Commit(out->SerializeAsString());
+    // Counted before the answer is written: a client that has its answer sees it in /metrics.
+    service_->metrics_.ObserveFrame(absl::ToDoubleMilliseconds(latency), r->infer_us / 1000.0,
+                                    r->queue_us / 1000.0, r->batch_size);
     wrote_depth_ = true;
     return true;
   }
 
   DepthServiceImpl* service_;
-  grpc::CallbackServerContext* ctx_;
   std::mutex mutex_;
   std::string identity_;
-  std::shared_ptr<Session> session_;
-  v1::SessionOptions options_;
-  v1::QueuePolicy policy_ = v1::BLOCK;
+  std::optional<SessionStream<v1::Frame>> stream_;  // once the session is opened or resumed
   v1::StreamRequest request_;
   v1::StreamResponse response_;
-  std::deque<v1::Frame> queued_;
-  std::vector<int64_t> dropped_;
-  std::string replay_;
-  int64_t next_index_ = 0;
-  bool reading_ = false, writing_ = false, wrote_depth_ = false, in_flight_ = false;
-  bool read_closed_ = false, finished_ = false, cancelled_ = false, done_ = false;
+  std::optional<std::string> replay_;
+  bool reading_ = false, writing_ = false, wrote_depth_ = false;
+  bool read_closed_ = false, finished_ = false, done_ = false;
   int pending_tasks_ = 0;
 };
 
@@ -592,8 +513,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::Predict(grpc::CallbackServerContext*
     if (!p.ok()) return reactor->Finish(ToGrpc(p.status()));
     InferenceRequest r;
     r.model = model;
-    r.image = p->image;
-    r.sparse = p->sparse;
+    r.image = p->input.image;
+    r.sparse = p->input.sparse;
     const int w = p->width, h = p->height;
     const int64_t decode_us = p->decode_us;
     r.done = [this, reactor, req, resp, model, w, h, decode_us](absl::StatusOr<InferenceResult> result) {

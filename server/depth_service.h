@@ -16,6 +16,7 @@
 #include <thread>
 #include <vector>
 
+#include "core/data/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/metrics.h"
 #include "core/serving/model_registry.h"
@@ -40,12 +41,13 @@ class WorkPool {
   std::vector<std::thread> threads_;
 };
 
+// The gRPC layer's options (server_config.proto documents each; ServingOptionsFromConfig maps them).
 struct ServiceOptions {
-  CodecLimits limits;
-  v1::QueuePolicy default_policy = v1::BLOCK;
-  int drop_queue_frames = 2;
-  std::map<std::string, std::string> tokens;  // bearer token -> identity; empty = no auth
-  int decode_threads = 2;
+  CodecLimits limits;                          // image size and sparse point bounds per frame
+  v1::QueuePolicy default_policy = v1::BLOCK;  // for sessions that do not choose one
+  int drop_queue_frames = 2;                   // DROP_OLDEST: frames kept waiting per session
+  std::map<std::string, std::string> tokens;   // bearer token -> identity; empty = no auth
+  int decode_threads = 2;                      // decode / encode pool
 };
 
 grpc::Status ToGrpc(const absl::Status& status);
@@ -77,7 +79,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
 
   // Used by the stream reactor (and Predict).
   struct Prepared {
-    torch::Tensor image, sparse;
+    ModelInput input;           // at the model's resolution (core/data/tensors.h, shared with training)
     int width = 0, height = 0;  // the decoded image
     int64_t decode_us = 0;
   };
@@ -93,10 +95,10 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   SessionManager& sessions_;
   Batcher& batcher_;
   ServiceOptions options_;
+  ServingMetrics metrics_;  // before pool_: pool tasks count into it until the pool is joined
   WorkPool pool_;
   std::atomic<bool> draining_{false};
   std::atomic<int> active_streams_{0};
-  ServingMetrics metrics_;
 };
 
 }  // namespace depth::server

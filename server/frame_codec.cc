@@ -210,13 +210,6 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
   return absl::OkStatus();
 }
 
-absl::Status ValidateFrameIndex(int64_t index) {
-  if (index < 0 || index == std::numeric_limits<int64_t>::max()) {
-    return absl::InvalidArgumentError(absl::StrCat("frame_index ", index, " outside 0..", std::numeric_limits<int64_t>::max() - 1));
-  }
-  return absl::OkStatus();
-}
-
 absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, v1::DepthFormat format) {
   switch (format) {
     case v1::DEPTH_FORMAT_UNSPECIFIED:

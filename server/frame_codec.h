@@ -35,8 +35,6 @@ absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, i
 // 0..max_image_dimension, known format and queue policy, usable camera (all zero = the model's;
 // otherwise finite, fx and fy > 0, principal point inside the image). INVALID_ARGUMENT naming the field.
 absl::Status ValidateSessionOptions(const v1::SessionOptions& options, const CodecLimits& limits);
-// A frame index a stream accepts: 0 <= index < INT64_MAX (the next expected index must exist).
-absl::Status ValidateFrameIndex(int64_t index);
 
 // Depth (CV_32FC1 metres) in the requested format.
 absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, v1::DepthFormat format);

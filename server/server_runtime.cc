@@ -115,7 +115,28 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.decode_threads() == 0) c.set_decode_threads(2);
   if (c.max_sessions_per_identity() == 0) c.set_max_sessions_per_identity(std::max(1, c.max_sessions() / 2));
   if (!c.has_session_creations_per_second()) c.set_session_creations_per_second(50);
+  if (c.inference_workers() == 0) c.set_inference_workers(1);
   return c;
+}
+
+ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
+  ServingOptions o;
+  o.sessions.max_sessions = c.max_sessions();
+  o.sessions.idle_timeout = absl::Seconds(c.idle_timeout_s());
+  o.sessions.resume_ttl = absl::Seconds(c.resume_ttl_s());
+  o.sessions.max_sessions_per_identity = c.max_sessions_per_identity();
+  o.sessions.creations_per_second = c.session_creations_per_second();
+  o.sessions.creation_burst = std::max(1, static_cast<int>(2 * c.session_creations_per_second()));
+  o.batcher.max_batch = c.max_batch();
+  o.batcher.max_queue_delay = absl::Microseconds(c.max_queue_delay_us());
+  o.batcher.workers = c.inference_workers();
+  o.service.limits.max_image_dimension = c.max_image_dimension();
+  o.service.limits.max_sparse_points = c.max_sparse_points();
+  o.service.default_policy = c.default_queue_policy() == "drop_oldest" ? v1::DROP_OLDEST : v1::BLOCK;
+  o.service.drop_queue_frames = c.drop_queue_frames();
+  o.service.decode_threads = c.decode_threads();
+  for (const auto& t : c.tokens()) o.service.tokens[t.token()] = t.identity();
+  return o;
 }
 
 bool IsLoopbackAddress(const std::string& listen) {
@@ -135,8 +156,9 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
         "configure tokens { } or tls_cert/tls_key, listen on 127.0.0.1, or set insecure: true"));
   }
   if (c.model_dir().empty()) return absl::InvalidArgumentError("model_dir is required");
-  if (c.max_batch() < 1 || c.max_sessions() < 1 || c.max_queue_delay_us() < 0) {
-    return absl::InvalidArgumentError("max_batch and max_sessions must be >= 1, max_queue_delay_us >= 0");
+  if (c.max_batch() < 1 || c.max_sessions() < 1 || c.max_queue_delay_us() < 0 || c.inference_workers() < 1) {
+    return absl::InvalidArgumentError(
+        "max_batch, max_sessions and inference_workers must be >= 1, max_queue_delay_us >= 0");
   }
   if (c.default_queue_policy() != "block" && c.default_queue_policy() != "drop_oldest") {
     return absl::InvalidArgumentError(absl::StrCat("default_queue_policy '", c.default_queue_policy(), "' (block or drop_oldest)"));
@@ -165,30 +187,14 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
     DEPTH_RETURN_IF_ERROR(s->registry_->Latest(config.default_model()).status());
     s->registry_->SetDefault(config.default_model());
   }
-  SessionLimits limits;
-  limits.max_sessions = config.max_sessions();
-  limits.idle_timeout = absl::Seconds(config.idle_timeout_s());
-  limits.resume_ttl = absl::Seconds(config.resume_ttl_s());
-  limits.max_sessions_per_identity = config.max_sessions_per_identity();
-  limits.creations_per_second = config.session_creations_per_second();
-  limits.creation_burst = std::max(1, static_cast<int>(2 * config.session_creations_per_second()));
+  ServingOptions options = ServingOptionsFromConfig(config);
   DEPTH_ASSIGN_OR_RETURN(SnapshotKeys keys, LoadSnapshotKeys(config));
-  s->sessions_ = std::make_unique<SessionManager>(limits, [] { return absl::Now(); }, std::move(keys));
-  BatcherOptions bo;
-  bo.max_batch = config.max_batch();
-  bo.max_queue_delay = absl::Microseconds(config.max_queue_delay_us());
+  s->sessions_ = std::make_unique<SessionManager>(options.sessions, [] { return absl::Now(); }, std::move(keys));
   // Streams are the only source of waiting company (Predict calls are one-off): the batcher goes
   // as soon as every open stream has a frame queued. The service exists by the time frames arrive.
-  bo.concurrency = [srv = s.get()] { return srv->service_ ? srv->service_->active_streams() : 1; };
-  s->batcher_ = std::make_unique<Batcher>(bo);
-  ServiceOptions so;
-  so.limits.max_image_dimension = config.max_image_dimension();
-  so.limits.max_sparse_points = config.max_sparse_points();
-  so.default_policy = config.default_queue_policy() == "drop_oldest" ? v1::DROP_OLDEST : v1::BLOCK;
-  so.drop_queue_frames = config.drop_queue_frames();
-  so.decode_threads = config.decode_threads();
-  for (const auto& t : config.tokens()) so.tokens[t.token()] = t.identity();
-  s->service_ = std::make_unique<DepthServiceImpl>(*s->registry_, *s->sessions_, *s->batcher_, so);
+  options.batcher.concurrency = [srv = s.get()] { return srv->service_ ? srv->service_->active_streams() : 1; };
+  s->batcher_ = std::make_unique<Batcher>(options.batcher);
+  s->service_ = std::make_unique<DepthServiceImpl>(*s->registry_, *s->sessions_, *s->batcher_, options.service);
 
   // Sessions snapshotted by a previous drain.
   if (!config.state_dir().empty() && fs::is_directory(config.state_dir())) {
@@ -233,8 +239,11 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   if (!s->server_ || s->port_ == 0) return absl::UnavailableError(absl::StrCat("cannot listen on ", config.listen()));
   s->server_->GetHealthCheckService()->SetServingStatus(true);
   if (!config.metrics_listen().empty()) {
+    // prometheus-cpp's families, served by our small HTTP endpoint: its civetweb Exposer cannot
+    // start threads in a process with LibTorch loaded here (its fixed thread stack is smaller than
+    // the static TLS of OpenBLAS, glog and LibTorch: "Cannot create threads").
     DEPTH_ASSIGN_OR_RETURN(s->metrics_, MetricsHttpServer::Start(config.metrics_listen(), [srv = s.get()] {
-                             return srv->service_->metrics().Render(*srv->sessions_);
+                             return srv->service_->metrics().Render();
                            }));
   }
 

@@ -22,7 +22,17 @@
 namespace depth::server {
 
 absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path);
+// Every default of server_config.proto, in one place.
 v1::ServerConfig WithDefaults(v1::ServerConfig config);
+
+// What the serving engine is configured with, built from a ServerConfig (after WithDefaults) by
+// ServingOptionsFromConfig only; the structs' own defaults serve tests and embedders.
+struct ServingOptions {
+  SessionLimits sessions;
+  BatcherOptions batcher;  // concurrency: wired by DepthServer to the open-stream count
+  ServiceOptions service;
+};
+ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& config);
 // Also refuses a non-loopback listen address without tokens or TLS unless config.insecure.
 absl::Status ValidateServerConfig(const v1::ServerConfig& config);
 // Whether host:port names a loopback host (127.0.0.0/8, ::1, localhost).

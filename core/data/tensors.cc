@@ -1,5 +1,7 @@
 #include "core/data/tensors.h"
 
+#include "core/data/frame.h"
+
 namespace depth {
 
 torch::Tensor ImageToTensor(const cv::Mat& rgb) {
@@ -33,6 +35,31 @@ cv::Mat TensorToMap(const torch::Tensor& map) {
   cv::Mat out(h, w, CV_32FC1);
   std::memcpy(out.data, m.data_ptr(), sizeof(float) * static_cast<size_t>(h * w));
   return out;
+}
+
+}  // namespace depth
+
+namespace depth {
+
+ModelInput PrepareModelInput(const cv::Mat& rgb, const cv::Mat& sparse, int width, int height) {
+  Frame frame;
+  frame.rgb = rgb;
+  frame.camera.width = rgb.cols;  // only the size matters for resizing
+  frame.camera.height = rgb.rows;
+  if (!sparse.empty()) {
+    CV_Assert(sparse.type() == CV_32FC1 && sparse.size() == rgb.size());
+    frame.depth = sparse;
+    for (int y = 0; y < sparse.rows; ++y) {
+      const float* row = sparse.ptr<float>(y);
+      for (int x = 0; x < sparse.cols; ++x)
+        if (row[x] > 0) frame.lidar.push_back({static_cast<float>(x), static_cast<float>(y), row[x]});
+    }
+  }
+  const Frame resized = ResizeFrame(frame, width, height);
+  ModelInput input;
+  input.image = ImageToTensor(resized.rgb);
+  if (!sparse.empty()) input.sparse = MapToTensor(resized.depth);
+  return input;
 }
 
 }  // namespace depth

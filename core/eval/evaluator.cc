@@ -29,11 +29,10 @@ absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Ma
   cv::Mat out;
   DEPTH_RETURN_IF_ERROR(CallGuarded("depth inference", [&] {
     torch::NoGradGuard no_grad;
-    torch::Tensor image = ImageToTensor(frame.rgb).unsqueeze(0).to(device_);
-    torch::Tensor sparse_t = sparse.empty() ? torch::Tensor() : MapToTensor(sparse).unsqueeze(0).to(device_);
-    LstmState state = state_;
-    if (net_->recurrent() && !state.h.defined()) state = net_->InitialState(1);
-    DepthNetOutput o = net_->forward(image, sparse_t, state);
+    const ModelInput input = PrepareModelInput(frame.rgb, sparse, frame.rgb.cols, frame.rgb.rows);
+    torch::Tensor image = input.image.unsqueeze(0).to(device_);
+    torch::Tensor sparse_t = input.sparse.defined() ? input.sparse.unsqueeze(0).to(device_) : torch::Tensor();
+    DepthNetOutput o = net_->forward(image, sparse_t, net_->StateOrInitial(state_));
     state_ = o.state;
     out = TensorToMap(net_->ToDepth(o.disparities[0])[0]);
   }));

@@ -2,6 +2,30 @@
 
 namespace depth {
 
+LstmState LstmState::Stack(const std::vector<LstmState>& states) {
+  std::vector<torch::Tensor> hs, cs;
+  for (const LstmState& s : states) {
+    hs.push_back(s.h);
+    cs.push_back(s.c);
+  }
+  return {torch::cat(hs), torch::cat(cs)};
+}
+
+std::vector<StateTensor> LstmState::Tensors() const {
+  if (!defined()) return {};
+  return {{"hidden", h}, {"cell", c}};
+}
+
+LstmState LstmState::FromTensors(const std::vector<StateTensor>& tensors) {
+  LstmState s;
+  for (const StateTensor& t : tensors) {
+    TORCH_CHECK(t.name == "hidden" || t.name == "cell", "unknown ConvLSTM state tensor '", t.name, "'");
+    (t.name == "hidden" ? s.h : s.c) = t.value;
+  }
+  TORCH_CHECK(tensors.size() == 2 && s.defined(), "a ConvLSTM state is exactly 'hidden' and 'cell'");
+  return s;
+}
+
 ConvLstmCellImpl::ConvLstmCellImpl(int64_t input_channels, int64_t hidden_channels, int64_t kernel_size,
                                    v1::LstmActivation activation)
     : hidden_channels_(hidden_channels), activation_(activation) {

@@ -12,19 +12,37 @@
 
 #include <torch/torch.h>
 
+#include <string>
 #include <utility>
+#include <vector>
 
 #include "depth/v1/model.pb.h"
 
 namespace depth {
 
-// Hidden and cell state, [B, hidden, h, w] each. Undefined tensors mean "no state" (image-based).
+// A named tensor of a recurrent state, as snapshots store it.
+struct StateTensor {
+  std::string name;
+  torch::Tensor value;
+};
+
+// Hidden and cell state, [B, hidden, h, w] each. Undefined tensors mean "no state": for a recurrent
+// network the learned initial state (DepthNet::StateOrInitial decides), for an image-based one none.
 struct LstmState {
   torch::Tensor h;
   torch::Tensor c;
   bool defined() const { return h.defined() && c.defined(); }
   // The same state cut from the autograd graph (truncated BPTT, serving).
   LstmState Detached() const { return {h.detach(), c.detach()}; }
+  // Sample i of a batched state, in its own storage (so the batch can be freed).
+  LstmState Row(int64_t i) const { return {h.narrow(0, i, 1).clone(), c.narrow(0, i, 1).clone()}; }
+  // Bytes held (float32 h and c); 0 when undefined.
+  int64_t bytes() const { return defined() ? (h.numel() + c.numel()) * 4 : 0; }
+  // Batch of states along dimension 0 (each [1, ...], all defined).
+  static LstmState Stack(const std::vector<LstmState>& states);
+  // The tensors by name ("hidden", "cell") and back; FromTensors needs exactly those names.
+  std::vector<StateTensor> Tensors() const;
+  static LstmState FromTensors(const std::vector<StateTensor>& tensors);
 };
 
 class ConvLstmCellImpl : public torch::nn::Module {

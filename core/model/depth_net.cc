@@ -82,6 +82,40 @@ LstmState DepthNetImpl::InitialState(int64_t batch) const {
   return {h0_.expand({batch, -1, -1, -1}), c0_.expand({batch, -1, -1, -1})};
 }
 
+LstmState DepthNetImpl::StateOrInitial(const LstmState& state, int64_t batch) const {
+  if (!recurrent()) return {};
+  return state.defined() ? state : InitialState(batch);
+}
+
+LstmState DepthNetImpl::StackStates(const std::vector<LstmState>& states) const {
+  if (!recurrent()) return {};
+  std::vector<LstmState> resolved;
+  for (const LstmState& s : states) resolved.push_back(StateOrInitial(s, 1));
+  return LstmState::Stack(resolved);
+}
+
+std::vector<StateTensor> DepthNetImpl::StateTensors(const LstmState& state) const {
+  std::vector<StateTensor> out = state.Tensors();
+  for (StateTensor& t : out) t.value = t.value.detach().to(torch::kCPU, torch::kFloat32).contiguous();
+  return out;
+}
+
+absl::StatusOr<LstmState> DepthNetImpl::StateFromTensors(const std::vector<StateTensor>& tensors,
+                                                         const torch::Device& device) const {
+  if (!recurrent()) return absl::FailedPreconditionError("an image-based network keeps no state");
+  const LstmState initial = InitialState(1);
+  LstmState state;
+  try {
+    state = LstmState::FromTensors(tensors);
+  } catch (const std::exception& e) {
+    return absl::FailedPreconditionError(e.what());
+  }
+  if (state.h.sizes() != initial.h.sizes() || state.c.sizes() != initial.c.sizes()) {
+    return absl::FailedPreconditionError("the state's shape does not fit this network");
+  }
+  return LstmState{state.h.to(device, torch::kFloat32), state.c.to(device, torch::kFloat32)};
+}
+
 torch::Tensor DepthNetImpl::ToDepth(const torch::Tensor& disparity) const {
   return DisparityToDepth(disparity, config_.min_depth_m(), config_.max_depth_m());
 }

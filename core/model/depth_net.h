@@ -9,6 +9,7 @@
 
 #include <vector>
 
+#include "absl/status/statusor.h"
 #include "core/model/conv_lstm.h"
 #include "core/model/depth_decoder.h"
 #include "core/model/resnet_encoder.h"
@@ -37,6 +38,15 @@ class DepthNetImpl : public torch::nn::Module {
   // The learned initial state (H0, C0) broadcast to a batch of `batch` sequences. Gradients flow
   // into H0/C0 (training stage 1). Undefined for image-based models.
   LstmState InitialState(int64_t batch) const;
+  // `state` itself, or the learned initial state where it is undefined (a new or reset sequence):
+  // the one place that decides what "no state yet" means.
+  LstmState StateOrInitial(const LstmState& state, int64_t batch = 1) const;
+  // One batch of per-sequence states ([1, ...] each, undefined = initial), in order.
+  LstmState StackStates(const std::vector<LstmState>& states) const;
+  // A state of one sequence as named tensors (float32, CPU) for a snapshot, and back onto `device`:
+  // StateFromTensors checks names and shapes against this network (FAILED_PRECONDITION otherwise).
+  std::vector<StateTensor> StateTensors(const LstmState& state) const;
+  absl::StatusOr<LstmState> StateFromTensors(const std::vector<StateTensor>& tensors, const torch::Device& device) const;
 
   // Depth in metres from sigmoid disparity, with the configured depth range.
   torch::Tensor ToDepth(const torch::Tensor& disparity) const;

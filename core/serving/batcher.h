@@ -1,29 +1,33 @@
 // Cross-session batching: a worker thread collects at most one pending frame from each of up to
 // max_batch sessions of the same model version, waits at most max_queue_delay after the first, stacks
-// frames and recurrent states, runs one forward pass and scatters depths and new states back. Callers
-// (the server's stream handlers) keep one frame in flight per session, so per-session order holds.
+// frames and recurrent states, runs one forward pass and scatters depths and new states back. One
+// request per session at a time (SessionStream keeps one frame in flight; Submit refuses a second),
+// so per-session order holds. A session's state lock is held only to read and write its state,
+// never during the forward pass.
 #pragma once
 
 #include <torch/torch.h>
 
-#include <condition_variable>
+#include <atomic>
 #include <cstdint>
 #include <deque>
 #include <functional>
 #include <memory>
-#include <mutex>
+#include <set>
 #include <thread>
 #include <vector>
 
+#include "absl/base/thread_annotations.h"
 #include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "core/serving/session.h"
 
 namespace depth {
 
 struct BatcherOptions {
-  int max_batch = 8;
-  absl::Duration max_queue_delay = absl::Milliseconds(2);
+  int max_batch = 8;                                       // requests per forward pass
+  absl::Duration max_queue_delay = absl::Milliseconds(2);  // the oldest request waits at most this for company
   int workers = 1;  // forward passes in parallel (each uses the intra-op thread pool)
   // How many requests could be pending at most right now (the server: its open streams). A batch
   // goes as soon as that many are queued, so a lone stream never waits max_queue_delay for company
@@ -50,6 +54,7 @@ class Batcher {
   explicit Batcher(BatcherOptions options);
   ~Batcher();  // finishes queued requests, then joins
 
+  // FAILED_PRECONDITION (through done) for a session that already has a request queued or running.
   void Submit(InferenceRequest request);
   // Runs a batch synchronously on the calling thread (tests: batched vs unbatched).
   void RunBatch(std::vector<InferenceRequest> batch);
@@ -62,12 +67,17 @@ class Batcher {
     absl::Time enqueued;
   };
   void Work();
+  // Takes the next batch: the oldest request and whatever queued requests can join it.
+  std::vector<Pending> TakeBatchLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  // The batch's sessions may submit again.
+  void Release(const std::vector<InferenceRequest>& batch) ABSL_LOCKS_EXCLUDED(mutex_);
 
-  BatcherOptions options_;
-  std::mutex mutex_;
-  std::condition_variable wake_;
-  std::deque<Pending> queue_;
-  bool stopping_ = false;
+  const BatcherOptions options_;
+  absl::Mutex mutex_;
+  absl::CondVar wake_;
+  std::deque<Pending> queue_ ABSL_GUARDED_BY(mutex_);
+  std::set<const Session*> busy_ ABSL_GUARDED_BY(mutex_);  // sessions with a request queued or running
+  bool stopping_ ABSL_GUARDED_BY(mutex_) = false;
   std::vector<std::thread> workers_;
   std::atomic<int64_t> batches_{0}, frames_{0};
 };

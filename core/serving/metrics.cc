@@ -1,58 +1,86 @@
 #include "core/serving/metrics.h"
 
-#include "absl/strings/str_cat.h"
-#include "absl/strings/str_format.h"
+#include <prometheus/gauge.h>
+#include <prometheus/text_serializer.h>
+
+#include <vector>
+
 #include "core/serving/session.h"
 
 namespace depth {
+namespace {
 
-Histogram::Histogram(std::vector<double> upper_bounds) : bounds_(std::move(upper_bounds)), counts_(bounds_.size() + 1, 0) {}
-
-void Histogram::Observe(double v) {
-  std::lock_guard<std::mutex> lock(mutex_);
-  size_t i = 0;
-  while (i < bounds_.size() && v > bounds_[i]) ++i;
-  ++counts_[i];
-  sum_ += v;
-  ++count_;
+prometheus::Counter* AddCounter(prometheus::Registry& registry, const std::string& name, const std::string& help) {
+  return &prometheus::BuildCounter().Name(name).Help(help).Register(registry).Add({});
 }
 
-void Histogram::Render(const std::string& name, const std::string& help, std::string* out) const {
-  std::lock_guard<std::mutex> lock(mutex_);
-  absl::StrAppend(out, "# HELP ", name, " ", help, "\n# TYPE ", name, " histogram\n");
-  int64_t cumulative = 0;
-  for (size_t i = 0; i < bounds_.size(); ++i) {
-    cumulative += counts_[i];
-    absl::StrAppend(out, name, "_bucket{le=\"", absl::StrFormat("%g", bounds_[i]), "\"} ", cumulative, "\n");
+prometheus::Histogram* AddHistogram(prometheus::Registry& registry, const std::string& name, const std::string& help,
+                                    std::vector<double> bounds) {
+  return &prometheus::BuildHistogram().Name(name).Help(help).Register(registry).Add({}, bounds);
+}
+
+prometheus::MetricFamily Gauge(const std::string& name, const std::string& help, double value) {
+  prometheus::MetricFamily f{name, help, prometheus::MetricType::Gauge, {}};
+  prometheus::ClientMetric m;
+  m.gauge.value = value;
+  f.metric.push_back(m);
+  return f;
+}
+
+// The registry's families plus gauges read from the session manager at scrape time.
+class ServingCollectable : public prometheus::Collectable {
+ public:
+  ServingCollectable(std::shared_ptr<prometheus::Registry> registry, const SessionManager& sessions)
+      : registry_(std::move(registry)), sessions_(sessions) {}
+
+  std::vector<prometheus::MetricFamily> Collect() const override {
+    std::vector<prometheus::MetricFamily> out;
+    out.push_back(Gauge("depth_active_sessions", "Sessions currently held.", sessions_.size()));
+    out.push_back(Gauge("depth_session_state_bytes", "Bytes of recurrent state held over all sessions.",
+                        static_cast<double>(sessions_.StateBytes())));
+    prometheus::MetricFamily evictions{"depth_evictions_total", "Sessions evicted, by reason.",
+                                       prometheus::MetricType::Counter, {}};
+    for (const auto& [reason, n] : sessions_.EvictionCounts()) {
+      prometheus::ClientMetric m;
+      m.label.push_back({"reason", reason});
+      m.counter.value = static_cast<double>(n);
+      evictions.metric.push_back(m);
+    }
+    out.push_back(evictions);
+    for (prometheus::MetricFamily& f : registry_->Collect()) out.push_back(std::move(f));
+    return out;
   }
-  cumulative += counts_.back();
-  absl::StrAppend(out, name, "_bucket{le=\"+Inf\"} ", cumulative, "\n", name, "_sum ", absl::StrFormat("%.6f", sum_), "\n",
-                  name, "_count ", count_, "\n");
+
+ private:
+  std::shared_ptr<prometheus::Registry> registry_;
+  const SessionManager& sessions_;
+};
+
+}  // namespace
+
+ServingMetrics::ServingMetrics(const SessionManager& sessions) {
+  prometheus::Registry& r = *registry_;
+  frames_ = AddCounter(r, "depth_frames_total", "Frames answered.");
+  dropped_frames_ = AddCounter(r, "depth_dropped_frames_total", "Frames dropped by the DROP_OLDEST policy.");
+  sessions_opened_ = AddCounter(r, "depth_sessions_opened_total", "Sessions opened (streams and CreateSession).");
+  stream_errors_ = AddCounter(r, "depth_stream_errors_total", "Streams ended with an error status.");
+  frame_latency_ms_ = AddHistogram(r, "depth_frame_latency_ms", "Frame received to answer ready, milliseconds.",
+                                   {1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000});
+  infer_ms_ = AddHistogram(r, "depth_infer_ms", "Forward pass per batch, milliseconds.",
+                           {1, 2, 5, 10, 20, 50, 100, 200, 500, 1000});
+  queue_ms_ = AddHistogram(r, "depth_queue_ms", "Wait for a batch slot, milliseconds.", {0.1, 0.5, 1, 2, 5, 10, 20, 50, 100});
+  batch_size_ = AddHistogram(r, "depth_batch_size", "Sessions per forward pass (batch fill).", {1, 2, 3, 4, 6, 8, 12, 16, 32});
+  collectable_ = std::make_shared<ServingCollectable>(registry_, sessions);
 }
 
-std::string ServingMetrics::Render(const SessionManager& sessions) const {
-  std::string out;
-  auto counter = [&](const char* name, const char* help, int64_t v) {
-    absl::StrAppend(&out, "# HELP ", name, " ", help, "\n# TYPE ", name, " counter\n", name, " ", v, "\n");
-  };
-  auto gauge = [&](const char* name, const char* help, int64_t v) {
-    absl::StrAppend(&out, "# HELP ", name, " ", help, "\n# TYPE ", name, " gauge\n", name, " ", v, "\n");
-  };
-  gauge("depth_active_sessions", "Sessions currently held.", sessions.size());
-  gauge("depth_session_state_bytes", "Bytes of recurrent state held over all sessions.", sessions.StateBytes());
-  counter("depth_frames_total", "Frames answered.", frames.load());
-  counter("depth_dropped_frames_total", "Frames dropped by the DROP_OLDEST policy.", dropped_frames.load());
-  counter("depth_sessions_opened_total", "Sessions opened (streams and CreateSession).", sessions_opened.load());
-  counter("depth_stream_errors_total", "Streams ended with an error status.", stream_errors.load());
-  absl::StrAppend(&out, "# HELP depth_evictions_total Sessions evicted, by reason.\n# TYPE depth_evictions_total counter\n");
-  for (const auto& [reason, n] : sessions.EvictionCounts()) {
-    absl::StrAppend(&out, "depth_evictions_total{reason=\"", reason, "\"} ", n, "\n");
-  }
-  frame_latency_ms.Render("depth_frame_latency_ms", "Frame received to response written, milliseconds.", &out);
-  infer_ms.Render("depth_infer_ms", "Forward pass per batch, milliseconds.", &out);
-  queue_ms.Render("depth_queue_ms", "Wait for a batch slot, milliseconds.", &out);
-  batch_size.Render("depth_batch_size", "Sessions per forward pass (batch fill).", &out);
-  return out;
+void ServingMetrics::ObserveFrame(double latency_ms, double infer_ms, double queue_ms, int batch_size) {
+  frames_->Increment();
+  frame_latency_ms_->Observe(latency_ms);
+  infer_ms_->Observe(infer_ms);
+  queue_ms_->Observe(queue_ms);
+  batch_size_->Observe(batch_size);
 }
+
+std::string ServingMetrics::Render() const { return prometheus::TextSerializer().Serialize(collectable_->Collect()); }
 
 }  // namespace depth

@@ -1,45 +1,50 @@
-// Serving metrics in the Prometheus text format: counters and fixed-bucket histograms, thread-safe,
-// no dependencies (server/ exposes them over HTTP at /metrics).
+// Serving metrics through prometheus-cpp: counters and histograms the server updates, and gauges
+// read from the session manager when scraped (no session lock is taken for them). server/ serves
+// Render() (prometheus-cpp's text format) over HTTP at /metrics.
 #pragma once
 
-#include <atomic>
-#include <cstdint>
-#include <map>
-#include <mutex>
+#include <prometheus/collectable.h>
+#include <prometheus/counter.h>
+#include <prometheus/histogram.h>
+#include <prometheus/registry.h>
+
+#include <memory>
 #include <string>
-#include <vector>
 
 namespace depth {
 
-class Histogram {
- public:
-  explicit Histogram(std::vector<double> upper_bounds);
-  void Observe(double value);
-  // Appends "# HELP", "# TYPE" and the _bucket/_sum/_count lines.
-  void Render(const std::string& name, const std::string& help, std::string* out) const;
-
- private:
-  std::vector<double> bounds_;
-  mutable std::mutex mutex_;
-  std::vector<int64_t> counts_;  // per bucket, plus +Inf
-  double sum_ = 0;
-  int64_t count_ = 0;
-};
-
 class SessionManager;
 
-struct ServingMetrics {
-  std::atomic<int64_t> frames{0};
-  std::atomic<int64_t> dropped_frames{0};
-  std::atomic<int64_t> sessions_opened{0};
-  std::atomic<int64_t> stream_errors{0};
-  Histogram frame_latency_ms{{1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000}};  // receive -> response written
-  Histogram infer_ms{{1, 2, 5, 10, 20, 50, 100, 200, 500, 1000}};
-  Histogram queue_ms{{0.1, 0.5, 1, 2, 5, 10, 20, 50, 100}};
-  Histogram batch_size{{1, 2, 3, 4, 6, 8, 12, 16, 32}};
+class ServingMetrics {
+ public:
+  // `sessions` must outlive this object's collectable.
+  explicit ServingMetrics(const SessionManager& sessions);
 
-  // The whole exposition, with gauges read from the session manager.
-  std::string Render(const SessionManager& sessions) const;
+  void CountSessionOpened() { sessions_opened_->Increment(); }
+  void CountStreamError() { stream_errors_->Increment(); }
+  void CountDropped(int frames) {
+    if (frames > 0) dropped_frames_->Increment(frames);
+  }
+  // One answered frame: receive -> answer ready, the forward pass, the batch wait, the batch size.
+  void ObserveFrame(double latency_ms, double infer_ms, double queue_ms, int batch_size);
+
+  // Everything /metrics serves: these families plus the session gauges (a prometheus-cpp
+  // Collectable, for an exposer or a push gateway).
+  std::shared_ptr<prometheus::Collectable> collectable() const { return collectable_; }
+  // The Prometheus text exposition of collectable().
+  std::string Render() const;
+
+ private:
+  std::shared_ptr<prometheus::Registry> registry_ = std::make_shared<prometheus::Registry>();
+  prometheus::Counter* frames_;
+  prometheus::Counter* dropped_frames_;
+  prometheus::Counter* sessions_opened_;
+  prometheus::Counter* stream_errors_;
+  prometheus::Histogram* frame_latency_ms_;
+  prometheus::Histogram* infer_ms_;
+  prometheus::Histogram* queue_ms_;
+  prometheus::Histogram* batch_size_;
+  std::shared_ptr<prometheus::Collectable> collectable_;
 };
 
 }  // namespace depth

@@ -44,9 +44,85 @@ std::string RandomHex128() {
 }
 
 Session::Session(std::string id, std::string resume_token, std::string owner, std::shared_ptr<const ServedModel> model,
-                 SessionCamera camera)
+                 SessionCamera camera, StreamSettings settings)
     : id_(std::move(id)), resume_token_(std::move(resume_token)), owner_(std::move(owner)), model_(std::move(model)),
-      camera_(camera) {}
+      camera_(camera), settings_(settings) {}
+
+Session::Progress Session::progress() const {
+  absl::MutexLock lock(&progress_mutex_);
+  return progress_;
+}
+
+absl::Status Session::PinImageSize(int64_t frame_index, int width, int height) {
+  absl::MutexLock lock(&progress_mutex_);
+  if (image_width_ == 0) {
+    image_width_ = width;
+    image_height_ = height;
+    return absl::OkStatus();
+  }
+  if (image_width_ == width && image_height_ == height) return absl::OkStatus();
+  return absl::InvalidArgumentError(absl::StrCat("frame ", frame_index, " is ", width, "x", height,
+                                                 " but this session's frames are ", image_width_, "x", image_height_));
+}
+
+void Session::CommitAnswer(int64_t frame_index, std::string answer) {
+  absl::MutexLock lock(&progress_mutex_);
+  progress_.next_frame_index = frame_index + 1;
+  ++progress_.frames_processed;
+  last_answer_ = std::move(answer);
+  last_answered_index_ = frame_index;
+}
+
+std::optional<std::string> Session::AnswerFor(int64_t frame_index) const {
+  absl::MutexLock lock(&progress_mutex_);
+  if (last_answered_index_ != frame_index || last_answer_.empty()) return std::nullopt;
+  return last_answer_;
+}
+
+Session::StateRead Session::ReadState() const {
+  absl::MutexLock lock(&state_mutex_);
+  return {state_, generation_};
+}
+
+void Session::WriteState(uint64_t generation, LstmState state) {
+  absl::MutexLock lock(&state_mutex_);
+  if (generation != generation_) return;  // reset while this frame was in the forward pass
+  state_ = std::move(state);
+  ++generation_;
+  state_bytes_.store(state_.bytes(), std::memory_order_relaxed);
+}
+
+void Session::ResetState() {
+  absl::MutexLock lock(&state_mutex_);
+  state_ = {};
+  ++generation_;
+  state_bytes_.store(0, std::memory_order_relaxed);
+}
+
+Session::Saved Session::Save() const {
+  Saved saved;
+  {
+    absl::MutexLock lock(&progress_mutex_);
+    saved.progress = progress_;
+    saved.last_answer = last_answer_;
+    saved.last_answered_index = last_answered_index_;
+  }
+  saved.state = ReadState().state;
+  return saved;
+}
+
+void Session::Restore(Saved saved) {
+  {
+    absl::MutexLock lock(&progress_mutex_);
+    progress_ = saved.progress;
+    last_answer_ = std::move(saved.last_answer);
+    last_answered_index_ = saved.last_answered_index;
+  }
+  absl::MutexLock lock(&state_mutex_);
+  state_ = std::move(saved.state);
+  ++generation_;
+  state_bytes_.store(state_.bytes(), std::memory_order_relaxed);
+}
 
 SessionManager::SessionManager(SessionLimits limits, Clock clock, SnapshotKeys keys)
     : limits_(limits), clock_(std::move(clock)), keys_(std::move(keys)) {
@@ -84,7 +160,7 @@ int SessionManager::EvictExpiredLocked(absl::Time now) {
 }
 
 int SessionManager::EvictExpired() {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   return EvictExpiredLocked(clock_());
 }
 
@@ -115,12 +191,13 @@ absl::Status SessionManager::AdmitLocked(const std::string& owner, absl::Time no
 }
 
 absl::StatusOr<std::shared_ptr<Session>> SessionManager::Create(std::shared_ptr<const ServedModel> model,
-                                                                const std::string& owner, SessionCamera camera) {
-  std::lock_guard<std::mutex> lock(mutex_);
+                                                                const std::string& owner, SessionCamera camera,
+                                                                StreamSettings settings) {
+  absl::MutexLock lock(&mutex_);
   const absl::Time now = clock_();
   EvictExpiredLocked(now);
   DEPTH_RETURN_IF_ERROR(AdmitLocked(owner, now));
-  auto s = std::make_shared<Session>(NewId(), RandomHex128(), owner, std::move(model), camera);
+  auto s = std::make_shared<Session>(NewId(), RandomHex128(), owner, std::move(model), camera, settings);
   sessions_[s->id()] = Entry{s, now, 0, false, now};
   return s;
 }
@@ -140,13 +217,13 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::GetLocked(const std::st
 }
 
 absl::StatusOr<std::shared_ptr<Session>> SessionManager::Get(const std::string& id, const std::string& owner) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   return GetLocked(id, owner);
 }
 
 absl::StatusOr<std::shared_ptr<Session>> SessionManager::Resume(const std::string& id, const std::string& token,
                                                                 const std::string& owner) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, GetLocked(id, owner));
   if (!ConstantTimeEqual(s->resume_token(), token)) {
     return absl::PermissionDeniedError(absl::StrCat("wrong resume token for session ", ShortId(id)));
@@ -156,13 +233,12 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Resume(const std::strin
 
 absl::Status SessionManager::Reset(const std::string& id, const std::string& owner) {
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, Get(id, owner));
-  std::lock_guard<std::mutex> lock(s->mutex());
-  s->state = {};
+  s->ResetState();
   return absl::OkStatus();
 }
 
 absl::StatusOr<bool> SessionManager::Close(const std::string& id, const std::string& owner) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   auto it = sessions_.find(id);
   if (it == sessions_.end()) return false;
   if (it->second.session->owner() != owner) {
@@ -174,7 +250,7 @@ absl::StatusOr<bool> SessionManager::Close(const std::string& id, const std::str
 }
 
 void SessionManager::Attach(const std::string& id) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   if (auto it = sessions_.find(id); it != sessions_.end()) {
     ++it->second.attached;
     it->second.was_attached = true;
@@ -183,7 +259,7 @@ void SessionManager::Attach(const std::string& id) {
 }
 
 void SessionManager::Detach(const std::string& id) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   if (auto it = sessions_.find(id); it != sessions_.end()) {
     it->second.attached = std::max(0, it->second.attached - 1);
     it->second.detached_at = clock_();
@@ -191,68 +267,62 @@ void SessionManager::Detach(const std::string& id) {
 }
 
 void SessionManager::Touch(const std::string& id) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   if (auto it = sessions_.find(id); it != sessions_.end()) it->second.last_active = clock_();
 }
 
 int SessionManager::size() const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   return static_cast<int>(sessions_.size());
 }
 
 std::vector<std::string> SessionManager::Ids() const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   std::vector<std::string> ids;
   for (const auto& [id, e] : sessions_) ids.push_back(id);
   return ids;
 }
 
 std::map<std::string, int64_t> SessionManager::EvictionCounts() const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   return evictions_;
 }
 
 int64_t SessionManager::StateBytes() const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   int64_t bytes = 0;
-  for (const auto& [id, e] : sessions_) {
-    std::lock_guard<std::mutex> s(e.session->mutex());
-    if (e.session->state.h.defined()) bytes += 2 * e.session->state.h.numel() * 4;
-  }
+  for (const auto& [id, e] : sessions_) bytes += e.session->state_bytes();  // lock-free per session
   return bytes;
 }
 
-namespace {
-std::string TensorBytes(const torch::Tensor& t) {
-  torch::Tensor c = t.detach().to(torch::kCPU, torch::kFloat32).contiguous();
-  return std::string(static_cast<const char*>(c.data_ptr()), static_cast<size_t>(c.numel()) * 4);
-}
-}  // namespace
-
 absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const std::string& owner, bool with_resume_token) {
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, Get(id, owner));
+  const Session::Saved saved = s->Save();
   v1::SessionState st;
-  std::lock_guard<std::mutex> lock(s->mutex());
   st.set_session_id(s->id());
   st.set_model_name(s->model()->name);
   st.set_model_version(s->model()->version);
-  st.set_next_frame_index(s->next_frame_index);
-  st.set_frames_processed(s->frames_processed);
+  st.set_next_frame_index(saved.progress.next_frame_index);
+  st.set_frames_processed(saved.progress.frames_processed);
   st.set_owner(s->owner());
   st.set_fx_norm(s->camera().fx_norm);
   st.set_fy_norm(s->camera().fy_norm);
   st.set_cx_norm(s->camera().cx_norm);
   st.set_cy_norm(s->camera().cy_norm);
-  st.set_at_initial_state(!s->state.h.defined());
+  st.set_queue_policy(s->settings().queue_policy == QueuePolicy::kDropOldest ? 1 : 0);
+  st.set_output_width(s->settings().output_width);
+  st.set_output_height(s->settings().output_height);
+  st.set_depth_format(s->settings().depth_format);
   if (with_resume_token) {
     st.set_resume_token(s->resume_token());
-    st.set_last_response(s->last_response);
-    st.set_last_answered_index(s->last_answered_index);
+    st.set_last_response(saved.last_answer);
+    st.set_last_answered_index(saved.last_answered_index);
   }
-  if (s->state.h.defined()) {
-    for (int64_t d : s->state.h.sizes()) st.add_state_shape(d);
-    st.set_hidden(TensorBytes(s->state.h));
-    st.set_cell(TensorBytes(s->state.c));
+  for (const StateTensor& t : s->model()->net->StateTensors(saved.state)) {
+    v1::StateTensor* out = st.add_state();
+    out->set_name(t.name);
+    for (int64_t d : t.value.sizes()) out->add_shape(d);
+    out->set_data(std::string(static_cast<const char*>(t.value.data_ptr()), static_cast<size_t>(t.value.numel()) * 4));
   }
   v1::SessionSnapshotBlob blob;
   blob.set_state(st.SerializeAsString());
@@ -267,7 +337,7 @@ std::vector<std::string> SessionManager::ExportAll() {
   for (const std::string& id : Ids()) {
     std::shared_ptr<Session> s;
     {
-      std::lock_guard<std::mutex> lock(mutex_);
+      absl::MutexLock lock(&mutex_);
       auto it = sessions_.find(id);
       if (it == sessions_.end()) continue;
       s = it->second.session;
@@ -302,23 +372,37 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   if (owner_opt && st.owner() != *owner_opt) return absl::PermissionDeniedError("session snapshot belongs to another identity");
   const std::string owner = st.owner();
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry.Find(st.model_name(), st.model_version()));
-  LstmState state;
-  if (!st.at_initial_state()) {
-    std::vector<int64_t> shape(st.state_shape().begin(), st.state_shape().end());
-    int64_t n = 1;
-    for (int64_t d : shape) n *= d;
-    if (shape.size() != 4 || shape[0] != 1 || st.hidden().size() != static_cast<size_t>(n) * 4 ||
-        st.cell().size() != static_cast<size_t>(n) * 4) {
-      return absl::DataLossError("session snapshot state has inconsistent shape and size");
+  Session::Saved saved;
+  if (st.state_size() > 0) {
+    std::vector<StateTensor> tensors;
+    for (const v1::StateTensor& t : st.state()) {
+      const std::vector<int64_t> shape(t.shape().begin(), t.shape().end());
+      int64_t n = 1;
+      for (int64_t d : shape) n = (n < 0 || d < 0 || d > (int64_t{1} << 20)) ? -1 : n * d;
+      if (n < 0 || t.data().size() != static_cast<size_t>(n) * 4) {
+        return absl::DataLossError(
+            absl::StrCat("session snapshot state tensor '", t.name(), "' has inconsistent shape and size"));
+      }
+      tensors.push_back({t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()});
     }
-    torch::Tensor h0 = model->net->InitialState(1).h;
-    if (h0.sizes() != torch::IntArrayRef(shape)) {
-      return absl::FailedPreconditionError("session snapshot state does not fit the model");
+    absl::StatusOr<LstmState> state = model->net->StateFromTensors(tensors, model->device);
+    if (!state.ok()) {
+      return absl::FailedPreconditionError(
+          absl::StrCat("session snapshot state does not fit the model: ", state.status().message()));
     }
-    state.h = torch::from_blob(const_cast<char*>(st.hidden().data()), shape, torch::kFloat32).clone().to(model->device);
-    state.c = torch::from_blob(const_cast<char*>(st.cell().data()), shape, torch::kFloat32).clone().to(model->device);
+    saved.state = *std::move(state);
   }
-  std::lock_guard<std::mutex> lock(mutex_);
+  saved.progress = {st.next_frame_index(), st.frames_processed()};
+  if (!owner_opt && !st.last_response().empty()) {  // the server's own drain snapshot
+    saved.last_answer = st.last_response();
+    saved.last_answered_index = st.last_answered_index();
+  }
+  StreamSettings settings;
+  settings.queue_policy = st.queue_policy() == 1 ? QueuePolicy::kDropOldest : QueuePolicy::kBlock;
+  settings.output_width = st.output_width();
+  settings.output_height = st.output_height();
+  settings.depth_format = st.depth_format();
+  absl::MutexLock lock(&mutex_);
   EvictExpiredLocked(clock_());
   if (sessions_.count(st.session_id())) {
     return absl::AlreadyExistsError(absl::StrCat("session ", ShortId(st.session_id()), " is already live here"));
@@ -327,14 +411,8 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   // A trusted snapshot (the server's own, from a drain) keeps the token its client holds.
   const std::string token = !owner_opt && !st.resume_token().empty() ? st.resume_token() : RandomHex128();
   auto s = std::make_shared<Session>(st.session_id(), token, owner, model,
-                                     SessionCamera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()});
-  s->state = state;
-  s->next_frame_index = st.next_frame_index();
-  s->frames_processed = st.frames_processed();
-  if (!owner_opt && !st.last_response().empty()) {  // the server's own drain snapshot
-    s->last_response = st.last_response();
-    s->last_answered_index = st.last_answered_index();
-  }
+                                     SessionCamera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()}, settings);
+  s->Restore(std::move(saved));
   gone_.erase(st.session_id());
   sessions_[s->id()] = Entry{s, clock_(), 0, false, clock_()};
   return s;

@@ -7,14 +7,16 @@
 
 #include <cstdint>
 #include <functional>
+#include <atomic>
 #include <map>
 #include <memory>
-#include <mutex>
 #include <optional>
-#include <vector>
 #include <string>
+#include <vector>
 
+#include "absl/base/thread_annotations.h"
 #include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "core/model/conv_lstm.h"
 #include "core/serving/model_registry.h"
@@ -28,33 +30,84 @@ struct SessionCamera {
 // The session camera's depth factor for a model (core/model/model_config.h CameraDepthScale).
 double CameraDepthScale(const ServedModel& model, const SessionCamera& camera);
 
+// How a session's frames are queued and answered: fixed when the session opens, kept by every
+// stream that resumes it (and by its snapshots).
+enum class QueuePolicy { kBlock, kDropOldest };
+struct StreamSettings {
+  QueuePolicy queue_policy = QueuePolicy::kBlock;
+  int output_width = 0, output_height = 0;  // 0: the input image's size
+  int depth_format = 0;                     // the wire's DepthFormat number (server/ encodes answers)
+};
+
+// One client's session. Two locks, for two jobs that must not wait for each other:
+//  - progress_mutex_ (short): frame counters, the image size, the replay copy of the last answer.
+//    gRPC threads take it (GetSession, frame admission); it is never held across a forward pass.
+//  - state_mutex_: the recurrent state, read before and written after a forward pass by the
+//    batcher; held only to copy tensor handles, never during the pass itself.
 class Session {
  public:
   Session(std::string id, std::string resume_token, std::string owner, std::shared_ptr<const ServedModel> model,
-          SessionCamera camera);
+          SessionCamera camera, StreamSettings settings = {});
 
   const std::string& id() const { return id_; }
   const std::string& resume_token() const { return resume_token_; }
   const std::string& owner() const { return owner_; }
   const std::shared_ptr<const ServedModel>& model() const { return model_; }
   const SessionCamera& camera() const { return camera_; }
+  const StreamSettings& settings() const { return settings_; }
 
-  // Guards the recurrent state and counters; the batcher holds it while it reads and writes them.
-  std::mutex& mutex() const { return mutex_; }
-  // Undefined tensors mean "the learned initial state" (what a new or reset session has).
-  LstmState state;
-  int64_t next_frame_index = 0;
-  int64_t frames_processed = 0;
-  int image_width = 0, image_height = 0;  // fixed by the first frame
-  std::string client_options;             // opaque to core: the server layer's serialised stream options
-  std::string last_response;              // opaque to core: the last answer, for replay after a broken stream
-  int64_t last_answered_index = -1;
+  struct Progress {
+    int64_t next_frame_index = 0;  // frames must arrive with index >= this
+    int64_t frames_processed = 0;
+  };
+  Progress progress() const ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  // The first frame fixes the session's image size; later frames must have it (INVALID_ARGUMENT).
+  absl::Status PinImageSize(int64_t frame_index, int width, int height) ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  // Frame `frame_index` was answered: counters advance and `answer` (the bytes sent; may be empty)
+  // is kept for a client whose stream breaks before it arrives.
+  void CommitAnswer(int64_t frame_index, std::string answer) ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  // The kept answer if it is the one for `frame_index`.
+  std::optional<std::string> AnswerFor(int64_t frame_index) const ABSL_LOCKS_EXCLUDED(progress_mutex_);
+
+  // The recurrent state (undefined: the learned initial state) and the generation it belongs to;
+  // WriteState stores a state computed from that generation unless ResetState came in between.
+  struct StateRead {
+    LstmState state;
+    uint64_t generation = 0;
+  };
+  StateRead ReadState() const ABSL_LOCKS_EXCLUDED(state_mutex_);
+  void WriteState(uint64_t generation, LstmState state) ABSL_LOCKS_EXCLUDED(state_mutex_);
+  void ResetState() ABSL_LOCKS_EXCLUDED(state_mutex_);
+  // Bytes of recurrent state held, without taking a lock (/metrics).
+  int64_t state_bytes() const { return state_bytes_.load(std::memory_order_relaxed); }
+
+  // Everything a snapshot carries besides the identity fields, read and restored as one.
+  struct Saved {
+    LstmState state;
+    Progress progress;
+    std::string last_answer;
+    int64_t last_answered_index = -1;
+  };
+  Saved Save() const ABSL_LOCKS_EXCLUDED(progress_mutex_, state_mutex_);
+  void Restore(Saved saved) ABSL_LOCKS_EXCLUDED(progress_mutex_, state_mutex_);
 
  private:
-  std::string id_, resume_token_, owner_;
-  std::shared_ptr<const ServedModel> model_;
-  SessionCamera camera_;
-  mutable std::mutex mutex_;
+  const std::string id_, resume_token_, owner_;
+  const std::shared_ptr<const ServedModel> model_;
+  const SessionCamera camera_;
+  const StreamSettings settings_;
+
+  mutable absl::Mutex progress_mutex_;
+  Progress progress_ ABSL_GUARDED_BY(progress_mutex_);
+  int image_width_ ABSL_GUARDED_BY(progress_mutex_) = 0;
+  int image_height_ ABSL_GUARDED_BY(progress_mutex_) = 0;
+  std::string last_answer_ ABSL_GUARDED_BY(progress_mutex_);
+  int64_t last_answered_index_ ABSL_GUARDED_BY(progress_mutex_) = -1;
+
+  mutable absl::Mutex state_mutex_ ABSL_ACQUIRED_AFTER(progress_mutex_);
+  LstmState state_ ABSL_GUARDED_BY(state_mutex_);
+  uint64_t generation_ ABSL_GUARDED_BY(state_mutex_) = 0;
+  std::atomic<int64_t> state_bytes_{0};
 };
 
 struct SessionLimits {
@@ -83,7 +136,8 @@ class SessionManager {
 
   // RESOURCE_EXHAUSTED at the cap (after evicting what has expired).
   absl::StatusOr<std::shared_ptr<Session>> Create(std::shared_ptr<const ServedModel> model, const std::string& owner,
-                                                  SessionCamera camera = {});
+                                                  SessionCamera camera = {}, StreamSettings settings = {})
+      ABSL_LOCKS_EXCLUDED(mutex_);
   // NOT_FOUND naming the reason for evicted or closed sessions ("evicted: idle", "evicted: resume
   // TTL expired", "closed"), PERMISSION_DENIED for another identity's session.
   absl::StatusOr<std::shared_ptr<Session>> Get(const std::string& id, const std::string& owner);
@@ -127,24 +181,26 @@ class SessionManager {
     bool was_attached = false;
     absl::Time detached_at;
   };
-  std::string NewId();
-  int EvictExpiredLocked(absl::Time now);
+  std::string NewId() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  int EvictExpiredLocked(absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   // RESOURCE_EXHAUSTED when `owner` may not add a session now (cap, per-identity quota, rate).
-  absl::Status AdmitLocked(const std::string& owner, absl::Time now);
-  absl::StatusOr<std::shared_ptr<Session>> GetLocked(const std::string& id, const std::string& owner);
+  absl::Status AdmitLocked(const std::string& owner, absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  absl::StatusOr<std::shared_ptr<Session>> GetLocked(const std::string& id, const std::string& owner)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
 
-  SessionLimits limits_;
-  Clock clock_;
-  mutable std::mutex mutex_;
-  std::map<std::string, Entry> sessions_;
-  std::map<std::string, std::string> gone_;  // id -> why it is no longer here
-  std::map<std::string, int64_t> evictions_;
+  const SessionLimits limits_;
+  const Clock clock_;
+  // Guards the table only; no session lock is ever taken while holding it.
+  mutable absl::Mutex mutex_;
+  std::map<std::string, Entry> sessions_ ABSL_GUARDED_BY(mutex_);
+  std::map<std::string, std::string> gone_ ABSL_GUARDED_BY(mutex_);  // id -> why it is no longer here
+  std::map<std::string, int64_t> evictions_ ABSL_GUARDED_BY(mutex_);
   struct Bucket {
     double tokens = 0;
     absl::Time refilled;
   };
-  std::map<std::string, Bucket> creation_buckets_;  // by identity
-  SnapshotKeys keys_;
+  std::map<std::string, Bucket> creation_buckets_ ABSL_GUARDED_BY(mutex_);  // by identity
+  SnapshotKeys keys_;  // set in the constructor, read-only after
 };
 
 // Whether `id` has the form session ids take: 32 lower-case hex digits.

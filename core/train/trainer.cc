@@ -174,15 +174,12 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
     torch::Tensor sparse = batch.sparse.defined() ? batch.sparse.to(device_) : torch::Tensor();
     LstmState state;
     if (net_->recurrent()) {
-      if (stage == 1 || batch.sequence_start || !carried_.h.defined() || carried_.h.size(0) != b) {
-        state = net_->InitialState(b);
-        if (stage == 2) state = {state.h.detach(), state.c.detach()};  // H0/C0 stay fixed in stage 2
-      } else {
-        state = carried_;
-      }
+      const bool fresh = stage == 1 || batch.sequence_start || !carried_.defined() || carried_.h.size(0) != b;
+      state = net_->StateOrInitial(fresh ? LstmState{} : carried_, b);
+      if (fresh && stage == 2) state = state.Detached();  // H0/C0 stay fixed in stage 2
     }
     DepthNetOutput out = net_->forward(image, sparse, state);
-    if (stage == 2 && net_->recurrent()) carried_ = {out.state.h.detach(), out.state.c.detach()};
+    if (stage == 2 && net_->recurrent()) carried_ = out.state.Detached();
 
     if (setting == v1::SUPERVISED) {
       loss = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_);

@@ -1,0 +1,200 @@
+// core/serving/batcher.h: batch fill, the delay bound, one model version and one request per
+// session per forward pass, batched equal to unbatched.
+#include "core/serving/batcher.h"
+
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <condition_variable>
+#include <filesystem>
+#include <mutex>
+#include <set>
+#include <string>
+#include <vector>
+
+#include "core/serving/model_registry.h"
+#include "core/serving/session.h"
+#include "tests/serving_test_util.h"
+
+namespace depth {
+namespace {
+namespace fs = std::filesystem;
+
+std::shared_ptr<const ServedModel> Model(const std::string& version) {
+  const fs::path dir = fs::temp_directory_path() / ("batcher_test_" + std::to_string(::getpid()) + version);
+  fs::create_directories(dir);
+  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, version, 3);
+  auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
+  fs::remove_all(dir);
+  return model;
+}
+
+// Collects answers from the batcher's thread.
+struct Answers {
+  std::mutex m;
+  std::condition_variable cv;
+  std::vector<absl::StatusOr<InferenceResult>> got;
+  std::vector<std::string> versions;  // the model each answer came from
+  std::function<void(absl::StatusOr<InferenceResult>)> Collect(const std::string& version) {
+    return [this, version](absl::StatusOr<InferenceResult> r) {
+      std::lock_guard<std::mutex> l(m);
+      got.push_back(std::move(r));
+      versions.push_back(version);
+      cv.notify_all();
+    };
+  }
+  void WaitFor(size_t n) {
+    std::unique_lock<std::mutex> l(m);
+    cv.wait(l, [&] { return got.size() >= n; });
+  }
+};
+
+TEST(Batcher, OneModelVersionPerForwardPassAndOneRequestPerSession) {
+  auto v1 = Model("v1"), v2 = Model("v2");
+  SessionManager sessions({});
+  BatcherOptions bo;
+  bo.max_queue_delay = absl::Milliseconds(300);
+  bo.max_batch = 8;
+  Answers answers;
+  {
+    Batcher batcher(bo);
+    // Six sessions, alternating versions, submitted together: two passes of three, never mixed.
+    for (int i = 0; i < 6; ++i) {
+      const auto& model = i % 2 == 0 ? v1 : v2;
+      InferenceRequest r;
+      r.session = sessions.Create(model, "").value();
+      r.image = torch::rand({3, 64, 96});
+      r.done = answers.Collect(model->version);
+      batcher.Submit(std::move(r));
+    }
+    answers.WaitFor(6);
+    for (size_t i = 0; i < 6; ++i) {
+      ASSERT_TRUE(answers.got[i].ok()) << answers.got[i].status();
+      EXPECT_EQ(answers.got[i]->batch_size, 3) << "a pass holds the three requests of its version, only those";
+    }
+    EXPECT_EQ(batcher.batches(), 2);
+
+    // A second request for a session whose first is still queued is refused, not run out of order.
+    auto session = sessions.Create(v1, "").value();
+    for (int i = 0; i < 2; ++i) {
+      InferenceRequest r;
+      r.session = session;
+      r.image = torch::rand({3, 64, 96});
+      r.done = answers.Collect("twice");
+      batcher.Submit(std::move(r));
+    }
+    answers.WaitFor(8);
+    int refused = 0;
+    for (size_t i = 6; i < 8; ++i) {
+      if (!answers.got[i].ok()) {
+        ++refused;
+        EXPECT_EQ(answers.got[i].status().code(), absl::StatusCode::kFailedPrecondition);
+      }
+    }
+    EXPECT_EQ(refused, 1);
+  }
+}
+
+// The delay bound and the lone-frame rule: with a 200 ms max_queue_delay, a lone request whose
+// batcher knows only one stream is open goes at once; with 3 streams open, 2 queued requests wait
+// for the third up to the delay, and 3 queued go together as one batch.
+TEST(Batcher, LoneFrameGoesAtOnceAndBatchesFillUpToTheDelay) {
+  const fs::path dir = fs::temp_directory_path() / ("batcher_delay_test_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v", 3);
+  auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
+  fs::remove_all(dir);
+  SessionManager sessions({});
+  std::atomic<int> streams{1};
+  BatcherOptions bo;
+  bo.max_queue_delay = absl::Milliseconds(200);
+  bo.concurrency = [&] { return streams.load(); };
+  Batcher batcher(bo);
+  struct Answer {
+    std::mutex m;
+    std::condition_variable cv;
+    std::vector<InferenceResult> got;
+  } answer;
+  auto submit = [&] {
+    InferenceRequest r;
+    r.session = sessions.Create(model, "").value();
+    r.image = torch::rand({3, 64, 96});
+    r.done = [&answer](absl::StatusOr<InferenceResult> res) {
+      std::lock_guard<std::mutex> l(answer.m);
+      answer.got.push_back(*res);
+      answer.cv.notify_all();
+    };
+    batcher.Submit(std::move(r));
+  };
+  auto wait_for = [&](size_t n) {
+    std::unique_lock<std::mutex> l(answer.m);
+    answer.cv.wait(l, [&] { return answer.got.size() >= n; });
+  };
+  submit();
+  wait_for(1);
+  EXPECT_LT(answer.got[0].queue_us, 50000) << "a lone stream's frame waited for company";
+  EXPECT_EQ(answer.got[0].batch_size, 1);
+  streams = 3;
+  submit();
+  submit();
+  wait_for(3);
+  EXPECT_GE(answer.got[1].queue_us, 150000) << "two of three streams: waits up to the delay";
+  EXPECT_EQ(answer.got[1].batch_size, 2);
+  submit();
+  submit();
+  submit();
+  wait_for(6);
+  EXPECT_EQ(answer.got[5].batch_size, 3);
+  EXPECT_LT(answer.got[5].queue_us, 150000) << "a full set of streams goes without waiting out the delay";
+}
+
+TEST(Batcher, BatchedEqualsUnbatched) {
+  const fs::path dir = fs::temp_directory_path() / ("batcher_test_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v", 3);
+  auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
+  fs::remove_all(dir);
+  SessionManager sessions({});
+  Batcher batcher({});
+  std::vector<std::shared_ptr<Session>> batched, single;
+  for (int i = 0; i < 4; ++i) {
+    batched.push_back(sessions.Create(model, "").value());
+    single.push_back(sessions.Create(model, "").value());
+  }
+  torch::manual_seed(1);
+  for (int step = 0; step < 3; ++step) {
+    std::vector<torch::Tensor> images;
+    for (int i = 0; i < 4; ++i) images.push_back(torch::rand({3, 64, 96}));
+    std::vector<torch::Tensor> out_b(4), out_s(4);
+    std::vector<InferenceRequest> batch;
+    for (int i = 0; i < 4; ++i) {
+      InferenceRequest r;
+      r.session = batched[static_cast<size_t>(i)];
+      r.image = images[static_cast<size_t>(i)];
+      r.done = [&out_b, i](absl::StatusOr<InferenceResult> res) { out_b[static_cast<size_t>(i)] = res->depth; };
+      batch.push_back(std::move(r));
+    }
+    batcher.RunBatch(std::move(batch));
+    for (int i = 0; i < 4; ++i) {
+      InferenceRequest r;
+      r.session = single[static_cast<size_t>(i)];
+      r.image = images[static_cast<size_t>(i)];
+      r.done = [&out_s, i](absl::StatusOr<InferenceResult> res) {
+        EXPECT_EQ(res->batch_size, 1);
+        out_s[static_cast<size_t>(i)] = res->depth;
+      };
+      std::vector<InferenceRequest> one;
+      one.push_back(std::move(r));
+      batcher.RunBatch(std::move(one));
+    }
+    for (int i = 0; i < 4; ++i) {
+      EXPECT_LT((out_b[static_cast<size_t>(i)] - out_s[static_cast<size_t>(i)]).abs().max().item<double>(), 1e-5)
+          << "step " << step << " session " << i;
+    }
+  }
+}
+
+}  // namespace
+}  // namespace depth

@@ -1,0 +1,105 @@
+// core/serving/session.h: a Session's two locks' data (progress, state with its generation,
+// save/restore), the network-owned state format, and the SessionManager's clock-driven eviction.
+#include "core/serving/session.h"
+
+#include <gtest/gtest.h>
+
+#include <string>
+
+#include "tests/serving_session_util.h"
+
+namespace depth {
+namespace {
+using testing_util::NewSession;
+using testing_util::TinyModel;
+
+TEST(Session, AResetDuringTheForwardPassWinsOverTheStateItComputes) {
+  auto session = NewSession(QueuePolicy::kBlock);
+  const LstmState initial = TinyModel()->net->InitialState(1);
+  EXPECT_EQ(session->state_bytes(), 0);
+  Session::StateRead before = session->ReadState();
+  EXPECT_FALSE(before.state.defined()) << "a new session holds the learned initial state (undefined)";
+  session->WriteState(before.generation, {initial.h + 1, initial.c + 1});
+  EXPECT_EQ(session->state_bytes(), initial.bytes());
+  EXPECT_TRUE(session->ReadState().state.defined());
+
+  Session::StateRead during = session->ReadState();  // the batcher reads, then the pass runs...
+  session->ResetState();                              // ...a Reset arrives...
+  session->WriteState(during.generation, {initial.h + 2, initial.c + 2});  // ...and the pass ends
+  EXPECT_FALSE(session->ReadState().state.defined()) << "the reset is not overwritten";
+  EXPECT_EQ(session->state_bytes(), 0);
+}
+
+TEST(Session, SaveAndRestoreCarryStateProgressAndTheKeptAnswer) {
+  auto a = NewSession(QueuePolicy::kBlock);
+  const LstmState initial = TinyModel()->net->InitialState(1);
+  a->WriteState(a->ReadState().generation, {initial.h * 3, initial.c * 3});
+  a->CommitAnswer(4, "answer 4");
+  auto b = NewSession(QueuePolicy::kBlock);
+  b->Restore(a->Save());
+  EXPECT_EQ(b->progress().next_frame_index, 5);
+  EXPECT_EQ(b->progress().frames_processed, 1);
+  EXPECT_EQ(b->AnswerFor(4), std::optional<std::string>("answer 4"));
+  EXPECT_TRUE(torch::equal(b->ReadState().state.h, initial.h * 3));
+  EXPECT_EQ(b->state_bytes(), a->state_bytes());
+}
+
+TEST(RecurrentState, TheNetworkNamesChecksAndRestoresItsState) {
+  const DepthNet& net = TinyModel()->net;
+  const LstmState initial = net->InitialState(1);
+  const LstmState state{initial.h + 0.25, initial.c - 0.25};
+  std::vector<StateTensor> tensors = net->StateTensors(state);
+  ASSERT_EQ(tensors.size(), 2u);
+  EXPECT_EQ(tensors[0].name, "hidden");
+  EXPECT_EQ(tensors[1].name, "cell");
+  absl::StatusOr<LstmState> back = net->StateFromTensors(tensors, torch::kCPU);
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_TRUE(torch::equal(back->h, state.h));
+  EXPECT_TRUE(torch::equal(back->c, state.c));
+
+  std::vector<StateTensor> wrong_shape = tensors;
+  wrong_shape[0].value = torch::zeros({1, 3, 2, 3});
+  EXPECT_EQ(net->StateFromTensors(wrong_shape, torch::kCPU).status().code(), absl::StatusCode::kFailedPrecondition);
+  std::vector<StateTensor> wrong_name = tensors;
+  wrong_name[1].name = "memory";
+  EXPECT_EQ(net->StateFromTensors(wrong_name, torch::kCPU).status().code(), absl::StatusCode::kFailedPrecondition);
+
+  // Undefined states are the learned initial state, also inside a batch.
+  const LstmState batch = net->StackStates({LstmState{}, state});
+  EXPECT_TRUE(torch::equal(batch.h[0], initial.h[0]));
+  EXPECT_TRUE(torch::equal(batch.h[1], state.h[0]));
+  EXPECT_TRUE(torch::equal(batch.Row(1).c, state.c));
+}
+
+TEST(SessionManager, EvictsByItsClockIdleAndUnresumedSessionsButNotStreamingOnes) {
+  absl::Time now = absl::FromUnixSeconds(5000);
+  SessionLimits limits;
+  limits.idle_timeout = absl::Seconds(300);
+  limits.resume_ttl = absl::Seconds(60);
+  SessionManager sessions(limits, [&now] { return now; });
+  auto idle = sessions.Create(TinyModel(), "a").value();
+  auto dropped = sessions.Create(TinyModel(), "a").value();
+  auto streaming = sessions.Create(TinyModel(), "a").value();
+  sessions.Attach(dropped->id());
+  sessions.Detach(dropped->id());  // its stream broke: resume_ttl starts
+  sessions.Attach(streaming->id());
+
+  now += absl::Seconds(59);
+  EXPECT_EQ(sessions.EvictExpired(), 0);
+  now += absl::Seconds(2);
+  EXPECT_EQ(sessions.EvictExpired(), 1) << "61 s after its stream broke";
+  EXPECT_NE(sessions.Get(dropped->id(), "a").status().message().find("evicted: resume TTL expired"), std::string::npos);
+
+  for (int i = 0; i < 5; ++i) {  // frames keep the streaming session alive past the idle timeout
+    now += absl::Seconds(100);
+    sessions.Touch(streaming->id());
+  }
+  EXPECT_EQ(sessions.EvictExpired(), 1);
+  EXPECT_NE(sessions.Get(idle->id(), "a").status().message().find("evicted: idle"), std::string::npos);
+  EXPECT_TRUE(sessions.Get(streaming->id(), "a").ok());
+  EXPECT_EQ(sessions.EvictionCounts()["idle"], 1);
+  EXPECT_EQ(sessions.EvictionCounts()["resume TTL expired"], 1);
+}
+
+}  // namespace
+}  // namespace depth
