@@ -9,16 +9,16 @@
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
 
-#include <algorithm>
-#include <condition_variable>
-#include <optional>
 #include <grpcpp/generic/generic_stub.h>
+#include <algorithm>
 #include <chrono>
+#include <condition_variable>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -57,7 +57,8 @@ using depth::client::DepthStream;
 namespace {
 
 int Usage(const std::string& why) {
-  std::fprintf(stderr, "depth_client: %s\nusage: depth_client stream|health|models|bench [flags]; --help for flags\n", why.c_str());
+  std::fprintf(stderr, "depth_client: %s\nusage: depth_client stream|health|models|bench [flags]; --help for flags\n",
+               why.c_str());
   return 2;
 }
 
@@ -174,14 +175,16 @@ int Stream() {
   auto info = stream.Open(options);
   if (!info.ok()) return Fail(info.status());
   std::printf("session %s on %s@%s (%s depth, network %dx%d)\n", info->session_id().c_str(), info->model().c_str(),
-              info->model_version().c_str(), info->metric() ? "metric" : "relative", info->input_width(), info->input_height());
+              info->model_version().c_str(), info->metric() ? "metric" : "relative", info->input_width(),
+              info->input_height());
   fs::create_directories(fs::path(out) / "depth");
   std::ofstream csv(fs::path(out) / "frames.csv");
   csv << "frame,roundtrip_ms,queue_us,decode_us,infer_us,encode_us,batch_size\n";
   cv::VideoWriter video;
   std::vector<double> latencies;
   const int max_frames = absl::GetFlag(FLAGS_max_frames);
-  const int total = max_frames > 0 ? (*input)->count() > 0 ? std::min(max_frames, (*input)->count()) : max_frames : (*input)->count();
+  const int total =
+      max_frames > 0 ? (*input)->count() > 0 ? std::min(max_frames, (*input)->count()) : max_frames : (*input)->count();
   const auto start = std::chrono::steady_clock::now();
   int sent = 0;
   for (;;) {
@@ -191,7 +194,8 @@ int Stream() {
     if (!more.ok()) return Fail(more.status());
     if (!*more) break;
     if (absl::GetFlag(FLAGS_realtime)) {
-      std::this_thread::sleep_until(start + std::chrono::microseconds(static_cast<int64_t>(1e6 * sent / (*input)->fps())));
+      std::this_thread::sleep_until(start +
+                                    std::chrono::microseconds(static_cast<int64_t>(1e6 * sent / (*input)->fps())));
     }
     depth::v1::Frame frame;
     frame.set_frame_index(sent);
@@ -206,13 +210,15 @@ int Stream() {
     const int lost_before = stream.lost_sessions();
     auto depth = stream.Send(frame);
     if (!depth.ok()) return Fail(depth.status());
-    if (stream.lost_sessions() != lost_before) std::fprintf(stderr, "\nwarning: %s\n", stream.lost_session_note().c_str());
+    if (stream.lost_sessions() != lost_before)
+      std::fprintf(stderr, "\nwarning: %s\n", stream.lost_session_note().c_str());
     const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     latencies.push_back(ms);
     const std::string stem = absl::StrFormat("%010d", sent);
     std::ofstream(fs::path(out) / "depth" / (stem + ".png"), std::ios::binary) << depth->data();
-    cv::Mat raw = cv::imdecode(cv::Mat(1, static_cast<int>(depth->data().size()), CV_8UC1,
-                                       const_cast<char*>(depth->data().data())), cv::IMREAD_ANYDEPTH);
+    cv::Mat raw = cv::imdecode(
+        cv::Mat(1, static_cast<int>(depth->data().size()), CV_8UC1, const_cast<char*>(depth->data().data())),
+        cv::IMREAD_ANYDEPTH);
     cv::Mat metres;
     raw.convertTo(metres, CV_32FC1, 1.0 / 256.0);
     depth::ColorizeOptions co;
@@ -226,14 +232,14 @@ int Stream() {
     cv::Mat side;
     cv::hconcat(bgr, depth::ColorizeDepth(metres, co), side);
     if (!video.isOpened()) {
-      video.open((fs::path(out) / "depth_video.avi").string(), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), (*input)->fps(),
-                 side.size());
+      video.open((fs::path(out) / "depth_video.avi").string(), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'),
+                 (*input)->fps(), side.size());
       if (!video.isOpened()) return Fail(absl::InternalError("cannot write " + out + "/depth_video.avi"));
     }
     video.write(side);
     const auto& t = depth->timing();
-    csv << absl::StrFormat("%d,%.3f,%d,%d,%d,%d,%d\n", sent, ms, t.queue_us(), t.decode_us(), t.infer_us(), t.encode_us(),
-                           t.batch_size());
+    csv << absl::StrFormat("%d,%.3f,%d,%d,%d,%d,%d\n", sent, ms, t.queue_us(), t.decode_us(), t.infer_us(),
+                           t.encode_us(), t.batch_size());
     ++sent;
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
     std::fprintf(stderr, "\r  frame %d/%d  %.1f fps  last %.0f ms", sent, total, sent / elapsed, ms);
@@ -241,11 +247,13 @@ int Stream() {
   const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
   std::fprintf(stderr, "\n");
   (void)stream.Close(true);
-  std::printf("%d frames in %.1f s (%.2f fps); round trip p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; reconnects %d, replays %d, "
-              "sessions lost %d\n",
-              sent, elapsed, sent / std::max(elapsed, 1e-9), Percentile(latencies, 50), Percentile(latencies, 95),
-              Percentile(latencies, 99), stream.reconnects(), stream.replays(), stream.lost_sessions());
-  std::printf("wrote %s/depth/*.png (KITTI uint16), %s/depth_video.avi, %s/frames.csv\n", out.c_str(), out.c_str(), out.c_str());
+  std::printf(
+      "%d frames in %.1f s (%.2f fps); round trip p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; reconnects %d, replays %d, "
+      "sessions lost %d\n",
+      sent, elapsed, sent / std::max(elapsed, 1e-9), Percentile(latencies, 50), Percentile(latencies, 95),
+      Percentile(latencies, 99), stream.reconnects(), stream.replays(), stream.lost_sessions());
+  std::printf("wrote %s/depth/*.png (KITTI uint16), %s/depth_video.avi, %s/frames.csv\n", out.c_str(), out.c_str(),
+              out.c_str());
   return sent > 0 ? 0 : Fail(absl::DataLossError("the input had no frames"));
 }
 
@@ -268,9 +276,10 @@ int Models() {
   grpc::Status s = stub->ListModels(&ctx, depth::v1::ListModelsRequest(), &r);
   if (!s.ok()) return Fail(depth::client::FromGrpc(s));
   for (const auto& m : r.models()) {
-    std::printf("%s%s  version %s  %s %s  %dx%d  %s  licence: %s\n", m.name().c_str(), m.name() == r.default_model() ? " (default)" : "",
-                m.version().c_str(), m.setting().c_str(), m.variant().c_str(), m.input_width(), m.input_height(),
-                m.metric() ? "metric" : "relative", m.data_licence().c_str());
+    std::printf("%s%s  version %s  %s %s  %dx%d  %s  licence: %s\n", m.name().c_str(),
+                m.name() == r.default_model() ? " (default)" : "", m.version().c_str(), m.setting().c_str(),
+                m.variant().c_str(), m.input_width(), m.input_height(), m.metric() ? "metric" : "relative",
+                m.data_licence().c_str());
   }
   return 0;
 }
@@ -331,9 +340,10 @@ int Bench() {
   const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
   double mean_batch = 0;
   for (double b : batch_sizes) mean_batch += b / static_cast<double>(batch_sizes.size());
-  std::printf("%d sessions x %d frames: %.2f frames/s total; latency p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; mean batch %.2f\n",
-              sessions, frames, static_cast<double>(latencies.size()) / elapsed, Percentile(latencies, 50),
-              Percentile(latencies, 95), Percentile(latencies, 99), mean_batch);
+  std::printf(
+      "%d sessions x %d frames: %.2f frames/s total; latency p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; mean batch %.2f\n",
+      sessions, frames, static_cast<double>(latencies.size()) / elapsed, Percentile(latencies, 50),
+      Percentile(latencies, 95), Percentile(latencies, 99), mean_batch);
   return 0;
 }
 

@@ -77,12 +77,13 @@ absl::StatusOr<int> CheckHealth(const std::shared_ptr<grpc::Channel>& channel, c
   std::condition_variable cv;
   bool done = false;
   grpc::Status status;
-  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response, [&](grpc::Status s) {
-    std::lock_guard<std::mutex> l(m);
-    status = s;
-    done = true;
-    cv.notify_one();
-  });
+  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response,
+                    [&](grpc::Status s) {
+                      std::lock_guard<std::mutex> l(m);
+                      status = s;
+                      done = true;
+                      cv.notify_one();
+                    });
   std::unique_lock<std::mutex> l(m);
   cv.wait(l, [&] { return done; });
   if (!status.ok()) return FromGrpc(status);
@@ -108,8 +109,8 @@ void DepthStream::DropStream() {
   ctx_.reset();
 }
 
-absl::Status DepthStream::Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting, v1::DepthFrame* replayed,
-                                  bool* got_replay) {
+absl::Status DepthStream::Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting,
+                                  v1::DepthFrame* replayed, bool* got_replay) {
   DropStream();
   ctx_ = std::make_unique<grpc::ClientContext>();
   // Streams live long: no overall deadline, frames are bounded by keepalive and the server.
@@ -128,7 +129,8 @@ absl::Status DepthStream::Connect(const v1::StreamRequest& first, std::optional<
   // The server replays a lost answer only when it had already processed that frame.
   if (awaiting && session_.next_frame_index() > *awaiting) {
     if (!stream_->Read(&response) || !response.has_depth() || response.depth().frame_index() != *awaiting) {
-      return absl::DataLossError(absl::StrCat("frame ", *awaiting, " was processed but its answer could not be replayed"));
+      return absl::DataLossError(
+          absl::StrCat("frame ", *awaiting, " was processed but its answer could not be replayed"));
     }
     *replayed = response.depth();
     if (got_replay) *got_replay = true;
@@ -187,8 +189,8 @@ absl::Status DepthStream::Reconnect(int64_t awaiting, v1::DepthFrame* replayed, 
     }
     if (!Retryable(last)) return last;
   }
-  return absl::UnavailableError(absl::StrCat("could not resume session ", id, " after ", options_.max_reconnects,
-                                             " attempts: ", last.message()));
+  return absl::UnavailableError(
+      absl::StrCat("could not resume session ", id, " after ", options_.max_reconnects, " attempts: ", last.message()));
 }
 
 absl::StatusOr<v1::DepthFrame> DepthStream::Send(const v1::Frame& frame) {
@@ -215,11 +217,13 @@ absl::StatusOr<v1::DepthFrame> DepthStream::Send(const v1::Frame& frame) {
   return absl::UnavailableError("too many reconnects");
 }
 
-absl::StatusOr<v1::DepthFrame> DepthStream::SendImage(int64_t frame_index, const cv::Mat& bgr, const cv::Mat& sparse_m) {
+absl::StatusOr<v1::DepthFrame> DepthStream::SendImage(int64_t frame_index, const cv::Mat& bgr,
+                                                      const cv::Mat& sparse_m) {
   v1::Frame frame;
   frame.set_frame_index(frame_index);
   std::vector<uchar> bytes;
-  if (bgr.empty() || !cv::imencode(".jpg", bgr, bytes)) return absl::InvalidArgumentError("cannot JPEG-encode the image");
+  if (bgr.empty() || !cv::imencode(".jpg", bgr, bytes))
+    return absl::InvalidArgumentError("cannot JPEG-encode the image");
   frame.mutable_image()->set_jpeg(std::string(bytes.begin(), bytes.end()));
   if (!sparse_m.empty()) {
     if (sparse_m.type() != CV_32FC1 || sparse_m.size() != bgr.size()) {

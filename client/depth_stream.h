@@ -9,8 +9,8 @@
 #include <opencv2/core.hpp>
 
 #include <chrono>
-#include <optional>
 #include <memory>
+#include <optional>
 #include <string>
 
 #include "absl/status/statusor.h"
@@ -20,8 +20,8 @@ namespace depth::client {
 
 struct ConnectionOptions {
   std::string target = "127.0.0.1:50051";
-  std::string token;          // bearer token (empty: none)
-  std::string tls_ca;         // PEM file of the server's CA: TLS when set
+  std::string token;              // bearer token (empty: none)
+  std::string tls_ca;             // PEM file of the server's CA: TLS when set
   std::string tls_cert, tls_key;  // client certificate for mutual TLS
   std::string tls_server_name;    // override the name checked in the server certificate
   std::chrono::milliseconds unary_deadline{10000};
@@ -69,7 +69,8 @@ class DepthStream {
   const std::string& lost_session_note() const { return lost_session_note_; }
 
  private:
-  absl::Status Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting, v1::DepthFrame* replayed, bool* got_replay);
+  absl::Status Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting, v1::DepthFrame* replayed,
+                       bool* got_replay);
   absl::Status Reconnect(int64_t awaiting_index, v1::DepthFrame* replayed, bool* got_replay);
   void DropStream();
 

@@ -15,6 +15,8 @@ PACKAGES=(
   # Image and video I/O.
   libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev
   libabsl-dev libgtest-dev libgmock-dev
+  # Thread-safety analysis of the serving code (tests: thread_safety_check) and clang-format.
+  clang-14 clang-format-14
   # Serving metrics (prometheus-cpp core: counters, histograms, the text format).
   prometheus-cpp-dev
   # Test-time certificates for the TLS tests; libcrypto signs session snapshots (HMAC-SHA256).

@@ -95,8 +95,12 @@ void WorkPool::Post(std::function<void()> task) {
 
 DepthServiceImpl::DepthServiceImpl(ModelRegistry& registry, SessionManager& sessions, Batcher& batcher,
                                    ServiceOptions options)
-    : registry_(registry), sessions_(sessions), batcher_(batcher), options_(std::move(options)),
-      metrics_(sessions), pool_(options_.decode_threads) {}
+    : registry_(registry),
+      sessions_(sessions),
+      batcher_(batcher),
+      options_(std::move(options)),
+      metrics_(sessions),
+      pool_(options_.decode_threads) {}
 
 absl::StatusOr<std::string> DepthServiceImpl::Identity(grpc::CallbackServerContext* ctx) const {
   if (options_.tokens.empty()) return AnonymousIdentity(ctx->peer());
@@ -104,20 +108,22 @@ absl::StatusOr<std::string> DepthServiceImpl::Identity(grpc::CallbackServerConte
   auto it = md.find("authorization");
   if (it == md.end()) return absl::UnauthenticatedError("missing 'authorization: Bearer <token>' metadata");
   const std::string value(it->second.data(), it->second.size());
-  if (!absl::StartsWith(value, "Bearer ")) return absl::UnauthenticatedError("authorization metadata is not a bearer token");
+  if (!absl::StartsWith(value, "Bearer "))
+    return absl::UnauthenticatedError("authorization metadata is not a bearer token");
   auto id = options_.tokens.find(value.substr(7));
   if (id == options_.tokens.end()) return absl::UnauthenticatedError("unknown bearer token");
   return id->second;
 }
 
 absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const v1::SessionOptions& o,
-                                                                            const std::string& owner) {
+                                                                           const std::string& owner) {
   if (draining_) return absl::UnavailableError("server is draining: not accepting new sessions");
   DEPTH_RETURN_IF_ERROR(ValidateSessionOptions(o, options_.limits));
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry_.Latest(o.model()));
   SessionCamera camera{o.camera().fx_norm(), o.camera().fy_norm(), o.camera().cx_norm(), o.camera().cy_norm()};
   StreamSettings settings;
-  const v1::QueuePolicy policy = o.queue_policy() == v1::QUEUE_POLICY_UNSPECIFIED ? options_.default_policy : o.queue_policy();
+  const v1::QueuePolicy policy =
+      o.queue_policy() == v1::QUEUE_POLICY_UNSPECIFIED ? options_.default_policy : o.queue_policy();
   settings.queue_policy = policy == v1::DROP_OLDEST ? QueuePolicy::kDropOldest : QueuePolicy::kBlock;
   settings.output_width = o.output_width();
   settings.output_height = o.output_height();
@@ -125,8 +131,8 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera, settings);
   if (s.ok()) {
     metrics_.CountSessionOpened();
-    std::cerr << "session " << ShortId((*s)->id()) << " opened on " << model->name << "@" << model->version
-              << " for " << owner << "\n";
+    std::cerr << "session " << ShortId((*s)->id()) << " opened on " << model->name << "@" << model->version << " for "
+              << owner << "\n";
   }
   return s;
 }
@@ -144,7 +150,8 @@ void DepthServiceImpl::FillInfo(const Session& s, bool with_token, v1::SessionIn
   info->set_input_height(s.model()->height());
 }
 
-absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::Frame& frame, const ServedModel& model) const {
+absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::Frame& frame,
+                                                                     const ServedModel& model) const {
   absl::StatusOr<Prepared> p;
   const absl::Status guarded = CallGuarded("preparing the frame", [&] { p = PrepareUnguarded(frame, model); });
   if (!guarded.ok()) return guarded;
@@ -152,7 +159,7 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::F
 }
 
 absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(const v1::Frame& frame,
-                                                                               const ServedModel& model) const {
+                                                                              const ServedModel& model) const {
   const auto start = std::chrono::steady_clock::now();
   Prepared p;
   DEPTH_ASSIGN_OR_RETURN(cv::Mat rgb, DecodeImage(frame.image(), options_.limits));
@@ -177,7 +184,8 @@ absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h
   std::string data;
   DEPTH_RETURN_IF_ERROR(CallGuarded("encoding the depth map", [&]() -> absl::Status {
     cv::Mat sized = depth;
-    if (depth.cols != out_w || depth.rows != out_h) cv::resize(depth, sized, cv::Size(out_w, out_h), 0, 0, cv::INTER_LINEAR);
+    if (depth.cols != out_w || depth.rows != out_h)
+      cv::resize(depth, sized, cv::Size(out_w, out_h), 0, 0, cv::INTER_LINEAR);
     DEPTH_ASSIGN_OR_RETURN(data, EncodeDepth(sized, format));
     return absl::OkStatus();
   }));
@@ -222,7 +230,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
         if (stream_) return FailLocked(absl::FailedPreconditionError("a second open/resume on this stream"));
         absl::StatusOr<std::shared_ptr<Session>> s =
             request_.has_open() ? service_->OpenFromOptions(request_.open().options(), identity_)
-                                : service_->sessions_.Resume(request_.resume().session_id(), request_.resume().resume_token(), identity_);
+                                : service_->sessions_.Resume(request_.resume().session_id(),
+                                                             request_.resume().resume_token(), identity_);
         if (!s.ok()) return FailLocked(s.status());
         stream_.emplace(*s, service_->options_.drop_queue_frames);
         if (request_.has_resume() && request_.resume().has_awaiting_frame_index()) {
@@ -235,9 +244,12 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
         return;
       }
       case v1::StreamRequest::kFrame: {
-        if (!stream_) return FailLocked(absl::FailedPreconditionError("frame before the session is opened (send open or resume first)"));
+        if (!stream_)
+          return FailLocked(
+              absl::FailedPreconditionError("frame before the session is opened (send open or resume first)"));
         const int64_t index = request_.frame().frame_index();
-        absl::StatusOr<SessionStream<v1::Frame>::Admission> admitted = stream_->Admit(index, std::move(*request_.mutable_frame()));
+        absl::StatusOr<SessionStream<v1::Frame>::Admission> admitted =
+            stream_->Admit(index, std::move(*request_.mutable_frame()));
         if (!admitted.ok()) return FailLocked(admitted.status());
         service_->sessions_.Touch(stream_->session()->id());
         service_->metrics_.CountDropped(admitted->dropped);
@@ -324,7 +336,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       absl::StatusOr<DepthServiceImpl::Prepared> p = service_->Prepare(*shared_frame, *session->model());
       std::unique_lock<std::mutex> lock(mutex_);
       if (p.ok()) {
-        if (absl::Status size = stream_->CheckImageSize(shared_frame->frame_index(), p->width, p->height); !size.ok()) p = size;
+        if (absl::Status size = stream_->CheckImageSize(shared_frame->frame_index(), p->width, p->height); !size.ok())
+          p = size;
       }
       if (!p.ok()) {
         FailLocked(p.status());
@@ -363,8 +376,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     v1::DepthFrame* out = response_.mutable_depth();
     const int out_w = settings.output_width > 0 ? settings.output_width : width;
     const int out_h = settings.output_height > 0 ? settings.output_height : height;
-    absl::Status s = service_->Encode(TensorToMap(r->depth), out_w, out_h,
-                                      static_cast<v1::DepthFormat>(settings.depth_format), out);
+    absl::Status s =
+        service_->Encode(TensorToMap(r->depth), out_w, out_h, static_cast<v1::DepthFormat>(settings.depth_format), out);
     if (!s.ok()) {
       stream_->Commit("");  // the state has advanced: so must the session's frame counter
       FailLocked(s);
@@ -380,8 +393,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     for (int64_t d : stream_->TakeDropped()) out->add_dropped_frame_indices(d);
     const absl::Duration latency = stream_->Commit(out->SerializeAsString());
     // Counted before the answer is written: a client that has its answer sees it in /metrics.
-    service_->metrics_.ObserveFrame(absl::ToDoubleMilliseconds(latency), r->infer_us / 1000.0,
-                                    r->queue_us / 1000.0, r->batch_size);
+    service_->metrics_.ObserveFrame(absl::ToDoubleMilliseconds(latency), r->infer_us / 1000.0, r->queue_us / 1000.0,
+                                    r->batch_size);
     wrote_depth_ = true;
     return true;
   }
@@ -400,22 +413,26 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
 
 }  // namespace
 
-grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* DepthServiceImpl::StreamDepth(grpc::CallbackServerContext* ctx) {
+grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* DepthServiceImpl::StreamDepth(
+    grpc::CallbackServerContext* ctx) {
   return new StreamReactor(this, ctx);
 }
 
 // ---------------------------------------------------------------------------------------------
 // Unary RPCs: quick bookkeeping on the reactor thread; Predict goes through the batcher.
-#define DEPTH_UNARY_IDENTITY(ctx, reactor)                         \
-  grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();       \
-  absl::StatusOr<std::string> identity = Identity(ctx);            \
-  if (!identity.ok()) {                                            \
-    reactor->Finish(ToGrpc(identity.status()));                    \
-    return reactor;                                                \
+// `reactor` is the name the macro declares: it cannot be parenthesised.
+// NOLINTBEGIN(bugprone-macro-parentheses)
+#define DEPTH_UNARY_IDENTITY(ctx, reactor)                     \
+  grpc::ServerUnaryReactor* reactor = (ctx)->DefaultReactor(); \
+  absl::StatusOr<std::string> identity = Identity(ctx);        \
+  if (!identity.ok()) {                                        \
+    reactor->Finish(ToGrpc(identity.status()));                \
+    return reactor;                                            \
   }
+// NOLINTEND(bugprone-macro-parentheses)
 
-grpc::ServerUnaryReactor* DepthServiceImpl::CreateSession(grpc::CallbackServerContext* ctx, const v1::CreateSessionRequest* req,
-                                                          v1::SessionInfo* resp) {
+grpc::ServerUnaryReactor* DepthServiceImpl::CreateSession(grpc::CallbackServerContext* ctx,
+                                                          const v1::CreateSessionRequest* req, v1::SessionInfo* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   absl::StatusOr<std::shared_ptr<Session>> s = OpenFromOptions(req->options(), *identity);
   if (s.ok()) FillInfo(**s, true, resp);
@@ -423,8 +440,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::CreateSession(grpc::CallbackServerCo
   return reactor;
 }
 
-grpc::ServerUnaryReactor* DepthServiceImpl::GetSession(grpc::CallbackServerContext* ctx, const v1::GetSessionRequest* req,
-                                                       v1::SessionInfo* resp) {
+grpc::ServerUnaryReactor* DepthServiceImpl::GetSession(grpc::CallbackServerContext* ctx,
+                                                       const v1::GetSessionRequest* req, v1::SessionInfo* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Get(req->session_id(), *identity);
   if (s.ok()) FillInfo(**s, false, resp);
@@ -432,8 +449,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::GetSession(grpc::CallbackServerConte
   return reactor;
 }
 
-grpc::ServerUnaryReactor* DepthServiceImpl::ResetSession(grpc::CallbackServerContext* ctx, const v1::ResetSessionRequest* req,
-                                                         v1::SessionInfo* resp) {
+grpc::ServerUnaryReactor* DepthServiceImpl::ResetSession(grpc::CallbackServerContext* ctx,
+                                                         const v1::ResetSessionRequest* req, v1::SessionInfo* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   absl::Status st = sessions_.Reset(req->session_id(), *identity);
   if (st.ok()) {
@@ -445,7 +462,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::ResetSession(grpc::CallbackServerCon
   return reactor;
 }
 
-grpc::ServerUnaryReactor* DepthServiceImpl::CloseSession(grpc::CallbackServerContext* ctx, const v1::CloseSessionRequest* req,
+grpc::ServerUnaryReactor* DepthServiceImpl::CloseSession(grpc::CallbackServerContext* ctx,
+                                                         const v1::CloseSessionRequest* req,
                                                          v1::CloseSessionResponse* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   absl::StatusOr<bool> existed = sessions_.Close(req->session_id(), *identity);
@@ -454,7 +472,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::CloseSession(grpc::CallbackServerCon
   return reactor;
 }
 
-grpc::ServerUnaryReactor* DepthServiceImpl::ExportSession(grpc::CallbackServerContext* ctx, const v1::ExportSessionRequest* req,
+grpc::ServerUnaryReactor* DepthServiceImpl::ExportSession(grpc::CallbackServerContext* ctx,
+                                                          const v1::ExportSessionRequest* req,
                                                           v1::SessionSnapshot* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   absl::StatusOr<std::string> blob = sessions_.Export(req->session_id(), *identity);
@@ -467,8 +486,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::ExportSession(grpc::CallbackServerCo
   return reactor;
 }
 
-grpc::ServerUnaryReactor* DepthServiceImpl::ImportSession(grpc::CallbackServerContext* ctx, const v1::ImportSessionRequest* req,
-                                                          v1::SessionInfo* resp) {
+grpc::ServerUnaryReactor* DepthServiceImpl::ImportSession(grpc::CallbackServerContext* ctx,
+                                                          const v1::ImportSessionRequest* req, v1::SessionInfo* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   absl::StatusOr<std::shared_ptr<Session>> s =
       draining_ ? absl::UnavailableError("server is draining") : sessions_.Import(req->blob(), registry_, *identity);
@@ -486,8 +505,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::ListModels(grpc::CallbackServerConte
   return reactor;
 }
 
-grpc::ServerUnaryReactor* DepthServiceImpl::GetModelInfo(grpc::CallbackServerContext* ctx, const v1::GetModelInfoRequest* req,
-                                                         v1::ModelInfo* resp) {
+grpc::ServerUnaryReactor* DepthServiceImpl::GetModelInfo(grpc::CallbackServerContext* ctx,
+                                                         const v1::GetModelInfoRequest* req, v1::ModelInfo* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   absl::StatusOr<std::shared_ptr<const ServedModel>> m = registry_.Latest(req->model());
   if (m.ok()) FillModelInfo(**m, registry_.Versions((*m)->name), resp);
@@ -499,8 +518,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::Predict(grpc::CallbackServerContext*
                                                     v1::DepthFrame* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
   if (!v1::DepthFormat_IsValid(req->format())) {
-    reactor->Finish(ToGrpc(absl::InvalidArgumentError(
-        absl::StrCat("format ", static_cast<int>(req->format()), " is not a DepthFormat"))));
+    reactor->Finish(ToGrpc(
+        absl::InvalidArgumentError(absl::StrCat("format ", static_cast<int>(req->format()), " is not a DepthFormat"))));
     return reactor;
   }
   absl::StatusOr<std::shared_ptr<const ServedModel>> model = registry_.Latest(req->model());

@@ -64,17 +64,24 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   int active_streams() const { return active_streams_; }
   const ServingMetrics& metrics() const { return metrics_; }
 
-  grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* StreamDepth(grpc::CallbackServerContext* ctx) override;
-  grpc::ServerUnaryReactor* CreateSession(grpc::CallbackServerContext*, const v1::CreateSessionRequest*, v1::SessionInfo*) override;
-  grpc::ServerUnaryReactor* GetSession(grpc::CallbackServerContext*, const v1::GetSessionRequest*, v1::SessionInfo*) override;
-  grpc::ServerUnaryReactor* ResetSession(grpc::CallbackServerContext*, const v1::ResetSessionRequest*, v1::SessionInfo*) override;
+  grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* StreamDepth(
+      grpc::CallbackServerContext* ctx) override;
+  grpc::ServerUnaryReactor* CreateSession(grpc::CallbackServerContext*, const v1::CreateSessionRequest*,
+                                          v1::SessionInfo*) override;
+  grpc::ServerUnaryReactor* GetSession(grpc::CallbackServerContext*, const v1::GetSessionRequest*,
+                                       v1::SessionInfo*) override;
+  grpc::ServerUnaryReactor* ResetSession(grpc::CallbackServerContext*, const v1::ResetSessionRequest*,
+                                         v1::SessionInfo*) override;
   grpc::ServerUnaryReactor* CloseSession(grpc::CallbackServerContext*, const v1::CloseSessionRequest*,
                                          v1::CloseSessionResponse*) override;
   grpc::ServerUnaryReactor* ExportSession(grpc::CallbackServerContext*, const v1::ExportSessionRequest*,
                                           v1::SessionSnapshot*) override;
-  grpc::ServerUnaryReactor* ImportSession(grpc::CallbackServerContext*, const v1::ImportSessionRequest*, v1::SessionInfo*) override;
-  grpc::ServerUnaryReactor* ListModels(grpc::CallbackServerContext*, const v1::ListModelsRequest*, v1::ListModelsResponse*) override;
-  grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext*, const v1::GetModelInfoRequest*, v1::ModelInfo*) override;
+  grpc::ServerUnaryReactor* ImportSession(grpc::CallbackServerContext*, const v1::ImportSessionRequest*,
+                                          v1::SessionInfo*) override;
+  grpc::ServerUnaryReactor* ListModels(grpc::CallbackServerContext*, const v1::ListModelsRequest*,
+                                       v1::ListModelsResponse*) override;
+  grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext*, const v1::GetModelInfoRequest*,
+                                         v1::ModelInfo*) override;
   grpc::ServerUnaryReactor* Predict(grpc::CallbackServerContext*, const v1::PredictRequest*, v1::DepthFrame*) override;
 
   // Used by the stream reactor (and Predict).
@@ -86,7 +93,8 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   // Decode and resize; an exception anywhere (OpenCV, LibTorch) becomes a status for this frame only.
   absl::StatusOr<Prepared> Prepare(const v1::Frame& frame, const ServedModel& model) const;
   absl::StatusOr<Prepared> PrepareUnguarded(const v1::Frame& frame, const ServedModel& model) const;
-  absl::Status Encode(const cv::Mat& depth_at_model, int out_w, int out_h, v1::DepthFormat format, v1::DepthFrame* out) const;
+  absl::Status Encode(const cv::Mat& depth_at_model, int out_w, int out_h, v1::DepthFormat format,
+                      v1::DepthFrame* out) const;
   absl::StatusOr<std::string> Identity(grpc::CallbackServerContext* ctx) const;
   absl::StatusOr<std::shared_ptr<Session>> OpenFromOptions(const v1::SessionOptions& options, const std::string& owner);
   void FillInfo(const Session& s, bool with_token, v1::SessionInfo* info) const;

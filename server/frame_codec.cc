@@ -94,8 +94,8 @@ absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& l
     const v1::RawRgb8& raw = image.raw();
     if (raw.width() <= 0 || raw.height() <= 0 || raw.width() > limits.max_image_dimension ||
         raw.height() > limits.max_image_dimension) {
-      return absl::InvalidArgumentError(absl::StrCat("raw image size ", raw.width(), "x", raw.height(), " outside 1..",
-                                                     limits.max_image_dimension));
+      return absl::InvalidArgumentError(
+          absl::StrCat("raw image size ", raw.width(), "x", raw.height(), " outside 1..", limits.max_image_dimension));
     }
     const size_t expected = static_cast<size_t>(raw.width()) * static_cast<size_t>(raw.height()) * 3;
     if (raw.rgb().size() != expected) {
@@ -110,13 +110,14 @@ absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& l
   if (bytes == nullptr || bytes->empty()) return absl::InvalidArgumentError("frame has no image data");
   const char* kind = image.has_jpeg() ? "JPEG image" : "PNG image";
   absl::StatusOr<ImageHeader> header = image.has_jpeg() ? ReadJpegHeader(*bytes) : ReadPngHeader(*bytes);
-  if (!header.ok()) return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind, ": ", header.status().message()));
+  if (!header.ok())
+    return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind, ": ", header.status().message()));
   DEPTH_RETURN_IF_ERROR(CheckDimensions(*header, kind, limits));
   cv::Mat bgr = DecodeBytes(*bytes, cv::IMREAD_COLOR);
   if (bgr.empty()) return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind));
   if (bgr.cols != header->width || bgr.rows != header->height) {
-    return absl::InvalidArgumentError(absl::StrCat(kind, " decodes to ", bgr.cols, "x", bgr.rows, " but its header says ",
-                                                   header->width, "x", header->height));
+    return absl::InvalidArgumentError(absl::StrCat(kind, " decodes to ", bgr.cols, "x", bgr.rows,
+                                                   " but its header says ", header->width, "x", header->height));
   }
   cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
   return rgb;
@@ -133,10 +134,11 @@ absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, i
                                                      ", the image is ", width, "x", height));
     }
     cv::Mat raw = DecodeBytes(b, cv::IMREAD_ANYDEPTH | cv::IMREAD_GRAYSCALE);
-    if (raw.empty() || raw.type() != CV_16UC1) return absl::InvalidArgumentError("sparse depth is not a 16-bit KITTI PNG");
+    if (raw.empty() || raw.type() != CV_16UC1)
+      return absl::InvalidArgumentError("sparse depth is not a 16-bit KITTI PNG");
     if (raw.cols != width || raw.rows != height) {
-      return absl::InvalidArgumentError(absl::StrCat("sparse depth map decodes to ", raw.cols, "x", raw.rows,
-                                                     ", the image is ", width, "x", height));
+      return absl::InvalidArgumentError(
+          absl::StrCat("sparse depth map decodes to ", raw.cols, "x", raw.rows, ", the image is ", width, "x", height));
     }
     cv::Mat depth;
     raw.convertTo(depth, CV_32FC1, 1.0 / 256.0);
@@ -145,24 +147,26 @@ absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, i
   cv::Mat depth(height, width, CV_32FC1, cv::Scalar(0));
   if (!sparse.has_points()) return depth;
   if (sparse.points().points_size() > limits.max_sparse_points) {
-    return absl::InvalidArgumentError(absl::StrCat(sparse.points().points_size(), " sparse points exceed the limit of ",
-                                                   limits.max_sparse_points));
+    return absl::InvalidArgumentError(
+        absl::StrCat(sparse.points().points_size(), " sparse points exceed the limit of ", limits.max_sparse_points));
   }
   for (int i = 0; i < sparse.points().points_size(); ++i) {
     const v1::SparsePoint& p = sparse.points().points(i);
     if (!std::isfinite(p.depth_m()) || p.depth_m() <= 0) {
-      return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " has depth ", p.depth_m(), " (must be finite and > 0)"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("sparse point ", i, " has depth ", p.depth_m(), " (must be finite and > 0)"));
     }
-    if (!std::isfinite(p.u()) || !std::isfinite(p.v())) return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " has a non-finite position"));
+    if (!std::isfinite(p.u()) || !std::isfinite(p.v()))
+      return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " has a non-finite position"));
     // Bounds on the float position first: rounding 1e30 to an int is undefined behaviour.
     if (p.u() < -0.5f || p.v() < -0.5f || p.u() >= width - 0.5f || p.v() >= height - 0.5f) {
-      return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " at (", p.u(), ", ", p.v(), ") lies outside the ",
-                                                     width, "x", height, " image"));
+      return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " at (", p.u(), ", ", p.v(),
+                                                     ") lies outside the ", width, "x", height, " image"));
     }
     const int u = static_cast<int>(std::lround(p.u())), v = static_cast<int>(std::lround(p.v()));
     if (u < 0 || v < 0 || u >= width || v >= height) {
-      return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " at (", p.u(), ", ", p.v(), ") lies outside the ",
-                                                     width, "x", height, " image"));
+      return absl::InvalidArgumentError(absl::StrCat("sparse point ", i, " at (", p.u(), ", ", p.v(),
+                                                     ") lies outside the ", width, "x", height, " image"));
     }
     float& d = depth.at<float>(v, u);
     if (d == 0 || p.depth_m() < d) d = p.depth_m();
@@ -179,7 +183,8 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
     return absl::InvalidArgumentError(absl::StrCat("options.output_height ", o.output_height(), " outside 0..", max));
   }
   if (!v1::DepthFormat_IsValid(o.format())) {
-    return absl::InvalidArgumentError(absl::StrCat("options.format ", static_cast<int>(o.format()), " is not a DepthFormat"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("options.format ", static_cast<int>(o.format()), " is not a DepthFormat"));
   }
   if (!v1::QueuePolicy_IsValid(o.queue_policy())) {
     return absl::InvalidArgumentError(
@@ -190,7 +195,8 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
   const std::pair<const char*, float> fields[] = {
       {"fx_norm", c.fx_norm()}, {"fy_norm", c.fy_norm()}, {"cx_norm", c.cx_norm()}, {"cy_norm", c.cy_norm()}};
   for (const auto& [name, value] : fields) {
-    if (!std::isfinite(value)) return absl::InvalidArgumentError(absl::StrCat("options.camera.", name, " is not finite"));
+    if (!std::isfinite(value))
+      return absl::InvalidArgumentError(absl::StrCat("options.camera.", name, " is not finite"));
   }
   // Normalised focal lengths of real cameras are O(0.1..10); beyond 1000 the image is a pinhole of a pixel.
   if (!(c.fx_norm() > 0 && c.fx_norm() < 1000)) {

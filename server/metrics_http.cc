@@ -68,8 +68,9 @@ void MetricsHttpServer::Serve() {
       status = "404 Not Found";
       body = "only /metrics is served here\n";
     }
-    const std::string response = absl::StrCat("HTTP/1.0 ", status, "\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: ",
-                                              body.size(), "\r\nConnection: close\r\n\r\n", body);
+    const std::string response = absl::StrCat(
+        "HTTP/1.0 ", status, "\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: ", body.size(),
+        "\r\nConnection: close\r\n\r\n", body);
     size_t sent = 0;
     while (sent < response.size()) {
       const ssize_t k = ::send(client, response.data() + sent, response.size() - sent, MSG_NOSIGNAL);

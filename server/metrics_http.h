@@ -15,7 +15,7 @@ class MetricsHttpServer {
  public:
   // listen: "host:port" (port 0 picks a free one).
   static absl::StatusOr<std::unique_ptr<MetricsHttpServer>> Start(const std::string& listen,
-                                                                   std::function<std::string()> render);
+                                                                  std::function<std::string()> render);
   ~MetricsHttpServer();
   int port() const { return port_; }
 

@@ -59,9 +59,11 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "depth_server: %s\n", std::string(server.status().message()).c_str());
     return 1;
   }
-  std::fprintf(stderr, "depth_server: listening on port %d (%d LibTorch threads, max_batch %d), models:", (*server)->port(),
+  std::fprintf(stderr,
+               "depth_server: listening on port %d (%d LibTorch threads, max_batch %d), models:", (*server)->port(),
                threads, config.max_batch());
-  for (const auto& m : (*server)->registry().LatestOfEach()) std::fprintf(stderr, " %s@%s", m->name.c_str(), m->version.c_str());
+  for (const auto& m : (*server)->registry().LatestOfEach())
+    std::fprintf(stderr, " %s@%s", m->name.c_str(), m->version.c_str());
   std::fprintf(stderr, "\n");
   while (!g_stop) std::this_thread::sleep_for(std::chrono::milliseconds(100));
   std::fprintf(stderr, "depth_server: draining (deadline %d s)\n", config.drain_deadline_s());

@@ -75,7 +75,8 @@ absl::StatusOr<SnapshotKeys> LoadSnapshotKeys(const v1::ServerConfig& config) {
   for (const std::string& f : files) {
     DEPTH_ASSIGN_OR_RETURN(std::string secret, ReadFile(f));
     if (secret.size() < 32) {
-      return absl::InvalidArgumentError(absl::StrCat("snapshot key ", f, " has ", secret.size(), " bytes; at least 32 needed"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("snapshot key ", f, " has ", secret.size(), " bytes; at least 32 needed"));
     }
     std::error_code ec;
     const fs::perms p = fs::status(f, ec).permissions();
@@ -151,9 +152,10 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
   }
   const bool authenticated = !c.tokens().empty() || !c.tls_cert().empty();
   if (!IsLoopbackAddress(c.listen()) && !authenticated && !c.insecure()) {
-    return absl::PermissionDeniedError(absl::StrCat(
-        "listen ", c.listen(), " is reachable from other machines but no tokens or TLS are configured; "
-        "configure tokens { } or tls_cert/tls_key, listen on 127.0.0.1, or set insecure: true"));
+    return absl::PermissionDeniedError(
+        absl::StrCat("listen ", c.listen(),
+                     " is reachable from other machines but no tokens or TLS are configured; "
+                     "configure tokens { } or tls_cert/tls_key, listen on 127.0.0.1, or set insecure: true"));
   }
   if (c.model_dir().empty()) return absl::InvalidArgumentError("model_dir is required");
   if (c.max_batch() < 1 || c.max_sessions() < 1 || c.max_queue_delay_us() < 0 || c.inference_workers() < 1) {
@@ -161,12 +163,16 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
         "max_batch, max_sessions and inference_workers must be >= 1, max_queue_delay_us >= 0");
   }
   if (c.default_queue_policy() != "block" && c.default_queue_policy() != "drop_oldest") {
-    return absl::InvalidArgumentError(absl::StrCat("default_queue_policy '", c.default_queue_policy(), "' (block or drop_oldest)"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("default_queue_policy '", c.default_queue_policy(), "' (block or drop_oldest)"));
   }
-  if (c.tls_cert().empty() != c.tls_key().empty()) return absl::InvalidArgumentError("tls_cert and tls_key go together");
-  if (!c.tls_client_ca().empty() && c.tls_cert().empty()) return absl::InvalidArgumentError("tls_client_ca needs tls_cert/tls_key");
+  if (c.tls_cert().empty() != c.tls_key().empty())
+    return absl::InvalidArgumentError("tls_cert and tls_key go together");
+  if (!c.tls_client_ca().empty() && c.tls_cert().empty())
+    return absl::InvalidArgumentError("tls_client_ca needs tls_cert/tls_key");
   for (const auto& t : c.tokens()) {
-    if (t.token().empty() || t.identity().empty()) return absl::InvalidArgumentError("every token needs a token and an identity");
+    if (t.token().empty() || t.identity().empty())
+      return absl::InvalidArgumentError("every token needs a token and an identity");
   }
   if (c.max_sessions_per_identity() < 0 || c.session_creations_per_second() < 0) {
     return absl::InvalidArgumentError("max_sessions_per_identity and session_creations_per_second must be >= 0");
@@ -189,7 +195,8 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   }
   ServingOptions options = ServingOptionsFromConfig(config);
   DEPTH_ASSIGN_OR_RETURN(SnapshotKeys keys, LoadSnapshotKeys(config));
-  s->sessions_ = std::make_unique<SessionManager>(options.sessions, [] { return absl::Now(); }, std::move(keys));
+  s->sessions_ = std::make_unique<SessionManager>(
+      options.sessions, [] { return absl::Now(); }, std::move(keys));
   // Streams are the only source of waiting company (Predict calls are one-off): the batcher goes
   // as soon as every open stream has a frame queued. The service exists by the time frames arrive.
   options.batcher.concurrency = [srv = s.get()] { return srv->service_ ? srv->service_->active_streams() : 1; };
@@ -204,11 +211,14 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
       absl::StatusOr<std::string> blob = ReadFile(e.path().string());
       absl::StatusOr<std::shared_ptr<Session>> session =
           blob.ok() ? s->sessions_->Import(*blob, *s->registry_, std::nullopt) : blob.status();
-      if (session.ok()) ++restored;
-      else std::cerr << "depth_server: cannot restore " << e.path() << ": " << session.status() << "\n";
+      if (session.ok())
+        ++restored;
+      else
+        std::cerr << "depth_server: cannot restore " << e.path() << ": " << session.status() << "\n";
       fs::remove(e.path());
     }
-    if (restored > 0) std::cerr << "depth_server: restored " << restored << " sessions from " << config.state_dir() << "\n";
+    if (restored > 0)
+      std::cerr << "depth_server: restored " << restored << " sessions from " << config.state_dir() << "\n";
   }
 
   if (!IsLoopbackAddress(config.listen()) && config.tokens().empty() && config.tls_cert().empty()) {
@@ -271,8 +281,10 @@ absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
   service_->StartDraining();
   server_->GetHealthCheckService()->SetServingStatus(false);
   // Let open streams finish their in-flight frames; clients see the stream end and resume elsewhere.
-  while (service_->active_streams() > 0 && absl::Now() < until) std::this_thread::sleep_for(std::chrono::milliseconds(20));
-  server_->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(std::max<int64_t>(0, absl::ToInt64Milliseconds(until - absl::Now()))));
+  while (service_->active_streams() > 0 && absl::Now() < until)
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  server_->Shutdown(std::chrono::system_clock::now() +
+                    std::chrono::milliseconds(std::max<int64_t>(0, absl::ToInt64Milliseconds(until - absl::Now()))));
   int saved = 0;
   if (!config_.state_dir().empty()) {
     std::error_code ec;

@@ -48,3 +48,11 @@ set_tests_properties(python_client_test PROPERTIES TIMEOUT 300)
 # make demo with the shipped models (deploy/models): server, synthetic clip, both streams.
 add_test(NAME demo_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/demo_test.sh" "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}")
 set_tests_properties(demo_test PROPERTIES TIMEOUT 300)
+
+# Clang's thread-safety analysis over core/serving and server/ (ABSL_GUARDED_BY and friends): the
+# project builds with GCC, which has no such analysis, so this compiles those units with clang++-14.
+add_test(NAME thread_safety_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_thread_safety.py" "${CMAKE_BINARY_DIR}")
+set_tests_properties(thread_safety_check PROPERTIES TIMEOUT 900)
+
+# Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
+add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)

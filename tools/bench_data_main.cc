@@ -58,7 +58,8 @@ int main(int argc, char** argv) {
     for (int i = 0; i < (*drive)->num_frames(); ++i, ++n) {
       if (!(*drive)->LoadFrame(i).ok()) return 1;
     }
-    std::printf("KITTI reader 1242x375 (image + scan + ground truth + rings): %.1f frames/s on one core\n", n / Since(start));
+    std::printf("KITTI reader 1242x375 (image + scan + ground truth + rings): %.1f frames/s on one core\n",
+                n / Since(start));
   } else {
     std::printf("KITTI reader: skipped (%s)\n", std::string(drive.status().message()).c_str());
   }
@@ -75,7 +76,8 @@ int main(int argc, char** argv) {
       o.height = lo.height;
       o.num_frames = 32;
       o.seed = seed;
-      sources.push_back(std::shared_ptr<const depth::SequenceSource>(depth::SyntheticSequence::Create(o).value().release()));
+      sources.push_back(
+          std::shared_ptr<const depth::SequenceSource>(depth::SyntheticSequence::Create(o).value().release()));
       lengths.push_back(32);
     }
     std::vector<depth::BatchSpec> plan = depth::Stage1Batches(lengths, absl::GetFlag(FLAGS_batch), lo, 0);
@@ -88,8 +90,9 @@ int main(int argc, char** argv) {
       if (!b->has_value()) break;
     }
     const double s = Since(start);
-    std::printf("batch loader stage 1, synthetic %dx%d, batch %d with neighbours, %d worker(s): %.1f samples/s (%d batches)\n",
-                lo.width, lo.height, absl::GetFlag(FLAGS_batch), workers, batches * absl::GetFlag(FLAGS_batch) / s, batches);
+    std::printf(
+        "batch loader stage 1, synthetic %dx%d, batch %d with neighbours, %d worker(s): %.1f samples/s (%d batches)\n",
+        lo.width, lo.height, absl::GetFlag(FLAGS_batch), workers, batches * absl::GetFlag(FLAGS_batch) / s, batches);
   }
   return 0;
 }

@@ -67,9 +67,10 @@ int Render() {
     auto seq = depth::SyntheticSequence::Create(o);
     if (!seq.ok()) return Fail(seq.status());
     const depth::SyntheticSceneSummary& s = (*seq)->summary();
-    std::printf("[%d/%d] %s: %d frames %dx%d, speed %.1f m/s, drift %.2f m over %.0f m, %d static objects, %d moving cars\n",
-                i + 1, count, (*seq)->name().c_str(), o.num_frames, o.width, o.height, s.speed_mps, s.drift_amplitude_m,
-                s.drift_wavelength_m, s.static_objects, s.moving_cars);
+    std::printf(
+        "[%d/%d] %s: %d frames %dx%d, speed %.1f m/s, drift %.2f m over %.0f m, %d static objects, %d moving cars\n",
+        i + 1, count, (*seq)->name().c_str(), o.num_frames, o.width, o.height, s.speed_mps, s.drift_amplitude_m,
+        s.drift_wavelength_m, s.static_objects, s.moving_cars);
     const auto start = std::chrono::steady_clock::now();
     auto path = depth::WriteSyntheticDrive(**seq, out, [&](int done, int total) {
       if (done % 10 == 0 || done == total) {
@@ -82,7 +83,8 @@ int Render() {
     frames_done += o.num_frames;
     std::printf("\n  -> %s\n", path->c_str());
   }
-  std::printf("wrote %d frames in %.1f s (%.1f frames/s)\n", frames_done, render_s, frames_done / std::max(render_s, 1e-9));
+  std::printf("wrote %d frames in %.1f s (%.1f frames/s)\n", frames_done, render_s,
+              frames_done / std::max(render_s, 1e-9));
   return 0;
 }
 
@@ -195,7 +197,8 @@ int Export() {
     if (!f.ok()) return Fail(f.status());
     if (f->depth.empty()) return Fail(absl::FailedPreconditionError(f->id + " has no ground truth"));
     const std::string stem = absl::StrFormat("%010d", i);
-    if (auto s = depth::WriteKittiDepthPng((fs::path(out) / "groundtruth" / (stem + ".png")).string(), f->depth); !s.ok()) {
+    if (auto s = depth::WriteKittiDepthPng((fs::path(out) / "groundtruth" / (stem + ".png")).string(), f->depth);
+        !s.ok()) {
       return Fail(s);
     }
     // Sparse LiDAR ground truth is hard to see: dilate it for the preview only.
@@ -208,7 +211,8 @@ int Export() {
       shown = -shown;
       shown.setTo(0, shown > 1e8);
     }
-    cv::Mat colour = depth::ColorizeDepth(shown), bgr, top(colour.rows, colour.cols, CV_8UC3, cv::Scalar(255, 255, 255));
+    cv::Mat colour = depth::ColorizeDepth(shown), bgr,
+            top(colour.rows, colour.cols, CV_8UC3, cv::Scalar(255, 255, 255));
     cv::cvtColor(f->rgb, bgr, cv::COLOR_RGB2BGR);
     bgr.copyTo(top(cv::Rect(0, 0, bgr.cols, bgr.rows)));
     cv::Mat preview;
@@ -218,7 +222,8 @@ int Export() {
     std::printf("\r  exported %d frames", written);
     std::fflush(stdout);
   }
-  std::printf("\nwrote %d ground-truth PNGs to %s/groundtruth and previews to %s/preview\n", written, out.c_str(), out.c_str());
+  std::printf("\nwrote %d ground-truth PNGs to %s/groundtruth and previews to %s/preview\n", written, out.c_str(),
+              out.c_str());
   return 0;
 }
 

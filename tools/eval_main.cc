@@ -39,7 +39,8 @@ ABSL_FLAG(std::string, frames, "", "Frame range a:b (b exclusive) of every seque
 ABSL_FLAG(std::string, sparse, "", "Sparse pattern for completion models (default: the one they trained with: lines8)");
 ABSL_FLAG(std::string, median_scaling, "auto", "auto (self-supervised only) | on | off | both");
 ABSL_FLAG(std::string, garg_crop, "auto", "auto (KITTI only) | on | off");
-ABSL_FLAG(bool, baselines, true, "Also score the median-depth baseline (and nearest and classical fills for completion)");
+ABSL_FLAG(bool, baselines, true,
+          "Also score the median-depth baseline (and nearest and classical fills for completion)");
 ABSL_FLAG(std::string, out_dir, "", "Write per-frame CSVs, accumulated_rmse.png and previews here");
 ABSL_FLAG(int, preview_every, 10, "Write a preview every N frames (0 = none)");
 ABSL_FLAG(std::string, export_depth, "", "Write predicted depth as KITTI uint16 PNGs under DIR/<label>/");
@@ -76,8 +77,8 @@ void PrintHeader() {
               "rmse_lg", "a1", "a2", "a3", "ARTE", "ARTE_lit", "frames");
 }
 
-void PrintRow(const std::string& label, const std::string& which, const depth::DepthMetrics& m, const depth::ArtePair* arte,
-              size_t frames) {
+void PrintRow(const std::string& label, const std::string& which, const depth::DepthMetrics& m,
+              const depth::ArtePair* arte, size_t frames) {
   std::printf("%-36s %-9s %7.4f %7.4f %7.3f %7.4f %6.3f %6.3f %6.3f %7s %9s %6zu\n", label.c_str(), which.c_str(),
               m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3,
               arte ? absl::StrFormat("%.4f", arte->arte).c_str() : "-",
@@ -87,7 +88,8 @@ void PrintRow(const std::string& label, const std::string& which, const depth::D
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("depth_eval --checkpoints=A[,B..] (--kitti_drive=DIR | --synthetic_seeds=S,..) [--out_dir=DIR]");
+  absl::SetProgramUsageMessage(
+      "depth_eval --checkpoints=A[,B..] (--kitti_drive=DIR | --synthetic_seeds=S,..) [--out_dir=DIR]");
   absl::ParseCommandLine(argc, argv);
   depth::ConfigureTorchThreads(absl::GetFlag(FLAGS_threads));
   torch::Device device(torch::kCPU);
@@ -105,9 +107,11 @@ int main(int argc, char** argv) {
     tests.push_back({std::shared_ptr<const depth::SequenceSource>(std::move(drive).value()), true});
   }
   std::vector<std::string> seed_list;
-  if (!absl::GetFlag(FLAGS_synthetic_seeds).empty()) seed_list = absl::StrSplit(absl::GetFlag(FLAGS_synthetic_seeds), ',');
+  if (!absl::GetFlag(FLAGS_synthetic_seeds).empty())
+    seed_list = absl::StrSplit(absl::GetFlag(FLAGS_synthetic_seeds), ',');
   std::vector<std::pair<int, int>> pending_synthetic;  // created once the model resolution is known
-  if (tests.empty() && seed_list.empty()) return Fail(absl::InvalidArgumentError("give --kitti_drive and/or --synthetic_seeds"));
+  if (tests.empty() && seed_list.empty())
+    return Fail(absl::InvalidArgumentError("give --kitti_drive and/or --synthetic_seeds"));
 
   // Models.
   std::vector<std::string> paths = absl::StrSplit(absl::GetFlag(FLAGS_checkpoints), ',', absl::SkipEmpty());
@@ -197,10 +201,14 @@ int main(int argc, char** argv) {
     for (Model& m : models) {
       std::vector<bool> scalings;
       const bool self_sup = m.setting == depth::v1::SELF_SUPERVISED;
-      if (ms == "both") scalings = {true, false};
-      else if (ms == "on") scalings = {true};
-      else if (ms == "off") scalings = {false};
-      else scalings = {self_sup};
+      if (ms == "both")
+        scalings = {true, false};
+      else if (ms == "on")
+        scalings = {true};
+      else if (ms == "off")
+        scalings = {false};
+      else
+        scalings = {self_sup};
       if (m.baseline) scalings = {false};  // the median baseline is already at ground-truth scale
       for (bool scaling : scalings) {
         depth::EvalOptions eo = base;
@@ -208,23 +216,26 @@ int main(int argc, char** argv) {
         const std::string gc = absl::GetFlag(FLAGS_garg_crop);
         eo.metrics.garg_crop = gc == "on" || (gc == "auto" && test.kitti);
         if (m.setting == depth::v1::COMPLETION) eo.sparse = *pattern;
-        const std::string label = m.label + (scalings.size() > 1 || scaling ? (scaling ? " (median)" : " (no scaling)") : "");
+        const std::string label =
+            m.label + (scalings.size() > 1 || scaling ? (scaling ? " (median)" : " (no scaling)") : "");
         std::ofstream csv;
         if (!out_dir.empty()) {
           std::string file = label;
           for (char& c : file)
             if (!std::isalnum(static_cast<unsigned char>(c))) c = '_';
           csv.open(fs::path(out_dir) / (test.source->name() + "__" + file + ".csv"));
-          csv << "frame,index,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3,scale,arte,arte_literal,accumulated_rmse,held_out_rmse,seconds\n";
+          csv << "frame,index,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3,scale,arte,arte_literal,accumulated_rmse,held_out_"
+                 "rmse,seconds\n";
         }
         int frame_count = 0;
         auto report = depth::EvaluateSequence(
-            *m.predictor, *test.source, eo, [&](const depth::FrameResult& r, const depth::Frame& native, const cv::Mat& pred) {
+            *m.predictor, *test.source, eo,
+            [&](const depth::FrameResult& r, const depth::Frame& native, const cv::Mat& pred) {
               ++frame_count;
               if (csv.is_open()) {
-                csv << absl::StrFormat("%s,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f,%.4f,%s,%s,%.4f,%s,%.4f\n", r.id, r.index,
-                                       r.metrics.abs_rel, r.metrics.sq_rel, r.metrics.rmse, r.metrics.rmse_log, r.metrics.a1,
-                                       r.metrics.a2, r.metrics.a3, r.metrics.scale,
+                csv << absl::StrFormat("%s,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f,%.4f,%s,%s,%.4f,%s,%.4f\n", r.id,
+                                       r.index, r.metrics.abs_rel, r.metrics.sq_rel, r.metrics.rmse, r.metrics.rmse_log,
+                                       r.metrics.a1, r.metrics.a2, r.metrics.a3, r.metrics.scale,
                                        r.arte ? absl::StrFormat("%.5f", r.arte->arte) : "",
                                        r.arte ? absl::StrFormat("%.4f", r.arte->literal) : "", r.accumulated_rmse,
                                        r.held_out ? absl::StrFormat("%.4f", r.held_out->rmse) : "", r.seconds);
@@ -239,7 +250,8 @@ int main(int argc, char** argv) {
               const int every = absl::GetFlag(FLAGS_preview_every);
               if (!out_dir.empty() && every > 0 && r.index % every == 0 && !m.baseline) {
                 cv::Mat shown = scaling ? cv::Mat(pred * r.metrics.scale) : pred;
-                cv::Mat bgr, colour = depth::ColorizeDepth(shown), top(colour.rows, colour.cols, CV_8UC3, cv::Scalar::all(255));
+                cv::Mat bgr, colour = depth::ColorizeDepth(shown),
+                             top(colour.rows, colour.cols, CV_8UC3, cv::Scalar::all(255));
                 cv::cvtColor(native.rgb, bgr, cv::COLOR_RGB2BGR);
                 bgr.copyTo(top(cv::Rect(0, 0, bgr.cols, bgr.rows)));
                 cv::Mat preview;
@@ -247,8 +259,10 @@ int main(int argc, char** argv) {
                 std::string file = m.label;
                 for (char& c : file)
                   if (!std::isalnum(static_cast<unsigned char>(c))) c = '_';
-                cv::imwrite((fs::path(out_dir) / "previews" / (test.source->name() + "__" + file + "__" + stem + ".png")).string(),
-                            preview);
+                cv::imwrite(
+                    (fs::path(out_dir) / "previews" / (test.source->name() + "__" + file + "__" + stem + ".png"))
+                        .string(),
+                    preview);
               }
               std::fprintf(stderr, "\r  %s: frame %d", label.c_str(), frame_count);
             });

@@ -49,9 +49,12 @@ void PrintRow(const char* name, int64_t params, int64_t macs) {
 int ExportServing(const std::string& in, const std::string& out) {
   const std::string p = absl::GetFlag(FLAGS_precision);
   depth::CheckpointWriteOptions options;
-  if (p == "float32") options.precision = depth::StoragePrecision::kFloat32;
-  else if (p == "float16") options.precision = depth::StoragePrecision::kFloat16;
-  else if (p == "int8") options.precision = depth::StoragePrecision::kInt8;
+  if (p == "float32")
+    options.precision = depth::StoragePrecision::kFloat32;
+  else if (p == "float16")
+    options.precision = depth::StoragePrecision::kFloat16;
+  else if (p == "int8")
+    options.precision = depth::StoragePrecision::kInt8;
   else {
     std::fprintf(stderr, "depth_model_info: --precision '%s' (expected float32, float16 or int8)\n", p.c_str());
     return 2;
@@ -93,8 +96,8 @@ int Run() {
     }
     config = header->model();
     source = path;
-    std::printf("checkpoint %s: model version '%s', written by %s, step %lld, stage %d, data '%s' (%s)\n",
-                path.c_str(), header->training().model_version().c_str(), header->training().software_version().c_str(),
+    std::printf("checkpoint %s: model version '%s', written by %s, step %lld, stage %d, data '%s' (%s)\n", path.c_str(),
+                header->training().model_version().c_str(), header->training().software_version().c_str(),
                 static_cast<long long>(header->training().step()), header->training().stage(),
                 header->training().dataset().c_str(), header->training().data_licence().c_str());
   } else {
@@ -144,8 +147,9 @@ int Run() {
   PrintRow("encoder (ResNet-18)", depth::CountParameters(*net->encoder()), net->encoder()->Macs(h, w));
   if (net->recurrent()) {
     char name[64];
-    std::snprintf(name, sizeof(name), "ConvLSTM %dch %dx%d %s", config.lstm_hidden_channels(), config.lstm_kernel_size(),
-                  config.lstm_kernel_size(), depth::ActivationName(config.lstm_activation()).c_str());
+    std::snprintf(name, sizeof(name), "ConvLSTM %dch %dx%d %s", config.lstm_hidden_channels(),
+                  config.lstm_kernel_size(), config.lstm_kernel_size(),
+                  depth::ActivationName(config.lstm_activation()).c_str());
     PrintRow(name, depth::CountParameters(*net->lstm()), net->lstm()->Macs(h / 32, w / 32));
     PrintRow("learned initial state", net->initial_hidden().numel() + net->initial_cell().numel(), -1);
   }

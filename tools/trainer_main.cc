@@ -49,7 +49,8 @@ int main(int argc, char** argv) {
   if (absl::GetFlag(FLAGS_batch_size) > 0) config.set_batch_size(absl::GetFlag(FLAGS_batch_size));
   if (absl::GetFlag(FLAGS_stage1_epochs) >= 0) config.set_stage1_epochs(absl::GetFlag(FLAGS_stage1_epochs));
   if (absl::GetFlag(FLAGS_stage2_epochs) >= 0) config.set_stage2_epochs(absl::GetFlag(FLAGS_stage2_epochs));
-  if (absl::GetFlag(FLAGS_max_steps_per_epoch) >= 0) config.set_max_steps_per_epoch(absl::GetFlag(FLAGS_max_steps_per_epoch));
+  if (absl::GetFlag(FLAGS_max_steps_per_epoch) >= 0)
+    config.set_max_steps_per_epoch(absl::GetFlag(FLAGS_max_steps_per_epoch));
   if (absl::GetFlag(FLAGS_learning_rate) > 0) config.set_learning_rate(absl::GetFlag(FLAGS_learning_rate));
   config = depth::WithDefaults(config);
   if (absl::Status s = depth::ValidateTrainingConfig(config); !s.ok()) {
@@ -74,7 +75,8 @@ int main(int argc, char** argv) {
                  static_cast<long long>((*trainer)->step()), (*trainer)->position().stage, (*trainer)->position().epoch,
                  (*trainer)->position().batch);
   }
-  std::fprintf(stderr, "training %s at %dx%d on %s (%d threads, %d loader workers): %zu training sequences, %zu validation; "
+  std::fprintf(stderr,
+               "training %s at %dx%d on %s (%d threads, %d loader workers): %zu training sequences, %zu validation; "
                "%lld steps planned\n",
                config.model_version().c_str(), config.model().input_width(), config.model().input_height(),
                config.device().c_str(), threads, config.workers(), train->size(), validation->size(),

@@ -22,8 +22,8 @@ std::vector<BatchSpec> Stage1Batches(const std::vector<int>& lengths, int batch_
   for (size_t i = 0; i + static_cast<size_t>(batch_size) <= refs.size(); i += static_cast<size_t>(batch_size)) {
     BatchSpec spec;
     for (size_t j = i; j < i + static_cast<size_t>(batch_size); ++j) {
-      const uint64_t s = MixSeed(options.seed, 10 + static_cast<uint64_t>(epoch), static_cast<uint64_t>(refs[j].sequence),
-                                 static_cast<uint64_t>(refs[j].frame));
+      const uint64_t s = MixSeed(options.seed, 10 + static_cast<uint64_t>(epoch),
+                                 static_cast<uint64_t>(refs[j].sequence), static_cast<uint64_t>(refs[j].frame));
       spec.items.push_back({refs[j], DrawAugmentParams(options.augment, s), MixSeed(s, 1)});
     }
     batches.push_back(std::move(spec));
@@ -36,9 +36,9 @@ std::vector<BatchSpec> Stage2Batches(const Stage2Epoch& plan, const LoaderOption
   for (const std::vector<SubSequence>& group : plan.groups) {
     std::vector<AugmentParams> params;
     for (const SubSequence& sub : group) {
-      params.push_back(DrawAugmentParams(options.augment,
-                                         MixSeed(options.seed, 20 + static_cast<uint64_t>(epoch),
-                                                 static_cast<uint64_t>(sub.sequence), static_cast<uint64_t>(sub.start))));
+      params.push_back(DrawAugmentParams(
+          options.augment, MixSeed(options.seed, 20 + static_cast<uint64_t>(epoch), static_cast<uint64_t>(sub.sequence),
+                                   static_cast<uint64_t>(sub.start))));
     }
     const int length = group.front().length;
     for (int step = 0; step < length; ++step) {
@@ -48,8 +48,8 @@ std::vector<BatchSpec> Stage2Batches(const Stage2Epoch& plan, const LoaderOption
       for (size_t b = 0; b < group.size(); ++b) {
         const FrameRef ref{group[b].sequence, group[b].start + step};
         spec.items.push_back({ref, params[b],
-                              MixSeed(options.seed, 30 + static_cast<uint64_t>(epoch), static_cast<uint64_t>(ref.sequence),
-                                      static_cast<uint64_t>(ref.frame))});
+                              MixSeed(options.seed, 30 + static_cast<uint64_t>(epoch),
+                                      static_cast<uint64_t>(ref.sequence), static_cast<uint64_t>(ref.frame))});
       }
       batches.push_back(std::move(spec));
     }
@@ -67,7 +67,8 @@ absl::StatusOr<std::unique_ptr<BatchLoader>> BatchLoader::Start(Sources sources,
     if (spec.items.empty()) return absl::InvalidArgumentError("empty batch in the plan");
     for (const BatchItem& item : spec.items) {
       if (item.ref.sequence < 0 || item.ref.sequence >= static_cast<int>(sources.size())) {
-        return absl::InvalidArgumentError(absl::StrCat("plan refers to sequence ", item.ref.sequence, " of ", sources.size()));
+        return absl::InvalidArgumentError(
+            absl::StrCat("plan refers to sequence ", item.ref.sequence, " of ", sources.size()));
       }
     }
   }
@@ -75,7 +76,8 @@ absl::StatusOr<std::unique_ptr<BatchLoader>> BatchLoader::Start(Sources sources,
   loader->sources_ = std::move(sources);
   loader->plan_ = std::move(plan);
   loader->options_ = options;
-  for (int i = 0; i < std::max(1, options.workers); ++i) loader->workers_.emplace_back([l = loader.get()] { l->Work(); });
+  for (int i = 0; i < std::max(1, options.workers); ++i)
+    loader->workers_.emplace_back([l = loader.get()] { l->Work(); });
   return loader;
 }
 
@@ -95,7 +97,8 @@ void BatchLoader::Work() {
     {
       std::unique_lock<std::mutex> lock(mutex_);
       space_.wait(lock, [&] {
-        return stopping_ || next_to_build_ >= size() || next_to_build_ < next_to_return_ + std::max(1, options_.prefetch_batches);
+        return stopping_ || next_to_build_ >= size() ||
+               next_to_build_ < next_to_return_ + std::max(1, options_.prefetch_batches);
       });
       if (stopping_ || next_to_build_ >= size()) return;
       index = next_to_build_++;
@@ -161,8 +164,8 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
     const SequenceSource& source = *sources_[static_cast<size_t>(item.ref.sequence)];
     if (item.ref.frame < 0 || item.ref.frame >= source.num_frames() ||
         (options_.neighbours && (item.ref.frame < 1 || item.ref.frame + 1 >= source.num_frames()))) {
-      return absl::OutOfRangeError(absl::StrCat("frame ", item.ref.frame, " of ", source.name(),
-                                                " has no room for the requested neighbours"));
+      return absl::OutOfRangeError(
+          absl::StrCat("frame ", item.ref.frame, " of ", source.name(), " has no room for the requested neighbours"));
     }
     DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> centre, LoadResized(item.ref));
     Frame f = item.augment.flip ? FlipFrame(*centre) : *centre;
@@ -176,7 +179,8 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
     }
     if (options_.neighbours) {
       for (int offset : {-1, 1}) {
-        DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> n, LoadResized({item.ref.sequence, item.ref.frame + offset}));
+        DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> n,
+                               LoadResized({item.ref.sequence, item.ref.frame + offset}));
         const Frame nf = item.augment.flip ? FlipFrame(*n) : *n;
         image_pair(nf, item.augment, offset < 0 ? &prev : &next, offset < 0 ? &prev_t : &next_t);
         if (centre->camera_to_world && n->camera_to_world) {

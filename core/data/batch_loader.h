@@ -24,14 +24,14 @@
 namespace depth {
 
 struct LoaderOptions {
-  int width = 320, height = 96;           // network resolution
-  bool neighbours = true;                 // also load t-1 and t+1 (self-supervised losses)
-  std::optional<SparsePattern> sparse;    // sparse input (completion setting)
+  int width = 320, height = 96;         // network resolution
+  bool neighbours = true;               // also load t-1 and t+1 (self-supervised losses)
+  std::optional<SparsePattern> sparse;  // sparse input (completion setting)
   AugmentOptions augment;
   uint64_t seed = 0;
   int workers = 2;
-  int prefetch_batches = 4;               // ready batches kept ahead of the consumer
-  int cache_frames = 96;                  // resized frames shared between batches (stage 2 reuses them)
+  int prefetch_batches = 4;  // ready batches kept ahead of the consumer
+  int cache_frames = 96;     // resized frames shared between batches (stage 2 reuses them)
 };
 
 struct BatchItem {
@@ -47,14 +47,14 @@ struct BatchSpec {
 };
 
 struct Batch {
-  torch::Tensor image;         // [B, 3, H, W] network input (augmented)
-  torch::Tensor target;        // [B, 3, H, W] the same frame without colour jitter, for the losses
-  torch::Tensor prev, next;    // [B, 3, H, W] neighbours as network input (augmented), when loaded
+  torch::Tensor image;                     // [B, 3, H, W] network input (augmented)
+  torch::Tensor target;                    // [B, 3, H, W] the same frame without colour jitter, for the losses
+  torch::Tensor prev, next;                // [B, 3, H, W] neighbours as network input (augmented), when loaded
   torch::Tensor prev_target, next_target;  // neighbours for the losses
-  torch::Tensor depth;         // [B, 1, H, W] ground truth, metres, 0 = missing
-  torch::Tensor sparse;        // [B, 1, H, W] sparse input, when configured
-  torch::Tensor moving;        // [B, 1, H, W] 1 on independently moving objects (synthetic only)
-  torch::Tensor K;             // [B, 4, 4] intrinsics at the network resolution
+  torch::Tensor depth;                     // [B, 1, H, W] ground truth, metres, 0 = missing
+  torch::Tensor sparse;                    // [B, 1, H, W] sparse input, when configured
+  torch::Tensor moving;                    // [B, 1, H, W] 1 on independently moving objects (synthetic only)
+  torch::Tensor K;                         // [B, 4, 4] intrinsics at the network resolution
   // [B, 4, 4] known target-to-neighbour camera motions (target camera coordinates -> neighbour's),
   // mirrored for flipped samples; undefined unless every frame of the batch has a pose.
   torch::Tensor target_to_prev, target_to_next;

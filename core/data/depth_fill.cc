@@ -21,7 +21,8 @@ cv::Mat NearestFill(const cv::Mat& sparse) {
     for (int x = 0; x < sparse.cols; ++x)
       if (float d = sparse.at<float>(y, x); d > 0) value_of_label[static_cast<size_t>(labels.at<int>(y, x))] = d;
   for (int y = 0; y < sparse.rows; ++y)
-    for (int x = 0; x < sparse.cols; ++x) out.at<float>(y, x) = value_of_label[static_cast<size_t>(labels.at<int>(y, x))];
+    for (int x = 0; x < sparse.cols; ++x)
+      out.at<float>(y, x) = value_of_label[static_cast<size_t>(labels.at<int>(y, x))];
   return out;
 }
 

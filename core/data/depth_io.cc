@@ -74,8 +74,10 @@ cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options) {
   }
   const double scale = std::clamp(h / 400.0, 0.3, 1.0);
   if (options.relative) {
-    cv::putText(bar, "near", {bar_w / 3 + 3, 14}, cv::FONT_HERSHEY_SIMPLEX, 0.8 * scale, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
-    cv::putText(bar, "far", {bar_w / 3 + 3, h - 4}, cv::FONT_HERSHEY_SIMPLEX, 0.8 * scale, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
+    cv::putText(bar, "near", {bar_w / 3 + 3, 14}, cv::FONT_HERSHEY_SIMPLEX, 0.8 * scale, cv::Scalar(0, 0, 0), 1,
+                cv::LINE_AA);
+    cv::putText(bar, "far", {bar_w / 3 + 3, h - 4}, cv::FONT_HERSHEY_SIMPLEX, 0.8 * scale, cv::Scalar(0, 0, 0), 1,
+                cv::LINE_AA);
     cv::Mat out;
     cv::hconcat(colour, bar, out);
     return out;

@@ -20,7 +20,7 @@ absl::StatusOr<cv::Mat> ReadKittiDepthPng(const std::string& path);
 struct ColorizeOptions {
   float min_depth = 2.0f, max_depth = 80.0f;  // colour range, metres (log scale between)
   bool colour_bar = true;                     // append a labelled bar on the right
-  bool relative = false;  // depth known only up to scale: the bar says "near" and "far", not metres
+  bool relative = false;                      // depth known only up to scale: the bar says "near" and "far", not metres
 };
 // CV_32FC1 metres -> CV_8UC3 BGR preview: magma on log depth (near = bright), invalid = black.
 cv::Mat ColorizeDepth(const cv::Mat& depth_m, const ColorizeOptions& options = {});

@@ -50,7 +50,8 @@ Frame ResizeFrame(const Frame& frame, int width, int height) {
       out.depth = RasterizePoints(frame.lidar, frame.camera, width, height);
     }
   }
-  const float sx = static_cast<float>(width) / frame.camera.width, sy = static_cast<float>(height) / frame.camera.height;
+  const float sx = static_cast<float>(width) / frame.camera.width,
+              sy = static_cast<float>(height) / frame.camera.height;
   for (ProjectedPoint& p : out.lidar) {
     p.u *= sx;
     p.v *= sy;

@@ -38,13 +38,13 @@ struct ProjectedPoint {
 };
 
 struct Frame {
-  std::string id;              // "<sequence>/<index>", unique within a data set
-  int index = 0;               // position in its sequence
+  std::string id;  // "<sequence>/<index>", unique within a data set
+  int index = 0;   // position in its sequence
   double timestamp_s = 0;
-  cv::Mat rgb;                 // CV_8UC3, RGB order
-  cv::Mat depth;               // CV_32FC1 ground truth in metres, 0 = missing; may be empty
-  bool dense_depth = false;    // true for rendered (synthetic) ground truth
-  cv::Mat moving_mask;         // CV_8UC1, 255 on independently moving objects (synthetic only)
+  cv::Mat rgb;                        // CV_8UC3, RGB order
+  cv::Mat depth;                      // CV_32FC1 ground truth in metres, 0 = missing; may be empty
+  bool dense_depth = false;           // true for rendered (synthetic) ground truth
+  cv::Mat moving_mask;                // CV_8UC1, 255 on independently moving objects (synthetic only)
   std::vector<ProjectedPoint> lidar;  // points in front of the camera, inside the image
   CameraIntrinsics camera;
   std::optional<cv::Matx44d> camera_to_world;  // when the source knows the trajectory

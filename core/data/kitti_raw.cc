@@ -347,8 +347,8 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
   drive->options_ = options;
   const fs::path date_dir = fs::absolute(dir).lexically_normal().parent_path();
   DEPTH_ASSIGN_OR_RETURN(drive->calib_, ReadKittiCalibration((date_dir / "calib_cam_to_cam.txt").string(),
-                                                            (date_dir / "calib_velo_to_cam.txt").string(),
-                                                            (date_dir / "calib_imu_to_velo.txt").string()));
+                                                             (date_dir / "calib_velo_to_cam.txt").string(),
+                                                             (date_dir / "calib_imu_to_velo.txt").string()));
   drive->has_lidar_ = options.load_lidar && fs::is_directory(dir / "velodyne_points" / "data");
   drive->has_dense_depth_ = fs::is_directory(dir / "dense_depth" / "data");
 
@@ -358,8 +358,8 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
     std::vector<std::string> found = SortedStems(image_dir, extension);
     if (found.empty()) continue;
     if (!stems.empty()) {
-      return absl::InvalidArgumentError(absl::StrCat(image_dir.string(), " mixes ", drive->image_extension_, " and ",
-                                                     extension, " images"));
+      return absl::InvalidArgumentError(
+          absl::StrCat(image_dir.string(), " mixes ", drive->image_extension_, " and ", extension, " images"));
     }
     stems = std::move(found);
     drive->image_extension_ = extension;
@@ -390,8 +390,9 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
   }
   const bool use_oxts = !fs::exists(dir / "poses.txt") && fs::is_directory(dir / "oxts" / "data");
   if (use_oxts && !drive->calib_.imu_to_velo) {
-    const std::string problem = absl::StrCat(drive_dir, " has oxts/ but ", (date_dir / "calib_imu_to_velo.txt").string(),
-                                             " is missing: the camera cannot be placed on the IMU trajectory");
+    const std::string problem =
+        absl::StrCat(drive_dir, " has oxts/ but ", (date_dir / "calib_imu_to_velo.txt").string(),
+                     " is missing: the camera cannot be placed on the IMU trajectory");
     if (!options.skip_invalid_frames) return absl::NotFoundError(problem);
     std::cerr << "warning: " << problem << "; frames have no poses\n";
   }
@@ -403,15 +404,21 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
       const fs::path scan = dir / "velodyne_points" / "data" / (stems[i] + ".bin");
       std::error_code ec;
       const auto size = fs::file_size(scan, ec);
-      if (ec) problem = absl::StrCat("missing Velodyne scan ", scan.string());
-      else if (size == 0) problem = absl::StrCat("Velodyne scan ", scan.string(), " is empty");
-      else if (size % sizeof(LidarPoint) != 0) problem = absl::StrCat("Velodyne scan ", scan.string(), " has ", size, " bytes, not a whole number of 16-byte records");
+      if (ec)
+        problem = absl::StrCat("missing Velodyne scan ", scan.string());
+      else if (size == 0)
+        problem = absl::StrCat("Velodyne scan ", scan.string(), " is empty");
+      else if (size % sizeof(LidarPoint) != 0)
+        problem = absl::StrCat("Velodyne scan ", scan.string(), " has ", size,
+                               " bytes, not a whole number of 16-byte records");
     }
     std::optional<OxtsRecord> oxts;
     if (use_oxts && drive->calib_.imu_to_velo && problem.empty()) {
       absl::StatusOr<OxtsRecord> record = ReadOxtsRecord((dir / "oxts" / "data" / (stems[i] + ".txt")).string());
-      if (record.ok()) oxts = *record;
-      else problem = std::string(record.status().message());
+      if (record.ok())
+        oxts = *record;
+      else
+        problem = std::string(record.status().message());
     }
     if (drive->has_dense_depth_ && !fs::exists(dir / "dense_depth" / "data" / (stems[i] + ".png"))) {
       problem = absl::StrCat("missing dense depth ", (dir / "dense_depth" / "data" / (stems[i] + ".png")).string());

@@ -23,11 +23,11 @@ struct LidarPoint {
 };
 
 struct KittiCalibration {
-  cv::Matx34d p_rect_02;    // rectified projection of the left colour camera
-  cv::Matx33d r_rect_00;    // rectifying rotation of the reference camera
-  cv::Matx44d velo_to_cam;  // Velodyne -> reference camera
+  cv::Matx34d p_rect_02;                   // rectified projection of the left colour camera
+  cv::Matx33d r_rect_00;                   // rectifying rotation of the reference camera
+  cv::Matx44d velo_to_cam;                 // Velodyne -> reference camera
   std::optional<cv::Matx44d> imu_to_velo;  // GPS/IMU -> Velodyne, from calib_imu_to_velo.txt when present
-  int width = 0, height = 0;  // S_rect_02 (rectified image size), 0 when absent
+  int width = 0, height = 0;               // S_rect_02 (rectified image size), 0 when absent
 
   // P_rect_02 * R_rect_00 * velo_to_cam: Velodyne point -> homogeneous pixel.
   cv::Matx34d VeloToImage() const;
@@ -134,9 +134,9 @@ class KittiDrive final : public SequenceSource {
   std::string drive_dir_, name_;
   KittiDriveOptions options_;
   KittiCalibration calib_;
-  std::vector<std::string> stems_;  // file names without extension, in temporal order
-  std::string image_extension_;     // ".png", ".jpg" or ".jpeg"
-  std::vector<double> timestamps_;  // seconds from the first frame
+  std::vector<std::string> stems_;                 // file names without extension, in temporal order
+  std::string image_extension_;                    // ".png", ".jpg" or ".jpeg"
+  std::vector<double> timestamps_;                 // seconds from the first frame
   std::vector<std::optional<cv::Matx44d>> poses_;  // camera-to-world, from poses.txt or oxts/ when present
   bool has_lidar_ = false, has_dense_depth_ = false;
 };

@@ -41,8 +41,8 @@ absl::StatusOr<Stage2Epoch> PlanStage2Epoch(const std::vector<int>& lengths, con
     SplitMix64 g{MixSeed(seed, 2, static_cast<uint64_t>(epoch), s)};
     const int offset = static_cast<int>(g.Below(static_cast<uint64_t>(spare) + 1));
     for (int k = 0; k < count; ++k) {
-      all.push_back({static_cast<int>(s), FirstUsableFrame(options.neighbours) + offset + k * options.length,
-                     options.length});
+      all.push_back(
+          {static_cast<int>(s), FirstUsableFrame(options.neighbours) + offset + k * options.length, options.length});
     }
   }
   if (all.size() < static_cast<size_t>(options.batch_size)) {
@@ -53,7 +53,8 @@ absl::StatusOr<Stage2Epoch> PlanStage2Epoch(const std::vector<int>& lengths, con
   Shuffle(&all, MixSeed(seed, 3, static_cast<uint64_t>(epoch)));
   Stage2Epoch plan;
   const size_t b = static_cast<size_t>(options.batch_size);
-  for (size_t i = 0; i + b <= all.size(); i += b) plan.groups.emplace_back(all.begin() + static_cast<long>(i), all.begin() + static_cast<long>(i + b));
+  for (size_t i = 0; i + b <= all.size(); i += b)
+    plan.groups.emplace_back(all.begin() + static_cast<long>(i), all.begin() + static_cast<long>(i + b));
   plan.dropped_subsequences = static_cast<int>(all.size() % b);
   return plan;
 }

@@ -27,13 +27,13 @@ std::vector<FrameRef> Stage1Epoch(const std::vector<int>& sequence_lengths, bool
 
 struct SubSequence {
   int sequence = 0;
-  int start = 0;   // first frame
+  int start = 0;  // first frame
   int length = 0;
 };
 
 struct Stage2Options {
-  int length = 30;       // L
-  int batch_size = 4;    // B lanes
+  int length = 30;     // L
+  int batch_size = 4;  // B lanes
   bool neighbours = true;
 };
 

@@ -25,7 +25,8 @@ absl::StatusOr<std::vector<std::string>> ListImageFiles(const std::string& dir) 
   return files;
 }
 
-absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string& path, const VideoSourceOptions& options) {
+absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string& path,
+                                                               const VideoSourceOptions& options) {
   std::unique_ptr<VideoSource> source(new VideoSource());
   source->name_ = fs::path(path).filename().string();
   auto keep = [&](const cv::Mat& bgr) {
@@ -46,7 +47,8 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
       cv::Mat bgr = cv::imread(f, cv::IMREAD_COLOR);
       if (bgr.empty()) return absl::DataLossError(absl::StrCat("cannot decode image ", f));
       if (!source->frames_.empty() && options.resize_width == 0 && bgr.size() != source->frames_[0].size()) {
-        return absl::InvalidArgumentError(absl::StrCat("image ", f, " is ", bgr.cols, "x", bgr.rows, ", unlike the first"));
+        return absl::InvalidArgumentError(
+            absl::StrCat("image ", f, " is ", bgr.cols, "x", bgr.rows, ", unlike the first"));
       }
       keep(bgr);
     }

@@ -26,7 +26,8 @@ struct VideoSourceOptions {
 // Decodes the whole clip into memory at open (training re-reads frames in random order).
 class VideoSource final : public SequenceSource {
  public:
-  static absl::StatusOr<std::unique_ptr<VideoSource>> Open(const std::string& path, const VideoSourceOptions& options = {});
+  static absl::StatusOr<std::unique_ptr<VideoSource>> Open(const std::string& path,
+                                                           const VideoSourceOptions& options = {});
   const std::string& name() const override { return name_; }
   int num_frames() const override { return static_cast<int>(frames_.size()); }
   absl::StatusOr<Frame> LoadFrame(int index) const override;
@@ -42,7 +43,7 @@ class VideoSource final : public SequenceSource {
 class FrameRangeSource final : public SequenceSource {
  public:
   static absl::StatusOr<std::unique_ptr<FrameRangeSource>> Create(std::shared_ptr<const SequenceSource> base, int first,
-                                                                 int last);
+                                                                  int last);
   const std::string& name() const override { return name_; }
   int num_frames() const override { return last_ - first_; }
   absl::StatusOr<Frame> LoadFrame(int index) const override;

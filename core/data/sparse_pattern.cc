@@ -42,10 +42,14 @@ absl::StatusOr<SparsePattern> SparsePattern::Parse(const std::string& text) {
 
 std::string SparsePattern::ToString() const {
   switch (kind) {
-    case Kind::kRandom: return absl::StrCat("rand", count);
-    case Kind::kLines: return absl::StrCat("lines", count);
-    case Kind::kFull: return "full";
-    case Kind::kMix: return "mix";
+    case Kind::kRandom:
+      return absl::StrCat("rand", count);
+    case Kind::kLines:
+      return absl::StrCat("lines", count);
+    case Kind::kFull:
+      return "full";
+    case Kind::kMix:
+      return "mix";
   }
   return "?";
 }
@@ -62,7 +66,8 @@ absl::StatusOr<cv::Mat> MakeSparseDepth(const Frame& frame, const SparsePattern&
         drawn.count = kLines[std::uniform_int_distribution<int>(0, 4)(rng)];
       } else {
         drawn.kind = SparsePattern::Kind::kRandom;
-        drawn.count = static_cast<int>(std::lround(std::exp(std::uniform_real_distribution<double>(std::log(100.0), std::log(2000.0))(rng))));
+        drawn.count = static_cast<int>(
+            std::lround(std::exp(std::uniform_real_distribution<double>(std::log(100.0), std::log(2000.0))(rng))));
       }
       return MakeSparseDepth(frame, drawn, seed);
     }

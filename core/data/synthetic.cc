@@ -41,7 +41,8 @@ struct M3 {  // row-major rotation
 inline M3 operator*(const M3& a, const M3& b) {
   M3 r;
   for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) r.m[i * 3 + j] = a.m[i * 3] * b.m[j] + a.m[i * 3 + 1] * b.m[3 + j] + a.m[i * 3 + 2] * b.m[6 + j];
+    for (int j = 0; j < 3; ++j)
+      r.m[i * 3 + j] = a.m[i * 3] * b.m[j] + a.m[i * 3 + 1] * b.m[3 + j] + a.m[i * 3 + 2] * b.m[6 + j];
   return r;
 }
 
@@ -54,7 +55,9 @@ inline uint32_t Hash(int32_t x, int32_t y, uint32_t seed) {
   h ^= h >> 16;
   return h;
 }
-inline float Hash01(int32_t x, int32_t y, uint32_t seed) { return static_cast<float>(Hash(x, y, seed) & 0xFFFFFF) * (1.0f / 16777216.0f); }
+inline float Hash01(int32_t x, int32_t y, uint32_t seed) {
+  return static_cast<float>(Hash(x, y, seed) & 0xFFFFFF) * (1.0f / 16777216.0f);
+}
 
 // Smooth value noise in [0, 1) with unit lattice spacing.
 float ValueNoise(float x, float y, uint32_t seed) {
@@ -96,18 +99,18 @@ enum class Shape : uint8_t { kBox, kCylinder, kSphere };
 struct Object {
   Shape shape = Shape::kBox;
   Material material = Material::kBuilding;
-  V3 lo, hi;          // world AABB at time 0 (moving objects translate along z)
+  V3 lo, hi;  // world AABB at time 0 (moving objects translate along z)
   V3 colour;
   uint32_t seed = 0;
-  float speed = 0;    // m/s along +z; non-zero for moving cars
+  float speed = 0;                         // m/s along +z; non-zero for moving cars
   float window_bay = 0, window_floor = 0;  // buildings
 };
 
 constexpr float kCameraHeight = 1.65f;
-constexpr float kMaxDepth = 200.0f;    // dense ground truth beyond this is invalid (0)
-constexpr float kLidarRange = 120.0f;  // HDL-64E
-constexpr float kRoadHalfWidth = 5.0f; // two 3.5 m lanes plus 1.5 m parking strips
-constexpr float kLaneX = 1.75f;        // the camera's lane (right-hand traffic)
+constexpr float kMaxDepth = 200.0f;     // dense ground truth beyond this is invalid (0)
+constexpr float kLidarRange = 120.0f;   // HDL-64E
+constexpr float kRoadHalfWidth = 5.0f;  // two 3.5 m lanes plus 1.5 m parking strips
+constexpr float kLaneX = 1.75f;         // the camera's lane (right-hand traffic)
 const V3 kSun = Normalized({0.45f, -0.8f, 0.35f});
 
 struct Hit {
@@ -174,9 +177,9 @@ inline bool IntersectSphere(V3 o, V3 d, const Object& ob, float dz, float* t_hit
 }  // namespace
 
 struct SyntheticSequence::Scene {
-  std::vector<Object> objects;     // static, sorted by lo.z
-  std::vector<Object> movers;      // moving cars (few)
-  float max_length = 0;            // longest static object along z (for range queries)
+  std::vector<Object> objects;  // static, sorted by lo.z
+  std::vector<Object> movers;   // moving cars (few)
+  float max_length = 0;         // longest static object along z (for range queries)
   float lane_x = kLaneX;
   double speed = 10, speed_wobble = 0, speed_period = 10;
   double drift_amp = 0, drift_wavelength = 80, drift_phase = 0;
@@ -194,8 +197,8 @@ struct SyntheticSequence::Scene {
     *position = {static_cast<float>(x), -kCameraHeight, static_cast<float>(z)};
     const float cy = static_cast<float>(std::cos(yaw)), sy = static_cast<float>(std::sin(yaw));
     const float cp = static_cast<float>(std::cos(pitch)), sp = static_cast<float>(std::sin(pitch));
-    const M3 ry{{cy, 0, sy, 0, 1, 0, -sy, 0, cy}};   // heading to +x for positive yaw
-    const M3 rx{{1, 0, 0, 0, cp, -sp, 0, sp, cp}};   // nose up for positive pitch
+    const M3 ry{{cy, 0, sy, 0, 1, 0, -sy, 0, cy}};  // heading to +x for positive yaw
+    const M3 rx{{1, 0, 0, 0, cp, -sp, 0, sp, cp}};  // nose up for positive pitch
     *rotation = ry * rx;
   }
 };
@@ -217,13 +220,14 @@ void AddBox(std::vector<Object>* out, Material m, V3 lo, V3 hi, V3 colour, uint3
 
 // A car centred at (x, z) on the road: body and cabin, both moving with `speed` (0 = parked).
 void AddCar(std::vector<Object>* out, Rng& rng, float x, float z, float speed) {
-  static const V3 kPaints[] = {{0.75f, 0.1f, 0.1f}, {0.1f, 0.2f, 0.6f}, {0.85f, 0.85f, 0.85f}, {0.15f, 0.15f, 0.15f},
+  static const V3 kPaints[] = {{0.75f, 0.1f, 0.1f}, {0.1f, 0.2f, 0.6f},   {0.85f, 0.85f, 0.85f}, {0.15f, 0.15f, 0.15f},
                                {0.5f, 0.5f, 0.55f}, {0.2f, 0.45f, 0.25f}, {0.8f, 0.7f, 0.2f}};
   const V3 paint = kPaints[rng.Next() % 7];
   const float len = static_cast<float>(rng.Uniform(3.8, 4.8)), wid = static_cast<float>(rng.Uniform(1.7, 1.9));
   const float body_h = static_cast<float>(rng.Uniform(0.7, 0.9));
   const uint32_t seed = static_cast<uint32_t>(rng.Next());
-  AddBox(out, Material::kCarBody, {x - wid / 2, -0.2f - body_h, z - len / 2}, {x + wid / 2, -0.2f, z + len / 2}, paint, seed);
+  AddBox(out, Material::kCarBody, {x - wid / 2, -0.2f - body_h, z - len / 2}, {x + wid / 2, -0.2f, z + len / 2}, paint,
+         seed);
   const float cab_len = len * 0.55f, cab_h = static_cast<float>(rng.Uniform(0.45, 0.6));
   const float cab_z = z - len * 0.08f;
   AddBox(out, Material::kCarCabin, {x - wid / 2 + 0.1f, -0.2f - body_h - cab_h, cab_z - cab_len / 2},
@@ -266,10 +270,11 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
              {0.55f, 0.52f, 0.48f}, scene->road_seed + 12);
     }
     // Buildings: a row of blocks with gaps, varying setback, height and colour.
-    static const V3 kFacades[] = {{0.72f, 0.62f, 0.5f}, {0.6f, 0.35f, 0.3f}, {0.8f, 0.78f, 0.7f}, {0.45f, 0.47f, 0.5f},
-                                  {0.65f, 0.55f, 0.35f}, {0.55f, 0.6f, 0.62f}};
+    static const V3 kFacades[] = {{0.72f, 0.62f, 0.5f}, {0.6f, 0.35f, 0.3f},   {0.8f, 0.78f, 0.7f},
+                                  {0.45f, 0.47f, 0.5f}, {0.65f, 0.55f, 0.35f}, {0.55f, 0.6f, 0.62f}};
     for (float z = z_begin; z < z_end;) {
-      const float len = static_cast<float>(rng.Uniform(8, 25)), gap = rng.Chance(0.35) ? static_cast<float>(rng.Uniform(2, 8)) : 0.0f;
+      const float len = static_cast<float>(rng.Uniform(8, 25)),
+                  gap = rng.Chance(0.35) ? static_cast<float>(rng.Uniform(2, 8)) : 0.0f;
       const float setback = static_cast<float>(rng.Uniform(0, 3)), depth_m = static_cast<float>(rng.Uniform(8, 15));
       const float height = static_cast<float>(rng.Uniform(5, 18));
       const float xa = s * (kRoadHalfWidth + sw + setback), xb = s * (kRoadHalfWidth + sw + setback + depth_m);
@@ -280,11 +285,13 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
       z += len + gap;
     }
     // Parked cars in the parking strip.
-    for (float z = z_begin + static_cast<float>(rng.Uniform(0, 10)); z < z_end; z += static_cast<float>(rng.Uniform(5.5, 14))) {
+    for (float z = z_begin + static_cast<float>(rng.Uniform(0, 10)); z < z_end;
+         z += static_cast<float>(rng.Uniform(5.5, 14))) {
       if (rng.Chance(0.6)) AddCar(&objs, rng, s * 4.25f, z, 0.0f);
     }
     // Poles at the kerb, trees on the sidewalk.
-    for (float z = z_begin + static_cast<float>(rng.Uniform(0, 20)); z < z_end; z += static_cast<float>(rng.Uniform(20, 40))) {
+    for (float z = z_begin + static_cast<float>(rng.Uniform(0, 20)); z < z_end;
+         z += static_cast<float>(rng.Uniform(20, 40))) {
       const float x = s * (kRoadHalfWidth + 0.6f), r = 0.11f, h = static_cast<float>(rng.Uniform(5, 7.5));
       Object pole;
       pole.shape = Shape::kCylinder;
@@ -295,10 +302,12 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
       pole.seed = static_cast<uint32_t>(rng.Next());
       objs.push_back(pole);
     }
-    for (float z = z_begin + static_cast<float>(rng.Uniform(0, 10)); z < z_end; z += static_cast<float>(rng.Uniform(8, 22))) {
+    for (float z = z_begin + static_cast<float>(rng.Uniform(0, 10)); z < z_end;
+         z += static_cast<float>(rng.Uniform(8, 22))) {
       if (!rng.Chance(0.6)) continue;
       const float x = s * (kRoadHalfWidth + std::min(sw - 0.6f, 1.8f)), r = static_cast<float>(rng.Uniform(0.15, 0.25));
-      const float trunk_h = static_cast<float>(rng.Uniform(2.2, 3.2)), crown_r = static_cast<float>(rng.Uniform(1.2, 2.2));
+      const float trunk_h = static_cast<float>(rng.Uniform(2.2, 3.2)),
+                  crown_r = static_cast<float>(rng.Uniform(1.2, 2.2));
       Object trunk;
       trunk.shape = Shape::kCylinder;
       trunk.material = Material::kTrunk;
@@ -363,9 +372,12 @@ void GatherObjects(const Scene& scene, double t, float z_min, float z_max, std::
 
 bool IntersectObject(const Object& ob, V3 o, V3 d, V3 inv_d, float* t, V3* n) {
   switch (ob.shape) {
-    case Shape::kBox: return IntersectBox(o, inv_d, ob.lo, ob.hi, t, n);
-    case Shape::kCylinder: return IntersectCylinder(o, d, ob, 0.0f, t, n);
-    case Shape::kSphere: return IntersectSphere(o, d, ob, 0.0f, t, n);
+    case Shape::kBox:
+      return IntersectBox(o, inv_d, ob.lo, ob.hi, t, n);
+    case Shape::kCylinder:
+      return IntersectCylinder(o, d, ob, 0.0f, t, n);
+    case Shape::kSphere:
+      return IntersectSphere(o, d, ob, 0.0f, t, n);
   }
   return false;
 }
@@ -399,8 +411,8 @@ V3 Albedo(const Scene& scene, const Object* ob, V3 p, V3 n, float footprint) {
       const float wall = 0.8f + 0.35f * Texture(along, up, 0.7f, footprint, ob->seed);
       const float bay = std::fmod(along, ob->window_bay) / ob->window_bay;
       const float floor = std::fmod(up, ob->window_floor) / ob->window_floor;
-      const float win = Band(bay - 0.5f, 0.22f, footprint / ob->window_bay) * Band(floor - 0.55f, 0.22f, footprint / ob->window_floor) *
-                        (up > 1.2f ? 1.0f : 0.0f);
+      const float win = Band(bay - 0.5f, 0.22f, footprint / ob->window_bay) *
+                        Band(floor - 0.55f, 0.22f, footprint / ob->window_floor) * (up > 1.2f ? 1.0f : 0.0f);
       const int wx = static_cast<int>(along / ob->window_bay), wy = static_cast<int>(up / ob->window_floor);
       const float glass_tone = 0.6f + 0.8f * Hash01(wx, wy, ob->seed);
       const V3 glass = {0.12f * glass_tone, 0.15f * glass_tone, 0.2f * glass_tone};
@@ -416,7 +428,8 @@ V3 Albedo(const Scene& scene, const Object* ob, V3 p, V3 n, float footprint) {
       if (n.y < -0.5f) return ob->colour * 0.9f;
       const float glass = Band(local.y - (ob->hi.y - ob->lo.y) * 0.5f, (ob->hi.y - ob->lo.y) * 0.32f, footprint);
       const V3 dark = {0.08f, 0.1f, 0.13f};
-      return ob->colour * (1 - glass) + dark * (glass * (0.8f + 0.4f * Texture(local.x, local.z, 0.4f, footprint, ob->seed)));
+      return ob->colour * (1 - glass) +
+             dark * (glass * (0.8f + 0.4f * Texture(local.x, local.z, 0.4f, footprint, ob->seed)));
     }
     case Material::kPole:
       return ob->colour * (0.85f + 0.3f * Texture(std::atan2(n.z, n.x) * 0.2f, p.y, 0.5f, footprint, ob->seed));
@@ -426,7 +439,8 @@ V3 Albedo(const Scene& scene, const Object* ob, V3 p, V3 n, float footprint) {
       const float t = Texture(local.x + local.y * 0.7f, local.z - local.y * 0.5f, 0.4f, footprint, ob->seed);
       return ob->colour * (0.5f + 1.0f * t);
     }
-    case Material::kRoad: break;
+    case Material::kRoad:
+      break;
   }
   return ob->colour;
 }
@@ -506,8 +520,8 @@ absl::StatusOr<std::unique_ptr<SyntheticSequence>> SyntheticSequence::Create(con
     return absl::InvalidArgumentError(absl::StrCat("focal_scale ", options.focal_scale, " outside (0.05, 20)"));
   }
   if (options.width < 16 || options.height < 16 || options.width > 8192 || options.height > 8192) {
-    return absl::InvalidArgumentError(absl::StrCat("synthetic resolution ", options.width, "x", options.height,
-                                                   " out of range (16..8192)"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("synthetic resolution ", options.width, "x", options.height, " out of range (16..8192)"));
   }
   if (options.num_frames < 1) return absl::InvalidArgumentError("synthetic sequence needs at least one frame");
   if (!(options.fps > 0)) return absl::InvalidArgumentError("synthetic fps must be positive");
@@ -592,7 +606,9 @@ std::vector<LidarPoint> SyntheticSequence::RenderScan(int index, std::vector<int
     const bool around = origin.x >= ob.lo.x && origin.x <= ob.hi.x && origin.z >= ob.lo.z && origin.z <= ob.hi.z;
     float az_lo = 0, az_hi = 360;
     if (!around) {
-      const V3 centre = world_to_velo * (V3{0.5f * (ob.lo.x + ob.hi.x), 0.5f * (ob.lo.y + ob.hi.y), 0.5f * (ob.lo.z + ob.hi.z)} - origin);
+      const V3 centre =
+          world_to_velo *
+          (V3{0.5f * (ob.lo.x + ob.hi.x), 0.5f * (ob.lo.y + ob.hi.y), 0.5f * (ob.lo.z + ob.hi.z)} - origin);
       const float ref = std::atan2(centre.y, centre.x) * 180.0f / static_cast<float>(M_PI);
       float dmin = 0, dmax = 0;
       for (int i = 0; i < 8; ++i) {
@@ -619,7 +635,8 @@ std::vector<LidarPoint> SyntheticSequence::RenderScan(int index, std::vector<int
     const float el_hi = std::atan2(top_up, top_up >= 0 ? std::max(near_d, 1e-3f) : far_d) * rad + pad_deg;
     const float el_lo = std::atan2(bottom_up, bottom_up >= 0 ? far_d : std::max(near_d, 1e-3f)) * rad - pad_deg;
     if (near_d > kLidarRange) continue;
-    int j0 = static_cast<int>(std::floor((az_lo - az0) / step_deg)), j1 = static_cast<int>(std::ceil((az_hi - az0) / step_deg));
+    int j0 = static_cast<int>(std::floor((az_lo - az0) / step_deg)),
+        j1 = static_cast<int>(std::ceil((az_hi - az0) / step_deg));
     if (j1 - j0 >= steps) {
       j0 = 0;
       j1 = steps - 1;
@@ -664,7 +681,8 @@ absl::StatusOr<Frame> SyntheticSequence::LoadCameraFrame(int index) const { retu
 
 absl::StatusOr<Frame> SyntheticSequence::RenderFrame(int index, bool with_lidar) const {
   if (index < 0 || index >= options_.num_frames) {
-    return absl::OutOfRangeError(absl::StrCat(name_, ": frame ", index, " out of range [0, ", options_.num_frames, ")"));
+    return absl::OutOfRangeError(
+        absl::StrCat(name_, ": frame ", index, " out of range [0, ", options_.num_frames, ")"));
   }
   const double t = index / options_.fps;
   const CameraIntrinsics k = camera();
@@ -779,7 +797,8 @@ absl::StatusOr<std::string> WriteSyntheticDrive(const SyntheticSequence& sequenc
                                                         sequence.options().height, " sequences to another root"));
     }
   } else {
-    DEPTH_RETURN_IF_ERROR(WriteKittiCalibration(date_dir.string(), sequence.camera(), sequence.calibration().velo_to_cam));
+    DEPTH_RETURN_IF_ERROR(
+        WriteKittiCalibration(date_dir.string(), sequence.camera(), sequence.calibration().velo_to_cam));
   }
   std::ofstream poses(drive / "poses.txt");
   for (int i = 0; i < sequence.num_frames(); ++i) {

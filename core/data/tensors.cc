@@ -23,7 +23,8 @@ torch::Tensor MapToTensor(const cv::Mat& map) {
 }
 
 cv::Mat TensorToImage(const torch::Tensor& chw) {
-  torch::Tensor hwc = chw.detach().to(torch::kCPU).clamp(0, 1).mul(255).round().to(torch::kUInt8).permute({1, 2, 0}).contiguous();
+  torch::Tensor hwc =
+      chw.detach().to(torch::kCPU).clamp(0, 1).mul(255).round().to(torch::kUInt8).permute({1, 2, 0}).contiguous();
   cv::Mat out(static_cast<int>(hwc.size(0)), static_cast<int>(hwc.size(1)), CV_8UC3);
   std::memcpy(out.data, hwc.data_ptr(), static_cast<size_t>(hwc.numel()));
   return out;

@@ -1,8 +1,8 @@
 // Frames to LibTorch tensors (the only torch-dependent part of core/data).
 #pragma once
 
-#include <opencv2/core.hpp>
 #include <torch/torch.h>
+#include <opencv2/core.hpp>
 
 namespace depth {
 

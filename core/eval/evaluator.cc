@@ -20,8 +20,9 @@ DepthPredictor::DepthPredictor(DepthNet net, torch::Device device) : net_(std::m
 absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Mat& sparse) {
   const v1::ModelConfig& config = net_->config();
   if (frame.rgb.cols != config.input_width() || frame.rgb.rows != config.input_height()) {
-    return absl::InvalidArgumentError(absl::StrCat("frame is ", frame.rgb.cols, "x", frame.rgb.rows, ", the model takes ",
-                                                   config.input_width(), "x", config.input_height()));
+    return absl::InvalidArgumentError(absl::StrCat("frame is ", frame.rgb.cols, "x", frame.rgb.rows,
+                                                   ", the model takes ", config.input_width(), "x",
+                                                   config.input_height()));
   }
   if (config.setting() == v1::COMPLETION && sparse.empty()) {
     return absl::InvalidArgumentError("a completion model needs sparse depth");
@@ -79,8 +80,8 @@ absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const Sequ
                                                 const EvalOptions& options, const FrameCallback& callback) {
   const int last = options.last_frame > 0 ? std::min(options.last_frame, source.num_frames()) : source.num_frames();
   if (options.first_frame < 0 || options.first_frame >= last) {
-    return absl::InvalidArgumentError(absl::StrCat("frame range [", options.first_frame, ", ", last, ") is empty for ",
-                                                   source.name()));
+    return absl::InvalidArgumentError(
+        absl::StrCat("frame range [", options.first_frame, ", ", last, ") is empty for ", source.name()));
   }
   if (predictor.needs_sparse() && !options.sparse) {
     return absl::InvalidArgumentError("evaluating a completion model needs a sparse pattern");

@@ -4,8 +4,8 @@
 // did not contain). Predictions are bilinearly upsampled to the ground-truth resolution.
 #pragma once
 
-#include <opencv2/core.hpp>
 #include <torch/torch.h>
+#include <opencv2/core.hpp>
 
 #include <functional>
 #include <optional>
@@ -83,20 +83,20 @@ class FillBaseline final : public Predictor {
 };
 
 struct EvalOptions {
-  MetricsOptions metrics;                 // median scaling on for self-supervised models
-  std::optional<SparsePattern> sparse;    // completion input (required for completion models)
-  uint64_t seed = 0;                      // for rand-N inputs
-  int first_frame = 0, last_frame = 0;    // [first, last); last 0 = to the end
+  MetricsOptions metrics;               // median scaling on for self-supervised models
+  std::optional<SparsePattern> sparse;  // completion input (required for completion models)
+  uint64_t seed = 0;                    // for rand-N inputs
+  int first_frame = 0, last_frame = 0;  // [first, last); last 0 = to the end
 };
 
 struct FrameResult {
   std::string id;
   int index = 0;
   DepthMetrics metrics;
-  std::optional<DepthMetrics> held_out;   // completion: on ground truth not in the input
-  std::optional<ArtePair> arte;           // with the previous frame
+  std::optional<DepthMetrics> held_out;  // completion: on ground truth not in the input
+  std::optional<ArtePair> arte;          // with the previous frame
   double accumulated_rmse = 0;
-  double seconds = 0;                     // inference time
+  double seconds = 0;  // inference time
 };
 
 struct SequenceReport {

@@ -170,7 +170,8 @@ DepthMetrics MeanMetrics(const std::vector<DepthMetrics>& per_image) {
     mean.num_pixels += m.num_pixels;
   }
   const double n = static_cast<double>(per_image.size());
-  for (double* v : {&mean.abs_rel, &mean.sq_rel, &mean.rmse, &mean.rmse_log, &mean.a1, &mean.a2, &mean.a3, &mean.scale}) {
+  for (double* v :
+       {&mean.abs_rel, &mean.sq_rel, &mean.rmse, &mean.rmse_log, &mean.a1, &mean.a2, &mean.a3, &mean.scale}) {
     *v /= n;
   }
   return mean;

@@ -19,7 +19,7 @@ struct DepthView {
 };
 
 struct MetricsOptions {
-  double min_depth = 1e-3;   // ground truth valid in (min, max); predictions clamped to [min, max]
+  double min_depth = 1e-3;  // ground truth valid in (min, max); predictions clamped to [min, max]
   double max_depth = 80.0;
   bool median_scaling = false;  // per-image median(gt) / median(pred) (self-supervised protocol)
   bool garg_crop = false;       // Garg/Eigen crop: rows 40.8-99.2 %, columns 3.6-96.4 %

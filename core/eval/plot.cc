@@ -46,8 +46,12 @@ cv::Mat LinePlot(const std::vector<PlotSeries>& series, const std::string& title
   const double pad = 0.05 * (hi - lo);
   lo = std::max(0.0, lo - pad);
   hi += pad;
-  auto px = [&](double x) { return area.x + static_cast<int>(std::lround(area.width * x / std::max<double>(1, n - 1))); };
-  auto py = [&](double y) { return area.y + area.height - static_cast<int>(std::lround(area.height * (y - lo) / (hi - lo))); };
+  auto px = [&](double x) {
+    return area.x + static_cast<int>(std::lround(area.width * x / std::max<double>(1, n - 1)));
+  };
+  auto py = [&](double y) {
+    return area.y + area.height - static_cast<int>(std::lround(area.height * (y - lo) / (hi - lo)));
+  };
 
   // Grid and ticks.
   const double ystep = TickStep(hi - lo, 6);
@@ -65,14 +69,15 @@ cv::Mat LinePlot(const std::vector<PlotSeries>& series, const std::string& title
   Text(img, x_label, {area.x + area.width / 2 - 40, height - 12});
   Text(img, y_label, {8, top - 10});
 
-  static const cv::Scalar kColours[] = {{180, 119, 31}, {14, 127, 255}, {44, 160, 44}, {40, 39, 214},
-                                        {189, 103, 148}, {75, 86, 140}, {194, 119, 227}, {127, 127, 127}};
+  static const cv::Scalar kColours[] = {{180, 119, 31},  {14, 127, 255}, {44, 160, 44},   {40, 39, 214},
+                                        {189, 103, 148}, {75, 86, 140},  {194, 119, 227}, {127, 127, 127}};
   for (size_t k = 0; k < series.size(); ++k) {
     const cv::Scalar c = kColours[k % 8];
     const std::vector<double>& y = series[k].y;
     for (size_t i = 1; i < y.size(); ++i) {
       if (!std::isfinite(y[i - 1]) || !std::isfinite(y[i])) continue;
-      cv::line(img, {px(static_cast<double>(i - 1)), py(y[i - 1])}, {px(static_cast<double>(i)), py(y[i])}, c, 2, cv::LINE_AA);
+      cv::line(img, {px(static_cast<double>(i - 1)), py(y[i - 1])}, {px(static_cast<double>(i)), py(y[i])}, c, 2,
+               cv::LINE_AA);
     }
     if (y.size() == 1) cv::circle(img, {px(0), py(y[0])}, 3, c, -1);
     const int ly = top + 20 + 20 * static_cast<int>(k);

@@ -21,19 +21,19 @@ torch::Tensor BackprojectDepth(const torch::Tensor& depth, const torch::Tensor& 
   const torch::Tensor ys = torch::arange(h, opts).view({h, 1}).expand({h, w});
   const torch::Tensor xs = torch::arange(w, opts).view({1, w}).expand({h, w});
   const torch::Tensor pix = torch::stack({xs.reshape(-1), ys.reshape(-1), torch::ones({h * w}, opts)}, 0);  // [3, N]
-  const torch::Tensor rays = torch::matmul(inv_K.index({torch::indexing::Slice(), torch::indexing::Slice(0, 3),
-                                                        torch::indexing::Slice(0, 3)}),
-                                           pix.unsqueeze(0).expand({b, 3, h * w}));
+  const torch::Tensor rays =
+      torch::matmul(inv_K.index({torch::indexing::Slice(), torch::indexing::Slice(0, 3), torch::indexing::Slice(0, 3)}),
+                    pix.unsqueeze(0).expand({b, 3, h * w}));
   const torch::Tensor points = rays * depth.reshape({b, 1, h * w});
   return torch::cat({points, torch::ones({b, 1, h * w}, opts)}, 1);
 }
 
-torch::Tensor ProjectToGrid(const torch::Tensor& points, const torch::Tensor& K, const torch::Tensor& T,
-                            int64_t height, int64_t width) {
+torch::Tensor ProjectToGrid(const torch::Tensor& points, const torch::Tensor& K, const torch::Tensor& T, int64_t height,
+                            int64_t width) {
   using torch::indexing::Slice;
   const int64_t b = points.size(0);
   const torch::Tensor P = torch::matmul(K, T).index({Slice(), Slice(0, 3), Slice()});  // [B, 3, 4]
-  const torch::Tensor cam = torch::matmul(P, points);                                   // [B, 3, N]
+  const torch::Tensor cam = torch::matmul(P, points);                                  // [B, 3, N]
   // Points behind or on the camera plane land far outside the image (border-padded).
   const torch::Tensor z = cam.index({Slice(), Slice(2, 3), Slice()}) + 1e-7;
   torch::Tensor uv = cam.index({Slice(), Slice(0, 2), Slice()}) / z;  // [B, 2, N]

@@ -10,7 +10,7 @@ namespace depth {
 
 // Intrinsics normalised by image size: fx, cx in units of the width, fy, cy of the height.
 struct NormalizedIntrinsics {
-  float fx = 0.58f;   // KITTI's average, as Monodepth2 uses
+  float fx = 0.58f;  // KITTI's average, as Monodepth2 uses
   float fy = 1.92f;
   float cx = 0.5f;
   float cy = 0.5f;
@@ -28,8 +28,8 @@ torch::Tensor BackprojectDepth(const torch::Tensor& depth, const torch::Tensor& 
 // points: [B, 4, N] with N = height * width; K, T: [B, 4, 4]. Returns the sampling grid
 // [B, height, width, 2] in grid_sample's normalised coordinates for align_corners = true
 // (x_norm = 2 * u / (width - 1) - 1), the convention Monodepth2's normalisation assumes.
-torch::Tensor ProjectToGrid(const torch::Tensor& points, const torch::Tensor& K, const torch::Tensor& T,
-                            int64_t height, int64_t width);
+torch::Tensor ProjectToGrid(const torch::Tensor& points, const torch::Tensor& K, const torch::Tensor& T, int64_t height,
+                            int64_t width);
 
 // Bilinear sampling of `source` at `grid` with border padding and align_corners = true.
 torch::Tensor WarpImage(const torch::Tensor& source, const torch::Tensor& grid);

@@ -29,18 +29,18 @@ struct LossBreakdown {
   torch::Tensor total;
   torch::Tensor photometric;
   torch::Tensor smoothness;
-  torch::Tensor berhu;          // supervised: on ground truth
-  torch::Tensor sparse_berhu;   // completion: on the sparse input (before lambda)
+  torch::Tensor berhu;         // supervised: on ground truth
+  torch::Tensor sparse_berhu;  // completion: on the sparse input (before lambda)
   torch::Tensor automask_ratio;
-  double sparse_weight = 0.0;   // lambda(i) used
+  double sparse_weight = 0.0;  // lambda(i) used
 };
 
 // The frames and camera the view-synthesis term needs. All images [B, 3, H, W], unaugmented.
 struct ViewSynthesisBatch {
-  torch::Tensor target;                           // frame t
-  std::vector<torch::Tensor> sources;             // frames t-1 and t+1 (any number >= 1)
-  std::vector<torch::Tensor> target_to_source;    // [B, 4, 4] per source (pose network output)
-  torch::Tensor K;                                // [B, 4, 4] at the input resolution
+  torch::Tensor target;                         // frame t
+  std::vector<torch::Tensor> sources;           // frames t-1 and t+1 (any number >= 1)
+  std::vector<torch::Tensor> target_to_source;  // [B, 4, 4] per source (pose network output)
+  torch::Tensor K;                              // [B, 4, 4] at the input resolution
   torch::Tensor inv_K;
 };
 

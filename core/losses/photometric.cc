@@ -48,10 +48,14 @@ MinReprojection MinReprojectionError(const torch::Tensor& target, const std::vec
 torch::Tensor EdgeAwareSmoothness(const torch::Tensor& disparity, const torch::Tensor& image) {
   const torch::Tensor d = disparity / (disparity.mean({2, 3}, /*keepdim=*/true) + 1e-7);
   const auto dx = [](const torch::Tensor& t) {
-    return (t.index({Slice(), Slice(), Slice(), Slice(0, -1)}) - t.index({Slice(), Slice(), Slice(), Slice(1, torch::indexing::None)})).abs();
+    return (t.index({Slice(), Slice(), Slice(), Slice(0, -1)}) -
+            t.index({Slice(), Slice(), Slice(), Slice(1, torch::indexing::None)}))
+        .abs();
   };
   const auto dy = [](const torch::Tensor& t) {
-    return (t.index({Slice(), Slice(), Slice(0, -1), Slice()}) - t.index({Slice(), Slice(), Slice(1, torch::indexing::None), Slice()})).abs();
+    return (t.index({Slice(), Slice(), Slice(0, -1), Slice()}) -
+            t.index({Slice(), Slice(), Slice(1, torch::indexing::None), Slice()}))
+        .abs();
   };
   const torch::Tensor gx = dx(d) * torch::exp(-dx(image).mean(1, true));
   const torch::Tensor gy = dy(d) * torch::exp(-dy(image).mean(1, true));

@@ -23,25 +23,39 @@ constexpr uint64_t kMaxHeaderBytes = 64ull << 20;
 
 v1::TensorDType ToProtoDType(torch::ScalarType t) {
   switch (t) {
-    case torch::kFloat32: return v1::FLOAT32;
-    case torch::kFloat16: return v1::FLOAT16;
-    case torch::kBFloat16: return v1::BFLOAT16;
-    case torch::kInt64: return v1::INT64;
-    case torch::kUInt8: return v1::UINT8;
-    case torch::kInt8: return v1::INT8;
-    default: return v1::DTYPE_UNSPECIFIED;
+    case torch::kFloat32:
+      return v1::FLOAT32;
+    case torch::kFloat16:
+      return v1::FLOAT16;
+    case torch::kBFloat16:
+      return v1::BFLOAT16;
+    case torch::kInt64:
+      return v1::INT64;
+    case torch::kUInt8:
+      return v1::UINT8;
+    case torch::kInt8:
+      return v1::INT8;
+    default:
+      return v1::DTYPE_UNSPECIFIED;
   }
 }
 
 absl::StatusOr<torch::ScalarType> FromProtoDType(v1::TensorDType t) {
   switch (t) {
-    case v1::FLOAT32: return torch::kFloat32;
-    case v1::FLOAT16: return torch::kFloat16;
-    case v1::BFLOAT16: return torch::kBFloat16;
-    case v1::INT64: return torch::kInt64;
-    case v1::UINT8: return torch::kUInt8;
-    case v1::INT8: return torch::kInt8;
-    default: return absl::DataLossError(absl::StrCat("unknown tensor dtype ", t));
+    case v1::FLOAT32:
+      return torch::kFloat32;
+    case v1::FLOAT16:
+      return torch::kFloat16;
+    case v1::BFLOAT16:
+      return torch::kBFloat16;
+    case v1::INT64:
+      return torch::kInt64;
+    case v1::UINT8:
+      return torch::kUInt8;
+    case v1::INT8:
+      return torch::kInt8;
+    default:
+      return absl::DataLossError(absl::StrCat("unknown tensor dtype ", t));
   }
 }
 
@@ -58,7 +72,8 @@ T ReadRaw(const std::string& in, size_t offset) {
 }
 
 // Named parameters and buffers of a module, with a prefix: the tensors a checkpoint stores.
-std::vector<std::pair<std::string, torch::Tensor>> StateTensors(const torch::nn::Module& module, const std::string& prefix) {
+std::vector<std::pair<std::string, torch::Tensor>> StateTensors(const torch::nn::Module& module,
+                                                                const std::string& prefix) {
   std::vector<std::pair<std::string, torch::Tensor>> out;
   for (const auto& p : module.named_parameters()) out.emplace_back(prefix + p.key(), p.value());
   for (const auto& b : module.named_buffers()) out.emplace_back(prefix + b.key(), b.value());
@@ -113,7 +128,9 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
   std::vector<int64_t> shape(rec.shape().begin(), rec.shape().end());
   uint64_t numel = 1;
   for (int64_t s : shape) {
-    if (s < 0) return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has a negative dimension"));
+    if (s < 0)
+      return absl::DataLossError(
+          absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has a negative dimension"));
     numel *= static_cast<uint64_t>(s);
   }
   if (rec.offset() > payload_size || rec.size_bytes() > payload_size - rec.offset() ||
@@ -127,7 +144,8 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
     const bool per_channel = rec.channel_scales_size() > 0;
     bool ok = per_channel ? (!shape.empty() && rec.channel_scales_size() == shape[0]) : !bad_scale(rec.scale());
     for (float s : rec.channel_scales()) ok = ok && !bad_scale(s);
-    if (!ok) return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has bad INT8 scales"));
+    if (!ok)
+      return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has bad INT8 scales"));
     if (per_channel) {
       std::vector<int64_t> scale_shape(shape.size(), 1);
       scale_shape[0] = shape[0];
@@ -143,16 +161,16 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
 
 // Copies the stored tensors named `prefix + name` into `module`'s parameters and buffers.
 absl::Status LoadInto(const std::string& path, const std::map<std::string, const v1::TensorRecord*>& records,
-                      const std::string& bytes, size_t payload_offset, size_t payload_size,
-                      torch::nn::Module& module, const std::string& prefix) {
+                      const std::string& bytes, size_t payload_offset, size_t payload_size, torch::nn::Module& module,
+                      const std::string& prefix) {
   torch::NoGradGuard no_grad;
   size_t expected = 0;
   for (auto& [name, target] : StateTensors(module, prefix)) {
     ++expected;
     auto it = records.find(name);
     if (it == records.end()) {
-      return absl::FailedPreconditionError(absl::StrCat("checkpoint '", path, "' has no tensor '", name,
-                                                        "' that its model configuration requires"));
+      return absl::FailedPreconditionError(
+          absl::StrCat("checkpoint '", path, "' has no tensor '", name, "' that its model configuration requires"));
     }
     const v1::TensorRecord& rec = *it->second;
     std::vector<int64_t> shape(rec.shape().begin(), rec.shape().end());
@@ -202,7 +220,8 @@ absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::Tr
           // One step per output channel: a tensor-wide step is set by the widest channel and
           // rounds narrow channels coarsely (docs/RESULTS.md compares the two).
           const torch::Tensor max_abs = t.abs().reshape({t.size(0), -1}).amax(1).to(torch::kFloat32);
-          const torch::Tensor scales = torch::where(max_abs > 0, max_abs / 127.0, torch::ones_like(max_abs)).contiguous();
+          const torch::Tensor scales =
+              torch::where(max_abs > 0, max_abs / 127.0, torch::ones_like(max_abs)).contiguous();
           channel_scales.assign(scales.data_ptr<float>(), scales.data_ptr<float>() + scales.numel());
           std::vector<int64_t> scale_shape(static_cast<size_t>(t.dim()), 1);
           scale_shape[0] = t.size(0);
@@ -213,8 +232,8 @@ absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::Tr
       }
       const v1::TensorDType dtype = ToProtoDType(t.scalar_type());
       if (dtype == v1::DTYPE_UNSPECIFIED) {
-        return absl::InvalidArgumentError(absl::StrCat("tensor '", tensors[i].first, "' has unsupported type ",
-                                                       c10::toString(t.scalar_type())));
+        return absl::InvalidArgumentError(
+            absl::StrCat("tensor '", tensors[i].first, "' has unsupported type ", c10::toString(t.scalar_type())));
       }
       v1::TensorRecord* rec = header.add_tensors();
       rec->set_name(tensors[i].first);
@@ -267,7 +286,8 @@ absl::StatusOr<LoadedCheckpoint> LoadCheckpoint(const std::string& path, const t
   DEPTH_RETURN_IF_ERROR(ParseFrame(path, bytes, &loaded.header, &payload_offset, &payload_size));
   const v1::ModelConfig config = WithDefaults(loaded.header.model());
   if (absl::Status s = ValidateModelConfig(config); !s.ok()) {
-    return absl::FailedPreconditionError(absl::StrCat("checkpoint '", path, "' has an invalid model config: ", s.message()));
+    return absl::FailedPreconditionError(
+        absl::StrCat("checkpoint '", path, "' has an invalid model config: ", s.message()));
   }
   std::map<std::string, const v1::TensorRecord*> records;
   for (const auto& rec : loaded.header.tensors()) {

@@ -31,9 +31,9 @@ struct CheckpointWriteOptions {
 };
 
 struct LoadedCheckpoint {
-  v1::CheckpointHeader header;     // configuration, metadata and the tensor table
-  DepthNet net{nullptr};           // built from header.model(), weights loaded
-  PoseNet pose{nullptr};           // null unless the file holds one
+  v1::CheckpointHeader header;  // configuration, metadata and the tensor table
+  DepthNet net{nullptr};        // built from header.model(), weights loaded
+  PoseNet pose{nullptr};        // null unless the file holds one
   std::map<std::string, torch::Tensor> extra;
 };
 

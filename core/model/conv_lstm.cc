@@ -29,10 +29,10 @@ LstmState LstmState::FromTensors(const std::vector<StateTensor>& tensors) {
 ConvLstmCellImpl::ConvLstmCellImpl(int64_t input_channels, int64_t hidden_channels, int64_t kernel_size,
                                    v1::LstmActivation activation)
     : hidden_channels_(hidden_channels), activation_(activation) {
-  conv_ = register_module(
-      "conv", torch::nn::Conv2d(torch::nn::Conv2dOptions(input_channels + hidden_channels, 4 * hidden_channels, kernel_size)
-                                    .padding(kernel_size / 2)
-                                    .bias(true)));
+  conv_ = register_module("conv", torch::nn::Conv2d(torch::nn::Conv2dOptions(input_channels + hidden_channels,
+                                                                             4 * hidden_channels, kernel_size)
+                                                        .padding(kernel_size / 2)
+                                                        .bias(true)));
   torch::NoGradGuard no_grad;
   // He initialisation; biases zero except the forget gate's, set to 1 so that early in training
   // the cell keeps what the (learned) initial state holds (paper Sec. IV-C).
@@ -43,19 +43,23 @@ ConvLstmCellImpl::ConvLstmCellImpl(int64_t input_channels, int64_t hidden_channe
 
 torch::Tensor ConvLstmCellImpl::Activate(const torch::Tensor& x) const {
   switch (activation_) {
-    case v1::LSTM_NONE: return x;
-    case v1::LSTM_TANH: return torch::tanh(x);
-    case v1::LSTM_RELU: return torch::relu(x);
-    default: return torch::elu(x);
+    case v1::LSTM_NONE:
+      return x;
+    case v1::LSTM_TANH:
+      return torch::tanh(x);
+    case v1::LSTM_RELU:
+      return torch::relu(x);
+    default:
+      return torch::elu(x);
   }
 }
 
 std::pair<torch::Tensor, LstmState> ConvLstmCellImpl::forward(const torch::Tensor& x, const LstmState& state) {
   TORCH_CHECK(state.defined(), "ConvLSTM needs a state; use DepthNet::InitialState");
-  TORCH_CHECK(state.h.size(0) == x.size(0) && state.h.size(1) == hidden_channels_ &&
-                  state.h.size(2) == x.size(2) && state.h.size(3) == x.size(3),
-              "ConvLSTM state ", state.h.sizes(), " does not match input ", x.sizes(), " with ",
-              hidden_channels_, " hidden channels");
+  TORCH_CHECK(state.h.size(0) == x.size(0) && state.h.size(1) == hidden_channels_ && state.h.size(2) == x.size(2) &&
+                  state.h.size(3) == x.size(3),
+              "ConvLSTM state ", state.h.sizes(), " does not match input ", x.sizes(), " with ", hidden_channels_,
+              " hidden channels");
   const torch::Tensor gates = conv_(torch::cat({x, state.h}, 1));
   const auto chunks = gates.chunk(4, 1);
   const torch::Tensor i = torch::sigmoid(chunks[0]);

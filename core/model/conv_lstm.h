@@ -47,8 +47,7 @@ struct LstmState {
 
 class ConvLstmCellImpl : public torch::nn::Module {
  public:
-  ConvLstmCellImpl(int64_t input_channels, int64_t hidden_channels, int64_t kernel_size,
-                   v1::LstmActivation activation);
+  ConvLstmCellImpl(int64_t input_channels, int64_t hidden_channels, int64_t kernel_size, v1::LstmActivation activation);
 
   // x: [B, input, h, w]; state: [B, hidden, h, w] each. Returns (H_t, {H_t, C_t}).
   std::pair<torch::Tensor, LstmState> forward(const torch::Tensor& x, const LstmState& state);

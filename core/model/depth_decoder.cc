@@ -63,7 +63,8 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
       torch::Tensor logit = dispconv_[i]->forward(x);
       if (prior_logit.defined()) {
         if (correction_scale != 1.0) logit = logit * correction_scale;
-        logit = logit + (i == 0 ? prior_logit : torch::adaptive_avg_pool2d(prior_logit, {logit.size(2), logit.size(3)}));
+        logit =
+            logit + (i == 0 ? prior_logit : torch::adaptive_avg_pool2d(prior_logit, {logit.size(2), logit.size(3)}));
       }
       disparities[i] = torch::sigmoid(logit);
     }

@@ -35,8 +35,8 @@ class DepthDecoderImpl : public torch::nn::Module {
   // features: the five levels, finest first. Returns sigmoid disparities, index = scale
   // (0: full input resolution, 3: 1/8). prior_logit ([B, 1, H, W] at full resolution), when given,
   // is added (resized) to each head's logit, scaled by correction_scale, before the sigmoid.
-  std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& features,
-                                     const torch::Tensor& prior_logit = {}, double correction_scale = 1.0);
+  std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& features, const torch::Tensor& prior_logit = {},
+                                     double correction_scale = 1.0);
 
   // Zeroes the heads' last convolutions, so that with a prior the untrained decoder answers it.
   void ZeroHeads();

@@ -10,13 +10,14 @@ namespace depth {
 DepthNetImpl::DepthNetImpl(const v1::ModelConfig& config) : config_(config) {
   const bool completion = TakesSparseDepth(config);
   const bool prior = completion && config.classical_fill_prior();
-  encoder_ = register_module("encoder", ResNetEncoder(3, completion ? config.sparse_stem_channels() : 0, prior ? 3 : 2));
+  encoder_ =
+      register_module("encoder", ResNetEncoder(3, completion ? config.sparse_stem_channels() : 0, prior ? 3 : 2));
   std::array<int64_t, 5> channels{};
   for (int i = 0; i < 5; ++i) channels[i] = kEncoderChannels[i];
   if (IsRecurrent(config)) {
     const int64_t hidden = config.lstm_hidden_channels();
-    lstm_ = register_module("lstm", ConvLstmCell(kEncoderChannels[4], hidden, config.lstm_kernel_size(),
-                                                 config.lstm_activation()));
+    lstm_ = register_module(
+        "lstm", ConvLstmCell(kEncoderChannels[4], hidden, config.lstm_kernel_size(), config.lstm_activation()));
     // The learned initial state starts at zero (paper Sec. IV-B, stage 1).
     const std::vector<int64_t> shape = {1, hidden, config.input_height() / 32, config.input_width() / 32};
     h0_ = register_parameter("initial_hidden", torch::zeros(shape));
@@ -46,9 +47,8 @@ torch::Tensor DepthNetImpl::DepthToLogit(const torch::Tensor& depth) const {
 DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Tensor& sparse_depth,
                                      const LstmState& state) {
   TORCH_CHECK(image.dim() == 4 && image.size(1) == 3, "DepthNet expects [B, 3, H, W] images, got ", image.sizes());
-  TORCH_CHECK(image.size(2) == config_.input_height() && image.size(3) == config_.input_width(),
-              "DepthNet expects ", config_.input_height(), "x", config_.input_width(), " input, got ",
-              image.size(2), "x", image.size(3));
+  TORCH_CHECK(image.size(2) == config_.input_height() && image.size(3) == config_.input_width(), "DepthNet expects ",
+              config_.input_height(), "x", config_.input_width(), " input, got ", image.size(2), "x", image.size(3));
   torch::Tensor sparse, prior_logit;
   if (TakesSparseDepth(config_)) {
     TORCH_CHECK(sparse_depth.defined(), "the completion setting needs sparse depth");

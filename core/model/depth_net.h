@@ -46,7 +46,8 @@ class DepthNetImpl : public torch::nn::Module {
   // A state of one sequence as named tensors (float32, CPU) for a snapshot, and back onto `device`:
   // StateFromTensors checks names and shapes against this network (FAILED_PRECONDITION otherwise).
   std::vector<StateTensor> StateTensors(const LstmState& state) const;
-  absl::StatusOr<LstmState> StateFromTensors(const std::vector<StateTensor>& tensors, const torch::Device& device) const;
+  absl::StatusOr<LstmState> StateFromTensors(const std::vector<StateTensor>& tensors,
+                                             const torch::Device& device) const;
 
   // Depth in metres from sigmoid disparity, with the configured depth range.
   torch::Tensor ToDepth(const torch::Tensor& disparity) const;

@@ -35,7 +35,8 @@ torch::Tensor PoseNetImpl::TargetToSource(const torch::Tensor& target, const tor
 int64_t PoseNetImpl::Macs(int64_t h, int64_t w) const {
   const int64_t bh = h / 32, bw = w / 32;
   return encoder_->Macs(h, w) +
-         (squeeze_->weight.numel() + pose0_->weight.numel() + pose1_->weight.numel() + pose2_->weight.numel()) * bh * bw;
+         (squeeze_->weight.numel() + pose0_->weight.numel() + pose1_->weight.numel() + pose2_->weight.numel()) * bh *
+             bw;
 }
 
 }  // namespace depth

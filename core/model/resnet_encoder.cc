@@ -10,9 +10,7 @@ nn::Conv2d Conv(int64_t in, int64_t out, int64_t k, int64_t stride, int64_t pad)
 }
 
 // MACs of a convolution producing an h x w output.
-int64_t ConvMacs(const nn::Conv2d& conv, int64_t out_h, int64_t out_w) {
-  return conv->weight.numel() * out_h * out_w;
-}
+int64_t ConvMacs(const nn::Conv2d& conv, int64_t out_h, int64_t out_w) { return conv->weight.numel() * out_h * out_w; }
 
 nn::Sequential MakeLayer(int64_t in, int64_t out, int64_t stride) {
   nn::Sequential layer;
@@ -29,9 +27,8 @@ BasicBlockImpl::BasicBlockImpl(int64_t in_channels, int64_t out_channels, int64_
   conv2_ = register_module("conv2", Conv(out_channels, out_channels, 3, 1, 1));
   bn2_ = register_module("bn2", nn::BatchNorm2d(out_channels));
   if (stride != 1 || in_channels != out_channels) {
-    downsample_ = register_module("downsample",
-                                  nn::Sequential(Conv(in_channels, out_channels, 1, stride, 0),
-                                                 nn::BatchNorm2d(out_channels)));
+    downsample_ = register_module(
+        "downsample", nn::Sequential(Conv(in_channels, out_channels, 1, stride, 0), nn::BatchNorm2d(out_channels)));
   }
 }
 
@@ -68,8 +65,8 @@ ResNetEncoderImpl::ResNetEncoderImpl(int64_t in_channels, int64_t sparse_stem_ch
 }
 
 std::vector<torch::Tensor> ResNetEncoderImpl::forward(const torch::Tensor& image, const torch::Tensor& sparse) {
-  TORCH_CHECK(image.dim() == 4 && image.size(1) == conv1_->options.in_channels(),
-              "encoder expects [B, ", conv1_->options.in_channels(), ", H, W] input, got ", image.sizes());
+  TORCH_CHECK(image.dim() == 4 && image.size(1) == conv1_->options.in_channels(), "encoder expects [B, ",
+              conv1_->options.in_channels(), ", H, W] input, got ", image.sizes());
   TORCH_CHECK(image.size(2) % 32 == 0 && image.size(3) % 32 == 0,
               "encoder input height and width must be multiples of 32, got ", image.sizes());
   std::vector<torch::Tensor> features;
@@ -77,9 +74,10 @@ std::vector<torch::Tensor> ResNetEncoderImpl::forward(const torch::Tensor& image
   torch::Tensor x = torch::relu(bn1_(conv1_((image - 0.45) / 0.225)));
   if (has_sparse_stem()) {
     TORCH_CHECK(sparse.defined() && sparse.dim() == 4 && sparse.size(1) == sparse_conv1_->options.in_channels() &&
-                    sparse.size(0) == image.size(0) && sparse.size(2) == image.size(2) && sparse.size(3) == image.size(3),
-                "sparse input must be [B, ", sparse_conv1_->options.in_channels(), ", H, W] matching the image ", image.sizes(), ", got ",
-                sparse.defined() ? sparse.sizes() : c10::IntArrayRef{});
+                    sparse.size(0) == image.size(0) && sparse.size(2) == image.size(2) &&
+                    sparse.size(3) == image.size(3),
+                "sparse input must be [B, ", sparse_conv1_->options.in_channels(), ", H, W] matching the image ",
+                image.sizes(), ", got ", sparse.defined() ? sparse.sizes() : c10::IntArrayRef{});
     torch::Tensor s = torch::relu(sparse_bn1_(sparse_conv1_(sparse)));
     s = torch::relu(sparse_bn2_(sparse_conv2_(s)));
     x = torch::cat({x, s}, 1);

@@ -42,10 +42,10 @@ struct InferenceResult {
 };
 
 struct InferenceRequest {
-  std::shared_ptr<Session> session;           // stateful: reads and advances its state
-  std::shared_ptr<const ServedModel> model;   // stateless requests (session == nullptr) name the model
-  torch::Tensor image;                        // [3, H, W] float RGB in [0, 1] at the model resolution
-  torch::Tensor sparse;                       // [1, H, W] metres (completion) or undefined
+  std::shared_ptr<Session> session;                           // stateful: reads and advances its state
+  std::shared_ptr<const ServedModel> model;                   // stateless requests (session == nullptr) name the model
+  torch::Tensor image;                                        // [3, H, W] float RGB in [0, 1] at the model resolution
+  torch::Tensor sparse;                                       // [1, H, W] metres (completion) or undefined
   std::function<void(absl::StatusOr<InferenceResult>)> done;  // called on a batcher thread
 };
 

@@ -15,7 +15,7 @@ prometheus::Counter* AddCounter(prometheus::Registry& registry, const std::strin
 }
 
 prometheus::Histogram* AddHistogram(prometheus::Registry& registry, const std::string& name, const std::string& help,
-                                    std::vector<double> bounds) {
+                                    const std::vector<double>& bounds) {
   return &prometheus::BuildHistogram().Name(name).Help(help).Register(registry).Add({}, bounds);
 }
 
@@ -38,8 +38,8 @@ class ServingCollectable : public prometheus::Collectable {
     out.push_back(Gauge("depth_active_sessions", "Sessions currently held.", sessions_.size()));
     out.push_back(Gauge("depth_session_state_bytes", "Bytes of recurrent state held over all sessions.",
                         static_cast<double>(sessions_.StateBytes())));
-    prometheus::MetricFamily evictions{"depth_evictions_total", "Sessions evicted, by reason.",
-                                       prometheus::MetricType::Counter, {}};
+    prometheus::MetricFamily evictions{
+        "depth_evictions_total", "Sessions evicted, by reason.", prometheus::MetricType::Counter, {}};
     for (const auto& [reason, n] : sessions_.EvictionCounts()) {
       prometheus::ClientMetric m;
       m.label.push_back({"reason", reason});
@@ -68,8 +68,10 @@ ServingMetrics::ServingMetrics(const SessionManager& sessions) {
                                    {1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000});
   infer_ms_ = AddHistogram(r, "depth_infer_ms", "Forward pass per batch, milliseconds.",
                            {1, 2, 5, 10, 20, 50, 100, 200, 500, 1000});
-  queue_ms_ = AddHistogram(r, "depth_queue_ms", "Wait for a batch slot, milliseconds.", {0.1, 0.5, 1, 2, 5, 10, 20, 50, 100});
-  batch_size_ = AddHistogram(r, "depth_batch_size", "Sessions per forward pass (batch fill).", {1, 2, 3, 4, 6, 8, 12, 16, 32});
+  queue_ms_ =
+      AddHistogram(r, "depth_queue_ms", "Wait for a batch slot, milliseconds.", {0.1, 0.5, 1, 2, 5, 10, 20, 50, 100});
+  batch_size_ =
+      AddHistogram(r, "depth_batch_size", "Sessions per forward pass (batch fill).", {1, 2, 3, 4, 6, 8, 12, 16, 32});
   collectable_ = std::make_shared<ServingCollectable>(registry_, sessions);
 }
 

@@ -33,7 +33,8 @@ std::map<std::string, std::string> ModelRegistry::LoadErrors() const {
 
 absl::StatusOr<int> ModelRegistry::Rescan() {
   std::error_code ec;
-  if (!fs::is_directory(directory_, ec)) return absl::NotFoundError(absl::StrCat("model directory ", directory_, " does not exist"));
+  if (!fs::is_directory(directory_, ec))
+    return absl::NotFoundError(absl::StrCat("model directory ", directory_, " does not exist"));
   std::vector<fs::path> files;
   for (const auto& e : fs::directory_iterator(directory_, ec)) {
     if (e.is_regular_file() && e.path().extension() == ".ckpt") files.push_back(e.path());

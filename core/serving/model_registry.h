@@ -58,8 +58,8 @@ class ModelRegistry {
   torch::Device device_;
   mutable std::mutex mutex_;
   std::map<std::string, std::vector<std::shared_ptr<const ServedModel>>> models_;  // name -> versions, oldest first
-  std::map<std::string, int64_t> seen_;  // path -> mtime
-  std::map<std::string, std::string> load_errors_;  // path -> why it was skipped
+  std::map<std::string, int64_t> seen_;                                            // path -> mtime
+  std::map<std::string, std::string> load_errors_;                                 // path -> why it was skipped
   std::string default_;
 };
 

@@ -35,7 +35,6 @@ double CameraDepthScale(const ServedModel& model, const SessionCamera& camera) {
   return CameraDepthScale(model.header.model(), model.header.training(), camera.fx_norm, camera.fy_norm);
 }
 
-
 std::string RandomHex128() {
   thread_local std::random_device device;
   std::string out;
@@ -45,8 +44,12 @@ std::string RandomHex128() {
 
 Session::Session(std::string id, std::string resume_token, std::string owner, std::shared_ptr<const ServedModel> model,
                  SessionCamera camera, StreamSettings settings)
-    : id_(std::move(id)), resume_token_(std::move(resume_token)), owner_(std::move(owner)), model_(std::move(model)),
-      camera_(camera), settings_(settings) {}
+    : id_(std::move(id)),
+      resume_token_(std::move(resume_token)),
+      owner_(std::move(owner)),
+      model_(std::move(model)),
+      camera_(camera),
+      settings_(settings) {}
 
 Session::Progress Session::progress() const {
   absl::MutexLock lock(&progress_mutex_);
@@ -166,14 +169,15 @@ int SessionManager::EvictExpired() {
 
 absl::Status SessionManager::AdmitLocked(const std::string& owner, absl::Time now) {
   if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
-    return absl::ResourceExhaustedError(absl::StrCat("session limit reached (", limits_.max_sessions,
-                                                     " sessions); close one or retry later"));
+    return absl::ResourceExhaustedError(
+        absl::StrCat("session limit reached (", limits_.max_sessions, " sessions); close one or retry later"));
   }
   const int quota = limits_.max_sessions_per_identity > 0 ? limits_.max_sessions_per_identity : limits_.max_sessions;
   int held = 0;
   for (const auto& [id, e] : sessions_) held += e.session->owner() == owner ? 1 : 0;
   if (held >= quota) {
-    return absl::ResourceExhaustedError(absl::StrCat("this identity holds ", held, " sessions, its limit; close one first"));
+    return absl::ResourceExhaustedError(
+        absl::StrCat("this identity holds ", held, " sessions, its limit; close one first"));
   }
   if (limits_.creations_per_second > 0) {
     const double burst = std::max(1, limits_.creation_burst);
@@ -295,7 +299,8 @@ int64_t SessionManager::StateBytes() const {
   return bytes;
 }
 
-absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const std::string& owner, bool with_resume_token) {
+absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const std::string& owner,
+                                                   bool with_resume_token) {
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, Get(id, owner));
   const Session::Saved saved = s->Save();
   v1::SessionState st;
@@ -369,7 +374,8 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   if (!IsSessionId(st.session_id())) {
     return absl::InvalidArgumentError("session snapshot id is not 32 hex digits");
   }
-  if (owner_opt && st.owner() != *owner_opt) return absl::PermissionDeniedError("session snapshot belongs to another identity");
+  if (owner_opt && st.owner() != *owner_opt)
+    return absl::PermissionDeniedError("session snapshot belongs to another identity");
   const std::string owner = st.owner();
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry.Find(st.model_name(), st.model_version()));
   Session::Saved saved;
@@ -383,7 +389,8 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
         return absl::DataLossError(
             absl::StrCat("session snapshot state tensor '", t.name(), "' has inconsistent shape and size"));
       }
-      tensors.push_back({t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()});
+      tensors.push_back(
+          {t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()});
     }
     absl::StatusOr<LstmState> state = model->net->StateFromTensors(tensors, model->device);
     if (!state.ok()) {

@@ -5,9 +5,9 @@
 
 #include <torch/torch.h>
 
+#include <atomic>
 #include <cstdint>
 #include <functional>
-#include <atomic>
 #include <map>
 #include <memory>
 #include <optional>
@@ -132,7 +132,8 @@ class SessionManager {
  public:
   using Clock = std::function<absl::Time()>;
   // Without keys, snapshots are signed with a random key of this process only.
-  explicit SessionManager(SessionLimits limits, Clock clock = [] { return absl::Now(); }, SnapshotKeys keys = {});
+  explicit SessionManager(
+      SessionLimits limits, Clock clock = [] { return absl::Now(); }, SnapshotKeys keys = {});
 
   // RESOURCE_EXHAUSTED at the cap (after evicting what has expired).
   absl::StatusOr<std::shared_ptr<Session>> Create(std::shared_ptr<const ServedModel> model, const std::string& owner,
@@ -171,7 +172,7 @@ class SessionManager {
   int size() const;
   std::vector<std::string> Ids() const;
   std::map<std::string, int64_t> EvictionCounts() const;  // by reason
-  int64_t StateBytes() const;                              // recurrent state held, all sessions
+  int64_t StateBytes() const;                             // recurrent state held, all sessions
 
  private:
   struct Entry {
@@ -200,7 +201,7 @@ class SessionManager {
     absl::Time refilled;
   };
   std::map<std::string, Bucket> creation_buckets_ ABSL_GUARDED_BY(mutex_);  // by identity
-  SnapshotKeys keys_;  // set in the constructor, read-only after
+  SnapshotKeys keys_;                                                       // set in the constructor, read-only after
 };
 
 // Whether `id` has the form session ids take: 32 lower-case hex digits.

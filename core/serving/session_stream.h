@@ -45,7 +45,8 @@ class SessionStream {
   };
 
   // max_queued: DROP_OLDEST keeps at most this many frames waiting behind the one in flight.
-  SessionStream(std::shared_ptr<Session> session, int max_queued, Clock clock = [] { return absl::Now(); })
+  SessionStream(
+      std::shared_ptr<Session> session, int max_queued, Clock clock = [] { return absl::Now(); })
       : session_(std::move(session)), max_queued_(std::max(1, max_queued)), clock_(std::move(clock)) {}
 
   const std::shared_ptr<Session>& session() const { return session_; }

@@ -57,7 +57,8 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
   for (const auto& s : t->train_) t->train_lengths_.push_back(s->num_frames());
   DEPTH_RETURN_IF_ERROR(CallGuarded("device", [&] { t->device_ = torch::Device(config.device()); }));
   if (t->device_.is_cuda() && !torch::cuda::is_available()) {
-    return absl::FailedPreconditionError(absl::StrCat("device ", config.device(), " requested but CUDA is not available"));
+    return absl::FailedPreconditionError(
+        absl::StrCat("device ", config.device(), " requested but CUDA is not available"));
   }
   DEPTH_RETURN_IF_ERROR(CallGuarded("building the networks", [&] {
     torch::manual_seed(config.seed());
@@ -80,8 +81,9 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
     if ((stage == 1 ? t->Stage1EpochCount() : t->Stage2EpochCount()) == 0) continue;
     DEPTH_ASSIGN_OR_RETURN(std::vector<BatchSpec> plan, t->EpochPlan(stage, 0));
     if (plan.empty()) {
-      return absl::FailedPreconditionError(absl::StrCat("stage ", stage, " has no batches: too few frames for batch size ",
-                                                        config.batch_size(), stage == 2 ? " and sub-sequence length" : ""));
+      return absl::FailedPreconditionError(
+          absl::StrCat("stage ", stage, " has no batches: too few frames for batch size ", config.batch_size(),
+                       stage == 2 ? " and sub-sequence length" : ""));
     }
   }
   return t;
@@ -190,7 +192,8 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
       const torch::Tensor prev = batch.prev.to(device_), next = batch.next.to(device_);
       if (config_.ground_truth_pose()) {
         TORCH_CHECK(batch.target_to_prev.defined(),
-                    "ground_truth_pose: a frame of this batch or a neighbour has no pose (", batch.ids.front(), ", ...)");
+                    "ground_truth_pose: a frame of this batch or a neighbour has no pose (", batch.ids.front(),
+                    ", ...)");
         vs.target_to_source = {batch.target_to_prev.to(device_), batch.target_to_next.to(device_)};
       } else {
         vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next, +1)};
@@ -261,9 +264,11 @@ absl::Status Trainer::Resume(const std::string& path) {
   if (ck.header.model().SerializeAsString() != config_.model().SerializeAsString()) {
     return absl::FailedPreconditionError(absl::StrCat(path, " holds a different model configuration than the config"));
   }
-  if (!pose_.is_empty() && ck.pose.is_empty()) return absl::FailedPreconditionError(absl::StrCat(path, " has no pose network"));
+  if (!pose_.is_empty() && ck.pose.is_empty())
+    return absl::FailedPreconditionError(absl::StrCat(path, " has no pose network"));
   for (const char* key : {"optimizer", "rng_cpu"}) {
-    if (!ck.extra.count(key)) return absl::FailedPreconditionError(absl::StrCat(path, " is not a training checkpoint (no ", key, ")"));
+    if (!ck.extra.count(key))
+      return absl::FailedPreconditionError(absl::StrCat(path, " is not a training checkpoint (no ", key, ")"));
   }
   net_ = ck.net;
   if (!pose_.is_empty()) pose_ = ck.pose;
@@ -282,7 +287,8 @@ absl::Status Trainer::Resume(const std::string& path) {
   step_ = ck.header.training().step();
   int stage = 1, epoch = 0, batch = 0;
   const auto it = ck.header.training().notes().find("position");
-  if (it == ck.header.training().notes().end() || std::sscanf(it->second.c_str(), "%d %d %d", &stage, &epoch, &batch) != 3) {
+  if (it == ck.header.training().notes().end() ||
+      std::sscanf(it->second.c_str(), "%d %d %d", &stage, &epoch, &batch) != 3) {
     return absl::DataLossError(absl::StrCat(path, ": no schedule position"));
   }
   position_ = {stage, epoch, batch};
@@ -320,7 +326,8 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
   loss_csv_.open(fs::path(config_.out_dir()) / "losses.csv", fresh_logs ? std::ios::trunc : std::ios::app);
   validation_csv_.open(fs::path(config_.out_dir()) / "validation.csv", fresh_logs ? std::ios::trunc : std::ios::app);
   if (fresh_logs) {
-    loss_csv_ << "step,stage,epoch,total,photometric,smoothness,berhu,sparse_berhu,sparse_weight,automask_ratio,seconds\n";
+    loss_csv_
+        << "step,stage,epoch,total,photometric,smoothness,berhu,sparse_berhu,sparse_weight,automask_ratio,seconds\n";
     validation_csv_ << "step,stage,epoch,frames,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3\n";
   }
   const bool tty = isatty(fileno(stderr));
@@ -334,7 +341,8 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
     DEPTH_ASSIGN_OR_RETURN(ValidationSummary v, Validate());
     const DepthMetrics& m = v.metrics;
     validation_csv_ << absl::StrFormat("%d,%d,%d,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f\n", step_, position_.stage,
-                                       position_.epoch, v.frames, m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3);
+                                       position_.epoch, v.frames, m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2,
+                                       m.a3);
     validation_csv_.flush();
     std::fprintf(stderr, "%svalidation at step %lld: %d frames, abs_rel %.4f rmse %.3f a1 %.3f\n", tty ? "\n" : "",
                  static_cast<long long>(step_), v.frames, m.abs_rel, m.rmse, m.a1);
@@ -396,13 +404,15 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
       }
       position_ = {stage, epoch + 1, 0};
       if (config_.validate_every() == 0) DEPTH_RETURN_IF_ERROR(validate());
-      if (config_.checkpoint_every() == 0) DEPTH_RETURN_IF_ERROR(Save((fs::path(config_.out_dir()) / "last.ckpt").string()));
+      if (config_.checkpoint_every() == 0)
+        DEPTH_RETURN_IF_ERROR(Save((fs::path(config_.out_dir()) / "last.ckpt").string()));
     }
     position_ = {stage + 1, 0, 0};
   }
   const std::string final_path = (fs::path(config_.out_dir()) / "final.ckpt").string();
   DEPTH_RETURN_IF_ERROR(Save(final_path));
-  std::fprintf(stderr, "%sdone: %lld steps, saved %s\n", tty ? "\n" : "", static_cast<long long>(step_), final_path.c_str());
+  std::fprintf(stderr, "%sdone: %lld steps, saved %s\n", tty ? "\n" : "", static_cast<long long>(step_),
+               final_path.c_str());
   return absl::OkStatus();
 }
 

@@ -92,7 +92,8 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
         return absl::InvalidArgumentError("a data source needs one of synthetic, kitti_drive or video");
       }
       if (s.first_frame() < 0 || s.last_frame() < 0 || (s.last_frame() > 0 && s.last_frame() <= s.first_frame())) {
-        return absl::InvalidArgumentError(absl::StrCat("bad frame range [", s.first_frame(), ", ", s.last_frame(), ")"));
+        return absl::InvalidArgumentError(
+            absl::StrCat("bad frame range [", s.first_frame(), ", ", s.last_frame(), ")"));
       }
       if (s.repeat() < 0) return absl::InvalidArgumentError(absl::StrCat("repeat must be >= 0, got ", s.repeat()));
       if (s.has_video() && c.model().setting() != v1::SELF_SUPERVISED) {

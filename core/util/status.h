@@ -35,9 +35,9 @@ absl::Status CallGuarded(absl::string_view what, Fn&& fn) {
 #define DEPTH_STATUS_CONCAT_(a, b) DEPTH_STATUS_CONCAT_INNER_(a, b)
 
 // Returns from the enclosing function if `expr` (an absl::Status) is not OK.
-#define DEPTH_RETURN_IF_ERROR(expr)              \
-  do {                                           \
-    ::absl::Status _depth_status = (expr);       \
+#define DEPTH_RETURN_IF_ERROR(expr)                \
+  do {                                             \
+    ::absl::Status _depth_status = (expr);         \
     if (!_depth_status.ok()) return _depth_status; \
   } while (0)
 

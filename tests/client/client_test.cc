@@ -183,7 +183,8 @@ TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
   ASSERT_TRUE(more.ok()) << more.status();
   EXPECT_EQ(more->frame_index(), 6);
   ASSERT_EQ(got.size(), reference.size());
-  for (size_t i = 0; i < got.size(); ++i) EXPECT_EQ(got[i], reference[i]) << "frame " << i << " identical to an unbroken stream";
+  for (size_t i = 0; i < got.size(); ++i)
+    EXPECT_EQ(got[i], reference[i]) << "frame " << i << " identical to an unbroken stream";
   EXPECT_TRUE(s.Close().ok());
 }
 
@@ -236,7 +237,10 @@ TEST_F(ClientTest, BadArgumentsGiveClearUsageErrors) {
   EXPECT_NE(out.find("needs --input"), std::string::npos);
   EXPECT_EQ(Run("stream --input=/nonexistent.mp4 --out=/tmp/x", &out), 1);
   EXPECT_NE(out.find("does not exist"), std::string::npos);
-  EXPECT_EQ(Run("stream --input=" + testing_data::SharedDataDir() + "/video/solidWhiteRight.mp4 --sparse=lines:8 --out=/tmp/x", &out), 1);
+  EXPECT_EQ(Run("stream --input=" + testing_data::SharedDataDir() +
+                    "/video/solidWhiteRight.mp4 --sparse=lines:8 --out=/tmp/x",
+                &out),
+            1);
   EXPECT_NE(out.find("--sparse needs a KITTI drive"), std::string::npos);
   Start();
   EXPECT_EQ(Run("health --server=" + Target(), &out), 0);

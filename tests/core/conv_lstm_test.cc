@@ -14,10 +14,14 @@ double Sigmoid(double x) { return 1.0 / (1.0 + std::exp(-x)); }
 
 double Act(v1::LstmActivation a, double x) {
   switch (a) {
-    case v1::LSTM_NONE: return x;
-    case v1::LSTM_TANH: return std::tanh(x);
-    case v1::LSTM_RELU: return x > 0 ? x : 0;
-    default: return x > 0 ? x : std::exp(x) - 1;
+    case v1::LSTM_NONE:
+      return x;
+    case v1::LSTM_TANH:
+      return std::tanh(x);
+    case v1::LSTM_RELU:
+      return x > 0 ? x : 0;
+    default:
+      return x > 0 ? x : std::exp(x) - 1;
   }
 }
 

@@ -37,7 +37,7 @@ TEST(Warping, IdentityPoseReproducesTheSource) {
 TEST(Warping, TranslationOverFrontoParallelPlaneShiftsByFocalTimesBaselineOverDepth) {
   const float fx = 0.5f;  // 32 px at width 64
   const torch::Tensor K = Batch(IntrinsicsMatrix({fx, 0.8f, 0.5f, 0.5f}, kW, kH), 1);
-  const double z = 8.0, tx = 1.0;  // source camera 1 m to the left: points move +1 m in x
+  const double z = 8.0, tx = 1.0;         // source camera 1 m to the left: points move +1 m in x
   const double shift = fx * kW * tx / z;  // 4 px
   // A horizontal ramp: bilinear interpolation reproduces a linear image exactly.
   const torch::Tensor ramp = torch::arange(kW, torch::kFloat32).view({1, 1, 1, kW}).expand({1, 3, kH, kW}).contiguous();

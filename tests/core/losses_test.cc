@@ -20,7 +20,8 @@ TEST(Photometric, IdenticalImagesGiveZeroLoss) {
 
 TEST(Photometric, L1PartHasWeightOneMinusAlpha) {
   // Constant images: SSIM's structure terms vanish; only the luminance term and L1 remain.
-  const torch::Tensor a = torch::full({1, 3, 8, 8}, 0.5, torch::kFloat64), b = torch::full({1, 3, 8, 8}, 0.7, torch::kFloat64);
+  const torch::Tensor a = torch::full({1, 3, 8, 8}, 0.5, torch::kFloat64),
+                      b = torch::full({1, 3, 8, 8}, 0.7, torch::kFloat64);
   const double ssim = (1 - (2 * 0.5 * 0.7 + 1e-4) / (0.25 + 0.49 + 1e-4)) / 2;
   EXPECT_NEAR(PhotometricError(a, b)[0][0][4][4].item<double>(), 0.85 * ssim + 0.15 * 0.2, 1e-6);
 }

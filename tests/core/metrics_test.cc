@@ -49,8 +49,8 @@ TEST(Metrics, MedianScalingRecoversScaleAndClampCapsAt80) {
 TEST(Metrics, GargCropAndRangeSelectPixels) {
   const int h = 100, w = 100;
   std::vector<float> gt(h * w, 10.0f), pred(h * w, 10.0f);
-  gt[0] = 90.0f;               // beyond 80 m: not evaluated
-  pred[5 * w + 50] = 20.0f;    // row 5 is above the Garg crop
+  gt[0] = 90.0f;             // beyond 80 m: not evaluated
+  pred[5 * w + 50] = 20.0f;  // row 5 is above the Garg crop
   MetricsOptions o;
   absl::StatusOr<DepthMetrics> m = ComputeDepthMetrics(View(gt, h, w), View(pred, h, w), o);
   EXPECT_EQ(m->num_pixels, h * w - 1);

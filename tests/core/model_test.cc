@@ -39,7 +39,8 @@ TEST(ResNetEncoder, GivesFiveFeatureLevels) {
   ASSERT_EQ(features.size(), 5u);
   const int64_t channels[5] = {64, 64, 128, 256, 512};
   for (int i = 0; i < 5; ++i) {
-    EXPECT_EQ(features[i].sizes(), (std::vector<int64_t>{2, channels[i], 64 >> (i + 1), 96 >> (i + 1)})) << "level " << i;
+    EXPECT_EQ(features[i].sizes(), (std::vector<int64_t>{2, channels[i], 64 >> (i + 1), 96 >> (i + 1)}))
+        << "level " << i;
   }
 }
 
@@ -114,7 +115,8 @@ INSTANTIATE_TEST_SUITE_P(AllSettingsAndVariants, DepthNetShapes,
 TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
   DepthNet net(SmallConfig(v1::COMPLETION, v1::RECURRENT));
   net->eval();
-  EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 96}), torch::zeros({1, 1, 64, 96}), net->InitialState(1)), c10::Error);
+  EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 96}), torch::zeros({1, 1, 64, 96}), net->InitialState(1)),
+               c10::Error);
   EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), {}, net->InitialState(1)), c10::Error);
   EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), torch::zeros({1, 1, 64, 128}), {}), c10::Error);
 }

@@ -10,10 +10,10 @@
 #include <set>
 
 #include "core/data/depth_io.h"
-#include "core/data/tensors.h"
-#include "core/geometry/camera.h"
 #include "core/data/kitti_raw.h"
 #include "core/data/sparse_pattern.h"
+#include "core/data/tensors.h"
+#include "core/geometry/camera.h"
 #include "tests/test_data.h"
 
 namespace depth {
@@ -59,9 +59,9 @@ TEST_F(SharedDrive, EveryFrameLoadsWithPlausibleGroundTruth) {
     cv::minMaxLoc(f->depth, nullptr, &hi);
     cv::Mat valid = f->depth > 0;
     cv::minMaxLoc(f->depth, &lo, nullptr, nullptr, nullptr, valid);
-    EXPECT_GT(lo, 1.0) << f->id;   // nothing closer than the car's bonnet
-    EXPECT_GT(hi, 20.0) << f->id;  // a city street reaches well beyond 20 m
-    EXPECT_LT(hi, 120.0) << f->id; // HDL-64E range
+    EXPECT_GT(lo, 1.0) << f->id;    // nothing closer than the car's bonnet
+    EXPECT_GT(hi, 20.0) << f->id;   // a city street reaches well beyond 20 m
+    EXPECT_LT(hi, 120.0) << f->id;  // HDL-64E range
     // Every projected point rounds to a ground-truth pixel holding it or a nearer point (up to a
     // handful whose float-stored position sits on a rounding boundary).
     int checked = 0, off = 0;
@@ -256,8 +256,7 @@ TEST(TrainingDrive, SharedJpegDriveLoadsWithOxtsPosesAndGroundTruth) {
 }
 
 TEST_F(BrokenDrive, MalformedCalibrationLineFailsNamingFileAndKey) {
-  std::ofstream(root_ / "2011_09_26" / "calib_velo_to_cam.txt", std::ios::trunc)
-      << "R: 1 0 0 0 1 0 0 0 x\nT: 0 0 0\n";
+  std::ofstream(root_ / "2011_09_26" / "calib_velo_to_cam.txt", std::ios::trunc) << "R: 1 0 0 0 1 0 0 0 x\nT: 0 0 0\n";
   auto d = KittiDrive::Open(drive_.string());
   ASSERT_FALSE(d.ok());
   EXPECT_NE(d.status().message().find("calib_velo_to_cam.txt"), std::string::npos) << d.status();
@@ -295,7 +294,7 @@ class OxtsDrive : public BrokenDrive {
 };
 
 TEST_F(OxtsDrive, DrivingForwardMovesTheCameraAlongItsOpticalAxis) {
-  WriteOxts("0000000000", kLat, kLon, 110.0, 0.0);             // heading east
+  WriteOxts("0000000000", kLat, kLon, 110.0, 0.0);                 // heading east
   WriteOxts("0000000001", kLat, kLon + EastDeg(1.0), 110.0, 0.0);  // 1 m further east
   auto d = KittiDrive::Open(drive_.string());
   ASSERT_TRUE(d.ok()) << d.status();
@@ -406,15 +405,15 @@ TEST(TrainingDrive, OxtsMotionWarpsTheNextFrameOntoTheCurrentOne) {
     const torch::Tensor img_t = ImageToTensor(target.rgb).unsqueeze(0), img_s = ImageToTensor(source.rgb).unsqueeze(0);
     const torch::Tensor inv_K = torch::inverse(K);
     const torch::Tensor grid = ProjectToGrid(BackprojectDepth(depth, inv_K), K, T, target.rgb.rows, target.rgb.cols);
-    const torch::Tensor mask =
-        depth.gt(0).logical_and(grid.abs().le(0.98).all(3).unsqueeze(1)).to(torch::kFloat32);
+    const torch::Tensor mask = depth.gt(0).logical_and(grid.abs().le(0.98).all(3).unsqueeze(1)).to(torch::kFloat32);
     auto error = [&](const torch::Tensor& motion_t) {
       const torch::Tensor warped = WarpWithDepth(img_s, depth, K, inv_K, motion_t);
       return ((warped - img_t).abs().mean(1, true) * mask).sum().item<double>() / mask.sum().item<double>();
     };
-    const double with_pose = error(T), identity = error(torch::eye(4).unsqueeze(0)), reversed = error(torch::inverse(T));
-    std::printf("frame %d: translation %.2f m; photometric error with OXTS motion %.4f, identity %.4f, reversed %.4f\n", t,
-                cv::norm(cv::Vec3d(motion(0, 3), motion(1, 3), motion(2, 3))), with_pose, identity, reversed);
+    const double with_pose = error(T), identity = error(torch::eye(4).unsqueeze(0)),
+                 reversed = error(torch::inverse(T));
+    std::printf("frame %d: translation %.2f m; photometric error with OXTS motion %.4f, identity %.4f, reversed %.4f\n",
+                t, cv::norm(cv::Vec3d(motion(0, 3), motion(1, 3), motion(2, 3))), with_pose, identity, reversed);
     EXPECT_LT(with_pose, 0.8 * identity) << "frame " << t;
     EXPECT_LT(with_pose, 0.8 * reversed) << "frame " << t;
   }

@@ -212,15 +212,16 @@ TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
   ASSERT_EQ(batch.target_to_next.sizes(), (std::vector<int64_t>{2, 4, 4}));
   const torch::Tensor inv_K = torch::inverse(batch.K);
   const torch::Tensor points = BackprojectDepth(batch.depth, inv_K);
-  for (const auto& [source, motion] : {std::pair{batch.prev_target, batch.target_to_prev},
-                                       std::pair{batch.next_target, batch.target_to_next}}) {
+  for (const auto& [source, motion] :
+       {std::pair{batch.prev_target, batch.target_to_prev}, std::pair{batch.next_target, batch.target_to_next}}) {
     const torch::Tensor grid = ProjectToGrid(points, batch.K, motion, 96, 320);  // [B, H, W, 2]
     const torch::Tensor seen = grid.abs().le(0.98).all(3).unsqueeze(1);
     const torch::Tensor valid = batch.depth.gt(0).logical_and(batch.moving.eq(0)).logical_and(seen).to(torch::kFloat32);
     auto error = [&](const torch::Tensor& T, int64_t lane) {
       const torch::Tensor warped = WarpWithDepth(source, batch.depth, batch.K, inv_K, T);
       const torch::Tensor m = valid[lane];
-      return ((warped[lane] - batch.target[lane]).abs().mean(0, true) * m).sum().item<double>() / m.sum().item<double>();
+      return ((warped[lane] - batch.target[lane]).abs().mean(0, true) * m).sum().item<double>() /
+             m.sum().item<double>();
     };
     const double plain = error(motion, 0), flipped = error(motion, 1);
     const double reversed = error(torch::inverse(motion), 0);

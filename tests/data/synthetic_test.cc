@@ -162,8 +162,10 @@ TEST(Synthetic, TrueDepthAndPoseWarpNextFrameOntoCurrent) {
     const double mean_valid = err.index({valid}).mean().item<double>();
     const double mean_identity = (img_s - img_t).abs().mean(1).flatten().index({valid}).mean().item<double>();
     EXPECT_LT(mean_valid, 0.02) << "seed " << seed;
-    std::printf("seed %llu: %.1f%% of pixels static and visible in both; mean |warped - target| %.4f, "
-                "without warping %.4f\n", static_cast<unsigned long long>(seed), 100 * fraction, mean_valid, mean_identity);
+    std::printf(
+        "seed %llu: %.1f%% of pixels static and visible in both; mean |warped - target| %.4f, "
+        "without warping %.4f\n",
+        static_cast<unsigned long long>(seed), 100 * fraction, mean_valid, mean_identity);
     EXPECT_GT(mean_identity, 3 * mean_valid) << "the camera moved: without warping the frames differ";
   }
 }
@@ -249,7 +251,8 @@ TEST(Synthetic, FocalScaleRendersTheSameSceneThroughALongerLens) {
                  SyntheticOptions bad = o;
                  bad.focal_scale = 0;
                  return bad;
-               }()).ok());
+               }())
+                   .ok());
 }
 
 }  // namespace

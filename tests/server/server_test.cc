@@ -1,7 +1,7 @@
 // In-process depth server on port 0, a real gRPC client and a real (small, freshly initialised) network.
-#include <gtest/gtest.h>
 #include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
+#include <gtest/gtest.h>
 #include <torch/torch.h>
 
 #include <opencv2/imgcodecs.hpp>
@@ -14,14 +14,15 @@
 
 #include <cmath>
 #include <condition_variable>
-#include <mutex>
 #include <cstring>
 #include <filesystem>
-#include <limits>
 #include <fstream>
+#include <limits>
+#include <mutex>
 #include <sstream>
 #include <thread>
 
+#include "client/depth_stream.h"
 #include "core/data/synthetic.h"
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
@@ -29,9 +30,8 @@
 #include "core/serving/session.h"
 #include "core/util/crc32.h"
 #include "core/util/hmac.h"
-#include "depth/v1/session_state.pb.h"
 #include "depth/v1/depth_service.grpc.pb.h"
-#include "client/depth_stream.h"
+#include "depth/v1/session_state.pb.h"
 #include "server/server_runtime.h"
 #include "tests/serving_test_util.h"
 
@@ -147,7 +147,8 @@ class ServerTest : public ::testing::Test {
     return out;
   }
 
-  std::unique_ptr<Stream> OpenStream(grpc::ClientContext* ctx, v1::SessionInfo* info, const v1::StreamRequest& first = Open()) {
+  std::unique_ptr<Stream> OpenStream(grpc::ClientContext* ctx, v1::SessionInfo* info,
+                                     const v1::StreamRequest& first = Open()) {
     auto s = stub_->StreamDepth(ctx);
     EXPECT_TRUE(s->Write(first));
     v1::StreamResponse r;
@@ -346,7 +347,8 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
          return r;
        },
        grpc::StatusCode::INVALID_ARGUMENT, "cannot decode"},
-      {[&] { return FrameRequest(1, Png(small)); }, grpc::StatusCode::INVALID_ARGUMENT, "this session's frames are 192x64"},
+      {[&] { return FrameRequest(1, Png(small)); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "this session's frames are 192x64"},
       {[] {
          auto r = FrameRequest(1, (*frames_)[1]);
          auto* p = r.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
@@ -376,8 +378,8 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
        grpc::StatusCode::INVALID_ARGUMENT, "sparse depth map is 10x10"},
       {[] { return FrameRequest(0, (*frames_)[0]); }, grpc::StatusCode::INVALID_ARGUMENT, "goes backwards"},
       // Overflow: INT64_MAX has no next index (it used to be accepted and wrap the expected index).
-      {[] { return FrameRequest(std::numeric_limits<int64_t>::max(), (*frames_)[1]); }, grpc::StatusCode::INVALID_ARGUMENT,
-       "frame_index 9223372036854775807 outside"},
+      {[] { return FrameRequest(std::numeric_limits<int64_t>::max(), (*frames_)[1]); },
+       grpc::StatusCode::INVALID_ARGUMENT, "frame_index 9223372036854775807 outside"},
       {[] {
          auto r = FrameRequest(1, (*frames_)[1]);
          auto* p = r.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
@@ -388,8 +390,8 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
        },
        grpc::StatusCode::INVALID_ARGUMENT, "lies outside"},
       // Decompression bombs: the header declares 20000x20000, refused before any pixel is decoded.
-      {[] { return FrameRequest(1, WithDeclaredSize((*frames_)[1], 20000, 20000)); }, grpc::StatusCode::INVALID_ARGUMENT,
-       "declares 20000x20000"},
+      {[] { return FrameRequest(1, WithDeclaredSize((*frames_)[1], 20000, 20000)); },
+       grpc::StatusCode::INVALID_ARGUMENT, "declares 20000x20000"},
       {[] {
          auto r = FrameRequest(1, "");
          r.mutable_frame()->mutable_image()->set_jpeg(JpegDeclaring(20000, 20000));
@@ -428,7 +430,8 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
   {  // a frame before the session is opened
     grpc::ClientContext ctx;
     auto s = stub_->StreamDepth(&ctx);
-    ExpectStreamError(s.get(), &ctx, FrameRequest(0, (*frames_)[0]), grpc::StatusCode::FAILED_PRECONDITION, "before the session");
+    ExpectStreamError(s.get(), &ctx, FrameRequest(0, (*frames_)[0]), grpc::StatusCode::FAILED_PRECONDITION,
+                      "before the session");
   }
   {  // unknown session
     grpc::ClientContext ctx;
@@ -447,7 +450,8 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
     v1::SessionInfo info;
     auto s = OpenStream(&ctx, &info, Open("completion"));
     EXPECT_TRUE(info.metric());
-    ExpectStreamError(s.get(), &ctx, FrameRequest(0, (*frames_)[0]), grpc::StatusCode::INVALID_ARGUMENT, "needs sparse depth");
+    ExpectStreamError(s.get(), &ctx, FrameRequest(0, (*frames_)[0]), grpc::StatusCode::INVALID_ARGUMENT,
+                      "needs sparse depth");
   }
 }
 
@@ -948,9 +952,10 @@ TEST_F(ServerTest, DropOldestKeepsTheNewestFramesAndReportsDrops) {
 TEST_F(ServerTest, TlsServesEncryptedClientsAndRefusesPlaintext) {
   const fs::path tls = *dir_ / "tls";
   fs::create_directories(tls);
-  const std::string cmd = "openssl req -x509 -newkey rsa:2048 -nodes -days 1 -subj /CN=localhost -addext "
-                          "subjectAltName=DNS:localhost -keyout " + (tls / "key.pem").string() + " -out " +
-                          (tls / "cert.pem").string() + " > /dev/null 2>&1";
+  const std::string cmd =
+      "openssl req -x509 -newkey rsa:2048 -nodes -days 1 -subj /CN=localhost -addext "
+      "subjectAltName=DNS:localhost -keyout " +
+      (tls / "key.pem").string() + " -out " + (tls / "cert.pem").string() + " > /dev/null 2>&1";
   ASSERT_EQ(std::system(cmd.c_str()), 0) << "openssl is needed for this test: " << cmd;
   v1::ServerConfig c;
   c.set_tls_cert((tls / "cert.pem").string());
@@ -963,7 +968,8 @@ TEST_F(ServerTest, TlsServesEncryptedClientsAndRefusesPlaintext) {
   ssl.pem_root_certs = pem.str();
   grpc::ChannelArguments args;
   args.SetSslTargetNameOverride("localhost");
-  auto secure = grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(server_->port()), grpc::SslCredentials(ssl), args);
+  auto secure =
+      grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(server_->port()), grpc::SslCredentials(ssl), args);
   auto secure_stub = v1::DepthService::NewStub(secure);
   grpc::ClientContext ok_ctx;
   v1::ListModelsResponse models;
@@ -979,12 +985,14 @@ TEST_F(ServerTest, MutualTlsRequiresAClientCertificateSignedByTheCa) {
   auto p = [&](const char* f) { return (d / f).string(); };
   const std::string q = " > /dev/null 2>&1";
   const std::vector<std::string> cmds = {
-      "openssl req -x509 -newkey rsa:2048 -nodes -days 1 -subj /CN=test-ca -keyout " + p("ca.key") + " -out " + p("ca.pem") + q,
-      "openssl req -newkey rsa:2048 -nodes -subj /CN=localhost -addext subjectAltName=DNS:localhost -keyout " + p("server.key") +
-          " -out " + p("server.csr") + q,
+      "openssl req -x509 -newkey rsa:2048 -nodes -days 1 -subj /CN=test-ca -keyout " + p("ca.key") + " -out " +
+          p("ca.pem") + q,
+      "openssl req -newkey rsa:2048 -nodes -subj /CN=localhost -addext subjectAltName=DNS:localhost -keyout " +
+          p("server.key") + " -out " + p("server.csr") + q,
       "openssl x509 -req -in " + p("server.csr") + " -CA " + p("ca.pem") + " -CAkey " + p("ca.key") +
           " -CAcreateserial -days 1 -copy_extensions copy -out " + p("server.pem") + q,
-      "openssl req -newkey rsa:2048 -nodes -subj /CN=vehicle -keyout " + p("client.key") + " -out " + p("client.csr") + q,
+      "openssl req -newkey rsa:2048 -nodes -subj /CN=vehicle -keyout " + p("client.key") + " -out " + p("client.csr") +
+          q,
       "openssl x509 -req -in " + p("client.csr") + " -CA " + p("ca.pem") + " -CAkey " + p("ca.key") +
           " -CAcreateserial -days 1 -out " + p("client.pem") + q,
   };
@@ -1019,7 +1027,6 @@ TEST_F(ServerTest, MutualTlsRequiresAClientCertificateSignedByTheCa) {
   bad_ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(3));
   EXPECT_FALSE(bad->ListModels(&bad_ctx, v1::ListModelsRequest(), &models).ok()) << "no client certificate";
 }
-
 
 }  // namespace
 }  // namespace depth

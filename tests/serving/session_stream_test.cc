@@ -65,8 +65,7 @@ TEST(SessionStream, IndicesMustNotGoBackwardsAgainstTheStreamOrTheSession) {
   EXPECT_NE(back.message().find("expected >= 6"), std::string::npos) << back;
   EXPECT_TRUE(resumed.Admit(9, "gap").ok()) << "gaps are allowed";
   EXPECT_EQ(resumed.Admit(-1, "x").status().code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_EQ(resumed.Admit(std::numeric_limits<int64_t>::max(), "x").status().code(),
-            absl::StatusCode::kInvalidArgument)
+  EXPECT_EQ(resumed.Admit(std::numeric_limits<int64_t>::max(), "x").status().code(), absl::StatusCode::kInvalidArgument)
       << "index + 1 must exist";
 }
 

@@ -70,8 +70,8 @@ TEST_P(EverySetting, AFewIterationsReduceTheTrainingLoss) {
     ASSERT_TRUE(loss.ok()) << loss.status();
     losses.push_back(loss->total.item<double>());
   }
-  EXPECT_LT(losses.back(), losses.front()) << "setting " << GetParam() << ": first " << losses.front() << " last "
-                                           << losses.back();
+  EXPECT_LT(losses.back(), losses.front())
+      << "setting " << GetParam() << ": first " << losses.front() << " last " << losses.back();
 }
 INSTANTIATE_TEST_SUITE_P(Settings, EverySetting,
                          ::testing::Values(v1::SUPERVISED, v1::SELF_SUPERVISED, v1::COMPLETION));
@@ -156,7 +156,8 @@ TEST(Trainer, ZeroEpochsAreKeptUnsetEpochsTakeThePaperSchedule) {
   c = ParseTrainingConfig("model { setting: SUPERVISED variant: RECURRENT }\n", "cfg");
   ASSERT_TRUE(c.ok());
   EXPECT_EQ(WithDefaults(*c).stage2_epochs(), 20);
-  c = ParseTrainingConfig("model { setting: SUPERVISED variant: RECURRENT }\nstage1_epochs: 0 stage2_epochs: 0\n", "cfg");
+  c = ParseTrainingConfig("model { setting: SUPERVISED variant: RECURRENT }\nstage1_epochs: 0 stage2_epochs: 0\n",
+                          "cfg");
   ASSERT_TRUE(c.ok());
   v1::TrainingConfig none = WithDefaults(*c);
   none.set_out_dir("/tmp/x");
@@ -171,9 +172,10 @@ TEST(DepthEval, TinyCheckpointGivesMetricsCsvAndPlot) {
   auto t = MakeTrainer(c);
   ASSERT_TRUE(t->Run().ok());
   const fs::path out = fs::path(c.out_dir()) / "eval";
-  const std::string cmd = std::string(DEPTH_EVAL_BINARY) + " --checkpoints=" + (fs::path(c.out_dir()) / "final.ckpt").string() +
-                          " --labels=tiny --synthetic_seeds=77 --synthetic_frames=5 --threads=2 --out_dir=" + out.string() +
-                          " > " + (fs::path(c.out_dir()) / "eval.txt").string() + " 2>&1";
+  const std::string cmd =
+      std::string(DEPTH_EVAL_BINARY) + " --checkpoints=" + (fs::path(c.out_dir()) / "final.ckpt").string() +
+      " --labels=tiny --synthetic_seeds=77 --synthetic_frames=5 --threads=2 --out_dir=" + out.string() + " > " +
+      (fs::path(c.out_dir()) / "eval.txt").string() + " 2>&1";
   ASSERT_EQ(std::system(cmd.c_str()), 0) << cmd;
   std::ifstream text(fs::path(c.out_dir()) / "eval.txt");
   std::stringstream all;
