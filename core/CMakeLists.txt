@@ -29,6 +29,7 @@ add_library(depth_core STATIC
   model/pose_net.cc
   model/depth_net.cc
   model/checkpoint.cc
+  model/inference_precision.cc
   geometry/camera.cc
   geometry/pose.cc
   losses/photometric.cc

@@ -20,6 +20,7 @@ ABSL_FLAG(std::string, state_dir, "", "Override state directory");
 ABSL_FLAG(int, threads, -1, "Override LibTorch intra-op threads");
 ABSL_FLAG(int, max_batch, 0, "Override max_batch");
 ABSL_FLAG(std::string, metrics_listen, "", "Override metrics_listen (host:port, or 'off')");
+ABSL_FLAG(std::string, precision, "", "Override precision (auto, fp32, bf16)");
 
 namespace {
 volatile std::sig_atomic_t g_stop = 0;
@@ -45,6 +46,7 @@ int main(int argc, char** argv) {
   if (const std::string m = absl::GetFlag(FLAGS_metrics_listen); !m.empty()) {
     config.set_metrics_listen(m == "off" ? "" : m);
   }
+  if (!absl::GetFlag(FLAGS_precision).empty()) config.set_precision(absl::GetFlag(FLAGS_precision));
   if (absl::GetFlag(FLAGS_max_batch) > 0) config.set_max_batch(absl::GetFlag(FLAGS_max_batch));
   config = depth::server::WithDefaults(config);
   if (absl::Status s = depth::server::ValidateServerConfig(config); !s.ok()) {

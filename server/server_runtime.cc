@@ -117,6 +117,7 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.max_sessions_per_identity() == 0) c.set_max_sessions_per_identity(std::max(1, c.max_sessions() / 2));
   if (!c.has_session_creations_per_second()) c.set_session_creations_per_second(50);
   if (c.inference_workers() == 0) c.set_inference_workers(1);
+  if (c.precision().empty()) c.set_precision("auto");
   return c;
 }
 
@@ -166,6 +167,10 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
     return absl::InvalidArgumentError(
         absl::StrCat("default_queue_policy '", c.default_queue_policy(), "' (block or drop_oldest)"));
   }
+  if (c.precision() != "auto") {
+    DEPTH_ASSIGN_OR_RETURN(InferencePrecision p, ParseInferencePrecision(c.precision()));
+    DEPTH_RETURN_IF_ERROR(CheckPrecisionSupported(p));
+  }
   if (c.tls_cert().empty() != c.tls_key().empty())
     return absl::InvalidArgumentError("tls_cert and tls_key go together");
   if (!c.tls_client_ca().empty() && c.tls_cert().empty())
@@ -187,7 +192,11 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   s->config_ = config;
   torch::Device device(torch::kCPU);
   DEPTH_RETURN_IF_ERROR(CallGuarded("device", [&] { device = torch::Device(config.device()); }));
-  s->registry_ = std::make_unique<ModelRegistry>(config.model_dir(), device);
+  const InferencePrecision precision =
+      config.precision() == "auto" ? FastestPrecision() : *ParseInferencePrecision(config.precision());
+  std::cerr << "depth_server: inference precision " << PrecisionName(precision)
+            << (config.precision() == "auto" ? " (auto: the fastest this CPU supports)" : "") << "\n";
+  s->registry_ = std::make_unique<ModelRegistry>(config.model_dir(), device, precision);
   DEPTH_RETURN_IF_ERROR(s->registry_->Rescan().status());
   if (!config.default_model().empty()) {
     DEPTH_RETURN_IF_ERROR(s->registry_->Latest(config.default_model()).status());

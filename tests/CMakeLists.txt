@@ -56,3 +56,8 @@ set_tests_properties(thread_safety_check PROPERTIES TIMEOUT 900)
 
 # Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)
+
+# The bf16 fast path against fp32 with the shipped model (skipped on CPUs without AVX512-BF16).
+depth_add_test(precision_test serving/precision_test.cc)
+target_link_libraries(precision_test PRIVATE depth::serving)
+target_compile_definitions(precision_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")

@@ -17,3 +17,6 @@ target_link_libraries(depth_trainer PRIVATE depth::core depth::options depth::tc
 add_executable(depth_eval eval_main.cc)
 target_link_libraries(depth_eval PRIVATE depth::core depth::options depth::tcmalloc
   absl::flags absl::flags_parse absl::flags_usage)
+
+add_executable(depth_bench bench_main.cc)
+target_link_libraries(depth_bench PRIVATE depth::core depth::options depth::tcmalloc absl::flags absl::flags_parse)

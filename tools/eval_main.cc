@@ -27,6 +27,7 @@
 #include "core/eval/evaluator.h"
 #include "core/eval/plot.h"
 #include "core/model/checkpoint.h"
+#include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
 #include "core/util/threads.h"
 
@@ -46,6 +47,7 @@ ABSL_FLAG(int, preview_every, 10, "Write a preview every N frames (0 = none)");
 ABSL_FLAG(std::string, export_depth, "", "Write predicted depth as KITTI uint16 PNGs under DIR/<label>/");
 ABSL_FLAG(std::string, device, "cpu", "cpu | cuda | cuda:N");
 ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0 = all cores)");
+ABSL_FLAG(std::string, precision, "fp32", "Inference precision, as the server runs it: fp32 | bf16");
 ABSL_FLAG(uint64_t, seed, 0, "Seed for rand-N sparse inputs");
 ABSL_FLAG(double, synthetic_focal_scale, 1.0, "Render the synthetic test sequences with this focal length factor");
 ABSL_FLAG(bool, rescale_to_camera, false,
@@ -92,6 +94,9 @@ int main(int argc, char** argv) {
       "depth_eval --checkpoints=A[,B..] (--kitti_drive=DIR | --synthetic_seeds=S,..) [--out_dir=DIR]");
   absl::ParseCommandLine(argc, argv);
   depth::ConfigureTorchThreads(absl::GetFlag(FLAGS_threads));
+  absl::StatusOr<depth::InferencePrecision> precision = depth::ParseInferencePrecision(absl::GetFlag(FLAGS_precision));
+  if (!precision.ok()) return Fail(precision.status());
+  if (absl::Status usable = depth::CheckPrecisionSupported(*precision); !usable.ok()) return Fail(usable);
   torch::Device device(torch::kCPU);
   try {
     device = torch::Device(absl::GetFlag(FLAGS_device));
@@ -132,6 +137,7 @@ int main(int argc, char** argv) {
     height = ck->header.model().input_height();
     any_completion |= m.setting == depth::v1::COMPLETION;
     auto predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
+    predictor->SetPrecision(*precision);
     if (absl::GetFlag(FLAGS_rescale_to_camera)) predictor->RescaleToFrameCamera(ck->header.training());
     m.predictor = std::move(predictor);
     std::printf("%s: %s (%s, %s, %dx%d, step %lld, data: %s; licence: %s)\n", m.label.c_str(), paths[i].c_str(),

@@ -17,6 +17,11 @@ DepthPredictor::DepthPredictor(DepthNet net, torch::Device device) : net_(std::m
   net_->eval();
 }
 
+void DepthPredictor::SetPrecision(InferencePrecision precision) {
+  precision_ = precision;
+  PrepareModule(*net_, precision);
+}
+
 absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Mat& sparse) {
   const v1::ModelConfig& config = net_->config();
   if (frame.rgb.cols != config.input_width() || frame.rgb.rows != config.input_height()) {
@@ -31,11 +36,13 @@ absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Ma
   DEPTH_RETURN_IF_ERROR(CallGuarded("depth inference", [&] {
     torch::NoGradGuard no_grad;
     const ModelInput input = PrepareModelInput(frame.rgb, sparse, frame.rgb.cols, frame.rgb.rows);
-    torch::Tensor image = input.image.unsqueeze(0).to(device_);
-    torch::Tensor sparse_t = input.sparse.defined() ? input.sparse.unsqueeze(0).to(device_) : torch::Tensor();
+    PrecisionGuard precision(precision_);
+    torch::Tensor image = PrepareInput(input.image.unsqueeze(0).to(device_), precision_);
+    torch::Tensor sparse_t =
+        input.sparse.defined() ? PrepareInput(input.sparse.unsqueeze(0).to(device_), precision_) : torch::Tensor();
     DepthNetOutput o = net_->forward(image, sparse_t, net_->StateOrInitial(state_));
     state_ = o.state;
-    out = TensorToMap(net_->ToDepth(o.disparities[0])[0]);
+    out = TensorToMap(net_->ToDepth(o.disparities[0])[0].to(torch::kFloat32));
   }));
   if (trained_camera_) {
     out *= CameraDepthScale(config, *trained_camera_, frame.camera.fx_norm(), frame.camera.fy_norm());

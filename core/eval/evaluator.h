@@ -17,6 +17,7 @@
 #include "core/data/sparse_pattern.h"
 #include "core/eval/metrics.h"
 #include "core/model/depth_net.h"
+#include "core/model/inference_precision.h"
 #include "depth/v1/model.pb.h"
 
 namespace depth {
@@ -47,12 +48,15 @@ class DepthPredictor final : public Predictor {
   // Multiply each prediction by CameraDepthScale for the frame's camera against `trained` (what a
   // session with the client's camera gets from the server).
   void RescaleToFrameCamera(const v1::TrainingMetadata& trained) { trained_camera_ = trained; }
+  // Run as the server does at `precision` (core/model/inference_precision.h); default fp32.
+  void SetPrecision(InferencePrecision precision);
 
  private:
   DepthNet net_;
   torch::Device device_;
   LstmState state_;
   std::optional<v1::TrainingMetadata> trained_camera_;
+  InferencePrecision precision_ = InferencePrecision::kFloat32;
 };
 
 // Baseline: a constant depth, the frame's median ground truth (an oracle for scale, not for shape).

@@ -105,18 +105,20 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
   std::vector<InferenceResult> results(batch.size());
   try {
     torch::NoGradGuard no_grad;
+    PrecisionGuard precision(model->precision);
     std::vector<torch::Tensor> images, sparse;
     for (const InferenceRequest& r : batch) {
       images.push_back(r.image);
       if (r.sparse.defined()) sparse.push_back(r.sparse);
     }
     const torch::Device device = model->device;
-    torch::Tensor x = torch::stack(images).to(device);
-    torch::Tensor s = sparse.empty() ? torch::Tensor() : torch::stack(sparse).to(device);
+    torch::Tensor x = PrepareInput(torch::stack(images).to(device), model->precision);
+    torch::Tensor s =
+        sparse.empty() ? torch::Tensor() : PrepareInput(torch::stack(sparse).to(device), model->precision);
     LstmState state = model->net->StackStates(states);
     if (state.defined()) state = {state.h.to(device), state.c.to(device)};
     DepthNetOutput out = model->net->forward(x, s, state);
-    torch::Tensor depth = model->net->ToDepth(out.disparities[0]).to(torch::kCPU);
+    torch::Tensor depth = model->net->ToDepth(out.disparities[0]).to(torch::kCPU, torch::kFloat32);
     const int64_t infer_us =
         std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - start).count();
     for (size_t i = 0; i < batch.size(); ++i) {
@@ -126,7 +128,11 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
       if (scale != 1.0) results[i].depth.mul_(scale);
       results[i].batch_size = static_cast<int>(batch.size());
       results[i].infer_us = infer_us;
-      if (recurrent && batch[i].session) batch[i].session->WriteState(reads[i].generation, out.state.Row(row));
+      if (recurrent && batch[i].session) {
+        // Sessions keep float32 state whatever precision computed it.
+        const LstmState next = out.state.Row(row);
+        batch[i].session->WriteState(reads[i].generation, {next.h.to(torch::kFloat32), next.c.to(torch::kFloat32)});
+      }
     }
   } catch (const std::exception& e) {
     Release(batch);

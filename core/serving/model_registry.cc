@@ -11,7 +11,7 @@ namespace depth {
 namespace fs = std::filesystem;
 
 absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::string& path, const std::string& name,
-                                                                   torch::Device device) {
+                                                                   torch::Device device, InferencePrecision precision) {
   DEPTH_ASSIGN_OR_RETURN(LoadedCheckpoint ck, LoadCheckpoint(path, device));
   auto m = std::make_shared<ServedModel>();
   m->name = name;
@@ -23,6 +23,8 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::st
   m->net = ck.net;
   m->net->eval();
   for (torch::Tensor& p : m->net->parameters()) p.set_requires_grad(false);
+  m->precision = precision;
+  PrepareModule(*m->net, precision);
   return m;
 }
 
@@ -50,7 +52,7 @@ absl::StatusOr<int> ModelRegistry::Rescan() {
     }
     std::string name = f.stem().string();
     if (size_t at = name.find('@'); at != std::string::npos) name = name.substr(0, at);
-    absl::StatusOr<std::shared_ptr<const ServedModel>> m = LoadServedModel(f.string(), name, device_);
+    absl::StatusOr<std::shared_ptr<const ServedModel>> m = LoadServedModel(f.string(), name, device_, precision_);
     std::lock_guard<std::mutex> lock(mutex_);
     seen_[f.string()] = mtime;
     if (!m.ok()) {

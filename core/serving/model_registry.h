@@ -14,6 +14,7 @@
 
 #include "absl/status/statusor.h"
 #include "core/model/depth_net.h"
+#include "core/model/inference_precision.h"
 #include "depth/v1/checkpoint.pb.h"
 
 namespace depth {
@@ -25,6 +26,7 @@ struct ServedModel {
   // under NoGradGuard it changes nothing, so concurrent batches may share it.
   mutable DepthNet net{nullptr};
   torch::Device device{torch::kCPU};
+  InferencePrecision precision = InferencePrecision::kFloat32;  // how the batcher runs it
   bool metric() const { return header.model().setting() != v1::SELF_SUPERVISED; }
   int width() const { return header.model().input_width(); }
   int height() const { return header.model().input_height(); }
@@ -32,7 +34,9 @@ struct ServedModel {
 
 class ModelRegistry {
  public:
-  ModelRegistry(std::string directory, torch::Device device) : directory_(std::move(directory)), device_(device) {}
+  ModelRegistry(std::string directory, torch::Device device,
+                InferencePrecision precision = InferencePrecision::kFloat32)
+      : directory_(std::move(directory)), device_(device), precision_(precision) {}
 
   // Loads checkpoints not seen before (by path and modification time). Returns how many were added.
   // A file that fails to load is reported and skipped, unless nothing at all is loadable.
@@ -56,6 +60,7 @@ class ModelRegistry {
  private:
   std::string directory_;
   torch::Device device_;
+  InferencePrecision precision_;
   mutable std::mutex mutex_;
   std::map<std::string, std::vector<std::shared_ptr<const ServedModel>>> models_;  // name -> versions, oldest first
   std::map<std::string, int64_t> seen_;                                            // path -> mtime
@@ -64,7 +69,8 @@ class ModelRegistry {
 };
 
 // Loads one checkpoint as a served model.
-absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::string& path, const std::string& name,
-                                                                   torch::Device device);
+absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(
+    const std::string& path, const std::string& name, torch::Device device,
+    InferencePrecision precision = InferencePrecision::kFloat32);
 
 }  // namespace depth

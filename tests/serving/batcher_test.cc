@@ -101,11 +101,7 @@ TEST(Batcher, OneModelVersionPerForwardPassAndOneRequestPerSession) {
 // batcher knows only one stream is open goes at once; with 3 streams open, 2 queued requests wait
 // for the third up to the delay, and 3 queued go together as one batch.
 TEST(Batcher, LoneFrameGoesAtOnceAndBatchesFillUpToTheDelay) {
-  const fs::path dir = fs::temp_directory_path() / ("batcher_delay_test_" + std::to_string(::getpid()));
-  fs::create_directories(dir);
-  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v", 3);
-  auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
-  fs::remove_all(dir);
+  auto model = Model("v");
   SessionManager sessions({});
   std::atomic<int> streams{1};
   BatcherOptions bo;
@@ -151,11 +147,7 @@ TEST(Batcher, LoneFrameGoesAtOnceAndBatchesFillUpToTheDelay) {
 }
 
 TEST(Batcher, BatchedEqualsUnbatched) {
-  const fs::path dir = fs::temp_directory_path() / ("batcher_test_" + std::to_string(::getpid()));
-  fs::create_directories(dir);
-  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v", 3);
-  auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
-  fs::remove_all(dir);
+  auto model = Model("v");
   SessionManager sessions({});
   Batcher batcher({});
   std::vector<std::shared_ptr<Session>> batched, single;

@@ -1,0 +1,69 @@
+#include "core/model/inference_precision.h"
+
+#include <ATen/autocast_mode.h>
+#include <cpuid.h>
+
+#include "absl/strings/str_cat.h"
+
+namespace depth {
+namespace {
+
+// CPUID leaf 7, sub-leaf 1, EAX bit 5: AVX512_BF16.
+bool CpuHasAvx512Bf16() {
+  unsigned eax = 0, ebx = 0, ecx = 0, edx = 0;
+  if (!__get_cpuid_count(7, 1, &eax, &ebx, &ecx, &edx)) return false;
+  return (eax >> 5) & 1u;
+}
+
+}  // namespace
+
+absl::StatusOr<InferencePrecision> ParseInferencePrecision(const std::string& name) {
+  if (name == "fp32") return InferencePrecision::kFloat32;
+  if (name == "bf16") return InferencePrecision::kBFloat16;
+  return absl::InvalidArgumentError(absl::StrCat("precision '", name, "' is not fp32 or bf16"));
+}
+
+std::string PrecisionName(InferencePrecision precision) {
+  return precision == InferencePrecision::kBFloat16 ? "bf16" : "fp32";
+}
+
+absl::Status CheckPrecisionSupported(InferencePrecision precision) {
+  if (precision == InferencePrecision::kBFloat16 && !CpuHasAvx512Bf16()) {
+    return absl::FailedPreconditionError("bf16 needs a CPU with AVX512-BF16; this one has none");
+  }
+  return absl::OkStatus();
+}
+
+InferencePrecision FastestPrecision() {
+  return CpuHasAvx512Bf16() ? InferencePrecision::kBFloat16 : InferencePrecision::kFloat32;
+}
+
+void PrepareModule(torch::nn::Module& module, InferencePrecision precision) {
+  if (precision != InferencePrecision::kBFloat16) return;
+  torch::NoGradGuard no_grad;
+  for (torch::Tensor& p : module.parameters()) {
+    if (p.dim() == 4) p.set_data(p.contiguous(torch::MemoryFormat::ChannelsLast));
+  }
+}
+
+torch::Tensor PrepareInput(const torch::Tensor& x, InferencePrecision precision) {
+  if (precision != InferencePrecision::kBFloat16 || x.dim() != 4) return x;
+  return x.contiguous(torch::MemoryFormat::ChannelsLast);
+}
+
+PrecisionGuard::PrecisionGuard(InferencePrecision precision) : enabled_(precision == InferencePrecision::kBFloat16) {
+  if (!enabled_) return;
+  was_enabled_ = at::autocast::is_cpu_enabled();
+  was_dtype_ = at::autocast::get_autocast_cpu_dtype();
+  at::autocast::set_autocast_cpu_dtype(at::kBFloat16);
+  at::autocast::set_cpu_enabled(true);
+}
+
+PrecisionGuard::~PrecisionGuard() {
+  if (!enabled_) return;
+  at::autocast::set_cpu_enabled(was_enabled_);
+  at::autocast::set_autocast_cpu_dtype(was_dtype_);
+  if (!was_enabled_) at::autocast::clear_cache();
+}
+
+}  // namespace depth

@@ -1,0 +1,132 @@
+// depth_bench: the in-process depth step (what the server's batcher runs per forward pass), timed
+// per network size, variant, batch, thread count and precision, next to the machine's ceiling
+// measured in the same run (one large convolution at the same precision and thread count).
+//
+//   depth_bench [--sizes=paper,shipped] [--variants=recurrent,image] [--batches=1,8]
+//               [--threads=1,2] [--precisions=fp32,bf16] [--steps=20]
+//
+// paper: 192x640, ConvLSTM 512 (Patil et al.); shipped: 96x320, ConvLSTM 128 (deploy/models).
+// The network is randomly initialised (speed does not depend on the weights). A recurrent step
+// carries its state from the previous step, as a session does.
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
+#include "core/model/depth_net.h"
+#include "core/model/inference_precision.h"
+#include "core/model/model_config.h"
+#include "core/util/threads.h"
+
+ABSL_FLAG(std::string, sizes, "paper,shipped", "network sizes: paper (192x640, ConvLSTM 512), shipped (96x320, 128)");
+ABSL_FLAG(std::string, variants, "recurrent,image", "recurrent and/or image");
+ABSL_FLAG(std::string, batches, "1,8", "batch sizes");
+ABSL_FLAG(std::string, threads, "1,2", "LibTorch intra-op thread counts");
+ABSL_FLAG(std::string, precisions, "fp32,bf16", "fp32, bf16 (autocast + channels_last; needs AVX512-BF16)");
+ABSL_FLAG(int, steps, 20, "timed steps per configuration (after 3 warm-up steps)");
+
+namespace {
+using Clock = std::chrono::steady_clock;
+
+std::vector<std::string> List(const std::string& flag) { return absl::StrSplit(flag, ',', absl::SkipEmpty()); }
+
+double Median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+// Milliseconds per call of fn: the median of `steps` after 3 warm-ups.
+template <typename Fn>
+double TimeMs(int steps, Fn&& fn) {
+  for (int i = 0; i < 3; ++i) fn();
+  std::vector<double> ms;
+  for (int i = 0; i < steps; ++i) {
+    const auto t = Clock::now();
+    fn();
+    ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t).count());
+  }
+  return Median(ms);
+}
+
+// GFLOP/s of one large 3x3 convolution (256 -> 256 channels at 48x160, 9.1 GFLOP), the kind of
+// work that reaches oneDNN's best: the ceiling a network of 3x3 convolutions can approach.
+double CeilingGflops(depth::InferencePrecision precision, int steps) {
+  torch::NoGradGuard no_grad;
+  torch::nn::Conv2d conv(torch::nn::Conv2dOptions(256, 256, 3).padding(1));
+  conv->eval();
+  torch::Tensor x = torch::rand({1, 256, 48, 160});
+  depth::PrecisionGuard guard(precision);
+  depth::PrepareModule(*conv, precision);
+  x = depth::PrepareInput(x, precision);
+  const double flop = 2.0 * 256 * 256 * 9 * 48 * 160;
+  const double ms = TimeMs(steps, [&] { conv->forward(x); });
+  return flop / (ms * 1e6);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::ParseCommandLine(argc, argv);
+  const int steps = std::max(1, absl::GetFlag(FLAGS_steps));
+  std::printf("depth_bench: median of %d steps; GFLOP/s = 2 x MACs x batch / time\n", steps);
+  std::printf("%-8s %-9s %5s %7s %-5s %10s %9s %8s %8s %9s\n", "size", "variant", "batch", "threads", "prec",
+              "step ms", "ms/frame", "GFLOP/s", "ceiling", "% of ceil");
+  for (const std::string& threads_flag : List(absl::GetFlag(FLAGS_threads))) {
+    int threads = 1;
+    if (!absl::SimpleAtoi(threads_flag, &threads) || threads < 1) {
+      std::fprintf(stderr, "depth_bench: --threads %s is not a count\n", threads_flag.c_str());
+      return 2;
+    }
+    depth::ConfigureTorchThreads(threads);
+    for (const std::string& precision_name : List(absl::GetFlag(FLAGS_precisions))) {
+      absl::StatusOr<depth::InferencePrecision> precision = depth::ParseInferencePrecision(precision_name);
+      if (!precision.ok()) {
+        std::fprintf(stderr, "depth_bench: %s\n", std::string(precision.status().message()).c_str());
+        return 2;
+      }
+      if (absl::Status usable = depth::CheckPrecisionSupported(*precision); !usable.ok()) {
+        std::printf("%s: skipped (%s)\n", precision_name.c_str(), std::string(usable.message()).c_str());
+        continue;
+      }
+      const double ceiling = CeilingGflops(*precision, steps);
+      for (const std::string& size : List(absl::GetFlag(FLAGS_sizes))) {
+        for (const std::string& variant : List(absl::GetFlag(FLAGS_variants))) {
+          depth::v1::ModelConfig c;
+          c.set_setting(depth::v1::SELF_SUPERVISED);
+          c.set_variant(variant == "image" ? depth::v1::IMAGE_BASED : depth::v1::RECURRENT);
+          const bool paper = size == "paper";
+          c.set_input_height(paper ? 192 : 96);
+          c.set_input_width(paper ? 640 : 320);
+          c.set_lstm_hidden_channels(paper ? 512 : 128);
+          depth::DepthNet net(depth::WithDefaults(c));
+          net->eval();
+          torch::NoGradGuard no_grad;
+          depth::PrepareModule(*net, *precision);
+          for (const std::string& batch_flag : List(absl::GetFlag(FLAGS_batches))) {
+            int batch = 1;
+            if (!absl::SimpleAtoi(batch_flag, &batch) || batch < 1) return 2;
+            torch::Tensor image =
+                depth::PrepareInput(torch::rand({batch, 3, c.input_height(), c.input_width()}), *precision);
+            depth::LstmState state = net->StateOrInitial({}, batch);
+            const double ms = TimeMs(steps, [&] {
+              depth::PrecisionGuard guard(*precision);
+              depth::DepthNetOutput out = net->forward(image, {}, state);
+              torch::Tensor depth = net->ToDepth(out.disparities[0]).to(torch::kFloat32);
+              if (out.state.defined()) state = out.state;
+            });
+            const double gflops = 2.0 * static_cast<double>(net->Macs()) * batch / (ms * 1e6);
+            std::printf("%-8s %-9s %5d %7d %-5s %10.2f %9.2f %8.1f %8.1f %8.0f%%\n", size.c_str(), variant.c_str(), batch,
+                        threads, precision_name.c_str(), ms, ms / batch, gflops, ceiling, 100 * gflops / ceiling);
+            std::fflush(stdout);
+          }
+        }
+      }
+    }
+  }
+  return 0;
+}
