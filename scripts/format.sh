@@ -5,4 +5,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 mode=(-i)
 [ "${1:-}" = "--check" ] && mode=(--dry-run -Werror)
-git ls-files '*.h' '*.cc' | xargs clang-format-14 "${mode[@]}"
+git ls-files --cached --others --exclude-standard '*.h' '*.cc' | xargs clang-format-14 "${mode[@]}"

@@ -74,8 +74,8 @@ int main(int argc, char** argv) {
   absl::ParseCommandLine(argc, argv);
   const int steps = std::max(1, absl::GetFlag(FLAGS_steps));
   std::printf("depth_bench: median of %d steps; GFLOP/s = 2 x MACs x batch / time\n", steps);
-  std::printf("%-8s %-9s %5s %7s %-5s %10s %9s %8s %8s %9s\n", "size", "variant", "batch", "threads", "prec",
-              "step ms", "ms/frame", "GFLOP/s", "ceiling", "% of ceil");
+  std::printf("%-8s %-9s %5s %7s %-5s %10s %9s %8s %8s %9s\n", "size", "variant", "batch", "threads", "prec", "step ms",
+              "ms/frame", "GFLOP/s", "ceiling", "% of ceil");
   for (const std::string& threads_flag : List(absl::GetFlag(FLAGS_threads))) {
     int threads = 1;
     if (!absl::SimpleAtoi(threads_flag, &threads) || threads < 1) {
@@ -120,8 +120,9 @@ int main(int argc, char** argv) {
               if (out.state.defined()) state = out.state;
             });
             const double gflops = 2.0 * static_cast<double>(net->Macs()) * batch / (ms * 1e6);
-            std::printf("%-8s %-9s %5d %7d %-5s %10.2f %9.2f %8.1f %8.1f %8.0f%%\n", size.c_str(), variant.c_str(), batch,
-                        threads, precision_name.c_str(), ms, ms / batch, gflops, ceiling, 100 * gflops / ceiling);
+            std::printf("%-8s %-9s %5d %7d %-5s %10.2f %9.2f %8.1f %8.1f %8.0f%%\n", size.c_str(), variant.c_str(),
+                        batch, threads, precision_name.c_str(), ms, ms / batch, gflops, ceiling,
+                        100 * gflops / ceiling);
             std::fflush(stdout);
           }
         }

@@ -371,6 +371,12 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   }
   v1::SessionState st;
   if (!st.ParseFromString(blob.state())) return absl::DataLossError("session snapshot state does not parse");
+  // Fields this server does not know (the unnamed ConvLSTM layout of older servers, or a newer
+  // format): refuse rather than silently import the session at its initial state.
+  if (!st.GetReflection()->GetUnknownFields(st).empty()) {
+    return absl::FailedPreconditionError(
+        "session snapshot has fields this server does not know (written by an older or newer server); not imported");
+  }
   if (!IsSessionId(st.session_id())) {
     return absl::InvalidArgumentError("session snapshot id is not 32 hex digits");
   }

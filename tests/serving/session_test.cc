@@ -2,10 +2,14 @@
 // save/restore), the network-owned state format, and the SessionManager's clock-driven eviction.
 #include "core/serving/session.h"
 
+#include <google/protobuf/unknown_field_set.h>
 #include <gtest/gtest.h>
 
 #include <string>
 
+#include "core/util/crc32.h"
+#include "core/util/hmac.h"
+#include "depth/v1/session_state.pb.h"
 #include "tests/serving_session_util.h"
 
 namespace depth {
@@ -99,6 +103,31 @@ TEST(SessionManager, EvictsByItsClockIdleAndUnresumedSessionsButNotStreamingOnes
   EXPECT_TRUE(sessions.Get(streaming->id(), "a").ok());
   EXPECT_EQ(sessions.EvictionCounts()["idle"], 1);
   EXPECT_EQ(sessions.EvictionCounts()["resume TTL expired"], 1);
+}
+
+TEST(SessionManager, ASnapshotWithFieldsThisServerDoesNotKnowIsRefusedNotImportedAsFresh) {
+  const std::string key(40, 'k');
+  SessionManager sessions(
+      {}, [] { return absl::Now(); }, SnapshotKeys{{key}});
+  ModelRegistry registry("unused", torch::kCPU);
+  registry.Add(TinyModel());
+  auto s = sessions.Create(TinyModel(), "a").value();
+  const LstmState initial = TinyModel()->net->InitialState(1);
+  s->WriteState(s->ReadState().generation, {initial.h + 1, initial.c + 1});
+  v1::SessionSnapshotBlob blob;
+  ASSERT_TRUE(blob.ParseFromString(sessions.Export(s->id(), "a").value()));
+  v1::SessionState state;
+  ASSERT_TRUE(state.ParseFromString(blob.state()));
+  EXPECT_EQ(state.state_size(), 2) << "hidden and cell, by name";
+  // What an older server wrote: the state in field 12/13 instead of named tensors.
+  state.clear_state();
+  state.GetReflection()->MutableUnknownFields(&state)->AddLengthDelimited(12, std::string(64, '\0'));
+  blob.set_state(state.SerializeAsString());
+  blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
+  blob.set_hmac_sha256(HmacSha256(key, blob.state()));
+  ASSERT_TRUE(sessions.Close(s->id(), "a").value());
+  absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(blob.SerializeAsString(), registry, "a");
+  EXPECT_EQ(imported.status().code(), absl::StatusCode::kFailedPrecondition) << imported.status();
 }
 
 }  // namespace
