@@ -47,10 +47,12 @@ ModelInput PrepareModelInput(const cv::Mat& rgb, const cv::Mat& sparse, int widt
   frame.rgb = rgb;
   frame.camera.width = rgb.cols;  // only the size matters for resizing
   frame.camera.height = rgb.rows;
+  const bool resize = rgb.cols != width || rgb.rows != height;
   if (!sparse.empty()) {
     CV_Assert(sparse.type() == CV_32FC1 && sparse.size() == rgb.size());
     frame.depth = sparse;
-    for (int y = 0; y < sparse.rows; ++y) {
+    // The points are needed only to re-rasterise at another size (ResizeFrame passes same-size frames through).
+    for (int y = 0; resize && y < sparse.rows; ++y) {
       const float* row = sparse.ptr<float>(y);
       for (int x = 0; x < sparse.cols; ++x)
         if (row[x] > 0) frame.lidar.push_back({static_cast<float>(x), static_cast<float>(y), row[x]});
