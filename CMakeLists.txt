@@ -24,6 +24,11 @@ list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
 find_package(Threads REQUIRED)
 find_package(OpenSSL REQUIRED)           # libcrypto: HMAC-SHA256 of session snapshots (core/util/hmac.h)
 find_package(Torch REQUIRED)
+# LibTorch's c10d Gloo process group (core/train/distributed.cc) includes Gloo's headers.
+find_path(GLOO_INCLUDE_DIR gloo/context.h)
+if(NOT GLOO_INCLUDE_DIR)
+  message(FATAL_ERROR "gloo/context.h not found: install libgloo-dev (scripts/install-deps.sh)")
+endif()
 find_package(Protobuf REQUIRED)          # Debian ships no protobuf CMake config: CMake's module.
 find_package(absl CONFIG REQUIRED)
 find_package(gRPC CONFIG REQUIRED)       # gRPC::grpc++ (server/ and client/ only)

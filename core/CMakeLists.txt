@@ -42,6 +42,7 @@ add_library(depth_core STATIC
   data/batch_loader.cc
   train/training_config.cc
   train/trainer.cc
+  train/distributed.cc
 )
 add_library(depth::core ALIAS depth_core)
 target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")

@@ -23,6 +23,10 @@ PACKAGES=(
   openssl libssl-dev
   # The Python example client and its test.
   python3-grpcio python3-protobuf python3-opencv
+  # Data-parallel training: the Gloo headers LibTorch's c10d process group includes.
+  libgloo-dev
+  # The Kubernetes manifests' check (tests: k8s_manifest_check).
+  python3-yaml yamllint
 )
 
 missing=()

@@ -26,6 +26,9 @@ depth_add_test(sampler_test data/sampler_test.cc)
 depth_add_test(trainer_test train/trainer_test.cc)
 target_compile_definitions(trainer_test PRIVATE DEPTH_EVAL_BINARY="$<TARGET_FILE:depth_eval>")
 add_dependencies(trainer_test depth_eval)
+depth_add_test(distributed_test train/distributed_test.cc)
+target_compile_definitions(distributed_test PRIVATE DEPTH_TRAINER_BINARY="$<TARGET_FILE:depth_trainer>")
+add_dependencies(distributed_test depth_trainer)
 depth_add_test(session_test serving/session_test.cc)
 target_link_libraries(session_test PRIVATE depth::serving)
 depth_add_test(session_stream_test serving/session_stream_test.cc)
@@ -55,6 +58,8 @@ add_test(NAME thread_safety_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR
 set_tests_properties(thread_safety_check PROPERTIES TIMEOUT 900)
 
 # Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
+add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_k8s.py"
+         "${PROJECT_SOURCE_DIR}/deploy/k8s")
 add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)
 
 # The bf16 fast path against fp32 with the shipped model (skipped on CPUs without AVX512-BF16).

@@ -57,6 +57,36 @@ std::vector<BatchSpec> Stage2Batches(const Stage2Epoch& plan, const LoaderOption
   return batches;
 }
 
+std::vector<BatchSpec> ShardBatches(const std::vector<BatchSpec>& global, int rank, int world) {
+  std::vector<BatchSpec> local;
+  local.reserve(global.size());
+  for (const BatchSpec& spec : global) {
+    const size_t per_rank = spec.items.size() / static_cast<size_t>(world);
+    BatchSpec mine = spec;
+    mine.items.assign(spec.items.begin() + static_cast<long>(per_rank * static_cast<size_t>(rank)),
+                      spec.items.begin() + static_cast<long>(per_rank * static_cast<size_t>(rank + 1)));
+    local.push_back(std::move(mine));
+  }
+  return local;
+}
+
+Batch SliceBatch(const Batch& batch, int64_t start, int64_t count) {
+  auto slice = [&](const torch::Tensor& t) { return t.defined() ? t.narrow(0, start, count) : t; };
+  Batch out;
+  for (auto [to, from] :
+       {std::pair{&out.image, &batch.image}, std::pair{&out.target, &batch.target}, std::pair{&out.prev, &batch.prev},
+        std::pair{&out.next, &batch.next}, std::pair{&out.prev_target, &batch.prev_target},
+        std::pair{&out.next_target, &batch.next_target}, std::pair{&out.depth, &batch.depth},
+        std::pair{&out.sparse, &batch.sparse}, std::pair{&out.moving, &batch.moving}, std::pair{&out.K, &batch.K},
+        std::pair{&out.target_to_prev, &batch.target_to_prev}, std::pair{&out.target_to_next, &batch.target_to_next}}) {
+    *to = slice(*from);
+  }
+  out.ids.assign(batch.ids.begin() + start, batch.ids.begin() + start + count);
+  out.sequence_start = batch.sequence_start;
+  out.step = batch.step;
+  return out;
+}
+
 absl::StatusOr<std::unique_ptr<BatchLoader>> BatchLoader::Start(Sources sources, std::vector<BatchSpec> plan,
                                                                 const LoaderOptions& options) {
   if (options.width % 32 != 0 || options.height % 32 != 0 || options.width <= 0 || options.height <= 0) {

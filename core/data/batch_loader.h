@@ -71,6 +71,14 @@ std::vector<BatchSpec> Stage1Batches(const std::vector<int>& sequence_lengths, i
 // sub-sequence, the same for all its frames.
 std::vector<BatchSpec> Stage2Batches(const Stage2Epoch& plan, const LoaderOptions& options, int epoch);
 
+// Data-parallel training: rank r of `world` takes samples [r*b, (r+1)*b) of every global batch of
+// world*b (b = items / world), so the ranks together see the global plan once, and in stage 2 each
+// sub-sequence (lane) stays on one rank for its whole length. Global batches must divide evenly.
+std::vector<BatchSpec> ShardBatches(const std::vector<BatchSpec>& global, int rank, int world);
+
+// Samples [start, start + count) of a batch (micro-batches); undefined tensors stay undefined.
+Batch SliceBatch(const Batch& batch, int64_t start, int64_t count);
+
 class BatchLoader {
  public:
   using Sources = std::vector<std::shared_ptr<const SequenceSource>>;

@@ -13,6 +13,7 @@
 #include "absl/strings/str_format.h"
 #include "core/eval/evaluator.h"
 #include "core/model/checkpoint.h"
+#include "core/util/random.h"
 #include "core/util/status.h"
 
 namespace depth {
@@ -48,10 +49,12 @@ double Item(const torch::Tensor& t) { return t.defined() ? t.item<double>() : 0.
 }  // namespace
 
 absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfig& config, SourceList train,
-                                                         SourceList validation) {
+                                                         SourceList validation,
+                                                         std::shared_ptr<DistributedGroup> group) {
   DEPTH_RETURN_IF_ERROR(ValidateTrainingConfig(config));
   std::unique_ptr<Trainer> t(new Trainer());
   t->config_ = config;
+  t->group_ = group ? std::move(group) : std::shared_ptr<DistributedGroup>(DistributedGroup::Single());
   t->train_ = std::move(train);
   t->validation_ = std::move(validation);
   for (const auto& s : t->train_) t->train_lengths_.push_back(s->num_frames());
@@ -81,20 +84,51 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
     if ((stage == 1 ? t->Stage1EpochCount() : t->Stage2EpochCount()) == 0) continue;
     DEPTH_ASSIGN_OR_RETURN(std::vector<BatchSpec> plan, t->EpochPlan(stage, 0));
     if (plan.empty()) {
-      return absl::FailedPreconditionError(
-          absl::StrCat("stage ", stage, " has no batches: too few frames for batch size ", config.batch_size(),
-                       stage == 2 ? " and sub-sequence length" : ""));
+      return absl::FailedPreconditionError(absl::StrCat(
+          "stage ", stage, " has no batches: too few frames for batch size ", t->GlobalBatchSize(),
+          t->group_->world_size() > 1 ? " (all ranks)" : "", stage == 2 ? " and sub-sequence length" : ""));
     }
   }
+  DEPTH_RETURN_IF_ERROR(t->BroadcastWeights());
   return t;
 }
 
-void Trainer::BuildOptimizer() {
+std::vector<torch::Tensor> Trainer::TrainedParameters() const {
   std::vector<torch::Tensor> params = net_->parameters();
   if (!pose_.is_empty()) {
     for (const torch::Tensor& p : pose_->parameters()) params.push_back(p);
   }
-  optimizer_ = std::make_unique<torch::optim::Adam>(params, torch::optim::AdamOptions(config_.learning_rate()));
+  return params;
+}
+
+absl::Status Trainer::BroadcastWeights() {
+  if (group_->world_size() == 1) return absl::OkStatus();
+  std::vector<torch::Tensor> tensors;
+  for (const torch::Tensor& p : TrainedParameters()) tensors.push_back(p.detach());
+  for (const torch::Tensor& b : net_->buffers()) tensors.push_back(b);
+  if (!pose_.is_empty()) {
+    for (const torch::Tensor& b : pose_->buffers()) tensors.push_back(b);
+  }
+  return group_->Broadcast(tensors);
+}
+
+absl::Status Trainer::AverageBuffers() {
+  if (group_->world_size() == 1) return absl::OkStatus();
+  std::vector<torch::Tensor> floating;
+  auto add = [&](const std::vector<torch::Tensor>& buffers) {
+    // Running mean and variance; num_batches_tracked (an integer) is the same on every rank.
+    for (const torch::Tensor& b : buffers) {
+      if (b.is_floating_point()) floating.push_back(b);
+    }
+  };
+  add(net_->buffers());
+  if (!pose_.is_empty()) add(pose_->buffers());
+  return group_->AllReduceMean(floating);
+}
+
+void Trainer::BuildOptimizer() {
+  optimizer_ =
+      std::make_unique<torch::optim::Adam>(TrainedParameters(), torch::optim::AdamOptions(config_.learning_rate()));
 }
 
 void Trainer::SetInitialStateTrainable(bool trainable) {
@@ -133,12 +167,12 @@ absl::StatusOr<std::vector<BatchSpec>> Trainer::EpochPlan(int stage, int epoch) 
   std::vector<BatchSpec> plan;
   const int cap = config_.max_steps_per_epoch();
   if (stage == 1) {
-    plan = Stage1Batches(train_lengths_, config_.batch_size(), lo, epoch);
+    plan = Stage1Batches(train_lengths_, GlobalBatchSize(), lo, epoch);
     if (cap > 0 && static_cast<int>(plan.size()) > cap) plan.resize(static_cast<size_t>(cap));
   } else {
     Stage2Options so;
     so.length = config_.subsequence_length();
-    so.batch_size = config_.batch_size();
+    so.batch_size = GlobalBatchSize();
     so.neighbours = lo.neighbours;
     DEPTH_ASSIGN_OR_RETURN(Stage2Epoch e, PlanStage2Epoch(train_lengths_, so, config_.seed(), epoch));
     plan = Stage2Batches(e, lo, epoch);
@@ -163,59 +197,118 @@ int64_t Trainer::TotalSteps() const {
   return total;
 }
 
-absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
-  LossBreakdown loss;
-  if (stage == 2 && net_->recurrent() && net_->initial_hidden().requires_grad()) SetInitialStateTrainable(false);
-  if (stage == 1 && net_->recurrent() && !net_->initial_hidden().requires_grad()) SetInitialStateTrainable(true);
-  DEPTH_RETURN_IF_ERROR(CallGuarded("training step", [&] {
-    net_->train();
-    if (!pose_.is_empty()) pose_->train();
-    const v1::Setting setting = config_.model().setting();
-    const torch::Tensor image = batch.image.to(device_);
-    const int64_t b = image.size(0);
-    torch::Tensor sparse = batch.sparse.defined() ? batch.sparse.to(device_) : torch::Tensor();
-    LstmState state;
-    if (net_->recurrent()) {
-      const bool fresh = stage == 1 || batch.sequence_start || !carried_.defined() || carried_.h.size(0) != b;
-      state = net_->StateOrInitial(fresh ? LstmState{} : carried_, b);
-      if (fresh && stage == 2) state = state.Detached();  // H0/C0 stay fixed in stage 2
-    }
-    DepthNetOutput out = net_->forward(image, sparse, state);
-    if (stage == 2 && net_->recurrent()) carried_ = out.state.Detached();
+LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& carried, LstmState* next) {
+  const v1::Setting setting = config_.model().setting();
+  const torch::Tensor image = batch.image.to(device_);
+  const int64_t b = image.size(0);
+  torch::Tensor sparse = batch.sparse.defined() ? batch.sparse.to(device_) : torch::Tensor();
+  LstmState state;
+  if (net_->recurrent()) {
+    const bool fresh = stage == 1 || batch.sequence_start || !carried.defined() || carried.h.size(0) != b;
+    state = net_->StateOrInitial(fresh ? LstmState{} : carried, b);
+    if (fresh && stage == 2) state = state.Detached();  // H0/C0 stay fixed in stage 2
+  }
+  DepthNetOutput out = net_->forward(image, sparse, state);
+  if (stage == 2 && net_->recurrent()) *next = out.state.Detached();
 
-    if (setting == v1::SUPERVISED) {
-      loss = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_);
+  LossBreakdown loss;
+  if (setting == v1::SUPERVISED) {
+    loss = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_);
+  } else {
+    ViewSynthesisBatch vs;
+    vs.target = batch.target.to(device_);
+    vs.sources = {batch.prev_target.to(device_), batch.next_target.to(device_)};
+    const torch::Tensor prev = batch.prev.to(device_), next_image = batch.next.to(device_);
+    if (config_.ground_truth_pose()) {
+      TORCH_CHECK(batch.target_to_prev.defined(),
+                  "ground_truth_pose: a frame of this batch or a neighbour has no pose (", batch.ids.front(), ", ...)");
+      vs.target_to_source = {batch.target_to_prev.to(device_), batch.target_to_next.to(device_)};
     } else {
-      ViewSynthesisBatch vs;
-      vs.target = batch.target.to(device_);
-      vs.sources = {batch.prev_target.to(device_), batch.next_target.to(device_)};
-      const torch::Tensor prev = batch.prev.to(device_), next = batch.next.to(device_);
-      if (config_.ground_truth_pose()) {
-        TORCH_CHECK(batch.target_to_prev.defined(),
-                    "ground_truth_pose: a frame of this batch or a neighbour has no pose (", batch.ids.front(),
-                    ", ...)");
-        vs.target_to_source = {batch.target_to_prev.to(device_), batch.target_to_next.to(device_)};
-      } else {
-        vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next, +1)};
-      }
-      vs.K = batch.K.to(device_);
-      vs.inv_K = torch::inverse(vs.K);
-      loss = setting == v1::SELF_SUPERVISED ? SelfSupervisedLoss(out.disparities, vs, loss_options_)
-                                            : CompletionLoss(out.disparities, vs, sparse, step_, loss_options_);
-      if (setting == v1::COMPLETION && config_.completion_supervision_weight() > 0) {
-        loss.berhu = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_).berhu;
-        loss.total = loss.total + config_.completion_supervision_weight() * loss.berhu;
-      }
+      vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next_image, +1)};
     }
-    optimizer_->zero_grad();
-    loss.total.backward();
-    optimizer_->step();
-  }));
-  ++step_;
+    vs.K = batch.K.to(device_);
+    vs.inv_K = torch::inverse(vs.K);
+    loss = setting == v1::SELF_SUPERVISED ? SelfSupervisedLoss(out.disparities, vs, loss_options_)
+                                          : CompletionLoss(out.disparities, vs, sparse, step_, loss_options_);
+    if (setting == v1::COMPLETION && config_.completion_supervision_weight() > 0) {
+      loss.berhu = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_).berhu;
+      loss.total = loss.total + config_.completion_supervision_weight() * loss.berhu;
+    }
+  }
   return loss;
 }
 
+absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
+  if (stage == 2 && net_->recurrent() && net_->initial_hidden().requires_grad()) SetInitialStateTrainable(false);
+  if (stage == 1 && net_->recurrent() && !net_->initial_hidden().requires_grad()) SetInitialStateTrainable(true);
+  const int64_t b = batch.image.size(0);
+  const int64_t micro = config_.micro_batch_size() > 0 ? std::min<int64_t>(config_.micro_batch_size(), b) : b;
+  if (b % micro != 0) {
+    return absl::InvalidArgumentError(absl::StrCat("batch of ", b, " does not split into micro-batches of ", micro));
+  }
+  const int64_t parts = b / micro;
+  LossBreakdown mean;
+  DEPTH_RETURN_IF_ERROR(CallGuarded("training step", [&] {
+    net_->train();
+    if (!pose_.is_empty()) pose_->train();
+    optimizer_->zero_grad();
+    const bool carried_fits = carried_.defined() && carried_.h.size(0) == b;
+    std::vector<torch::Tensor> next_h, next_c;
+    auto accumulate = [&](torch::Tensor* sum, const torch::Tensor& part) {
+      if (!part.defined()) return;
+      const torch::Tensor v = part.detach() / static_cast<double>(parts);
+      *sum = sum->defined() ? *sum + v : v;
+    };
+    for (int64_t p = 0; p < parts; ++p) {
+      const Batch part = parts == 1 ? batch : SliceBatch(batch, p * micro, micro);
+      const LstmState carried =
+          !carried_fits ? LstmState{}
+          : parts == 1  ? carried_
+                        : LstmState{carried_.h.narrow(0, p * micro, micro), carried_.c.narrow(0, p * micro, micro)};
+      // The automask's tie-breaking noise is drawn from the generator: seed it from the step and the
+      // micro-batch's place in the global batch, so that the noise a sample gets does not depend on how
+      // the batch is split across ranks and micro-batches.
+      torch::manual_seed(
+          MixSeed(config_.seed(), 40, static_cast<uint64_t>(step_), static_cast<uint64_t>(group_->rank() * parts + p)));
+      LstmState next;
+      LossBreakdown loss = Forward(part, stage, carried, &next);
+      // Summed here, averaged below: the same arithmetic as an all-reduce over ranks of micro-batches.
+      loss.total.backward();
+      if (next.defined()) {
+        next_h.push_back(next.h);
+        next_c.push_back(next.c);
+      }
+      accumulate(&mean.total, loss.total);
+      accumulate(&mean.photometric, loss.photometric);
+      accumulate(&mean.smoothness, loss.smoothness);
+      accumulate(&mean.berhu, loss.berhu);
+      accumulate(&mean.sparse_berhu, loss.sparse_berhu);
+      accumulate(&mean.automask_ratio, loss.automask_ratio);
+      mean.sparse_weight = loss.sparse_weight;
+    }
+    if (!next_h.empty()) carried_ = {torch::cat(next_h, 0), torch::cat(next_c, 0)};
+    if (parts > 1) {
+      torch::NoGradGuard no_grad;
+      for (const torch::Tensor& param : TrainedParameters()) {
+        if (param.grad().defined()) param.mutable_grad().div_(static_cast<double>(parts));
+      }
+    }
+  }));
+  DEPTH_RETURN_IF_ERROR(group_->AverageGradients(TrainedParameters()));
+  DEPTH_RETURN_IF_ERROR(CallGuarded("optimizer step", [&] { optimizer_->step(); }));
+  ++step_;
+  return mean;
+}
+
 absl::Status Trainer::Save(const std::string& path) {
+  DEPTH_RETURN_IF_ERROR(AverageBuffers());
+  // Stage 2: every rank's lanes, in rank order, so that a resumed run hands each rank its own again.
+  LstmState carried = carried_;
+  if (group_->world_size() > 1 && carried_.defined()) {
+    DEPTH_ASSIGN_OR_RETURN(carried.h, group_->AllGather(carried_.h));
+    DEPTH_ASSIGN_OR_RETURN(carried.c, group_->AllGather(carried_.c));
+  }
+  if (!group_->is_main()) return absl::OkStatus();
   v1::TrainingMetadata meta;
   meta.set_software_version(DEPTH_VERSION);
   meta.set_model_version(config_.model_version());
@@ -237,6 +330,7 @@ absl::Status Trainer::Save(const std::string& path) {
   meta.set_data_licence(licence);
   meta.set_created_utc(UtcNow());
   (*meta.mutable_notes())["position"] = absl::StrCat(position_.stage, " ", position_.epoch, " ", position_.batch);
+  (*meta.mutable_notes())["global_batch"] = absl::StrCat(GlobalBatchSize());
   std::string config_text;
   config_.SerializeToString(&config_text);
   CheckpointWriteOptions options;
@@ -251,9 +345,9 @@ absl::Status Trainer::Save(const std::string& path) {
     std::lock_guard<std::mutex> lock(gen.mutex());
     options.extra["rng_cpu"] = gen.get_state();
     options.extra["config"] = BytesToTensor(config_text);
-    if (carried_.h.defined()) {
-      options.extra["carried_h"] = carried_.h;
-      options.extra["carried_c"] = carried_.c;
+    if (carried.h.defined()) {
+      options.extra["carried_h"] = carried.h;
+      options.extra["carried_c"] = carried.c;
     }
   }));
   return SaveCheckpoint(path, net_, meta, options);
@@ -292,12 +386,31 @@ absl::Status Trainer::Resume(const std::string& path) {
     return absl::DataLossError(absl::StrCat(path, ": no schedule position"));
   }
   position_ = {stage, epoch, batch};
-  return absl::OkStatus();
+  // The plan depends on the global batch: mid-epoch, a different one would visit other samples.
+  const auto global = ck.header.training().notes().find("global_batch");
+  if (global != ck.header.training().notes().end() && global->second != absl::StrCat(GlobalBatchSize()) &&
+      position_.batch > 0) {
+    return absl::FailedPreconditionError(
+        absl::StrCat(path, " stopped mid-epoch with a global batch of ", global->second, " samples; this run has ",
+                     GlobalBatchSize(), " (", group_->world_size(), " x ", config_.batch_size(),
+                     "): resume with the same ranks and batch size, or from an end-of-epoch checkpoint"));
+  }
+  if (carried_.defined()) {
+    if (carried_.h.size(0) != GlobalBatchSize()) {
+      carried_ = {};  // only at an epoch boundary (checked above), where the next step starts fresh
+    } else if (group_->world_size() > 1) {
+      const int64_t b = config_.batch_size(), first = b * group_->rank();
+      carried_ = {carried_.h.narrow(0, first, b).clone(), carried_.c.narrow(0, first, b).clone()};
+    }
+  }
+  return BroadcastWeights();
 }
 
 absl::StatusOr<ValidationSummary> Trainer::Validate() {
   ValidationSummary summary;
   if (validation_.empty()) return summary;
+  DEPTH_RETURN_IF_ERROR(AverageBuffers());
+  if (!group_->is_main()) return summary;  // the others wait in their next collective
   DepthPredictor predictor(net_, device_);
   EvalOptions eo;
   eo.metrics.median_scaling = config_.model().setting() == v1::SELF_SUPERVISED;
@@ -319,13 +432,16 @@ absl::StatusOr<ValidationSummary> Trainer::Validate() {
 }
 
 absl::Status Trainer::Run(const std::function<bool()>& stop) {
+  const bool main = group_->is_main();  // only rank 0 writes files and progress
   std::error_code ec;
-  fs::create_directories(config_.out_dir(), ec);
+  if (main) fs::create_directories(config_.out_dir(), ec);
   if (ec) return absl::InternalError(absl::StrCat("cannot create ", config_.out_dir(), ": ", ec.message()));
   const bool fresh_logs = step_ == 0;
-  loss_csv_.open(fs::path(config_.out_dir()) / "losses.csv", fresh_logs ? std::ios::trunc : std::ios::app);
-  validation_csv_.open(fs::path(config_.out_dir()) / "validation.csv", fresh_logs ? std::ios::trunc : std::ios::app);
-  if (fresh_logs) {
+  if (main) {
+    loss_csv_.open(fs::path(config_.out_dir()) / "losses.csv", fresh_logs ? std::ios::trunc : std::ios::app);
+    validation_csv_.open(fs::path(config_.out_dir()) / "validation.csv", fresh_logs ? std::ios::trunc : std::ios::app);
+  }
+  if (main && fresh_logs) {
     loss_csv_
         << "step,stage,epoch,total,photometric,smoothness,berhu,sparse_berhu,sparse_weight,automask_ratio,seconds\n";
     validation_csv_ << "step,stage,epoch,frames,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3\n";
@@ -334,11 +450,13 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
   const int64_t total = TotalSteps();
   const auto run_start = std::chrono::steady_clock::now();
   const int64_t first_step = step_;
+  const double comm_start = group_->stats().seconds;
   double smoothed = -1;
 
   auto validate = [&]() -> absl::Status {
     if (validation_.empty()) return absl::OkStatus();
     DEPTH_ASSIGN_OR_RETURN(ValidationSummary v, Validate());
+    if (!main) return absl::OkStatus();
     const DepthMetrics& m = v.metrics;
     validation_csv_ << absl::StrFormat("%d,%d,%d,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f\n", step_, position_.stage,
                                        position_.epoch, v.frames, m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2,
@@ -355,47 +473,64 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
     if (stage == 1) SetInitialStateTrainable(true);
     for (int epoch = (stage == position_.stage ? position_.epoch : 0); epoch < epochs; ++epoch) {
       DEPTH_ASSIGN_OR_RETURN(std::vector<BatchSpec> plan, EpochPlan(stage, epoch));
+      if (group_->world_size() > 1) plan = ShardBatches(plan, group_->rank(), group_->world_size());
       const int skip = (stage == position_.stage && epoch == position_.epoch) ? position_.batch : 0;
       const int epoch_batches = static_cast<int>(plan.size());
       plan.erase(plan.begin(), plan.begin() + std::min<long>(skip, static_cast<long>(plan.size())));
       DEPTH_ASSIGN_OR_RETURN(auto loader, BatchLoader::Start(train_, plan, loader_options()));
       position_ = {stage, epoch, skip};
       for (;;) {
-        if (stop && stop()) {
-          const std::string path = (fs::path(config_.out_dir()) / "last.ckpt").string();
-          DEPTH_RETURN_IF_ERROR(Save(path));
-          std::fprintf(stderr, "\ninterrupted at step %lld: saved %s (resume with --resume=%s)\n",
-                       static_cast<long long>(step_), path.c_str(), path.c_str());
-          return absl::CancelledError("training interrupted");
-        }
         DEPTH_ASSIGN_OR_RETURN(std::optional<Batch> batch, loader->Next());
         if (!batch) break;
         const auto step_start = std::chrono::steady_clock::now();
         DEPTH_ASSIGN_OR_RETURN(LossBreakdown loss, Step(*batch, stage));
         ++position_.batch;
+        // One small all-reduce: the losses logged are the mean over ranks, and every rank takes the same
+        // decision on a non-finite loss and on stopping (a signal may reach the ranks at different steps).
+        torch::Tensor agreed =
+            torch::tensor({stop && stop() ? 1.0 : 0.0, Item(loss.total), Item(loss.photometric), Item(loss.smoothness),
+                           Item(loss.berhu), Item(loss.sparse_berhu), Item(loss.automask_ratio)},
+                          torch::kFloat64);
+        DEPTH_RETURN_IF_ERROR(group_->AllReduceMean({agreed}));
+        const auto a = agreed.accessor<double, 1>();
         const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - step_start).count();
-        const double value = Item(loss.total);
+        const double value = a[1];
         if (!std::isfinite(value)) return absl::InternalError(absl::StrCat("loss became ", value, " at step ", step_));
         smoothed = smoothed < 0 ? value : 0.9 * smoothed + 0.1 * value;
-        if (step_ % config_.log_every() == 0) {
+        if (main && step_ % config_.log_every() == 0) {
           loss_csv_ << absl::StrFormat("%d,%d,%d,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.4f,%.3f\n", step_, stage, epoch, value,
-                                       Item(loss.photometric), Item(loss.smoothness), Item(loss.berhu),
-                                       Item(loss.sparse_berhu), loss.sparse_weight, Item(loss.automask_ratio), seconds);
+                                       a[2], a[3], a[4], a[5], loss.sparse_weight, a[6], seconds);
           loss_csv_.flush();
         }
         const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - run_start).count();
         const double per_step = elapsed / static_cast<double>(step_ - first_step);
         const double eta = per_step * static_cast<double>(std::max<int64_t>(0, total - step_));
         const int bar = total > 0 ? static_cast<int>(30 * step_ / total) : 0;
-        const std::string line = absl::StrFormat(
+        std::string line = absl::StrFormat(
             "[stage %d epoch %d/%d] %d/%d [%s%s] step %lld/%lld loss %.4f (avg %.4f) %.2f s/step ETA %s", stage,
             epoch + 1, epochs, position_.batch, epoch_batches, std::string(static_cast<size_t>(std::min(bar, 30)), '#'),
             std::string(static_cast<size_t>(30 - std::min(bar, 30)), '.'), static_cast<long long>(step_),
             static_cast<long long>(total), value, smoothed, per_step, FormatDuration(eta));
-        if (tty) {
+        if (group_->world_size() > 1) {
+          absl::StrAppendFormat(
+              &line, " (%d ranks, collectives %.0f ms/step)", group_->world_size(),
+              1000 * (group_->stats().seconds - comm_start) / static_cast<double>(step_ - first_step));
+        }
+        if (!main) {
+          // rank 0 reports for all
+        } else if (tty) {
           std::fprintf(stderr, "\r%s", line.c_str());
         } else if (step_ % 10 == 0 || step_ == first_step + 1) {
           std::fprintf(stderr, "%s\n", line.c_str());
+        }
+        if (a[0] > 0) {
+          const std::string path = (fs::path(config_.out_dir()) / "last.ckpt").string();
+          DEPTH_RETURN_IF_ERROR(Save(path));
+          if (main) {
+            std::fprintf(stderr, "\ninterrupted at step %lld: saved %s (resume with --resume=%s)\n",
+                         static_cast<long long>(step_), path.c_str(), path.c_str());
+          }
+          return absl::CancelledError("training interrupted");
         }
         if (config_.validate_every() > 0 && step_ % config_.validate_every() == 0) DEPTH_RETURN_IF_ERROR(validate());
         if (config_.checkpoint_every() > 0 && step_ % config_.checkpoint_every() == 0) {
@@ -411,8 +546,10 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
   }
   const std::string final_path = (fs::path(config_.out_dir()) / "final.ckpt").string();
   DEPTH_RETURN_IF_ERROR(Save(final_path));
-  std::fprintf(stderr, "%sdone: %lld steps, saved %s\n", tty ? "\n" : "", static_cast<long long>(step_),
-               final_path.c_str());
+  if (main) {
+    std::fprintf(stderr, "%sdone: %lld steps, saved %s\n", tty ? "\n" : "", static_cast<long long>(step_),
+                 final_path.c_str());
+  }
   return absl::OkStatus();
 }
 

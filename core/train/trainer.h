@@ -7,6 +7,10 @@
 //            weights updated after every frame.
 // Checkpoints hold weights, pose network, Adam state, the CPU RNG state, the carried stage-2 state and
 // the schedule position, so a resumed run continues bit-identically.
+// Data-parallel (a DistributedGroup of N ranks): batch_size is per rank, every global batch of N x
+// batch_size samples is shared out by ShardBatches, gradients are averaged after each backward pass,
+// BatchNorm running statistics averaged before each checkpoint and validation, and only rank 0
+// validates and writes files. Save, Validate and Run are collective: every rank calls them.
 #pragma once
 
 #include <torch/torch.h>
@@ -25,6 +29,7 @@
 #include "core/losses/objectives.h"
 #include "core/model/depth_net.h"
 #include "core/model/pose_net.h"
+#include "core/train/distributed.h"
 #include "core/train/training_config.h"
 #include "depth/v1/training.pb.h"
 
@@ -46,8 +51,10 @@ class Trainer {
  public:
   // `config` after WithDefaults and ValidateTrainingConfig. Seeds LibTorch's generator with config.seed
   // so that the initial weights, and so the whole run, are reproducible.
+  // `group` (default: a single process) is shared with the caller, who may read its stats.
   static absl::StatusOr<std::unique_ptr<Trainer>> Create(const v1::TrainingConfig& config, SourceList train,
-                                                         SourceList validation);
+                                                         SourceList validation,
+                                                         std::shared_ptr<DistributedGroup> group = nullptr);
 
   // Restores weights, optimizer, RNG, carried state and position from a checkpoint this trainer wrote.
   absl::Status Resume(const std::string& checkpoint_path);
@@ -57,7 +64,8 @@ class Trainer {
   // CANCELLED. Writes out_dir/final.ckpt at the end.
   absl::Status Run(const std::function<bool()>& stop = {});
 
-  // One optimisation step on a batch at the given stage (stage 2 freezes H0/C0).
+  // One optimisation step on this rank's part of a batch at the given stage (stage 2 freezes H0/C0), in
+  // micro-batches when configured; the losses returned are this rank's, detached.
   absl::StatusOr<LossBreakdown> Step(const Batch& batch, int stage);
 
   absl::Status Save(const std::string& path);
@@ -69,8 +77,11 @@ class Trainer {
   int64_t step() const { return step_; }
   const SchedulePosition& position() const { return position_; }
   LoaderOptions loader_options() const;
-  // The batches of one epoch of a stage (truncated to max_steps_per_epoch).
+  // The global batches of one epoch of a stage (world x batch_size samples each, truncated to
+  // max_steps_per_epoch); this rank's part is ShardBatches(plan, rank, world).
   absl::StatusOr<std::vector<BatchSpec>> EpochPlan(int stage, int epoch) const;
+  int GlobalBatchSize() const { return config_.batch_size() * group_->world_size(); }
+  const DistributedGroup& group() const { return *group_; }
   int Stage1EpochCount() const;
   int Stage2EpochCount() const;
   int64_t TotalSteps() const;
@@ -79,16 +90,24 @@ class Trainer {
   Trainer() = default;
   void BuildOptimizer();
   void SetInitialStateTrainable(bool trainable);
+  std::vector<torch::Tensor> TrainedParameters() const;
+  // Rank 0's weights and buffers into every rank (at start and after a resume).
+  absl::Status BroadcastWeights();
+  // BatchNorm running statistics averaged over ranks, so that rank 0's checkpoint describes them all.
+  absl::Status AverageBuffers();
+  // One micro-batch forward pass and its loss; `state` is its lanes' carried state (stage 2).
+  LossBreakdown Forward(const Batch& batch, int stage, const LstmState& carried, LstmState* next);
 
   v1::TrainingConfig config_;
   SourceList train_, validation_;
   std::vector<int> train_lengths_;
+  std::shared_ptr<DistributedGroup> group_;
   torch::Device device_{torch::kCPU};
   DepthNet net_{nullptr};
   PoseNet pose_{nullptr};
   std::unique_ptr<torch::optim::Adam> optimizer_;
   LossOptions loss_options_;
-  LstmState carried_;  // stage 2: the state after the previous step
+  LstmState carried_;  // stage 2: this rank's lanes' state after the previous step
   int64_t step_ = 0;
   SchedulePosition position_;
   std::ofstream loss_csv_, validation_csv_;

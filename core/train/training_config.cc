@@ -102,6 +102,10 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
     }
   }
   if (c.batch_size() < 1) return absl::InvalidArgumentError("batch_size must be >= 1");
+  if (c.micro_batch_size() < 0 || (c.micro_batch_size() > 0 && c.batch_size() % c.micro_batch_size() != 0)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("micro_batch_size ", c.micro_batch_size(), " must be 0 or divide batch_size ", c.batch_size()));
+  }
   if (c.stage1_epochs() < 0 || c.stage2_epochs() < 0) return absl::InvalidArgumentError("epochs must be >= 0");
   if (c.stage1_epochs() + c.stage2_epochs() == 0) return absl::InvalidArgumentError("no epochs to train");
   if (c.stage2_epochs() > 0 && c.model().variant() != v1::RECURRENT) {
