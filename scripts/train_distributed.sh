@@ -49,7 +49,9 @@ for pid in "${pids[@]}"; do
   while kill -0 "$pid" 2>/dev/null; do wait "$pid" || code=$?; done
   [ "$code" -gt "$status" ] && status=$code
 done
-if [ "$status" -ne 0 ]; then
+if [ "$status" -eq 130 ]; then
+  echo "train_distributed: stopped; rank 0 saved last.ckpt (continue with --resume=<out_dir>/last.ckpt and $N ranks)" >&2
+elif [ "$status" -ne 0 ]; then
   echo "train_distributed: a rank exited with status $status (rank logs in $LOG_DIR)" >&2
 fi
 exit "$status"
