@@ -32,6 +32,7 @@ add_library(depth_core STATIC
   model/inference_precision.cc
   geometry/camera.cc
   geometry/pose.cc
+  geometry/metric_scale.cc
   losses/photometric.cc
   losses/berhu.cc
   losses/objectives.cc

@@ -8,7 +8,8 @@ cd "$(dirname "$0")/.."
 BUILD=${BUILD:-build}
 names=("$@")
 [ ${#names[@]} -eq 0 ] && names=(completion_recurrent supervised_image supervised_recurrent selfsup_image_gtpose
-                                 selfsup_image_posenet completion_recurrent_scaled completion_image)
+                                 selfsup_image_posenet completion_recurrent_scaled completion_image
+                                 selfsup_recurrent_posenet)
 mkdir -p out/train/real
 for n in "${names[@]}"; do
   dir="out/train/real/$n"

@@ -50,6 +50,11 @@ ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0 = all cores)");
 ABSL_FLAG(std::string, precision, "fp32", "Inference precision, as the server runs it: fp32 | bf16");
 ABSL_FLAG(uint64_t, seed, 0, "Seed for rand-N sparse inputs");
 ABSL_FLAG(double, synthetic_focal_scale, 1.0, "Render the synthetic test sequences with this focal length factor");
+ABSL_FLAG(std::string, online_scale, "",
+          "Self-supervised models: also evaluate with the scale estimated online instead of by ground truth, one "
+          "row per source: camera_height, sparse (on --scale_sparse points); comma-separated");
+ABSL_FLAG(std::string, scale_sparse, "rand100", "Sparse pattern the online 'sparse' scale source measures on");
+ABSL_FLAG(double, camera_height_m, 1.65, "Camera height above the road for the online 'camera_height' source");
 ABSL_FLAG(bool, rescale_to_camera, false,
           "Scale each prediction for the test frame's camera as the server does for a session camera");
 
@@ -193,6 +198,23 @@ int main(int argc, char** argv) {
   auto pattern = depth::SparsePattern::Parse(pattern_text);
   if (!pattern.ok()) return Fail(pattern.status());
 
+  std::vector<depth::ScaleSource> online_sources;
+  for (absl::string_view name : absl::StrSplit(absl::GetFlag(FLAGS_online_scale), ',', absl::SkipEmpty())) {
+    if (name == "camera_height") {
+      online_sources.push_back(depth::ScaleSource::kCameraHeight);
+    } else if (name == "sparse") {
+      online_sources.push_back(depth::ScaleSource::kSparse);
+    } else {
+      return Fail(absl::InvalidArgumentError(
+          absl::StrCat("--online_scale: unknown source '", name, "' (camera_height, sparse)")));
+    }
+  }
+  if (!(absl::GetFlag(FLAGS_camera_height_m) > 0)) {
+    return Fail(absl::InvalidArgumentError("--camera_height_m must be positive"));
+  }
+  auto scale_pattern = depth::SparsePattern::Parse(absl::GetFlag(FLAGS_scale_sparse));
+  if (!scale_pattern.ok()) return Fail(scale_pattern.status());
+
   const std::string out_dir = absl::GetFlag(FLAGS_out_dir), export_dir = absl::GetFlag(FLAGS_export_depth);
   if (!out_dir.empty()) fs::create_directories(fs::path(out_dir) / "previews");
   const std::string ms = absl::GetFlag(FLAGS_median_scaling);
@@ -203,8 +225,9 @@ int main(int argc, char** argv) {
                 any_completion ? ", sparse input " : "", any_completion ? pattern->ToString().c_str() : "");
     std::printf("ARTE: the project's convention (docs/EVALUATION.md); ARTE_lit: the literal per-pixel mean.\n");
     PrintHeader();
-    std::vector<depth::PlotSeries> curves;
+    std::vector<depth::PlotSeries> curves, scale_errors;
     for (Model& m : models) {
+      std::vector<double> oracle_scales;  // per-frame median-GT scale of this model (the paper's protocol)
       std::vector<bool> scalings;
       const bool self_sup = m.setting == depth::v1::SELF_SUPERVISED;
       if (ms == "both")
@@ -238,6 +261,7 @@ int main(int argc, char** argv) {
             *m.predictor, *test.source, eo,
             [&](const depth::FrameResult& r, const depth::Frame& native, const cv::Mat& pred) {
               ++frame_count;
+              if (scaling) oracle_scales.push_back(r.metrics.scale);
               if (csv.is_open()) {
                 csv << absl::StrFormat("%s,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f,%.4f,%s,%s,%.4f,%s,%.4f\n", r.id,
                                        r.index, r.metrics.abs_rel, r.metrics.sq_rel, r.metrics.rmse, r.metrics.rmse_log,
@@ -278,6 +302,44 @@ int main(int argc, char** argv) {
         if (report->mean_held_out) PrintRow(label, "held-out", *report->mean_held_out, nullptr, report->frames.size());
         curves.push_back({label, report->accumulated_rmse});
       }
+      if (m.setting != depth::v1::SELF_SUPERVISED || m.baseline) continue;
+      for (depth::ScaleSource source : online_sources) {
+        depth::GroundPlaneOptions plane;
+        plane.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
+        depth::OnlineScaledPredictor online(*m.predictor, source, plane);
+        depth::EvalOptions eo = base;
+        const std::string gc = absl::GetFlag(FLAGS_garg_crop);
+        eo.metrics.garg_crop = gc == "on" || (gc == "auto" && test.kitti);
+        if (source == depth::ScaleSource::kSparse) eo.sparse = *scale_pattern;
+        const std::string label =
+            absl::StrCat(m.label, " (online ", depth::ScaleSourceName(source),
+                         source == depth::ScaleSource::kSparse ? " " + scale_pattern->ToString() : "", ")");
+        auto report = depth::EvaluateSequence(online, *test.source, eo);
+        if (!report.ok()) return Fail(report.status());
+        PrintRow(label, "all", report->mean, &report->arte, report->frames.size());
+        curves.push_back({label, report->accumulated_rmse});
+        // Against the per-frame median-GT scale of the median-scaled run above, when there was one.
+        if (oracle_scales.size() == online.applied_scales().size()) {
+          depth::PlotSeries errors{label.substr(m.label.size() + 1), {}};  // "(online ...)": the legend is narrow
+          double sum = 0;
+          int measured = 0;
+          for (size_t i = 0; i < oracle_scales.size(); ++i) {
+            errors.y.push_back(100.0 * (online.applied_scales()[i] / oracle_scales[i] - 1.0));
+            sum += std::abs(errors.y.back());
+            measured += std::isfinite(online.measured_scales()[i]) ? 1 : 0;
+          }
+          std::printf("%-36s scale against median GT: mean |error| %.1f %%, measured on %d of %zu frames\n",
+                      label.c_str(), sum / static_cast<double>(oracle_scales.size()), measured, oracle_scales.size());
+          scale_errors.push_back(std::move(errors));
+        }
+      }
+    }
+    if (!out_dir.empty() && !scale_errors.empty()) {
+      cv::Mat plot = depth::LinePlot(scale_errors, "Online scale against per-frame median GT: " + test.source->name(),
+                                     "frame", "scale error (%)");
+      const std::string path = (fs::path(out_dir) / (test.source->name() + "__scale_error.png")).string();
+      cv::imwrite(path, plot);
+      std::printf("wrote %s\n", path.c_str());
     }
     if (!out_dir.empty()) {
       cv::Mat plot = depth::LinePlot(curves, "Accumulated average RMSE: " + test.source->name(), "frame", "RMSE (m)");

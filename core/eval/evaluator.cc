@@ -3,11 +3,13 @@
 #include <opencv2/imgproc.hpp>
 
 #include <chrono>
+#include <cmath>
 
 #include "absl/strings/str_cat.h"
 #include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
 #include "core/model/model_config.h"
+#include "core/util/random.h"
 #include "core/util/status.h"
 
 namespace depth {
@@ -81,6 +83,37 @@ absl::StatusOr<cv::Mat> FillBaseline::Predict(const Frame& frame, const cv::Mat&
     return absl::FailedPreconditionError(absl::StrCat(frame.id, ": no sparse input to fill from"));
   }
   return method_ == Method::kNearest ? NearestFill(sparse) : ClassicalFill(sparse);
+}
+
+OnlineScaledPredictor::OnlineScaledPredictor(Predictor& inner, ScaleSource source, GroundPlaneOptions plane,
+                                             double memory)
+    : inner_(inner), source_(source), plane_(plane), memory_(memory), tracker_(memory) {}
+
+void OnlineScaledPredictor::Reset() {
+  inner_.Reset();
+  tracker_ = ScaleTracker(memory_);
+  applied_.clear();
+  measured_.clear();
+}
+
+absl::StatusOr<cv::Mat> OnlineScaledPredictor::Predict(const Frame& frame, const cv::Mat& sparse) {
+  DEPTH_ASSIGN_OR_RETURN(cv::Mat depth, inner_.Predict(frame, inner_.needs_sparse() ? sparse : cv::Mat()));
+  std::optional<ScaleMeasurement> m;
+  if (source_ == ScaleSource::kSparse) {
+    m = ScaleFromSparse(depth, sparse);
+  } else if (source_ == ScaleSource::kCameraHeight) {
+    GroundPlaneOptions plane = plane_;
+    plane.seed = MixSeed(plane_.seed, static_cast<uint64_t>(applied_.size()));
+    m = ScaleFromCameraHeight(depth, frame.camera, plane);
+  }
+  if (m) {
+    tracker_.Update(*m);
+  } else {
+    tracker_.Skip();
+  }
+  measured_.push_back(m ? m->scale : std::nan(""));
+  applied_.push_back(tracker_.scale());
+  return cv::Mat(depth * tracker_.scale());
 }
 
 absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const SequenceSource& source,

@@ -16,6 +16,7 @@
 #include "core/data/frame.h"
 #include "core/data/sparse_pattern.h"
 #include "core/eval/metrics.h"
+#include "core/geometry/metric_scale.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "depth/v1/model.pb.h"
@@ -84,6 +85,32 @@ class FillBaseline final : public Predictor {
  private:
   Method method_;
   int width_, height_;
+};
+
+// A self-supervised network scaled online (core/geometry/metric_scale.h) instead of by ground truth:
+// each prediction is multiplied by the tracked scale after this frame's measurement, as a session
+// would answer. Records the scale of every frame.
+class OnlineScaledPredictor final : public Predictor {
+ public:
+  // kSparse measures on the evaluation's sparse input; kCameraHeight on the prediction and the
+  // frame's camera.
+  OnlineScaledPredictor(Predictor& inner, ScaleSource source, GroundPlaneOptions plane = {}, double memory = 10);
+  void Reset() override;
+  absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) override;
+  int width() const override { return inner_.width(); }
+  int height() const override { return inner_.height(); }
+  bool needs_sparse() const override { return source_ == ScaleSource::kSparse; }
+  // Per frame: the scale applied, and this frame's own measurement (NaN where none was found).
+  const std::vector<double>& applied_scales() const { return applied_; }
+  const std::vector<double>& measured_scales() const { return measured_; }
+
+ private:
+  Predictor& inner_;
+  ScaleSource source_;
+  GroundPlaneOptions plane_;
+  double memory_;
+  ScaleTracker tracker_;
+  std::vector<double> applied_, measured_;
 };
 
 struct EvalOptions {

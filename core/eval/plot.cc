@@ -44,7 +44,7 @@ cv::Mat LinePlot(const std::vector<PlotSeries>& series, const std::string& title
   if (lo > hi) lo = 0, hi = 1;
   if (hi - lo < 1e-9) hi = lo + 1;
   const double pad = 0.05 * (hi - lo);
-  lo = std::max(0.0, lo - pad);
+  lo = lo >= 0 ? std::max(0.0, lo - pad) : lo - pad;  // data below zero (errors) keeps its sign
   hi += pad;
   auto px = [&](double x) {
     return area.x + static_cast<int>(std::lround(area.width * x / std::max<double>(1, n - 1)));

@@ -1,0 +1,190 @@
+#include "core/geometry/metric_scale.h"
+
+#include <algorithm>
+#include <cmath>
+#include <random>
+#include <vector>
+
+namespace depth {
+namespace {
+
+double Median(std::vector<double> v) {
+  const size_t mid = v.size() / 2;
+  std::nth_element(v.begin(), v.begin() + static_cast<long>(mid), v.end());
+  return v[mid];
+}
+
+struct Plane {
+  cv::Vec3d n;   // unit normal
+  double d = 0;  // n . p + d = 0
+};
+
+std::optional<Plane> PlaneThrough(const cv::Vec3d& a, const cv::Vec3d& b, const cv::Vec3d& c) {
+  cv::Vec3d n = (b - a).cross(c - a);
+  const double len = cv::norm(n);
+  if (len < 1e-12) return std::nullopt;
+  n /= len;
+  return Plane{n, -n.dot(a)};
+}
+
+// Least-squares plane through points (the normal is the covariance's smallest eigenvector).
+std::optional<Plane> FitPlane(const std::vector<cv::Vec3d>& points) {
+  if (points.size() < 3) return std::nullopt;
+  cv::Vec3d mean(0, 0, 0);
+  for (const auto& p : points) mean += p;
+  mean /= static_cast<double>(points.size());
+  cv::Matx33d cov = cv::Matx33d::zeros();
+  for (const auto& p : points) {
+    const cv::Vec3d q = p - mean;
+    cov += q * q.t();
+  }
+  cv::Mat values, vectors;
+  cv::eigen(cv::Mat(cov), values, vectors);  // descending eigenvalues
+  cv::Vec3d n(vectors.at<double>(2, 0), vectors.at<double>(2, 1), vectors.at<double>(2, 2));
+  return Plane{n, -n.dot(mean)};
+}
+
+}  // namespace
+
+std::string ScaleSourceName(ScaleSource source) {
+  switch (source) {
+    case ScaleSource::kSparse:
+      return "sparse";
+    case ScaleSource::kCameraHeight:
+      return "camera_height";
+    case ScaleSource::kOdometry:
+      return "odometry";
+    case ScaleSource::kNone:
+      break;
+  }
+  return "none";
+}
+
+std::optional<ScaleMeasurement> ScaleFromSparse(const cv::Mat& predicted, const cv::Mat& sparse,
+                                                const SparseScaleOptions& o) {
+  if (predicted.empty() || sparse.empty() || predicted.size() != sparse.size() || predicted.type() != CV_32FC1 ||
+      sparse.type() != CV_32FC1) {
+    return std::nullopt;
+  }
+  std::vector<double> log_ratios;
+  for (int y = 0; y < sparse.rows; ++y) {
+    const float* s = sparse.ptr<float>(y);
+    const float* p = predicted.ptr<float>(y);
+    for (int x = 0; x < sparse.cols; ++x) {
+      if (!(s[x] > o.min_depth_m && s[x] < o.max_depth_m) || !(p[x] > 0) || !std::isfinite(p[x])) continue;
+      log_ratios.push_back(std::log(static_cast<double>(s[x]) / p[x]));
+    }
+  }
+  if (static_cast<int>(log_ratios.size()) < o.min_points) return std::nullopt;
+  // Median and MAD in log space (a ratio twice too large and one half too small are equally far).
+  const double median = Median(log_ratios);
+  std::vector<double> deviations;
+  deviations.reserve(log_ratios.size());
+  for (double r : log_ratios) deviations.push_back(std::abs(r - median));
+  const double mad = std::max(1.4826 * Median(deviations), 1e-3);
+  std::vector<double> inliers;
+  for (double r : log_ratios) {
+    if (std::abs(r - median) <= o.outlier_mads * mad) inliers.push_back(r);
+  }
+  if (static_cast<int>(inliers.size()) < o.min_points) return std::nullopt;
+  ScaleMeasurement m;
+  m.source = ScaleSource::kSparse;
+  m.scale = std::exp(Median(inliers));
+  m.support = static_cast<int>(inliers.size());
+  // Agreement, discounted when there are only a few dozen points.
+  m.confidence = static_cast<double>(inliers.size()) / static_cast<double>(log_ratios.size()) *
+                 std::min(1.0, static_cast<double>(inliers.size()) / 50.0);
+  return m;
+}
+
+std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, const CameraIntrinsics& k,
+                                                      const GroundPlaneOptions& o) {
+  if (predicted.empty() || predicted.type() != CV_32FC1 || !(k.fx > 0) || !(k.fy > 0) || !(o.camera_height_m > 0)) {
+    return std::nullopt;
+  }
+  // The camera intrinsics may describe another resolution than the prediction's.
+  const double sx = k.width > 0 ? static_cast<double>(predicted.cols) / k.width : 1.0;
+  const double sy = k.height > 0 ? static_cast<double>(predicted.rows) / k.height : 1.0;
+  const double fx = k.fx * sx, fy = k.fy * sy, cx = k.cx * sx, cy = k.cy * sy;
+  std::vector<cv::Vec3d> points;
+  const int first_row = static_cast<int>(predicted.rows * (1.0 - o.lower_fraction));
+  const int margin = static_cast<int>(predicted.cols * o.side_margin);
+  const int stride = std::max(1, o.stride);
+  for (int y = first_row; y < predicted.rows; y += stride) {
+    const float* p = predicted.ptr<float>(y);
+    for (int x = margin; x < predicted.cols - margin; x += stride) {
+      const double z = p[x];
+      if (!(z > 0) || !std::isfinite(z)) continue;
+      points.emplace_back((x + 0.5 - cx) / fx * z, (y + 0.5 - cy) / fy * z, z);
+    }
+  }
+  if (points.size() < 30) return std::nullopt;
+  const double cos_tilt = std::cos(o.max_tilt_deg * M_PI / 180.0);
+  std::mt19937_64 rng(o.seed);
+  std::uniform_int_distribution<size_t> pick(0, points.size() - 1);
+  auto count_inliers = [&](const Plane& plane, std::vector<cv::Vec3d>* inliers) {
+    const double tolerance = o.inlier_relative * std::abs(plane.d);
+    int count = 0;
+    for (const auto& p : points) {
+      if (std::abs(plane.n.dot(p) + plane.d) < tolerance) {
+        ++count;
+        if (inliers) inliers->push_back(p);
+      }
+    }
+    return count;
+  };
+  std::optional<Plane> best;
+  int best_count = 0;
+  for (int i = 0; i < o.iterations; ++i) {
+    auto plane = PlaneThrough(points[pick(rng)], points[pick(rng)], points[pick(rng)]);
+    if (!plane) continue;
+    if (plane->n[1] < 0) plane = Plane{-plane->n, -plane->d};  // normal pointing down (+y), towards the road
+    // The road is below the camera (d < 0 with a downward normal: n . 0 + d is the camera's signed
+    // distance, negative on the side opposite the normal) and roughly level.
+    if (plane->n[1] < cos_tilt || plane->d >= 0) continue;
+    const int count = count_inliers(*plane, nullptr);
+    if (count > best_count) {
+      best_count = count;
+      best = plane;
+    }
+  }
+  if (!best) return std::nullopt;
+  const double fraction = static_cast<double>(best_count) / static_cast<double>(points.size());
+  if (fraction < o.min_inlier_fraction) return std::nullopt;
+  std::vector<cv::Vec3d> inliers;
+  count_inliers(*best, &inliers);
+  std::optional<Plane> refined = FitPlane(inliers);
+  if (refined && refined->n[1] < 0) refined = Plane{-refined->n, -refined->d};
+  const Plane& plane = refined && refined->n[1] >= cos_tilt && refined->d < 0 ? *refined : *best;
+  ScaleMeasurement m;
+  m.source = ScaleSource::kCameraHeight;
+  m.scale = o.camera_height_m / std::abs(plane.d);
+  m.support = static_cast<int>(inliers.size());
+  m.confidence = std::min(1.0, fraction / 0.6);  // a road filling 60 % of the searched pixels is full confidence
+  return m;
+}
+
+void ScaleTracker::Update(const ScaleMeasurement& m) {
+  if (!(m.scale > 0) || !std::isfinite(m.scale) || !(m.confidence > 0)) {
+    Skip();
+    return;
+  }
+  const double decay = 1.0 - 1.0 / std::max(1.0, memory_);
+  const double old = decay * state_.weight;
+  const double weight = old + m.confidence;
+  state_.log_scale = (old * state_.log_scale + m.confidence * std::log(m.scale)) / weight;
+  state_.weight = weight;
+  state_.source = m.source;
+  state_.confidence = std::min(1.0, weight / std::max(1.0, memory_));
+  ++state_.measurements;
+}
+
+void ScaleTracker::Skip() {
+  const double decay = 1.0 - 1.0 / std::max(1.0, memory_);
+  state_.weight *= decay;
+  state_.confidence = std::min(1.0, state_.weight / std::max(1.0, memory_));
+}
+
+double ScaleTracker::scale() const { return has_scale() ? std::exp(state_.log_scale) : 1.0; }
+
+}  // namespace depth

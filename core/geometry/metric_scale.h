@@ -1,0 +1,84 @@
+// Online metric scale for self-supervised depth (issue 20): a monocular network predicts depth up to
+// an unknown factor s (metres = s x prediction). Without ground truth, s is measured per frame from
+//   - sparse depth the client sends (any pattern): a robust median of metric / predicted ratios;
+//   - the camera's height above the road: the road plane fitted (RANSAC) to the back-projected lower
+//     part of the prediction lies at distance d from the camera, so s = height / d;
+// and smoothed over time by ScaleTracker, which a session carries in its state. Torch-free.
+#pragma once
+
+#include <opencv2/core.hpp>
+
+#include <cstdint>
+#include <optional>
+#include <string>
+
+#include "core/data/frame.h"
+
+namespace depth {
+
+enum class ScaleSource { kNone = 0, kSparse = 1, kCameraHeight = 2, kOdometry = 3 };
+std::string ScaleSourceName(ScaleSource source);
+
+// One frame's measurement of s.
+struct ScaleMeasurement {
+  ScaleSource source = ScaleSource::kNone;
+  double scale = 1.0;
+  double confidence = 0.0;  // 0..1: share of the evidence that agreed (inliers)
+  int support = 0;          // points or pixels that agreed
+};
+
+struct SparseScaleOptions {
+  int min_points = 8;         // fewer valid points: no measurement
+  double outlier_mads = 3.0;  // ratios further than this many (normalised) MADs from the median are rejected
+  double min_depth_m = 0.5;   // metric points outside (min, max) are ignored
+  double max_depth_m = 80.0;
+};
+
+// `predicted`: CV_32FC1 depth up to scale; `sparse`: CV_32FC1 metres at the same size, 0 = none.
+// nullopt when too few usable points.
+std::optional<ScaleMeasurement> ScaleFromSparse(const cv::Mat& predicted, const cv::Mat& sparse,
+                                                const SparseScaleOptions& options = {});
+
+struct GroundPlaneOptions {
+  double camera_height_m = 1.65;  // KITTI's camera above the road
+  double lower_fraction = 0.45;   // rows of the lower part of the image searched for the road
+  double side_margin = 0.1;       // columns trimmed at each side
+  int stride = 2;                 // pixel subsampling
+  int iterations = 150;           // RANSAC hypotheses
+  double inlier_relative = 0.05;  // |distance to plane| < this x camera-to-plane distance
+  double max_tilt_deg = 20;       // plane normal within this angle of the camera's down axis (+y)
+  double min_inlier_fraction = 0.3;
+  uint64_t seed = 1;  // RANSAC sampling (deterministic per frame)
+};
+
+// `predicted`: CV_32FC1 depth up to scale; `camera`: its intrinsics at that resolution (y down).
+// nullopt when no road-like plane is found (too few inliers, or tilted).
+std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, const CameraIntrinsics& camera,
+                                                      const GroundPlaneOptions& options = {});
+
+// Smooths measurements over time in log space, each weighted by its confidence: a session's scale.
+class ScaleTracker {
+ public:
+  struct State {
+    double log_scale = 0;
+    double weight = 0;  // confidence accumulated (decays), 0 = never measured
+    ScaleSource source = ScaleSource::kNone;
+    double confidence = 0;  // of the last accepted measurement
+    int64_t measurements = 0;
+  };
+  // `memory`: how many frames of full-confidence measurements the estimate averages over.
+  explicit ScaleTracker(double memory = 10) : memory_(memory) {}
+  void Update(const ScaleMeasurement& m);
+  // A frame without a measurement: the estimate ages (its confidence decays).
+  void Skip();
+  bool has_scale() const { return state_.weight > 0; }
+  double scale() const;
+  const State& state() const { return state_; }
+  void set_state(const State& s) { state_ = s; }
+
+ private:
+  double memory_;
+  State state_;
+};
+
+}  // namespace depth

@@ -1,0 +1,169 @@
+// Online metric scale (issue 20): each estimator recovers a known scale on synthetic sequences whose
+// depth is exact (rendered), the prediction being that depth divided by the scale, with noise.
+#include "core/geometry/metric_scale.h"
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "core/data/kitti_raw.h"
+#include "core/data/sparse_pattern.h"
+#include "core/data/synthetic.h"
+#include "tests/test_data.h"
+
+namespace depth {
+namespace {
+
+std::unique_ptr<SyntheticSequence> Scene(uint64_t seed, int frames = 12) {
+  SyntheticOptions o;
+  o.seed = seed;
+  o.num_frames = frames;
+  o.width = 320;
+  o.height = 96;
+  o.lidar = true;
+  auto s = SyntheticSequence::Create(o);
+  EXPECT_TRUE(s.ok()) << s.status();
+  return std::move(s).value();
+}
+
+// Rendered depth / scale, with 5 % multiplicative noise per pixel: an up-to-scale "prediction".
+cv::Mat Prediction(const cv::Mat& depth, double scale, uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::normal_distribution<float> noise(0.0f, 0.05f);
+  cv::Mat p(depth.size(), CV_32FC1);
+  for (int y = 0; y < depth.rows; ++y) {
+    for (int x = 0; x < depth.cols; ++x) {
+      const float d = depth.at<float>(y, x);
+      p.at<float>(y, x) = d > 0 ? static_cast<float>(d / scale) * std::exp(noise(rng)) : 0.0f;
+    }
+  }
+  return p;
+}
+
+TEST(ScaleFromSparse, RecoversTheScaleDespiteOutliersForEveryPattern) {
+  auto scene = Scene(301);
+  for (const char* pattern_text : {"lines8", "rand100", "rand30"}) {
+    auto pattern = SparsePattern::Parse(pattern_text);
+    ASSERT_TRUE(pattern.ok());
+    for (int f : {2, 7}) {
+      auto frame = scene->LoadFrame(f);
+      ASSERT_TRUE(frame.ok());
+      const double truth = 23.0;
+      const cv::Mat predicted = Prediction(frame->depth, truth, 10 + f);
+      auto made = MakeSparseDepth(*frame, *pattern, 5 + f);
+      ASSERT_TRUE(made.ok()) << made.status();
+      cv::Mat sparse = *made;
+      // A fifth of the points are wrong by x3 (reflections, points on another object).
+      int n = 0;
+      for (int y = 0; y < sparse.rows; ++y) {
+        for (int x = 0; x < sparse.cols; ++x) {
+          float& v = sparse.at<float>(y, x);
+          if (v > 0 && (n++ % 5) == 0) v *= 3.0f;
+        }
+      }
+      auto m = ScaleFromSparse(predicted, sparse);
+      ASSERT_TRUE(m.has_value()) << pattern_text;
+      EXPECT_EQ(m->source, ScaleSource::kSparse);
+      EXPECT_NEAR(m->scale / truth, 1.0, 0.03) << pattern_text << " frame " << f;
+      EXPECT_GT(m->confidence, 0.3);
+      EXPECT_LT(m->confidence, 0.9) << "outliers lower the confidence";
+    }
+  }
+}
+
+TEST(ScaleFromSparse, TooFewPointsGiveNoMeasurement) {
+  cv::Mat predicted(20, 20, CV_32FC1, cv::Scalar(2.0f)), sparse(20, 20, CV_32FC1, cv::Scalar(0.0f));
+  for (int i = 0; i < 5; ++i) sparse.at<float>(i, i) = 10.0f;
+  EXPECT_FALSE(ScaleFromSparse(predicted, sparse).has_value());
+  EXPECT_FALSE(ScaleFromSparse(predicted, cv::Mat()).has_value());
+}
+
+TEST(ScaleFromCameraHeight, RecoversTheScaleFromTheRoadPlane) {
+  auto scene = Scene(302, 30);
+  int measured = 0;
+  for (int f = 0; f < 30; f += 3) {
+    auto frame = scene->LoadFrame(f);
+    ASSERT_TRUE(frame.ok());
+    const double truth = 0.04;  // the prediction is 25x too large
+    const cv::Mat predicted = Prediction(frame->depth, truth, 100 + f);
+    auto m = ScaleFromCameraHeight(predicted, frame->camera);
+    if (!m) continue;
+    ++measured;
+    EXPECT_EQ(m->source, ScaleSource::kCameraHeight);
+    // The synthetic camera pitches up to a few degrees and the road has a camber: within 6 %.
+    EXPECT_NEAR(m->scale / truth, 1.0, 0.06) << "frame " << f;
+  }
+  EXPECT_GE(measured, 8) << "the road is visible in nearly every frame";
+}
+
+// On real data: drive 0005's projected LiDAR (metres) divided by a known factor, with KITTI's stated
+// camera height of 1.65 m. This checks the estimator on a real street (camber, kerbs, cars in the
+// searched rows), not a network's prediction. Measured: the fitted road lies 1.73-1.86 m below the
+// camera (scale 3-11 % low, about 6 % on average), so the stated 1.65 m is itself a few % off for this
+// data; the test bounds each frame at 12 % and the mean at 8 %.
+TEST(ScaleFromCameraHeight, RecoversTheScaleOfRealLidarDepth) {
+  auto drive = KittiDrive::Open(testing_data::TrainingDriveDir());
+  ASSERT_TRUE(drive.ok()) << drive.status();
+  int measured = 0;
+  double sum = 0;
+  for (int f = 0; f < (*drive)->num_frames(); f += 15) {
+    auto frame = (*drive)->LoadFrame(f);
+    ASSERT_TRUE(frame.ok()) << frame.status();
+    const double truth = 0.5;
+    cv::Mat predicted = frame->depth / truth;
+    GroundPlaneOptions o;
+    o.stride = 1;  // LiDAR depth is sparse: every pixel that has a point
+    auto m = ScaleFromCameraHeight(predicted, frame->camera, o);
+    if (!m) continue;
+    ++measured;
+    sum += m->scale / truth - 1.0;
+    EXPECT_NEAR(m->scale / truth, 1.0, 0.12) << "frame " << f;
+  }
+  EXPECT_GE(measured, 9);
+  EXPECT_LT(std::abs(sum / std::max(1, measured)), 0.08);
+  std::printf("drive 0005 LiDAR: mean scale error %.1f %% over %d frames\n", 100 * sum / std::max(1, measured),
+              measured);
+}
+
+TEST(ScaleFromCameraHeight, NoRoadNoMeasurement) {
+  // A wall facing the camera (constant depth): its plane is vertical, not a road.
+  cv::Mat wall(96, 320, CV_32FC1, cv::Scalar(5.0f));
+  CameraIntrinsics k{180, 180, 160, 48, 320, 96};
+  EXPECT_FALSE(ScaleFromCameraHeight(wall, k).has_value());
+  GroundPlaneOptions bad;
+  bad.camera_height_m = -1;
+  EXPECT_FALSE(ScaleFromCameraHeight(wall, k, bad).has_value());
+}
+
+TEST(ScaleTracker, SmoothsNoisyMeasurementsAndAgesWithoutThem) {
+  ScaleTracker tracker(10);
+  EXPECT_FALSE(tracker.has_scale());
+  EXPECT_EQ(tracker.scale(), 1.0);
+  std::mt19937_64 rng(4);
+  std::normal_distribution<double> noise(0.0, 0.1);
+  double worst_single = 0;
+  for (int i = 0; i < 60; ++i) {
+    const double measured = 12.0 * std::exp(noise(rng));
+    worst_single = std::max(worst_single, std::abs(measured / 12.0 - 1));
+    tracker.Update({ScaleSource::kCameraHeight, measured, 1.0, 100});
+  }
+  EXPECT_NEAR(tracker.scale() / 12.0, 1.0, 0.06);
+  EXPECT_GT(worst_single, 0.15) << "single measurements are much noisier than the tracked scale";
+  EXPECT_NEAR(tracker.state().confidence, 1.0, 0.01);
+  EXPECT_EQ(tracker.state().source, ScaleSource::kCameraHeight);
+  for (int i = 0; i < 10; ++i) tracker.Skip();
+  EXPECT_LT(tracker.state().confidence, 0.4);
+  EXPECT_NEAR(tracker.scale() / 12.0, 1.0, 0.06) << "skipping keeps the value";
+  // A state restored (resume, import) continues where it was.
+  ScaleTracker restored(10);
+  restored.set_state(tracker.state());
+  EXPECT_EQ(restored.scale(), tracker.scale());
+  // Invalid measurements are ignored.
+  tracker.Update({ScaleSource::kSparse, std::nan(""), 1.0, 10});
+  tracker.Update({ScaleSource::kSparse, -3.0, 1.0, 10});
+  EXPECT_NEAR(tracker.scale() / 12.0, 1.0, 0.06);
+}
+
+}  // namespace
+}  // namespace depth
