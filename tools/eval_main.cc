@@ -320,7 +320,7 @@ int main(int argc, char** argv) {
         curves.push_back({label, report->accumulated_rmse});
         // Against the per-frame median-GT scale of the median-scaled run above, when there was one.
         if (oracle_scales.size() == online.applied_scales().size()) {
-          depth::PlotSeries errors{label.substr(m.label.size() + 1), {}};  // "(online ...)": the legend is narrow
+          depth::PlotSeries errors{absl::StrCat(m.label, ": ", depth::ScaleSourceName(source)), {}};
           double sum = 0;
           int measured = 0;
           for (size_t i = 0; i < oracle_scales.size(); ++i) {
