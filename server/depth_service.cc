@@ -3,6 +3,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <chrono>
+#include <cmath>
 #include <iostream>
 #include <optional>
 #include <utility>
@@ -128,6 +129,7 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   settings.output_width = o.output_width();
   settings.output_height = o.output_height();
   settings.depth_format = o.format();
+  settings.camera_height_m = o.has_camera_height_m() ? o.camera_height_m() : 0;
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera, settings);
   if (s.ok()) {
     metrics_.CountSessionOpened();
@@ -174,7 +176,9 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
   if (completion && sparse.empty()) {
     return absl::InvalidArgumentError("this completion model needs sparse depth with every frame");
   }
-  p.input = PrepareModelInput(rgb, completion ? sparse : cv::Mat(), model.width(), model.height());
+  // A supervised model has no use for it; a self-supervised session measures its metric scale on it.
+  const bool wants_sparse = completion || model.header.model().setting() == v1::SELF_SUPERVISED;
+  p.input = PrepareModelInput(rgb, wants_sparse ? sparse : cv::Mat(), model.width(), model.height());
   p.decode_us = MicrosSince(start);
   return p;
 }
@@ -385,6 +389,14 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     }
     out->set_frame_index(frame.frame_index());
     out->set_metric(session.model()->metric());
+    if (r->scale) {
+      const bool backed = r->scale->source != ScaleSource::kNone && r->scale->weight > 0;
+      out->set_metric(backed);
+      v1::MetricScale* scale = out->mutable_scale();
+      scale->set_source(backed ? static_cast<v1::ScaleSource>(r->scale->source) : v1::SCALE_SOURCE_NONE);
+      scale->set_value(backed ? std::exp(r->scale->log_scale) : 1.0);
+      scale->set_confidence(backed ? r->scale->confidence : 0.0);
+    }
     out->mutable_timing()->set_queue_us(r->queue_us);
     out->mutable_timing()->set_decode_us(decode_us);
     out->mutable_timing()->set_infer_us(r->infer_us);

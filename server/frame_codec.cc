@@ -190,6 +190,10 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
     return absl::InvalidArgumentError(
         absl::StrCat("options.queue_policy ", static_cast<int>(o.queue_policy()), " is not a QueuePolicy"));
   }
+  if (o.has_camera_height_m() && !(o.camera_height_m() > 0 && o.camera_height_m() <= 100)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("options.camera_height_m ", o.camera_height_m(), " must be in (0, 100] metres"));
+  }
   const v1::CameraIntrinsics& c = o.camera();
   if (c.fx_norm() == 0 && c.fy_norm() == 0 && c.cx_norm() == 0 && c.cy_norm() == 0) return absl::OkStatus();
   const std::pair<const char*, float> fields[] = {

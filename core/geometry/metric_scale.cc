@@ -52,8 +52,6 @@ std::string ScaleSourceName(ScaleSource source) {
       return "sparse";
     case ScaleSource::kCameraHeight:
       return "camera_height";
-    case ScaleSource::kOdometry:
-      return "odometry";
     case ScaleSource::kNone:
       break;
   }

@@ -16,7 +16,8 @@
 
 namespace depth {
 
-enum class ScaleSource { kNone = 0, kSparse = 1, kCameraHeight = 2, kOdometry = 3 };
+// The numbers are the wire's (depth.v1.ScaleSource).
+enum class ScaleSource { kNone = 0, kSparse = 1, kCameraHeight = 2 };
 std::string ScaleSourceName(ScaleSource source);
 
 // One frame's measurement of s.

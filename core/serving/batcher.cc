@@ -1,10 +1,47 @@
 #include "core/serving/batcher.h"
 
 #include <chrono>
+#include <cmath>
 
 #include "absl/strings/str_cat.h"
+#include "core/geometry/metric_scale.h"
 
 namespace depth {
+namespace {
+
+// A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
+// on the road plane when it gave its camera height; the session's tracker smooths it, and the depth
+// (at the model resolution, after the camera rescaling) is multiplied by the result once one exists.
+ScaleTracker::State ApplyOnlineScale(Session& session, const torch::Tensor& sparse, torch::Tensor& depth) {
+  const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
+                          depth.data_ptr<float>());
+  std::optional<ScaleMeasurement> m;
+  if (sparse.defined()) {
+    const torch::Tensor s = sparse.to(torch::kCPU, torch::kFloat32).contiguous();
+    m = ScaleFromSparse(predicted, cv::Mat(predicted.rows, predicted.cols, CV_32FC1, s.data_ptr<float>()));
+  }
+  if (!m && session.settings().camera_height_m > 0) {
+    const v1::TrainingMetadata& trained = session.model()->header.training();
+    const SessionCamera& c = session.camera();
+    const bool own = c.fx_norm > 0;  // else the model's training camera
+    CameraIntrinsics k;
+    k.width = predicted.cols;
+    k.height = predicted.rows;
+    k.fx = (own ? c.fx_norm : trained.fx_norm()) * k.width;
+    k.fy = (own ? c.fy_norm : trained.fy_norm()) * k.height;
+    k.cx = (own ? c.cx_norm : trained.cx_norm()) * k.width;
+    k.cy = (own ? c.cy_norm : trained.cy_norm()) * k.height;
+    GroundPlaneOptions o;
+    o.camera_height_m = session.settings().camera_height_m;
+    m = ScaleFromCameraHeight(predicted, k, o);
+  }
+  const ScaleTracker::State state = session.UpdateScale(m);
+  if (state.weight > 0) depth.mul_(std::exp(state.log_scale));
+  return state;
+}
+
+}  // namespace
+
 namespace {
 const ServedModel* ModelOf(const InferenceRequest& r) { return r.session ? r.session->model().get() : r.model.get(); }
 }  // namespace
@@ -107,9 +144,10 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     torch::NoGradGuard no_grad;
     PrecisionGuard precision(model->precision);
     std::vector<torch::Tensor> images, sparse;
+    const bool completion = model->header.model().setting() == v1::COMPLETION;
     for (const InferenceRequest& r : batch) {
       images.push_back(r.image);
-      if (r.sparse.defined()) sparse.push_back(r.sparse);
+      if (completion && r.sparse.defined()) sparse.push_back(r.sparse);
     }
     const torch::Device device = model->device;
     torch::Tensor x = PrepareInput(torch::stack(images).to(device), model->precision);
@@ -126,6 +164,9 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
       const double scale = batch[i].session ? CameraDepthScale(*model, batch[i].session->camera()) : 1.0;
       results[i].depth = depth[row][0].contiguous();
       if (scale != 1.0) results[i].depth.mul_(scale);
+      if (batch[i].session && model->header.model().setting() == v1::SELF_SUPERVISED) {
+        results[i].scale = ApplyOnlineScale(*batch[i].session, batch[i].sparse, results[i].depth);
+      }
       results[i].batch_size = static_cast<int>(batch.size());
       results[i].infer_us = infer_us;
       if (recurrent && batch[i].session) {

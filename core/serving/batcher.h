@@ -13,6 +13,7 @@
 #include <deque>
 #include <functional>
 #include <memory>
+#include <optional>
 #include <set>
 #include <thread>
 #include <vector>
@@ -39,13 +40,18 @@ struct InferenceResult {
   torch::Tensor depth;  // [H, W] metres at the model resolution, CPU float32
   int batch_size = 0;
   int64_t queue_us = 0, infer_us = 0;
+  // Self-supervised sessions: the session's metric scale after this frame (depth is multiplied by it
+  // once measured); nullopt for metric models and stateless requests.
+  std::optional<ScaleTracker::State> scale;
 };
 
 struct InferenceRequest {
-  std::shared_ptr<Session> session;                           // stateful: reads and advances its state
-  std::shared_ptr<const ServedModel> model;                   // stateless requests (session == nullptr) name the model
-  torch::Tensor image;                                        // [3, H, W] float RGB in [0, 1] at the model resolution
-  torch::Tensor sparse;                                       // [1, H, W] metres (completion) or undefined
+  std::shared_ptr<Session> session;          // stateful: reads and advances its state
+  std::shared_ptr<const ServedModel> model;  // stateless requests (session == nullptr) name the model
+  torch::Tensor image;                       // [3, H, W] float RGB in [0, 1] at the model resolution
+  // [1, H, W] metres or undefined: a completion model's input; a self-supervised session's evidence
+  // for its metric scale.
+  torch::Tensor sparse;
   std::function<void(absl::StatusOr<InferenceResult>)> done;  // called on a batcher thread
 };
 

@@ -95,9 +95,20 @@ void Session::WriteState(uint64_t generation, LstmState state) {
   state_bytes_.store(state_.bytes(), std::memory_order_relaxed);
 }
 
+ScaleTracker::State Session::UpdateScale(const std::optional<ScaleMeasurement>& measurement) {
+  absl::MutexLock lock(&state_mutex_);
+  if (measurement) {
+    scale_.Update(*measurement);
+  } else {
+    scale_.Skip();
+  }
+  return scale_.state();
+}
+
 void Session::ResetState() {
   absl::MutexLock lock(&state_mutex_);
   state_ = {};
+  scale_ = ScaleTracker();
   ++generation_;
   state_bytes_.store(0, std::memory_order_relaxed);
 }
@@ -110,7 +121,9 @@ Session::Saved Session::Save() const {
     saved.last_answer = last_answer_;
     saved.last_answered_index = last_answered_index_;
   }
-  saved.state = ReadState().state;
+  absl::MutexLock lock(&state_mutex_);
+  saved.state = state_;
+  saved.scale = scale_.state();
   return saved;
 }
 
@@ -123,6 +136,7 @@ void Session::Restore(Saved saved) {
   }
   absl::MutexLock lock(&state_mutex_);
   state_ = std::move(saved.state);
+  scale_.set_state(saved.scale);
   ++generation_;
   state_bytes_.store(state_.bytes(), std::memory_order_relaxed);
 }
@@ -318,6 +332,13 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
   st.set_output_width(s->settings().output_width);
   st.set_output_height(s->settings().output_height);
   st.set_depth_format(s->settings().depth_format);
+  st.set_camera_height_m(s->settings().camera_height_m);
+  v1::ScaleTrackerState* scale = st.mutable_scale();
+  scale->set_log_scale(saved.scale.log_scale);
+  scale->set_weight(saved.scale.weight);
+  scale->set_source(static_cast<int>(saved.scale.source));
+  scale->set_confidence(saved.scale.confidence);
+  scale->set_measurements(saved.scale.measurements);
   if (with_resume_token) {
     st.set_resume_token(s->resume_token());
     st.set_last_response(saved.last_answer);
@@ -415,6 +436,14 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   settings.output_width = st.output_width();
   settings.output_height = st.output_height();
   settings.depth_format = st.depth_format();
+  settings.camera_height_m = st.camera_height_m();
+  const v1::ScaleTrackerState& scale = st.scale();
+  if (!std::isfinite(scale.log_scale()) || !(scale.weight() >= 0) || scale.source() < 0 || scale.source() > 2 ||
+      !std::isfinite(settings.camera_height_m) || settings.camera_height_m < 0) {
+    return absl::DataLossError("session snapshot metric scale or camera height is out of range");
+  }
+  saved.scale = {scale.log_scale(), scale.weight(), static_cast<ScaleSource>(scale.source()), scale.confidence(),
+                 scale.measurements()};
   absl::MutexLock lock(&mutex_);
   EvictExpiredLocked(clock_());
   if (sessions_.count(st.session_id())) {

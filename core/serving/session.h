@@ -18,6 +18,7 @@
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
+#include "core/geometry/metric_scale.h"
 #include "core/model/conv_lstm.h"
 #include "core/serving/model_registry.h"
 
@@ -37,6 +38,7 @@ struct StreamSettings {
   QueuePolicy queue_policy = QueuePolicy::kBlock;
   int output_width = 0, output_height = 0;  // 0: the input image's size
   int depth_format = 0;                     // the wire's DepthFormat number (server/ encodes answers)
+  double camera_height_m = 0;               // self-supervised: the camera above the road (0: not given)
 };
 
 // One client's session. Two locks, for two jobs that must not wait for each other:
@@ -78,6 +80,9 @@ class Session {
   StateRead ReadState() const ABSL_LOCKS_EXCLUDED(state_mutex_);
   void WriteState(uint64_t generation, LstmState state) ABSL_LOCKS_EXCLUDED(state_mutex_);
   void ResetState() ABSL_LOCKS_EXCLUDED(state_mutex_);
+  // Self-supervised models: the online metric scale, advanced by this frame's measurement (nullopt:
+  // none found); reset, saved and restored with the recurrent state. Returns the state after it.
+  ScaleTracker::State UpdateScale(const std::optional<ScaleMeasurement>& measurement) ABSL_LOCKS_EXCLUDED(state_mutex_);
   // Bytes of recurrent state held, without taking a lock (/metrics).
   int64_t state_bytes() const { return state_bytes_.load(std::memory_order_relaxed); }
 
@@ -87,6 +92,7 @@ class Session {
     Progress progress;
     std::string last_answer;
     int64_t last_answered_index = -1;
+    ScaleTracker::State scale;
   };
   Saved Save() const ABSL_LOCKS_EXCLUDED(progress_mutex_, state_mutex_);
   void Restore(Saved saved) ABSL_LOCKS_EXCLUDED(progress_mutex_, state_mutex_);
@@ -107,6 +113,7 @@ class Session {
   mutable absl::Mutex state_mutex_ ABSL_ACQUIRED_AFTER(progress_mutex_);
   LstmState state_ ABSL_GUARDED_BY(state_mutex_);
   uint64_t generation_ ABSL_GUARDED_BY(state_mutex_) = 0;
+  ScaleTracker scale_ ABSL_GUARDED_BY(state_mutex_);
   std::atomic<int64_t> state_bytes_{0};
 };
 

@@ -482,6 +482,8 @@ TEST_F(ServerTest, InvalidSessionOptionsAreRefusedBeforeTheSessionExists) {
       {camera(0.58f, 0.0f, 0.5f), "options.camera.fy_norm 0"},
       {camera(-0.58f, 1.9f, 0.5f), "options.camera.fx_norm -0.58"},
       {camera(0.58f, 1.9f, 1.5f), "options.camera.cx_norm 1.5 puts the principal point outside"},
+      {[](v1::SessionOptions* o) { o->set_camera_height_m(-1.65); }, "options.camera_height_m -1.65"},
+      {[](v1::SessionOptions* o) { o->set_camera_height_m(std::nan("")); }, "options.camera_height_m nan"},
   };
   for (const Case& c : cases) {
     v1::StreamRequest open = Open();
@@ -573,6 +575,38 @@ TEST_F(ServerTest, ClientCameraRescalesMonocularMetricDepth) {
   const std::vector<float> completion_own = depth_for("completion", 0, 0, true);
   const std::vector<float> completion_longer = depth_for("completion", 1.16f, 2.88f, true);
   EXPECT_LT(MaxDiff(completion_own, completion_longer), 1e-5);
+}
+
+// Issue 20: a self-supervised session that sends sparse depth answers metric depth and says how;
+// without evidence the answer says NONE and metric false.
+TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromSparseDepth) {
+  StartServer(v1::ServerConfig());
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info, Open(""));
+  ASSERT_FALSE(info.metric()) << "a self-supervised model";
+  v1::StreamResponse r;
+  ASSERT_TRUE(s->Write(FrameRequest(0, (*frames_)[0])));
+  ASSERT_TRUE(s->Read(&r));
+  EXPECT_EQ(r.depth().scale().source(), v1::SCALE_SOURCE_NONE) << "no sparse depth, no camera height";
+  EXPECT_FALSE(r.depth().metric());
+  v1::StreamRequest frame = FrameRequest(1, (*frames_)[1]);
+  for (int i = 0; i < 60; ++i) {
+    auto* p = frame.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
+    p->set_u(static_cast<float>(5 + (i * 17) % 80));
+    p->set_v(static_cast<float>(30 + (i * 7) % 30));
+    p->set_depth_m(9.0f);
+  }
+  ASSERT_TRUE(s->Write(frame));
+  ASSERT_TRUE(s->Read(&r));
+  EXPECT_EQ(r.depth().scale().source(), v1::SCALE_SPARSE);
+  EXPECT_TRUE(r.depth().metric());
+  // One frame of agreeing points: confidence grows by about a tenth per such frame (tracker memory 10).
+  EXPECT_GT(r.depth().scale().confidence(), 0.05);
+  EXPECT_LE(r.depth().scale().confidence(), 0.1);
+  EXPECT_GT(r.depth().scale().value(), 0);
+  s->WritesDone();
+  EXPECT_TRUE(s->Finish().ok());
 }
 
 // Secure by default: loopback unless configured; another address needs tokens, TLS or an explicit

@@ -5,6 +5,8 @@
 #include <google/protobuf/unknown_field_set.h>
 #include <gtest/gtest.h>
 
+#include <cmath>
+#include <optional>
 #include <string>
 
 #include "core/util/crc32.h"
@@ -128,6 +130,39 @@ TEST(SessionManager, ASnapshotWithFieldsThisServerDoesNotKnowIsRefusedNotImporte
   ASSERT_TRUE(sessions.Close(s->id(), "a").value());
   absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(blob.SerializeAsString(), registry, "a");
   EXPECT_EQ(imported.status().code(), absl::StatusCode::kFailedPrecondition) << imported.status();
+}
+
+// Issue 20: a self-supervised session's metric scale lives with its recurrent state.
+TEST(Session, TheMetricScaleIsSavedRestoredAndResetWithTheState) {
+  auto a = NewSession();
+  EXPECT_EQ(a->UpdateScale(std::nullopt).weight, 0) << "no scale before any measurement";
+  for (int i = 0; i < 5; ++i) a->UpdateScale(ScaleMeasurement{ScaleSource::kSparse, 7.5, 1.0, 100});
+  auto b = NewSession();
+  b->Restore(a->Save());
+  const ScaleTracker::State restored = b->UpdateScale(std::nullopt);  // a frame without evidence
+  EXPECT_NEAR(std::exp(restored.log_scale), 7.5, 1e-9);
+  EXPECT_EQ(restored.source, ScaleSource::kSparse);
+  EXPECT_EQ(restored.measurements, 5);
+  b->ResetState();
+  EXPECT_EQ(b->UpdateScale(std::nullopt).weight, 0) << "Reset starts the scale afresh too";
+}
+
+TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
+  SessionManager sessions({});
+  ModelRegistry registry("unused", torch::kCPU);
+  registry.Add(TinyModel());
+  StreamSettings settings;
+  settings.camera_height_m = 1.65;
+  auto s = sessions.Create(TinyModel(), "a", SessionCamera{}, settings).value();
+  s->UpdateScale(ScaleMeasurement{ScaleSource::kCameraHeight, 0.04, 0.8, 500});
+  const std::string snapshot = sessions.Export(s->id(), "a").value();
+  ASSERT_TRUE(sessions.Close(s->id(), "a").value());
+  auto imported = sessions.Import(snapshot, registry, "a");
+  ASSERT_TRUE(imported.ok()) << imported.status();
+  EXPECT_EQ((*imported)->settings().camera_height_m, 1.65);
+  const ScaleTracker::State st = (*imported)->UpdateScale(std::nullopt);
+  EXPECT_NEAR(std::exp(st.log_scale), 0.04, 1e-12);
+  EXPECT_EQ(st.source, ScaleSource::kCameraHeight);
 }
 
 }  // namespace
