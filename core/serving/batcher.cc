@@ -12,7 +12,8 @@ namespace {
 // A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
 // on the road plane when it gave its camera height; the session's tracker smooths it, and the depth
 // (at the model resolution, after the camera rescaling) is multiplied by the result once one exists.
-ScaleTracker::State ApplyOnlineScale(Session& session, const torch::Tensor& sparse, torch::Tensor& depth) {
+ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, const torch::Tensor& sparse,
+                                     torch::Tensor& depth) {
   const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
                           depth.data_ptr<float>());
   std::optional<ScaleMeasurement> m;
@@ -35,14 +36,11 @@ ScaleTracker::State ApplyOnlineScale(Session& session, const torch::Tensor& spar
     o.camera_height_m = session.settings().camera_height_m;
     m = ScaleFromCameraHeight(predicted, k, o);
   }
-  const ScaleTracker::State state = session.UpdateScale(m);
+  const ScaleTracker::State state = session.UpdateScale(generation, m);
   if (state.weight > 0) depth.mul_(std::exp(state.log_scale));
   return state;
 }
 
-}  // namespace
-
-namespace {
 const ServedModel* ModelOf(const InferenceRequest& r) { return r.session ? r.session->model().get() : r.model.get(); }
 }  // namespace
 
@@ -165,7 +163,7 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
       results[i].depth = depth[row][0].contiguous();
       if (scale != 1.0) results[i].depth.mul_(scale);
       if (batch[i].session && model->header.model().setting() == v1::SELF_SUPERVISED) {
-        results[i].scale = ApplyOnlineScale(*batch[i].session, batch[i].sparse, results[i].depth);
+        results[i].scale = ApplyOnlineScale(*batch[i].session, reads[i].generation, batch[i].sparse, results[i].depth);
       }
       results[i].batch_size = static_cast<int>(batch.size());
       results[i].infer_us = infer_us;

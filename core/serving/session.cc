@@ -95,8 +95,9 @@ void Session::WriteState(uint64_t generation, LstmState state) {
   state_bytes_.store(state_.bytes(), std::memory_order_relaxed);
 }
 
-ScaleTracker::State Session::UpdateScale(const std::optional<ScaleMeasurement>& measurement) {
+ScaleTracker::State Session::UpdateScale(uint64_t generation, const std::optional<ScaleMeasurement>& measurement) {
   absl::MutexLock lock(&state_mutex_);
+  if (generation != generation_) return scale_.state();  // reset while this frame was in the forward pass
   if (measurement) {
     scale_.Update(*measurement);
   } else {

@@ -80,9 +80,11 @@ class Session {
   StateRead ReadState() const ABSL_LOCKS_EXCLUDED(state_mutex_);
   void WriteState(uint64_t generation, LstmState state) ABSL_LOCKS_EXCLUDED(state_mutex_);
   void ResetState() ABSL_LOCKS_EXCLUDED(state_mutex_);
-  // Self-supervised models: the online metric scale, advanced by this frame's measurement (nullopt:
-  // none found); reset, saved and restored with the recurrent state. Returns the state after it.
-  ScaleTracker::State UpdateScale(const std::optional<ScaleMeasurement>& measurement) ABSL_LOCKS_EXCLUDED(state_mutex_);
+  // Self-supervised models: the online metric scale, advanced by the measurement of a frame computed
+  // from state `generation` (nullopt: none found) unless ResetState came in between; reset, saved and
+  // restored with the recurrent state. Returns the scale state after it. Call before WriteState.
+  ScaleTracker::State UpdateScale(uint64_t generation, const std::optional<ScaleMeasurement>& measurement)
+      ABSL_LOCKS_EXCLUDED(state_mutex_);
   // Bytes of recurrent state held, without taking a lock (/metrics).
   int64_t state_bytes() const { return state_bytes_.load(std::memory_order_relaxed); }
 

@@ -135,16 +135,21 @@ TEST(SessionManager, ASnapshotWithFieldsThisServerDoesNotKnowIsRefusedNotImporte
 // Issue 20: a self-supervised session's metric scale lives with its recurrent state.
 TEST(Session, TheMetricScaleIsSavedRestoredAndResetWithTheState) {
   auto a = NewSession();
-  EXPECT_EQ(a->UpdateScale(std::nullopt).weight, 0) << "no scale before any measurement";
-  for (int i = 0; i < 5; ++i) a->UpdateScale(ScaleMeasurement{ScaleSource::kSparse, 7.5, 1.0, 100});
+  EXPECT_EQ(a->UpdateScale(a->ReadState().generation, std::nullopt).weight, 0) << "no scale before any measurement";
+  for (int i = 0; i < 5; ++i)
+    a->UpdateScale(a->ReadState().generation, ScaleMeasurement{ScaleSource::kSparse, 7.5, 1.0, 100});
   auto b = NewSession();
   b->Restore(a->Save());
-  const ScaleTracker::State restored = b->UpdateScale(std::nullopt);  // a frame without evidence
+  const ScaleTracker::State restored =
+      b->UpdateScale(b->ReadState().generation, std::nullopt);  // a frame without evidence
   EXPECT_NEAR(std::exp(restored.log_scale), 7.5, 1e-9);
   EXPECT_EQ(restored.source, ScaleSource::kSparse);
   EXPECT_EQ(restored.measurements, 5);
+  const uint64_t before_reset = b->ReadState().generation;
   b->ResetState();
-  EXPECT_EQ(b->UpdateScale(std::nullopt).weight, 0) << "Reset starts the scale afresh too";
+  EXPECT_EQ(b->UpdateScale(b->ReadState().generation, std::nullopt).weight, 0) << "Reset starts the scale afresh too";
+  // A frame computed before the reset does not leave its measurement in the fresh scale.
+  EXPECT_EQ(b->UpdateScale(before_reset, ScaleMeasurement{ScaleSource::kSparse, 3.0, 1.0, 100}).weight, 0);
 }
 
 TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
@@ -154,13 +159,13 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   StreamSettings settings;
   settings.camera_height_m = 1.65;
   auto s = sessions.Create(TinyModel(), "a", SessionCamera{}, settings).value();
-  s->UpdateScale(ScaleMeasurement{ScaleSource::kCameraHeight, 0.04, 0.8, 500});
+  s->UpdateScale(s->ReadState().generation, ScaleMeasurement{ScaleSource::kCameraHeight, 0.04, 0.8, 500});
   const std::string snapshot = sessions.Export(s->id(), "a").value();
   ASSERT_TRUE(sessions.Close(s->id(), "a").value());
   auto imported = sessions.Import(snapshot, registry, "a");
   ASSERT_TRUE(imported.ok()) << imported.status();
   EXPECT_EQ((*imported)->settings().camera_height_m, 1.65);
-  const ScaleTracker::State st = (*imported)->UpdateScale(std::nullopt);
+  const ScaleTracker::State st = (*imported)->UpdateScale((*imported)->ReadState().generation, std::nullopt);
   EXPECT_NEAR(std::exp(st.log_scale), 0.04, 1e-12);
   EXPECT_EQ(st.source, ScaleSource::kCameraHeight);
 }
