@@ -5,6 +5,7 @@ project(recurrent_depth VERSION 0.1.0 LANGUAGES CXX)
 # Build options
 option(DEPTH_BUILD_TESTS "Build the GoogleTest suite" ON)
 option(DEPTH_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
+option(DEPTH_FUZZ "Build the libFuzzer targets of tests/fuzz (clang; scripts/fuzz.sh)" OFF)
 
 if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
@@ -63,6 +64,9 @@ add_subdirectory(core)
 add_subdirectory(tools)
 add_subdirectory(server)
 add_subdirectory(client)
+if(DEPTH_FUZZ)
+  add_subdirectory(tests/fuzz)
+endif()
 
 if(DEPTH_BUILD_TESTS)
   enable_testing()

@@ -4,7 +4,7 @@ BUILD_DIR ?= build
 BUILD_TYPE ?= Release
 JOBS ?= $(shell nproc)
 
-.PHONY: all deps configure build test demo clean
+.PHONY: all deps configure build test demo fuzz clean
 
 all: build
 
@@ -26,6 +26,11 @@ test: build
 # writes out/demo and stops the server.
 demo: build
 	VIDEO="$(VIDEO)" KITTI="$(KITTI)" bash scripts/demo.sh
+
+# libFuzzer targets over the wire decoding (clang, ASan + UBSan), FUZZ_SECONDS per target (default
+# 60); not part of `make test`.
+fuzz: deps
+	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
 
 clean:
 	rm -rf $(BUILD_DIR)

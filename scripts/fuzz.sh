@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# make fuzz: builds the libFuzzer targets of tests/fuzz with clang-14 (ASan + UBSan, coverage-guided)
+# in build-fuzz/ and runs each for FUZZ_SECONDS (default 60) from the seeds in
+# tests/fuzz/corpus/<target>. New inputs go to build-fuzz/corpus/<target> (the seeds stay as they
+# are), crashes to build-fuzz/artifacts/. Not part of `make test`: it needs minutes per target.
+#   scripts/fuzz.sh [target ...]     default: all three
+set -euo pipefail
+cd "$(dirname "$0")/.."
+FUZZ_BUILD=${FUZZ_BUILD:-build-fuzz}
+SECONDS_PER_TARGET=${FUZZ_SECONDS:-60}
+targets=("$@")
+[ ${#targets[@]} -eq 0 ] && targets=(fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
+command -v clang++-14 > /dev/null || { echo "fuzz: clang-14 is missing (scripts/install-deps.sh)" >&2; exit 1; }
+if [ ! -f "$FUZZ_BUILD/CMakeCache.txt" ]; then
+  cmake -S . -B "$FUZZ_BUILD" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_C_COMPILER=clang-14 \
+    -DCMAKE_CXX_COMPILER=clang++-14 -DDEPTH_FUZZ=ON -DDEPTH_BUILD_TESTS=OFF > /dev/null
+fi
+cmake --build "$FUZZ_BUILD" -j "$(nproc)" --target "${targets[@]}"
+mkdir -p "$FUZZ_BUILD/artifacts"
+status=0
+for t in "${targets[@]}"; do
+  mkdir -p "$FUZZ_BUILD/corpus/$t"
+  echo "fuzz: $t for ${SECONDS_PER_TARGET} s"
+  # -rss_limit_mb bounds what one input may cost; -timeout flags an input that takes over 10 s.
+  if ! "$FUZZ_BUILD/tests/fuzz/$t" -max_total_time="$SECONDS_PER_TARGET" -rss_limit_mb=2048 -timeout=10 \
+      -print_final_stats=1 -artifact_prefix="$FUZZ_BUILD/artifacts/$t-" \
+      "$FUZZ_BUILD/corpus/$t" "tests/fuzz/corpus/$t" 2> "$FUZZ_BUILD/$t.log"; then
+    echo "fuzz: $t FAILED (see $FUZZ_BUILD/$t.log and $FUZZ_BUILD/artifacts/)" >&2
+    status=1
+  fi
+  grep -E "stat::number_of_executed_units|stat::peak_rss_mb|cov: " "$FUZZ_BUILD/$t.log" | tail -3
+done
+exit $status
