@@ -388,10 +388,10 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       return false;
     }
     out->set_frame_index(frame.frame_index());
-    out->set_metric(session.model()->metric());
+    // A self-supervised session (r->scale) is metric only where a source backs its scale.
+    const bool backed = r->scale && r->scale->source != ScaleSource::kNone && r->scale->weight > 0;
+    out->set_metric(r->scale ? backed : session.model()->metric());
     if (r->scale) {
-      const bool backed = r->scale->source != ScaleSource::kNone && r->scale->weight > 0;
-      out->set_metric(backed);
       v1::MetricScale* scale = out->mutable_scale();
       scale->set_source(backed ? static_cast<v1::ScaleSource>(r->scale->source) : v1::SCALE_SOURCE_NONE);
       scale->set_value(backed ? std::exp(r->scale->log_scale) : 1.0);

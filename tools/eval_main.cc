@@ -225,6 +225,8 @@ int main(int argc, char** argv) {
                 any_completion ? ", sparse input " : "", any_completion ? pattern->ToString().c_str() : "");
     std::printf("ARTE: the project's convention (docs/EVALUATION.md); ARTE_lit: the literal per-pixel mean.\n");
     PrintHeader();
+    const std::string gc = absl::GetFlag(FLAGS_garg_crop);
+    const bool garg_crop = gc == "on" || (gc == "auto" && test.kitti);
     std::vector<depth::PlotSeries> curves, scale_errors;
     for (Model& m : models) {
       std::vector<double> oracle_scales;  // per-frame median-GT scale of this model (the paper's protocol)
@@ -242,8 +244,7 @@ int main(int argc, char** argv) {
       for (bool scaling : scalings) {
         depth::EvalOptions eo = base;
         eo.metrics.median_scaling = scaling;
-        const std::string gc = absl::GetFlag(FLAGS_garg_crop);
-        eo.metrics.garg_crop = gc == "on" || (gc == "auto" && test.kitti);
+        eo.metrics.garg_crop = garg_crop;
         if (m.setting == depth::v1::COMPLETION) eo.sparse = *pattern;
         const std::string label =
             m.label + (scalings.size() > 1 || scaling ? (scaling ? " (median)" : " (no scaling)") : "");
@@ -308,8 +309,7 @@ int main(int argc, char** argv) {
         plane.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
         depth::OnlineScaledPredictor online(*m.predictor, source, plane);
         depth::EvalOptions eo = base;
-        const std::string gc = absl::GetFlag(FLAGS_garg_crop);
-        eo.metrics.garg_crop = gc == "on" || (gc == "auto" && test.kitti);
+        eo.metrics.garg_crop = garg_crop;
         if (source == depth::ScaleSource::kSparse) eo.sparse = *scale_pattern;
         const std::string label =
             absl::StrCat(m.label, " (online ", depth::ScaleSourceName(source),

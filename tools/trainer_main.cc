@@ -120,6 +120,7 @@ int main(int argc, char** argv) {
   std::signal(SIGINT, OnSignal);
   std::signal(SIGTERM, OnSignal);
   const int64_t stop_after = absl::GetFlag(FLAGS_stop_after_step);
+  const int64_t first_step = (*trainer)->step();  // after a resume: the steps of this run only
   depth::Trainer* raw = trainer->get();
   absl::Status s =
       raw->Run([raw, stop_after] { return g_interrupted != 0 || (stop_after > 0 && raw->step() >= stop_after); });
@@ -127,7 +128,9 @@ int main(int argc, char** argv) {
     const depth::CollectiveStats& st = shared_group->stats();
     std::fprintf(stderr, "rank %d: %lld collectives, %.1f MB reduced, %.1f s in them (%.1f ms per step)\n", dist->rank,
                  static_cast<long long>(st.calls), static_cast<double>(st.bytes) / 1e6, st.seconds,
-                 (*trainer)->step() > 0 ? 1000 * st.seconds / static_cast<double>((*trainer)->step()) : 0.0);
+                 (*trainer)->step() > first_step
+                     ? 1000 * st.seconds / static_cast<double>((*trainer)->step() - first_step)
+                     : 0.0);
   }
   if (absl::IsCancelled(s)) return 130;
   if (!s.ok()) return Fail(s);

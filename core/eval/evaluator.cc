@@ -9,7 +9,6 @@
 #include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
 #include "core/model/model_config.h"
-#include "core/util/random.h"
 #include "core/util/status.h"
 
 namespace depth {
@@ -98,14 +97,10 @@ void OnlineScaledPredictor::Reset() {
 
 absl::StatusOr<cv::Mat> OnlineScaledPredictor::Predict(const Frame& frame, const cv::Mat& sparse) {
   DEPTH_ASSIGN_OR_RETURN(cv::Mat depth, inner_.Predict(frame, inner_.needs_sparse() ? sparse : cv::Mat()));
-  std::optional<ScaleMeasurement> m;
-  if (source_ == ScaleSource::kSparse) {
-    m = ScaleFromSparse(depth, sparse);
-  } else if (source_ == ScaleSource::kCameraHeight) {
-    GroundPlaneOptions plane = plane_;
-    plane.seed = MixSeed(plane_.seed, static_cast<uint64_t>(applied_.size()));
-    m = ScaleFromCameraHeight(depth, frame.camera, plane);
-  }
+  // One source at a time, measured as a session measures it.
+  const std::optional<ScaleMeasurement> m = source_ == ScaleSource::kSparse
+                                                ? MeasureScale(depth, sparse, nullptr)
+                                                : MeasureScale(depth, cv::Mat(), &frame.camera, plane_);
   if (m) {
     tracker_.Update(*m);
   } else {

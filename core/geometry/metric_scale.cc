@@ -162,6 +162,14 @@ std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, 
   return m;
 }
 
+std::optional<ScaleMeasurement> MeasureScale(const cv::Mat& predicted, const cv::Mat& sparse,
+                                             const CameraIntrinsics* camera, const GroundPlaneOptions& plane) {
+  std::optional<ScaleMeasurement> m;
+  if (!sparse.empty()) m = ScaleFromSparse(predicted, sparse);
+  if (!m && camera != nullptr) m = ScaleFromCameraHeight(predicted, *camera, plane);
+  return m;
+}
+
 void ScaleTracker::Update(const ScaleMeasurement& m) {
   if (!(m.scale > 0) || !std::isfinite(m.scale) || !(m.confidence > 0)) {
     Skip();

@@ -57,6 +57,12 @@ struct GroundPlaneOptions {
 std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, const CameraIntrinsics& camera,
                                                       const GroundPlaneOptions& options = {});
 
+// One frame's measurement from the evidence there is, as a session takes it: sparse depth when
+// given (and enough of it), else the road plane when `camera` is given (with plane.camera_height_m).
+// nullopt when neither yields a measurement.
+std::optional<ScaleMeasurement> MeasureScale(const cv::Mat& predicted, const cv::Mat& sparse,
+                                             const CameraIntrinsics* camera, const GroundPlaneOptions& plane = {});
+
 // Smooths measurements over time in log space, each weighted by its confidence: a session's scale.
 class ScaleTracker {
  public:

@@ -16,12 +16,14 @@ ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, cons
                                      torch::Tensor& depth) {
   const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
                           depth.data_ptr<float>());
-  std::optional<ScaleMeasurement> m;
-  if (sparse.defined()) {
-    const torch::Tensor s = sparse.to(torch::kCPU, torch::kFloat32).contiguous();
-    m = ScaleFromSparse(predicted, cv::Mat(predicted.rows, predicted.cols, CV_32FC1, s.data_ptr<float>()));
-  }
-  if (!m && session.settings().camera_height_m > 0) {
+  const torch::Tensor points =
+      sparse.defined() ? sparse.to(torch::kCPU, torch::kFloat32).contiguous() : torch::Tensor();
+  const cv::Mat sparse_map =
+      points.defined() ? cv::Mat(predicted.rows, predicted.cols, CV_32FC1, points.data_ptr<float>()) : cv::Mat();
+  CameraIntrinsics k;
+  GroundPlaneOptions plane;
+  const bool height_given = session.settings().camera_height_m > 0;
+  if (height_given) {
     const v1::TrainingMetadata& trained = session.model()->header.training();
     const SessionCamera& c = session.camera();
     const bool own = c.fx_norm > 0;  // else the model's training camera
@@ -32,10 +34,9 @@ ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, cons
     k.fy = (own ? c.fy_norm : trained.fy_norm()) * k.height;
     k.cx = (own ? c.cx_norm : trained.cx_norm()) * k.width;
     k.cy = (own ? c.cy_norm : trained.cy_norm()) * k.height;
-    GroundPlaneOptions o;
-    o.camera_height_m = session.settings().camera_height_m;
-    m = ScaleFromCameraHeight(predicted, k, o);
+    plane.camera_height_m = session.settings().camera_height_m;
   }
+  const std::optional<ScaleMeasurement> m = MeasureScale(predicted, sparse_map, height_given ? &k : nullptr, plane);
   const ScaleTracker::State state = session.UpdateScale(generation, m);
   if (state.weight > 0) depth.mul_(std::exp(state.log_scale));
   return state;

@@ -17,7 +17,7 @@ namespace {
 
 using Clock = std::chrono::steady_clock;
 
-// An integer environment variable, or `fallback` when unset or empty.
+// Reads an integer environment variable into *value; leaves it as it is when unset or empty.
 absl::Status ReadIntEnv(const char* name, int* value) {
   const char* text = std::getenv(name);
   if (text == nullptr || *text == '\0') return absl::OkStatus();

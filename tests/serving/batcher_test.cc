@@ -190,6 +190,21 @@ TEST(Batcher, BatchedEqualsUnbatched) {
 
 // Issue 20: a self-supervised session that sends sparse depth gets metric depth: the answer is
 // scaled so that it agrees with the points (median of ratios), and says so.
+// One frame of `session` through the batcher, alone in its forward pass.
+std::optional<InferenceResult> RunAlone(Batcher& batcher, const std::shared_ptr<Session>& session,
+                                        const torch::Tensor& image, const torch::Tensor& sparse = {}) {
+  std::optional<InferenceResult> answer;
+  InferenceRequest r;
+  r.session = session;
+  r.image = image;
+  r.sparse = sparse;
+  r.done = [&answer](absl::StatusOr<InferenceResult> res) { answer = *res; };
+  std::vector<InferenceRequest> one;
+  one.push_back(std::move(r));
+  batcher.RunBatch(std::move(one));
+  return answer;
+}
+
 TEST(Batcher, ASelfSupervisedSessionWithSparseDepthAnswersMetricDepth) {
   auto model = Model("v");
   SessionManager sessions({});
@@ -200,15 +215,7 @@ TEST(Batcher, ASelfSupervisedSessionWithSparseDepthAnswersMetricDepth) {
   // 150 points at 12 m, 30 of them wrong (at 60 m): outliers the estimator must reject.
   torch::Tensor sparse = torch::zeros({1, 64, 96});
   for (int i = 0; i < 150; ++i) sparse[0][(i * 7) % 64][(i * 13) % 96] = i % 5 == 0 ? 60.0f : 12.0f;
-  std::optional<InferenceResult> answer, unscaled;
-  InferenceRequest r;
-  r.session = session;
-  r.image = image;
-  r.sparse = sparse;
-  r.done = [&answer](absl::StatusOr<InferenceResult> res) { answer = *res; };
-  std::vector<InferenceRequest> one;
-  one.push_back(std::move(r));
-  batcher.RunBatch(std::move(one));
+  const std::optional<InferenceResult> answer = RunAlone(batcher, session, image, sparse);
   ASSERT_TRUE(answer.has_value() && answer->scale.has_value());
   EXPECT_EQ(answer->scale->source, ScaleSource::kSparse);
   const torch::Tensor points = sparse[0] == 12.0f;
@@ -216,13 +223,7 @@ TEST(Batcher, ASelfSupervisedSessionWithSparseDepthAnswersMetricDepth) {
   EXPECT_NEAR(median_at_points / 12.0, 1.0, 0.15) << "scaled to the points";
   // Without sparse depth (and no camera height) nothing backs a scale: the tracker keeps the last
   // one, with less confidence.
-  InferenceRequest next;
-  next.session = session;
-  next.image = image;
-  next.done = [&unscaled](absl::StatusOr<InferenceResult> res) { unscaled = *res; };
-  std::vector<InferenceRequest> again;
-  again.push_back(std::move(next));
-  batcher.RunBatch(std::move(again));
+  const std::optional<InferenceResult> unscaled = RunAlone(batcher, session, image);
   ASSERT_TRUE(unscaled.has_value() && unscaled->scale.has_value());
   EXPECT_EQ(unscaled->scale->measurements, 1);
   EXPECT_LT(unscaled->scale->confidence, answer->scale->confidence);
