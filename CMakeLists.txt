@@ -34,6 +34,8 @@ find_package(Protobuf REQUIRED)          # Debian ships no protobuf CMake config
 find_package(absl CONFIG REQUIRED)
 find_package(gRPC CONFIG REQUIRED)       # gRPC::grpc++ (server/ and client/ only)
 find_package(prometheus-cpp CONFIG REQUIRED)  # prometheus-cpp::core: the serving metrics (core/serving/metrics.h)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(HIREDIS REQUIRED IMPORTED_TARGET hiredis)  # the Redis session store (core/serving/session_store.h)
 find_package(OpenCVModules REQUIRED)     # cmake/FindOpenCVModules.cmake: only the modules we use.
 
 # ---------------------------------------------------------------------------------------------

@@ -207,11 +207,12 @@ int Stream() {
       frame.mutable_sparse()->set_kitti_png(Encode(u16, ".png"));
     }
     const auto t0 = std::chrono::steady_clock::now();
-    const int lost_before = stream.lost_sessions();
+    const int lost_before = stream.lost_sessions(), restores_before = stream.store_restores();
     auto depth = stream.Send(frame);
     if (!depth.ok()) return Fail(depth.status());
     if (stream.lost_sessions() != lost_before)
       std::fprintf(stderr, "\nwarning: %s\n", stream.lost_session_note().c_str());
+    if (stream.store_restores() != restores_before) std::fprintf(stderr, "\nnote: %s\n", stream.store_note().c_str());
     const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     latencies.push_back(ms);
     const std::string stem = absl::StrFormat("%010d", sent);
@@ -249,9 +250,10 @@ int Stream() {
   (void)stream.Close(true);
   std::printf(
       "%d frames in %.1f s (%.2f fps); round trip p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; reconnects %d, replays %d, "
-      "sessions lost %d\n",
+      "sessions lost %d, restored from the store %d (answered frames not in state %lld)\n",
       sent, elapsed, sent / std::max(elapsed, 1e-9), Percentile(latencies, 50), Percentile(latencies, 95),
-      Percentile(latencies, 99), stream.reconnects(), stream.replays(), stream.lost_sessions());
+      Percentile(latencies, 99), stream.reconnects(), stream.replays(), stream.lost_sessions(), stream.store_restores(),
+      static_cast<long long>(stream.frames_not_in_state()));
   std::printf("wrote %s/depth/*.png (KITTI uint16), %s/depth_video.avi, %s/frames.csv\n", out.c_str(), out.c_str(),
               out.c_str());
   return sent > 0 ? 0 : Fail(absl::DataLossError("the input had no frames"));

@@ -115,6 +115,8 @@ absl::Status DepthStream::Connect(const v1::StreamRequest& first, std::optional<
   ctx_ = std::make_unique<grpc::ClientContext>();
   // Streams live long: no overall deadline, frames are bounded by keepalive and the server.
   Prepare(ctx_.get(), options_, std::chrono::milliseconds(0));
+  // A session-affine proxy routes a resume to the replica holding the session (deploy/proxy).
+  if (first.has_resume()) ctx_->AddMetadata(kSessionIdHeader, first.resume().session_id());
   stream_ = stub_->StreamDepth(ctx_.get());
   v1::StreamResponse response;
   if (!stream_->Write(first) || !stream_->Read(&response)) {
@@ -125,6 +127,15 @@ absl::Status DepthStream::Connect(const v1::StreamRequest& first, std::optional<
   }
   if (!response.has_session()) return absl::InternalError("server did not answer the open with session info");
   session_ = response.session();
+  if (session_.restored_from_store()) {
+    ++store_restores_;
+    frames_not_in_state_ += session_.frames_not_in_state();
+    store_note_ = absl::StrCat(
+        "session ", session_.session_id().substr(0, 8), "... resumed from the session store (another replica held it)",
+        session_.frames_not_in_state() > 0 ? absl::StrCat("; its state lacks the last ", session_.frames_not_in_state(),
+                                                          " answered frames (the replica died between snapshots)")
+                                           : std::string("; state complete"));
+  }
   if (got_replay) *got_replay = false;
   // The server replays a lost answer only when it had already processed that frame.
   if (awaiting && session_.next_frame_index() > *awaiting) {

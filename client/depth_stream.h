@@ -34,6 +34,9 @@ struct ConnectionOptions {
   bool continue_on_lost_session = true;
 };
 
+// The request header a session-affine proxy hashes on: set on every stream that resumes a session.
+inline constexpr char kSessionIdHeader[] = "x-depth-session-id";
+
 // Channel with keepalive and the configured credentials.
 absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ConnectionOptions& options);
 // Adds the bearer token and a deadline to a context.
@@ -67,6 +70,12 @@ class DepthStream {
   int replays() const { return replays_; }
   int lost_sessions() const { return lost_sessions_; }
   const std::string& lost_session_note() const { return lost_session_note_; }
+  // Resumes answered by a replica that loaded the session from the shared store, the answered frames
+  // its state lacked in all (at most the servers' snapshot_every_frames each time), and what the last
+  // such resume said.
+  int store_restores() const { return store_restores_; }
+  int64_t frames_not_in_state() const { return frames_not_in_state_; }
+  const std::string& store_note() const { return store_note_; }
 
  private:
   absl::Status Connect(const v1::StreamRequest& first, std::optional<int64_t> awaiting, v1::DepthFrame* replayed,
@@ -81,8 +90,9 @@ class DepthStream {
   std::unique_ptr<grpc::ClientReaderWriter<v1::StreamRequest, v1::StreamResponse>> stream_;
   v1::SessionInfo session_;
   std::optional<v1::SessionOptions> open_options_;  // what Open was given, for a fresh session
-  int reconnects_ = 0, replays_ = 0, lost_sessions_ = 0;
-  std::string lost_session_note_;
+  int reconnects_ = 0, replays_ = 0, lost_sessions_ = 0, store_restores_ = 0;
+  int64_t frames_not_in_state_ = 0;
+  std::string lost_session_note_, store_note_;
 };
 
 }  // namespace depth::client

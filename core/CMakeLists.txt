@@ -67,7 +67,9 @@ add_library(depth_serving STATIC
   serving/session_stream.cc
   serving/batcher.cc
   serving/metrics.cc
+  serving/session_store.cc
   util/hmac.cc
+  util/files.cc
 )
 add_library(depth::serving ALIAS depth_serving)
-target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core PRIVATE OpenSSL::Crypto depth::options)
+target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core PRIVATE OpenSSL::Crypto PkgConfig::HIREDIS depth::options)

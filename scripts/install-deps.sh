@@ -25,6 +25,9 @@ PACKAGES=(
   python3-grpcio python3-protobuf python3-opencv
   # Data-parallel training: the Gloo headers LibTorch's c10d process group includes.
   libgloo-dev
+  # Sessions shared by replicas: the Redis session store (hiredis), and the real Redis and nginx
+  # (gRPC proxy, session affinity) that the two-replica failover test runs.
+  libhiredis-dev redis-server nginx-light
   # The Kubernetes manifests' check (tests: k8s_manifest_check).
   python3-yaml yamllint
 )

@@ -204,7 +204,8 @@ absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h
 // StreamDepth: open or resume, then frames; one response per frame, in order.
 namespace {
 
-class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse> {
+class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>,
+                            public DepthServiceImpl::Drainable {
  public:
   StreamReactor(DepthServiceImpl* service, grpc::CallbackServerContext* ctx) : service_(service) {
     ++service_->active_streams_;
@@ -217,6 +218,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     identity_ = *identity;
     reading_ = true;
     StartRead(&request_);
+    service_->Register(this);
+    if (service_->draining() && service_->sessions_.has_store()) HandOffWhenIdle();  // a drain began meanwhile
   }
 
   void OnReadDone(bool ok) override {
@@ -232,18 +235,34 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       case v1::StreamRequest::kOpen:
       case v1::StreamRequest::kResume: {
         if (stream_) return FailLocked(absl::FailedPreconditionError("a second open/resume on this stream"));
+        // Draining into a store, sessions leave this replica: a resume here would pull one back.
+        if (request_.has_resume() && service_->draining() && service_->sessions_.has_store()) {
+          return FailLocked(absl::UnavailableError("server is draining: resume the session on another replica"));
+        }
+        SessionManager::ResumeOrigin origin;
         absl::StatusOr<std::shared_ptr<Session>> s =
             request_.has_open() ? service_->OpenFromOptions(request_.open().options(), identity_)
                                 : service_->sessions_.Resume(request_.resume().session_id(),
-                                                             request_.resume().resume_token(), identity_);
+                                                             request_.resume().resume_token(), identity_, &origin);
         if (!s.ok()) return FailLocked(s.status());
         stream_.emplace(*s, service_->options_.drop_queue_frames);
-        if (request_.has_resume() && request_.resume().has_awaiting_frame_index()) {
-          replay_ = stream_->ReplayFor(request_.resume().awaiting_frame_index());
-        }
+        const bool awaiting = request_.has_resume() && request_.resume().has_awaiting_frame_index();
+        if (awaiting) replay_ = stream_->ReplayFor(request_.resume().awaiting_frame_index());
         service_->sessions_.Attach((*s)->id());
         response_.Clear();
-        service_->FillInfo(**s, true, response_.mutable_session());
+        v1::SessionInfo* info = response_.mutable_session();
+        service_->FillInfo(**s, true, info);
+        if (origin.from_store) {
+          info->set_restored_from_store(true);
+          if (awaiting) {
+            info->set_frames_not_in_state(
+                std::max<int64_t>(0, request_.resume().awaiting_frame_index() - origin.snapshot_next_frame_index));
+          }
+          service_->metrics_.CountStoreRestore(info->frames_not_in_state());
+          std::cerr << "stream session " << ShortId((*s)->id()) << ": loaded from the session store at frame "
+                    << origin.snapshot_next_frame_index << " (" << info->frames_not_in_state()
+                    << " answered frames not in its state)\n";
+        }
         StartWriteLocked();
         return;
       }
@@ -251,6 +270,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
         if (!stream_)
           return FailLocked(
               absl::FailedPreconditionError("frame before the session is opened (send open or resume first)"));
+        // Not admitted: the client resends it where it resumes.
+        if (handoff_requested_ && stream_->idle() && !writing_) return HandOffLocked();
         const int64_t index = request_.frame().frame_index();
         absl::StatusOr<SessionStream<v1::Frame>::Admission> admitted =
             stream_->Admit(index, std::move(*request_.mutable_frame()));
@@ -282,11 +303,21 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     if (was_depth) {
       if (std::optional<v1::Frame> next = stream_->AnswerWritten()) StartFrameLocked(std::move(*next));
     }
+    if (handoff_requested_ && stream_ && stream_->idle()) return HandOffLocked();
     if (read_closed_) return MaybeFinishLocked();
     if (!was_depth || !stream_->ReadsAhead()) StartReadLocked();
   }
 
+  // DepthServiceImpl::Drainable, called by a drain (without the service's stream lock held here).
+  void HandOffWhenIdle() override {
+    std::unique_lock<std::mutex> lock(mutex_);
+    if (finished_) return;
+    handoff_requested_ = true;
+    if (!writing_ && (!stream_ || stream_->idle())) HandOffLocked();
+  }
+
   void OnDone() override {
+    service_->Unregister(this);
     if (stream_) service_->sessions_.Detach(stream_->session()->id());
     --service_->active_streams_;
     std::unique_lock<std::mutex> lock(mutex_);
@@ -325,6 +356,24 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     Finish(ToGrpc(status));
   }
 
+  // Drain into the session store: nothing in flight, so the session's state is its last answer's.
+  void HandOffLocked() {
+    if (finished_) return;
+    if (stream_) {
+      absl::Status s = service_->sessions_.HandOff(stream_->session()->id());
+      if (!s.ok()) {
+        // The store failed: keep serving this stream until the drain deadline, as without a store.
+        std::cerr << "stream session " << ShortId(stream_->session()->id()) << ": cannot hand off: " << s << "\n";
+        handoff_requested_ = false;
+        if (!reading_ && !read_closed_) StartReadLocked();
+        return;
+      }
+      ++service_->handed_off_;
+    }
+    finished_ = true;
+    Finish(ToGrpc(absl::UnavailableError("server is draining: the session is in the session store; resume it")));
+  }
+
   void MaybeFinishLocked() {
     if (finished_ || writing_ || (stream_ && !stream_->idle())) return;
     finished_ = true;
@@ -357,7 +406,14 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       request.done = [this, shared_frame, session, width, height, decode_us](absl::StatusOr<InferenceResult> r) {
         service_->pool_.Post([this, shared_frame, session, width, height, decode_us, r = std::move(r)]() mutable {
           std::unique_lock<std::mutex> lock(mutex_);
-          if (Respond(*shared_frame, *session, width, height, decode_us, r)) StartWriteLocked();
+          if (Respond(*shared_frame, *session, width, height, decode_us, r)) {
+            StartWriteLocked();
+            // The periodic snapshot (bounded loss if this replica dies), written while the answer goes out.
+            if (absl::Status c = service_->sessions_.CheckpointIfDue(*session); !c.ok()) {
+              service_->metrics_.CountStoreError();
+              std::cerr << "stream session " << ShortId(session->id()) << ": snapshot not stored: " << c << "\n";
+            }
+          }
           TaskDone(lock);
         });
       };
@@ -420,10 +476,28 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   std::optional<std::string> replay_;
   bool reading_ = false, writing_ = false, wrote_depth_ = false;
   bool read_closed_ = false, finished_ = false, done_ = false;
+  bool handoff_requested_ = false;  // a drain into the store: hand off once idle
   int pending_tasks_ = 0;
 };
 
 }  // namespace
+
+void DepthServiceImpl::Register(Drainable* stream) {
+  std::lock_guard<std::mutex> lock(streams_mutex_);
+  streams_.insert(stream);
+}
+
+void DepthServiceImpl::Unregister(Drainable* stream) {
+  std::lock_guard<std::mutex> lock(streams_mutex_);
+  streams_.erase(stream);
+}
+
+void DepthServiceImpl::StartDraining() {
+  draining_ = true;
+  if (!sessions_.has_store()) return;
+  std::lock_guard<std::mutex> lock(streams_mutex_);
+  for (Drainable* stream : streams_) stream->HandOffWhenIdle();
+}
 
 grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* DepthServiceImpl::StreamDepth(
     grpc::CallbackServerContext* ctx) {

@@ -12,6 +12,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <set>
 #include <string>
 #include <thread>
 #include <vector>
@@ -58,9 +59,12 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
  public:
   DepthServiceImpl(ModelRegistry& registry, SessionManager& sessions, Batcher& batcher, ServiceOptions options);
 
-  // Refuse new sessions (SIGTERM drain); existing streams continue.
-  void StartDraining() { draining_ = true; }
+  // SIGTERM drain: refuse new sessions. Without a session store, existing streams continue; with
+  // one, each stream hands its session off to the store as soon as no frame is in flight and ends
+  // with UNAVAILABLE, so that its client resumes it elsewhere (or here after a restart).
+  void StartDraining();
   bool draining() const { return draining_; }
+  int handed_off() const { return handed_off_; }  // sessions the streams handed off while draining
   int active_streams() const { return active_streams_; }
   const ServingMetrics& metrics() const { return metrics_; }
 
@@ -107,6 +111,18 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   WorkPool pool_;
   std::atomic<bool> draining_{false};
   std::atomic<int> active_streams_{0};
+  std::atomic<int> handed_off_{0};
+
+  // The open streams, so that a drain can reach the idle ones (blocked reading their client).
+  class Drainable {
+   public:
+    virtual ~Drainable() = default;
+    virtual void HandOffWhenIdle() = 0;
+  };
+  void Register(Drainable* stream);
+  void Unregister(Drainable* stream);
+  std::mutex streams_mutex_;  // taken before any stream's own lock, never inside one
+  std::set<Drainable*> streams_;
 };
 
 }  // namespace depth::server

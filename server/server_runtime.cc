@@ -18,41 +18,12 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "core/util/files.h"
 #include "core/util/status.h"
 
 namespace depth::server {
 namespace fs = std::filesystem;
 namespace {
-
-absl::StatusOr<std::string> ReadFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::NotFoundError(absl::StrCat("cannot read ", path));
-  std::stringstream s;
-  s << in.rdbuf();
-  return s.str();
-}
-
-// Writes bytes to a new file with mode 0600 (replacing an existing one), checking every step.
-absl::Status WritePrivateFile(const std::string& path, const std::string& bytes) {
-  const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0600);
-  if (fd < 0) return absl::InternalError(absl::StrCat("cannot create ", path, ": ", std::strerror(errno)));
-  ::fchmod(fd, 0600);  // an existing file keeps its old mode through O_CREAT
-  size_t done = 0;
-  while (done < bytes.size()) {
-    const ssize_t n = ::write(fd, bytes.data() + done, bytes.size() - done);
-    if (n < 0 && errno == EINTR) continue;
-    if (n <= 0) {
-      const int err = errno;
-      ::close(fd);
-      return absl::InternalError(absl::StrCat("cannot write ", path, ": ", std::strerror(err)));
-    }
-    done += static_cast<size_t>(n);
-  }
-  if (::fsync(fd) != 0 || ::close(fd) != 0) {
-    return absl::InternalError(absl::StrCat("cannot flush ", path, ": ", std::strerror(errno)));
-  }
-  return absl::OkStatus();
-}
 
 // The configured snapshot keys, or <state_dir>/snapshot.key (created on first use), or none (the
 // session manager then makes a key of this process only).
@@ -118,6 +89,8 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (!c.has_session_creations_per_second()) c.set_session_creations_per_second(50);
   if (c.inference_workers() == 0) c.set_inference_workers(1);
   if (c.precision().empty()) c.set_precision("auto");
+  if (c.session_store().empty() && !c.state_dir().empty()) c.set_session_store("dir:" + c.state_dir());
+  if (c.session_store_ttl_s() == 0) c.set_session_store_ttl_s(3600);
   return c;
 }
 
@@ -182,6 +155,17 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
   if (c.max_sessions_per_identity() < 0 || c.session_creations_per_second() < 0) {
     return absl::InvalidArgumentError("max_sessions_per_identity and session_creations_per_second must be >= 0");
   }
+  if (c.snapshot_every_frames() < 0 || c.session_store_ttl_s() < 0) {
+    return absl::InvalidArgumentError("snapshot_every_frames and session_store_ttl_s must be >= 0");
+  }
+  if (c.snapshot_every_frames() > 0 && c.session_store().empty()) {
+    return absl::InvalidArgumentError("snapshot_every_frames needs a session_store (or state_dir)");
+  }
+  // Replicas verify each other's snapshots: a key of this process only would refuse them all.
+  if (absl::StartsWith(c.session_store(), "redis://") && c.snapshot_key_files().empty()) {
+    return absl::InvalidArgumentError(
+        "a redis session_store is shared by replicas: configure the same snapshot_key_files on each");
+  }
   return absl::OkStatus();
 }
 
@@ -212,22 +196,27 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   s->batcher_ = std::make_unique<Batcher>(options.batcher);
   s->service_ = std::make_unique<DepthServiceImpl>(*s->registry_, *s->sessions_, *s->batcher_, options.service);
 
-  // Sessions snapshotted by a previous drain.
-  if (!config.state_dir().empty() && fs::is_directory(config.state_dir())) {
-    int restored = 0;
-    for (const auto& e : fs::directory_iterator(config.state_dir())) {
-      if (e.path().extension() != ".session") continue;
-      absl::StatusOr<std::string> blob = ReadFile(e.path().string());
-      absl::StatusOr<std::shared_ptr<Session>> session =
-          blob.ok() ? s->sessions_->Import(*blob, *s->registry_, std::nullopt) : blob.status();
-      if (session.ok())
-        ++restored;
-      else
-        std::cerr << "depth_server: cannot restore " << e.path() << ": " << session.status() << "\n";
-      fs::remove(e.path());
+  if (!config.session_store().empty()) {
+    SessionStoreOptions store_options;
+    store_options.ttl_s = config.session_store_ttl_s();
+    if (!config.session_store_password_file().empty()) {
+      DEPTH_ASSIGN_OR_RETURN(std::string password, ReadFile(config.session_store_password_file()));
+      store_options.password = password.substr(0, password.find_first_of("\r\n"));
     }
-    if (restored > 0)
-      std::cerr << "depth_server: restored " << restored << " sessions from " << config.state_dir() << "\n";
+    DEPTH_ASSIGN_OR_RETURN(s->store_, OpenSessionStore(config.session_store(), store_options));
+    s->sessions_->UseStore(s->store_.get(), s->registry_.get(), config.snapshot_every_frames());
+    std::cerr << "depth_server: session store: " << s->store_->Describe()
+              << (config.snapshot_every_frames() > 0
+                      ? absl::StrCat(", a snapshot every ", config.snapshot_every_frames(), " frames")
+                      : std::string(", snapshots on drain"))
+              << "\n";
+    // A private store holds what this server left at its last drain (or crash): all of it comes back.
+    if (!s->store_->shared()) {
+      std::vector<std::string> problems;
+      DEPTH_ASSIGN_OR_RETURN(int restored, s->sessions_->RestoreAll(&problems));
+      for (const std::string& p : problems) std::cerr << "depth_server: cannot restore session " << p << "\n";
+      if (restored > 0) std::cerr << "depth_server: restored " << restored << " sessions from the session store\n";
+    }
   }
 
   if (!IsLoopbackAddress(config.listen()) && config.tokens().empty() && config.tls_cert().empty()) {
@@ -294,22 +283,8 @@ absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
     std::this_thread::sleep_for(std::chrono::milliseconds(20));
   server_->Shutdown(std::chrono::system_clock::now() +
                     std::chrono::milliseconds(std::max<int64_t>(0, absl::ToInt64Milliseconds(until - absl::Now()))));
-  int saved = 0;
-  if (!config_.state_dir().empty()) {
-    std::error_code ec;
-    fs::create_directories(config_.state_dir(), ec);
-    // Snapshots hold resume tokens: readable by the server's user only.
-    fs::permissions(config_.state_dir(), fs::perms::owner_all, fs::perm_options::replace, ec);
-    for (const std::string& blob : sessions_->ExportAll()) {
-      const std::string path = (fs::path(config_.state_dir()) / absl::StrCat(saved, ".session")).string();
-      absl::Status written = WritePrivateFile(path, blob);
-      if (!written.ok()) {
-        std::cerr << "depth_server: drain: " << written << "\n";
-        continue;
-      }
-      ++saved;
-    }
-  }
+  // Streams handed their sessions off as they ended; the detached ones follow.
+  const int saved = sessions_->has_store() ? service_->handed_off() + sessions_->HandOffAll() : 0;
   return saved;
 }
 

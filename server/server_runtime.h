@@ -15,6 +15,7 @@
 #include "core/serving/batcher.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"
+#include "core/serving/session_store.h"
 #include "depth/v1/server_config.pb.h"
 #include "server/depth_service.h"
 #include "server/metrics_http.h"
@@ -47,8 +48,9 @@ class DepthServer {
   int port() const { return port_; }
   int metrics_port() const { return metrics_ ? metrics_->port() : 0; }
   const DepthServiceImpl& service() const { return *service_; }
-  // Refuses new sessions, marks health NOT_SERVING, waits for streams to end (up to the deadline),
-  // snapshots live sessions to state_dir, shuts down. Returns how many sessions were snapshotted.
+  // Refuses new sessions, marks health NOT_SERVING; with a session store, hands every session off
+  // to it (streams as soon as their in-flight frame is answered, then the detached ones), else waits
+  // for streams to end (up to the deadline); shuts down. Returns how many sessions were stored.
   absl::StatusOr<int> Drain(absl::Duration deadline);
   void Wait() { server_->Wait(); }
 
@@ -60,6 +62,7 @@ class DepthServer {
   DepthServer() = default;
   v1::ServerConfig config_;
   std::unique_ptr<ModelRegistry> registry_;
+  std::unique_ptr<SessionStore> store_;  // before sessions_, which points to it
   std::unique_ptr<SessionManager> sessions_;
   std::unique_ptr<Batcher> batcher_;
   std::unique_ptr<DepthServiceImpl> service_;

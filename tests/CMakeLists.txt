@@ -32,6 +32,8 @@ target_compile_definitions(distributed_test PRIVATE DEPTH_TRAINER_BINARY="$<TARG
 add_dependencies(distributed_test depth_trainer)
 depth_add_test(session_test serving/session_test.cc)
 target_link_libraries(session_test PRIVATE depth::serving)
+depth_add_test(session_store_test serving/session_store_test.cc)
+target_link_libraries(session_store_test PRIVATE depth::serving)
 depth_add_test(session_stream_test serving/session_stream_test.cc)
 target_link_libraries(session_stream_test PRIVATE depth::serving)
 depth_add_test(batcher_test serving/batcher_test.cc)

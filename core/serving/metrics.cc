@@ -64,6 +64,12 @@ ServingMetrics::ServingMetrics(const SessionManager& sessions) {
   dropped_frames_ = AddCounter(r, "depth_dropped_frames_total", "Frames dropped by the DROP_OLDEST policy.");
   sessions_opened_ = AddCounter(r, "depth_sessions_opened_total", "Sessions opened (streams and CreateSession).");
   stream_errors_ = AddCounter(r, "depth_stream_errors_total", "Streams ended with an error status.");
+  store_restores_ = AddCounter(r, "depth_store_restores_total",
+                               "Sessions this replica loaded from the session store when their client resumed.");
+  store_frames_not_in_state_ =
+      AddCounter(r, "depth_store_frames_not_in_state_total",
+                 "Answered frames a session restored from the store no longer had in its state.");
+  store_errors_ = AddCounter(r, "depth_store_errors_total", "Periodic snapshots the session store refused.");
   frame_latency_ms_ = AddHistogram(r, "depth_frame_latency_ms", "Frame received to answer ready, milliseconds.",
                                    {1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000});
   infer_ms_ = AddHistogram(r, "depth_infer_ms", "Forward pass per batch, milliseconds.",

@@ -8,6 +8,7 @@
 #include <prometheus/histogram.h>
 #include <prometheus/registry.h>
 
+#include <cstdint>
 #include <memory>
 #include <string>
 
@@ -22,6 +23,11 @@ class ServingMetrics {
 
   void CountSessionOpened() { sessions_opened_->Increment(); }
   void CountStreamError() { stream_errors_->Increment(); }
+  void CountStoreRestore(int64_t frames_not_in_state) {
+    store_restores_->Increment();
+    if (frames_not_in_state > 0) store_frames_not_in_state_->Increment(static_cast<double>(frames_not_in_state));
+  }
+  void CountStoreError() { store_errors_->Increment(); }
   void CountDropped(int frames) {
     if (frames > 0) dropped_frames_->Increment(frames);
   }
@@ -40,6 +46,9 @@ class ServingMetrics {
   prometheus::Counter* dropped_frames_;
   prometheus::Counter* sessions_opened_;
   prometheus::Counter* stream_errors_;
+  prometheus::Counter* store_restores_;
+  prometheus::Counter* store_frames_not_in_state_;
+  prometheus::Counter* store_errors_;
   prometheus::Histogram* frame_latency_ms_;
   prometheus::Histogram* infer_ms_;
   prometheus::Histogram* queue_ms_;

@@ -24,6 +24,8 @@ bool IsSessionId(const std::string& id) {
 
 namespace {
 std::string KeyId(const std::string& key) { return ToHex(Sha256(key)).substr(0, 16); }
+// Why a session is no longer held here when it went to the session store.
+constexpr char kHandedOff[] = "handed off to the session store";
 }  // namespace
 
 std::string ShortId(const std::string& id) {
@@ -240,14 +242,28 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Get(const std::string& 
   return GetLocked(id, owner);
 }
 
-absl::StatusOr<std::shared_ptr<Session>> SessionManager::Resume(const std::string& id, const std::string& token,
-                                                                const std::string& owner) {
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::ResumeHeld(const std::string& id, const std::string& token,
+                                                                    const std::string& owner) {
   absl::MutexLock lock(&mutex_);
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, GetLocked(id, owner));
   if (!ConstantTimeEqual(s->resume_token(), token)) {
     return absl::PermissionDeniedError(absl::StrCat("wrong resume token for session ", ShortId(id)));
   }
   return s;
+}
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::Resume(const std::string& id, const std::string& token,
+                                                                const std::string& owner, ResumeOrigin* origin) {
+  if (origin) *origin = {};
+  absl::StatusOr<std::shared_ptr<Session>> held = ResumeHeld(id, token, owner);
+  if (held.ok() || !absl::IsNotFound(held.status()) || store_ == nullptr || !IsSessionId(id)) return held;
+  {
+    // Closed or evicted here: gone for good. Unknown or handed off: another replica may have left it.
+    absl::MutexLock lock(&mutex_);
+    auto gone = gone_.find(id);
+    if (gone != gone_.end() && gone->second != kHandedOff) return held;
+  }
+  return ResumeFromStore(id, token, owner, origin);
 }
 
 absl::Status SessionManager::Reset(const std::string& id, const std::string& owner) {
@@ -257,15 +273,21 @@ absl::Status SessionManager::Reset(const std::string& id, const std::string& own
 }
 
 absl::StatusOr<bool> SessionManager::Close(const std::string& id, const std::string& owner) {
-  absl::MutexLock lock(&mutex_);
-  auto it = sessions_.find(id);
-  if (it == sessions_.end()) return false;
-  if (it->second.session->owner() != owner) {
-    return absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));
+  bool held = false;
+  {
+    absl::MutexLock lock(&mutex_);
+    auto it = sessions_.find(id);
+    if (it != sessions_.end()) {
+      if (it->second.session->owner() != owner) {
+        return absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));
+      }
+      sessions_.erase(it);
+      gone_[id] = "closed";
+      held = true;
+    }
   }
-  sessions_.erase(it);
-  gone_[id] = "closed";
-  return true;
+  if (store_ == nullptr || !IsSessionId(id)) return held;
+  return CloseInStore(id, owner, held);
 }
 
 void SessionManager::Attach(const std::string& id) {
@@ -375,15 +397,16 @@ std::vector<std::string> SessionManager::ExportAll() {
   return blobs;
 }
 
-absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::string& bytes, const ModelRegistry& registry,
-                                                                const std::optional<std::string>& owner_opt) {
+namespace {
+// Parses a snapshot and checks its checksum, signature, known fields and id.
+absl::StatusOr<v1::SessionState> DecodeSnapshot(const SnapshotKeys& keys, const std::string& bytes) {
   v1::SessionSnapshotBlob blob;
   if (!blob.ParseFromString(bytes)) return absl::InvalidArgumentError("session snapshot is not a SessionSnapshotBlob");
   if (Crc32(blob.state().data(), blob.state().size()) != blob.crc32()) {
     return absl::DataLossError("session snapshot checksum mismatch (corrupted in transit?)");
   }
   const std::string* key = nullptr;
-  for (const std::string& k : keys_.keys)
+  for (const std::string& k : keys.keys)
     if (KeyId(k) == blob.key_id()) key = &k;
   if (key == nullptr) {
     return absl::PermissionDeniedError("session snapshot is not signed by a key this server holds");
@@ -402,6 +425,13 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   if (!IsSessionId(st.session_id())) {
     return absl::InvalidArgumentError("session snapshot id is not 32 hex digits");
   }
+  return st;
+}
+}  // namespace
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::string& bytes, const ModelRegistry& registry,
+                                                                const std::optional<std::string>& owner_opt) {
+  DEPTH_ASSIGN_OR_RETURN(v1::SessionState st, DecodeSnapshot(keys_, bytes));
   if (owner_opt && st.owner() != *owner_opt)
     return absl::PermissionDeniedError("session snapshot belongs to another identity");
   const std::string owner = st.owner();
@@ -459,6 +489,106 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   gone_.erase(st.session_id());
   sessions_[s->id()] = Entry{s, clock_(), 0, false, clock_()};
   return s;
+}
+
+void SessionManager::UseStore(SessionStore* store, const ModelRegistry* registry, int checkpoint_every_frames) {
+  store_ = store;
+  store_registry_ = registry;
+  checkpoint_every_frames_ = std::max(0, checkpoint_every_frames);
+}
+
+absl::StatusOr<std::shared_ptr<Session>> SessionManager::ResumeFromStore(const std::string& id,
+                                                                         const std::string& token,
+                                                                         const std::string& owner,
+                                                                         ResumeOrigin* origin) {
+  absl::StatusOr<std::string> blob = store_->Get(id);
+  if (absl::IsNotFound(blob.status())) {
+    return absl::NotFoundError(
+        absl::StrCat("unknown session ", ShortId(id), " (not held here, not in the session store)"));
+  }
+  if (!blob.ok()) return blob.status();  // the store is unreachable: UNAVAILABLE, the client retries
+  DEPTH_ASSIGN_OR_RETURN(v1::SessionState st, DecodeSnapshot(keys_, *blob));
+  // Checked before the import, so that a wrong token or identity loads nothing.
+  if (st.owner() != owner) {
+    return absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));
+  }
+  if (st.resume_token().empty() || !ConstantTimeEqual(st.resume_token(), token)) {
+    return absl::PermissionDeniedError(absl::StrCat("wrong resume token for session ", ShortId(id)));
+  }
+  absl::StatusOr<std::shared_ptr<Session>> s = Import(*blob, *store_registry_, std::nullopt);
+  if (absl::IsAlreadyExists(s.status())) return ResumeHeld(id, token, owner);  // a concurrent resume loaded it
+  if (!s.ok()) return s.status();
+  if (origin) {
+    origin->from_store = true;
+    origin->snapshot_next_frame_index = (*s)->progress().next_frame_index;
+  }
+  return s;
+}
+
+absl::StatusOr<bool> SessionManager::CloseInStore(const std::string& id, const std::string& owner, bool held) {
+  absl::StatusOr<std::string> blob = store_->Get(id);
+  if (absl::IsNotFound(blob.status())) return held;
+  if (!blob.ok()) return blob.status();
+  absl::StatusOr<v1::SessionState> st = DecodeSnapshot(keys_, *blob);
+  // Only the owner's close removes a snapshot (an unreadable one, under this session's id, too).
+  if (st.ok() && st->owner() != owner) {
+    return held ? absl::StatusOr<bool>(true)
+                : absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));
+  }
+  DEPTH_RETURN_IF_ERROR(store_->Remove(id));
+  return true;
+}
+
+absl::Status SessionManager::HandOff(const std::string& id) {
+  if (store_ == nullptr) return absl::FailedPreconditionError("no session store to hand the session off to");
+  std::shared_ptr<Session> s;
+  {
+    absl::MutexLock lock(&mutex_);
+    auto it = sessions_.find(id);
+    if (it == sessions_.end()) return absl::NotFoundError(absl::StrCat("unknown session ", ShortId(id)));
+    s = it->second.session;
+  }
+  DEPTH_ASSIGN_OR_RETURN(std::string blob, Export(id, s->owner(), /*with_resume_token=*/true));
+  DEPTH_RETURN_IF_ERROR(store_->Put(id, blob));
+  absl::MutexLock lock(&mutex_);
+  if (auto it = sessions_.find(id); it != sessions_.end() && it->second.session == s) {
+    sessions_.erase(it);
+    gone_[id] = kHandedOff;
+  }
+  return absl::OkStatus();
+}
+
+int SessionManager::HandOffAll() {
+  int written = 0;
+  for (const std::string& id : Ids()) written += HandOff(id).ok() ? 1 : 0;
+  return written;
+}
+
+absl::Status SessionManager::CheckpointIfDue(const Session& session) {
+  if (store_ == nullptr || checkpoint_every_frames_ <= 0) return absl::OkStatus();
+  const int64_t n = session.progress().frames_processed;
+  if (n == 0 || n % checkpoint_every_frames_ != 0) return absl::OkStatus();
+  DEPTH_ASSIGN_OR_RETURN(std::string blob, Export(session.id(), session.owner(), /*with_resume_token=*/true));
+  return store_->Put(session.id(), blob);
+}
+
+absl::StatusOr<int> SessionManager::RestoreAll(std::vector<std::string>* problems) {
+  if (store_ == nullptr) return 0;
+  DEPTH_ASSIGN_OR_RETURN(std::vector<std::string> ids, store_->Ids());
+  int restored = 0;
+  for (const std::string& id : ids) {
+    absl::StatusOr<std::string> blob = store_->Get(id);
+    absl::StatusOr<std::shared_ptr<Session>> s =
+        blob.ok() ? Import(*blob, *store_registry_, std::nullopt) : blob.status();
+    if (s.ok()) {
+      ++restored;
+    } else if (problems) {
+      problems->push_back(absl::StrCat(id.substr(0, 8), ": ", s.status().ToString()));
+    }
+    // Restored (it lives here now) or unusable: either way not left for a second start.
+    if (absl::Status r = store_->Remove(id); !r.ok() && problems) problems->push_back(r.ToString());
+  }
+  return restored;
 }
 
 }  // namespace depth

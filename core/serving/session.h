@@ -21,6 +21,7 @@
 #include "core/geometry/metric_scale.h"
 #include "core/model/conv_lstm.h"
 #include "core/serving/model_registry.h"
+#include "core/serving/session_store.h"
 
 namespace depth {
 
@@ -151,9 +152,15 @@ class SessionManager {
   // NOT_FOUND naming the reason for evicted or closed sessions ("evicted: idle", "evicted: resume
   // TTL expired", "closed"), PERMISSION_DENIED for another identity's session.
   absl::StatusOr<std::shared_ptr<Session>> Get(const std::string& id, const std::string& owner);
-  // As Get, and the resume token must match.
+  // As Get, and the resume token must match. A session this replica does not know (or handed off)
+  // is loaded from the session store when one is in use (same owner, token, signature and model
+  // version); `origin` then says so.
+  struct ResumeOrigin {
+    bool from_store = false;
+    int64_t snapshot_next_frame_index = 0;  // the loaded state holds the frames before this index
+  };
   absl::StatusOr<std::shared_ptr<Session>> Resume(const std::string& id, const std::string& token,
-                                                  const std::string& owner);
+                                                  const std::string& owner, ResumeOrigin* origin = nullptr);
   // Back to the learned initial state, frame counter kept.
   absl::Status Reset(const std::string& id, const std::string& owner);
   // Idempotent; returns whether the session existed (another identity's session is not closed).
@@ -176,6 +183,22 @@ class SessionManager {
   // Every live session's snapshot (drain).
   std::vector<std::string> ExportAll();
 
+  // The session store (not owned; outlives this manager) that sessions go to when this replica lets
+  // them go and, every `checkpoint_every_frames` answered frames (0: never), a copy of each
+  // session that is streaming. Set once, before serving.
+  void UseStore(SessionStore* store, const ModelRegistry* registry, int checkpoint_every_frames);
+  bool has_store() const { return store_ != nullptr; }
+  // Writes the session (state, resume token, last answer) to the store and lets it go here: the
+  // next Resume, on any replica sharing the store, continues it.
+  absl::Status HandOff(const std::string& id);
+  // Every live session handed off (drain); returns how many were written.
+  int HandOffAll();
+  // A copy in the store when the session's answered-frame count is a multiple of the interval.
+  absl::Status CheckpointIfDue(const Session& session);
+  // Loads every snapshot of a store private to this server (start-up after a drain or crash) and
+  // removes it from there; returns how many, and what could not be restored in `problems`.
+  absl::StatusOr<int> RestoreAll(std::vector<std::string>* problems);
+
   // Evicts expired sessions; returns how many.
   int EvictExpired();
   int size() const;
@@ -197,6 +220,14 @@ class SessionManager {
   absl::Status AdmitLocked(const std::string& owner, absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   absl::StatusOr<std::shared_ptr<Session>> GetLocked(const std::string& id, const std::string& owner)
       ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  absl::StatusOr<std::shared_ptr<Session>> ResumeHeld(const std::string& id, const std::string& token,
+                                                      const std::string& owner) ABSL_LOCKS_EXCLUDED(mutex_);
+  // Store I/O, never under mutex_.
+  absl::StatusOr<std::shared_ptr<Session>> ResumeFromStore(const std::string& id, const std::string& token,
+                                                           const std::string& owner, ResumeOrigin* origin)
+      ABSL_LOCKS_EXCLUDED(mutex_);
+  absl::StatusOr<bool> CloseInStore(const std::string& id, const std::string& owner, bool held)
+      ABSL_LOCKS_EXCLUDED(mutex_);
 
   const SessionLimits limits_;
   const Clock clock_;
@@ -211,6 +242,10 @@ class SessionManager {
   };
   std::map<std::string, Bucket> creation_buckets_ ABSL_GUARDED_BY(mutex_);  // by identity
   SnapshotKeys keys_;                                                       // set in the constructor, read-only after
+  // Set by UseStore before serving, read-only after.
+  SessionStore* store_ = nullptr;
+  const ModelRegistry* store_registry_ = nullptr;
+  int checkpoint_every_frames_ = 0;
 };
 
 // Whether `id` has the form session ids take: 32 lower-case hex digits.

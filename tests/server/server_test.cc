@@ -818,22 +818,19 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
     s->WritesDone();
     s->Finish();
   }
-  // Drain while a second stream is still open: health says NOT_SERVING, new sessions are refused, the
-  // open stream can still finish its frames.
+  // Drain while a second stream is still open: with a session store (the state_dir), the stream
+  // hands its session off at once (nothing in flight) and ends with UNAVAILABLE, so that its client
+  // resumes it; the detached first session follows.
   grpc::ClientContext open_ctx;
   v1::SessionInfo second;
   auto open_stream = OpenStream(&open_ctx, &second);
   absl::StatusOr<int> saved;
   std::thread drain([&] { saved = server_->Drain(absl::Seconds(10)); });
-  std::this_thread::sleep_for(std::chrono::milliseconds(300));
-  EXPECT_EQ(health(), 2) << "NOT_SERVING while draining";
-  grpc::ClientContext refused;
-  v1::SessionInfo none;
-  grpc::Status st = stub_->CreateSession(&refused, v1::CreateSessionRequest(), &none);
-  EXPECT_EQ(st.error_code(), grpc::StatusCode::UNAVAILABLE) << st.error_message();
-  Send(open_stream.get(), 0, 1);
-  open_stream->WritesDone();
-  EXPECT_TRUE(open_stream->Finish().ok());
+  v1::StreamResponse nothing;
+  EXPECT_FALSE(open_stream->Read(&nothing));
+  const grpc::Status ended = open_stream->Finish();
+  EXPECT_EQ(ended.error_code(), grpc::StatusCode::UNAVAILABLE) << ended.error_message();
+  EXPECT_NE(ended.error_message().find("session store"), std::string::npos) << ended.error_message();
   drain.join();
   ASSERT_TRUE(saved.ok());
   EXPECT_EQ(*saved, 2);
@@ -868,6 +865,28 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   EXPECT_EQ(Floats(replay.depth()), before[5]);
   rs->WritesDone();
   EXPECT_TRUE(rs->Finish().ok());
+}
+
+TEST_F(ServerTest, DrainWithoutAStoreRefusesNewSessionsAndLetsOpenStreamsFinish) {
+  StartServer(v1::ServerConfig());
+  grpc::ClientContext open_ctx;
+  v1::SessionInfo info;
+  auto open_stream = OpenStream(&open_ctx, &info);
+  absl::StatusOr<int> saved;
+  std::thread drain([&] { saved = server_->Drain(absl::Seconds(10)); });
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  client::ConnectionOptions co;
+  EXPECT_EQ(client::CheckHealth(channel_, co).value_or(-1), 2) << "NOT_SERVING while draining";
+  grpc::ClientContext refused;
+  v1::SessionInfo none;
+  grpc::Status st = stub_->CreateSession(&refused, v1::CreateSessionRequest(), &none);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::UNAVAILABLE) << st.error_message();
+  Send(open_stream.get(), 0, 1);
+  open_stream->WritesDone();
+  EXPECT_TRUE(open_stream->Finish().ok());
+  drain.join();
+  ASSERT_TRUE(saved.ok());
+  EXPECT_EQ(*saved, 0) << "nowhere to keep sessions";
 }
 
 std::string HttpGet(int port, const std::string& path) {
