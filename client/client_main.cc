@@ -177,6 +177,7 @@ int Stream() {
   std::printf("session %s on %s@%s (%s depth, network %dx%d)\n", info->session_id().c_str(), info->model().c_str(),
               info->model_version().c_str(), info->metric() ? "metric" : "relative", info->input_width(),
               info->input_height());
+  std::fflush(stdout);  // the session id, for whoever watches a redirected output
   fs::create_directories(fs::path(out) / "depth");
   std::ofstream csv(fs::path(out) / "frames.csv");
   csv << "frame,roundtrip_ms,queue_us,decode_us,infer_us,encode_us,batch_size\n";
@@ -241,6 +242,7 @@ int Stream() {
     const auto& t = depth->timing();
     csv << absl::StrFormat("%d,%.3f,%d,%d,%d,%d,%d\n", sent, ms, t.queue_us(), t.decode_us(), t.infer_us(),
                            t.encode_us(), t.batch_size());
+    csv.flush();  // a row per answered frame as it comes (progress for whoever watches the file)
     ++sent;
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
     std::fprintf(stderr, "\r  frame %d/%d  %.1f fps  last %.0f ms", sent, total, sent / elapsed, ms);

@@ -25,7 +25,9 @@ absl::StatusOr<std::string> ReadPem(const std::string& path) {
 
 bool Retryable(const absl::Status& s) {
   return absl::IsUnavailable(s) || absl::IsDeadlineExceeded(s) || absl::IsAborted(s) ||
-         (absl::IsCancelled(s) && s.message().find("draining") == std::string::npos);
+         (absl::IsCancelled(s) && s.message().find("draining") == std::string::npos) ||
+         // A proxy resets the stream (RST_STREAM INTERNAL_ERROR) when the replica behind it dies.
+         (absl::IsInternal(s) && s.message().find("RST_STREAM") != std::string::npos);
 }
 
 }  // namespace

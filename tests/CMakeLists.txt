@@ -55,6 +55,11 @@ set_tests_properties(python_client_test PROPERTIES TIMEOUT 300)
 add_test(NAME demo_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/demo_test.sh" "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}")
 set_tests_properties(demo_test PROPERTIES TIMEOUT 300)
 
+# Two replicas behind nginx sharing a real redis-server: SIGTERM and SIGKILL mid-stream (deploy/proxy).
+# About 45 s here; exits 77 (skipped) without redis-server or nginx.
+add_test(NAME failover_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/failover_test.sh" "${CMAKE_BINARY_DIR}")
+set_tests_properties(failover_test PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)
+
 # Clang's thread-safety analysis over core/serving and server/ (ABSL_GUARDED_BY and friends): the
 # project builds with GCC, which has no such analysis, so this compiles those units with clang++-14.
 add_test(NAME thread_safety_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_thread_safety.py" "${CMAKE_BINARY_DIR}")
