@@ -1,7 +1,8 @@
 // depth_server: the gRPC depth service.
 //   depth_server --config=deploy/server.textproto [--listen=127.0.0.1:50051] [--model_dir=models]
-// SIGTERM / SIGINT drain: stop accepting sessions, finish in-flight frames, snapshot sessions to
-// state_dir (restored at the next start), exit before drain_deadline_s.
+// SIGTERM / SIGINT drain: stop accepting sessions, hand every session off to the session store
+// (state_dir or Redis; streams as soon as their in-flight frame is answered), exit before
+// drain_deadline_s.
 #include <csignal>
 #include <cstdio>
 #include <iostream>
@@ -21,6 +22,7 @@ ABSL_FLAG(int, threads, -1, "Override LibTorch intra-op threads");
 ABSL_FLAG(int, max_batch, 0, "Override max_batch");
 ABSL_FLAG(std::string, metrics_listen, "", "Override metrics_listen (host:port, or 'off')");
 ABSL_FLAG(std::string, precision, "", "Override precision (auto, fp32, bf16)");
+ABSL_FLAG(std::string, tokens_file, "", "Add bearer tokens from a file of 'TOKEN IDENTITY' lines (a mounted secret)");
 
 namespace {
 volatile std::sig_atomic_t g_stop = 0;
@@ -48,6 +50,12 @@ int main(int argc, char** argv) {
   }
   if (!absl::GetFlag(FLAGS_precision).empty()) config.set_precision(absl::GetFlag(FLAGS_precision));
   if (absl::GetFlag(FLAGS_max_batch) > 0) config.set_max_batch(absl::GetFlag(FLAGS_max_batch));
+  if (const std::string f = absl::GetFlag(FLAGS_tokens_file); !f.empty()) {
+    if (absl::Status s = depth::server::AddTokensFromFile(f, &config); !s.ok()) {
+      std::fprintf(stderr, "depth_server: --tokens_file: %s\n", std::string(s.message()).c_str());
+      return 2;
+    }
+  }
   config = depth::server::WithDefaults(config);
   if (absl::Status s = depth::server::ValidateServerConfig(config); !s.ok()) {
     std::fprintf(stderr, "depth_server: config: %s\n", std::string(s.message()).c_str());

@@ -18,6 +18,8 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
+#include "absl/strings/strip.h"
 #include "core/util/files.h"
 #include "core/util/status.h"
 
@@ -92,6 +94,27 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.session_store().empty() && !c.state_dir().empty()) c.set_session_store("dir:" + c.state_dir());
   if (c.session_store_ttl_s() == 0) c.set_session_store_ttl_s(3600);
   return c;
+}
+
+absl::Status AddTokensFromFile(const std::string& path, v1::ServerConfig* config) {
+  DEPTH_ASSIGN_OR_RETURN(std::string text, ReadFile(path));
+  int line_no = 0, added = 0;
+  for (absl::string_view line : absl::StrSplit(text, '\n')) {
+    ++line_no;
+    line = absl::StripAsciiWhitespace(line);
+    if (line.empty() || line.front() == '#') continue;
+    std::vector<std::string> fields = absl::StrSplit(line, absl::ByAnyChar(" \t"), absl::SkipEmpty());
+    if (fields.size() != 2 || fields[0].size() < 16) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(path, ":", line_no, ": expected 'TOKEN IDENTITY' with a token of at least 16 characters"));
+    }
+    v1::AuthToken* t = config->add_tokens();
+    t->set_token(fields[0]);
+    t->set_identity(fields[1]);
+    ++added;
+  }
+  if (added == 0) return absl::InvalidArgumentError(absl::StrCat(path, ": no tokens"));
+  return absl::OkStatus();
 }
 
 ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {

@@ -23,6 +23,10 @@
 namespace depth::server {
 
 absl::StatusOr<v1::ServerConfig> ReadServerConfig(const std::string& path);
+// Appends the bearer tokens of a file (a mounted secret) to config.tokens: one "TOKEN IDENTITY" per
+// line, '#' comments and blank lines skipped, tokens of at least 16 characters. INVALID_ARGUMENT
+// naming the line otherwise.
+absl::Status AddTokensFromFile(const std::string& path, v1::ServerConfig* config);
 // Every default of server_config.proto, in one place.
 v1::ServerConfig WithDefaults(v1::ServerConfig config);
 

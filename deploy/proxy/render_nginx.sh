@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Writes an nginx config for the session-affine proxy: render_nginx.sh LISTEN PREFIX HOST:PORT...
 #   LISTEN   where nginx listens for gRPC clients (host:port)
-#   PREFIX   a directory for nginx's pid, logs and temp files (created)
+#   PREFIX   an existing directory for nginx's pid, logs and temp files
 #   HOST:PORT every depth_server replica
 # Prints the config on stdout; run it with: nginx -p PREFIX -e PREFIX/error.log -c FILE -g 'daemon off;'
 set -euo pipefail
@@ -11,7 +11,6 @@ if [ $# -lt 3 ]; then
 fi
 listen=$1 prefix=$2
 shift 2
-mkdir -p "$prefix"
 servers=""
 for r in "$@"; do
   # Down after one refused connection, retried after 10 s.

@@ -636,6 +636,24 @@ TEST(ServerConfig, NonLoopbackListenNeedsTokensTlsOrInsecure) {
   EXPECT_FALSE(server::ValidateServerConfig(server::WithDefaults(c)).ok());
 }
 
+TEST(ServerConfig, TokensComeFromAMountedFileLineByLine) {
+  const fs::path file = fs::temp_directory_path() / ("tokens_" + std::to_string(::getpid()));
+  std::ofstream(file) << "# vehicles\n0123456789abcdef-car1 vehicle-1\n\n  fedcba9876543210-car2\tvehicle-2  \n";
+  v1::ServerConfig c;
+  ASSERT_TRUE(server::AddTokensFromFile(file.string(), &c).ok());
+  ASSERT_EQ(c.tokens_size(), 2);
+  EXPECT_EQ(c.tokens(1).token(), "fedcba9876543210-car2");
+  EXPECT_EQ(c.tokens(1).identity(), "vehicle-2");
+  std::ofstream(file) << "short vehicle-1\n";
+  absl::Status st = server::AddTokensFromFile(file.string(), &c);
+  EXPECT_TRUE(absl::IsInvalidArgument(st));
+  EXPECT_NE(st.message().find(":1:"), std::string::npos) << "names the line: " << st;
+  std::ofstream(file) << "# nothing\n";
+  EXPECT_TRUE(absl::IsInvalidArgument(server::AddTokensFromFile(file.string(), &c)));
+  fs::remove(file);
+  EXPECT_TRUE(absl::IsNotFound(server::AddTokensFromFile(file.string(), &c)));
+}
+
 // Snapshots are signed: an edited one (even with a recomputed CRC) or one signed by a key the
 // server does not hold is refused; rotation keeps old keys verifying; ids are checked; sessions per
 // identity and their creation rate are bounded (fake clock, no sleeping).
