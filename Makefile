@@ -4,7 +4,7 @@ BUILD_DIR ?= build
 BUILD_TYPE ?= Release
 JOBS ?= $(shell nproc)
 
-.PHONY: all deps configure build test demo fuzz clean
+.PHONY: all deps configure build test demo fuzz image smoke clean
 
 all: build
 
@@ -31,6 +31,14 @@ demo: build
 # 60); not part of `make test`.
 fuzz: deps
 	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
+
+# The container image (podman; see docs/DEPLOYMENT.md) and its end-to-end check; not part of
+# `make test` (the image builds from source: about half an hour on 2 cores).
+image:
+	bash deploy/build_image.sh
+
+smoke: build
+	bash deploy/smoke_test.sh
 
 clean:
 	rm -rf $(BUILD_DIR)

@@ -35,14 +35,16 @@ chmod 644 "$work/secrets/tokens"  # read by the container's user (uid 10001)
 # Published on loopback only. runc needs both ulimits here (DEVELOPERS.md).
 podman --runtime runc run -d --name "$name" --ulimit nofile=1024:1024 --ulimit nproc=1024:1024 \
   -p "127.0.0.1:$port:50051" -v "$work/secrets:/run/secrets/depth:ro" \
-  "$tag" --config=/etc/depth/server.textproto --tokens_file=/run/secrets/depth/tokens > /dev/null ||
-  fail "podman run"
+  "$tag" --config=/etc/depth/server.textproto --tokens_file=/run/secrets/depth/tokens > /dev/null \
+  2> "$work/podman_run.err" || fail "podman run: $(cat "$work/podman_run.err")"
+# (Without systemd podman cannot schedule its periodic health timer and says so; the check below
+# runs the image's HEALTHCHECK command itself.)
 [ "$(podman exec "$name" id -u)" = 10001 ] || fail "the server does not run as the image's non-root user"
 
 # The image's own HEALTHCHECK, until healthy (bounded: 90 s).
 healthy=0
 for _ in $(seq 90); do
-  if podman healthcheck run "$name" > /dev/null 2>&1; then
+  if podman healthcheck run "$name" > /dev/null 2> "$work/health.err"; then
     healthy=1
     break
   fi
@@ -64,9 +66,10 @@ n=$(find "$work/out/depth" -name '*.png' -size +1k | wc -l)
 [ "$n" -eq "$frames" ] || fail "$n depth maps for $frames frames"
 grep "frames in" "$work/stream.out"
 
-podman stop --time 30 "$name" > /dev/null
+podman stop --time 30 "$name" > /dev/null 2>&1
 code=$(podman inspect --format '{{.State.ExitCode}}' "$name")
 [ "$code" = 0 ] || fail "exit code $code after SIGTERM"
-podman logs "$name" 2>&1 | grep -q "draining" || fail "no drain in the log"
-podman logs "$name" 2>&1 | grep -q "bye" || fail "the drain did not finish"
+podman logs "$name" > "$work/server.log" 2>&1
+grep -q "draining" "$work/server.log" || fail "no drain in the log"
+grep -q "bye" "$work/server.log" || fail "the drain did not finish"
 echo "smoke_test: PASS in $(($(date +%s) - start)) s (image $tag, $(($(podman image inspect --format '{{.Size}}' "$tag") / 1000000)) MB)"

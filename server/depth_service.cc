@@ -271,7 +271,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
           return FailLocked(
               absl::FailedPreconditionError("frame before the session is opened (send open or resume first)"));
         // Not admitted: the client resends it where it resumes.
-        if (handoff_requested_ && stream_->idle() && !writing_) return HandOffLocked();
+        if (handoff_requested_ && stream_->idle() && !writing_ && HandOffLocked()) return;
         const int64_t index = request_.frame().frame_index();
         absl::StatusOr<SessionStream<v1::Frame>::Admission> admitted =
             stream_->Admit(index, std::move(*request_.mutable_frame()));
@@ -303,7 +303,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     if (was_depth) {
       if (std::optional<v1::Frame> next = stream_->AnswerWritten()) StartFrameLocked(std::move(*next));
     }
-    if (handoff_requested_ && stream_ && stream_->idle()) return HandOffLocked();
+    if (handoff_requested_ && stream_ && stream_->idle() && HandOffLocked()) return;
     if (read_closed_) return MaybeFinishLocked();
     if (!was_depth || !stream_->ReadsAhead()) StartReadLocked();
   }
@@ -357,21 +357,22 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   }
 
   // Drain into the session store: nothing in flight, so the session's state is its last answer's.
-  void HandOffLocked() {
-    if (finished_) return;
+  // Returns whether the stream ended; false when the store failed, and the stream is then served on
+  // until the drain deadline, as without a store.
+  bool HandOffLocked() {
+    if (finished_) return true;
     if (stream_) {
       absl::Status s = service_->sessions_.HandOff(stream_->session()->id());
       if (!s.ok()) {
-        // The store failed: keep serving this stream until the drain deadline, as without a store.
         std::cerr << "stream session " << ShortId(stream_->session()->id()) << ": cannot hand off: " << s << "\n";
         handoff_requested_ = false;
-        if (!reading_ && !read_closed_) StartReadLocked();
-        return;
+        return false;
       }
       ++service_->handed_off_;
     }
     finished_ = true;
     Finish(ToGrpc(absl::UnavailableError("server is draining: the session is in the session store; resume it")));
+    return true;
   }
 
   void MaybeFinishLocked() {
