@@ -508,6 +508,9 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::ResumeFromStore(const s
   }
   if (!blob.ok()) return blob.status();  // the store is unreachable: UNAVAILABLE, the client retries
   DEPTH_ASSIGN_OR_RETURN(v1::SessionState st, DecodeSnapshot(keys_, *blob));
+  if (st.session_id() != id) {
+    return absl::DataLossError(absl::StrCat("the session store's entry for ", ShortId(id), " holds another session"));
+  }
   // Checked before the import, so that a wrong token or identity loads nothing.
   if (st.owner() != owner) {
     return absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));

@@ -4,6 +4,7 @@
 #  1. SIGTERM the replica holding the session mid-stream: it hands the session off to Redis, the
 #     client resumes through the proxy on the other replica, every frame is answered exactly once and
 #     every depth map is byte-identical to an uninterrupted run on one replica.
+#  0. New sessions (no session-id header) spread over both replicas.
 #  2. SIGKILL (no drain) with snapshots every N frames: the client resumes on the other replica from
 #     the last snapshot, is told how many answered frames the state lacks (at most N), and every frame
 #     is still answered exactly once.
@@ -81,15 +82,12 @@ stream() {  # stream TARGET OUT
     > "$2.out" 2> "$2.err"
 }
 
-# The session's holder: the replica whose log shows the session opened or loaded last.
+# The session's holder before any failover: the one replica whose log names it.
 holder_of() {
-  local id=$1 best="" when=0
-  for r in a b; do
-    local n
-    n=$(grep -n "$id" "$work/$r.log" | tail -n 1 | cut -d: -f1 || true)
-    [ -n "$n" ] && [ "$n" -gt "$when" ] && { best=$r; when=$n; }
-  done
-  echo "$best"
+  local found=""
+  for r in a b; do grep -q "$1" "$work/$r.log" && found+=$r; done
+  [ ${#found} -eq 1 ] || fail "session $1 is in the logs of replicas '$found', expected exactly one"
+  echo "$found"
 }
 
 wait_frames() {  # wait_frames OUT N: until frames.csv has N rows (bounded: 60 s)
@@ -119,6 +117,16 @@ mkdir -p "$work/nginx"
 nginx -p "$work/nginx" -e "$work/nginx/error.log" -c "$work/nginx.conf" -g 'daemon off;' > "$work/nginx.log" 2>&1 &
 pids+=($!)
 wait_port "$proxy_port" || fail "nginx did not start"
+
+echo "0. new sessions spread: 16 one-frame streams through the proxy"
+for i in $(seq 16); do
+  "$build/client/depth_client" stream --server="127.0.0.1:$proxy_port" --input="$clip" --max_frames=1 \
+    --out="$work/spread$i" > /dev/null 2>&1 || fail "one-frame stream $i through the proxy"
+done
+on_a=$(grep -c "opened on" "$work/a.log" || true)
+on_b=$(grep -c "opened on" "$work/b.log" || true)
+echo "   $on_a on replica a, $on_b on replica b"
+[ "$on_a" -gt 0 ] && [ "$on_b" -gt 0 ] && [ $((on_a + on_b)) -eq 16 ] || fail "new sessions did not spread"
 
 echo "reference: $frames frames straight to replica a"
 stream "127.0.0.1:$port_a" "$work/ref" || fail "reference run: $(cat "$work/ref.err")"

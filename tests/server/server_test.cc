@@ -885,6 +885,80 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   EXPECT_TRUE(rs->Finish().ok());
 }
 
+// Two replicas sharing a session store (a directory here; Redis behind nginx in
+// tests/deploy/failover_test.sh). The second replica never held the session: a resume there loads it
+// from the store, continues with the same depth as an uninterrupted stream and says where the state
+// came from and how many answered frames it lacks.
+TEST_F(ServerTest, AResumeOnAnotherReplicaLoadsTheSessionFromTheStoreAndSaysSo) {
+  const fs::path key = *dir_ / "shared.key";
+  std::ofstream(key) << std::string(40, 'k');
+  fs::permissions(key, fs::perms::owner_read | fs::perms::owner_write, fs::perm_options::replace);
+  v1::ServerConfig c;
+  c.set_session_store("dir:" + (*dir_ / "shared_store").string());
+  c.add_snapshot_key_files(key.string());
+  // Only replica B writes periodic snapshots: a directory store is restored whole at start, so B
+  // must find it empty when it starts beside a live A.
+  v1::ServerConfig with_snapshots = c;
+  with_snapshots.set_snapshot_every_frames(2);
+
+  // The uninterrupted reference, on a session of its own.
+  StartServer(c);
+  std::vector<std::vector<float>> reference;
+  {
+    grpc::ClientContext ctx;
+    v1::SessionInfo info;
+    auto s = OpenStream(&ctx, &info);
+    reference = Send(s.get(), 0, 6);
+    s->WritesDone();
+    s->Finish();
+  }
+  // Replica A answers frames 0-2, then drains with the stream open.
+  grpc::ClientContext a_ctx;
+  v1::SessionInfo info;
+  auto a_stream = OpenStream(&a_ctx, &info);
+  Send(a_stream.get(), 0, 3);
+  std::unique_ptr<server::DepthServer> a = std::move(server_);
+  StartServer(with_snapshots);  // replica B
+  absl::StatusOr<int> handed;
+  std::thread drain([&] { handed = a->Drain(absl::Seconds(10)); });
+  v1::StreamResponse none;
+  EXPECT_FALSE(a_stream->Read(&none));
+  EXPECT_EQ(a_stream->Finish().error_code(), grpc::StatusCode::UNAVAILABLE);
+  drain.join();
+  ASSERT_TRUE(handed.ok());
+  EXPECT_GE(*handed, 1);
+  a.reset();
+
+  v1::StreamRequest resume;
+  resume.mutable_resume()->set_session_id(info.session_id());
+  resume.mutable_resume()->set_resume_token(info.resume_token());
+  resume.mutable_resume()->set_awaiting_frame_index(3);
+  grpc::ClientContext b_ctx;
+  v1::SessionInfo resumed;
+  auto b_stream = OpenStream(&b_ctx, &resumed, resume);
+  EXPECT_TRUE(resumed.restored_from_store());
+  EXPECT_EQ(resumed.frames_not_in_state(), 0) << "a drain hands off the state after the last answer";
+  EXPECT_EQ(resumed.next_frame_index(), 3);
+  const std::vector<std::vector<float>> continued = Send(b_stream.get(), 3, 5);
+  EXPECT_EQ(continued[0], reference[3]) << "the state moved exactly";
+  EXPECT_EQ(continued[1], reference[4]);
+
+  // B is "killed" (no drain) after frame 4: only the snapshot after 4 answered frames is stored.
+  b_stream->WritesDone();
+  b_stream->Finish();
+  std::unique_ptr<server::DepthServer> b = std::move(server_);
+  b.reset();
+  StartServer(with_snapshots);  // restores the directory store at start: the session is held again
+  grpc::ClientContext c_ctx;
+  v1::SessionInfo again;
+  resume.mutable_resume()->set_awaiting_frame_index(5);
+  auto c_stream = OpenStream(&c_ctx, &again, resume);
+  EXPECT_EQ(again.next_frame_index(), 4) << "the periodic snapshot after 4 answered frames";
+  EXPECT_FALSE(again.restored_from_store()) << "a private store is restored at start, not on resume";
+  c_stream->WritesDone();
+  c_stream->Finish();
+}
+
 TEST_F(ServerTest, DrainWithoutAStoreRefusesNewSessionsAndLetsOpenStreamsFinish) {
   StartServer(v1::ServerConfig());
   grpc::ClientContext open_ctx;

@@ -200,6 +200,10 @@ TEST(SessionManager, AHandedOffSessionResumesOnAnotherReplicaWithItsStateTokenAn
   EXPECT_TRUE(absl::IsPermissionDenied(r.b.Resume(s->id(), "wrong token", "owner").status()));
   EXPECT_TRUE(absl::IsPermissionDenied(r.b.Resume(s->id(), s->resume_token(), "someone else").status()));
   EXPECT_EQ(r.b.size(), 0) << "a refused resume loads nothing";
+  // A snapshot filed under another session's id is not that session.
+  const std::string other = "ffffffffffffffffffffffffffffffff";
+  ASSERT_TRUE(store->Put(other, store->Get(s->id()).value()).ok());
+  EXPECT_TRUE(absl::IsDataLoss(r.b.Resume(other, s->resume_token(), "owner").status()));
   SessionManager::ResumeOrigin origin;
   auto resumed = r.b.Resume(s->id(), s->resume_token(), "owner", &origin);
   ASSERT_TRUE(resumed.ok()) << resumed.status();
