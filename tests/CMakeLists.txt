@@ -70,6 +70,11 @@ add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}
          "${PROJECT_SOURCE_DIR}/deploy/k8s")
 add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)
 
+# Answers independent of thread count and batch company over 300 frames (issue 17 item 7).
+depth_add_test(reproducibility_test serving/reproducibility_test.cc)
+target_link_libraries(reproducibility_test PRIVATE depth::serving)
+target_compile_definitions(reproducibility_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+
 # The bf16 fast path against fp32 with the shipped model (skipped on CPUs without AVX512-BF16).
 depth_add_test(precision_test serving/precision_test.cc)
 target_link_libraries(precision_test PRIVATE depth::serving)

@@ -172,6 +172,7 @@ int SessionManager::EvictExpiredLocked(absl::Time now) {
       continue;
     }
     gone_[it->first] = "evicted: " + reason;
+    restored_.erase(it->first);
     ++evictions_[reason];
     it = sessions_.erase(it);
     ++evicted;
@@ -256,7 +257,15 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Resume(const std::strin
                                                                 const std::string& owner, ResumeOrigin* origin) {
   if (origin) *origin = {};
   absl::StatusOr<std::shared_ptr<Session>> held = ResumeHeld(id, token, owner);
-  if (held.ok() || !absl::IsNotFound(held.status()) || store_ == nullptr || !IsSessionId(id)) return held;
+  if (held.ok()) {
+    absl::MutexLock lock(&mutex_);
+    if (auto it = restored_.find(id); it != restored_.end()) {
+      if (origin) *origin = {true, it->second};
+      restored_.erase(it);
+    }
+    return held;
+  }
+  if (!absl::IsNotFound(held.status()) || store_ == nullptr || !IsSessionId(id)) return held;
   {
     // Closed or evicted here: gone for good. Unknown or handed off: another replica may have left it.
     absl::MutexLock lock(&mutex_);
@@ -585,6 +594,8 @@ absl::StatusOr<int> SessionManager::RestoreAll(std::vector<std::string>* problem
         blob.ok() ? Import(*blob, *store_registry_, std::nullopt) : blob.status();
     if (s.ok()) {
       ++restored;
+      absl::MutexLock lock(&mutex_);
+      restored_[(*s)->id()] = (*s)->progress().next_frame_index;
     } else if (problems) {
       problems->push_back(absl::StrCat(id.substr(0, 8), ": ", s.status().ToString()));
     }

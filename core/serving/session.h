@@ -154,7 +154,7 @@ class SessionManager {
   absl::StatusOr<std::shared_ptr<Session>> Get(const std::string& id, const std::string& owner);
   // As Get, and the resume token must match. A session this replica does not know (or handed off)
   // is loaded from the session store when one is in use (same owner, token, signature and model
-  // version); `origin` then says so.
+  // version); `origin` then says so, as it does on the first resume of a session RestoreAll loaded.
   struct ResumeOrigin {
     bool from_store = false;
     int64_t snapshot_next_frame_index = 0;  // the loaded state holds the frames before this index
@@ -235,6 +235,9 @@ class SessionManager {
   mutable absl::Mutex mutex_;
   std::map<std::string, Entry> sessions_ ABSL_GUARDED_BY(mutex_);
   std::map<std::string, std::string> gone_ ABSL_GUARDED_BY(mutex_);  // id -> why it is no longer here
+  // Sessions RestoreAll brought back and not resumed yet -> their snapshot's next frame index (the
+  // first resume reports it, as a resume from a shared store does).
+  std::map<std::string, int64_t> restored_ ABSL_GUARDED_BY(mutex_);
   std::map<std::string, int64_t> evictions_ ABSL_GUARDED_BY(mutex_);
   struct Bucket {
     double tokens = 0;

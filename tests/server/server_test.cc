@@ -954,7 +954,11 @@ TEST_F(ServerTest, AResumeOnAnotherReplicaLoadsTheSessionFromTheStoreAndSaysSo) 
   resume.mutable_resume()->set_awaiting_frame_index(5);
   auto c_stream = OpenStream(&c_ctx, &again, resume);
   EXPECT_EQ(again.next_frame_index(), 4) << "the periodic snapshot after 4 answered frames";
-  EXPECT_FALSE(again.restored_from_store()) << "a private store is restored at start, not on resume";
+  EXPECT_TRUE(again.restored_from_store()) << "restored at start from the store, and said on the first resume";
+  EXPECT_EQ(again.frames_not_in_state(), 1) << "frame 4 was answered but is not in the state";
+  // Frame 4 is accepted again (from the restored state).
+  const std::vector<std::vector<float>> redo = Send(c_stream.get(), 4, 5);
+  EXPECT_EQ(redo[0], reference[4]) << "the state after frame 3 was kept exactly";
   c_stream->WritesDone();
   c_stream->Finish();
 }

@@ -1,0 +1,126 @@
+// Issue 17, item 7: does a session's answer depend on the server's thread count, or on which other
+// sessions share its forward pass? The shipped self-supervised model (deploy/models), fp32, through
+// the batcher, on a synthetic sequence with the state carried: 1 LibTorch thread against 2, and alone
+// in its forward pass against batched with two other sessions streaming other scenes.
+//
+// What holds, and is asserted: over the first 30 frames the answers agree to 1e-5 (relative, every
+// pixel): only summation order differs, no session's state leaks into another's. What does not hold
+// (measured, docs/RELIABILITY.md; REPRO_FRAMES=300 prints it): the recurrent state amplifies those
+// 1e-7 differences about 1.25x per frame, so after ~75 frames two such streams differ by 2-6 % in
+// the median pixel. Not a bug of the batching: a property of the trained recurrence.
+#include <gtest/gtest.h>
+#include <torch/torch.h>
+
+#include <algorithm>
+#include <cstdio>
+#include <cstdlib>
+#include <vector>
+
+#include "core/data/synthetic.h"
+#include "core/data/tensors.h"
+#include "core/model/inference_precision.h"
+#include "core/serving/batcher.h"
+#include "core/serving/model_registry.h"
+#include "core/serving/session.h"
+
+namespace depth {
+namespace {
+
+constexpr int kCheckedFrames = 30;
+constexpr double kEarlyTolerance = 1e-5;  // max relative difference per pixel, frames 0-29
+
+torch::Tensor Step(Batcher& batcher, const std::vector<std::shared_ptr<Session>>& sessions,
+                   const std::vector<torch::Tensor>& images) {
+  std::vector<torch::Tensor> out(sessions.size());
+  std::vector<InferenceRequest> batch;
+  for (size_t i = 0; i < sessions.size(); ++i) {
+    InferenceRequest r;
+    r.session = sessions[i];
+    r.image = images[i];
+    r.done = [&out, i](absl::StatusOr<InferenceResult> res) {
+      ASSERT_TRUE(res.ok()) << res.status();
+      out[i] = res->depth;
+    };
+    batch.push_back(std::move(r));
+  }
+  batcher.RunBatch(std::move(batch));
+  return out[0];
+}
+
+struct Spread {
+  std::vector<float> relative;
+  void Add(const torch::Tensor& a, const torch::Tensor& b) {
+    torch::Tensor rel = ((a - b).abs() / b).flatten().contiguous();
+    relative.insert(relative.end(), rel.data_ptr<float>(), rel.data_ptr<float>() + rel.numel());
+  }
+  std::pair<double, double> MedianP99() {
+    std::sort(relative.begin(), relative.end());
+    return {relative[relative.size() / 2], relative[relative.size() * 99 / 100]};
+  }
+};
+
+TEST(Reproducibility, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
+  const char* env = std::getenv("REPRO_FRAMES");
+  const int kFrames = std::max(kCheckedFrames, env ? std::atoi(env) : kCheckedFrames);
+  const std::string path = std::string(DEPTH_SOURCE_DIR) + "/deploy/models/selfsup-recurrent.ckpt";
+  auto model = LoadServedModel(path, "m", torch::kCPU, InferencePrecision::kFloat32);
+  ASSERT_TRUE(model.ok()) << model.status();
+  auto scene = [&](uint64_t seed) {
+    SyntheticOptions o;
+    o.width = (*model)->width();
+    o.height = (*model)->height();
+    o.num_frames = kFrames;
+    o.seed = seed;
+    o.lidar = false;
+    return SyntheticSequence::Create(o).value();
+  };
+  auto main_scene = scene(301), other_a = scene(302), other_b = scene(303);
+  auto input = [&](SyntheticSequence& s, int i) {
+    const Frame f = s.LoadFrame(i).value();
+    return PrepareModelInput(f.rgb, cv::Mat(), (*model)->width(), (*model)->height()).image;
+  };
+  SessionManager sessions({});
+  auto one_thread = sessions.Create(*model, "").value();
+  auto two_threads = sessions.Create(*model, "").value();
+  auto batched = sessions.Create(*model, "").value();
+  auto company_a = sessions.Create(*model, "").value();
+  auto company_b = sessions.Create(*model, "").value();
+  Batcher batcher({});
+  const int threads_before = torch::get_num_threads();
+  Spread threads, company;
+  double last_threads = 0, last_company = 0;
+  for (int i = 0; i < kFrames; ++i) {
+    const torch::Tensor image = input(*main_scene, i);
+    torch::set_num_threads(1);
+    const torch::Tensor d1 = Step(batcher, {one_thread}, {image});
+    torch::set_num_threads(2);
+    const torch::Tensor d2 = Step(batcher, {two_threads}, {image});
+    const torch::Tensor db =
+        Step(batcher, {batched, company_a, company_b}, {image, input(*other_a, i), input(*other_b, i)});
+    threads.Add(d2, d1);
+    company.Add(db, d2);
+    if (i < kCheckedFrames) {
+      EXPECT_LT(((d2 - d1).abs() / d1).max().item<double>(), kEarlyTolerance) << "1 vs 2 threads, frame " << i;
+      EXPECT_LT(((db - d2).abs() / d2).max().item<double>(), kEarlyTolerance) << "alone vs batched, frame " << i;
+    }
+    if (i % 25 == 0 || i == kFrames - 1) {
+      std::printf("frame %3d: threads median %.2e max %.2e; company median %.2e max %.2e\n", i,
+                  ((d2 - d1).abs() / d1).median().item<double>(), ((d2 - d1).abs() / d1).max().item<double>(),
+                  ((db - d2).abs() / d2).median().item<double>(), ((db - d2).abs() / d2).max().item<double>());
+    }
+    if (i == kFrames - 1) {
+      last_threads = ((d2 - d1).abs() / d1).max().item<double>();
+      last_company = ((db - d2).abs() / d2).max().item<double>();
+    }
+  }
+  torch::set_num_threads(threads_before);
+  const auto [tm, tp] = threads.MedianP99();
+  const auto [cm, cp] = company.MedianP99();
+  std::printf(
+      "over %d frames: 1 vs 2 threads median %.2e p99 %.2e (frame %d max %.2e); "
+      "alone vs batched with 2 others median %.2e p99 %.2e (max %.2e)\n",
+      kFrames, tm, tp, kFrames - 1, last_threads, cm, cp, last_company);
+}
+
+}  // namespace
+}  // namespace depth
