@@ -4,7 +4,7 @@ BUILD_DIR ?= build
 BUILD_TYPE ?= Release
 JOBS ?= $(shell nproc)
 
-.PHONY: all deps configure build test demo fuzz image smoke clean
+.PHONY: all deps configure build test demo fuzz soak image smoke clean
 
 all: build
 
@@ -31,6 +31,11 @@ demo: build
 # 60); not part of `make test`.
 fuzz: deps
 	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
+
+# Load and soak (scripts/soak.py): 64 streams x 300 frames beside never-reading, idle and
+# decompression-bomb clients; RSS curve and summary in out/soak. Minutes: not part of `make test`.
+soak: build
+	PYTHONPATH=$(BUILD_DIR)/python /usr/bin/python3 scripts/soak.py --build $(BUILD_DIR)
 
 # The container image (podman; see docs/DEPLOYMENT.md) and its end-to-end check; not part of
 # `make test` (the image builds from source: about half an hour on 2 cores).
