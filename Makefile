@@ -40,9 +40,11 @@ soak: build
 # The container image (podman; see docs/DEPLOYMENT.md) and its end-to-end check; not part of
 # `make test` (the image builds from source: about half an hour on 2 cores).
 image:
+	bash scripts/install-deps.sh --image
 	bash deploy/build_image.sh
 
 smoke: build
+	bash scripts/install-deps.sh --image
 	bash deploy/smoke_test.sh
 
 clean:

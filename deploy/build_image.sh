@@ -11,7 +11,8 @@ start=$(date +%s)
 if ! podman image exists docker.io/library/debian:bookworm && ! podman image exists debian:bookworm; then
   command -v debootstrap > /dev/null || { echo "build_image: debootstrap is not installed" >&2; exit 1; }
   rootfs=$(mktemp -d /tmp/bookworm-rootfs.XXXXXX)
-  trap 'rm -rf "$rootfs"' EXIT  # created above by mktemp
+  # Only the directory mktemp made above (never whatever a caller's environment names).
+  trap 'case "$rootfs" in /tmp/bookworm-rootfs.??????) rm -rf -- "$rootfs" ;; esac' EXIT
   echo "build_image: making debian:bookworm with debootstrap (minbase) in $rootfs"
   debootstrap --variant=minbase bookworm "$rootfs" http://deb.debian.org/debian > /tmp/build_image_debootstrap.log
   cat > "$rootfs/etc/apt/sources.list" << 'SOURCES'

@@ -17,7 +17,8 @@ work=$(mktemp -d /tmp/depth_smoke.XXXXXX)
 name=depth-smoke-$$
 cleanup() {
   podman rm -f "$name" > /dev/null 2>&1 || true
-  rm -rf "$work"  # created above by mktemp
+  # Only the directory mktemp made above (never whatever a caller's environment names).
+  case "$work" in /tmp/depth_smoke.??????) rm -rf -- "$work" ;; esac
 }
 trap cleanup EXIT
 fail() {

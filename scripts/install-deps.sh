@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Installs the Debian 12 packages the project builds and tests with. Idempotent: installs only
-# what is missing, so a second run costs a few dpkg queries.
+# Installs the Debian 12 packages the project builds and tests with (--image: and the container
+# tools). Idempotent: installs only what is missing, so a second run costs a few dpkg queries.
 set -euo pipefail
 
 PACKAGES=(
@@ -31,6 +31,11 @@ PACKAGES=(
   # The Kubernetes manifests' check (tests: k8s_manifest_check).
   python3-yaml yamllint
 )
+
+# --image: also what `make image` / `make smoke` need (podman and its helpers; not `make test`).
+if [ "${1:-}" = "--image" ]; then
+  PACKAGES+=(podman buildah runc debootstrap)
+fi
 
 missing=()
 for p in "${PACKAGES[@]}"; do

@@ -34,7 +34,8 @@ cleanup() {
     sleep 0.1
   done
   for p in "${pids[@]}"; do kill -9 "$p" 2> /dev/null || true; done
-  rm -rf "$work"  # created above by mktemp
+  # Only the directory mktemp made above (never whatever a caller's environment names).
+  case "$work" in /tmp/failover_test.??????) rm -rf -- "$work" ;; esac
 }
 trap cleanup EXIT
 fail() {
