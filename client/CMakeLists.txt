@@ -4,7 +4,7 @@ add_library(depth_client_lib STATIC depth_stream.cc)
 add_library(depth::client ALIAS depth_client_lib)
 target_include_directories(depth_client_lib PUBLIC "${PROJECT_SOURCE_DIR}")
 target_link_libraries(depth_client_lib PUBLIC depth::grpc_proto gRPC::grpc++ OpenCV::opencv absl::status absl::statusor
-  PRIVATE depth::options)
+  PRIVATE depth::data depth::options)
 
 add_executable(depth_client client_main.cc)
 target_link_libraries(depth_client PRIVATE depth::client depth::data OpenCV::opencv depth::options

@@ -5,23 +5,14 @@
 #include <grpcpp/generic/generic_stub.h>
 
 #include <condition_variable>
-#include <fstream>
 #include <mutex>
-#include <sstream>
 #include <thread>
 
 #include "absl/strings/str_cat.h"
+#include "core/util/files.h"
 
 namespace depth::client {
 namespace {
-
-absl::StatusOr<std::string> ReadPem(const std::string& path) {
-  std::ifstream in(path);
-  if (!in) return absl::NotFoundError(absl::StrCat("cannot read ", path));
-  std::stringstream s;
-  s << in.rdbuf();
-  return s.str();
-}
 
 bool Retryable(const absl::Status& s) {
   return absl::IsUnavailable(s) || absl::IsDeadlineExceeded(s) || absl::IsAborted(s) ||
@@ -47,12 +38,12 @@ absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ConnectionOptio
   std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
   if (!o.tls_ca.empty()) {
     grpc::SslCredentialsOptions ssl;
-    auto ca = ReadPem(o.tls_ca);
+    auto ca = ReadFile(o.tls_ca);
     if (!ca.ok()) return ca.status();
     ssl.pem_root_certs = *ca;
     if (!o.tls_cert.empty()) {
-      auto cert = ReadPem(o.tls_cert);
-      auto key = ReadPem(o.tls_key);
+      auto cert = ReadFile(o.tls_cert);
+      auto key = ReadFile(o.tls_key);
       if (!cert.ok()) return cert.status();
       if (!key.ok()) return key.status();
       ssl.pem_cert_chain = *cert;

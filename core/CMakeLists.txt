@@ -2,6 +2,7 @@
 # tools and clients that never run a network can use it without LibTorch.
 add_library(depth_data_lib STATIC
   util/crc32.cc
+  util/files.cc
   util/random.cc
   data/frame.cc
   data/depth_io.cc
@@ -69,7 +70,6 @@ add_library(depth_serving STATIC
   serving/metrics.cc
   serving/session_store.cc
   util/hmac.cc
-  util/files.cc
 )
 add_library(depth::serving ALIAS depth_serving)
 target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core PRIVATE OpenSSL::Crypto PkgConfig::HIREDIS depth::options)

@@ -390,22 +390,6 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
   return blob.SerializeAsString();
 }
 
-std::vector<std::string> SessionManager::ExportAll() {
-  std::vector<std::string> blobs;
-  for (const std::string& id : Ids()) {
-    std::shared_ptr<Session> s;
-    {
-      absl::MutexLock lock(&mutex_);
-      auto it = sessions_.find(id);
-      if (it == sessions_.end()) continue;
-      s = it->second.session;
-    }
-    absl::StatusOr<std::string> blob = Export(id, s->owner(), /*with_resume_token=*/true);
-    if (blob.ok()) blobs.push_back(*blob);
-  }
-  return blobs;
-}
-
 namespace {
 // Parses a snapshot and checks its checksum, signature, known fields and id.
 absl::StatusOr<v1::SessionState> DecodeSnapshot(const SnapshotKeys& keys, const std::string& bytes) {

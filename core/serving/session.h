@@ -180,9 +180,6 @@ class SessionManager {
   // owner nullopt: trust the snapshot's owner (server restart from its own state directory).
   absl::StatusOr<std::shared_ptr<Session>> Import(const std::string& blob, const ModelRegistry& registry,
                                                   const std::optional<std::string>& owner);
-  // Every live session's snapshot (drain).
-  std::vector<std::string> ExportAll();
-
   // The session store (not owned; outlives this manager) that sessions go to when this replica lets
   // them go and, every `checkpoint_every_frames` answered frames (0: never), a copy of each
   // session that is streaming. Set once, before serving.

@@ -147,6 +147,27 @@ class ServerTest : public ::testing::Test {
     return out;
   }
 
+  // A whole stream on a session of its own: frames [0, frames), then the stream ends.
+  std::vector<std::vector<float>> StreamOnce(int frames, v1::SessionInfo* info) {
+    grpc::ClientContext ctx;
+    auto s = OpenStream(&ctx, info);
+    std::vector<std::vector<float>> out = Send(s.get(), 0, frames);
+    s->WritesDone();
+    s->Finish();
+    return out;
+  }
+
+  // Drains `server` while `open` (a stream on it) is idle: the stream must end without another
+  // answer; returns how it ended, and the drain's result in `stored`.
+  static grpc::Status DrainWithOpenStream(server::DepthServer& server, Stream* open, absl::StatusOr<int>* stored) {
+    std::thread drain([&] { *stored = server.Drain(absl::Seconds(10)); });
+    v1::StreamResponse none;
+    EXPECT_FALSE(open->Read(&none));
+    const grpc::Status ended = open->Finish();
+    drain.join();
+    return ended;
+  }
+
   std::unique_ptr<Stream> OpenStream(grpc::ClientContext* ctx, v1::SessionInfo* info,
                                      const v1::StreamRequest& first = Open()) {
     auto s = stub_->StreamDepth(ctx);
@@ -827,15 +848,8 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   EXPECT_EQ(models.models_size(), 2);
   EXPECT_EQ(models.default_model(), "selfsup");
 
-  std::vector<std::vector<float>> before;
   v1::SessionInfo info;
-  {
-    grpc::ClientContext ctx;
-    auto s = OpenStream(&ctx, &info);
-    before = Send(s.get(), 0, 6);
-    s->WritesDone();
-    s->Finish();
-  }
+  const std::vector<std::vector<float>> before = StreamOnce(6, &info);
   // Drain while a second stream is still open: with a session store (the state_dir), the stream
   // hands its session off at once (nothing in flight) and ends with UNAVAILABLE, so that its client
   // resumes it; the detached first session follows.
@@ -843,13 +857,9 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   v1::SessionInfo second;
   auto open_stream = OpenStream(&open_ctx, &second);
   absl::StatusOr<int> saved;
-  std::thread drain([&] { saved = server_->Drain(absl::Seconds(10)); });
-  v1::StreamResponse nothing;
-  EXPECT_FALSE(open_stream->Read(&nothing));
-  const grpc::Status ended = open_stream->Finish();
+  const grpc::Status ended = DrainWithOpenStream(*server_, open_stream.get(), &saved);
   EXPECT_EQ(ended.error_code(), grpc::StatusCode::UNAVAILABLE) << ended.error_message();
   EXPECT_NE(ended.error_message().find("session store"), std::string::npos) << ended.error_message();
-  drain.join();
   ASSERT_TRUE(saved.ok());
   EXPECT_EQ(*saved, 2);
   // Snapshots hold resume tokens: the folder and files are the server user's only.
@@ -903,15 +913,8 @@ TEST_F(ServerTest, AResumeOnAnotherReplicaLoadsTheSessionFromTheStoreAndSaysSo) 
 
   // The uninterrupted reference, on a session of its own.
   StartServer(c);
-  std::vector<std::vector<float>> reference;
-  {
-    grpc::ClientContext ctx;
-    v1::SessionInfo info;
-    auto s = OpenStream(&ctx, &info);
-    reference = Send(s.get(), 0, 6);
-    s->WritesDone();
-    s->Finish();
-  }
+  v1::SessionInfo reference_info;
+  const std::vector<std::vector<float>> reference = StreamOnce(6, &reference_info);
   // Replica A answers frames 0-2, then drains with the stream open.
   grpc::ClientContext a_ctx;
   v1::SessionInfo info;
@@ -920,11 +923,7 @@ TEST_F(ServerTest, AResumeOnAnotherReplicaLoadsTheSessionFromTheStoreAndSaysSo) 
   std::unique_ptr<server::DepthServer> a = std::move(server_);
   StartServer(with_snapshots);  // replica B
   absl::StatusOr<int> handed;
-  std::thread drain([&] { handed = a->Drain(absl::Seconds(10)); });
-  v1::StreamResponse none;
-  EXPECT_FALSE(a_stream->Read(&none));
-  EXPECT_EQ(a_stream->Finish().error_code(), grpc::StatusCode::UNAVAILABLE);
-  drain.join();
+  EXPECT_EQ(DrainWithOpenStream(*a, a_stream.get(), &handed).error_code(), grpc::StatusCode::UNAVAILABLE);
   ASSERT_TRUE(handed.ok());
   EXPECT_GE(*handed, 1);
   a.reset();
