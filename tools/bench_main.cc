@@ -27,7 +27,8 @@ ABSL_FLAG(std::string, sizes, "paper,shipped", "network sizes: paper (192x640, C
 ABSL_FLAG(std::string, variants, "recurrent,image", "recurrent and/or image");
 ABSL_FLAG(std::string, batches, "1,8", "batch sizes");
 ABSL_FLAG(std::string, threads, "1,2", "LibTorch intra-op thread counts");
-ABSL_FLAG(std::string, precisions, "fp32,bf16", "fp32, bf16 (autocast + channels_last; needs AVX512-BF16)");
+ABSL_FLAG(std::string, precisions, "fp32,bf16",
+          "fp32, bf16 (bf16 convolution weights + channels_last; needs AVX512-BF16)");
 ABSL_FLAG(int, steps, 20, "timed steps per configuration (after 3 warm-up steps)");
 
 namespace {
@@ -60,7 +61,6 @@ double CeilingGflops(depth::InferencePrecision precision, int steps) {
   torch::nn::Conv2d conv(torch::nn::Conv2dOptions(256, 256, 3).padding(1));
   conv->eval();
   torch::Tensor x = torch::rand({1, 256, 48, 160});
-  depth::PrecisionGuard guard(precision);
   depth::PrepareModule(*conv, precision);
   x = depth::PrepareInput(x, precision);
   const double flop = 2.0 * 256 * 256 * 9 * 48 * 160;
@@ -114,7 +114,6 @@ int main(int argc, char** argv) {
                 depth::PrepareInput(torch::rand({batch, 3, c.input_height(), c.input_width()}), *precision);
             depth::LstmState state = net->StateOrInitial({}, batch);
             const double ms = TimeMs(steps, [&] {
-              depth::PrecisionGuard guard(*precision);
               depth::DepthNetOutput out = net->forward(image, {}, state);
               torch::Tensor depth = net->ToDepth(out.disparities[0]).to(torch::kFloat32);
               if (out.state.defined()) state = out.state;

@@ -37,10 +37,8 @@ absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Ma
   DEPTH_RETURN_IF_ERROR(CallGuarded("depth inference", [&] {
     torch::NoGradGuard no_grad;
     const ModelInput input = PrepareModelInput(frame.rgb, sparse, frame.rgb.cols, frame.rgb.rows);
-    PrecisionGuard precision(precision_);
     torch::Tensor image = PrepareInput(input.image.unsqueeze(0).to(device_), precision_);
-    torch::Tensor sparse_t =
-        input.sparse.defined() ? PrepareInput(input.sparse.unsqueeze(0).to(device_), precision_) : torch::Tensor();
+    torch::Tensor sparse_t = input.sparse.defined() ? input.sparse.unsqueeze(0).to(device_) : torch::Tensor();
     DepthNetOutput o = net_->forward(image, sparse_t, net_->StateOrInitial(state_));
     state_ = o.state;
     out = TensorToMap(net_->ToDepth(o.disparities[0])[0].to(torch::kFloat32));

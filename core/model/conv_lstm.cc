@@ -60,7 +60,8 @@ std::pair<torch::Tensor, LstmState> ConvLstmCellImpl::forward(const torch::Tenso
                   state.h.size(3) == x.size(3),
               "ConvLSTM state ", state.h.sizes(), " does not match input ", x.sizes(), " with ", hidden_channels_,
               " hidden channels");
-  const torch::Tensor gates = conv_(torch::cat({x, state.h}, 1));
+  // The gates' convolution runs in the input's dtype; the cell arithmetic in the state's (float32).
+  const torch::Tensor gates = conv_(torch::cat({x, state.h.to(x.scalar_type())}, 1)).to(state.c.scalar_type());
   const auto chunks = gates.chunk(4, 1);
   const torch::Tensor i = torch::sigmoid(chunks[0]);
   const torch::Tensor f = torch::sigmoid(chunks[1]);

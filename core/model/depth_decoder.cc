@@ -13,8 +13,24 @@ ConvBlockImpl::ConvBlockImpl(int64_t in_channels, int64_t out_channels, bool elu
   conv_ = register_module("conv", torch::nn::Conv2d(torch::nn::Conv2dOptions(in_channels, out_channels, 3)));
 }
 
+torch::Tensor ReflectionPad1(const torch::Tensor& x) {
+  if (x.scalar_type() == torch::kFloat32) return torch::reflection_pad2d(x, {1, 1, 1, 1});
+  // LibTorch 1.13 has no bf16 reflection padding on the CPU: one copy into the interior, then the
+  // two border rows and (from the padded rows, so the corners reflect too) the two border columns.
+  const int64_t h = x.size(2), w = x.size(3);
+  TORCH_CHECK(h >= 2 && w >= 2, "reflection padding needs at least 2x2, got ", x.sizes());
+  torch::Tensor out =
+      torch::empty({x.size(0), x.size(1), h + 2, w + 2}, x.options().memory_format(x.suggest_memory_format()));
+  out.narrow(2, 1, h).narrow(3, 1, w).copy_(x);
+  out.narrow(2, 0, 1).narrow(3, 1, w).copy_(x.narrow(2, 1, 1));
+  out.narrow(2, h + 1, 1).narrow(3, 1, w).copy_(x.narrow(2, h - 2, 1));
+  out.narrow(3, 0, 1).copy_(out.narrow(3, 2, 1));
+  out.narrow(3, w + 1, 1).copy_(out.narrow(3, w - 1, 1));
+  return out;
+}
+
 torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) {
-  torch::Tensor y = conv_(torch::reflection_pad2d(x, {1, 1, 1, 1}));
+  torch::Tensor y = conv_(ReflectionPad1(x));
   return elu_ ? torch::elu(y) : y;
 }
 
@@ -43,6 +59,8 @@ DepthDecoderImpl::DepthDecoderImpl(std::array<int64_t, 5> enc) {
   }
 }
 
+torch::ScalarType DepthDecoderImpl::ComputeDtype() const { return dispconv_[0]->weight().scalar_type(); }
+
 void DepthDecoderImpl::ZeroHeads() {
   torch::NoGradGuard no_grad;
   for (auto& head : dispconv_)
@@ -59,8 +77,10 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
     x = torch::upsample_nearest2d(x, {x.size(2) * 2, x.size(3) * 2});
     if (i > 0) x = torch::cat({x, features[i - 1]}, 1);
     x = upconv1_[i]->forward(x);
-    if (i < kNumScales) {
-      torch::Tensor logit = dispconv_[i]->forward(x);
+    // Only training's multi-scale losses read the coarser heads.
+    if (i == 0 || (i < kNumScales && is_training())) {
+      // The heads' logits and sigmoid in float32 whatever the convolutions ran in.
+      torch::Tensor logit = dispconv_[i]->forward(x).to(torch::kFloat32);
       if (prior_logit.defined()) {
         if (correction_scale != 1.0) logit = logit * correction_scale;
         logit =

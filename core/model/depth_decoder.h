@@ -11,12 +11,16 @@
 
 namespace depth {
 
+// Pads [B, C, H, W] by one pixel on each side, mirroring (as PyTorch's reflection padding), in any dtype.
+torch::Tensor ReflectionPad1(const torch::Tensor& x);
+
 // Reflection-padded 3x3 convolution followed (optionally) by ELU.
 class ConvBlockImpl : public torch::nn::Module {
  public:
   ConvBlockImpl(int64_t in_channels, int64_t out_channels, bool elu = true);
   torch::Tensor forward(const torch::Tensor& x);
   int64_t Macs(int64_t h, int64_t w) const { return conv_->weight.numel() * h * w; }
+  const torch::Tensor& weight() const { return conv_->weight; }
 
  private:
   bool elu_;
@@ -32,11 +36,15 @@ class DepthDecoderImpl : public torch::nn::Module {
   // hidden size in the recurrent variant).
   explicit DepthDecoderImpl(std::array<int64_t, 5> encoder_channels);
 
-  // features: the five levels, finest first. Returns sigmoid disparities, index = scale
-  // (0: full input resolution, 3: 1/8). prior_logit ([B, 1, H, W] at full resolution), when given,
-  // is added (resized) to each head's logit, scaled by correction_scale, before the sigmoid.
+  // features: the five levels, finest first. Returns sigmoid disparities (float32), index = scale
+  // (0: full input resolution, 3: 1/8); in eval mode only scale 0 (the others are undefined). prior_logit ([B, 1, H, W]
+  // at full resolution), when given, is added (resized) to each head's logit, scaled by correction_scale, before the
+  // sigmoid.
   std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& features, const torch::Tensor& prior_logit = {},
                                      double correction_scale = 1.0);
+
+  // The dtype its convolutions run in.
+  torch::ScalarType ComputeDtype() const;
 
   // Zeroes the heads' last convolutions, so that with a prior the untrained decoder answers it.
   void ZeroHeads();

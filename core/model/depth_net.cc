@@ -49,33 +49,39 @@ DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Te
   TORCH_CHECK(image.dim() == 4 && image.size(1) == 3, "DepthNet expects [B, 3, H, W] images, got ", image.sizes());
   TORCH_CHECK(image.size(2) == config_.input_height() && image.size(3) == config_.input_width(), "DepthNet expects ",
               config_.input_height(), "x", config_.input_width(), " input, got ", image.size(2), "x", image.size(3));
+  // The convolutions' dtype: float32 in training, bfloat16 after PrepareModule for bf16 serving.
+  // The sparse branch and the fill prior are computed in float32 and only their network input is cast.
+  const torch::ScalarType dtype = ComputeDtype();
   torch::Tensor sparse, prior_logit;
   if (TakesSparseDepth(config_)) {
     TORCH_CHECK(sparse_depth.defined(), "the completion setting needs sparse depth");
     TORCH_CHECK(sparse_depth.dim() == 4 && sparse_depth.size(1) == 1, "sparse depth must be [B, 1, H, W], got ",
                 sparse_depth.sizes());
-    const torch::Tensor valid = (sparse_depth > 0).to(image.dtype());
-    const torch::Tensor scaled = sparse_depth.to(image.dtype()) / config_.sparse_depth_scale_m() * valid;
+    const torch::Tensor metres = sparse_depth.to(torch::kFloat32);
+    const torch::Tensor valid = (metres > 0).to(torch::kFloat32);
+    const torch::Tensor scaled = metres / config_.sparse_depth_scale_m() * valid;
     if (config_.classical_fill_prior()) {
-      const torch::Tensor fill = ClassicalFillPrior(sparse_depth).to(image.dtype());
+      const torch::Tensor fill = ClassicalFillPrior(metres);
       prior_logit = DepthToLogit(fill);
-      sparse = torch::cat({scaled, valid, fill / config_.sparse_depth_scale_m()}, 1);
+      sparse = torch::cat({scaled, valid, fill / config_.sparse_depth_scale_m()}, 1).to(dtype);
     } else {
-      sparse = torch::cat({scaled, valid}, 1);
+      sparse = torch::cat({scaled, valid}, 1).to(dtype);
     }
   }
-  std::vector<torch::Tensor> features = encoder_->forward(image, sparse);
+  std::vector<torch::Tensor> features = encoder_->forward(image.to(dtype), sparse);
   DepthNetOutput out;
   if (recurrent()) {
     TORCH_CHECK(state.defined(), "a recurrent DepthNet needs a state: pass InitialState(batch) for a new sequence");
     auto [h, new_state] = lstm_->forward(features[4], state);
-    features[4] = h;
+    features[4] = h.to(dtype);
     out.state = std::move(new_state);
   }
   const double correction_scale = config_.fill_correction_scale() > 0 ? config_.fill_correction_scale() : 1.0;
   out.disparities = decoder_->forward(features, prior_logit, correction_scale);
   return out;
 }
+
+torch::ScalarType DepthNetImpl::ComputeDtype() const { return decoder_->ComputeDtype(); }
 
 LstmState DepthNetImpl::InitialState(int64_t batch) const {
   if (!recurrent()) return {};

@@ -63,6 +63,8 @@ class DepthNetImpl : public torch::nn::Module {
   torch::Tensor& initial_cell() { return c0_; }
 
   int64_t Macs() const;
+  // The dtype the convolutions run in (float32; bfloat16 after PrepareModule for bf16).
+  torch::ScalarType ComputeDtype() const;
 
   // Completion with classical_fill_prior: ClassicalFill of each sparse map ([B, 1, H, W] metres), on
   // the CPU (OpenCV), returned on the input's device; and a depth map as the disparity heads' logit.

@@ -1,6 +1,5 @@
 #include "core/model/inference_precision.h"
 
-#include <ATen/autocast_mode.h>
 #include <cpuid.h>
 
 #include "absl/strings/str_cat.h"
@@ -41,29 +40,17 @@ InferencePrecision FastestPrecision() {
 void PrepareModule(torch::nn::Module& module, InferencePrecision precision) {
   if (precision != InferencePrecision::kBFloat16) return;
   torch::NoGradGuard no_grad;
-  for (torch::Tensor& p : module.parameters()) {
-    if (p.dim() == 4) p.set_data(p.contiguous(torch::MemoryFormat::ChannelsLast));
+  for (const std::shared_ptr<torch::nn::Module>& m : module.modules()) {
+    auto* conv = m->as<torch::nn::Conv2dImpl>();
+    if (conv == nullptr) continue;
+    conv->weight.set_data(conv->weight.to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast));
+    if (conv->bias.defined()) conv->bias.set_data(conv->bias.to(torch::kBFloat16));
   }
 }
 
 torch::Tensor PrepareInput(const torch::Tensor& x, InferencePrecision precision) {
   if (precision != InferencePrecision::kBFloat16 || x.dim() != 4) return x;
-  return x.contiguous(torch::MemoryFormat::ChannelsLast);
-}
-
-PrecisionGuard::PrecisionGuard(InferencePrecision precision) : enabled_(precision == InferencePrecision::kBFloat16) {
-  if (!enabled_) return;
-  was_enabled_ = at::autocast::is_cpu_enabled();
-  was_dtype_ = at::autocast::get_autocast_cpu_dtype();
-  at::autocast::set_autocast_cpu_dtype(at::kBFloat16);
-  at::autocast::set_cpu_enabled(true);
-}
-
-PrecisionGuard::~PrecisionGuard() {
-  if (!enabled_) return;
-  at::autocast::set_cpu_enabled(was_enabled_);
-  at::autocast::set_autocast_cpu_dtype(was_dtype_);
-  if (!was_enabled_) at::autocast::clear_cache();
+  return x.to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
 }
 
 }  // namespace depth

@@ -1,7 +1,8 @@
 // Inference precision, a serving choice (the model file stays float32/float16/int8 storage):
 //   fp32  float32, contiguous (NCHW) tensors
-//   bf16  bfloat16 autocast with channels_last tensors: oneDNN's bf16 convolutions, needs the
-//         CPU's AVX512-BF16 instructions (detected at run time)
+//   bf16  convolution weights cast to bfloat16 once, channels_last activations: oneDNN's bf16
+//         convolutions, needs the CPU's AVX512-BF16 instructions (detected at run time). Batch norm
+//         statistics, the recurrent state and the disparity heads' sigmoid stay float32.
 #pragma once
 
 #include <torch/torch.h>
@@ -21,24 +22,10 @@ absl::Status CheckPrecisionSupported(InferencePrecision precision);
 // The fastest precision this CPU supports.
 InferencePrecision FastestPrecision();
 
-// Lays the module's 4-D weights out as the precision wants (channels_last for bf16). Values unchanged.
+// Casts the module's convolutions to the precision once (bf16, channels_last; no-op for fp32), so
+// that no forward pass converts weights. An inference-only change: do not train the module after it.
 void PrepareModule(torch::nn::Module& module, InferencePrecision precision);
-// The same for an input batch [B, C, H, W].
+// An input batch [B, C, H, W] in the precision's dtype and layout.
 torch::Tensor PrepareInput(const torch::Tensor& x, InferencePrecision precision);
-
-// Turns bf16 autocast on for this thread while it lives (no-op for fp32). Autocast state is
-// thread-local: take it on the thread that runs the forward pass.
-class PrecisionGuard {
- public:
-  explicit PrecisionGuard(InferencePrecision precision);
-  ~PrecisionGuard();
-  PrecisionGuard(const PrecisionGuard&) = delete;
-  PrecisionGuard& operator=(const PrecisionGuard&) = delete;
-
- private:
-  bool enabled_ = false;
-  bool was_enabled_ = false;
-  at::ScalarType was_dtype_ = at::kBFloat16;
-};
 
 }  // namespace depth

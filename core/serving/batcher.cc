@@ -141,7 +141,6 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
   std::vector<InferenceResult> results(batch.size());
   try {
     torch::NoGradGuard no_grad;
-    PrecisionGuard precision(model->precision);
     std::vector<torch::Tensor> images, sparse;
     const bool completion = model->header.model().setting() == v1::COMPLETION;
     for (const InferenceRequest& r : batch) {
@@ -150,8 +149,7 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     }
     const torch::Device device = model->device;
     torch::Tensor x = PrepareInput(torch::stack(images).to(device), model->precision);
-    torch::Tensor s =
-        sparse.empty() ? torch::Tensor() : PrepareInput(torch::stack(sparse).to(device), model->precision);
+    torch::Tensor s = sparse.empty() ? torch::Tensor() : torch::stack(sparse).to(device);
     LstmState state = model->net->StackStates(states);
     if (state.defined()) state = {state.h.to(device), state.c.to(device)};
     DepthNetOutput out = model->net->forward(x, s, state);

@@ -84,18 +84,23 @@ TEST_P(DepthNetShapes, OutputsFourDisparityScalesAndState) {
   const v1::ModelConfig config = SmallConfig(setting, variant);
   ASSERT_TRUE(ValidateModelConfig(config).ok());
   DepthNet net(config);
-  net->eval();
   const int64_t b = 2;
   const torch::Tensor image = torch::rand({b, 3, 64, 128});
   torch::Tensor sparse;
   if (setting == v1::COMPLETION) sparse = torch::rand({b, 1, 64, 128}) * (torch::rand({b, 1, 64, 128}) > 0.95) * 50;
+  // Training reads every scale; inference only the full-resolution one, so eval mode skips the rest.
+  const DepthNetOutput trained = net->forward(image, sparse, net->InitialState(b));
+  ASSERT_EQ(trained.disparities.size(), 4u);
+  for (int s = 0; s < 4; ++s) {
+    EXPECT_EQ(trained.disparities[s].sizes(), (std::vector<int64_t>{b, 1, 64 >> s, 128 >> s})) << "scale " << s;
+    EXPECT_GT(trained.disparities[s].min().item<float>(), 0.0f);
+    EXPECT_LT(trained.disparities[s].max().item<float>(), 1.0f);
+  }
+  net->eval();
   const DepthNetOutput out = net->forward(image, sparse, net->InitialState(b));
   ASSERT_EQ(out.disparities.size(), 4u);
-  for (int s = 0; s < 4; ++s) {
-    EXPECT_EQ(out.disparities[s].sizes(), (std::vector<int64_t>{b, 1, 64 >> s, 128 >> s})) << "scale " << s;
-    EXPECT_GT(out.disparities[s].min().item<float>(), 0.0f);
-    EXPECT_LT(out.disparities[s].max().item<float>(), 1.0f);
-  }
+  EXPECT_EQ(out.disparities[0].sizes(), (std::vector<int64_t>{b, 1, 64, 128}));
+  for (int s = 1; s < 4; ++s) EXPECT_FALSE(out.disparities[s].defined()) << "scale " << s;
   if (variant == v1::RECURRENT) {
     ASSERT_TRUE(out.state.defined());
     EXPECT_EQ(out.state.h.sizes(), (std::vector<int64_t>{b, 32, 2, 4}));
@@ -111,6 +116,18 @@ TEST_P(DepthNetShapes, OutputsFourDisparityScalesAndState) {
 INSTANTIATE_TEST_SUITE_P(AllSettingsAndVariants, DepthNetShapes,
                          testing::Combine(testing::Values(v1::SUPERVISED, v1::SELF_SUPERVISED, v1::COMPLETION),
                                           testing::Values(v1::IMAGE_BASED, v1::RECURRENT)));
+
+TEST(DepthDecoder, ReflectionPaddingIsTheSameInEveryDtypeAndLayout) {
+  const torch::Tensor x = torch::rand({2, 5, 4, 7});
+  const torch::Tensor expected = torch::reflection_pad2d(x, {1, 1, 1, 1});
+  for (const auto format : {torch::MemoryFormat::Contiguous, torch::MemoryFormat::ChannelsLast}) {
+    const torch::Tensor half = x.to(torch::kBFloat16).contiguous(format);
+    const torch::Tensor padded = ReflectionPad1(half);
+    EXPECT_EQ(padded.sizes(), expected.sizes());
+    EXPECT_TRUE(padded.is_contiguous(format)) << "keeps the input's layout";
+    EXPECT_TRUE(torch::equal(padded, expected.to(torch::kBFloat16))) << "format " << static_cast<int>(format);
+  }
+}
 
 TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
   DepthNet net(SmallConfig(v1::COMPLETION, v1::RECURRENT));
