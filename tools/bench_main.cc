@@ -3,7 +3,10 @@
 // measured in the same run (one large convolution at the same precision and thread count).
 //
 //   depth_bench [--sizes=paper,shipped] [--variants=recurrent,image] [--batches=1,8]
-//               [--threads=1,2] [--precisions=fp32,bf16] [--steps=20]
+//               [--threads=1,2] [--precisions=fp32,bf16] [--steps=20] [--breakdown]
+//
+// --breakdown adds, per configuration, the encoder, ConvLSTM and decoder timed on their own (the
+// profile behind the step time).
 //
 // paper: 192x640, ConvLSTM 512 (Patil et al.); shipped: 96x320, ConvLSTM 128 (deploy/models).
 // The network is randomly initialised (speed does not depend on the weights). A recurrent step
@@ -13,6 +16,8 @@
 #include <cstdio>
 #include <string>
 #include <vector>
+
+#include <torch/csrc/autograd/profiler_legacy.h>
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
@@ -29,6 +34,10 @@ ABSL_FLAG(std::string, batches, "1,8", "batch sizes");
 ABSL_FLAG(std::string, threads, "1,2", "LibTorch intra-op thread counts");
 ABSL_FLAG(std::string, precisions, "fp32,bf16",
           "fp32, bf16 (bf16 convolution weights + channels_last; needs AVX512-BF16)");
+ABSL_FLAG(bool, breakdown, false, "also time the encoder, ConvLSTM and decoder separately");
+ABSL_FLAG(std::string, profile, "",
+          "write a Chrome trace (LibTorch's profiler) of the timed steps of each configuration to "
+          "<this>.<size>.<variant>.b<batch>.t<threads>.<precision>.json; scripts/profile_summary.py sums it by op");
 ABSL_FLAG(int, steps, 20, "timed steps per configuration (after 3 warm-up steps)");
 
 namespace {
@@ -113,15 +122,38 @@ int main(int argc, char** argv) {
             torch::Tensor image =
                 depth::PrepareInput(torch::rand({batch, 3, c.input_height(), c.input_width()}), *precision);
             depth::LstmState state = net->StateOrInitial({}, batch);
-            const double ms = TimeMs(steps, [&] {
+            const auto step = [&] {
               depth::DepthNetOutput out = net->forward(image, {}, state);
               torch::Tensor depth = net->ToDepth(out.disparities[0]).to(torch::kFloat32);
               if (out.state.defined()) state = out.state;
-            });
+            };
+            const double ms = TimeMs(steps, step);
             const double gflops = 2.0 * static_cast<double>(net->Macs()) * batch / (ms * 1e6);
             std::printf("%-8s %-9s %5d %7d %-5s %10.2f %9.2f %8.1f %8.1f %8.0f%%\n", size.c_str(), variant.c_str(),
                         batch, threads, precision_name.c_str(), ms, ms / batch, gflops, ceiling,
                         100 * gflops / ceiling);
+            if (const std::string profile = absl::GetFlag(FLAGS_profile); !profile.empty()) {
+              const std::string path = profile + "." + size + "." + variant + ".b" + batch_flag + ".t" + threads_flag +
+                                       "." + precision_name + ".json";
+              {
+                torch::autograd::profiler::RecordProfile record(path);
+                for (int i = 0; i < steps; ++i) step();
+              }
+              std::printf("  profile: %s\n", path.c_str());
+            }
+            if (absl::GetFlag(FLAGS_breakdown)) {
+              const torch::Tensor input = image.to(net->ComputeDtype());
+              std::vector<torch::Tensor> features = net->encoder()->forward(input, {});
+              const double encoder_ms = TimeMs(steps, [&] { net->encoder()->forward(input, {}); });
+              double lstm_ms = 0;
+              if (net->recurrent()) {
+                lstm_ms = TimeMs(steps, [&] { net->lstm()->forward(features[4], state); });
+                features[4] = net->lstm()->forward(features[4], state).first.to(net->ComputeDtype());
+              }
+              const double decoder_ms = TimeMs(steps, [&] { net->decoder()->forward(features); });
+              std::printf("  breakdown: encoder %.2f ms, ConvLSTM %.2f ms, decoder %.2f ms (sum %.2f)\n", encoder_ms,
+                          lstm_ms, decoder_ms, encoder_ms + lstm_ms + decoder_ms);
+            }
             std::fflush(stdout);
           }
         }

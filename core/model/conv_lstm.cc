@@ -28,10 +28,10 @@ LstmState LstmState::FromTensors(const std::vector<StateTensor>& tensors) {
 
 ConvLstmCellImpl::ConvLstmCellImpl(int64_t input_channels, int64_t hidden_channels, int64_t kernel_size,
                                    v1::LstmActivation activation)
-    : hidden_channels_(hidden_channels), activation_(activation) {
+    : hidden_channels_(hidden_channels), padding_(kernel_size / 2), activation_(activation) {
   conv_ = register_module("conv", torch::nn::Conv2d(torch::nn::Conv2dOptions(input_channels + hidden_channels,
                                                                              4 * hidden_channels, kernel_size)
-                                                        .padding(kernel_size / 2)
+                                                        .padding(padding_)
                                                         .bias(true)));
   torch::NoGradGuard no_grad;
   // He initialisation; biases zero except the forget gate's, set to 1 so that early in training
@@ -54,6 +54,19 @@ torch::Tensor ConvLstmCellImpl::Activate(const torch::Tensor& x) const {
   }
 }
 
+void ConvLstmCellImpl::PackForInference() {
+  torch::NoGradGuard no_grad;
+  packed_weight_ =
+      at::mkldnn_reorder_conv2d_weight(conv_->weight.detach().to_mkldnn(), {padding_, padding_}, {1, 1}, {1, 1}, 1);
+}
+
+torch::Tensor ConvLstmCellImpl::Gates(const torch::Tensor& input) {
+  if (!packed_weight_.defined() || input.scalar_type() != conv_->weight.scalar_type()) return conv_->forward(input);
+  return at::mkldnn_convolution(input.to_mkldnn(), packed_weight_, conv_->bias.detach(), {padding_, padding_}, {1, 1},
+                                {1, 1}, 1)
+      .to_dense();
+}
+
 std::pair<torch::Tensor, LstmState> ConvLstmCellImpl::forward(const torch::Tensor& x, const LstmState& state) {
   TORCH_CHECK(state.defined(), "ConvLSTM needs a state; use DepthNet::InitialState");
   TORCH_CHECK(state.h.size(0) == x.size(0) && state.h.size(1) == hidden_channels_ && state.h.size(2) == x.size(2) &&
@@ -61,7 +74,7 @@ std::pair<torch::Tensor, LstmState> ConvLstmCellImpl::forward(const torch::Tenso
               "ConvLSTM state ", state.h.sizes(), " does not match input ", x.sizes(), " with ", hidden_channels_,
               " hidden channels");
   // The gates' convolution runs in the input's dtype; the cell arithmetic in the state's (float32).
-  const torch::Tensor gates = conv_(torch::cat({x, state.h.to(x.scalar_type())}, 1)).to(state.c.scalar_type());
+  const torch::Tensor gates = Gates(torch::cat({x, state.h.to(x.scalar_type())}, 1)).to(state.c.scalar_type());
   const auto chunks = gates.chunk(4, 1);
   const torch::Tensor i = torch::sigmoid(chunks[0]);
   const torch::Tensor f = torch::sigmoid(chunks[1]);

@@ -57,12 +57,20 @@ class ConvLstmCellImpl : public torch::nn::Module {
   // The gate convolution, in the order i, f, o, g along its output channels.
   const torch::nn::Conv2d& gate_conv() const { return conv_; }
 
+  // Inference only (after its weights are cast to bf16): keeps the gate weights in oneDNN's own
+  // blocked layout, so that a step does not reorder them (at paper size 19 M weights, read once per
+  // frame: the reorder was a quarter of the ConvLSTM's time). Training must not follow.
+  void PackForInference();
+
  private:
   torch::Tensor Activate(const torch::Tensor& x) const;
+  torch::Tensor Gates(const torch::Tensor& input);
 
   int64_t hidden_channels_;
+  int64_t padding_;  // "same" padding of the gate convolution
   v1::LstmActivation activation_;
   torch::nn::Conv2d conv_{nullptr};
+  torch::Tensor packed_weight_;  // oneDNN layout; undefined unless PackForInference ran
 };
 TORCH_MODULE(ConvLstmCell);
 

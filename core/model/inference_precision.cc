@@ -3,6 +3,7 @@
 #include <cpuid.h>
 
 #include "absl/strings/str_cat.h"
+#include "core/model/conv_lstm.h"
 
 namespace depth {
 namespace {
@@ -45,6 +46,9 @@ void PrepareModule(torch::nn::Module& module, InferencePrecision precision) {
     if (conv == nullptr) continue;
     conv->weight.set_data(conv->weight.to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast));
     if (conv->bias.defined()) conv->bias.set_data(conv->bias.to(torch::kBFloat16));
+  }
+  for (const std::shared_ptr<torch::nn::Module>& m : module.modules()) {
+    if (auto* lstm = m->as<ConvLstmCellImpl>()) lstm->PackForInference();
   }
 }
 
