@@ -44,6 +44,7 @@ ABSL_FLAG(int, max_frames, 0, "Stop after this many frames (0 = all)");
 ABSL_FLAG(bool, realtime, false, "Pace frames at the input's frame rate");
 ABSL_FLAG(int, sessions, 4, "bench: concurrent sessions");
 ABSL_FLAG(int, frames, 50, "bench: frames per session");
+ABSL_FLAG(std::string, depth_format, "float32", "bench: answer format, float32 | float16 | kitti_png");
 ABSL_FLAG(std::string, token, "", "Bearer token");
 ABSL_FLAG(std::string, tls_ca, "", "PEM file of the server's CA (enables TLS)");
 ABSL_FLAG(std::string, tls_cert, "", "Client certificate (mutual TLS)");
@@ -293,6 +294,15 @@ int Bench() {
   if (input_path.empty()) return Usage("bench needs --input (a video or image folder)");
   const int sessions = absl::GetFlag(FLAGS_sessions), frames = absl::GetFlag(FLAGS_frames);
   if (sessions < 1 || frames < 1) return Usage("--sessions and --frames must be >= 1");
+  const std::string format_name = absl::GetFlag(FLAGS_depth_format);
+  depth::v1::DepthFormat format = depth::v1::DEPTH_FLOAT32;
+  if (format_name == "float16") {
+    format = depth::v1::DEPTH_FLOAT16;
+  } else if (format_name == "kitti_png") {
+    format = depth::v1::DEPTH_KITTI_PNG;
+  } else if (format_name != "float32") {
+    return Usage("--depth_format must be float32, float16 or kitti_png");
+  }
   auto input = Input::Open(input_path, "");
   if (!input.ok()) return Fail(input.status());
   std::vector<std::string> jpegs;
@@ -307,7 +317,7 @@ int Bench() {
   auto channel = depth::client::MakeChannel(Connection());
   if (!channel.ok()) return Fail(channel.status());
   std::mutex m;
-  std::vector<double> latencies, batch_sizes;
+  std::vector<double> latencies, batch_sizes, queue_ms, decode_ms, infer_ms, encode_ms;
   std::string error;
   const auto start = std::chrono::steady_clock::now();
   std::vector<std::thread> threads;
@@ -316,6 +326,7 @@ int Bench() {
       DepthStream stream(*channel, Connection());
       depth::v1::SessionOptions o;
       o.set_model(absl::GetFlag(FLAGS_model));
+      o.set_format(format);
       if (auto info = stream.Open(o); !info.ok()) {
         std::lock_guard<std::mutex> l(m);
         error = std::string(info.status().message());
@@ -335,6 +346,10 @@ int Bench() {
         }
         latencies.push_back(ms);
         batch_sizes.push_back(d->timing().batch_size());
+        queue_ms.push_back(static_cast<double>(d->timing().queue_us()) / 1000);
+        decode_ms.push_back(static_cast<double>(d->timing().decode_us()) / 1000);
+        infer_ms.push_back(static_cast<double>(d->timing().infer_us()) / 1000);
+        encode_ms.push_back(static_cast<double>(d->timing().encode_us()) / 1000);
       }
       (void)stream.Close(true);
     });
@@ -348,6 +363,14 @@ int Bench() {
       "%d sessions x %d frames: %.2f frames/s total; latency p50 %.1f ms, p95 %.1f ms, p99 %.1f ms; mean batch %.2f\n",
       sessions, frames, static_cast<double>(latencies.size()) / elapsed, Percentile(latencies, 50),
       Percentile(latencies, 95), Percentile(latencies, 99), mean_batch);
+  // The server's own account (medians): what the round trip spends beyond decode + forward + encode
+  // is gRPC, the queue and the client.
+  const double work = Percentile(decode_ms, 50) + Percentile(infer_ms, 50) + Percentile(encode_ms, 50);
+  std::printf(
+      "server p50: queue %.1f ms, decode %.1f ms, forward %.1f ms (batch shared), encode %.1f ms; "
+      "round trip p50 / (decode + forward + encode) = %.2f\n",
+      Percentile(queue_ms, 50), Percentile(decode_ms, 50), Percentile(infer_ms, 50), Percentile(encode_ms, 50),
+      Percentile(latencies, 50) / work);
   return 0;
 }
 

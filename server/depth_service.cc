@@ -204,6 +204,23 @@ absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h
 // StreamDepth: open or resume, then frames; one response per frame, in order.
 namespace {
 
+// The answer a session keeps for replay, compact: the DepthFrame as sent, except that `data` holds
+// the model-resolution float32 depth it was encoded from and `format` is left unset (a sent answer
+// always has one). 123 KB instead of 1.9 MB for a 1242x375 float32 answer from a 320x96 model, in
+// memory and in snapshots; ExpandAnswer re-encodes it to the same bytes (the encoding is
+// deterministic). Answers kept whole (snapshots of earlier versions) pass through unchanged.
+std::string CompactAnswer(v1::DepthFrame& sent, const torch::Tensor& depth_at_model) {
+  std::string encoded = std::move(*sent.mutable_data());
+  const v1::DepthFormat format = sent.format();
+  const torch::Tensor d = depth_at_model.to(torch::kFloat32).contiguous();
+  sent.set_data(std::string(static_cast<const char*>(d.data_ptr()), static_cast<size_t>(d.numel()) * sizeof(float)));
+  sent.clear_format();
+  std::string compact = sent.SerializeAsString();
+  sent.set_data(std::move(encoded));
+  sent.set_format(format);
+  return compact;
+}
+
 class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>,
                             public DepthServiceImpl::Drainable {
  public:
@@ -295,8 +312,11 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     const bool was_depth = std::exchange(wrote_depth_, false);
     if (!was_depth && replay_) {  // the answer a broken stream lost, after the SessionInfo
       response_.Clear();
-      response_.mutable_depth()->ParseFromString(*replay_);
+      v1::DepthFrame* depth = response_.mutable_depth();
+      absl::Status expanded = depth->ParseFromString(*replay_) ? ExpandAnswer(*stream_->session(), depth)
+                                                               : absl::DataLossError("the kept answer does not parse");
       replay_.reset();
+      if (!expanded.ok()) return FailLocked(expanded);
       StartWriteLocked();
       return;
     }
@@ -422,6 +442,18 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     });
   }
 
+  // A kept answer back to the bytes that were sent (see CompactAnswer).
+  absl::Status ExpandAnswer(const Session& session, v1::DepthFrame* kept) const {
+    if (kept->format() != v1::DEPTH_FORMAT_UNSPECIFIED) return absl::OkStatus();  // kept whole
+    const int w = session.model()->width(), h = session.model()->height();
+    if (kept->data().size() != static_cast<size_t>(w) * static_cast<size_t>(h) * sizeof(float)) {
+      return absl::DataLossError("the kept answer does not hold this model's depth");
+    }
+    const cv::Mat depth = cv::Mat(h, w, CV_32FC1, const_cast<char*>(kept->data().data())).clone();
+    return service_->Encode(depth, kept->width(), kept->height(),
+                            static_cast<v1::DepthFormat>(session.settings().depth_format), kept);
+  }
+
   // Builds the answer into response_ and commits it; true when the caller should write it (false:
   // the stream failed or had already finished).
   bool Respond(const v1::Frame& frame, const Session& session, int width, int height, int64_t decode_us,
@@ -460,7 +492,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     out->mutable_timing()->set_batch_size(r->batch_size);
     out->mutable_timing()->set_encode_us(MicrosSince(encode_start));
     for (int64_t d : stream_->TakeDropped()) out->add_dropped_frame_indices(d);
-    const absl::Duration latency = stream_->Commit(out->SerializeAsString());
+    const absl::Duration latency = stream_->Commit(CompactAnswer(*out, r->depth));
     // Counted before the answer is written: a client that has its answer sees it in /metrics.
     service_->metrics_.ObserveFrame(absl::ToDoubleMilliseconds(latency), r->infer_us / 1000.0, r->queue_us / 1000.0,
                                     r->batch_size);

@@ -895,6 +895,54 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   EXPECT_TRUE(rs->Finish().ok());
 }
 
+// The answer a session keeps for a client whose stream breaks is compact (the model-resolution depth,
+// re-encoded on replay), and the replay is byte for byte the answer that was sent, in every format
+// and at an output size other than the model's.
+TEST_F(ServerTest, AReplayedAnswerIsTheSentOneByteForByteAndIsKeptCompact) {
+  StartServer(v1::ServerConfig());
+  for (const v1::DepthFormat format : {v1::DEPTH_FLOAT32, v1::DEPTH_FLOAT16, v1::DEPTH_KITTI_PNG}) {
+    SCOPED_TRACE(v1::DepthFormat_Name(format));
+    v1::StreamRequest open = Open();
+    open.mutable_open()->mutable_options()->set_format(format);
+    open.mutable_open()->mutable_options()->set_output_width(1242);
+    open.mutable_open()->mutable_options()->set_output_height(375);
+    grpc::ClientContext ctx;
+    v1::SessionInfo info;
+    auto s = OpenStream(&ctx, &info, open);
+    v1::StreamResponse sent;
+    for (int i = 0; i < 3; ++i) {
+      ASSERT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i)])));
+      ASSERT_TRUE(s->Read(&sent));
+    }
+    s->WritesDone();
+    s->Finish();
+    ASSERT_EQ(sent.depth().frame_index(), 2);
+    // Kept compact: the snapshot (which carries the kept answer) is far smaller than a float32 answer.
+    grpc::ClientContext ec;
+    v1::ExportSessionRequest ereq;
+    ereq.set_session_id(info.session_id());
+    v1::SessionSnapshot snap;
+    ASSERT_TRUE(stub_->ExportSession(&ec, ereq, &snap).ok());
+    EXPECT_LT(snap.blob().size(), size_t{1242} * 375 * 4 / 4) << "the kept answer is not the full-size map";
+    grpc::ClientContext rc;
+    rc.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
+    v1::StreamRequest resume;
+    resume.mutable_resume()->set_session_id(info.session_id());
+    resume.mutable_resume()->set_resume_token(info.resume_token());
+    resume.mutable_resume()->set_awaiting_frame_index(2);
+    v1::SessionInfo resumed;
+    auto rs = OpenStream(&rc, &resumed, resume);
+    v1::StreamResponse replay;
+    ASSERT_TRUE(rs->Read(&replay));
+    EXPECT_EQ(replay.depth().format(), format);
+    EXPECT_EQ(replay.depth().width(), 1242);
+    EXPECT_EQ(replay.depth().height(), 375);
+    EXPECT_EQ(replay.SerializeAsString(), sent.SerializeAsString()) << "the same bytes as the lost answer";
+    rs->WritesDone();
+    EXPECT_TRUE(rs->Finish().ok());
+  }
+}
+
 // Two replicas sharing a session store (a directory here; Redis behind nginx in
 // tests/deploy/failover_test.sh). The second replica never held the session: a resume there loads it
 // from the store, continues with the same depth as an uninterrupted stream and says where the state
