@@ -66,8 +66,9 @@ class Session {
   Progress progress() const ABSL_LOCKS_EXCLUDED(progress_mutex_);
   // The first frame fixes the session's image size; later frames must have it (INVALID_ARGUMENT).
   absl::Status PinImageSize(int64_t frame_index, int width, int height) ABSL_LOCKS_EXCLUDED(progress_mutex_);
-  // Frame `frame_index` was answered: counters advance and `answer` (the bytes sent; may be empty)
-  // is kept for a client whose stream breaks before it arrives.
+  // Frame `frame_index` was answered: counters advance and `answer` (opaque bytes, may be empty; the
+  // server keeps a compact form it can re-encode, see CompactAnswer in server/depth_service.cc) is
+  // kept for a client whose stream breaks before it arrives.
   void CommitAnswer(int64_t frame_index, std::string answer) ABSL_LOCKS_EXCLUDED(progress_mutex_);
   // The kept answer if it is the one for `frame_index`.
   std::optional<std::string> AnswerFor(int64_t frame_index) const ABSL_LOCKS_EXCLUDED(progress_mutex_);

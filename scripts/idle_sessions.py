@@ -1,0 +1,169 @@
+#!/usr/bin/python3
+"""Memory per session of a real depth_server (issue 22, item 4), on loopback.
+
+Starts build/server/depth_server with the shipped models on a free port (a temporary config: room
+for the sessions, no creation rate limit, sessions kept for an hour), then:
+  1. opens N sessions that each stream one 1242x375 frame (drive 0005's first image, JPEG) and read
+     its float32 answer, then end their stream: idle sessions, resumable, each keeping the answer
+     for replay; the server's RSS is sampled every --every sessions;
+  2. creates M sessions that never stream (CreateSession);
+  3. checks every session is still held (GetSession) and that a sample of the idle ones, resumed
+     awaiting their frame, get the same answer replayed byte for byte.
+Prints RSS per idle and per never-streamed session (the slope of RSS over the count) and writes
+OUT/idle_rss.csv. Bounded: every call has a deadline.
+
+    PYTHONPATH=build/python /usr/bin/python3 scripts/idle_sessions.py [--sessions 10000] [--out out/bench]
+"""
+import argparse
+import os
+import random
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import zlib
+
+import cv2
+import grpc
+
+from depth.v1 import depth_service_pb2 as pb
+from depth.v1 import depth_service_pb2_grpc as rpc
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MODEL = "selfsup-recurrent"
+FRAME = os.path.join(ROOT, "..", "shared", "data", "kitti_raw", "2011_09_26", "2011_09_26_drive_0005_sync",
+                     "image_02", "data", "0000000000.jpg")
+
+
+def free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def rss_mb(pid):
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
+def slope(points):
+    """Least-squares slope of (x, y) points."""
+    n = len(points)
+    mx = sum(x for x, _ in points) / n
+    my = sum(y for _, y in points) / n
+    sxx = sum((x - mx) ** 2 for x, _ in points)
+    return sum((x - mx) * (y - my) for x, y in points) / sxx if sxx else 0.0
+
+
+def one_frame_session(stub, jpeg):
+    """Opens a session, streams one frame, reads the answer, ends the stream. Returns (info, answer)."""
+    requests = [pb.StreamRequest(open=pb.OpenSession(options=pb.SessionOptions(model=MODEL))),
+                pb.StreamRequest(frame=pb.Frame(frame_index=0, image=pb.Image(jpeg=jpeg)))]
+    responses = list(stub.StreamDepth(iter(requests), timeout=60))
+    if len(responses) != 2 or not responses[0].HasField("session") or not responses[1].HasField("depth"):
+        raise RuntimeError(f"unexpected stream: {[r.WhichOneof('kind') for r in responses]}")
+    return responses[0].session, responses[1]
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--build", default=os.path.join(ROOT, "build"))
+    p.add_argument("--sessions", type=int, default=10000)
+    p.add_argument("--never_streamed", type=int, default=2000)
+    p.add_argument("--every", type=int, default=500)
+    p.add_argument("--replays", type=int, default=20)
+    p.add_argument("--out", default=os.path.join(ROOT, "out", "bench"))
+    a = p.parse_args()
+    os.makedirs(a.out, exist_ok=True)
+    if not os.path.exists(FRAME):
+        sys.exit(f"idle_sessions: no frame at {FRAME}")
+    jpeg = open(FRAME, "rb").read()
+    total = a.sessions + a.never_streamed
+    with tempfile.TemporaryDirectory(prefix="idle_sessions.") as tmp:
+        config = os.path.join(tmp, "server.textproto")
+        with open(config, "w") as f:
+            f.write(f'model_dir: "{os.path.join(ROOT, "deploy", "models")}"\n'
+                    f'default_model: "{MODEL}"\nthreads: 2\nmax_batch: 8\n'
+                    f"max_sessions: {total + 16}\nmax_sessions_per_identity: {total + 16}\n"
+                    "session_creations_per_second: 0\nidle_timeout_s: 3600\nresume_ttl_s: 3600\n")
+        port = free_port()
+        log = open(os.path.join(a.out, "idle_sessions_server.log"), "w")
+        server = subprocess.Popen([os.path.join(a.build, "server", "depth_server"), f"--config={config}",
+                                   f"--listen=127.0.0.1:{port}", "--metrics_listen=off"],
+                                  stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    with socket.create_connection(("127.0.0.1", port), timeout=1):
+                        break
+                except OSError:
+                    if time.monotonic() > deadline or server.poll() is not None:
+                        sys.exit("idle_sessions: the server did not start (see idle_sessions_server.log)")
+                    time.sleep(0.2)
+            channel = grpc.insecure_channel(f"127.0.0.1:{port}", [("grpc.max_receive_message_length", 64 << 20)])
+            stub = rpc.DepthServiceStub(channel)
+            # Warm up (first forward passes, allocator pools) on sessions that are closed again.
+            for _ in range(20):
+                info, _ = one_frame_session(stub, jpeg)
+                stub.CloseSession(pb.CloseSessionRequest(session_id=info.session_id), timeout=10)
+            base = rss_mb(server.pid)
+            rows = [("idle", 0, base)]
+            kept = []  # (info, crc of the answer)
+            t0 = time.monotonic()
+            for i in range(1, a.sessions + 1):
+                info, answer = one_frame_session(stub, jpeg)
+                if random.random() < 4 * a.replays / a.sessions:
+                    kept.append((info, zlib.crc32(answer.SerializeToString())))
+                if i % a.every == 0 or i == a.sessions:
+                    rows.append(("idle", i, rss_mb(server.pid)))
+                    print(f"idle_sessions: {i} idle sessions, RSS {rows[-1][2]:.0f} MB "
+                          f"({time.monotonic() - t0:.0f} s)", flush=True)
+            idle_rss = rss_mb(server.pid)
+            for i in range(1, a.never_streamed + 1):
+                stub.CreateSession(pb.CreateSessionRequest(options=pb.SessionOptions(model=MODEL)), timeout=10)
+                if i % a.every == 0 or i == a.never_streamed:
+                    rows.append(("never_streamed", i, rss_mb(server.pid)))
+            # Every session is still held; a sample of the idle ones replays its answer exactly.
+            listed = 0
+            for info, _ in kept:
+                stub.GetSession(pb.GetSessionRequest(session_id=info.session_id), timeout=10)
+                listed += 1
+            replayed = 0
+            for info, crc in random.sample(kept, min(a.replays, len(kept))):
+                resume = pb.StreamRequest(resume=pb.ResumeSession(session_id=info.session_id,
+                                                                  resume_token=info.resume_token,
+                                                                  awaiting_frame_index=0))
+                responses = list(stub.StreamDepth(iter([resume]), timeout=60))
+                if len(responses) == 2 and zlib.crc32(responses[1].SerializeToString()) == crc:
+                    replayed += 1
+            held = server.poll() is None
+        finally:
+            server.terminate()
+            try:
+                server.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                server.kill()
+    with open(os.path.join(a.out, "idle_rss.csv"), "w") as f:
+        f.write("kind,sessions,rss_mb\n")
+        for kind, n, mb in rows:
+            f.write(f"{kind},{n},{mb:.1f}\n")
+    idle = [(n, mb) for kind, n, mb in rows if kind == "idle"]
+    never = [(n, mb - idle_rss) for kind, n, mb in rows if kind == "never_streamed"] + [(0, 0.0)]
+    print(f"idle_sessions: {a.sessions} idle sessions (one 1242x375 float32 answer each): RSS {base:.0f} -> "
+          f"{idle_rss:.0f} MB, {1024 * slope(idle):.0f} KB per idle session (slope); {a.never_streamed} "
+          f"never-streamed sessions: {1024 * slope(never):.1f} KB each; server alive: {held}; "
+          f"{listed}/{len(kept)} sampled sessions held, {replayed}/{min(a.replays, len(kept))} replays "
+          "byte-identical")
+    if not held or listed != len(kept) or replayed != min(a.replays, len(kept)):
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
