@@ -28,7 +28,7 @@ demo: build
 	VIDEO="$(VIDEO)" KITTI="$(KITTI)" bash scripts/demo.sh
 
 # libFuzzer targets over the wire decoding (clang, ASan + UBSan), FUZZ_SECONDS per target (default
-# 60); not part of `make test`.
+# 60); `make test` runs the same for 10 s per target (ctest fuzz_smoke).
 fuzz: deps
 	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
 

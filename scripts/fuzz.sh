@@ -2,7 +2,8 @@
 # make fuzz: builds the libFuzzer targets of tests/fuzz with clang-14 (ASan + UBSan, coverage-guided)
 # in build-fuzz/ and runs each for FUZZ_SECONDS (default 60) from the seeds in
 # tests/fuzz/corpus/<target>. New inputs go to build-fuzz/corpus/<target> (the seeds stay as they
-# are), crashes to build-fuzz/artifacts/. Not part of `make test`: it needs minutes per target.
+# are), crashes to build-fuzz/artifacts/. `make test` runs it for 10 s per target (ctest fuzz_smoke,
+# FUZZ_BUILD=build/fuzz); `make fuzz` for a minute per target by default.
 #   scripts/fuzz.sh [target ...]     default: all three
 set -euo pipefail
 cd "$(dirname "$0")/.."

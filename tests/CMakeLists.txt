@@ -79,3 +79,10 @@ target_compile_definitions(reproducibility_test PRIVATE DEPTH_SOURCE_DIR="${PROJ
 depth_add_test(precision_test serving/precision_test.cc)
 target_link_libraries(precision_test PRIVATE depth::serving)
 target_compile_definitions(precision_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+
+# A short fuzzing pass (issue 17): scripts/fuzz.sh builds the libFuzzer targets of tests/fuzz with
+# clang-14 (ASan + UBSan) in <build>/fuzz and runs each for 10 s from the seed corpora; a crash, leak
+# or sanitizer report fails the test. About a minute from nothing. Longer runs: make fuzz.
+add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/fuzz" FUZZ_SECONDS=10
+         bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh")
+set_tests_properties(fuzz_smoke PROPERTIES TIMEOUT 900)
