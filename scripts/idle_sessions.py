@@ -17,8 +17,6 @@ OUT/idle_rss.csv. Bounded: every call has a deadline.
 import argparse
 import os
 import random
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,27 +27,12 @@ import grpc
 
 from depth.v1 import depth_service_pb2 as pb
 from depth.v1 import depth_service_pb2_grpc as rpc
+from local_server import LocalServer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODEL = "selfsup-recurrent"
 FRAME = os.path.join(ROOT, "..", "shared", "data", "kitti_raw", "2011_09_26", "2011_09_26_drive_0005_sync",
                      "image_02", "data", "0000000000.jpg")
-
-
-def free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-def rss_mb(pid):
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return 0.0
 
 
 def slope(points):
@@ -92,28 +75,20 @@ def main():
                     f'default_model: "{MODEL}"\nthreads: 2\nmax_batch: 8\n'
                     f"max_sessions: {total + 16}\nmax_sessions_per_identity: {total + 16}\n"
                     "session_creations_per_second: 0\nidle_timeout_s: 3600\nresume_ttl_s: 3600\n")
-        port = free_port()
-        log = open(os.path.join(a.out, "idle_sessions_server.log"), "w")
-        server = subprocess.Popen([os.path.join(a.build, "server", "depth_server"), f"--config={config}",
-                                   f"--listen=127.0.0.1:{port}", "--metrics_listen=off"],
-                                  stdout=log, stderr=subprocess.STDOUT)
         try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    with socket.create_connection(("127.0.0.1", port), timeout=1):
-                        break
-                except OSError:
-                    if time.monotonic() > deadline or server.poll() is not None:
-                        sys.exit("idle_sessions: the server did not start (see idle_sessions_server.log)")
-                    time.sleep(0.2)
+            server = LocalServer(a.build, [f"--config={config}", "--metrics_listen=off"],
+                                 os.path.join(a.out, "idle_sessions_server.log"))
+        except RuntimeError as e:
+            sys.exit(f"idle_sessions: {e}")
+        try:
+            port = server.port
             channel = grpc.insecure_channel(f"127.0.0.1:{port}", [("grpc.max_receive_message_length", 64 << 20)])
             stub = rpc.DepthServiceStub(channel)
             # Warm up (first forward passes, allocator pools) on sessions that are closed again.
             for _ in range(20):
                 info, _ = one_frame_session(stub, jpeg)
                 stub.CloseSession(pb.CloseSessionRequest(session_id=info.session_id), timeout=10)
-            base = rss_mb(server.pid)
+            base = server.rss_mb()
             rows = [("idle", 0, base)]
             kept = []  # (info, crc of the answer)
             t0 = time.monotonic()
@@ -122,14 +97,14 @@ def main():
                 if random.random() < 4 * a.replays / a.sessions:
                     kept.append((info, zlib.crc32(answer.SerializeToString())))
                 if i % a.every == 0 or i == a.sessions:
-                    rows.append(("idle", i, rss_mb(server.pid)))
+                    rows.append(("idle", i, server.rss_mb()))
                     print(f"idle_sessions: {i} idle sessions, RSS {rows[-1][2]:.0f} MB "
                           f"({time.monotonic() - t0:.0f} s)", flush=True)
-            idle_rss = rss_mb(server.pid)
+            idle_rss = server.rss_mb()
             for i in range(1, a.never_streamed + 1):
                 stub.CreateSession(pb.CreateSessionRequest(options=pb.SessionOptions(model=MODEL)), timeout=10)
                 if i % a.every == 0 or i == a.never_streamed:
-                    rows.append(("never_streamed", i, rss_mb(server.pid)))
+                    rows.append(("never_streamed", i, server.rss_mb()))
             # Every session is still held; a sample of the idle ones replays its answer exactly.
             listed = 0
             for info, _ in kept:
@@ -143,13 +118,9 @@ def main():
                 responses = list(stub.StreamDepth(iter([resume]), timeout=60))
                 if len(responses) == 2 and zlib.crc32(responses[1].SerializeToString()) == crc:
                     replayed += 1
-            held = server.poll() is None
+            held = server.alive()
         finally:
-            server.terminate()
-            try:
-                server.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                server.kill()
+            server.stop()
     with open(os.path.join(a.out, "idle_rss.csv"), "w") as f:
         f.write("kind,sessions,rss_mb\n")
         for kind, n, mb in rows:

@@ -16,9 +16,7 @@ round trip p50/p99, throughput, RSS after warm-up and at the end. Bounded: every
 """
 import argparse
 import os
-import socket
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -30,17 +28,10 @@ import numpy as np
 
 from depth.v1 import depth_service_pb2 as pb
 from depth.v1 import depth_service_pb2_grpc as rpc
+from local_server import LocalServer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODEL = "selfsup-recurrent"  # a camera-only model: the clip has no sparse depth
-
-
-def free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def bomb_png(width=20000, height=20000):
@@ -50,14 +41,6 @@ def bomb_png(width=20000, height=20000):
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     rows = zlib.compress(b"\x00" * (1 + 3 * width), 9)  # one filter byte and one row of zeros
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", rows) + chunk(b"IEND", b"")
-
-
-def rss_mb(pid):
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return 0.0
 
 
 class Stats:
@@ -241,31 +224,22 @@ def main():
             continue
         frames.append(cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
 
-    port = free_port()
     total = a.streams + a.never_reading + a.idle + a.bombs
-    log = open(os.path.join(a.out, "server.log"), "w")
-    server = subprocess.Popen([os.path.join(a.build, "server", "depth_server"),
-                               f"--model_dir={os.path.join(ROOT, 'deploy', 'models')}",
-                               f"--listen=127.0.0.1:{port}", "--threads=2", "--max_batch=8"],
-                              stdout=log, stderr=subprocess.STDOUT)
+    try:
+        server = LocalServer(a.build, [f"--model_dir={os.path.join(ROOT, 'deploy', 'models')}", "--threads=2",
+                                       "--max_batch=8"], os.path.join(a.out, "server.log"))
+    except RuntimeError as e:
+        sys.exit(f"soak: {e}")
+    port = server.port
     try:
         channel_args = [("grpc.max_receive_message_length", 64 << 20)]
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                with socket.create_connection(("127.0.0.1", port), timeout=1):
-                    break
-            except OSError:
-                if time.monotonic() > deadline or server.poll() is not None:
-                    sys.exit("soak: the server did not start (see server.log)")
-                time.sleep(0.2)
         samples, marks = [], []
         t_start = time.monotonic()
         sampling = threading.Event()
 
         def sample():
             while not sampling.is_set():
-                samples.append((time.monotonic() - t_start, rss_mb(server.pid)))
+                samples.append((time.monotonic() - t_start, server.rss_mb()))
                 sampling.wait(timeout=0.5)
 
         sampler = threading.Thread(target=sample, daemon=True)
@@ -304,12 +278,7 @@ def main():
         sampling.set()
         sampler.join()
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-        log.close()
+        server.stop()
 
     with open(os.path.join(a.out, "rss.csv"), "w") as f:
         f.write("seconds,rss_mb\n")
