@@ -13,24 +13,59 @@ ConvBlockImpl::ConvBlockImpl(int64_t in_channels, int64_t out_channels, bool elu
   conv_ = register_module("conv", torch::nn::Conv2d(torch::nn::Conv2dOptions(in_channels, out_channels, 3)));
 }
 
+namespace {
+
+// Fills the one-pixel border of `padded` ([B, C, H + 2, W + 2]) by mirroring its interior, as
+// reflection padding does: the two border rows first, then (from the padded rows, so that the
+// corners reflect too) the two border columns.
+void ReflectBorder(torch::Tensor& padded) {
+  const int64_t h = padded.size(2) - 2, w = padded.size(3) - 2;
+  padded.narrow(2, 0, 1).narrow(3, 1, w).copy_(padded.narrow(2, 2, 1).narrow(3, 1, w));
+  padded.narrow(2, h + 1, 1).narrow(3, 1, w).copy_(padded.narrow(2, h - 1, 1).narrow(3, 1, w));
+  padded.narrow(3, 0, 1).copy_(padded.narrow(3, 2, 1));
+  padded.narrow(3, w + 1, 1).copy_(padded.narrow(3, w - 1, 1));
+}
+
+torch::Tensor EmptyPadded(const torch::Tensor& like, int64_t channels, int64_t h, int64_t w) {
+  return torch::empty({like.size(0), channels, h + 2, w + 2},
+                      like.options().memory_format(like.suggest_memory_format()));
+}
+
+}  // namespace
+
 torch::Tensor ReflectionPad1(const torch::Tensor& x) {
   if (x.scalar_type() == torch::kFloat32) return torch::reflection_pad2d(x, {1, 1, 1, 1});
-  // LibTorch 1.13 has no bf16 reflection padding on the CPU: one copy into the interior, then the
-  // two border rows and (from the padded rows, so the corners reflect too) the two border columns.
+  // LibTorch 1.13 has no bf16 reflection padding on the CPU: one copy into the interior, then the border.
   const int64_t h = x.size(2), w = x.size(3);
   TORCH_CHECK(h >= 2 && w >= 2, "reflection padding needs at least 2x2, got ", x.sizes());
-  torch::Tensor out =
-      torch::empty({x.size(0), x.size(1), h + 2, w + 2}, x.options().memory_format(x.suggest_memory_format()));
+  torch::Tensor out = EmptyPadded(x, x.size(1), h, w);
   out.narrow(2, 1, h).narrow(3, 1, w).copy_(x);
-  out.narrow(2, 0, 1).narrow(3, 1, w).copy_(x.narrow(2, 1, 1));
-  out.narrow(2, h + 1, 1).narrow(3, 1, w).copy_(x.narrow(2, h - 2, 1));
-  out.narrow(3, 0, 1).copy_(out.narrow(3, 2, 1));
-  out.narrow(3, w + 1, 1).copy_(out.narrow(3, w - 1, 1));
+  ReflectBorder(out);
   return out;
 }
 
-torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) {
-  torch::Tensor y = conv_(ReflectionPad1(x));
+torch::Tensor UpsampleConcatPad(const torch::Tensor& x, const torch::Tensor& skip) {
+  const int64_t b = x.size(0), c = x.size(1), h = x.size(2), w = x.size(3);
+  const int64_t skip_channels = skip.defined() ? skip.size(1) : 0;
+  TORCH_CHECK(!skip.defined() || (skip.size(0) == b && skip.size(2) == 2 * h && skip.size(3) == 2 * w), "skip feature ",
+              skip.sizes(), " does not fit twice ", x.sizes());
+  torch::Tensor out = EmptyPadded(x, c + skip_channels, 2 * h, 2 * w);
+  torch::Tensor interior = out.narrow(2, 1, 2 * h).narrow(3, 1, 2 * w);
+  // The upsampled channels seen as [B, C, h, 2, w, 2]: each input pixel broadcast to its 2x2 block.
+  torch::Tensor up = interior.narrow(1, 0, c);
+  const std::vector<int64_t> blocks = {b, c, h, 2, w, 2};
+  const auto st = up.strides();
+  up.as_strided(blocks, {st[0], st[1], 2 * st[2], st[2], 2 * st[3], st[3]})
+      .copy_(x.unsqueeze(3).unsqueeze(5).expand(blocks));
+  if (skip.defined()) interior.narrow(1, c, skip_channels).copy_(skip);
+  ReflectBorder(out);
+  return out;
+}
+
+torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) { return ForwardPadded(ReflectionPad1(x)); }
+
+torch::Tensor ConvBlockImpl::ForwardPadded(const torch::Tensor& padded) {
+  torch::Tensor y = conv_(padded);
   return elu_ ? torch::elu(y) : y;
 }
 
@@ -74,9 +109,15 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
   torch::Tensor x = features[4];
   for (int i = 4; i >= 0; --i) {
     x = upconv0_[i]->forward(x);
-    x = torch::upsample_nearest2d(x, {x.size(2) * 2, x.size(3) * 2});
-    if (i > 0) x = torch::cat({x, features[i - 1]}, 1);
-    x = upconv1_[i]->forward(x);
+    const torch::Tensor skip = i > 0 ? features[i - 1] : torch::Tensor();
+    if (is_training()) {
+      x = torch::upsample_nearest2d(x, {x.size(2) * 2, x.size(3) * 2});
+      if (skip.defined()) x = torch::cat({x, skip}, 1);
+      x = upconv1_[i]->forward(x);
+    } else {
+      // Inference: the same values, written in one pass instead of three (upsample, cat, pad).
+      x = upconv1_[i]->ForwardPadded(UpsampleConcatPad(x, skip));
+    }
     // Only training's multi-scale losses read the coarser heads.
     if (i == 0 || (i < kNumScales && is_training())) {
       // The heads' logits and sigmoid in float32 whatever the convolutions ran in.

@@ -13,12 +13,16 @@ namespace depth {
 
 // Pads [B, C, H, W] by one pixel on each side, mirroring (as PyTorch's reflection padding), in any dtype.
 torch::Tensor ReflectionPad1(const torch::Tensor& x);
+// ReflectionPad1(cat(upsample_nearest2d(x, 2x), skip)) in one pass; skip may be undefined.
+torch::Tensor UpsampleConcatPad(const torch::Tensor& x, const torch::Tensor& skip);
 
 // Reflection-padded 3x3 convolution followed (optionally) by ELU.
 class ConvBlockImpl : public torch::nn::Module {
  public:
   ConvBlockImpl(int64_t in_channels, int64_t out_channels, bool elu = true);
   torch::Tensor forward(const torch::Tensor& x);
+  // The same on an input padded already.
+  torch::Tensor ForwardPadded(const torch::Tensor& padded);
   int64_t Macs(int64_t h, int64_t w) const { return conv_->weight.numel() * h * w; }
   const torch::Tensor& weight() const { return conv_->weight; }
 

@@ -129,6 +129,40 @@ TEST(DepthDecoder, ReflectionPaddingIsTheSameInEveryDtypeAndLayout) {
   }
 }
 
+TEST(DepthDecoder, UpsampleConcatPadIsTheThreeStepsInOne) {
+  const torch::Tensor x = torch::rand({2, 3, 4, 6});
+  const torch::Tensor skip = torch::rand({2, 5, 8, 12});
+  for (const auto dtype : {torch::kFloat32, torch::kBFloat16}) {
+    for (const auto format : {torch::MemoryFormat::Contiguous, torch::MemoryFormat::ChannelsLast}) {
+      const torch::Tensor a = x.to(dtype).contiguous(format), s = skip.to(dtype).contiguous(format);
+      const torch::Tensor up = torch::upsample_nearest2d(a.to(torch::kFloat32), {8, 12});
+      const torch::Tensor with_skip = torch::reflection_pad2d(torch::cat({up, s.to(torch::kFloat32)}, 1), {1, 1, 1, 1});
+      EXPECT_TRUE(torch::equal(UpsampleConcatPad(a, s).to(torch::kFloat32), with_skip));
+      EXPECT_TRUE(
+          torch::equal(UpsampleConcatPad(a, {}).to(torch::kFloat32), torch::reflection_pad2d(up, {1, 1, 1, 1})));
+      EXPECT_TRUE(UpsampleConcatPad(a, s).is_contiguous(format)) << "keeps the input's layout";
+    }
+  }
+}
+
+// Inference takes the one-pass path; training the three-step one. Their full-resolution
+// disparities agree exactly (only copies differ).
+TEST(DepthDecoder, InferenceAndTrainingPathsGiveTheSameDisparity) {
+  torch::manual_seed(3);
+  DepthDecoder decoder(std::array<int64_t, 5>{64, 64, 128, 256, 512});
+  std::vector<torch::Tensor> features;
+  for (int i = 0; i < 5; ++i) {
+    const int64_t c = i == 0 ? 64 : (i == 1 ? 64 : (i == 2 ? 128 : (i == 3 ? 256 : 512)));
+    features.push_back(torch::rand({1, c, 64 >> (i + 1), 128 >> (i + 1)}));
+  }
+  torch::NoGradGuard no_grad;
+  decoder->train();
+  const torch::Tensor trained = decoder->forward(features)[0];
+  decoder->eval();
+  const torch::Tensor served = decoder->forward(features)[0];
+  EXPECT_TRUE(torch::equal(trained, served));
+}
+
 TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
   DepthNet net(SmallConfig(v1::COMPLETION, v1::RECURRENT));
   net->eval();
