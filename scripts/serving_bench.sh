@@ -13,21 +13,28 @@ BATCHES=${BATCHES:-"8 1"}
 PRECISION=${PRECISION:-auto}
 CLIP=${CLIP:-../shared/data/video/solidWhiteRight.mp4}
 [ -f "$CLIP" ] || { echo "serving_bench: no clip at $CLIP (CLIP=...)"; exit 2; }
-tmp=$(mktemp -d /tmp/serving_bench.XXXXXX)
+bench_dir=$(mktemp -d /tmp/serving_bench.XXXXXX)
 server=""
+# Removes only what this script put in the directory mktemp made (its config, each server's log and
+# state folder), then the directory itself if it is empty.
 cleanup() {
   [ -z "$server" ] || { kill -TERM "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true; }
-  case "$tmp" in /tmp/serving_bench.??????) rm -rf "$tmp" ;; esac
+  rm -f "$bench_dir/server.textproto"
+  for b in $BATCHES; do
+    rm -f "$bench_dir/server_$b.log"
+    rm -rf "$bench_dir/state_$b"
+  done
+  rmdir "$bench_dir" 2>/dev/null || true
 }
 trap cleanup EXIT
 echo "serving_bench: $(date -u +%FT%TZ), $(nproc) cores, clip $CLIP, $FRAMES frames per session"
 # The deployed configuration, with room for 64 sessions of one (loopback) identity.
-sed -e 's/^max_sessions: .*/max_sessions: 128/' deploy/server.textproto > "$tmp/server.textproto"
-echo "max_sessions_per_identity: 128" >> "$tmp/server.textproto"
+sed -e 's/^max_sessions: .*/max_sessions: 128/' deploy/server.textproto > "$bench_dir/server.textproto"
+echo "max_sessions_per_identity: 128" >> "$bench_dir/server.textproto"
 for batch in $BATCHES; do
-  log="$tmp/server_$batch.log"
-  "$BUILD/server/depth_server" --config="$tmp/server.textproto" --model_dir=deploy/models --listen=127.0.0.1:0 \
-    --state_dir="$tmp/state_$batch" --metrics_listen=off --max_batch="$batch" --precision="$PRECISION" > "$log" 2>&1 &
+  log="$bench_dir/server_$batch.log"
+  "$BUILD/server/depth_server" --config="$bench_dir/server.textproto" --model_dir=deploy/models --listen=127.0.0.1:0 \
+    --state_dir="$bench_dir/state_$batch" --metrics_listen=off --max_batch="$batch" --precision="$PRECISION" > "$log" 2>&1 &
   server=$!
   port=""
   for _ in $(seq 300); do
