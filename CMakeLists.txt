@@ -4,7 +4,10 @@ project(recurrent_depth VERSION 0.1.0 LANGUAGES CXX)
 # ---------------------------------------------------------------------------------------------
 # Build options
 option(DEPTH_BUILD_TESTS "Build the GoogleTest suite" ON)
-option(DEPTH_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
+# DEPTH_SANITIZE: "address" (AddressSanitizer + UBSan) or "thread" (ThreadSanitizer) over our own
+# code, for clang builds (scripts/sanitize.sh); ON means "address". LibTorch, gRPC and OpenCV are
+# not instrumented.
+set(DEPTH_SANITIZE "" CACHE STRING "Sanitizer for our code: address (ASan + UBSan), thread (TSan) or empty")
 option(DEPTH_FUZZ "Build the libFuzzer targets of tests/fuzz (clang; scripts/fuzz.sh)" OFF)
 
 if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
@@ -44,9 +47,25 @@ add_library(depth_options INTERFACE)
 add_library(depth::options ALIAS depth_options)
 target_compile_features(depth_options INTERFACE cxx_std_17)
 target_compile_options(depth_options INTERFACE -Wall -Wextra -Wno-unused-parameter)
-if(DEPTH_SANITIZE)
-  target_compile_options(depth_options INTERFACE -fsanitize=address,undefined -fno-omit-frame-pointer)
-  target_link_options(depth_options INTERFACE -fsanitize=address,undefined)
+if(DEPTH_SANITIZE STREQUAL "address" OR DEPTH_SANITIZE STREQUAL "ON")
+  # Any undefined behaviour stops the test that hit it (no recovery), so a report cannot scroll by.
+  set(DEPTH_SANITIZER_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=undefined)
+elseif(DEPTH_SANITIZE STREQUAL "thread")
+  set(DEPTH_SANITIZER_FLAGS -fsanitize=thread)
+elseif(DEPTH_SANITIZE AND NOT DEPTH_SANITIZE STREQUAL "OFF")
+  message(FATAL_ERROR "DEPTH_SANITIZE is address, thread or empty, not '${DEPTH_SANITIZE}'")
+endif()
+# Clang's static thread-safety analysis of the lock annotations (ABSL_GUARDED_BY and friends) over
+# the serving code; `depth_thread_safety_analysis(target)` in a TSan build, where clang compiles it
+# anyway (the GCC build has no such analysis).
+function(depth_thread_safety_analysis target)
+  if(DEPTH_SANITIZE STREQUAL "thread")
+    target_compile_options(${target} PRIVATE -Wthread-safety -Werror=thread-safety)
+  endif()
+endfunction()
+if(DEPTH_SANITIZER_FLAGS)
+  target_compile_options(depth_options INTERFACE ${DEPTH_SANITIZER_FLAGS} -fno-omit-frame-pointer)
+  target_link_options(depth_options INTERFACE ${DEPTH_SANITIZER_FLAGS})
 endif()
 
 # tcmalloc for every binary and test: with glibc malloc LibTorch is erratic and several times
@@ -55,9 +74,9 @@ endif()
 set(DEPTH_TCMALLOC "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4" CACHE FILEPATH "tcmalloc")
 add_library(depth_tcmalloc INTERFACE)
 add_library(depth::tcmalloc ALIAS depth_tcmalloc)
-if(EXISTS "${DEPTH_TCMALLOC}" AND NOT DEPTH_SANITIZE)
+if(EXISTS "${DEPTH_TCMALLOC}" AND NOT DEPTH_SANITIZER_FLAGS)
   target_link_libraries(depth_tcmalloc INTERFACE "-Wl,--no-as-needed" "${DEPTH_TCMALLOC}" "-Wl,--as-needed")
-else()
+elseif(NOT DEPTH_SANITIZER_FLAGS)  # a sanitizer brings its own allocator
   message(WARNING "tcmalloc not linked (${DEPTH_TCMALLOC}); LibTorch will be slower")
 endif()
 

@@ -4,7 +4,7 @@ BUILD_DIR ?= build
 BUILD_TYPE ?= Release
 JOBS ?= $(shell nproc)
 
-.PHONY: all deps configure build test demo fuzz soak image smoke clean
+.PHONY: all deps configure build test demo fuzz sanitize soak image smoke clean
 
 all: build
 
@@ -27,10 +27,16 @@ test: build
 demo: build
 	VIDEO="$(VIDEO)" KITTI="$(KITTI)" bash scripts/demo.sh
 
-# libFuzzer targets over the wire decoding (clang, ASan + UBSan), FUZZ_SECONDS per target (default
-# 60); `make test` runs the same for 10 s per target (ctest fuzz_smoke).
+# libFuzzer targets over the wire decoding, model files and session snapshots (clang, ASan + UBSan),
+# FUZZ_SECONDS per target (default 60); `make test` runs the same for 10 s per target (ctest fuzz_smoke).
 fuzz: deps
 	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
+
+# Our code's tests under AddressSanitizer + UBSan (build-asan/) and ThreadSanitizer (build-tsan/),
+# clang-14 (scripts/sanitize.sh); `make test` runs the same as ctest asan_suite and tsan_serving.
+sanitize: deps
+	bash scripts/sanitize.sh address
+	bash scripts/sanitize.sh thread
 
 # Load and soak (scripts/soak.py): 64 streams x 300 frames beside never-reading, idle and
 # decompression-bomb clients; RSS curve and summary in out/soak. Minutes: not part of `make test`.

@@ -5,6 +5,7 @@ add_library(depth_data_lib STATIC
   util/files.cc
   util/random.cc
   data/frame.cc
+  data/intrinsics.cc
   data/depth_io.cc
   data/kitti_raw.cc
   data/sparse_pattern.cc
@@ -72,4 +73,5 @@ add_library(depth_serving STATIC
   util/hmac.cc
 )
 add_library(depth::serving ALIAS depth_serving)
+depth_thread_safety_analysis(depth_serving)
 target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core PRIVATE OpenSSL::Crypto PkgConfig::HIREDIS depth::options)

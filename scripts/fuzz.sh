@@ -4,18 +4,17 @@
 # tests/fuzz/corpus/<target>. New inputs go to build-fuzz/corpus/<target> (the seeds stay as they
 # are), crashes to build-fuzz/artifacts/. `make test` runs it for 10 s per target (ctest fuzz_smoke,
 # FUZZ_BUILD=build/fuzz); `make fuzz` for a minute per target by default.
-#   scripts/fuzz.sh [target ...]     default: all three
+#   scripts/fuzz.sh [target ...]     default: all five
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FUZZ_BUILD=${FUZZ_BUILD:-build-fuzz}
 SECONDS_PER_TARGET=${FUZZ_SECONDS:-60}
 targets=("$@")
-[ ${#targets[@]} -eq 0 ] && targets=(fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
-command -v clang++-14 > /dev/null || { echo "fuzz: clang-14 is missing (scripts/install-deps.sh)" >&2; exit 1; }
-if [ ! -f "$FUZZ_BUILD/CMakeCache.txt" ]; then
-  cmake -S . -B "$FUZZ_BUILD" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_C_COMPILER=clang-14 \
-    -DCMAKE_CXX_COMPILER=clang++-14 -DDEPTH_FUZZ=ON -DDEPTH_BUILD_TESTS=OFF > /dev/null
-fi
+[ ${#targets[@]} -eq 0 ] &&
+  targets=(fuzz_image_decode fuzz_sparse_decode fuzz_stream_request fuzz_checkpoint_parse fuzz_snapshot_import)
+# The same clang build as `scripts/sanitize.sh address` (our libraries with ASan + UBSan), so that
+# CI builds the libraries once for both.
+bash scripts/sanitize.sh --configure address "$FUZZ_BUILD"
 cmake --build "$FUZZ_BUILD" -j "$(nproc)" --target "${targets[@]}"
 mkdir -p "$FUZZ_BUILD/artifacts"
 status=0

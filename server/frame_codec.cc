@@ -9,6 +9,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/data/depth_io.h"
+#include "core/data/intrinsics.h"
 #include "core/util/status.h"
 
 namespace depth::server {
@@ -195,27 +196,8 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
         absl::StrCat("options.camera_height_m ", o.camera_height_m(), " must be in (0, 100] metres"));
   }
   const v1::CameraIntrinsics& c = o.camera();
-  if (c.fx_norm() == 0 && c.fy_norm() == 0 && c.cx_norm() == 0 && c.cy_norm() == 0) return absl::OkStatus();
-  const std::pair<const char*, float> fields[] = {
-      {"fx_norm", c.fx_norm()}, {"fy_norm", c.fy_norm()}, {"cx_norm", c.cx_norm()}, {"cy_norm", c.cy_norm()}};
-  for (const auto& [name, value] : fields) {
-    if (!std::isfinite(value))
-      return absl::InvalidArgumentError(absl::StrCat("options.camera.", name, " is not finite"));
-  }
-  // Normalised focal lengths of real cameras are O(0.1..10); beyond 1000 the image is a pinhole of a pixel.
-  if (!(c.fx_norm() > 0 && c.fx_norm() < 1000)) {
-    return absl::InvalidArgumentError(absl::StrCat("options.camera.fx_norm ", c.fx_norm(), " must be in (0, 1000)"));
-  }
-  if (!(c.fy_norm() > 0 && c.fy_norm() < 1000)) {
-    return absl::InvalidArgumentError(absl::StrCat("options.camera.fy_norm ", c.fy_norm(), " must be in (0, 1000)"));
-  }
-  if (!(c.cx_norm() > 0 && c.cx_norm() < 1)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("options.camera.cx_norm ", c.cx_norm(), " puts the principal point outside the image (0, 1)"));
-  }
-  if (!(c.cy_norm() > 0 && c.cy_norm() < 1)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("options.camera.cy_norm ", c.cy_norm(), " puts the principal point outside the image (0, 1)"));
+  if (absl::Status s = ValidateNormalizedIntrinsics({c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()}); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
   }
   return absl::OkStatus();
 }

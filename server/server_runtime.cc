@@ -120,6 +120,7 @@ absl::Status AddTokensFromFile(const std::string& path, v1::ServerConfig* config
 ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
   ServingOptions o;
   o.sessions.max_sessions = c.max_sessions();
+  o.sessions.max_output_dimension = c.max_image_dimension();
   o.sessions.idle_timeout = absl::Seconds(c.idle_timeout_s());
   o.sessions.resume_ttl = absl::Seconds(c.resume_ttl_s());
   o.sessions.max_sessions_per_identity = c.max_sessions_per_identity();

@@ -8,6 +8,9 @@ target_compile_definitions(depth_test_main PUBLIC
 function(depth_add_test name)
   add_executable(${name} ${ARGN})
   target_link_libraries(${name} PRIVATE depth_test_main depth::options depth::tcmalloc)
+  if(DEPTH_SANITIZE STREQUAL "thread")  # abseil's locks made visible to TSan (see the file)
+    target_sources(${name} PRIVATE sanitizer/tsan_absl_sync.cc)
+  endif()
   add_test(NAME ${name} COMMAND ${name})
   set_tests_properties(${name} PROPERTIES TIMEOUT 600)
 endfunction()
@@ -60,11 +63,6 @@ set_tests_properties(demo_test PROPERTIES TIMEOUT 300)
 add_test(NAME failover_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/failover_test.sh" "${CMAKE_BINARY_DIR}")
 set_tests_properties(failover_test PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)
 
-# Clang's thread-safety analysis over core/serving and server/ (ABSL_GUARDED_BY and friends): the
-# project builds with GCC, which has no such analysis, so this compiles those units with clang++-14.
-add_test(NAME thread_safety_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_thread_safety.py" "${CMAKE_BINARY_DIR}")
-set_tests_properties(thread_safety_check PROPERTIES TIMEOUT 900)
-
 # Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_k8s.py"
          "${PROJECT_SOURCE_DIR}/deploy/k8s")
@@ -80,9 +78,18 @@ depth_add_test(precision_test serving/precision_test.cc)
 target_link_libraries(precision_test PRIVATE depth::serving)
 target_compile_definitions(precision_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 
-# A short fuzzing pass (issue 17): scripts/fuzz.sh builds the libFuzzer targets of tests/fuzz with
-# clang-14 (ASan + UBSan) in <build>/fuzz and runs each for 10 s from the seed corpora; a crash, leak
-# or sanitizer report fails the test. About a minute from nothing. Longer runs: make fuzz.
-add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/fuzz" FUZZ_SECONDS=10
+# Issue 17, our code under sanitizers (scripts/sanitize.sh; clang-14 builds inside this build folder):
+#  - asan_suite: the C++ tests but the two training ones, with AddressSanitizer + UBSan (<build>/asan);
+#  - fuzz_smoke: the five libFuzzer targets of tests/fuzz for 10 s each from the seed corpora, in the
+#    same folder (the libraries are built once for both); longer runs: make fuzz;
+#  - tsan_serving: sessions, batcher, server and client tests with ThreadSanitizer (<build>/tsan),
+#    whose build also runs clang's thread-safety analysis (-Werror=thread-safety) over core/serving
+#    and server/.
+# Any report fails the test. Times in docs/RELIABILITY.md.
+add_test(NAME asan_suite COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/asan"
+         bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" address)
+add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/asan" FUZZ_SECONDS=10
          bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh")
-set_tests_properties(fuzz_smoke PROPERTIES TIMEOUT 900)
+add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan"
+         bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
+set_tests_properties(asan_suite fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)

@@ -3,6 +3,7 @@
 #include <cmath>
 #include <cstring>
 #include <fstream>
+#include <limits>
 #include <sstream>
 
 #include "absl/strings/str_cat.h"
@@ -131,6 +132,9 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
     if (s < 0)
       return absl::DataLossError(
           absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has a negative dimension"));
+    // A product past 2^64 would wrap and could match a small byte count.
+    if (s > 0 && numel > std::numeric_limits<uint64_t>::max() / static_cast<uint64_t>(s))
+      return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' is impossibly large"));
     numel *= static_cast<uint64_t>(s);
   }
   if (rec.offset() > payload_size || rec.size_bytes() > payload_size - rec.offset() ||
@@ -160,30 +164,26 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
 }
 
 // Copies the stored tensors named `prefix + name` into `module`'s parameters and buffers.
-absl::Status LoadInto(const std::string& path, const std::map<std::string, const v1::TensorRecord*>& records,
-                      const std::string& bytes, size_t payload_offset, size_t payload_size, torch::nn::Module& module,
-                      const std::string& prefix) {
+absl::Status LoadInto(const std::string& path, const std::map<std::string, torch::Tensor>& stored,
+                      torch::nn::Module& module, const std::string& prefix) {
   torch::NoGradGuard no_grad;
   size_t expected = 0;
   for (auto& [name, target] : StateTensors(module, prefix)) {
     ++expected;
-    auto it = records.find(name);
-    if (it == records.end()) {
+    auto it = stored.find(name);
+    if (it == stored.end()) {
       return absl::FailedPreconditionError(
           absl::StrCat("checkpoint '", path, "' has no tensor '", name, "' that its model configuration requires"));
     }
-    const v1::TensorRecord& rec = *it->second;
-    std::vector<int64_t> shape(rec.shape().begin(), rec.shape().end());
-    if (shape != target.sizes().vec()) {
-      return absl::FailedPreconditionError(absl::StrCat("checkpoint '", path, "' tensor '", name, "' has shape [",
-                                                        absl::StrJoin(shape, ","), "], the model expects [",
-                                                        absl::StrJoin(target.sizes().vec(), ","), "]"));
+    if (it->second.sizes() != target.sizes()) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "checkpoint '", path, "' tensor '", name, "' has shape [", absl::StrJoin(it->second.sizes(), ","),
+          "], the model expects [", absl::StrJoin(target.sizes().vec(), ","), "]"));
     }
-    DEPTH_ASSIGN_OR_RETURN(torch::Tensor stored, ReadTensor(path, rec, bytes, payload_offset, payload_size));
-    target.copy_(stored.to(target.dtype()));
+    target.copy_(it->second.to(target.dtype()));
   }
   size_t present = 0;
-  for (const auto& [name, rec] : records) {
+  for (const auto& [name, t] : stored) {
     if (name.rfind(prefix, 0) == 0) ++present;
   }
   if (present != expected) {
@@ -279,34 +279,51 @@ absl::StatusOr<v1::CheckpointHeader> ReadCheckpointHeader(const std::string& pat
   return header;
 }
 
-absl::StatusOr<LoadedCheckpoint> LoadCheckpoint(const std::string& path, const torch::Device& device) {
-  DEPTH_ASSIGN_OR_RETURN(std::string bytes, ReadFile(path));
-  LoadedCheckpoint loaded;
+absl::StatusOr<CheckpointContents> ParseCheckpoint(const std::string& bytes, const std::string& path) {
+  CheckpointContents contents;
   size_t payload_offset = 0, payload_size = 0;
-  DEPTH_RETURN_IF_ERROR(ParseFrame(path, bytes, &loaded.header, &payload_offset, &payload_size));
-  const v1::ModelConfig config = WithDefaults(loaded.header.model());
-  if (absl::Status s = ValidateModelConfig(config); !s.ok()) {
+  DEPTH_RETURN_IF_ERROR(ParseFrame(path, bytes, &contents.header, &payload_offset, &payload_size));
+  if (absl::Status s = ValidateModelConfig(WithDefaults(contents.header.model())); !s.ok()) {
     return absl::FailedPreconditionError(
         absl::StrCat("checkpoint '", path, "' has an invalid model config: ", s.message()));
   }
-  std::map<std::string, const v1::TensorRecord*> records;
-  for (const auto& rec : loaded.header.tensors()) {
-    if (!records.emplace(rec.name(), &rec).second) {
-      return absl::DataLossError(absl::StrCat("checkpoint '", path, "' holds tensor '", rec.name(), "' twice"));
+  DEPTH_RETURN_IF_ERROR(CallGuarded("reading checkpoint tensors", [&]() -> absl::Status {
+    for (const auto& rec : contents.header.tensors()) {
+      if (contents.tensors.count(rec.name())) {
+        return absl::DataLossError(absl::StrCat("checkpoint '", path, "' holds tensor '", rec.name(), "' twice"));
+      }
+      DEPTH_ASSIGN_OR_RETURN(torch::Tensor t, ReadTensor(path, rec, bytes, payload_offset, payload_size));
+      // NaN or infinite weights are a diverged run: served, they would answer NaN depth.
+      const bool network_tensor = rec.name().rfind("depth.", 0) == 0 || rec.name().rfind("pose.", 0) == 0;
+      if (network_tensor && t.is_floating_point() && !torch::isfinite(t).all().item<bool>()) {
+        return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(),
+                                                "' holds NaN or infinite values (a diverged training run?)"));
+      }
+      contents.tensors.emplace(rec.name(), std::move(t));
     }
-  }
+    return absl::OkStatus();
+  }));
+  return contents;
+}
+
+absl::StatusOr<LoadedCheckpoint> LoadCheckpoint(const std::string& path, const torch::Device& device) {
+  DEPTH_ASSIGN_OR_RETURN(CheckpointContents contents, [&]() -> absl::StatusOr<CheckpointContents> {
+    DEPTH_ASSIGN_OR_RETURN(std::string bytes, ReadFile(path));
+    return ParseCheckpoint(bytes, path);  // the file's bytes are let go once decoded
+  }());
+  LoadedCheckpoint loaded;
+  loaded.header = std::move(contents.header);
+  const v1::ModelConfig config = WithDefaults(loaded.header.model());
   absl::Status status = CallGuarded("loading checkpoint", [&]() -> absl::Status {
     loaded.net = DepthNet(config);
-    DEPTH_RETURN_IF_ERROR(LoadInto(path, records, bytes, payload_offset, payload_size, *loaded.net, "depth."));
+    DEPTH_RETURN_IF_ERROR(LoadInto(path, contents.tensors, *loaded.net, "depth."));
     if (loaded.header.has_pose_net()) {
       loaded.pose = PoseNet();
-      DEPTH_RETURN_IF_ERROR(LoadInto(path, records, bytes, payload_offset, payload_size, *loaded.pose, "pose."));
+      DEPTH_RETURN_IF_ERROR(LoadInto(path, contents.tensors, *loaded.pose, "pose."));
       loaded.pose->to(device);
     }
-    for (const auto& [name, rec] : records) {
-      if (name.rfind("extra.", 0) != 0) continue;
-      DEPTH_ASSIGN_OR_RETURN(torch::Tensor t, ReadTensor(path, *rec, bytes, payload_offset, payload_size));
-      loaded.extra[name.substr(6)] = t;
+    for (auto& [name, t] : contents.tensors) {
+      if (name.rfind("extra.", 0) == 0) loaded.extra[name.substr(6)] = t;
     }
     loaded.net->to(device);
     return absl::OkStatus();

@@ -42,6 +42,16 @@ struct LoadedCheckpoint {
 absl::Status SaveCheckpoint(const std::string& path, DepthNet& net, const v1::TrainingMetadata& training,
                             const CheckpointWriteOptions& options = {});
 
+// A checkpoint's contents after every check that needs no network: framing, checksum, header,
+// model configuration, and each stored tensor's type, byte range and INT8 scales (INT8 tensors come
+// back widened to float32). `path` only names the file in messages. LoadCheckpoint builds on it;
+// the fuzz target tests/fuzz/fuzz_checkpoint_parse.cc drives it with hostile bytes.
+struct CheckpointContents {
+  v1::CheckpointHeader header;
+  std::map<std::string, torch::Tensor> tensors;  // by stored name ("depth.…", "pose.…", "extra.…")
+};
+absl::StatusOr<CheckpointContents> ParseCheckpoint(const std::string& bytes, const std::string& path);
+
 // Reads, verifies and builds the networks on `device`.
 absl::StatusOr<LoadedCheckpoint> LoadCheckpoint(const std::string& path, const torch::Device& device = torch::kCPU);
 

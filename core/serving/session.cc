@@ -157,6 +157,17 @@ std::string SessionManager::NewId() {
   }
 }
 
+void SessionManager::MarkGoneLocked(const std::string& id, std::string why) {
+  if (gone_.insert_or_assign(id, std::move(why)).second) gone_order_.push_back(id);
+  // A server that opens and closes sessions for months must not keep every id: the oldest records
+  // go (a late call for such a session gets "unknown session" instead of why it went).
+  const size_t keep = std::max<size_t>(kMinGoneRecords, 4 * static_cast<size_t>(std::max(0, limits_.max_sessions)));
+  while (gone_order_.size() > keep) {
+    gone_.erase(gone_order_.front());
+    gone_order_.pop_front();
+  }
+}
+
 int SessionManager::EvictExpiredLocked(absl::Time now) {
   int evicted = 0;
   for (auto it = sessions_.begin(); it != sessions_.end();) {
@@ -171,7 +182,7 @@ int SessionManager::EvictExpiredLocked(absl::Time now) {
       ++it;
       continue;
     }
-    gone_[it->first] = "evicted: " + reason;
+    MarkGoneLocked(it->first, "evicted: " + reason);
     restored_.erase(it->first);
     ++evictions_[reason];
     it = sessions_.erase(it);
@@ -291,7 +302,7 @@ absl::StatusOr<bool> SessionManager::Close(const std::string& id, const std::str
         return absl::PermissionDeniedError(absl::StrCat("session ", ShortId(id), " belongs to another identity"));
       }
       sessions_.erase(it);
-      gone_[id] = "closed";
+      MarkGoneLocked(id, "closed");
       held = true;
     }
   }
@@ -450,6 +461,25 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
     }
     saved.state = *std::move(state);
   }
+  // Signed by a key of ours, and still checked as an open message is: a snapshot written by a
+  // buggy or older server must not become a session that crashes on its next frame.
+  if (st.next_frame_index() < 0 || st.frames_processed() < 0 || st.frames_processed() > st.next_frame_index() ||
+      (!st.last_response().empty() &&
+       (st.last_answered_index() < 0 || st.last_answered_index() >= st.next_frame_index()))) {
+    return absl::DataLossError("session snapshot frame counters are inconsistent");
+  }
+  if (st.output_width() < 0 || st.output_width() > limits_.max_output_dimension || st.output_height() < 0 ||
+      st.output_height() > limits_.max_output_dimension) {
+    return absl::DataLossError(absl::StrCat("session snapshot output size ", st.output_width(), "x", st.output_height(),
+                                            " outside 0..", limits_.max_output_dimension));
+  }
+  if (st.queue_policy() != 0 && st.queue_policy() != 1) {
+    return absl::DataLossError(absl::StrCat("session snapshot queue policy ", st.queue_policy(), " is unknown"));
+  }
+  const SessionCamera camera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()};
+  if (absl::Status s = ValidateNormalizedIntrinsics(camera); !s.ok()) {
+    return absl::DataLossError(absl::StrCat("session snapshot ", s.message()));
+  }
   saved.progress = {st.next_frame_index(), st.frames_processed()};
   if (!owner_opt && !st.last_response().empty()) {  // the server's own drain snapshot
     saved.last_answer = st.last_response();
@@ -463,7 +493,7 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   settings.camera_height_m = st.camera_height_m();
   const v1::ScaleTrackerState& scale = st.scale();
   if (!std::isfinite(scale.log_scale()) || !(scale.weight() >= 0) || scale.source() < 0 || scale.source() > 2 ||
-      !std::isfinite(settings.camera_height_m) || settings.camera_height_m < 0) {
+      !std::isfinite(settings.camera_height_m) || settings.camera_height_m < 0 || settings.camera_height_m > 100) {
     return absl::DataLossError("session snapshot metric scale or camera height is out of range");
   }
   saved.scale = {scale.log_scale(), scale.weight(), static_cast<ScaleSource>(scale.source()), scale.confidence(),
@@ -476,8 +506,7 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   DEPTH_RETURN_IF_ERROR(AdmitLocked(owner, clock_()));
   // A trusted snapshot (the server's own, from a drain) keeps the token its client holds.
   const std::string token = !owner_opt && !st.resume_token().empty() ? st.resume_token() : RandomHex128();
-  auto s = std::make_shared<Session>(st.session_id(), token, owner, model,
-                                     SessionCamera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()}, settings);
+  auto s = std::make_shared<Session>(st.session_id(), token, owner, model, camera, settings);
   s->Restore(std::move(saved));
   gone_.erase(st.session_id());
   sessions_[s->id()] = Entry{s, clock_(), 0, false, clock_()};
@@ -549,7 +578,7 @@ absl::Status SessionManager::HandOff(const std::string& id) {
   absl::MutexLock lock(&mutex_);
   if (auto it = sessions_.find(id); it != sessions_.end() && it->second.session == s) {
     sessions_.erase(it);
-    gone_[id] = kHandedOff;
+    MarkGoneLocked(id, kHandedOff);
   }
   return absl::OkStatus();
 }

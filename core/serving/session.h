@@ -7,6 +7,7 @@
 
 #include <atomic>
 #include <cstdint>
+#include <deque>
 #include <functional>
 #include <map>
 #include <memory>
@@ -18,6 +19,7 @@
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
+#include "core/data/intrinsics.h"
 #include "core/geometry/metric_scale.h"
 #include "core/model/conv_lstm.h"
 #include "core/serving/model_registry.h"
@@ -25,9 +27,7 @@
 
 namespace depth {
 
-struct SessionCamera {
-  float fx_norm = 0, fy_norm = 0, cx_norm = 0, cy_norm = 0;  // 0 = the model's
-};
+using SessionCamera = NormalizedIntrinsics;  // all 0 = the model's
 
 // The session camera's depth factor for a model (core/model/model_config.h CameraDepthScale).
 double CameraDepthScale(const ServedModel& model, const SessionCamera& camera);
@@ -131,6 +131,8 @@ struct SessionLimits {
   int max_sessions_per_identity = 0;
   double creations_per_second = 0;
   int creation_burst = 16;
+  // Largest answer side an imported snapshot may ask for (the server's max_image_dimension).
+  int max_output_dimension = 4096;
 };
 
 // Secrets that sign session snapshots (HMAC-SHA256). The first signs; every one verifies, so a key
@@ -214,6 +216,9 @@ class SessionManager {
   };
   std::string NewId() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   int EvictExpiredLocked(absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  // Records why a session is no longer here, keeping the newest max(kMinGoneRecords, 4 x max_sessions).
+  void MarkGoneLocked(const std::string& id, std::string why) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  static constexpr size_t kMinGoneRecords = 4096;
   // RESOURCE_EXHAUSTED when `owner` may not add a session now (cap, per-identity quota, rate).
   absl::Status AdmitLocked(const std::string& owner, absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   absl::StatusOr<std::shared_ptr<Session>> GetLocked(const std::string& id, const std::string& owner)
@@ -233,6 +238,7 @@ class SessionManager {
   mutable absl::Mutex mutex_;
   std::map<std::string, Entry> sessions_ ABSL_GUARDED_BY(mutex_);
   std::map<std::string, std::string> gone_ ABSL_GUARDED_BY(mutex_);  // id -> why it is no longer here
+  std::deque<std::string> gone_order_ ABSL_GUARDED_BY(mutex_);       // gone_'s ids, oldest first
   // Sessions RestoreAll brought back and not resumed yet -> their snapshot's next frame index (the
   // first resume reports it, as a resume from a shared store does).
   std::map<std::string, int64_t> restored_ ABSL_GUARDED_BY(mutex_);

@@ -1,14 +1,23 @@
-# libFuzzer targets over the server's wire decoding (server/frame_codec.cc), built only with
-# -DDEPTH_FUZZ=ON and clang (scripts/fuzz.sh, `make fuzz`): coverage-guided, with AddressSanitizer
-# and UBSan. frame_codec.cc is compiled into each target so that it is instrumented; the libraries
-# it needs (depth::data, depth::grpc_proto) are not.
+# libFuzzer targets (issue 17), built only with -DDEPTH_FUZZ=ON and clang (scripts/fuzz.sh, `make fuzz`;
+# `make test` runs them briefly as ctest fuzz_smoke): coverage-guided, with AddressSanitizer and UBSan.
+# The source a target is about is compiled into it, so that it alone carries libFuzzer's coverage
+# instrumentation; the libraries it needs are linked as they are (with ASan when DEPTH_SANITIZE is
+# "address", as scripts/fuzz.sh configures it).
 if(NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
   message(FATAL_ERROR "DEPTH_FUZZ needs clang (scripts/fuzz.sh configures clang-14)")
 endif()
-foreach(target fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
-  add_executable(${target} ${target}.cc "${PROJECT_SOURCE_DIR}/server/frame_codec.cc")
-  target_compile_options(${target} PRIVATE -fsanitize=fuzzer,address,undefined -fno-omit-frame-pointer -g)
+function(depth_add_fuzzer target covered_source)
+  add_executable(${target} ${target}.cc "${PROJECT_SOURCE_DIR}/${covered_source}")
+  target_compile_options(${target} PRIVATE -fsanitize=fuzzer,address,undefined -fno-omit-frame-pointer)
   target_link_options(${target} PRIVATE -fsanitize=fuzzer,address,undefined)
-  target_link_libraries(${target} PRIVATE depth::data depth::grpc_proto absl::status absl::statusor absl::strings
-                        OpenCV::opencv depth::options)
+  target_link_libraries(${target} PRIVATE ${ARGN} depth::options)
+endfunction()
+# The server's wire decoding: images, sparse depth, whole StreamRequests.
+foreach(target fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
+  depth_add_fuzzer(${target} server/frame_codec.cc depth::data depth::grpc_proto absl::status absl::statusor
+                   absl::strings OpenCV::opencv)
 endforeach()
+# Model files (hot reload takes whatever lands in the model directory) and session snapshots
+# (ImportSession, state_dir, the Redis store).
+depth_add_fuzzer(fuzz_checkpoint_parse core/model/checkpoint.cc depth::core)
+depth_add_fuzzer(fuzz_snapshot_import core/serving/session.cc depth::serving)

@@ -6,8 +6,11 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <functional>
 #include <optional>
 #include <string>
+#include <utility>
+#include <vector>
 
 #include "core/util/crc32.h"
 #include "core/util/hmac.h"
@@ -168,6 +171,73 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   const ScaleTracker::State st = (*imported)->UpdateScale((*imported)->ReadState().generation, std::nullopt);
   EXPECT_NEAR(std::exp(st.log_scale), 0.04, 1e-12);
   EXPECT_EQ(st.source, ScaleSource::kCameraHeight);
+}
+
+// Issue 17: a snapshot signed by our own key is still checked as an open message is (found by
+// tests/fuzz/fuzz_snapshot_import.cc's reasoning: a buggy or older server's snapshot must not
+// become a session that fails on its next frame).
+TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
+  const std::string key(40, 'k');
+  SessionLimits limits;
+  limits.max_output_dimension = 1024;
+  SessionManager sessions(
+      limits, [] { return absl::Now(); }, SnapshotKeys{{key}});
+  ModelRegistry registry("unused", torch::kCPU);
+  registry.Add(TinyModel());
+  auto s = sessions.Create(TinyModel(), "a").value();
+  v1::SessionSnapshotBlob good;
+  ASSERT_TRUE(good.ParseFromString(sessions.Export(s->id(), "a").value()));
+  ASSERT_TRUE(sessions.Close(s->id(), "a").value());
+  const std::vector<std::pair<std::function<void(v1::SessionState*)>, std::string>> cases = {
+      {[](v1::SessionState* st) { st->set_output_width(1000000000); }, "output size 1000000000x0 outside 0..1024"},
+      {[](v1::SessionState* st) { st->set_output_height(-1); }, "output size 0x-1"},
+      {[](v1::SessionState* st) { st->set_queue_policy(9); }, "queue policy 9"},
+      {[](v1::SessionState* st) {
+         st->set_fx_norm(std::nanf(""));
+         st->set_fy_norm(1.9f);
+       },
+       "camera.fx_norm is not finite"},
+      {[](v1::SessionState* st) { st->set_next_frame_index(-5); }, "frame counters"},
+      {[](v1::SessionState* st) {
+         st->set_next_frame_index(3);
+         st->set_frames_processed(4);
+       },
+       "frame counters"},
+      {[](v1::SessionState* st) { st->set_camera_height_m(1e9); }, "camera height"},
+  };
+  for (const auto& [edit, message] : cases) {
+    v1::SessionState state;
+    ASSERT_TRUE(state.ParseFromString(good.state()));
+    edit(&state);
+    v1::SessionSnapshotBlob blob = good;
+    blob.set_state(state.SerializeAsString());
+    blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
+    blob.set_hmac_sha256(HmacSha256(key, blob.state()));
+    absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(blob.SerializeAsString(), registry, "a");
+    EXPECT_EQ(imported.status().code(), absl::StatusCode::kDataLoss) << message << ": " << imported.status();
+    EXPECT_NE(imported.status().message().find(message), std::string::npos) << imported.status();
+  }
+  EXPECT_TRUE(sessions.Import(good.SerializeAsString(), registry, "a").ok()) << "the unedited snapshot imports";
+}
+
+// Issue 17 (RSS creep): why a session went is remembered for the newest sessions only, so a server
+// that opens and closes sessions for months holds a bounded table.
+TEST(SessionManager, RemembersWhyOnlyTheNewestGoneSessionsWent) {
+  SessionLimits limits;
+  limits.max_sessions = 8;
+  SessionManager sessions(limits);
+  const int kClosed = 4096 + 100;  // kMinGoneRecords (4096) > 4 x max_sessions
+  std::string first, last;
+  for (int i = 0; i < kClosed; ++i) {
+    auto s = sessions.Create(TinyModel(), "a").value();
+    (i == 0 ? first : last) = s->id();
+    ASSERT_TRUE(sessions.Close(s->id(), "a").value());
+  }
+  EXPECT_NE(sessions.Get(last, "a").status().message().find("closed"), std::string::npos)
+      << sessions.Get(last, "a").status();
+  const absl::Status forgotten = sessions.Get(first, "a").status();
+  EXPECT_EQ(forgotten.code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(forgotten.message().find("closed"), std::string::npos) << "the oldest record is gone: " << forgotten;
 }
 
 }  // namespace

@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# Our code under a sanitizer (issue 17): builds the test suite with clang-14 and
+#   address: AddressSanitizer + UndefinedBehaviorSanitizer (any UB report fails), in build-asan/
+#   thread:  ThreadSanitizer, in build-tsan/
+# and runs the tests chosen for it (below). LibTorch, gRPC, protobuf, OpenCV and abseil are
+# Debian's, not instrumented: ASan still catches our out-of-bounds and use-after-free, TSan sees our
+# threads' accesses; abseil's mutexes get their happens-before edges from tests/sanitizer/
+# tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make test` runs both (ctest
+# asan_suite, tsan_serving, with SANITIZE_BUILD=build/asan and build/tsan); `make sanitize` too.
+#   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
+#   scripts/sanitize.sh --configure address|thread DIR  (configure only; scripts/fuzz.sh uses it)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+configure() {  # kind dir
+  # A folder configured before (for this sanitizer, with the fuzz targets where they belong) is kept.
+  if [ -f "$2/CMakeCache.txt" ] && grep -q "^DEPTH_SANITIZE:STRING=$1\$" "$2/CMakeCache.txt" &&
+     { [ "$1" != address ] || grep -q "^DEPTH_FUZZ:BOOL=ON\$" "$2/CMakeCache.txt"; }; then
+    return 0
+  fi
+  command -v clang++-14 > /dev/null || { echo "sanitize: clang-14 is missing (scripts/install-deps.sh)" >&2; exit 1; }
+  # -O1 and line tables: readable reports at a fraction of -O2 -g's build time; asserts stay on.
+  cmake -S . -B "$2" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -gline-tables-only" \
+    -DCMAKE_C_COMPILER=clang-14 -DCMAKE_CXX_COMPILER=clang++-14 -DDEPTH_SANITIZE="$1" \
+    -DDEPTH_FUZZ="$([ "$1" = address ] && echo ON || echo OFF)" > "$2.configure.log" 2>&1 ||
+    { cat "$2.configure.log" >&2; exit 1; }
+}
+
+if [ "${1:-}" = --configure ]; then
+  configure "$2" "$3"
+  exit 0
+fi
+kind=${1:?usage: scripts/sanitize.sh address|thread [test ...]}
+shift
+case "$kind" in
+  # Every C++ test but the two that train for minutes (trainer_test, distributed_test: LibTorch's
+  # autograd, not our code, does their work).
+  address) dir=${SANITIZE_BUILD:-build-asan}
+    tests=(model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test losses_test metrics_test
+      kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test session_test session_store_test
+      session_stream_test batcher_test serving_metrics_test server_test client_test reproducibility_test precision_test) ;;
+  # The threaded code: sessions, the batcher, the server and the client library.
+  thread) dir=${SANITIZE_BUILD:-build-tsan}
+    tests=(session_test session_store_test session_stream_test batcher_test server_test client_test) ;;
+  *) echo "sanitize: address or thread, not '$kind'" >&2; exit 2 ;;
+esac
+[ $# -gt 0 ] && tests=("$@")
+configure "$kind" "$dir"
+echo "sanitize: building ${#tests[@]} tests with $kind sanitizer in $dir"
+cmake --build "$dir" -j "$(nproc)" --target "${tests[@]}"
+
+supp="$PWD/tests/sanitizer"
+# halt_on_error: the first report fails the test; leak checking stays on (suppressions justified there).
+export ASAN_OPTIONS="halt_on_error=1:detect_leaks=1:abort_on_error=0"
+export LSAN_OPTIONS="suppressions=$supp/lsan.supp:print_suppressions=0"
+export UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1:suppressions=$supp/ubsan.supp"
+export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$supp/tsan.supp"
+status=0
+for t in "${tests[@]}"; do
+  start=$(date +%s)
+  if (cd "$dir/tests" && "./$t" > "../$t.log" 2>&1); then
+    echo "sanitize: $t passed ($(( $(date +%s) - start )) s)"
+  else
+    echo "sanitize: $t FAILED under $kind sanitizer ($dir/$t.log):" >&2
+    grep -E "ERROR: |WARNING: ThreadSanitizer|runtime error|SUMMARY|FAILED" "$dir/$t.log" | head -20 >&2 || true
+    status=1
+  fi
+done
+exit $status
