@@ -15,9 +15,10 @@ PACKAGES=(
   # Image and video I/O.
   libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev
   libabsl-dev libgtest-dev libgmock-dev
-  # Thread-safety analysis of the serving code (tests: thread_safety_check) and clang-format; the
-  # sanitizer and libFuzzer runtimes for the fuzzing pass (tests: fuzz_smoke).
-  clang-14 clang-format-14 libclang-rt-14-dev
+  # clang-format; the clang builds of scripts/sanitize.sh and scripts/fuzz.sh (tests: asan_suite,
+  # fuzz_smoke, tsan_serving; thread-safety analysis, sanitizer and libFuzzer runtimes), which use
+  # Ninja to build many test targets at once.
+  clang-14 clang-format-14 libclang-rt-14-dev ninja-build
   # Serving metrics (prometheus-cpp core: counters, histograms, the text format).
   prometheus-cpp-dev
   # Test-time certificates for the TLS tests; libcrypto signs session snapshots (HMAC-SHA256).

@@ -20,7 +20,8 @@ configure() {  # kind dir
   fi
   command -v clang++-14 > /dev/null || { echo "sanitize: clang-14 is missing (scripts/install-deps.sh)" >&2; exit 1; }
   # -O1 and line tables: readable reports at a fraction of -O2 -g's build time; asserts stay on.
-  cmake -S . -B "$2" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -gline-tables-only" \
+  # Ninja builds the many test targets at once (make's top level builds them one after another).
+  cmake -S . -B "$2" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -gline-tables-only" \
     -DCMAKE_C_COMPILER=clang-14 -DCMAKE_CXX_COMPILER=clang++-14 -DDEPTH_SANITIZE="$1" \
     -DDEPTH_FUZZ="$([ "$1" = address ] && echo ON || echo OFF)" > "$2.configure.log" 2>&1 ||
     { cat "$2.configure.log" >&2; exit 1; }
@@ -33,12 +34,13 @@ fi
 kind=${1:?usage: scripts/sanitize.sh address|thread [test ...]}
 shift
 case "$kind" in
-  # Every C++ test but the two that train for minutes (trainer_test, distributed_test: LibTorch's
-  # autograd, not our code, does their work).
+  # Every C++ test but those whose work is LibTorch's rather than ours (trainer_test and
+  # distributed_test train for minutes, reproducibility_test and precision_test run a real model for
+  # hundreds of frames: 20x slower under ASan's allocator, and the batcher they drive is in batcher_test).
   address) dir=${SANITIZE_BUILD:-build-asan}
     tests=(model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test losses_test metrics_test
       kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test session_test session_store_test
-      session_stream_test batcher_test serving_metrics_test server_test client_test reproducibility_test precision_test) ;;
+      session_stream_test batcher_test serving_metrics_test server_test client_test) ;;
   # The threaded code: sessions, the batcher, the server and the client library.
   thread) dir=${SANITIZE_BUILD:-build-tsan}
     tests=(session_test session_store_test session_stream_test batcher_test server_test client_test) ;;

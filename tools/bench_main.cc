@@ -4,9 +4,13 @@
 //
 //   depth_bench [--sizes=paper,shipped] [--variants=recurrent,image] [--batches=1,8]
 //               [--threads=1,2] [--precisions=fp32,bf16] [--steps=20] [--breakdown]
+//   depth_bench --train [--sizes=paper] [--batches=4] [--threads=2] [--steps=10]
 //
 // --breakdown adds, per configuration, the encoder, ConvLSTM and decoder timed on their own (the
-// profile behind the step time).
+// profile behind the step time). --train times a stage-2 training step instead (issue 22 item 5):
+// the self-supervised recurrent model with its pose network, view-synthesis loss over two
+// neighbours at four scales, backward and Adam, the state carried from the previous step, on
+// random images (float32: the trainer's only precision); scripts/bench_peer.py --train is its peer.
 //
 // paper: 192x640, ConvLSTM 512 (Patil et al.); shipped: 96x320, ConvLSTM 128 (deploy/models).
 // The network is randomly initialised (speed does not depend on the weights). A recurrent step
@@ -23,9 +27,13 @@
 #include "absl/flags/parse.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_split.h"
+#include "core/data/batch_loader.h"
+#include "core/data/sources.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
+#include "core/train/trainer.h"
+#include "core/train/training_config.h"
 #include "core/util/threads.h"
 
 ABSL_FLAG(std::string, sizes, "paper,shipped", "network sizes: paper (192x640, ConvLSTM 512), shipped (96x320, 128)");
@@ -39,6 +47,9 @@ ABSL_FLAG(std::string, profile, "",
           "write a Chrome trace (LibTorch's profiler) of the timed steps of each configuration to "
           "<this>.<size>.<variant>.b<batch>.t<threads>.<precision>.json; scripts/profile_summary.py sums it by op");
 ABSL_FLAG(int, steps, 20, "timed steps per configuration (after 3 warm-up steps)");
+ABSL_FLAG(bool, train, false,
+          "time a stage-2 training step (self-supervised, recurrent, depth + pose networks, Adam) per size, batch "
+          "and thread count instead of the inference step");
 
 namespace {
 using Clock = std::chrono::steady_clock;
@@ -77,11 +88,75 @@ double CeilingGflops(depth::InferencePrecision precision, int steps) {
   return flop / (ms * 1e6);
 }
 
+// --train: one stage-2 optimisation step of the trainer, median of `steps` after 3 warm-ups.
+int TrainBench(int steps) {
+  std::printf(
+      "depth_bench --train: stage-2 step (self-supervised recurrent, depth + pose nets, Adam, fp32), "
+      "median of %d steps\n",
+      steps);
+  std::printf("%-8s %5s %7s %10s %10s\n", "size", "batch", "threads", "step ms", "ms/sample");
+  for (const std::string& threads_flag : List(absl::GetFlag(FLAGS_threads))) {
+    int threads = 1;
+    if (!absl::SimpleAtoi(threads_flag, &threads) || threads < 1) return 2;
+    for (const std::string& size : List(absl::GetFlag(FLAGS_sizes))) {
+      for (const std::string& batch_flag : List(absl::GetFlag(FLAGS_batches))) {
+        int batch = 1;
+        if (!absl::SimpleAtoi(batch_flag, &batch) || batch < 1) return 2;
+        const bool paper = size == "paper";
+        const int h = paper ? 192 : 96, w = paper ? 640 : 320;
+        absl::StatusOr<depth::v1::TrainingConfig> config = depth::ParseTrainingConfig(
+            "model { setting: SELF_SUPERVISED variant: RECURRENT } train { synthetic { sequences: 1 frames: 4 } } "
+            "stage1_epochs: 0 stage2_epochs: 1 workers: 1 disable_augmentation: true out_dir: \"unused\"");
+        if (!config.ok()) return 2;
+        config->mutable_model()->set_input_height(h);
+        config->mutable_model()->set_input_width(w);
+        config->mutable_model()->set_lstm_hidden_channels(paper ? 512 : 128);
+        config->set_batch_size(batch);
+        config->set_threads(threads);
+        *config = depth::WithDefaults(*config);
+        absl::StatusOr<depth::SourceList> sources = depth::OpenSources(config->train(), config->model());
+        if (!sources.ok()) return 2;
+        absl::StatusOr<std::unique_ptr<depth::Trainer>> trainer = depth::Trainer::Create(*config, *sources, {});
+        if (!trainer.ok()) {
+          std::fprintf(stderr, "depth_bench: %s\n", std::string(trainer.status().message()).c_str());
+          return 1;
+        }
+        depth::ConfigureTorchThreads(threads);
+        depth::Batch b;
+        b.image = torch::rand({batch, 3, h, w});
+        b.target = b.image.clone();
+        b.prev = torch::rand({batch, 3, h, w});
+        b.next = torch::rand({batch, 3, h, w});
+        b.prev_target = b.prev.clone();
+        b.next_target = b.next.clone();
+        // KITTI's camera at the network resolution.
+        const torch::Tensor k = torch::tensor({{0.58f * w, 0.f, 0.5f * w, 0.f},
+                                               {0.f, 1.92f * h, 0.5f * h, 0.f},
+                                               {0.f, 0.f, 1.f, 0.f},
+                                               {0.f, 0.f, 0.f, 1.f}});
+        b.K = k.unsqueeze(0).repeat({batch, 1, 1});
+        bool failed = false;
+        const double ms = TimeMs(steps, [&] {
+          absl::StatusOr<depth::LossBreakdown> loss = (*trainer)->Step(b, 2);
+          failed = failed || !loss.ok();
+          b.sequence_start = false;  // later steps carry the state, as stage 2 does
+          ++b.step;
+        });
+        if (failed) return 1;
+        std::printf("%-8s %5d %7d %10.1f %10.1f\n", size.c_str(), batch, threads, ms, ms / batch);
+        std::fflush(stdout);
+      }
+    }
+  }
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   absl::ParseCommandLine(argc, argv);
   const int steps = std::max(1, absl::GetFlag(FLAGS_steps));
+  if (absl::GetFlag(FLAGS_train)) return TrainBench(steps);
   std::printf("depth_bench: median of %d steps; GFLOP/s = 2 x MACs x batch / time\n", steps);
   std::printf("%-8s %-9s %5s %7s %-5s %10s %9s %8s %8s %9s\n", "size", "variant", "batch", "threads", "prec", "step ms",
               "ms/frame", "GFLOP/s", "ceiling", "% of ceil");

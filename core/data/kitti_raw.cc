@@ -300,8 +300,12 @@ cv::Mat KittiGroundTruth(const std::vector<LidarPoint>& scan, const KittiCalibra
   for (const LidarPoint& pt : scan) {
     if (!(pt.x >= 0)) continue;
     const cv::Vec3d uvw = p * cv::Vec4d(pt.x, pt.y, pt.z, 1.0);
-    const int u = static_cast<int>(std::nearbyint(uvw[0] / uvw[2])) - 1;
-    const int v = static_cast<int>(std::nearbyint(uvw[1] / uvw[2])) - 1;
+    const double uf = uvw[0] / uvw[2], vf = uvw[1] / uvw[2];
+    // A point near the camera plane projects far outside any image; converting that to int is
+    // undefined behaviour (found by UBSan, scripts/sanitize.sh).
+    if (!(std::abs(uf) < 1e6 && std::abs(vf) < 1e6)) continue;
+    const int u = static_cast<int>(std::nearbyint(uf)) - 1;
+    const int v = static_cast<int>(std::nearbyint(vf)) - 1;
     if (u < 0 || v < 0 || u >= width || v >= height) continue;
     float& d = depth.at<float>(v, u);
     if (d == 0 || pt.x < d) d = pt.x;

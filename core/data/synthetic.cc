@@ -278,8 +278,13 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
       const float setback = static_cast<float>(rng.Uniform(0, 3)), depth_m = static_cast<float>(rng.Uniform(8, 15));
       const float height = static_cast<float>(rng.Uniform(5, 18));
       const float xa = s * (kRoadHalfWidth + sw + setback), xb = s * (kRoadHalfWidth + sw + setback + depth_m);
-      AddBox(&objs, Material::kBuilding, {std::min(xa, xb), -height, z}, {std::max(xa, xb), 0.0f, z + len},
-             kFacades[rng.Next() % 6], static_cast<uint32_t>(rng.Next()));
+      // One draw per statement: the order of a call's arguments is unspecified and clang's differs
+      // from GCC's (found by scripts/sanitize.sh), so scenes differed by compiler. These are the draws
+      // in GCC's former order (right to left), so scenes stay as they were.
+      const auto facade_seed = static_cast<uint32_t>(rng.Next());
+      const V3 facade = kFacades[rng.Next() % 6];
+      AddBox(&objs, Material::kBuilding, {std::min(xa, xb), -height, z}, {std::max(xa, xb), 0.0f, z + len}, facade,
+             facade_seed);
       objs.back().window_bay = static_cast<float>(rng.Uniform(2.2, 3.2));
       objs.back().window_floor = static_cast<float>(rng.Uniform(2.8, 3.5));
       z += len + gap;
@@ -334,8 +339,10 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
   // and oncoming traffic in the other lane.
   std::vector<Object>& movers = scene->movers;
   if (rng.Chance(0.75)) {
-    AddCar(&movers, rng, kLaneX, static_cast<float>(rng.Uniform(12, 25)),
-           static_cast<float>(scene->speed * rng.Uniform(1.0, 1.15)));
+    // Draws in GCC's former argument order (right to left; see the facades above).
+    const auto lead_speed = static_cast<float>(scene->speed * rng.Uniform(1.0, 1.15));
+    const auto lead_z = static_cast<float>(rng.Uniform(12, 25));
+    AddCar(&movers, rng, kLaneX, lead_z, lead_speed);
   }
   const int oncoming = static_cast<int>(rng.Uniform(1, 5));
   for (int i = 0; i < oncoming; ++i) {

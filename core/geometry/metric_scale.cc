@@ -134,7 +134,9 @@ std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, 
   std::optional<Plane> best;
   int best_count = 0;
   for (int i = 0; i < o.iterations; ++i) {
-    auto plane = PlaneThrough(points[pick(rng)], points[pick(rng)], points[pick(rng)]);
+    // One draw per statement: the order of a call's arguments is unspecified (GCC and clang differ).
+    const size_t a = pick(rng), b = pick(rng), c = pick(rng);
+    auto plane = PlaneThrough(points[a], points[b], points[c]);
     if (!plane) continue;
     if (plane->n[1] < 0) plane = Plane{-plane->n, -plane->d};  // normal pointing down (+y), towards the road
     // The road is below the camera (d < 0 with a downward normal: n . 0 + d is the camera's signed

@@ -142,7 +142,9 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
     return absl::DataLossError(absl::StrCat("checkpoint '", path, "' tensor '", rec.name(), "' has a bad byte range"));
   }
   torch::Tensor t = torch::empty(shape, torch::TensorOptions().dtype(dtype));
-  std::memcpy(t.data_ptr(), bytes.data() + payload_offset + rec.offset(), rec.size_bytes());
+  // An empty tensor has no storage (data_ptr null), and memcpy from or to null is undefined even
+  // for zero bytes (found by fuzz_checkpoint_parse).
+  if (rec.size_bytes() > 0) std::memcpy(t.data_ptr(), bytes.data() + payload_offset + rec.offset(), rec.size_bytes());
   if (dtype == torch::kInt8) {
     const auto bad_scale = [](float s) { return !(s > 0) || !std::isfinite(s); };
     const bool per_channel = rec.channel_scales_size() > 0;

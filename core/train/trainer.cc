@@ -207,6 +207,13 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
     const bool fresh = stage == 1 || batch.sequence_start || !carried.defined() || carried.h.size(0) != b;
     state = net_->StateOrInitial(fresh ? LstmState{} : carried, b);
     if (fresh && stage == 2) state = state.Detached();  // H0/C0 stay fixed in stage 2
+    if (!fresh && stage == 2 && config_.state_noise() > 0) {
+      const auto perturbed = [&](const torch::Tensor& t) {
+        const torch::Tensor rms = t.pow(2).mean().sqrt();
+        return t + torch::randn_like(t) * (rms * config_.state_noise());
+      };
+      state = LstmState{perturbed(state.h), perturbed(state.c)};
+    }
   }
   DepthNetOutput out = net_->forward(image, sparse, state);
   if (stage == 2 && net_->recurrent()) *next = out.state.Detached();

@@ -102,6 +102,9 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
     }
   }
   if (c.batch_size() < 1) return absl::InvalidArgumentError("batch_size must be >= 1");
+  if (!(c.state_noise() >= 0 && c.state_noise() <= 1)) {
+    return absl::InvalidArgumentError(absl::StrCat("state_noise ", c.state_noise(), " must be in [0, 1]"));
+  }
   if (c.micro_batch_size() < 0 || (c.micro_batch_size() > 0 && c.batch_size() % c.micro_batch_size() != 0)) {
     return absl::InvalidArgumentError(
         absl::StrCat("micro_batch_size ", c.micro_batch_size(), " must be 0 or divide batch_size ", c.batch_size()));

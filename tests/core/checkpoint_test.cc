@@ -1,6 +1,7 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <cmath>
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
@@ -220,6 +221,74 @@ TEST_F(CheckpointTest, HeaderOnlyReadForTools) {
   EXPECT_TRUE(header->has_pose_net());
   EXPECT_EQ(header->model().lstm_hidden_channels(), 16);
   EXPECT_GT(header->tensors_size(), 100);
+}
+
+// A checkpoint's bytes framed as the loader expects: magic, version 1, header length, header,
+// payload, CRC-32 of everything before it.
+std::string Framed(const v1::CheckpointHeader& header, const std::string& payload) {
+  const std::string h = header.SerializeAsString();
+  std::string file("RDEPTHCK", 8);
+  const uint32_t version = 1;
+  const uint64_t length = h.size();
+  file.append(reinterpret_cast<const char*>(&version), 4).append(reinterpret_cast<const char*>(&length), 8);
+  file += h + payload;
+  const uint32_t crc = Crc32(file.data(), file.size());
+  return file.append(reinterpret_cast<const char*>(&crc), 4);
+}
+
+v1::CheckpointHeader SmallHeader() {
+  v1::CheckpointHeader header;
+  v1::ModelConfig* m = header.mutable_model();
+  m->set_setting(v1::SELF_SUPERVISED);
+  m->set_variant(v1::RECURRENT);
+  m->set_input_height(64);
+  m->set_input_width(96);
+  return header;
+}
+
+// Issue 17: hostile tensor tables found by tests/fuzz/fuzz_checkpoint_parse.cc, each refused or read
+// without undefined behaviour.
+TEST(ParseCheckpoint, EmptyHugeAndNonFiniteTensorsAreHandled) {
+  {  // an empty tensor (no storage): read as empty, not a memcpy to null (UBSan report before)
+    v1::CheckpointHeader header = SmallHeader();
+    v1::TensorRecord* rec = header.add_tensors();
+    rec->set_name("extra.empty");
+    rec->set_dtype(v1::FLOAT32);
+    rec->add_shape(0);
+    rec->add_shape(3);
+    auto contents = ParseCheckpoint(Framed(header, ""), "empty");
+    ASSERT_TRUE(contents.ok()) << contents.status();
+    EXPECT_EQ(contents->tensors.at("extra.empty").numel(), 0);
+  }
+  {  // dimensions whose product wraps past 2^64 to a small byte count
+    v1::CheckpointHeader header = SmallHeader();
+    v1::TensorRecord* rec = header.add_tensors();
+    rec->set_name("extra.wrap");
+    rec->set_dtype(v1::FLOAT32);
+    rec->add_shape(int64_t{1} << 62);
+    rec->add_shape(4);
+    rec->set_size_bytes(0);
+    auto contents = ParseCheckpoint(Framed(header, ""), "wrap");
+    EXPECT_EQ(contents.status().code(), absl::StatusCode::kDataLoss) << contents.status();
+    EXPECT_NE(contents.status().message().find("impossibly large"), std::string::npos) << contents.status();
+  }
+  {  // a NaN weight (a diverged run) is refused; the same value in optimizer state is kept
+    for (const char* name : {"depth.decoder.w", "extra.adam"}) {
+      v1::CheckpointHeader header = SmallHeader();
+      v1::TensorRecord* rec = header.add_tensors();
+      rec->set_name(name);
+      rec->set_dtype(v1::FLOAT32);
+      rec->add_shape(2);
+      rec->set_size_bytes(8);
+      const float values[2] = {1.0f, std::nanf("")};
+      auto contents = ParseCheckpoint(Framed(header, std::string(reinterpret_cast<const char*>(values), 8)), name);
+      if (std::string(name).rfind("depth.", 0) == 0) {
+        EXPECT_EQ(contents.status().code(), absl::StatusCode::kDataLoss) << contents.status();
+      } else {
+        EXPECT_TRUE(contents.ok()) << contents.status();
+      }
+    }
+  }
 }
 
 TEST(Crc32, KnownVector) {

@@ -217,8 +217,9 @@ TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
     const torch::Tensor grid = ProjectToGrid(points, batch.K, motion, 96, 320);  // [B, H, W, 2]
     const torch::Tensor seen = grid.abs().le(0.98).all(3).unsqueeze(1);
     const torch::Tensor valid = batch.depth.gt(0).logical_and(batch.moving.eq(0)).logical_and(seen).to(torch::kFloat32);
+    const torch::Tensor neighbour = source;  // C++17 lambdas cannot capture a structured binding (clang)
     auto error = [&](const torch::Tensor& T, int64_t lane) {
-      const torch::Tensor warped = WarpWithDepth(source, batch.depth, batch.K, inv_K, T);
+      const torch::Tensor warped = WarpWithDepth(neighbour, batch.depth, batch.K, inv_K, T);
       const torch::Tensor m = valid[lane];
       return ((warped[lane] - batch.target[lane]).abs().mean(0, true) * m).sum().item<double>() /
              m.sum().item<double>();

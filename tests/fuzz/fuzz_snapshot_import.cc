@@ -67,6 +67,8 @@ Harness* MakeHarness() {
   settings.camera_height_m = 1.65;
   auto s = h->sessions->Create(model, "owner", depth::SessionCamera{0.58f, 1.92f, 0.5f, 0.5f}, settings);
   if (!s.ok()) std::abort();
+  const depth::LstmState initial = model->net->InitialState(1);  // a streamed session's state is stored
+  (*s)->WriteState((*s)->ReadState().generation, {initial.h + 1, initial.c - 1});
   auto blob_bytes = h->sessions->Export((*s)->id(), "owner", /*with_resume_token=*/true);
   depth::v1::SessionSnapshotBlob blob;
   if (!blob_bytes.ok() || !blob.ParseFromString(*blob_bytes)) std::abort();

@@ -54,7 +54,8 @@ TEST_P(InferencePrecisionTest, Bf16DepthMatchesFp32OnASyntheticSequence) {
     if (completion) sparse = MakeSparseDepth(frame, SparsePattern::Parse("lines8").value(), 1).value();
     const ModelInput input = PrepareModelInput(frame.rgb, sparse, (*fp32)->width(), (*fp32)->height());
     torch::Tensor d32, d16;
-    for (auto [session, out] : {std::make_pair(s32, &d32), std::make_pair(s16, &d16)}) {
+    for (const auto& [session, answer] : {std::make_pair(s32, &d32), std::make_pair(s16, &d16)}) {
+      torch::Tensor* out = answer;  // C++17 lambdas cannot capture a structured binding (clang)
       InferenceRequest r;
       r.session = session;
       r.image = input.image;

@@ -62,7 +62,10 @@ struct Spread {
 TEST(Reproducibility, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
   const char* env = std::getenv("REPRO_FRAMES");
   const int kFrames = std::max(kCheckedFrames, env ? std::atoi(env) : kCheckedFrames);
-  const std::string path = std::string(DEPTH_SOURCE_DIR) + "/deploy/models/selfsup-recurrent.ckpt";
+  // REPRO_MODEL=<checkpoint> measures another model (docs/RELIABILITY.md compares a few).
+  const char* model_env = std::getenv("REPRO_MODEL");
+  const std::string path =
+      model_env ? model_env : std::string(DEPTH_SOURCE_DIR) + "/deploy/models/selfsup-recurrent.ckpt";
   auto model = LoadServedModel(path, "m", torch::kCPU, InferencePrecision::kFloat32);
   ASSERT_TRUE(model.ok()) << model.status();
   auto scene = [&](uint64_t seed) {
