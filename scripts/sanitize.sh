@@ -32,6 +32,7 @@ if [ "${1:-}" = --configure ]; then
   exit 0
 fi
 kind=${1:?usage: scripts/sanitize.sh address|thread [test ...]}
+also_build=()
 shift
 case "$kind" in
   # Every C++ test but those whose work is LibTorch's rather than ours (trainer_test and
@@ -41,15 +42,19 @@ case "$kind" in
     tests=(model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test losses_test metrics_test
       kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test session_test session_store_test
       session_stream_test batcher_test serving_metrics_test server_test client_test) ;;
-  # The threaded code: sessions, the batcher, the server and the client library.
+  # The threaded code of core/serving: sessions, session streams, the store, the batcher's workers.
+  # Not server_test or client_test: gRPC's callback code is inline in our binaries but synchronises
+  # through Debian's uninstrumented libgrpc, so TSan reports its own hand-offs in every handler
+  # (docs/RELIABILITY.md). The server library is still built here for the thread-safety analysis.
   thread) dir=${SANITIZE_BUILD:-build-tsan}
-    tests=(session_test session_store_test session_stream_test batcher_test server_test client_test) ;;
+    tests=(session_test session_store_test session_stream_test batcher_test)
+    also_build=(depth_server_lib tsan_absl_sync_check) ;;
   *) echo "sanitize: address or thread, not '$kind'" >&2; exit 2 ;;
 esac
 [ $# -gt 0 ] && tests=("$@")
 configure "$kind" "$dir"
 echo "sanitize: building ${#tests[@]} tests with $kind sanitizer in $dir"
-cmake --build "$dir" -j "$(nproc)" --target "${tests[@]}"
+cmake --build "$dir" -j "$(nproc)" --target "${tests[@]}" "${also_build[@]}"
 
 supp="$PWD/tests/sanitizer"
 # halt_on_error: the first report fails the test; leak checking stays on (suppressions justified there).
@@ -58,6 +63,19 @@ export LSAN_OPTIONS="suppressions=$supp/lsan.supp:print_suppressions=0"
 export UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1:suppressions=$supp/ubsan.supp"
 export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$supp/tsan.supp"
 status=0
+if [ "$kind" = thread ]; then
+  # The abseil shim must keep a correctly locked counter silent and still report an unlocked one.
+  if ! "$dir/tests/tsan_absl_sync_check" > "$dir/tsan_absl_sync_check.log" 2>&1; then
+    echo "sanitize: TSan reports a race under a correctly held absl::Mutex: the abseil shim does not work" >&2
+    exit 1
+  fi
+  if "$dir/tests/tsan_absl_sync_check" racy > "$dir/tsan_absl_sync_check.racy.log" 2>&1 ||
+     ! grep -q "WARNING: ThreadSanitizer: data race" "$dir/tsan_absl_sync_check.racy.log"; then
+    echo "sanitize: TSan missed a deliberate race: the abseil shim hides races" >&2
+    exit 1
+  fi
+  echo "sanitize: the abseil shim passes its check (a locked counter is silent, an unlocked one reported)"
+fi
 for t in "${tests[@]}"; do
   start=$(date +%s)
   if (cd "$dir/tests" && "./$t" > "../$t.log" 2>&1); then

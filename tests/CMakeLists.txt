@@ -78,11 +78,18 @@ depth_add_test(precision_test serving/precision_test.cc)
 target_link_libraries(precision_test PRIVATE depth::serving)
 target_compile_definitions(precision_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 
+# ThreadSanitizer builds: the check that tests/sanitizer/tsan_absl_sync.cc makes abseil's locks
+# visible without hiding real races (scripts/sanitize.sh thread runs it first).
+if(DEPTH_SANITIZE STREQUAL "thread")
+  add_executable(tsan_absl_sync_check sanitizer/tsan_absl_sync_check.cc sanitizer/tsan_absl_sync.cc)
+  target_link_libraries(tsan_absl_sync_check PRIVATE absl::synchronization depth::options)
+endif()
+
 # Issue 17, our code under sanitizers (scripts/sanitize.sh; clang-14 builds inside this build folder):
 #  - asan_suite: the C++ tests but the two training ones, with AddressSanitizer + UBSan (<build>/asan);
 #  - fuzz_smoke: the five libFuzzer targets of tests/fuzz for 10 s each from the seed corpora, in the
 #    same folder (the libraries are built once for both); longer runs: make fuzz;
-#  - tsan_serving: sessions, batcher, server and client tests with ThreadSanitizer (<build>/tsan),
+#  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) with ThreadSanitizer (<build>/tsan),
 #    whose build also runs clang's thread-safety analysis (-Werror=thread-safety) over core/serving
 #    and server/.
 # Any report fails the test. Times in docs/RELIABILITY.md.
