@@ -105,8 +105,9 @@ int TrainBench(int steps) {
         const bool paper = size == "paper";
         const int h = paper ? 192 : 96, w = paper ? 640 : 320;
         absl::StatusOr<depth::v1::TrainingConfig> config = depth::ParseTrainingConfig(
-            "model { setting: SELF_SUPERVISED variant: RECURRENT } train { synthetic { sequences: 1 frames: 4 } } "
-            "stage1_epochs: 0 stage2_epochs: 1 workers: 1 disable_augmentation: true out_dir: \"unused\"");
+            "model { setting: SELF_SUPERVISED variant: RECURRENT } train { synthetic { sequences: 1 frames: 64 } } "
+            "stage1_epochs: 0 stage2_epochs: 1 subsequence_length: 8 workers: 1 disable_augmentation: true "
+            "out_dir: \"unused\"");
         if (!config.ok()) return 2;
         config->mutable_model()->set_input_height(h);
         config->mutable_model()->set_input_width(w);
