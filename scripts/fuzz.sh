@@ -2,8 +2,9 @@
 # make fuzz: builds the libFuzzer targets of tests/fuzz with clang-14 (ASan + UBSan, coverage-guided)
 # in build-fuzz/ and runs each for FUZZ_SECONDS (default 60) from the seeds in
 # tests/fuzz/corpus/<target>. New inputs go to build-fuzz/corpus/<target> (the seeds stay as they
-# are), crashes to build-fuzz/artifacts/. `make test` runs it for 10 s per target (ctest fuzz_smoke,
-# FUZZ_BUILD=build/fuzz); `make fuzz` for a minute per target by default.
+# are), crashes to build-fuzz/artifacts/. `make fuzz` runs all five for a minute each by default;
+# `make test` runs the three wire-decoding ones (no LibTorch to build) for 10 s each (ctest
+# fuzz_smoke, FUZZ_BUILD=build/fuzz).
 #   scripts/fuzz.sh [target ...]     default: all five
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,8 +13,8 @@ SECONDS_PER_TARGET=${FUZZ_SECONDS:-60}
 targets=("$@")
 [ ${#targets[@]} -eq 0 ] &&
   targets=(fuzz_image_decode fuzz_sparse_decode fuzz_stream_request fuzz_checkpoint_parse fuzz_snapshot_import)
-# The same clang build as `scripts/sanitize.sh address` (our libraries with ASan + UBSan), so that
-# CI builds the libraries once for both.
+# Configured as `scripts/sanitize.sh address` configures its folder (our libraries with ASan + UBSan),
+# so one folder can serve both; a target builds only the libraries it links.
 bash scripts/sanitize.sh --configure address "$FUZZ_BUILD"
 cmake --build "$FUZZ_BUILD" -j "$(nproc)" --target "${targets[@]}"
 mkdir -p "$FUZZ_BUILD/artifacts"

@@ -5,8 +5,9 @@
 # and runs the tests chosen for it (below). LibTorch, gRPC, protobuf, OpenCV and abseil are
 # Debian's, not instrumented: ASan still catches our out-of-bounds and use-after-free, TSan sees our
 # threads' accesses; abseil's mutexes get their happens-before edges from tests/sanitizer/
-# tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make test` runs both (ctest
-# asan_suite, tsan_serving, with SANITIZE_BUILD=build/asan and build/tsan); `make sanitize` too.
+# tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make sanitize` runs both; `make test`
+# runs thread (ctest tsan_serving, SANITIZE_BUILD=build/tsan, about 6 min from nothing); address is
+# another build of everything and 13 min more, past CI's budget.
 #   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
 #   scripts/sanitize.sh --configure address|thread DIR  (configure only; scripts/fuzz.sh uses it)
 set -euo pipefail
@@ -20,8 +21,11 @@ configure() {  # kind dir
   fi
   command -v clang++-14 > /dev/null || { echo "sanitize: clang-14 is missing (scripts/install-deps.sh)" >&2; exit 1; }
   # -O1 and line tables: readable reports at a fraction of -O2 -g's build time; asserts stay on.
-  # Ninja builds the many test targets at once (make's top level builds them one after another).
-  cmake -S . -B "$2" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -gline-tables-only" \
+  # Ninja builds the many test targets at once (make's top level builds them one after another); a
+  # folder configured before keeps its generator (CMake cannot change it).
+  local generator=Ninja
+  [ -f "$2/CMakeCache.txt" ] && generator=$(sed -n 's/^CMAKE_GENERATOR:INTERNAL=//p' "$2/CMakeCache.txt")
+  cmake -S . -B "$2" -G "$generator" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -gline-tables-only" \
     -DCMAKE_C_COMPILER=clang-14 -DCMAKE_CXX_COMPILER=clang++-14 -DDEPTH_SANITIZE="$1" \
     -DDEPTH_FUZZ="$([ "$1" = address ] && echo ON || echo OFF)" > "$2.configure.log" 2>&1 ||
     { cat "$2.configure.log" >&2; exit 1; }
@@ -45,7 +49,7 @@ case "$kind" in
   # The threaded code of core/serving: sessions, session streams, the store, the batcher's workers.
   # Not server_test or client_test: gRPC's callback code is inline in our binaries but synchronises
   # through Debian's uninstrumented libgrpc, so TSan reports its own hand-offs in every handler
-  # (docs/RELIABILITY.md). The server library is still built here for the thread-safety analysis.
+  # (docs/RELIABILITY.md). The server library is built too, for the thread-safety analysis.
   thread) dir=${SANITIZE_BUILD:-build-tsan}
     tests=(session_test session_store_test session_stream_test batcher_test)
     also_build=(depth_server_lib tsan_absl_sync_check) ;;

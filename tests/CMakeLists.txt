@@ -85,18 +85,16 @@ if(DEPTH_SANITIZE STREQUAL "thread")
   target_link_libraries(tsan_absl_sync_check PRIVATE absl::synchronization depth::options)
 endif()
 
-# Issue 17, our code under sanitizers (scripts/sanitize.sh; clang-14 builds inside this build folder):
-#  - asan_suite: the C++ tests but the two training ones, with AddressSanitizer + UBSan (<build>/asan);
-#  - fuzz_smoke: the five libFuzzer targets of tests/fuzz for 10 s each from the seed corpora, in the
-#    same folder (the libraries are built once for both); longer runs: make fuzz;
-#  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) with ThreadSanitizer (<build>/tsan),
-#    whose build also runs clang's thread-safety analysis (-Werror=thread-safety) over core/serving
-#    and server/.
-# Any report fails the test. Times in docs/RELIABILITY.md.
-add_test(NAME asan_suite COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/asan"
-         bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" address)
-add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/asan" FUZZ_SECONDS=10
-         bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh")
+# Issue 17, sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
+#  - fuzz_smoke: the three libFuzzer targets over the server's wire decoding, 10 s each from the seed
+#    corpora, clang-14 with ASan + UBSan in <build>/fuzz (no LibTorch to build: about a minute);
+#  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) under ThreadSanitizer
+#    in <build>/tsan (about 6 min from nothing), whose build also runs clang's thread-safety
+#    analysis (-Werror=thread-safety) over core/serving and server/.
+# Any report fails the test. The C++ suite under ASan + UBSan and the model-file and snapshot fuzz
+# targets need another build of everything (13 min more): `make sanitize` and `make fuzz`.
+add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/fuzz" FUZZ_SECONDS=10
+         bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh" fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
 add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan"
          bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
-set_tests_properties(asan_suite fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
+set_tests_properties(fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
