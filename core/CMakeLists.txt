@@ -5,7 +5,7 @@ add_library(depth_data_lib STATIC
   util/files.cc
   util/random.cc
   data/frame.cc
-  data/intrinsics.cc
+  data/client_camera.cc
   data/depth_io.cc
   data/kitti_raw.cc
   data/sparse_pattern.cc

@@ -8,8 +8,8 @@
 #include <limits>
 
 #include "absl/strings/str_cat.h"
+#include "core/data/client_camera.h"
 #include "core/data/depth_io.h"
-#include "core/data/intrinsics.h"
 #include "core/util/status.h"
 
 namespace depth::server {
@@ -196,7 +196,7 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
         absl::StrCat("options.camera_height_m ", o.camera_height_m(), " must be in (0, 100] metres"));
   }
   const v1::CameraIntrinsics& c = o.camera();
-  if (absl::Status s = ValidateNormalizedIntrinsics({c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()}); !s.ok()) {
+  if (absl::Status s = ValidateClientCamera({c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()}); !s.ok()) {
     return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
   }
   return absl::OkStatus();

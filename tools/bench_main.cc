@@ -29,6 +29,7 @@
 #include "absl/strings/str_split.h"
 #include "core/data/batch_loader.h"
 #include "core/data/sources.h"
+#include "core/geometry/camera.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
@@ -130,12 +131,7 @@ int TrainBench(int steps) {
         b.next = torch::rand({batch, 3, h, w});
         b.prev_target = b.prev.clone();
         b.next_target = b.next.clone();
-        // KITTI's camera at the network resolution.
-        const torch::Tensor k = torch::tensor({{0.58f * w, 0.f, 0.5f * w, 0.f},
-                                               {0.f, 1.92f * h, 0.5f * h, 0.f},
-                                               {0.f, 0.f, 1.f, 0.f},
-                                               {0.f, 0.f, 0.f, 1.f}});
-        b.K = k.unsqueeze(0).repeat({batch, 1, 1});
+        b.K = depth::IntrinsicsMatrix({}, w, h).unsqueeze(0).repeat({batch, 1, 1});  // KITTI's camera
         bool failed = false;
         const double ms = TimeMs(steps, [&] {
           absl::StatusOr<depth::LossBreakdown> loss = (*trainer)->Step(b, 2);

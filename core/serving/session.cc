@@ -477,7 +477,7 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
     return absl::DataLossError(absl::StrCat("session snapshot queue policy ", st.queue_policy(), " is unknown"));
   }
   const SessionCamera camera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()};
-  if (absl::Status s = ValidateNormalizedIntrinsics(camera); !s.ok()) {
+  if (absl::Status s = ValidateClientCamera(camera); !s.ok()) {
     return absl::DataLossError(absl::StrCat("session snapshot ", s.message()));
   }
   saved.progress = {st.next_frame_index(), st.frames_processed()};

@@ -19,7 +19,7 @@
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
-#include "core/data/intrinsics.h"
+#include "core/data/client_camera.h"
 #include "core/geometry/metric_scale.h"
 #include "core/model/conv_lstm.h"
 #include "core/serving/model_registry.h"
@@ -27,7 +27,7 @@
 
 namespace depth {
 
-using SessionCamera = NormalizedIntrinsics;  // all 0 = the model's
+using SessionCamera = ClientCamera;  // all 0 = the model's
 
 // The session camera's depth factor for a model (core/model/model_config.h CameraDepthScale).
 double CameraDepthScale(const ServedModel& model, const SessionCamera& camera);

@@ -112,7 +112,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   if (!s.ok()) return 0;
   const depth::StreamSettings& st = (*s)->settings();
   if (st.output_width < 0 || st.output_width > kMaxOutput || st.output_height < 0 || st.output_height > kMaxOutput ||
-      !depth::ValidateNormalizedIntrinsics((*s)->camera()).ok())
+      !depth::ValidateClientCamera((*s)->camera()).ok())
     __builtin_trap();
   const std::string id = (*s)->id(), who = (*s)->owner();
   if (!h.sessions->Export(id, who).ok()) __builtin_trap();

@@ -1,4 +1,4 @@
-#include "core/data/intrinsics.h"
+#include "core/data/client_camera.h"
 
 #include <cmath>
 #include <utility>
@@ -7,7 +7,7 @@
 
 namespace depth {
 
-absl::Status ValidateNormalizedIntrinsics(const NormalizedIntrinsics& c) {
+absl::Status ValidateClientCamera(const ClientCamera& c) {
   if (c.fx_norm == 0 && c.fy_norm == 0 && c.cx_norm == 0 && c.cy_norm == 0) return absl::OkStatus();
   const std::pair<const char*, float> fields[] = {
       {"fx_norm", c.fx_norm}, {"fy_norm", c.fy_norm}, {"cx_norm", c.cx_norm}, {"cy_norm", c.cy_norm}};
