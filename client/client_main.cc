@@ -1,6 +1,6 @@
 // depth_client: the CLI over the client library.
 //   depth_client stream --server=HOST:PORT --input=VIDEO|IMAGE_DIR|KITTI_DRIVE --out=DIR [--model=NAME]
-//                       [--sparse=lines:64|lines:8|rand:500] [--max_frames=N] [--realtime]
+//                       [--sparse=lines:64|lines:8|rand:500] [--odometry] [--max_frames=N] [--realtime]
 //   depth_client health --server=HOST:PORT
 //   depth_client models --server=HOST:PORT
 //   depth_client bench  --server=HOST:PORT --input=VIDEO --sessions=N --frames=M
@@ -40,6 +40,9 @@ ABSL_FLAG(std::string, input, "", "Video file, image folder or KITTI raw drive d
 ABSL_FLAG(std::string, out, "", "Output directory (stream)");
 ABSL_FLAG(std::string, model, "", "Model name (default: the server's default)");
 ABSL_FLAG(std::string, sparse, "", "KITTI inputs: sparse depth from the scans, lines:L or rand:N");
+ABSL_FLAG(bool, odometry, false,
+          "KITTI inputs with oxts/: send each frame's OXTS speed with its timestamp (Frame.speed_mps), so a "
+          "self-supervised session on a model with a pose network answers metric depth");
 ABSL_FLAG(int, max_frames, 0, "Stop after this many frames (0 = all)");
 ABSL_FLAG(bool, realtime, false, "Pace frames at the input's frame rate");
 ABSL_FLAG(int, sessions, 4, "bench: concurrent sessions");
@@ -82,7 +85,8 @@ ConnectionOptions Connection() {
 // Frames from a video, an image folder or a KITTI drive, one at a time.
 class Input {
  public:
-  static absl::StatusOr<std::unique_ptr<Input>> Open(const std::string& path, const std::string& sparse) {
+  static absl::StatusOr<std::unique_ptr<Input>> Open(const std::string& path, const std::string& sparse,
+                                                     bool odometry) {
     auto in = std::unique_ptr<Input>(new Input());
     std::error_code ec;
     if (fs::is_directory(fs::path(path) / "image_02" / "data", ec)) {
@@ -112,16 +116,24 @@ class Input {
       if (!pattern.ok()) return pattern.status();
       in->pattern_ = *pattern;
     }
+    if (odometry && !in->drive_) return absl::InvalidArgumentError("--odometry needs a KITTI drive input (its oxts/)");
+    in->odometry_ = odometry;
     return in;
   }
 
-  // BGR image and (KITTI with --sparse) the sparse depth at the image size; false at the end.
-  absl::StatusOr<bool> Next(cv::Mat* bgr, cv::Mat* sparse) {
+  // BGR image, (KITTI with --sparse) the sparse depth at the image size and (KITTI with --odometry) the
+  // speed and capture time into `frame`; false at the end.
+  absl::StatusOr<bool> Next(cv::Mat* bgr, cv::Mat* sparse, depth::v1::Frame* frame) {
     if (drive_) {
       if (index_ >= count_) return false;
       auto f = drive_->LoadFrame(index_);
       if (!f.ok()) return f.status();
       cv::cvtColor(f->rgb, *bgr, cv::COLOR_RGB2BGR);
+      if (odometry_) {
+        if (!f->speed_mps) return absl::NotFoundError(absl::StrCat("--odometry: ", f->id, " has no OXTS speed"));
+        frame->set_speed_mps(*f->speed_mps);
+        frame->set_timestamp_s(f->timestamp_s);
+      }
       if (pattern_) {
         auto s = depth::MakeSparseDepth(*f, *pattern_, static_cast<uint64_t>(index_));
         if (!s.ok()) return s.status();
@@ -145,6 +157,7 @@ class Input {
   std::vector<std::string> files_;
   cv::VideoCapture video_;
   std::optional<depth::SparsePattern> pattern_;
+  bool odometry_ = false;
   int count_ = 0, index_ = 0;
   double fps_ = 10;
 };
@@ -165,7 +178,7 @@ int Stream() {
   const std::string input_path = absl::GetFlag(FLAGS_input), out = absl::GetFlag(FLAGS_out);
   if (input_path.empty()) return Usage("stream needs --input");
   if (out.empty()) return Usage("stream needs --out");
-  auto input = Input::Open(input_path, absl::GetFlag(FLAGS_sparse));
+  auto input = Input::Open(input_path, absl::GetFlag(FLAGS_sparse), absl::GetFlag(FLAGS_odometry));
   if (!input.ok()) return Fail(input.status());
   auto channel = depth::client::MakeChannel(Connection());
   if (!channel.ok()) return Fail(channel.status());
@@ -181,7 +194,7 @@ int Stream() {
   std::fflush(stdout);  // the session id, for whoever watches a redirected output
   fs::create_directories(fs::path(out) / "depth");
   std::ofstream csv(fs::path(out) / "frames.csv");
-  csv << "frame,roundtrip_ms,queue_us,decode_us,infer_us,encode_us,batch_size\n";
+  csv << "frame,roundtrip_ms,queue_us,decode_us,infer_us,encode_us,batch_size,metric,scale_source,scale\n";
   cv::VideoWriter video;
   std::vector<double> latencies;
   const int max_frames = absl::GetFlag(FLAGS_max_frames);
@@ -192,16 +205,16 @@ int Stream() {
   for (;;) {
     if (max_frames > 0 && sent >= max_frames) break;
     cv::Mat bgr, sparse;
-    absl::StatusOr<bool> more = (*input)->Next(&bgr, &sparse);
+    depth::v1::Frame frame;
+    frame.set_frame_index(sent);
+    frame.set_timestamp_s(sent / (*input)->fps());
+    absl::StatusOr<bool> more = (*input)->Next(&bgr, &sparse, &frame);
     if (!more.ok()) return Fail(more.status());
     if (!*more) break;
     if (absl::GetFlag(FLAGS_realtime)) {
       std::this_thread::sleep_until(start +
                                     std::chrono::microseconds(static_cast<int64_t>(1e6 * sent / (*input)->fps())));
     }
-    depth::v1::Frame frame;
-    frame.set_frame_index(sent);
-    frame.set_timestamp_s(sent / (*input)->fps());
     frame.mutable_image()->set_jpeg(Encode(bgr, ".jpg"));
     if (!sparse.empty()) {
       cv::Mat u16;
@@ -241,8 +254,9 @@ int Stream() {
     }
     video.write(side);
     const auto& t = depth->timing();
-    csv << absl::StrFormat("%d,%.3f,%d,%d,%d,%d,%d\n", sent, ms, t.queue_us(), t.decode_us(), t.infer_us(),
-                           t.encode_us(), t.batch_size());
+    csv << absl::StrFormat("%d,%.3f,%d,%d,%d,%d,%d,%d,%s,%.6g\n", sent, ms, t.queue_us(), t.decode_us(), t.infer_us(),
+                           t.encode_us(), t.batch_size(), depth->metric() ? 1 : 0,
+                           depth::v1::ScaleSource_Name(depth->scale().source()), depth->scale().value());
     csv.flush();  // a row per answered frame as it comes (progress for whoever watches the file)
     ++sent;
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
@@ -281,10 +295,10 @@ int Models() {
   grpc::Status s = stub->ListModels(&ctx, depth::v1::ListModelsRequest(), &r);
   if (!s.ok()) return Fail(depth::client::FromGrpc(s));
   for (const auto& m : r.models()) {
-    std::printf("%s%s  version %s  %s %s  %dx%d  %s  licence: %s\n", m.name().c_str(),
+    std::printf("%s%s  version %s  %s %s  %dx%d  %s%s  licence: %s\n", m.name().c_str(),
                 m.name() == r.default_model() ? " (default)" : "", m.version().c_str(), m.setting().c_str(),
                 m.variant().c_str(), m.input_width(), m.input_height(), m.metric() ? "metric" : "relative",
-                m.data_licence().c_str());
+                m.odometry() ? " (metric with odometry)" : "", m.data_licence().c_str());
   }
   return 0;
 }
@@ -303,12 +317,13 @@ int Bench() {
   } else if (format_name != "float32") {
     return Usage("--depth_format must be float32, float16 or kitti_png");
   }
-  auto input = Input::Open(input_path, "");
+  auto input = Input::Open(input_path, "", false);
   if (!input.ok()) return Fail(input.status());
   std::vector<std::string> jpegs;
   cv::Mat bgr, sparse;
+  depth::v1::Frame unused;
   while (static_cast<int>(jpegs.size()) < frames) {
-    auto more = (*input)->Next(&bgr, &sparse);
+    auto more = (*input)->Next(&bgr, &sparse, &unused);
     if (!more.ok()) return Fail(more.status());
     if (!*more) break;
     jpegs.push_back(Encode(bgr, ".jpg"));

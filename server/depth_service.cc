@@ -35,6 +35,7 @@ void FillModelInfo(const ServedModel& m, const std::vector<std::string>& version
   info->mutable_camera()->set_cx_norm(m.header.training().cx_norm());
   info->mutable_camera()->set_cy_norm(m.header.training().cy_norm());
   info->set_data_licence(m.header.training().data_licence());
+  info->set_odometry(m.odometry());
   for (const std::string& v : versions) info->add_loaded_versions(v);
 }
 
@@ -164,6 +165,7 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
                                                                               const ServedModel& model) const {
   const auto start = std::chrono::steady_clock::now();
   Prepared p;
+  DEPTH_ASSIGN_OR_RETURN(p.odometry, ReadOdometry(frame));
   DEPTH_ASSIGN_OR_RETURN(cv::Mat rgb, DecodeImage(frame.image(), options_.limits));
   p.width = rgb.cols;
   p.height = rgb.rows;
@@ -413,6 +415,9 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
         if (absl::Status size = stream_->CheckImageSize(shared_frame->frame_index(), p->width, p->height); !size.ok())
           p = size;
       }
+      if (p.ok() && p->odometry) {
+        if (absl::Status follows = session->AdmitOdometry(*p->odometry); !follows.ok()) p = follows;
+      }
       if (!p.ok()) {
         FailLocked(p.status());
         return TaskDone(lock);
@@ -422,6 +427,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       request.session = session;
       request.image = p->input.image;
       request.sparse = p->input.sparse;
+      request.odometry = p->odometry;
       const int width = p->width, height = p->height;
       const int64_t decode_us = p->decode_us;
       request.done = [this, shared_frame, session, width, height, decode_us](absl::StatusOr<InferenceResult> r) {

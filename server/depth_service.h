@@ -93,6 +93,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
     ModelInput input;           // at the model's resolution (core/data/tensors.h, shared with training)
     int width = 0, height = 0;  // the decoded image
     int64_t decode_us = 0;
+    std::optional<OdometryReading> odometry;  // Frame.odometer_m / speed_mps, checked
   };
   // Decode and resize; an exception anywhere (OpenCV, LibTorch) becomes a status for this frame only.
   absl::StatusOr<Prepared> Prepare(const v1::Frame& frame, const ServedModel& model) const;

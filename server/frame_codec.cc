@@ -15,6 +15,8 @@
 namespace depth::server {
 namespace {
 
+constexpr double kMaxSpeedMps = 150;  // 540 km/h: anything faster is a unit or encoding mistake
+
 uint32_t BigEndian32(const std::string& b, size_t at) {
   return (uint32_t{static_cast<uint8_t>(b[at])} << 24) | (uint32_t{static_cast<uint8_t>(b[at + 1])} << 16) |
          (uint32_t{static_cast<uint8_t>(b[at + 2])} << 8) | uint32_t{static_cast<uint8_t>(b[at + 3])};
@@ -173,6 +175,31 @@ absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, i
     if (d == 0 || p.depth_m() < d) d = p.depth_m();
   }
   return depth;
+}
+
+absl::StatusOr<std::optional<OdometryReading>> ReadOdometry(const v1::Frame& frame) {
+  if (!frame.has_odometer_m() && !frame.has_speed_mps()) return std::nullopt;
+  OdometryReading r;
+  r.timestamp_s = frame.timestamp_s();
+  if (frame.has_odometer_m()) {
+    if (!std::isfinite(frame.odometer_m()) || frame.odometer_m() < 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("frame.odometer_m ", frame.odometer_m(), " must be a finite distance >= 0 metres"));
+    }
+    r.odometer_m = frame.odometer_m();
+  }
+  if (frame.has_speed_mps()) {
+    if (!(frame.speed_mps() >= 0 && frame.speed_mps() <= kMaxSpeedMps)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("frame.speed_mps ", frame.speed_mps(), " must be in [0, ", kMaxSpeedMps, "] m/s"));
+    }
+    if (!std::isfinite(frame.timestamp_s())) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("frame.timestamp_s ", frame.timestamp_s(), " must be finite with frame.speed_mps"));
+    }
+    r.speed_mps = frame.speed_mps();
+  }
+  return r;
 }
 
 absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimits& limits) {

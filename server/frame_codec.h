@@ -4,9 +4,11 @@
 
 #include <opencv2/core.hpp>
 
+#include <optional>
 #include <string>
 
 #include "absl/status/statusor.h"
+#include "core/geometry/metric_scale.h"
 #include "depth/v1/depth_service.pb.h"
 
 namespace depth::server {
@@ -31,6 +33,10 @@ absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& l
 // CV_32FC1 metres at width x height (0 = missing). Rejects NaN/inf/negative depths, size mismatches,
 // points outside the image, too many points.
 absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, int height, const CodecLimits& limits);
+// The frame's odometry (Frame.odometer_m, speed_mps), nullopt when it has neither. INVALID_ARGUMENT
+// naming the field for a non-finite or negative odometer, a speed outside [0, 150] m/s, or a speed
+// with a non-finite timestamp. Whether it may follow the previous frame's is Session::AdmitOdometry's.
+absl::StatusOr<std::optional<OdometryReading>> ReadOdometry(const v1::Frame& frame);
 // Every field of a session's options, checked before the session exists: output size within
 // 0..max_image_dimension, known format and queue policy, usable camera (all zero = the model's;
 // otherwise finite, fx and fy > 0, principal point inside the image). INVALID_ARGUMENT naming the field.

@@ -52,7 +52,8 @@ ABSL_FLAG(uint64_t, seed, 0, "Seed for rand-N sparse inputs");
 ABSL_FLAG(double, synthetic_focal_scale, 1.0, "Render the synthetic test sequences with this focal length factor");
 ABSL_FLAG(std::string, online_scale, "",
           "Self-supervised models: also evaluate with the scale estimated online instead of by ground truth, one "
-          "row per source: camera_height, sparse (on --scale_sparse points); comma-separated");
+          "row per source: camera_height, sparse (on --scale_sparse points), odometry (the checkpoint's pose network "
+          "and the frames' speeds: KITTI OXTS, synthetic exact); comma-separated");
 ABSL_FLAG(std::string, scale_sparse, "rand100", "Sparse pattern the online 'sparse' scale source measures on");
 ABSL_FLAG(double, camera_height_m, 1.65, "Camera height above the road for the online 'camera_height' source");
 ABSL_FLAG(bool, rescale_to_camera, false,
@@ -70,6 +71,7 @@ int Fail(const absl::Status& s) {
 struct Model {
   std::string label, path;
   std::unique_ptr<depth::Predictor> predictor;
+  depth::PoseNet pose{nullptr};  // when the checkpoint holds one (--online_scale=odometry)
   depth::v1::Setting setting = depth::v1::SELF_SUPERVISED;
   bool baseline = false;
 };
@@ -141,6 +143,7 @@ int main(int argc, char** argv) {
     width = ck->header.model().input_width();
     height = ck->header.model().input_height();
     any_completion |= m.setting == depth::v1::COMPLETION;
+    m.pose = ck->pose;
     auto predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
     predictor->SetPrecision(*precision);
     if (absl::GetFlag(FLAGS_rescale_to_camera)) predictor->RescaleToFrameCamera(ck->header.training());
@@ -204,9 +207,17 @@ int main(int argc, char** argv) {
       online_sources.push_back(depth::ScaleSource::kCameraHeight);
     } else if (name == "sparse") {
       online_sources.push_back(depth::ScaleSource::kSparse);
+    } else if (name == "odometry") {
+      online_sources.push_back(depth::ScaleSource::kOdometry);
+      for (const Model& m : models) {
+        if (m.setting == depth::v1::SELF_SUPERVISED && !m.baseline && m.pose.is_empty()) {
+          return Fail(absl::InvalidArgumentError(
+              absl::StrCat("--online_scale=odometry: ", m.path, " holds no pose network (export with --with_pose)")));
+        }
+      }
     } else {
       return Fail(absl::InvalidArgumentError(
-          absl::StrCat("--online_scale: unknown source '", name, "' (camera_height, sparse)")));
+          absl::StrCat("--online_scale: unknown source '", name, "' (camera_height, sparse, odometry)")));
     }
   }
   if (!(absl::GetFlag(FLAGS_camera_height_m) > 0)) {
@@ -307,7 +318,7 @@ int main(int argc, char** argv) {
       for (depth::ScaleSource source : online_sources) {
         depth::GroundPlaneOptions plane;
         plane.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
-        depth::OnlineScaledPredictor online(*m.predictor, source, plane);
+        depth::OnlineScaledPredictor online(*m.predictor, source, plane, 10, m.pose);
         depth::EvalOptions eo = base;
         eo.metrics.garg_crop = garg_crop;
         if (source == depth::ScaleSource::kSparse) eo.sparse = *scale_pattern;

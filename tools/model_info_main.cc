@@ -29,8 +29,11 @@ ABSL_FLAG(std::string, write_initialised, "",
           "(for smoke tests of the serving path; its depth is meaningless)");
 ABSL_FLAG(uint64_t, seed, 0, "Initialisation seed for --write_initialised");
 ABSL_FLAG(std::string, export_serving, "",
-          "With --checkpoint: write the depth network alone (no pose network, no optimizer state) here, "
-          "for depth_server");
+          "With --checkpoint: write the depth network (no optimizer state; the pose network only with "
+          "--with_pose) here, for depth_server");
+ABSL_FLAG(bool, with_pose, false,
+          "--export_serving, --write_initialised: keep the pose network too (self-supervised models: sessions that "
+          "send odometry get their metric scale from it; about 12.5 M parameters more)");
 ABSL_FLAG(std::string, model_version, "", "--export_serving: set this model version (default: keep the checkpoint's)");
 ABSL_FLAG(std::string, precision, "int8", "--export_serving storage: float32 | float16 | int8");
 
@@ -63,6 +66,18 @@ int ExportServing(const std::string& in, const std::string& out) {
   if (!loaded.ok()) {
     std::fprintf(stderr, "depth_model_info: %s\n", std::string(loaded.status().message()).c_str());
     return 1;
+  }
+  if (absl::GetFlag(FLAGS_with_pose)) {
+    if (loaded->header.model().setting() != depth::v1::SELF_SUPERVISED) {
+      std::fprintf(stderr,
+                   "depth_model_info: --with_pose: only self-supervised models use a pose network in serving\n");
+      return 2;
+    }
+    if (loaded->pose.is_empty()) {
+      std::fprintf(stderr, "depth_model_info: --with_pose: %s holds no pose network\n", in.c_str());
+      return 1;
+    }
+    options.pose = &loaded->pose;
   }
   depth::v1::TrainingMetadata meta = loaded->header.training();
   if (!absl::GetFlag(FLAGS_model_version).empty()) meta.set_model_version(absl::GetFlag(FLAGS_model_version));
@@ -134,7 +149,9 @@ int Run() {
     meta.set_software_version(DEPTH_VERSION);
     meta.set_model_version("untrained-" + depth::SettingName(config.setting()));
     meta.set_dataset("none: freshly initialised, untrained");
-    if (absl::Status s = depth::SaveCheckpoint(out, net, meta); !s.ok()) {
+    depth::CheckpointWriteOptions options;
+    if (absl::GetFlag(FLAGS_with_pose)) options.pose = &pose;
+    if (absl::Status s = depth::SaveCheckpoint(out, net, meta, options); !s.ok()) {
       std::fprintf(stderr, "depth_model_info: %s\n", std::string(s.message()).c_str());
       return 1;
     }

@@ -48,6 +48,7 @@ struct Frame {
   std::vector<ProjectedPoint> lidar;  // points in front of the camera, inside the image
   CameraIntrinsics camera;
   std::optional<cv::Matx44d> camera_to_world;  // when the source knows the trajectory
+  std::optional<double> speed_mps;             // ground speed at capture (KITTI: OXTS vf; synthetic: exact)
 };
 
 // A sequence of frames in temporal order. LoadFrame must be safe to call from several threads.

@@ -116,7 +116,7 @@ absl::StatusOr<OxtsRecord> ReadOxtsRecord(const std::string& path) {
       return absl::InvalidArgumentError(absl::StrCat(path, ": malformed number '", token, "'"));
     }
     v.push_back(x);
-    if (v.size() == 6) break;
+    if (v.size() == 9) break;
   }
   if (v.size() < 6) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", v.size(), " numbers, expected the 30 OXTS fields"));
@@ -124,7 +124,9 @@ absl::StatusOr<OxtsRecord> ReadOxtsRecord(const std::string& path) {
   if (std::abs(v[0]) > 90 || std::abs(v[1]) > 180) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": latitude/longitude out of range"));
   }
-  return OxtsRecord{v[0], v[1], v[2], v[3], v[4], v[5]};
+  OxtsRecord r{v[0], v[1], v[2], v[3], v[4], v[5], std::nullopt};
+  if (v.size() >= 9) r.forward_speed_mps = v[8];
+  return r;
 }
 
 cv::Matx44d OxtsImuToWorld(const OxtsRecord& r, double mercator_scale) {
@@ -435,6 +437,7 @@ absl::StatusOr<std::unique_ptr<KittiDrive>> KittiDrive::Open(const std::string& 
     drive->stems_.push_back(stems[i]);
     drive->timestamps_.push_back(stamps.empty() ? 0.1 * static_cast<double>(i) : stamps[i] - stamps[0]);
     drive->poses_.push_back(poses[i]);
+    drive->speeds_.push_back(oxts ? oxts->forward_speed_mps : std::nullopt);
     if (oxts) kept_oxts.push_back(*oxts);
   }
   if (drive->stems_.empty()) return absl::DataLossError(absl::StrCat(drive_dir, ": no usable frames"));
@@ -478,6 +481,7 @@ absl::StatusOr<Frame> KittiDrive::LoadFrame(int index) const {
   cv::cvtColor(bgr, frame.rgb, cv::COLOR_BGR2RGB);
   frame.camera = calib_.Camera(bgr.cols, bgr.rows);
   frame.camera_to_world = poses_[static_cast<size_t>(index)];
+  frame.speed_mps = speeds_[static_cast<size_t>(index)];
   if (has_dense_depth_) {
     DEPTH_ASSIGN_OR_RETURN(frame.depth, ReadKittiDepthPng(absl::StrCat(drive_dir_, "/dense_depth/data/",
                                                                        stems_[static_cast<size_t>(index)], ".png")));

@@ -45,6 +45,7 @@ struct KittiCalibration {
 struct OxtsRecord {
   double lat_deg = 0, lon_deg = 0, alt_m = 0;
   double roll_rad = 0, pitch_rad = 0, yaw_rad = 0;
+  std::optional<double> forward_speed_mps;  // vf, the 9th field, when the record has it
 };
 
 // Reads one OXTS file; a missing file, fewer than six numbers or a non-number is an error naming it.
@@ -138,6 +139,7 @@ class KittiDrive final : public SequenceSource {
   std::string image_extension_;                    // ".png", ".jpg" or ".jpeg"
   std::vector<double> timestamps_;                 // seconds from the first frame
   std::vector<std::optional<cv::Matx44d>> poses_;  // camera-to-world, from poses.txt or oxts/ when present
+  std::vector<std::optional<double>> speeds_;      // OXTS forward speed when present
   bool has_lidar_ = false, has_dense_depth_ = false;
 };
 

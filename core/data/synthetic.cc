@@ -201,6 +201,15 @@ struct SyntheticSequence::Scene {
     const M3 rx{{1, 0, 0, 0, cp, -sp, 0, sp, cp}};  // nose up for positive pitch
     *rotation = ry * rx;
   }
+
+  // |d position / dt| at time t: z advances at speed + the wobble's derivative, x follows the drift.
+  double GroundSpeed(double t) const {
+    const double dzdt = speed + speed_wobble * (2 * M_PI / speed_period) * std::cos(2 * M_PI * t / speed_period);
+    const double z = speed * t + speed_wobble * std::sin(2 * M_PI * t / speed_period);
+    const double k = 2 * M_PI / drift_wavelength;
+    const double dxdz = drift_amp * k * std::cos(k * z + drift_phase);
+    return dzdt * std::sqrt(1 + dxdz * dxdz);
+  }
 };
 
 namespace {
@@ -745,6 +754,7 @@ absl::StatusOr<Frame> SyntheticSequence::RenderFrame(int index, bool with_lidar)
   frame.timestamp_s = t;
   frame.camera = k;
   frame.camera_to_world = CameraToWorld(index);
+  frame.speed_mps = scene_->GroundSpeed(t);
   frame.dense_depth = true;
   frame.rgb.create(h, w, CV_8UC3);
   frame.depth.create(h, w, CV_32FC1);

@@ -83,22 +83,52 @@ absl::StatusOr<cv::Mat> FillBaseline::Predict(const Frame& frame, const cv::Mat&
 }
 
 OnlineScaledPredictor::OnlineScaledPredictor(Predictor& inner, ScaleSource source, GroundPlaneOptions plane,
-                                             double memory)
-    : inner_(inner), source_(source), plane_(plane), memory_(memory), tracker_(memory) {}
+                                             double memory, PoseNet pose)
+    : inner_(inner), source_(source), plane_(plane), memory_(memory), pose_(std::move(pose)), tracker_(memory) {
+  if (!pose_.is_empty()) {
+    pose_->eval();
+    if (const auto params = pose_->parameters(); !params.empty()) device_ = params.front().device();
+  }
+}
 
 void OnlineScaledPredictor::Reset() {
   inner_.Reset();
   tracker_ = ScaleTracker(memory_);
+  previous_.reset();
   applied_.clear();
   measured_.clear();
+}
+
+std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Frame& frame) {
+  if (pose_.is_empty() || !frame.speed_mps) return std::nullopt;
+  const OdometryReading reading{frame.timestamp_s, std::nullopt, frame.speed_mps};
+  torch::NoGradGuard no_grad;
+  // The network input a session's frame becomes (the batcher keeps the same tensor for the next frame).
+  const torch::Tensor image = PrepareModelInput(frame.rgb, cv::Mat(), frame.rgb.cols, frame.rgb.rows).image;
+  std::optional<ScaleMeasurement> m;
+  if (previous_) {
+    if (const std::optional<double> travelled = TravelledBetween(previous_->second, reading)) {
+      const double motion =
+          pose_->TranslationNorm(previous_->first.unsqueeze(0).to(device_), image.unsqueeze(0).to(device_))
+              .item<double>();
+      m = ScaleFromOdometry(motion, *travelled);
+    }
+  }
+  previous_ = {image, reading};
+  return m;
 }
 
 absl::StatusOr<cv::Mat> OnlineScaledPredictor::Predict(const Frame& frame, const cv::Mat& sparse) {
   DEPTH_ASSIGN_OR_RETURN(cv::Mat depth, inner_.Predict(frame, inner_.needs_sparse() ? sparse : cv::Mat()));
   // One source at a time, measured as a session measures it.
-  const std::optional<ScaleMeasurement> m = source_ == ScaleSource::kSparse
-                                                ? MeasureScale(depth, sparse, nullptr)
-                                                : MeasureScale(depth, cv::Mat(), &frame.camera, plane_);
+  std::optional<ScaleMeasurement> m;
+  if (source_ == ScaleSource::kSparse) {
+    m = MeasureScale(depth, sparse, nullptr);
+  } else if (source_ == ScaleSource::kOdometry) {
+    m = MeasureOdometry(frame);
+  } else {
+    m = MeasureScale(depth, cv::Mat(), &frame.camera, plane_);
+  }
   if (m) {
     tracker_.Update(*m);
   } else {

@@ -19,6 +19,7 @@
 #include "core/geometry/metric_scale.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
+#include "core/model/pose_net.h"
 #include "depth/v1/model.pb.h"
 
 namespace depth {
@@ -93,8 +94,10 @@ class FillBaseline final : public Predictor {
 class OnlineScaledPredictor final : public Predictor {
  public:
   // kSparse measures on the evaluation's sparse input; kCameraHeight on the prediction and the
-  // frame's camera.
-  OnlineScaledPredictor(Predictor& inner, ScaleSource source, GroundPlaneOptions plane = {}, double memory = 10);
+  // frame's camera; kOdometry with `pose` (the model's pose network) between consecutive frames and the
+  // frames' speeds (Frame.speed_mps and timestamps), as a session sent them.
+  OnlineScaledPredictor(Predictor& inner, ScaleSource source, GroundPlaneOptions plane = {}, double memory = 10,
+                        PoseNet pose = nullptr);
   void Reset() override;
   absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) override;
   int width() const override { return inner_.width(); }
@@ -109,8 +112,12 @@ class OnlineScaledPredictor final : public Predictor {
   ScaleSource source_;
   GroundPlaneOptions plane_;
   double memory_;
+  PoseNet pose_;
+  torch::Device device_{torch::kCPU};
   ScaleTracker tracker_;
+  std::optional<std::pair<torch::Tensor, OdometryReading>> previous_;  // kOdometry: the last frame with a speed
   std::vector<double> applied_, measured_;
+  std::optional<ScaleMeasurement> MeasureOdometry(const Frame& frame);
 };
 
 struct EvalOptions {

@@ -5,6 +5,8 @@
 #include <random>
 #include <vector>
 
+#include "absl/strings/str_cat.h"
+
 namespace depth {
 namespace {
 
@@ -52,6 +54,8 @@ std::string ScaleSourceName(ScaleSource source) {
       return "sparse";
     case ScaleSource::kCameraHeight:
       return "camera_height";
+    case ScaleSource::kOdometry:
+      return "odometry";
     case ScaleSource::kNone:
       break;
   }
@@ -164,10 +168,46 @@ std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, 
   return m;
 }
 
+absl::Status CheckOdometryFollows(const OdometryReading& earlier, const OdometryReading& later) {
+  if (earlier.odometer_m && later.odometer_m && *later.odometer_m < *earlier.odometer_m) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "frame.odometer_m ", *later.odometer_m, " goes backwards (the previous frame's: ", *earlier.odometer_m, ")"));
+  }
+  const bool by_speed = !(earlier.odometer_m && later.odometer_m) && earlier.speed_mps && later.speed_mps;
+  if (by_speed && !(later.timestamp_s > earlier.timestamp_s)) {
+    return absl::InvalidArgumentError(absl::StrCat("frame.timestamp_s ", later.timestamp_s,
+                                                   " does not advance (the previous frame's: ", earlier.timestamp_s,
+                                                   "); frame.speed_mps needs increasing timestamps"));
+  }
+  return absl::OkStatus();
+}
+
+std::optional<double> TravelledBetween(const OdometryReading& earlier, const OdometryReading& later) {
+  if (earlier.odometer_m && later.odometer_m) return *later.odometer_m - *earlier.odometer_m;
+  if (earlier.speed_mps && later.speed_mps && later.timestamp_s > earlier.timestamp_s) {
+    return 0.5 * (*earlier.speed_mps + *later.speed_mps) * (later.timestamp_s - earlier.timestamp_s);
+  }
+  return std::nullopt;
+}
+
+std::optional<ScaleMeasurement> ScaleFromOdometry(double predicted_translation, double travelled_m,
+                                                  const OdometryScaleOptions& o) {
+  if (!std::isfinite(predicted_translation) || !std::isfinite(travelled_m)) return std::nullopt;
+  if (travelled_m < o.min_travelled_m || predicted_translation < o.min_predicted_motion) return std::nullopt;
+  ScaleMeasurement m;
+  m.source = ScaleSource::kOdometry;
+  m.scale = travelled_m / predicted_translation;
+  m.confidence = std::min(1.0, travelled_m / o.full_confidence_m);
+  m.support = 1;
+  return m;
+}
+
 std::optional<ScaleMeasurement> MeasureScale(const cv::Mat& predicted, const cv::Mat& sparse,
-                                             const CameraIntrinsics* camera, const GroundPlaneOptions& plane) {
+                                             const CameraIntrinsics* camera, const GroundPlaneOptions& plane,
+                                             const std::optional<ScaleMeasurement>& odometry) {
   std::optional<ScaleMeasurement> m;
   if (!sparse.empty()) m = ScaleFromSparse(predicted, sparse);
+  if (!m && odometry) m = odometry;
   if (!m && camera != nullptr) m = ScaleFromCameraHeight(predicted, *camera, plane);
   return m;
 }

@@ -3,6 +3,8 @@
 //   - sparse depth the client sends (any pattern): a robust median of metric / predicted ratios;
 //   - the camera's height above the road: the road plane fitted (RANSAC) to the back-projected lower
 //     part of the prediction lies at distance d from the camera, so s = height / d;
+//   - odometry: the pose network (trained with the depth network, so in the same unknown units)
+//     moves the camera by |t| between two frames while the vehicle travelled D metres: s = D / |t|;
 // and smoothed over time by ScaleTracker, which a session carries in its state. Torch-free.
 #pragma once
 
@@ -12,12 +14,13 @@
 #include <optional>
 #include <string>
 
+#include "absl/status/status.h"
 #include "core/data/frame.h"
 
 namespace depth {
 
 // The numbers are the wire's (depth.v1.ScaleSource).
-enum class ScaleSource { kNone = 0, kSparse = 1, kCameraHeight = 2 };
+enum class ScaleSource { kNone = 0, kSparse = 1, kCameraHeight = 2, kOdometry = 3 };
 std::string ScaleSourceName(ScaleSource source);
 
 // One frame's measurement of s.
@@ -57,11 +60,38 @@ struct GroundPlaneOptions {
 std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, const CameraIntrinsics& camera,
                                                       const GroundPlaneOptions& options = {});
 
+// What a vehicle knows of its own motion at a frame's capture (the wire's Frame.odometer_m, speed_mps).
+struct OdometryReading {
+  double timestamp_s = 0;
+  std::optional<double> odometer_m;  // distance travelled so far
+  std::optional<double> speed_mps;   // ground speed
+};
+
+// INVALID_ARGUMENT naming the field when `later` cannot follow `earlier`: the odometer went backwards,
+// or a speed comes with a timestamp that does not advance.
+absl::Status CheckOdometryFollows(const OdometryReading& earlier, const OdometryReading& later);
+
+// Metres travelled between two readings: the odometer difference when both have one, else the mean of
+// their speeds times the time between them; nullopt when neither is known.
+std::optional<double> TravelledBetween(const OdometryReading& earlier, const OdometryReading& later);
+
+struct OdometryScaleOptions {
+  double min_travelled_m = 0.2;        // slower (standing, creeping): the motion says nothing reliable
+  double full_confidence_m = 0.5;      // confidence grows linearly up to this distance
+  double min_predicted_motion = 1e-6;  // network units; less: the pose network saw no motion
+};
+
+// `predicted_translation`: |t| of the pose network between the two frames (network units);
+// `travelled_m`: the distance the vehicle travelled between them. nullopt when either is too small.
+std::optional<ScaleMeasurement> ScaleFromOdometry(double predicted_translation, double travelled_m,
+                                                  const OdometryScaleOptions& options = {});
+
 // One frame's measurement from the evidence there is, as a session takes it: sparse depth when
-// given (and enough of it), else the road plane when `camera` is given (with plane.camera_height_m).
-// nullopt when neither yields a measurement.
+// given (and enough of it), else `odometry` (the frame's ScaleFromOdometry) when given, else the
+// road plane when `camera` is given (with plane.camera_height_m). nullopt when none yields one.
 std::optional<ScaleMeasurement> MeasureScale(const cv::Mat& predicted, const cv::Mat& sparse,
-                                             const CameraIntrinsics* camera, const GroundPlaneOptions& plane = {});
+                                             const CameraIntrinsics* camera, const GroundPlaneOptions& plane = {},
+                                             const std::optional<ScaleMeasurement>& odometry = std::nullopt);
 
 // Smooths measurements over time in log space, each weighted by its confidence: a session's scale.
 class ScaleTracker {

@@ -32,6 +32,10 @@ torch::Tensor PoseNetImpl::TargetToSource(const torch::Tensor& target, const tor
   return TransformFromParameters(axis_angle, translation, /*invert=*/false);
 }
 
+torch::Tensor PoseNetImpl::TranslationNorm(const torch::Tensor& earlier, const torch::Tensor& later) {
+  return forward(earlier, later).second.norm(2, {1});
+}
+
 int64_t PoseNetImpl::Macs(int64_t h, int64_t w) const {
   const int64_t bh = h / 32, bw = w / 32;
   return encoder_->Macs(h, w) +

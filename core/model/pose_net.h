@@ -22,6 +22,10 @@ class PoseNetImpl : public torch::nn::Module {
   // always sees the pair in temporal order, and the previous frame's transform is inverted.
   torch::Tensor TargetToSource(const torch::Tensor& target, const torch::Tensor& source, int source_offset);
 
+  // |translation| [B] of the motion from `earlier` to `later`, in the depth network's units (the two
+  // train together): what a session's odometry scale compares with the distance travelled.
+  torch::Tensor TranslationNorm(const torch::Tensor& earlier, const torch::Tensor& later);
+
   int64_t Macs(int64_t h, int64_t w) const;
 
  private:

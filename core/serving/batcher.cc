@@ -10,10 +10,11 @@ namespace depth {
 namespace {
 
 // A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
-// on the road plane when it gave its camera height; the session's tracker smooths it, and the depth
+// by its odometry, else on the road plane when it gave its camera height; the session's tracker
+// smooths it, and the depth
 // (at the model resolution, after the camera rescaling) is multiplied by the result once one exists.
 ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, const torch::Tensor& sparse,
-                                     torch::Tensor& depth) {
+                                     const std::optional<ScaleMeasurement>& odometry, torch::Tensor& depth) {
   const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
                           depth.data_ptr<float>());
   const torch::Tensor points =
@@ -36,10 +37,40 @@ ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, cons
     k.cy = (own ? c.cy_norm : trained.cy_norm()) * k.height;
     plane.camera_height_m = session.settings().camera_height_m;
   }
-  const std::optional<ScaleMeasurement> m = MeasureScale(predicted, sparse_map, height_given ? &k : nullptr, plane);
+  const std::optional<ScaleMeasurement> m =
+      MeasureScale(predicted, sparse_map, height_given ? &k : nullptr, plane, odometry);
   const ScaleTracker::State state = session.UpdateScale(generation, m);
   if (state.weight > 0) depth.mul_(std::exp(state.log_scale));
   return state;
+}
+
+// Sessions of a model with a pose network that sent odometry with this frame and with an earlier one:
+// the pose network's motion from that frame to this one against the distance travelled.
+std::vector<std::optional<ScaleMeasurement>> MeasureOdometry(const ServedModel& model,
+                                                             const std::vector<InferenceRequest>& batch,
+                                                             const std::vector<Session::StateRead>& reads) {
+  std::vector<std::optional<ScaleMeasurement>> out(batch.size());
+  if (!model.odometry()) return out;
+  std::vector<size_t> rows;
+  std::vector<double> travelled;
+  std::vector<torch::Tensor> earlier, later;
+  for (size_t i = 0; i < batch.size(); ++i) {
+    if (!batch[i].session || !batch[i].odometry || !reads[i].previous) continue;
+    const std::optional<double> d = TravelledBetween(reads[i].previous->reading, *batch[i].odometry);
+    if (!d) continue;
+    rows.push_back(i);
+    travelled.push_back(*d);
+    earlier.push_back(reads[i].previous->image);
+    later.push_back(batch[i].image);
+  }
+  if (rows.empty()) return out;
+  const torch::Tensor norms = model.pose
+                                  ->TranslationNorm(torch::stack(earlier).to(model.device, torch::kFloat32),
+                                                    torch::stack(later).to(model.device, torch::kFloat32))
+                                  .to(torch::kCPU, torch::kDouble)
+                                  .contiguous();
+  for (size_t j = 0; j < rows.size(); ++j) out[rows[j]] = ScaleFromOdometry(norms.data_ptr<double>()[j], travelled[j]);
+  return out;
 }
 
 const ServedModel* ModelOf(const InferenceRequest& r) { return r.session ? r.session->model().get() : r.model.get(); }
@@ -154,6 +185,7 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     if (state.defined()) state = {state.h.to(device), state.c.to(device)};
     DepthNetOutput out = model->net->forward(x, s, state);
     torch::Tensor depth = model->net->ToDepth(out.disparities[0]).to(torch::kCPU, torch::kFloat32);
+    const std::vector<std::optional<ScaleMeasurement>> odometry = MeasureOdometry(*model, batch, reads);
     const int64_t infer_us =
         std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - start).count();
     for (size_t i = 0; i < batch.size(); ++i) {
@@ -162,7 +194,11 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
       results[i].depth = depth[row][0].contiguous();
       if (scale != 1.0) results[i].depth.mul_(scale);
       if (batch[i].session && model->header.model().setting() == v1::SELF_SUPERVISED) {
-        results[i].scale = ApplyOnlineScale(*batch[i].session, reads[i].generation, batch[i].sparse, results[i].depth);
+        results[i].scale =
+            ApplyOnlineScale(*batch[i].session, reads[i].generation, batch[i].sparse, odometry[i], results[i].depth);
+        if (model->odometry() && batch[i].odometry) {
+          batch[i].session->RememberFrame(reads[i].generation, {batch[i].image, *batch[i].odometry});
+        }
       }
       results[i].batch_size = static_cast<int>(batch.size());
       results[i].infer_us = infer_us;

@@ -84,9 +84,23 @@ std::optional<std::string> Session::AnswerFor(int64_t frame_index) const {
   return last_answer_;
 }
 
+absl::Status Session::AdmitOdometry(const OdometryReading& reading) {
+  absl::MutexLock lock(&progress_mutex_);
+  if (last_reading_) {
+    DEPTH_RETURN_IF_ERROR(CheckOdometryFollows(*last_reading_, reading));
+  }
+  last_reading_ = reading;
+  return absl::OkStatus();
+}
+
 Session::StateRead Session::ReadState() const {
   absl::MutexLock lock(&state_mutex_);
-  return {state_, generation_};
+  return {state_, generation_, previous_};
+}
+
+void Session::CountBytesLocked() {
+  const int64_t image = previous_ ? previous_->image.numel() * previous_->image.element_size() : 0;
+  state_bytes_.store(state_.bytes() + image, std::memory_order_relaxed);
 }
 
 void Session::WriteState(uint64_t generation, LstmState state) {
@@ -94,7 +108,14 @@ void Session::WriteState(uint64_t generation, LstmState state) {
   if (generation != generation_) return;  // reset while this frame was in the forward pass
   state_ = std::move(state);
   ++generation_;
-  state_bytes_.store(state_.bytes(), std::memory_order_relaxed);
+  CountBytesLocked();
+}
+
+void Session::RememberFrame(uint64_t generation, OdometryFrame frame) {
+  absl::MutexLock lock(&state_mutex_);
+  if (generation != generation_) return;
+  previous_ = std::move(frame);
+  CountBytesLocked();
 }
 
 ScaleTracker::State Session::UpdateScale(uint64_t generation, const std::optional<ScaleMeasurement>& measurement) {
@@ -112,6 +133,7 @@ void Session::ResetState() {
   absl::MutexLock lock(&state_mutex_);
   state_ = {};
   scale_ = ScaleTracker();
+  previous_.reset();
   ++generation_;
   state_bytes_.store(0, std::memory_order_relaxed);
 }
@@ -140,8 +162,9 @@ void Session::Restore(Saved saved) {
   absl::MutexLock lock(&state_mutex_);
   state_ = std::move(saved.state);
   scale_.set_state(saved.scale);
+  previous_.reset();
   ++generation_;
-  state_bytes_.store(state_.bytes(), std::memory_order_relaxed);
+  CountBytesLocked();
 }
 
 SessionManager::SessionManager(SessionLimits limits, Clock clock, SnapshotKeys keys)
@@ -492,7 +515,7 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   settings.depth_format = st.depth_format();
   settings.camera_height_m = st.camera_height_m();
   const v1::ScaleTrackerState& scale = st.scale();
-  if (!std::isfinite(scale.log_scale()) || !(scale.weight() >= 0) || scale.source() < 0 || scale.source() > 2 ||
+  if (!std::isfinite(scale.log_scale()) || !(scale.weight() >= 0) || scale.source() < 0 || scale.source() > 3 ||
       !std::isfinite(settings.camera_height_m) || settings.camera_height_m < 0 || settings.camera_height_m > 100) {
     return absl::DataLossError("session snapshot metric scale or camera height is out of range");
   }

@@ -73,11 +73,24 @@ class Session {
   // The kept answer if it is the one for `frame_index`.
   std::optional<std::string> AnswerFor(int64_t frame_index) const ABSL_LOCKS_EXCLUDED(progress_mutex_);
 
+  // A frame's odometry reading must be able to follow the last admitted one (CheckOdometryFollows):
+  // INVALID_ARGUMENT naming the field otherwise. Checked when the frame starts, before inference.
+  absl::Status AdmitOdometry(const OdometryReading& reading) ABSL_LOCKS_EXCLUDED(progress_mutex_);
+
+  // Self-supervised sessions that send odometry: the last frame that carried a reading, at the model
+  // resolution, for the pose network's motion from it to the next one. Not in snapshots (the first
+  // frame after an import or a restart measures no motion).
+  struct OdometryFrame {
+    torch::Tensor image;  // [3, H, W] as the batcher got it
+    OdometryReading reading;
+  };
+
   // The recurrent state (undefined: the learned initial state) and the generation it belongs to;
   // WriteState stores a state computed from that generation unless ResetState came in between.
   struct StateRead {
     LstmState state;
     uint64_t generation = 0;
+    std::optional<OdometryFrame> previous;
   };
   StateRead ReadState() const ABSL_LOCKS_EXCLUDED(state_mutex_);
   void WriteState(uint64_t generation, LstmState state) ABSL_LOCKS_EXCLUDED(state_mutex_);
@@ -87,7 +100,9 @@ class Session {
   // restored with the recurrent state. Returns the scale state after it. Call before WriteState.
   ScaleTracker::State UpdateScale(uint64_t generation, const std::optional<ScaleMeasurement>& measurement)
       ABSL_LOCKS_EXCLUDED(state_mutex_);
-  // Bytes of recurrent state held, without taking a lock (/metrics).
+  // Keeps `frame` as the previous odometry frame unless ResetState came in between. Call before WriteState.
+  void RememberFrame(uint64_t generation, OdometryFrame frame) ABSL_LOCKS_EXCLUDED(state_mutex_);
+  // Bytes of recurrent state (and the previous odometry frame) held, without taking a lock (/metrics).
   int64_t state_bytes() const { return state_bytes_.load(std::memory_order_relaxed); }
 
   // Everything a snapshot carries besides the identity fields, read and restored as one.
@@ -113,12 +128,15 @@ class Session {
   int image_height_ ABSL_GUARDED_BY(progress_mutex_) = 0;
   std::string last_answer_ ABSL_GUARDED_BY(progress_mutex_);
   int64_t last_answered_index_ ABSL_GUARDED_BY(progress_mutex_) = -1;
+  std::optional<OdometryReading> last_reading_ ABSL_GUARDED_BY(progress_mutex_);
 
   mutable absl::Mutex state_mutex_ ABSL_ACQUIRED_AFTER(progress_mutex_);
   LstmState state_ ABSL_GUARDED_BY(state_mutex_);
   uint64_t generation_ ABSL_GUARDED_BY(state_mutex_) = 0;
   ScaleTracker scale_ ABSL_GUARDED_BY(state_mutex_);
+  std::optional<OdometryFrame> previous_ ABSL_GUARDED_BY(state_mutex_);
   std::atomic<int64_t> state_bytes_{0};
+  void CountBytesLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(state_mutex_);
 };
 
 struct SessionLimits {

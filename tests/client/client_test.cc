@@ -130,6 +130,34 @@ TEST_F(ClientTest, KittiDriveWithLinePatternSendsSparseDepthToACompletionModel) 
   EXPECT_NE(out.find("needs sparse depth"), std::string::npos) << out;
 }
 
+// Issue 20: --odometry sends a KITTI drive's OXTS speeds and timestamps; a self-supervised model exported
+// with its pose network then answers metric depth from the second frame on, and frames.csv says so.
+TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromAModelWithAPoseNetwork) {
+  testing_util::WriteTinyModel(dir_ / "models", "odometry", v1::SELF_SUPERVISED, "odometry-test", 5,
+                               /*with_pose=*/true);
+  Start();
+  std::string out;
+  ASSERT_EQ(Run("stream --server=" + Target() + " --model=odometry --odometry --input=" +
+                    testing_data::TrainingDriveDir() + " --max_frames=3 --out=" + (dir_ / "odometry").string(),
+                &out),
+            0)
+      << out;
+  std::ifstream csv(dir_ / "odometry" / "frames.csv");
+  std::vector<std::string> rows;
+  for (std::string l; std::getline(csv, l);) rows.push_back(l);
+  ASSERT_EQ(rows.size(), 4u);
+  EXPECT_NE(rows[0].find("metric,scale_source,scale"), std::string::npos) << rows[0];
+  EXPECT_NE(rows[1].find(",0,SCALE_SOURCE_NONE,"), std::string::npos) << "one frame: no motion yet: " << rows[1];
+  EXPECT_NE(rows[2].find(",1,SCALE_ODOMETRY,"), std::string::npos) << rows[2];
+  EXPECT_NE(rows[3].find(",1,SCALE_ODOMETRY,"), std::string::npos) << rows[3];
+  // The evaluation drive has no oxts/: a clear error, not a silent relative stream.
+  EXPECT_EQ(Run("stream --server=" + Target() + " --model=odometry --odometry --input=" +
+                    testing_data::SharedDriveDir() + " --max_frames=2 --out=" + (dir_ / "no_oxts").string(),
+                &out),
+            1);
+  EXPECT_NE(out.find("has no OXTS speed"), std::string::npos) << out;
+}
+
 TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
   const std::vector<cv::Mat> images = SyntheticBgrFrames(6);
   std::vector<v1::Frame> frames;
@@ -242,6 +270,11 @@ TEST_F(ClientTest, BadArgumentsGiveClearUsageErrors) {
                 &out),
             1);
   EXPECT_NE(out.find("--sparse needs a KITTI drive"), std::string::npos);
+  EXPECT_EQ(
+      Run("stream --input=" + testing_data::SharedDataDir() + "/video/solidWhiteRight.mp4 --odometry --out=/tmp/x",
+          &out),
+      1);
+  EXPECT_NE(out.find("--odometry needs a KITTI drive"), std::string::npos);
   Start();
   EXPECT_EQ(Run("health --server=" + Target(), &out), 0);
   EXPECT_NE(out.find("SERVING"), std::string::npos);

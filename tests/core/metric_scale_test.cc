@@ -1,5 +1,5 @@
 // Online metric scale (issue 20): each estimator recovers a known scale on synthetic sequences whose
-// depth is exact (rendered), the prediction being that depth divided by the scale, with noise.
+// depth and motion are exact (rendered), the prediction being them divided by the scale, with noise.
 #include "core/geometry/metric_scale.h"
 
 #include <gtest/gtest.h>
@@ -134,6 +134,99 @@ TEST(ScaleFromCameraHeight, NoRoadNoMeasurement) {
   GroundPlaneOptions bad;
   bad.camera_height_m = -1;
   EXPECT_FALSE(ScaleFromCameraHeight(wall, k, bad).has_value());
+}
+
+// The motion between frames as a pose network up to scale would see it: the camera's true translation.
+double TrueMotion(const Frame& earlier, const Frame& later) {
+  const cv::Matx44d relative = earlier.camera_to_world->inv() * *later.camera_to_world;
+  return std::sqrt(relative(0, 3) * relative(0, 3) + relative(1, 3) * relative(1, 3) + relative(2, 3) * relative(2, 3));
+}
+
+OdometryReading ReadingOf(const Frame& f) { return {f.timestamp_s, std::nullopt, f.speed_mps}; }
+
+// Odometry: a pose network right up to scale (the true motion / s, with 5 % noise) against the distance
+// a session gets from the frames' speeds (the scene's exact ground speed, integrated between frames).
+// The integrated distance matches the true motion within 1 % and the tracked scale comes back within 3 %.
+TEST(ScaleFromOdometry, RecoversTheScaleFromSpeedsOnASyntheticSequence) {
+  auto scene = Scene(305, 30);
+  const double truth = 7.5;
+  std::mt19937_64 rng(6);
+  std::normal_distribution<double> noise(0.0, 0.05);
+  ScaleTracker tracker;
+  std::optional<Frame> previous;
+  for (int i = 0; i < scene->num_frames(); ++i) {
+    auto frame = scene->LoadFrame(i);
+    ASSERT_TRUE(frame.ok()) << frame.status();
+    ASSERT_TRUE(frame->speed_mps.has_value() && frame->camera_to_world.has_value());
+    if (previous) {
+      ASSERT_TRUE(CheckOdometryFollows(ReadingOf(*previous), ReadingOf(*frame)).ok());
+      const std::optional<double> travelled = TravelledBetween(ReadingOf(*previous), ReadingOf(*frame));
+      ASSERT_TRUE(travelled.has_value());
+      const double motion = TrueMotion(*previous, *frame);
+      EXPECT_NEAR(*travelled / motion, 1.0, 0.01) << "frame " << i;
+      const std::optional<ScaleMeasurement> m = ScaleFromOdometry(motion / truth * std::exp(noise(rng)), *travelled);
+      ASSERT_TRUE(m.has_value()) << "frame " << i << " travelled " << *travelled << " m";
+      EXPECT_EQ(m->source, ScaleSource::kOdometry);
+      tracker.Update(*m);
+    }
+    previous = std::move(*frame);
+  }
+  EXPECT_NEAR(tracker.scale() / truth, 1.0, 0.03);
+}
+
+// The same integration on a real drive: drive 0005's OXTS forward speeds between frames against the
+// distance along its OXTS trajectory (both from the GPS/IMU, one from velocities, one from positions).
+// Measured: 71.3 m against 69.4 m over the drive (2.7 %); per frame the position differences jitter by
+// +-15 % (0.26-0.43 m at a steady 3.3 m/s), which is why sessions use speeds or an odometer, not GPS fixes.
+TEST(ScaleFromOdometry, OxtsSpeedsMatchTheOxtsTrajectoryOfARealDrive) {
+  auto drive = KittiDrive::Open(testing_data::TrainingDriveDir());
+  ASSERT_TRUE(drive.ok()) << drive.status();
+  std::optional<Frame> previous;
+  double by_speed = 0, by_position = 0;
+  for (int f = 0; f < (*drive)->num_frames(); ++f) {
+    auto frame = (*drive)->LoadFrame(f);
+    ASSERT_TRUE(frame.ok()) << frame.status();
+    ASSERT_TRUE(frame->speed_mps.has_value()) << "OXTS vf is read";
+    if (previous) {
+      const std::optional<double> travelled = TravelledBetween(ReadingOf(*previous), ReadingOf(*frame));
+      ASSERT_TRUE(travelled.has_value());
+      by_speed += *travelled;
+      by_position += TrueMotion(*previous, *frame);
+    }
+    previous = std::move(*frame);
+  }
+  ASSERT_GT(by_position, 50) << "the car moves on this drive";
+  EXPECT_NEAR(by_speed / by_position, 1.0, 0.05);
+  std::printf("drive 0005: %.1f m from OXTS speeds, %.1f m along the OXTS trajectory\n", by_speed, by_position);
+}
+
+TEST(ScaleFromOdometry, NoMotionNoMeasurementAndReadingsMustMoveForward) {
+  EXPECT_FALSE(ScaleFromOdometry(0.05, 0.0).has_value()) << "standing still says nothing";
+  EXPECT_FALSE(ScaleFromOdometry(0.05, 0.1).has_value()) << "creeping is below min_travelled_m";
+  EXPECT_FALSE(ScaleFromOdometry(0.0, 1.0).has_value()) << "the pose network saw no motion";
+  EXPECT_FALSE(ScaleFromOdometry(std::nan(""), 1.0).has_value());
+  const std::optional<ScaleMeasurement> m = ScaleFromOdometry(0.04, 1.0);
+  ASSERT_TRUE(m.has_value());
+  EXPECT_DOUBLE_EQ(m->scale, 25.0);
+  EXPECT_DOUBLE_EQ(m->confidence, 1.0);
+  EXPECT_DOUBLE_EQ(ScaleFromOdometry(0.04, 0.25)->confidence, 0.5) << "short hops count less";
+
+  // The odometer wins over speeds when both frames have one; speeds need time to pass.
+  const OdometryReading a{10.0, 100.0, 10.0}, b{10.1, 101.2, 12.0};
+  EXPECT_NEAR(*TravelledBetween(a, b), 1.2, 1e-9);
+  EXPECT_NEAR(*TravelledBetween({10.0, std::nullopt, 10.0}, {10.1, std::nullopt, 12.0}), 1.1, 1e-9);
+  EXPECT_FALSE(TravelledBetween({10.0, std::nullopt, 10.0}, {10.0, std::nullopt, 12.0}).has_value());
+  EXPECT_FALSE(TravelledBetween({10.0, 5.0, std::nullopt}, {10.1, std::nullopt, 3.0}).has_value());
+
+  const absl::Status backwards = CheckOdometryFollows(b, a);
+  EXPECT_EQ(backwards.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(backwards.message().find("frame.odometer_m"), std::string::npos) << backwards;
+  const absl::Status stuck = CheckOdometryFollows({10.0, std::nullopt, 10.0}, {10.0, std::nullopt, 10.0});
+  EXPECT_EQ(stuck.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(stuck.message().find("frame.timestamp_s"), std::string::npos) << stuck;
+  EXPECT_TRUE(CheckOdometryFollows(a, b).ok());
+  EXPECT_TRUE(CheckOdometryFollows({10.0, 5.0, std::nullopt}, {10.0, 5.0, std::nullopt}).ok())
+      << "a standing odometer at the same time is fine";
 }
 
 TEST(ScaleTracker, SmoothsNoisyMeasurementsAndAgesWithoutThem) {

@@ -1,6 +1,6 @@
 // libFuzzer target (issue 17): what a client can put in one StreamRequest, parsed from arbitrary
 // bytes and taken through every check the server applies before a session or a forward pass:
-// the open message's options, the frame's image and sparse depth, the answer's encoding.
+// the open message's options, the frame's odometry, image and sparse depth, the answer's encoding.
 #include <cstddef>
 #include <cstdint>
 #include <string>
@@ -23,6 +23,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     }
   }
   if (request.has_frame()) {
+    (void)depth::server::ReadOdometry(request.frame());
     auto image = depth::server::DecodeImage(request.frame().image(), limits);
     if (image.ok() && request.frame().has_sparse()) {
       (void)depth::server::DecodeSparse(request.frame().sparse(), image->cols, image->rows, limits);

@@ -39,8 +39,9 @@ namespace depth {
 namespace {
 namespace fs = std::filesystem;
 
-void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version) {
-  testing_util::WriteTinyModel(dir, name, setting, version, 3);
+void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version,
+                bool with_pose = false) {
+  testing_util::WriteTinyModel(dir, name, setting, version, 3, with_pose);
 }
 
 std::string Png(const cv::Mat& rgb) {
@@ -430,6 +431,32 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
        },
        grpc::StatusCode::INVALID_ARGUMENT, "sparse depth map is 20000x20000"},
       {[] { return Open(); }, grpc::StatusCode::FAILED_PRECONDITION, "second open"},
+      // Odometry (issue 20): every model checks the values, whether or not it uses them.
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         r.mutable_frame()->set_speed_mps(std::nan(""));
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "frame.speed_mps nan"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         r.mutable_frame()->set_speed_mps(200);
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "frame.speed_mps 200 must be in [0, 150]"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         r.mutable_frame()->set_odometer_m(-3);
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "frame.odometer_m -3"},
+      {[] {
+         auto r = FrameRequest(1, (*frames_)[1]);
+         r.mutable_frame()->set_speed_mps(10);
+         r.mutable_frame()->set_timestamp_s(std::numeric_limits<double>::infinity());
+         return r;
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "frame.timestamp_s inf"},
   };
   for (const Case& c : cases) {
     grpc::ClientContext ctx;
@@ -628,6 +655,67 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromSparseDepth) {
   EXPECT_GT(r.depth().scale().value(), 0);
   s->WritesDone();
   EXPECT_TRUE(s->Finish().ok());
+}
+
+// Issue 20, odometry: a self-supervised model exported with its pose network says so (ModelInfo.odometry);
+// a session sending its odometer gets SCALE_ODOMETRY from the second frame on, and an odometer that
+// goes backwards is INVALID_ARGUMENT naming the field. The same frames on a model without a pose
+// network back no scale.
+TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromOdometry) {
+  const fs::path models = *dir_ / "models_odometry";
+  fs::create_directories(models);
+  WriteModel(models, "selfsup", v1::SELF_SUPERVISED, "o1", /*with_pose=*/true);
+  v1::ServerConfig config;
+  config.set_model_dir(models.string());
+  StartServer(config);
+  {
+    grpc::ClientContext ctx;
+    v1::GetModelInfoRequest req;
+    v1::ModelInfo info;
+    ASSERT_TRUE(stub_->GetModelInfo(&ctx, req, &info).ok());
+    EXPECT_TRUE(info.odometry());
+  }
+  const auto with_odometer = [](int64_t index, double odometer) {
+    v1::StreamRequest r = FrameRequest(index, (*frames_)[static_cast<size_t>(index)]);
+    r.mutable_frame()->set_odometer_m(odometer);
+    r.mutable_frame()->set_timestamp_s(0.1 * static_cast<double>(index));
+    return r;
+  };
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info, Open(""));
+  v1::StreamResponse r;
+  ASSERT_TRUE(s->Write(with_odometer(0, 50.0)));
+  ASSERT_TRUE(s->Read(&r));
+  EXPECT_EQ(r.depth().scale().source(), v1::SCALE_SOURCE_NONE) << "one frame: no motion yet";
+  EXPECT_FALSE(r.depth().metric());
+  ASSERT_TRUE(s->Write(with_odometer(1, 51.2)));
+  ASSERT_TRUE(s->Read(&r));
+  EXPECT_EQ(r.depth().scale().source(), v1::SCALE_ODOMETRY);
+  EXPECT_TRUE(r.depth().metric());
+  EXPECT_GT(r.depth().scale().value(), 0);
+  EXPECT_GT(r.depth().scale().confidence(), 0.05);
+  ExpectStreamError(s.get(), &ctx, with_odometer(2, 51.0), grpc::StatusCode::INVALID_ARGUMENT,
+                    "frame.odometer_m 51 goes backwards");
+  server_.reset();
+
+  StartServer();  // the suite's self-supervised model has no pose network
+  {
+    grpc::ClientContext info_ctx;
+    v1::GetModelInfoRequest req;
+    v1::ModelInfo model;
+    ASSERT_TRUE(stub_->GetModelInfo(&info_ctx, req, &model).ok());
+    EXPECT_FALSE(model.odometry());
+  }
+  grpc::ClientContext ctx2;
+  auto plain = OpenStream(&ctx2, &info, Open(""));
+  for (int i = 0; i < 2; ++i) {
+    ASSERT_TRUE(plain->Write(with_odometer(i, 50.0 + 1.2 * i)));
+    ASSERT_TRUE(plain->Read(&r));
+    EXPECT_EQ(r.depth().scale().source(), v1::SCALE_SOURCE_NONE);
+  }
+  plain->WritesDone();
+  EXPECT_TRUE(plain->Finish().ok());
 }
 
 // Secure by default: loopback unless configured; another address needs tokens, TLS or an explicit

@@ -22,10 +22,10 @@ namespace depth {
 namespace {
 namespace fs = std::filesystem;
 
-std::shared_ptr<const ServedModel> Model(const std::string& version) {
+std::shared_ptr<const ServedModel> Model(const std::string& version, bool with_pose = false) {
   const fs::path dir = fs::temp_directory_path() / ("batcher_test_" + std::to_string(::getpid()) + version);
   fs::create_directories(dir);
-  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, version, 3);
+  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, version, 3, with_pose);
   auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
   fs::remove_all(dir);
   return model;
@@ -192,12 +192,14 @@ TEST(Batcher, BatchedEqualsUnbatched) {
 // scaled so that it agrees with the points (median of ratios), and says so.
 // One frame of `session` through the batcher, alone in its forward pass.
 std::optional<InferenceResult> RunAlone(Batcher& batcher, const std::shared_ptr<Session>& session,
-                                        const torch::Tensor& image, const torch::Tensor& sparse = {}) {
+                                        const torch::Tensor& image, const torch::Tensor& sparse = {},
+                                        std::optional<OdometryReading> odometry = std::nullopt) {
   std::optional<InferenceResult> answer;
   InferenceRequest r;
   r.session = session;
   r.image = image;
   r.sparse = sparse;
+  r.odometry = odometry;
   r.done = [&answer](absl::StatusOr<InferenceResult> res) { answer = *res; };
   std::vector<InferenceRequest> one;
   one.push_back(std::move(r));
@@ -227,6 +229,53 @@ TEST(Batcher, ASelfSupervisedSessionWithSparseDepthAnswersMetricDepth) {
   ASSERT_TRUE(unscaled.has_value() && unscaled->scale.has_value());
   EXPECT_EQ(unscaled->scale->measurements, 1);
   EXPECT_LT(unscaled->scale->confidence, answer->scale->confidence);
+}
+
+// Issue 20, odometry: a session on a self-supervised model exported with its pose network, sending its
+// odometer with each frame, is scaled by travelled distance / the pose network's motion from its
+// previous frame (the untrained network's motion is small but definite); the first frame, and the first
+// after a reset, have no previous frame and measure nothing. Without a pose network the readings are
+// ignored.
+TEST(Batcher, ASelfSupervisedSessionWithOdometryIsScaledByThePoseNetworksMotion) {
+  auto model = Model("v", /*with_pose=*/true);
+  ASSERT_TRUE(model->odometry());
+  SessionManager sessions({});
+  Batcher batcher({});
+  auto session = sessions.Create(model, "").value();
+  torch::manual_seed(5);
+  const torch::Tensor a = torch::rand({3, 64, 96}), b = torch::rand({3, 64, 96}), c = torch::rand({3, 64, 96});
+  const auto reading = [](double t, double odometer) { return OdometryReading{t, odometer, std::nullopt}; };
+
+  std::optional<InferenceResult> first = RunAlone(batcher, session, a, {}, reading(0.0, 100.0));
+  ASSERT_TRUE(first.has_value() && first->scale.has_value());
+  EXPECT_EQ(first->scale->weight, 0) << "no previous frame: nothing measured";
+  EXPECT_GT(session->state_bytes(), a.numel() * 4) << "the frame is kept for the next one (and counted)";
+
+  std::optional<InferenceResult> second = RunAlone(batcher, session, b, {}, reading(0.1, 101.5));
+  ASSERT_TRUE(second.has_value() && second->scale.has_value());
+  EXPECT_EQ(second->scale->source, ScaleSource::kOdometry);
+  double motion = 0;
+  {
+    torch::NoGradGuard no_grad;
+    motion = model->pose->TranslationNorm(a.unsqueeze(0), b.unsqueeze(0)).item<double>();
+  }
+  ASSERT_GT(motion, 1e-6);
+  EXPECT_NEAR(std::exp(second->scale->log_scale) / (1.5 / motion), 1.0, 1e-4);
+
+  // Reset: the previous frame goes with the state.
+  session->ResetState();
+  std::optional<InferenceResult> after_reset = RunAlone(batcher, session, c, {}, reading(0.2, 103.0));
+  ASSERT_TRUE(after_reset.has_value() && after_reset->scale.has_value());
+  EXPECT_EQ(after_reset->scale->weight, 0);
+
+  // The same readings on a model without a pose network back no scale.
+  auto plain = Model("p");
+  ASSERT_FALSE(plain->odometry());
+  auto other = sessions.Create(plain, "").value();
+  RunAlone(batcher, other, a, {}, reading(0.0, 100.0));
+  std::optional<InferenceResult> ignored = RunAlone(batcher, other, b, {}, reading(0.1, 101.5));
+  ASSERT_TRUE(ignored.has_value() && ignored->scale.has_value());
+  EXPECT_EQ(ignored->scale->weight, 0);
 }
 
 }  // namespace

@@ -171,6 +171,16 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   const ScaleTracker::State st = (*imported)->UpdateScale((*imported)->ReadState().generation, std::nullopt);
   EXPECT_NEAR(std::exp(st.log_scale), 0.04, 1e-12);
   EXPECT_EQ(st.source, ScaleSource::kCameraHeight);
+
+  // An odometry-backed scale travels too (the previous odometry frame does not: see Session::OdometryFrame).
+  (*imported)->UpdateScale((*imported)->ReadState().generation, ScaleMeasurement{ScaleSource::kOdometry, 30.0, 1.0, 1});
+  (*imported)->RememberFrame((*imported)->ReadState().generation, {torch::zeros({3, 4, 4}), OdometryReading{}});
+  const std::string again = sessions.Export((*imported)->id(), "a").value();
+  ASSERT_TRUE(sessions.Close((*imported)->id(), "a").value());
+  auto moved = sessions.Import(again, registry, "a");
+  ASSERT_TRUE(moved.ok()) << moved.status();
+  EXPECT_EQ((*moved)->UpdateScale((*moved)->ReadState().generation, std::nullopt).source, ScaleSource::kOdometry);
+  EXPECT_FALSE((*moved)->ReadState().previous.has_value());
 }
 
 // Issue 17: a snapshot signed by our own key is still checked as an open message is (found by
