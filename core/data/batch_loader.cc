@@ -1,5 +1,7 @@
 #include "core/data/batch_loader.h"
 
+#include <algorithm>
+
 #include "absl/strings/str_cat.h"
 #include "core/data/tensors.h"
 #include "core/util/status.h"
@@ -24,7 +26,13 @@ std::vector<BatchSpec> Stage1Batches(const std::vector<int>& lengths, int batch_
     for (size_t j = i; j < i + static_cast<size_t>(batch_size); ++j) {
       const uint64_t s = MixSeed(options.seed, 10 + static_cast<uint64_t>(epoch),
                                  static_cast<uint64_t>(refs[j].sequence), static_cast<uint64_t>(refs[j].frame));
-      spec.items.push_back({refs[j], DrawAugmentParams(options.augment, s), MixSeed(s, 1)});
+      int stride = 1;
+      if (options.neighbours && options.max_frame_stride > 1) {
+        const int room = std::min(refs[j].frame, lengths[static_cast<size_t>(refs[j].sequence)] - 1 - refs[j].frame);
+        stride = 1 + static_cast<int>(MixSeed(s, 2) % static_cast<uint64_t>(options.max_frame_stride));
+        stride = std::max(1, std::min(stride, room));
+      }
+      spec.items.push_back({refs[j], DrawAugmentParams(options.augment, s), MixSeed(s, 1), stride});
     }
     batches.push_back(std::move(spec));
   }
@@ -192,8 +200,9 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
   };
   for (const BatchItem& item : spec.items) {
     const SequenceSource& source = *sources_[static_cast<size_t>(item.ref.sequence)];
+    const int stride = std::max(1, item.stride);
     if (item.ref.frame < 0 || item.ref.frame >= source.num_frames() ||
-        (options_.neighbours && (item.ref.frame < 1 || item.ref.frame + 1 >= source.num_frames()))) {
+        (options_.neighbours && (item.ref.frame < stride || item.ref.frame + stride >= source.num_frames()))) {
       return absl::OutOfRangeError(
           absl::StrCat("frame ", item.ref.frame, " of ", source.name(), " has no room for the requested neighbours"));
     }
@@ -208,7 +217,7 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
       sparse.push_back(MapToTensor(s));
     }
     if (options_.neighbours) {
-      for (int offset : {-1, 1}) {
+      for (int offset : {-stride, stride}) {
         DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> n,
                                LoadResized({item.ref.sequence, item.ref.frame + offset}));
         const Frame nf = item.augment.flip ? FlipFrame(*n) : *n;

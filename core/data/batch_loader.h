@@ -32,12 +32,17 @@ struct LoaderOptions {
   int workers = 2;
   int prefetch_batches = 4;  // ready batches kept ahead of the consumer
   int cache_frames = 96;     // resized frames shared between batches (stage 2 reuses them)
+  // Stage 1 with neighbours: each sample's neighbours are t-k and t+k with k drawn in
+  // 1..max_frame_stride (within the sequence), so the pose network sees motions of several lengths
+  // instead of one drive's typical frame-to-frame step. 1 = Monodepth2's t-1, t+1.
+  int max_frame_stride = 1;
 };
 
 struct BatchItem {
   FrameRef ref;
   AugmentParams augment;
   uint64_t sparse_seed = 0;
+  int stride = 1;  // the neighbours are ref.frame -+ stride
 };
 
 struct BatchSpec {

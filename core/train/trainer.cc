@@ -159,6 +159,7 @@ LoaderOptions Trainer::loader_options() const {
   o.seed = config_.seed();
   o.workers = config_.workers();
   o.cache_frames = std::max(96, 4 * config_.batch_size());
+  o.max_frame_stride = std::max(1, config_.max_frame_stride());
   return o;
 }
 

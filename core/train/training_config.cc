@@ -102,6 +102,9 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
     }
   }
   if (c.batch_size() < 1) return absl::InvalidArgumentError("batch_size must be >= 1");
+  if (c.max_frame_stride() < 0 || c.max_frame_stride() > 5) {
+    return absl::InvalidArgumentError(absl::StrCat("max_frame_stride ", c.max_frame_stride(), " must be in 0..5"));
+  }
   if (!(c.state_noise() >= 0 && c.state_noise() <= 1)) {
     return absl::InvalidArgumentError(absl::StrCat("state_noise ", c.state_noise(), " must be in [0, 1]"));
   }

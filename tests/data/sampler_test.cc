@@ -232,6 +232,41 @@ TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
   }
 }
 
+// max_frame_stride (issue 20): stage-1 samples take their neighbours k frames away, k in 1..max drawn
+// per sample and clamped to the sequence, and the loader delivers exactly those frames.
+TEST_F(LoaderTest, FrameStrideTakesNeighboursSeveralFramesAway) {
+  LoaderOptions lo;
+  lo.width = 320;
+  lo.height = 96;
+  lo.workers = 1;
+  lo.augment.enabled = false;
+  lo.max_frame_stride = 3;
+  const std::vector<BatchSpec> specs = Stage1Batches({12, 12}, 4, lo, 0);
+  std::set<int> strides;
+  for (const BatchSpec& spec : specs) {
+    for (const BatchItem& item : spec.items) {
+      strides.insert(item.stride);
+      EXPECT_GE(item.ref.frame - item.stride, 0);
+      EXPECT_LT(item.ref.frame + item.stride, 12);
+    }
+  }
+  EXPECT_EQ(strides, (std::set<int>{1, 2, 3}));
+  auto loader = BatchLoader::Start(sources_, {specs.front()}, lo);
+  ASSERT_TRUE(loader.ok()) << loader.status();
+  auto b = (*loader)->Next();
+  ASSERT_TRUE(b.ok() && b->has_value()) << b.status();
+  for (size_t i = 0; i < specs.front().items.size(); ++i) {
+    const BatchItem& item = specs.front().items[i];
+    const SequenceSource& source = *sources_[static_cast<size_t>(item.ref.sequence)];
+    const int64_t lane = static_cast<int64_t>(i);
+    EXPECT_TRUE(torch::equal((**b).prev[lane], ImageToTensor(source.LoadFrame(item.ref.frame - item.stride)->rgb)));
+    EXPECT_TRUE(torch::equal((**b).next[lane], ImageToTensor(source.LoadFrame(item.ref.frame + item.stride)->rgb)));
+  }
+  lo.max_frame_stride = 1;
+  for (const BatchSpec& spec : Stage1Batches({12, 12}, 4, lo, 0))
+    for (const BatchItem& item : spec.items) EXPECT_EQ(item.stride, 1) << "the default is Monodepth2's t-1, t+1";
+}
+
 TEST_F(LoaderTest, LoadErrorsReachTheConsumer) {
   LoaderOptions lo;
   BatchSpec bad;
