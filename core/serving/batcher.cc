@@ -11,8 +11,8 @@ namespace {
 
 // A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
 // by its odometry, else on the road plane when it gave its camera height; the session's tracker
-// smooths it, and the depth
-// (at the model resolution, after the camera rescaling) is multiplied by the result once one exists.
+// smooths it, and the depth (at the model resolution, after the camera rescaling) is multiplied by the
+// result once one exists.
 ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, const torch::Tensor& sparse,
                                      const std::optional<ScaleMeasurement>& odometry, torch::Tensor& depth) {
   const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
