@@ -21,22 +21,10 @@ ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, cons
       sparse.defined() ? sparse.to(torch::kCPU, torch::kFloat32).contiguous() : torch::Tensor();
   const cv::Mat sparse_map =
       points.defined() ? cv::Mat(predicted.rows, predicted.cols, CV_32FC1, points.data_ptr<float>()) : cv::Mat();
-  CameraIntrinsics k;
-  GroundPlaneOptions plane;
   const bool height_given = session.settings().camera_height_m > 0;
-  if (height_given) {
-    const v1::TrainingMetadata& trained = session.model()->header.training();
-    const SessionCamera& c = session.camera();
-    const bool own = c.fx_norm > 0;  // else the model's training camera
-    CameraIntrinsics k;
-    k.width = predicted.cols;
-    k.height = predicted.rows;
-    k.fx = (own ? c.fx_norm : trained.fx_norm()) * k.width;
-    k.fy = (own ? c.fy_norm : trained.fy_norm()) * k.height;
-    k.cx = (own ? c.cx_norm : trained.cx_norm()) * k.width;
-    k.cy = (own ? c.cy_norm : trained.cy_norm()) * k.height;
-    plane.camera_height_m = session.settings().camera_height_m;
-  }
+  const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.camera(), predicted.cols, predicted.rows);
+  GroundPlaneOptions plane;
+  plane.camera_height_m = session.settings().camera_height_m;
   const std::optional<ScaleMeasurement> m =
       MeasureScale(predicted, sparse_map, height_given ? &k : nullptr, plane, odometry);
   const ScaleTracker::State state = session.UpdateScale(generation, m);

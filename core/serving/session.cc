@@ -37,6 +37,19 @@ double CameraDepthScale(const ServedModel& model, const SessionCamera& camera) {
   return CameraDepthScale(model.header.model(), model.header.training(), camera.fx_norm, camera.fy_norm);
 }
 
+CameraIntrinsics SessionIntrinsics(const ServedModel& model, const SessionCamera& c, int width, int height) {
+  const v1::TrainingMetadata& trained = model.header.training();
+  const bool own = c.fx_norm > 0;
+  CameraIntrinsics k;
+  k.width = width;
+  k.height = height;
+  k.fx = (own ? c.fx_norm : trained.fx_norm()) * width;
+  k.fy = (own ? c.fy_norm : trained.fy_norm()) * height;
+  k.cx = (own ? c.cx_norm : trained.cx_norm()) * width;
+  k.cy = (own ? c.cy_norm : trained.cy_norm()) * height;
+  return k;
+}
+
 std::string RandomHex128() {
   thread_local std::random_device device;
   std::string out;

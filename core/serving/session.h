@@ -32,6 +32,10 @@ using SessionCamera = ClientCamera;  // all 0 = the model's
 // The session camera's depth factor for a model (core/model/model_config.h CameraDepthScale).
 double CameraDepthScale(const ServedModel& model, const SessionCamera& camera);
 
+// The intrinsics of a session's frames at width x height: the client's camera when it gave one, else
+// the model's training camera (what the road-plane scale back-projects with).
+CameraIntrinsics SessionIntrinsics(const ServedModel& model, const SessionCamera& camera, int width, int height);
+
 // How a session's frames are queued and answered: fixed when the session opens, kept by every
 // stream that resumes it (and by its snapshots).
 enum class QueuePolicy { kBlock, kDropOldest };

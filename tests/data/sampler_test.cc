@@ -131,6 +131,15 @@ class LoaderTest : public ::testing::Test {
       sources_.push_back(std::shared_ptr<const SequenceSource>(SyntheticSequence::Create(o).value().release()));
     }
   }
+  // 320x96, one worker, no augmentation: batches that can be compared with the frames themselves.
+  static LoaderOptions PlainOptions() {
+    LoaderOptions lo;
+    lo.width = 320;
+    lo.height = 96;
+    lo.workers = 1;
+    lo.augment.enabled = false;
+    return lo;
+  }
   BatchLoader::Sources sources_;
 };
 
@@ -191,11 +200,7 @@ TEST_F(LoaderTest, BatchesArriveInPlanOrderWithShapesAndOneAugmentationPerSample
 // seen by both cameras far better than warping with the reversed motion, and a flipped sample
 // (mirrored images, mirrored motion) warps exactly as well as the plain one.
 TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
-  LoaderOptions lo;
-  lo.width = 320;
-  lo.height = 96;
-  lo.workers = 1;
-  lo.augment.enabled = false;
+  const LoaderOptions lo = PlainOptions();
   BatchSpec spec;
   for (bool flip : {false, true}) {
     BatchItem item;
@@ -235,11 +240,7 @@ TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
 // max_frame_stride (issue 20): stage-1 samples take their neighbours k frames away, k in 1..max drawn
 // per sample and clamped to the sequence, and the loader delivers exactly those frames.
 TEST_F(LoaderTest, FrameStrideTakesNeighboursSeveralFramesAway) {
-  LoaderOptions lo;
-  lo.width = 320;
-  lo.height = 96;
-  lo.workers = 1;
-  lo.augment.enabled = false;
+  LoaderOptions lo = PlainOptions();
   lo.max_frame_stride = 3;
   const std::vector<BatchSpec> specs = Stage1Batches({12, 12}, 4, lo, 0);
   std::set<int> strides;

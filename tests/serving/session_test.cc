@@ -155,6 +155,22 @@ TEST(Session, TheMetricScaleIsSavedRestoredAndResetWithTheState) {
   EXPECT_EQ(b->UpdateScale(before_reset, ScaleMeasurement{ScaleSource::kSparse, 3.0, 1.0, 100}).weight, 0);
 }
 
+// The road-plane scale back-projects with these (a shadowed, all-zero copy once reached the estimator).
+TEST(Session, IntrinsicsAreTheClientsCameraElseTheModelsTrainingCamera) {
+  const CameraIntrinsics trained = SessionIntrinsics(*TinyModel(), SessionCamera{}, 96, 64);
+  EXPECT_NEAR(trained.fx, 0.58 * 96, 1e-4);
+  EXPECT_NEAR(trained.fy, 1.92 * 64, 1e-4);
+  EXPECT_NEAR(trained.cx, 48, 1e-4);
+  EXPECT_NEAR(trained.cy, 32, 1e-4);
+  EXPECT_EQ(trained.width, 96);
+  EXPECT_EQ(trained.height, 64);
+  const CameraIntrinsics own = SessionIntrinsics(*TinyModel(), SessionCamera{1.0f, 2.0f, 0.25f, 0.75f}, 100, 50);
+  EXPECT_NEAR(own.fx, 100, 1e-4);
+  EXPECT_NEAR(own.fy, 100, 1e-4);
+  EXPECT_NEAR(own.cx, 25, 1e-4);
+  EXPECT_NEAR(own.cy, 37.5, 1e-4);
+}
+
 TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   SessionManager sessions({});
   ModelRegistry registry("unused", torch::kCPU);
