@@ -4,7 +4,7 @@ BUILD_DIR ?= build
 BUILD_TYPE ?= Release
 JOBS ?= $(shell nproc)
 
-.PHONY: all deps configure build test demo fuzz sanitize soak image smoke clean
+.PHONY: all deps configure build test demo fuzz sanitize soak faults image smoke clean
 
 all: build
 
@@ -39,6 +39,11 @@ fuzz: deps
 sanitize: deps
 	bash scripts/sanitize.sh address
 	bash scripts/sanitize.sh thread
+
+# Faults, scripted (scripts/faults.py): client and server killed mid-stream, drain and restart,
+# bad checkpoints for hot reload; summary in out/faults. `make test` runs it too (ctest faults_script).
+faults: build
+	PYTHONPATH=$(BUILD_DIR)/python /usr/bin/python3 scripts/faults.py --build $(BUILD_DIR)
 
 # Load and soak (scripts/soak.py): 64 streams x 300 frames beside never-reading, idle and
 # decompression-bomb clients; RSS curve and summary in out/soak. Minutes: not part of `make test`.

@@ -45,6 +45,7 @@ add_library(depth_core STATIC
   data/batch_loader.cc
   train/training_config.cc
   train/trainer.cc
+  train/state_contraction.cc
   train/distributed.cc
 )
 add_library(depth::core ALIAS depth_core)

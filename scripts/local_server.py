@@ -1,5 +1,6 @@
 """A depth_server of this build on a free loopback port, for the scripts that measure one
-(soak.py, idle_sessions.py): started, waited for until it accepts connections, its RSS read, stopped.
+(soak.py, idle_sessions.py, faults.py): started, waited for until it accepts connections, its RSS
+read, stopped (SIGTERM: a drain) or killed (SIGKILL). A restart takes the same `port`.
 
     with LocalServer(build_dir, ["--config=..."], log_path) as server:
         channel = grpc.insecure_channel(f"127.0.0.1:{server.port}")
@@ -27,8 +28,8 @@ def rss_mb(pid):
 
 
 class LocalServer:
-    def __init__(self, build, args, log_path, start_timeout_s=60):
-        self.port = free_port()
+    def __init__(self, build, args, log_path, start_timeout_s=60, port=None):
+        self.port = port or free_port()
         self.log_path = log_path
         self._log = open(log_path, "w")
         self.process = subprocess.Popen(
@@ -56,12 +57,21 @@ class LocalServer:
         return self.process.poll() is None
 
     def stop(self):
-        self.process.terminate()
-        try:
-            self.process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
+        """SIGTERM (the server drains), SIGKILL after 30 s; returns the exit code."""
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self._log.close()
+        return self.process.returncode
+
+    def kill(self):
+        """SIGKILL: no drain, no snapshot."""
+        self.process.kill()
+        self.process.wait()
         self._log.close()
 
     def __enter__(self):

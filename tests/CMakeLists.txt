@@ -28,6 +28,7 @@ depth_add_test(tensors_test data/tensors_test.cc)
 depth_add_test(synthetic_test data/synthetic_test.cc)
 depth_add_test(sampler_test data/sampler_test.cc)
 depth_add_test(trainer_test train/trainer_test.cc)
+depth_add_test(state_contraction_test train/state_contraction_test.cc)
 target_compile_definitions(trainer_test PRIVATE DEPTH_EVAL_BINARY="$<TARGET_FILE:depth_eval>")
 add_dependencies(trainer_test depth_eval)
 depth_add_test(distributed_test train/distributed_test.cc)
@@ -62,6 +63,13 @@ set_tests_properties(demo_test PROPERTIES TIMEOUT 300)
 # About 45 s here; exits 77 (skipped) without redis-server or nginx.
 add_test(NAME failover_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/failover_test.sh" "${CMAKE_BINARY_DIR}")
 set_tests_properties(failover_test PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)
+
+# Faults, scripted (scripts/faults.py, `make faults`): client SIGKILL and resume, server SIGTERM drain
+# and restart, server SIGKILL under depth_client, bad checkpoints offered for hot reload; real
+# servers on loopback, every answer compared with an uninterrupted session. About a minute.
+add_test(NAME faults_script COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/faults.py"
+         --build "${CMAKE_BINARY_DIR}" --out "${CMAKE_BINARY_DIR}/faults")
+set_tests_properties(faults_script PROPERTIES TIMEOUT 600 ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python")
 
 # Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_k8s.py"

@@ -32,6 +32,7 @@ struct LossBreakdown {
   torch::Tensor berhu;         // supervised: on ground truth
   torch::Tensor sparse_berhu;  // completion: on the sparse input (before lambda)
   torch::Tensor automask_ratio;
+  torch::Tensor state_gain;    // stage 2 with contraction_weight: mean one-step gain of a state difference
   double sparse_weight = 0.0;  // lambda(i) used
 };
 

@@ -72,6 +72,7 @@ DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Te
   DepthNetOutput out;
   if (recurrent()) {
     TORCH_CHECK(state.defined(), "a recurrent DepthNet needs a state: pass InitialState(batch) for a new sequence");
+    out.bottleneck = features[4];
     auto [h, new_state] = lstm_->forward(features[4], state);
     features[4] = h.to(dtype);
     out.state = std::move(new_state);

@@ -22,6 +22,9 @@ struct DepthNetOutput {
   std::vector<torch::Tensor> disparities;
   // State after this frame; undefined for image-based models.
   LstmState state;
+  // What the ConvLSTM read (the encoder's bottleneck features), for training's contraction probe;
+  // undefined for image-based models.
+  torch::Tensor bottleneck;
 };
 
 class DepthNetImpl : public torch::nn::Module {

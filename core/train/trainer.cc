@@ -13,6 +13,7 @@
 #include "absl/strings/str_format.h"
 #include "core/eval/evaluator.h"
 #include "core/model/checkpoint.h"
+#include "core/train/state_contraction.h"
 #include "core/util/random.h"
 #include "core/util/status.h"
 
@@ -45,6 +46,22 @@ std::string FormatDuration(double s) {
 }
 
 double Item(const torch::Tensor& t) { return t.defined() ? t.item<double>() : 0.0; }
+
+// Lanes [first, first + count) of a batched state (a view), and lanes of several parts in order.
+LstmState Lanes(const LstmState& s, int64_t first, int64_t count) {
+  if (first == 0 && count == s.h.size(0)) return s;
+  return {s.h.narrow(0, first, count), s.c.narrow(0, first, count)};
+}
+
+LstmState ConcatLanes(const std::vector<LstmState>& parts) {
+  if (parts.size() == 1) return parts.front();
+  std::vector<torch::Tensor> h, c;
+  for (const LstmState& s : parts) {
+    h.push_back(s.h);
+    c.push_back(s.c);
+  }
+  return {torch::cat(h, 0), torch::cat(c, 0)};
+}
 
 }  // namespace
 
@@ -198,14 +215,15 @@ int64_t Trainer::TotalSteps() const {
   return total;
 }
 
-LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& carried, LstmState* next) {
+LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& carried, const LstmState& probe,
+                               LstmState* next, LstmState* next_probe) {
   const v1::Setting setting = config_.model().setting();
   const torch::Tensor image = batch.image.to(device_);
   const int64_t b = image.size(0);
   torch::Tensor sparse = batch.sparse.defined() ? batch.sparse.to(device_) : torch::Tensor();
   LstmState state;
+  const bool fresh = stage == 1 || batch.sequence_start || !carried.defined() || carried.h.size(0) != b;
   if (net_->recurrent()) {
-    const bool fresh = stage == 1 || batch.sequence_start || !carried.defined() || carried.h.size(0) != b;
     state = net_->StateOrInitial(fresh ? LstmState{} : carried, b);
     if (fresh && stage == 2) state = state.Detached();  // H0/C0 stay fixed in stage 2
     if (!fresh && stage == 2 && config_.state_noise() > 0) {
@@ -217,7 +235,18 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
     }
   }
   DepthNetOutput out = net_->forward(image, sparse, state);
-  if (stage == 2 && net_->recurrent()) *next = out.state.Detached();
+  torch::Tensor contraction, state_gain;
+  if (stage == 2 && net_->recurrent()) {
+    *next = out.state.Detached();
+    if (config_.contraction_weight() > 0) {
+      // The probe's direction goes on along a carried state; a new sequence starts it at random.
+      const StateGain g = MeasureStateGain(net_->lstm(), out.bottleneck, state, fresh ? LstmState{} : probe);
+      *next_probe = g.difference;
+      const double target = config_.contraction_target() > 0 ? config_.contraction_target() : kDefaultContractionTarget;
+      contraction = ContractionPenalty(g.gain, target);
+      state_gain = g.gain.mean().detach();
+    }
+  }
 
   LossBreakdown loss;
   if (setting == v1::SUPERVISED) {
@@ -243,6 +272,10 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
       loss.total = loss.total + config_.completion_supervision_weight() * loss.berhu;
     }
   }
+  if (contraction.defined()) {
+    loss.total = loss.total + config_.contraction_weight() * contraction;
+    loss.state_gain = state_gain;
+  }
   return loss;
 }
 
@@ -261,7 +294,8 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
     if (!pose_.is_empty()) pose_->train();
     optimizer_->zero_grad();
     const bool carried_fits = carried_.defined() && carried_.h.size(0) == b;
-    std::vector<torch::Tensor> next_h, next_c;
+    const bool probe_fits = probe_.defined() && probe_.h.size(0) == b;
+    std::vector<LstmState> next_states, next_probes;
     auto accumulate = [&](torch::Tensor* sum, const torch::Tensor& part) {
       if (!part.defined()) return;
       const torch::Tensor v = part.detach() / static_cast<double>(parts);
@@ -269,32 +303,30 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
     };
     for (int64_t p = 0; p < parts; ++p) {
       const Batch part = parts == 1 ? batch : SliceBatch(batch, p * micro, micro);
-      const LstmState carried =
-          !carried_fits ? LstmState{}
-          : parts == 1  ? carried_
-                        : LstmState{carried_.h.narrow(0, p * micro, micro), carried_.c.narrow(0, p * micro, micro)};
+      const LstmState carried = !carried_fits ? LstmState{} : Lanes(carried_, p * micro, micro);
+      const LstmState probe = !probe_fits ? LstmState{} : Lanes(probe_, p * micro, micro);
       // The automask's tie-breaking noise is drawn from the generator: seed it from the step and the
       // micro-batch's place in the global batch, so that the noise a sample gets does not depend on how
       // the batch is split across ranks and micro-batches.
       torch::manual_seed(
           MixSeed(config_.seed(), 40, static_cast<uint64_t>(step_), static_cast<uint64_t>(group_->rank() * parts + p)));
-      LstmState next;
-      LossBreakdown loss = Forward(part, stage, carried, &next);
+      LstmState next, next_probe;
+      LossBreakdown loss = Forward(part, stage, carried, probe, &next, &next_probe);
       // Summed here, averaged below: the same arithmetic as an all-reduce over ranks of micro-batches.
       loss.total.backward();
-      if (next.defined()) {
-        next_h.push_back(next.h);
-        next_c.push_back(next.c);
-      }
+      if (next.defined()) next_states.push_back(next);
+      if (next_probe.defined()) next_probes.push_back(next_probe);
       accumulate(&mean.total, loss.total);
       accumulate(&mean.photometric, loss.photometric);
       accumulate(&mean.smoothness, loss.smoothness);
       accumulate(&mean.berhu, loss.berhu);
       accumulate(&mean.sparse_berhu, loss.sparse_berhu);
       accumulate(&mean.automask_ratio, loss.automask_ratio);
+      accumulate(&mean.state_gain, loss.state_gain);
       mean.sparse_weight = loss.sparse_weight;
     }
-    if (!next_h.empty()) carried_ = {torch::cat(next_h, 0), torch::cat(next_c, 0)};
+    if (!next_states.empty()) carried_ = ConcatLanes(next_states);
+    probe_ = next_probes.empty() ? LstmState{} : ConcatLanes(next_probes);
     if (parts > 1) {
       torch::NoGradGuard no_grad;
       for (const torch::Tensor& param : TrainedParameters()) {
@@ -311,11 +343,15 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
 absl::Status Trainer::Save(const std::string& path) {
   DEPTH_RETURN_IF_ERROR(AverageBuffers());
   // Stage 2: every rank's lanes, in rank order, so that a resumed run hands each rank its own again.
-  LstmState carried = carried_;
-  if (group_->world_size() > 1 && carried_.defined()) {
-    DEPTH_ASSIGN_OR_RETURN(carried.h, group_->AllGather(carried_.h));
-    DEPTH_ASSIGN_OR_RETURN(carried.c, group_->AllGather(carried_.c));
-  }
+  const auto all_lanes = [&](const LstmState& mine) -> absl::StatusOr<LstmState> {
+    if (group_->world_size() == 1 || !mine.defined()) return mine;
+    LstmState all;
+    DEPTH_ASSIGN_OR_RETURN(all.h, group_->AllGather(mine.h));
+    DEPTH_ASSIGN_OR_RETURN(all.c, group_->AllGather(mine.c));
+    return all;
+  };
+  DEPTH_ASSIGN_OR_RETURN(const LstmState carried, all_lanes(carried_));
+  DEPTH_ASSIGN_OR_RETURN(const LstmState probe, all_lanes(probe_));
   if (!group_->is_main()) return absl::OkStatus();
   v1::TrainingMetadata meta;
   meta.set_software_version(DEPTH_VERSION);
@@ -357,6 +393,10 @@ absl::Status Trainer::Save(const std::string& path) {
       options.extra["carried_h"] = carried.h;
       options.extra["carried_c"] = carried.c;
     }
+    if (probe.h.defined()) {
+      options.extra["probe_h"] = probe.h;
+      options.extra["probe_c"] = probe.c;
+    }
   }));
   return SaveCheckpoint(path, net_, meta, options);
 }
@@ -384,8 +424,12 @@ absl::Status Trainer::Resume(const std::string& path) {
     std::lock_guard<std::mutex> lock(gen.mutex());
     gen.set_state(ck.extra["rng_cpu"]);
   }));
-  carried_ = {};
-  if (ck.extra.count("carried_h")) carried_ = {ck.extra["carried_h"].to(device_), ck.extra["carried_c"].to(device_)};
+  const auto stored_lanes = [&](const std::string& name) -> LstmState {
+    if (!ck.extra.count(name + "_h") || !ck.extra.count(name + "_c")) return {};
+    return {ck.extra[name + "_h"].to(device_), ck.extra[name + "_c"].to(device_)};
+  };
+  carried_ = stored_lanes("carried");
+  probe_ = stored_lanes("probe");
   step_ = ck.header.training().step();
   int stage = 1, epoch = 0, batch = 0;
   const auto it = ck.header.training().notes().find("position");
@@ -403,12 +447,13 @@ absl::Status Trainer::Resume(const std::string& path) {
                      GlobalBatchSize(), " (", group_->world_size(), " x ", config_.batch_size(),
                      "): resume with the same ranks and batch size, or from an end-of-epoch checkpoint"));
   }
-  if (carried_.defined()) {
-    if (carried_.h.size(0) != GlobalBatchSize()) {
-      carried_ = {};  // only at an epoch boundary (checked above), where the next step starts fresh
+  for (LstmState* lanes : {&carried_, &probe_}) {
+    if (!lanes->defined()) continue;
+    if (lanes->h.size(0) != GlobalBatchSize()) {
+      *lanes = {};  // only at an epoch boundary (checked above), where the next step starts fresh
     } else if (group_->world_size() > 1) {
       const int64_t b = config_.batch_size(), first = b * group_->rank();
-      carried_ = {carried_.h.narrow(0, first, b).clone(), carried_.c.narrow(0, first, b).clone()};
+      *lanes = {lanes->h.narrow(0, first, b).clone(), lanes->c.narrow(0, first, b).clone()};
     }
   }
   return BroadcastWeights();
@@ -451,7 +496,8 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
   }
   if (main && fresh_logs) {
     loss_csv_
-        << "step,stage,epoch,total,photometric,smoothness,berhu,sparse_berhu,sparse_weight,automask_ratio,seconds\n";
+        << "step,stage,epoch,total,photometric,smoothness,berhu,sparse_berhu,sparse_weight,automask_ratio,state_gain,"
+           "seconds\n";
     validation_csv_ << "step,stage,epoch,frames,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3\n";
   }
   const bool tty = isatty(fileno(stderr));
@@ -497,7 +543,7 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
         // decision on a non-finite loss and on stopping (a signal may reach the ranks at different steps).
         torch::Tensor agreed =
             torch::tensor({stop && stop() ? 1.0 : 0.0, Item(loss.total), Item(loss.photometric), Item(loss.smoothness),
-                           Item(loss.berhu), Item(loss.sparse_berhu), Item(loss.automask_ratio)},
+                           Item(loss.berhu), Item(loss.sparse_berhu), Item(loss.automask_ratio), Item(loss.state_gain)},
                           torch::kFloat64);
         DEPTH_RETURN_IF_ERROR(group_->AllReduceMean({agreed}));
         const auto a = agreed.accessor<double, 1>();
@@ -506,8 +552,8 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
         if (!std::isfinite(value)) return absl::InternalError(absl::StrCat("loss became ", value, " at step ", step_));
         smoothed = smoothed < 0 ? value : 0.9 * smoothed + 0.1 * value;
         if (main && step_ % config_.log_every() == 0) {
-          loss_csv_ << absl::StrFormat("%d,%d,%d,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.4f,%.3f\n", step_, stage, epoch, value,
-                                       a[2], a[3], a[4], a[5], loss.sparse_weight, a[6], seconds);
+          loss_csv_ << absl::StrFormat("%d,%d,%d,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.4f,%.4f,%.3f\n", step_, stage, epoch,
+                                       value, a[2], a[3], a[4], a[5], loss.sparse_weight, a[6], a[7], seconds);
           loss_csv_.flush();
         }
         const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - run_start).count();
@@ -519,6 +565,7 @@ absl::Status Trainer::Run(const std::function<bool()>& stop) {
             epoch + 1, epochs, position_.batch, epoch_batches, std::string(static_cast<size_t>(std::min(bar, 30)), '#'),
             std::string(static_cast<size_t>(30 - std::min(bar, 30)), '.'), static_cast<long long>(step_),
             static_cast<long long>(total), value, smoothed, per_step, FormatDuration(eta));
+        if (loss.state_gain.defined()) absl::StrAppendFormat(&line, " state gain %.3f", a[7]);
         if (group_->world_size() > 1) {
           absl::StrAppendFormat(
               &line, " (%d ranks, collectives %.0f ms/step)", group_->world_size(),

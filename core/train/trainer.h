@@ -95,8 +95,11 @@ class Trainer {
   absl::Status BroadcastWeights();
   // BatchNorm running statistics averaged over ranks, so that rank 0's checkpoint describes them all.
   absl::Status AverageBuffers();
-  // One micro-batch forward pass and its loss; `state` is its lanes' carried state (stage 2).
-  LossBreakdown Forward(const Batch& batch, int stage, const LstmState& carried, LstmState* next);
+  // One micro-batch forward pass and its loss. Stage 2: `carried` is its lanes' state from the
+  // previous step and `probe` the contraction probe's direction; `next` and `next_probe` receive them
+  // for the next step.
+  LossBreakdown Forward(const Batch& batch, int stage, const LstmState& carried, const LstmState& probe,
+                        LstmState* next, LstmState* next_probe);
 
   v1::TrainingConfig config_;
   SourceList train_, validation_;
@@ -108,6 +111,7 @@ class Trainer {
   std::unique_ptr<torch::optim::Adam> optimizer_;
   LossOptions loss_options_;
   LstmState carried_;  // stage 2: this rank's lanes' state after the previous step
+  LstmState probe_;    // stage 2 with contraction_weight: the probe's direction per lane
   int64_t step_ = 0;
   SchedulePosition position_;
   std::ofstream loss_csv_, validation_csv_;

@@ -108,6 +108,17 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
   if (!(c.state_noise() >= 0 && c.state_noise() <= 1)) {
     return absl::InvalidArgumentError(absl::StrCat("state_noise ", c.state_noise(), " must be in [0, 1]"));
   }
+  if (!(c.contraction_weight() >= 0 && c.contraction_weight() <= 1e3)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("contraction_weight ", c.contraction_weight(), " must be in [0, 1000]"));
+  }
+  if (!(c.contraction_target() >= 0 && c.contraction_target() <= 10)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("contraction_target ", c.contraction_target(), " must be in [0, 10] (0 = default 0.9)"));
+  }
+  if (c.contraction_weight() > 0 && c.model().variant() != v1::RECURRENT) {
+    return absl::InvalidArgumentError("contraction_weight applies to recurrent models only");
+  }
   if (c.micro_batch_size() < 0 || (c.micro_batch_size() > 0 && c.batch_size() % c.micro_batch_size() != 0)) {
     return absl::InvalidArgumentError(
         absl::StrCat("micro_batch_size ", c.micro_batch_size(), " must be 0 or divide batch_size ", c.batch_size()));

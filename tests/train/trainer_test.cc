@@ -1,6 +1,7 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <cmath>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
@@ -105,10 +106,12 @@ std::vector<std::string> LossRows(const fs::path& csv) {
   return rows;
 }
 
-TEST(Trainer, ResumeContinuesBitIdentically) {
-  // Recurrent self-supervised: stage 1 then stage 2, interrupted in the middle of stage 2 (carried state).
+// Recurrent self-supervised: stage 1 then stage 2, interrupted in the middle of stage 2 (carried state
+// and, with a contraction weight, the probe's direction).
+void ExpectResumeContinuesBitIdentically(double contraction_weight) {
   v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("resume_a"));
   c.set_max_steps_per_epoch(3);
+  c.set_contraction_weight(contraction_weight);
   c.set_checkpoint_every(1000);
   auto uninterrupted = MakeTrainer(c);
   ASSERT_TRUE(uninterrupted->Run().ok());
@@ -131,6 +134,31 @@ TEST(Trainer, ResumeContinuesBitIdentically) {
   fs::remove_all(c2.out_dir());
 }
 
+TEST(Trainer, ResumeContinuesBitIdentically) { ExpectResumeContinuesBitIdentically(0); }
+
+TEST(Trainer, ResumeWithTheContractionProbeContinuesBitIdentically) { ExpectResumeContinuesBitIdentically(1.0); }
+
+TEST(Trainer, TheContractionPenaltyIsLoggedAndLowersTheStateGain) {
+  // The same stage-2 batch again and again (its state carried): the penalty alone moves the ConvLSTM.
+  v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("contraction"));
+  c.set_contraction_weight(100);
+  c.set_contraction_target(0.05);
+  c.set_learning_rate(0.003);
+  auto t = MakeTrainer(c);
+  Batch b = FirstBatch(*t, 2);
+  std::vector<double> gains;
+  for (int i = 0; i < 12; ++i) {
+    auto loss = t->Step(b, 2);
+    ASSERT_TRUE(loss.ok()) << loss.status();
+    ASSERT_TRUE(loss->state_gain.defined());
+    gains.push_back(loss->state_gain.item<double>());
+    b.sequence_start = false;
+  }
+  EXPECT_GT(gains.front(), 0.0);
+  EXPECT_LT(gains.back(), 0.8 * gains.front()) << "first " << gains.front() << " last " << gains.back();
+  fs::remove_all(c.out_dir());
+}
+
 TEST(Trainer, ConfigErrorsAreClear) {
   auto bad = ParseTrainingConfig("model { setting: SUPERVISED }\nbatch_size: \"x\"\n", "cfg.textproto");
   ASSERT_FALSE(bad.ok());
@@ -146,6 +174,15 @@ TEST(Trainer, ConfigErrorsAreClear) {
   EXPECT_FALSE(ValidateTrainingConfig(c).ok()) << "stage 2 is for recurrent models";
   c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, "");
   EXPECT_FALSE(ValidateTrainingConfig(c).ok()) << "out_dir required";
+  c = TinyConfig(v1::SELF_SUPERVISED, v1::IMAGE_BASED, "/tmp/x");
+  c.set_contraction_weight(1);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("recurrent models only"), std::string::npos);
+  c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, "/tmp/x");
+  c.set_contraction_weight(-1);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("contraction_weight -1"), std::string::npos);
+  c.set_contraction_weight(1);
+  c.set_contraction_target(std::nan(""));
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("contraction_target nan"), std::string::npos);
 }
 
 TEST(Trainer, ZeroEpochsAreKeptUnsetEpochsTakeThePaperSchedule) {
