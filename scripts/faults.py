@@ -99,6 +99,15 @@ def resume_request(info, awaiting):
                                                     awaiting_frame_index=awaiting))
 
 
+def finish_resumed(stream, answers, jpegs):
+    """A resumed stream's replayed answer, then the frames from where the server says it stands."""
+    if stream.replayed is not None:
+        answers.setdefault(stream.replayed.frame_index, []).append(stream.replayed.data)
+    for i in range(stream.info.next_frame_index, len(jpegs)):
+        answers.setdefault(i, []).append(stream.step(i, jpegs[i]).data)
+    stream.close()
+
+
 def write_config(path, model_dir, extra=""):
     with open(path, "w") as f:
         f.write(f'model_dir: "{model_dir}"\ndefault_model: "{MODEL}"\nthreads: 2\nmax_batch: 8\n'
@@ -190,11 +199,7 @@ def scenario_client_kill(a, report, tmp, jpegs, reference):
         s = Stream(channel_to(server.port), resume_request(info, received + 1), awaiting=received + 1)
         report.note(name, f"resumed by another process: next_frame_index {s.info.next_frame_index}, "
                           f"awaited frame {received + 1} {'replayed' if s.replayed else 'not answered yet: sent again'}")
-        if s.replayed is not None:
-            answers.setdefault(s.replayed.frame_index, []).append(s.replayed.data)
-        for i in range(s.info.next_frame_index, len(jpegs)):
-            answers.setdefault(i, []).append(s.step(i, jpegs[i]).data)
-        s.close()
+        finish_resumed(s, answers, jpegs)
     compare(report, name, answers, reference)
 
 
@@ -228,11 +233,7 @@ def scenario_sigterm(a, report, tmp, jpegs, reference):
                      f"restarted on the same port: restored_from_store {r.info.restored_from_store}, awaited frame "
                      f"{awaited} {'replayed' if r.replayed else 'not answered before the signal: sent again'}, "
                      f"next_frame_index {r.info.next_frame_index}")
-        if r.replayed is not None:
-            answers.setdefault(r.replayed.frame_index, []).append(r.replayed.data)
-        for i in range(r.info.next_frame_index, len(jpegs)):
-            answers.setdefault(i, []).append(r.step(i, jpegs[i]).data)
-        r.close()
+        finish_resumed(r, answers, jpegs)
     compare(report, name, answers, reference)
 
 

@@ -89,6 +89,20 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
       t->pose_->to(t->device_);
     }
   }));
+  if (!config.init_checkpoint().empty()) {
+    const std::string& path = config.init_checkpoint();
+    DEPTH_ASSIGN_OR_RETURN(LoadedCheckpoint ck, LoadCheckpoint(path, t->device_));
+    if (ck.header.model().SerializeAsString() != config.model().SerializeAsString()) {
+      return absl::FailedPreconditionError(
+          absl::StrCat("init_checkpoint ", path, " holds a different model configuration than the config"));
+    }
+    if (!t->pose_.is_empty() && ck.pose.is_empty()) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "init_checkpoint ", path, " has no pose network (a serving export?): use a training checkpoint"));
+    }
+    t->net_ = ck.net;
+    if (!t->pose_.is_empty()) t->pose_ = ck.pose;
+  }
   t->loss_options_.ssim_weight = config.ssim_weight();
   t->loss_options_.smoothness_weight = config.smoothness_weight();
   t->loss_options_.sparse_ramp_steps = config.sparse_ramp_steps();

@@ -3,11 +3,12 @@
 // the batcher, on a synthetic sequence with the state carried: 1 LibTorch thread against 2, and alone
 // in its forward pass against batched with two other sessions streaming other scenes.
 //
-// What holds, and is asserted: over the first 30 frames the answers agree to 1e-5 (relative, every
-// pixel): only summation order differs, no session's state leaks into another's. What does not hold
-// (measured, docs/RELIABILITY.md; REPRO_FRAMES=300 prints it): the recurrent state amplifies those
-// 1e-7 differences about 1.25x per frame, so after ~75 frames two such streams differ by 2-6 % in
-// the median pixel. Not a bug of the batching: a property of the trained recurrence.
+// Asserted: over a 300-frame stream the answers agree to 1e-5 (relative, every pixel): only
+// summation order differs (about 3e-7), no session's state leaks into another's, and the recurrence
+// does not grow those differences. The last holds because the shipped model was trained with the
+// stage-2 contraction penalty (TrainingConfig.contraction_weight); the model shipped before it grew
+// them about 1.25x per frame, to 2-6 % in the median pixel after ~75 frames (docs/RELIABILITY.md;
+// REPRO_MODEL=<checkpoint> measures another model, REPRO_FRAMES=N another length).
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
@@ -16,6 +17,7 @@
 #include <cstdlib>
 #include <vector>
 
+#include "core/data/sparse_pattern.h"
 #include "core/data/synthetic.h"
 #include "core/data/tensors.h"
 #include "core/model/inference_precision.h"
@@ -26,17 +28,18 @@
 namespace depth {
 namespace {
 
-constexpr int kCheckedFrames = 30;
-constexpr double kEarlyTolerance = 1e-5;  // max relative difference per pixel, frames 0-29
+constexpr int kCheckedFrames = 300;
+constexpr double kTolerance = 1e-5;  // max relative difference per pixel, every frame
 
 torch::Tensor Step(Batcher& batcher, const std::vector<std::shared_ptr<Session>>& sessions,
-                   const std::vector<torch::Tensor>& images) {
+                   const std::vector<ModelInput>& inputs) {
   std::vector<torch::Tensor> out(sessions.size());
   std::vector<InferenceRequest> batch;
   for (size_t i = 0; i < sessions.size(); ++i) {
     InferenceRequest r;
     r.session = sessions[i];
-    r.image = images[i];
+    r.image = inputs[i].image;
+    r.sparse = inputs[i].sparse;
     r.done = [&out, i](absl::StatusOr<InferenceResult> res) {
       ASSERT_TRUE(res.ok()) << res.status();
       out[i] = res->depth;
@@ -61,26 +64,30 @@ struct Spread {
 
 TEST(Reproducibility, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
   const char* env = std::getenv("REPRO_FRAMES");
-  const int kFrames = std::max(kCheckedFrames, env ? std::atoi(env) : kCheckedFrames);
+  const int kFrames = env ? std::max(1, std::atoi(env)) : kCheckedFrames;
   // REPRO_MODEL=<checkpoint> measures another model (docs/RELIABILITY.md compares a few).
   const char* model_env = std::getenv("REPRO_MODEL");
   const std::string path =
       model_env ? model_env : std::string(DEPTH_SOURCE_DIR) + "/deploy/models/selfsup-recurrent.ckpt";
   auto model = LoadServedModel(path, "m", torch::kCPU, InferencePrecision::kFloat32);
   ASSERT_TRUE(model.ok()) << model.status();
+  // A completion model gets 8 of the synthetic LiDAR's 64 lines with each frame.
+  const bool completion = (*model)->header.model().setting() == v1::COMPLETION;
+  const SparsePattern lines8 = SparsePattern::Parse("lines8").value();
   auto scene = [&](uint64_t seed) {
     SyntheticOptions o;
     o.width = (*model)->width();
     o.height = (*model)->height();
     o.num_frames = kFrames;
     o.seed = seed;
-    o.lidar = false;
+    o.lidar = completion;
     return SyntheticSequence::Create(o).value();
   };
   auto main_scene = scene(301), other_a = scene(302), other_b = scene(303);
   auto input = [&](SyntheticSequence& s, int i) {
     const Frame f = s.LoadFrame(i).value();
-    return PrepareModelInput(f.rgb, cv::Mat(), (*model)->width(), (*model)->height()).image;
+    const cv::Mat sparse = completion ? MakeSparseDepth(f, lines8, 0).value() : cv::Mat();
+    return PrepareModelInput(f.rgb, sparse, (*model)->width(), (*model)->height());
   };
   SessionManager sessions({});
   auto one_thread = sessions.Create(*model, "").value();
@@ -93,7 +100,7 @@ TEST(Reproducibility, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
   Spread threads, company;
   double last_threads = 0, last_company = 0;
   for (int i = 0; i < kFrames; ++i) {
-    const torch::Tensor image = input(*main_scene, i);
+    const ModelInput image = input(*main_scene, i);
     torch::set_num_threads(1);
     const torch::Tensor d1 = Step(batcher, {one_thread}, {image});
     torch::set_num_threads(2);
@@ -103,8 +110,8 @@ TEST(Reproducibility, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
     threads.Add(d2, d1);
     company.Add(db, d2);
     if (i < kCheckedFrames) {
-      EXPECT_LT(((d2 - d1).abs() / d1).max().item<double>(), kEarlyTolerance) << "1 vs 2 threads, frame " << i;
-      EXPECT_LT(((db - d2).abs() / d2).max().item<double>(), kEarlyTolerance) << "alone vs batched, frame " << i;
+      EXPECT_LT(((d2 - d1).abs() / d1).max().item<double>(), kTolerance) << "1 vs 2 threads, frame " << i;
+      EXPECT_LT(((db - d2).abs() / d2).max().item<double>(), kTolerance) << "alone vs batched, frame " << i;
     }
     if (i % 25 == 0 || i == kFrames - 1) {
       std::printf("frame %3d: threads median %.2e max %.2e; company median %.2e max %.2e\n", i,

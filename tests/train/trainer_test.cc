@@ -138,6 +138,33 @@ TEST(Trainer, ResumeContinuesBitIdentically) { ExpectResumeContinuesBitIdentical
 
 TEST(Trainer, ResumeWithTheContractionProbeContinuesBitIdentically) { ExpectResumeContinuesBitIdentically(1.0); }
 
+TEST(Trainer, InitCheckpointStartsFromAnotherRunsNetworks) {
+  v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("init_a"));
+  c.set_max_steps_per_epoch(2);
+  auto first = MakeTrainer(c);
+  ASSERT_TRUE(first->Run().ok());
+  const std::string ckpt = (fs::path(c.out_dir()) / "final.ckpt").string();
+
+  v1::TrainingConfig tune = c;
+  tune.set_out_dir(Scratch("init_b").string());
+  tune.set_init_checkpoint(ckpt);
+  auto second = MakeTrainer(tune);
+  EXPECT_EQ(second->step(), 0) << "a schedule of its own";
+  EXPECT_TRUE(torch::equal(second->net()->lstm()->gate_conv()->weight, first->net()->lstm()->gate_conv()->weight));
+  EXPECT_TRUE(torch::equal(second->net()->initial_hidden(), first->net()->initial_hidden()));
+  auto fresh = MakeTrainer(c);
+  EXPECT_FALSE(torch::equal(fresh->net()->lstm()->gate_conv()->weight, first->net()->lstm()->gate_conv()->weight));
+
+  tune.mutable_model()->set_lstm_hidden_channels(8);
+  auto train = OpenSources(tune.train(), tune.model());
+  ASSERT_TRUE(train.ok());
+  auto mismatch = Trainer::Create(tune, *train, {});
+  ASSERT_FALSE(mismatch.ok());
+  EXPECT_NE(mismatch.status().ToString().find("different model configuration"), std::string::npos) << mismatch.status();
+  fs::remove_all(c.out_dir());
+  fs::remove_all(tune.out_dir());
+}
+
 TEST(Trainer, TheContractionPenaltyIsLoggedAndLowersTheStateGain) {
   // The same stage-2 batch again and again (its state carried): the penalty alone moves the ConvLSTM.
   v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("contraction"));
