@@ -17,11 +17,13 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <limits>
 #include <mutex>
 #include <sstream>
 #include <thread>
 
+#include "absl/strings/str_format.h"
 #include "client/depth_stream.h"
 #include "core/data/synthetic.h"
 #include "core/model/checkpoint.h"
@@ -34,6 +36,7 @@
 #include "depth/v1/session_state.pb.h"
 #include "server/server_runtime.h"
 #include "tests/serving_test_util.h"
+#include "tests/test_data.h"
 
 namespace depth {
 namespace {
@@ -716,6 +719,49 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromOdometry) {
   }
   plain->WritesDone();
   EXPECT_TRUE(plain->Finish().ok());
+}
+
+// The road-plane scale end to end (issue 20): the shipped self-supervised model on real frames of
+// the KITTI camera, 1.65 m above the road. The model finds the road in some frames (depth_eval:
+// 3 of this drive's first 8); from the first of them on, answers are metric from
+// SCALE_CAMERA_HEIGHT with a plausible scale, before it they say no source and not metric.
+TEST_F(ServerTest, ACameraHeightSessionOnRealFramesGetsARoadPlaneScale) {
+  const fs::path models = *dir_ / "models_shipped";
+  fs::create_directories(models);
+  fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt", models / "selfsup.ckpt");
+  v1::ServerConfig config;
+  config.set_model_dir(models.string());
+  StartServer(config);
+  v1::StreamRequest open = Open("");
+  open.mutable_open()->mutable_options()->set_camera_height_m(1.65);
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info, open);
+  int from_road = 0;
+  for (int i = 0; i < 8; ++i) {
+    const std::string path = testing_data::SharedDriveDir() + "/image_02/data/" + absl::StrFormat("%010d.png", i);
+    std::ifstream in(path, std::ios::binary);
+    const std::string png((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+    ASSERT_FALSE(png.empty()) << "cannot read " << path;
+    ASSERT_TRUE(s->Write(FrameRequest(i, png)));
+    v1::StreamResponse r;
+    ASSERT_TRUE(s->Read(&r));
+    const v1::MetricScale& scale = r.depth().scale();
+    if (scale.source() == v1::SCALE_CAMERA_HEIGHT) {
+      ++from_road;
+      EXPECT_TRUE(r.depth().metric()) << "frame " << i;
+      EXPECT_GT(scale.value(), 0.1) << "frame " << i;
+      EXPECT_LT(scale.value(), 100.0) << "frame " << i;
+      EXPECT_GT(scale.confidence(), 0.0) << "frame " << i;
+    } else {
+      EXPECT_EQ(scale.source(), v1::SCALE_SOURCE_NONE) << "frame " << i;
+      EXPECT_EQ(from_road, 0) << "frame " << i << ": the road's scale, once found, stays";
+      EXPECT_FALSE(r.depth().metric()) << "frame " << i;
+    }
+  }
+  EXPECT_GE(from_road, 1) << "no road plane in 8 real frames";
+  s->WritesDone();
+  EXPECT_TRUE(s->Finish().ok());
 }
 
 // Secure by default: loopback unless configured; another address needs tokens, TLS or an explicit
