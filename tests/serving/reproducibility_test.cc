@@ -1,14 +1,15 @@
 // Issue 17, item 7: does a session's answer depend on the server's thread count, or on which other
-// sessions share its forward pass? The shipped self-supervised model (deploy/models), fp32, through
-// the batcher, on a synthetic sequence with the state carried: 1 LibTorch thread against 2, and alone
-// in its forward pass against batched with two other sessions streaming other scenes.
+// sessions share its forward pass? Each shipped model (deploy/models), fp32, through the batcher, on
+// a synthetic sequence with the state carried (a completion model gets 8 LiDAR lines per frame):
+// 1 LibTorch thread against 2, and alone in its forward pass against batched with two other sessions
+// streaming other scenes.
 //
 // Asserted: over a 300-frame stream the answers agree to 1e-5 (relative, every pixel): only
 // summation order differs (about 3e-7), no session's state leaks into another's, and the recurrence
-// does not grow those differences. The last holds because the shipped model was trained with the
-// stage-2 contraction penalty (TrainingConfig.contraction_weight); the model shipped before it grew
-// them about 1.25x per frame, to 2-6 % in the median pixel after ~75 frames (docs/RELIABILITY.md;
-// REPRO_MODEL=<checkpoint> measures another model, REPRO_FRAMES=N another length).
+// does not grow those differences. The last holds because the shipped models were trained with the
+// stage-2 contraction penalty (TrainingConfig.contraction_weight); the self-supervised model shipped
+// before grew them about 1.25x per frame, to 2-6 % in the median pixel after ~75 frames
+// (docs/RELIABILITY.md; REPRO_MODEL=<checkpoint> measures another model, REPRO_FRAMES=N another length).
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
@@ -62,13 +63,16 @@ struct Spread {
   }
 };
 
-TEST(Reproducibility, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
+class ShippedModel : public ::testing::TestWithParam<const char*> {};
+
+TEST_P(ShippedModel, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
   const char* env = std::getenv("REPRO_FRAMES");
   const int kFrames = env ? std::max(1, std::atoi(env)) : kCheckedFrames;
-  // REPRO_MODEL=<checkpoint> measures another model (docs/RELIABILITY.md compares a few).
+  // REPRO_MODEL=<checkpoint> measures another model instead (docs/RELIABILITY.md compares a few).
   const char* model_env = std::getenv("REPRO_MODEL");
+  if (model_env && std::string(GetParam()) != "selfsup-recurrent") GTEST_SKIP() << "REPRO_MODEL: measured once";
   const std::string path =
-      model_env ? model_env : std::string(DEPTH_SOURCE_DIR) + "/deploy/models/selfsup-recurrent.ckpt";
+      model_env ? model_env : std::string(DEPTH_SOURCE_DIR) + "/deploy/models/" + GetParam() + ".ckpt";
   auto model = LoadServedModel(path, "m", torch::kCPU, InferencePrecision::kFloat32);
   ASSERT_TRUE(model.ok()) << model.status();
   // A completion model gets 8 of the synthetic LiDAR's 64 lines with each frame.
@@ -131,6 +135,10 @@ TEST(Reproducibility, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
       "alone vs batched with 2 others median %.2e p99 %.2e (max %.2e)\n",
       kFrames, tm, tp, kFrames - 1, last_threads, cm, cp, last_company);
 }
+INSTANTIATE_TEST_SUITE_P(Reproducibility, ShippedModel, ::testing::Values("selfsup-recurrent", "completion-recurrent"),
+                         [](const ::testing::TestParamInfo<const char*>& p) {
+                           return std::string(p.param) == "selfsup-recurrent" ? "SelfSupervised" : "Completion";
+                         });
 
 }  // namespace
 }  // namespace depth
