@@ -206,6 +206,9 @@ absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h
 // StreamDepth: open or resume, then frames; one response per frame, in order.
 namespace {
 
+// How long a resume waits for a frame of the stream it replaces to leave the forward pass.
+constexpr absl::Duration kResumeSettleTimeout = absl::Seconds(10);
+
 // The answer a session keeps for replay, compact: the DepthFrame as sent, except that `data` holds
 // the model-resolution float32 depth it was encoded from and `format` is left unset (a sent answer
 // always has one). 123 KB instead of 1.9 MB for a 1242x375 float32 answer from a 320x96 model, in
@@ -264,6 +267,14 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
                                 : service_->sessions_.Resume(request_.resume().session_id(),
                                                              request_.resume().resume_token(), identity_, &origin);
         if (!s.ok()) return FailLocked(s.status());
+        // A stream that broke may still have a frame in the forward pass: wait for its answer (on
+        // this gRPC thread: one forward pass, normally), so that the progress and replay below
+        // include it and a resent frame is not refused as a second one in flight.
+        if (request_.has_resume() && !(*s)->FramesSettled(kResumeSettleTimeout)) {
+          return FailLocked(absl::UnavailableError(
+              absl::StrCat("session ", ShortId((*s)->id()), " still has a frame in the forward pass after ",
+                           absl::FormatDuration(kResumeSettleTimeout), " (the server is overloaded): resume again")));
+        }
         stream_.emplace(*s, service_->options_.drop_queue_frames);
         const bool awaiting = request_.has_resume() && request_.resume().has_awaiting_frame_index();
         if (awaiting) replay_ = stream_->ReplayFor(request_.resume().awaiting_frame_index());
@@ -408,6 +419,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     ++pending_tasks_;
     auto shared_frame = std::make_shared<const v1::Frame>(std::move(frame));
     std::shared_ptr<Session> session = stream_->session();
+    session->FrameStarted();  // ended below on every path, after the answer is committed
     service_->pool_.Post([this, shared_frame, session] {
       absl::StatusOr<DepthServiceImpl::Prepared> p = service_->Prepare(*shared_frame, *session->model());
       std::unique_lock<std::mutex> lock(mutex_);
@@ -420,6 +432,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       }
       if (!p.ok()) {
         FailLocked(p.status());
+        session->FrameEnded();
         return TaskDone(lock);
       }
       lock.unlock();
@@ -441,6 +454,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
               std::cerr << "stream session " << ShortId(session->id()) << ": snapshot not stored: " << c << "\n";
             }
           }
+          session->FrameEnded();
           TaskDone(lock);
         });
       };
@@ -461,10 +475,10 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   }
 
   // Builds the answer into response_ and commits it; true when the caller should write it (false:
-  // the stream failed or had already finished).
+  // the stream failed or had already finished). A stream that ended while its frame was in the
+  // forward pass still commits the answer: the state has advanced, and a resume replays it.
   bool Respond(const v1::Frame& frame, const Session& session, int width, int height, int64_t decode_us,
                const absl::StatusOr<InferenceResult>& r) {
-    if (finished_) return false;
     if (!r.ok()) {
       FailLocked(r.status());
       return false;
@@ -499,6 +513,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     out->mutable_timing()->set_encode_us(MicrosSince(encode_start));
     for (int64_t d : stream_->TakeDropped()) out->add_dropped_frame_indices(d);
     const absl::Duration latency = stream_->Commit(CompactAnswer(*out, r->depth));
+    if (finished_) return false;
     // Counted before the answer is written: a client that has its answer sees it in /metrics.
     service_->metrics_.ObserveFrame(absl::ToDoubleMilliseconds(latency), r->infer_us / 1000.0, r->queue_us / 1000.0,
                                     r->batch_size);

@@ -97,6 +97,28 @@ std::optional<std::string> Session::AnswerFor(int64_t frame_index) const {
   return last_answer_;
 }
 
+void Session::FrameStarted() {
+  absl::MutexLock lock(&progress_mutex_);
+  ++frames_in_progress_;
+}
+
+void Session::FrameEnded() {
+  absl::MutexLock lock(&progress_mutex_);
+  if (--frames_in_progress_ <= 0) {
+    frames_in_progress_ = 0;
+    frames_settled_.SignalAll();
+  }
+}
+
+bool Session::FramesSettled(absl::Duration timeout) const {
+  absl::MutexLock lock(&progress_mutex_);
+  const absl::Time deadline = absl::Now() + timeout;
+  while (frames_in_progress_ > 0) {
+    if (frames_settled_.WaitWithDeadline(&progress_mutex_, deadline)) break;  // timed out
+  }
+  return frames_in_progress_ == 0;
+}
+
 absl::Status Session::AdmitOdometry(const OdometryReading& reading) {
   absl::MutexLock lock(&progress_mutex_);
   if (last_reading_) {

@@ -76,6 +76,14 @@ class Session {
   void CommitAnswer(int64_t frame_index, std::string answer) ABSL_LOCKS_EXCLUDED(progress_mutex_);
   // The kept answer if it is the one for `frame_index`.
   std::optional<std::string> AnswerFor(int64_t frame_index) const ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  // Frames between the start of their work (decode, forward pass, encode) and their committed or
+  // failed answer. A stream that resumes the session waits until none is left (FramesSettled), so
+  // that the next_frame_index it reports and the answer it replays match the recurrent state: a
+  // client that dropped while its frame was in the forward pass gets that answer, not a refusal.
+  void FrameStarted() ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  void FrameEnded() ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  // Whether no frame is in progress, after waiting up to `timeout` for them.
+  bool FramesSettled(absl::Duration timeout) const ABSL_LOCKS_EXCLUDED(progress_mutex_);
 
   // A frame's odometry reading must be able to follow the last admitted one (CheckOdometryFollows):
   // INVALID_ARGUMENT naming the field otherwise. Checked when the frame starts, before inference.
@@ -133,6 +141,8 @@ class Session {
   std::string last_answer_ ABSL_GUARDED_BY(progress_mutex_);
   int64_t last_answered_index_ ABSL_GUARDED_BY(progress_mutex_) = -1;
   std::optional<OdometryReading> last_reading_ ABSL_GUARDED_BY(progress_mutex_);
+  int frames_in_progress_ ABSL_GUARDED_BY(progress_mutex_) = 0;
+  mutable absl::CondVar frames_settled_;
 
   mutable absl::Mutex state_mutex_ ABSL_ACQUIRED_AFTER(progress_mutex_);
   LstmState state_ ABSL_GUARDED_BY(state_mutex_);

@@ -299,6 +299,52 @@ TEST_F(ServerTest, ResumeAfterDroppedStreamMatchesAnUnbrokenStream) {
   ExpectStreamError(bad.get(), &bad_ctx, resume, grpc::StatusCode::PERMISSION_DENIED, "resume token");
 }
 
+// A client that drops while its frame is in the forward pass and resumes at once (faults.py's
+// SIGKILL race) gets that frame's answer replayed: the resume waits for it, instead of reporting the
+// frame unanswered and then refusing it as a second frame in flight.
+TEST_F(ServerTest, AResumeWhileTheDroppedFrameIsInTheForwardPassGetsItsAnswer) {
+  v1::ServerConfig config;
+  config.set_max_queue_delay_us(1'500'000);  // with two streams open, a lone frame waits 1.5 s for company
+  StartServer(config);
+  v1::SessionInfo info;
+  const std::vector<std::vector<float>> unbroken = StreamOnce(4, &info);
+  grpc::ClientContext idle_ctx;
+  std::unique_ptr<Stream> idle;  // the company the batcher waits for
+  {
+    grpc::ClientContext ctx;
+    auto s = OpenStream(&ctx, &info);
+    Send(s.get(), 0, 2);
+    v1::SessionInfo idle_info;
+    idle = OpenStream(&idle_ctx, &idle_info);
+    ASSERT_TRUE(s->Write(FrameRequest(2, (*frames_)[2])));
+    // Frame 2 is read at once and then held for company for 1.5 s: drop the stream inside that time.
+    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    ctx.TryCancel();
+    s->Finish();
+  }
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));  // a missing replay fails, not hangs
+  v1::StreamRequest resume;
+  resume.mutable_resume()->set_session_id(info.session_id());
+  resume.mutable_resume()->set_resume_token(info.resume_token());
+  resume.mutable_resume()->set_awaiting_frame_index(2);
+  v1::SessionInfo resumed;
+  auto s = OpenStream(&ctx, &resumed, resume);
+  EXPECT_EQ(resumed.next_frame_index(), 3);
+  v1::StreamResponse replayed;
+  ASSERT_TRUE(s->Read(&replayed));
+  ASSERT_TRUE(replayed.has_depth());
+  EXPECT_EQ(replayed.depth().frame_index(), 2);
+  EXPECT_EQ(MaxDiff(Floats(replayed.depth()), unbroken[2]), 0.0);
+  idle->WritesDone();
+  idle->Finish();
+  const std::vector<std::vector<float>> rest = Send(s.get(), 3, 4);
+  ASSERT_EQ(rest.size(), 1u);
+  EXPECT_EQ(MaxDiff(rest[0], unbroken[3]), 0.0) << "the state went through frame 2 once";
+  s->WritesDone();
+  EXPECT_TRUE(s->Finish().ok());
+}
+
 TEST_F(ServerTest, ExportImportMovesASession) {
   StartServer();
   grpc::ClientContext ctx;
