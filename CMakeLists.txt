@@ -15,10 +15,24 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
 endif()
 set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
 
-# A warm ccache hit is ~0.1 s against ~17 s for each file that includes <torch/torch.h>.
+# <torch/torch.h> costs ~22 s of GCC time per file (17 s with clang); precompiled once into
+# depth_core's header and reused by every target built on depth_core, a file takes ~9.5 s (clang
+# ~6 s), which takes about a quarter off a build from nothing (README, "The two commands").
+option(DEPTH_PRECOMPILE_TORCH "Precompile <torch/torch.h> once for all targets on depth_core" ON)
+# Targets on depth_core reuse its precompiled <torch/torch.h> (same compiler flags: no own copy).
+function(depth_reuse_torch_pch target)
+  if(DEPTH_PRECOMPILE_TORCH)
+    target_precompile_headers(${target} REUSE_FROM depth_core)
+  endif()
+endfunction()
+
+# A warm ccache hit is ~0.1 s against ~17 s for each file that includes <torch/torch.h>. With the
+# precompiled header ccache needs to be told that its definitions and timestamps are part of the
+# key it hashes (sloppiness), or it compiles every such file afresh.
 find_program(CCACHE_PROGRAM ccache)
 if(CCACHE_PROGRAM)
-  set(CMAKE_CXX_COMPILER_LAUNCHER "${CCACHE_PROGRAM}")
+  set(CMAKE_CXX_COMPILER_LAUNCHER
+      /usr/bin/env "CCACHE_SLOPPINESS=pch_defines,time_macros,include_file_mtime,include_file_ctime" "${CCACHE_PROGRAM}")
 endif()
 
 list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
@@ -46,7 +60,9 @@ find_package(OpenCVModules REQUIRED)     # cmake/FindOpenCVModules.cmake: only t
 add_library(depth_options INTERFACE)
 add_library(depth::options ALIAS depth_options)
 target_compile_features(depth_options INTERFACE cxx_std_17)
-target_compile_options(depth_options INTERFACE -Wall -Wextra -Wno-unused-parameter)
+# -pthread for every target of ours (gRPC's add it anyway): one set of flags, so that all of them can
+# reuse depth_core's precompiled header (GCC refuses it where _REENTRANT differs).
+target_compile_options(depth_options INTERFACE -Wall -Wextra -Wno-unused-parameter -pthread)
 if(DEPTH_SANITIZE STREQUAL "address" OR DEPTH_SANITIZE STREQUAL "ON")
   # Any undefined behaviour stops the test that hit it (no recovery), so a report cannot scroll by.
   set(DEPTH_SANITIZER_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=undefined)

@@ -62,6 +62,9 @@ target_link_libraries(depth_core
   PRIVATE
     depth::options)
 target_compile_definitions(depth_core PUBLIC DEPTH_VERSION="${PROJECT_VERSION}")
+if(DEPTH_PRECOMPILE_TORCH)
+  target_precompile_headers(depth_core PRIVATE <torch/torch.h>)
+endif()
 
 # Serving: sessions, model registry and the batching engine (no gRPC: server/ wraps them).
 add_library(depth_serving STATIC
@@ -74,5 +77,10 @@ add_library(depth_serving STATIC
   util/hmac.cc
 )
 add_library(depth::serving ALIAS depth_serving)
+depth_reuse_torch_pch(depth_serving)
 depth_thread_safety_analysis(depth_serving)
-target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core PRIVATE OpenSSL::Crypto PkgConfig::HIREDIS depth::options)
+target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core
+  PRIVATE OpenSSL::Crypto ${HIREDIS_LINK_LIBRARIES} depth::options)
+# hiredis's headers without its pkg-config -D_FILE_OFFSET_BITS=64 (a no-op on 64-bit Linux, but a
+# macro that would keep these files from reusing depth_core's precompiled header).
+target_include_directories(depth_serving SYSTEM PRIVATE ${HIREDIS_INCLUDE_DIRS})

@@ -20,3 +20,7 @@ target_link_libraries(depth_eval PRIVATE depth::core depth::options depth::tcmal
 
 add_executable(depth_bench bench_main.cc)
 target_link_libraries(depth_bench PRIVATE depth::core depth::options depth::tcmalloc absl::flags absl::flags_parse)
+
+foreach(tool depth_model_info depth_data depth_bench_data depth_trainer depth_eval depth_bench)
+  depth_reuse_torch_pch(${tool})
+endforeach()
