@@ -28,13 +28,14 @@ demo: build
 	VIDEO="$(VIDEO)" KITTI="$(KITTI)" bash scripts/demo.sh
 
 # libFuzzer targets over the wire decoding, model files and session snapshots (clang, ASan + UBSan),
-# FUZZ_SECONDS per target (default 60); `make test` runs all five for 10 s each (ctest fuzz_smoke).
+# FUZZ_SECONDS per target (default 60); `make test` runs the three wire-decoding targets for 10 s
+# each (ctest fuzz_smoke; the other two need a clang build of everything).
 fuzz: deps
 	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
 
 # Our code's tests under AddressSanitizer + UBSan (build-asan/) and ThreadSanitizer (build-tsan/),
-# clang-14 (scripts/sanitize.sh). `make test` runs both as well (ctest asan_suite, tsan_serving, in
-# build/asan and build/tsan; times in docs/RELIABILITY.md).
+# clang-14 (scripts/sanitize.sh). `make test` runs the TSan part (ctest tsan_serving); the ASan
+# part is another build of everything, about 10 min more on 2 cores (docs/RELIABILITY.md).
 sanitize: deps
 	bash scripts/sanitize.sh address
 	bash scripts/sanitize.sh thread

@@ -6,8 +6,8 @@
 # Debian's, not instrumented: ASan still catches our out-of-bounds and use-after-free, TSan sees our
 # threads' accesses; abseil's mutexes get their happens-before edges from tests/sanitizer/
 # tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make sanitize` runs both; `make test`
-# runs both too (ctest asan_suite in build/asan, tsan_serving in build/tsan; times in
-# docs/RELIABILITY.md).
+# runs thread (ctest tsan_serving, SANITIZE_BUILD=build/tsan, about 5 min from nothing); address is
+# another build of everything and 10 min more, past CI's budget.
 #   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
 #   scripts/sanitize.sh --configure address|thread DIR  (configure only; scripts/fuzz.sh uses it)
 set -euo pipefail

@@ -96,20 +96,17 @@ if(DEPTH_SANITIZE STREQUAL "thread")
   target_link_libraries(tsan_absl_sync_check PRIVATE absl::synchronization depth::options)
 endif()
 
-# Issue 17, sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times), each
-# a clang-14 build of its own:
-#  - asan_suite: 19 of the C++ test binaries under AddressSanitizer + UBSan in <build>/asan
-#    (scripts/sanitize.sh address has the list and why the other four are not in it);
-#  - fuzz_smoke: the five libFuzzer targets (wire decoding, model files, session snapshots), 10 s
-#    each from the seed corpora, in the same folder (the libraries are built once, with ASan);
+# Issue 17, sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
+#  - fuzz_smoke: the three libFuzzer targets over the server's wire decoding, 10 s each from the seed
+#    corpora, clang-14 with ASan + UBSan in <build>/fuzz (no LibTorch to build: about a minute);
 #  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) under ThreadSanitizer
-#    in <build>/tsan, whose build also runs clang's thread-safety analysis (-Werror=thread-safety)
-#    over core/serving and server/.
-# Any report fails the test.
-add_test(NAME asan_suite COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/asan"
-         bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" address)
-add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/asan" FUZZ_SECONDS=10
-         bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh")
+#    in <build>/tsan (about 5 min from nothing), whose build also runs clang's thread-safety
+#    analysis (-Werror=thread-safety) over core/serving and server/.
+# Any report fails the test. The C++ suite under ASan + UBSan and the model-file and snapshot fuzz
+# targets need another build of everything (10 min more, which would take `make test` to about 38
+# min): `make sanitize` and `make fuzz`.
+add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/fuzz" FUZZ_SECONDS=10
+         bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh" fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
 add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan"
          bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
-set_tests_properties(asan_suite fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
+set_tests_properties(fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
