@@ -460,6 +460,11 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
 }
 
 namespace {
+// A ConvLSTM state tensor is 4-D and at paper size holds 61 k floats; these bounds leave room for
+// any model this server could load and keep a signed-but-wrong snapshot from asking for gigabytes.
+constexpr size_t kMaxStateTensorDims = 8;
+constexpr int64_t kMaxStateTensorElements = int64_t{1} << 26;
+
 // Parses a snapshot and checks its checksum, signature, known fields and id.
 absl::StatusOr<v1::SessionState> DecodeSnapshot(const SnapshotKeys& keys, const std::string& bytes) {
   v1::SessionSnapshotBlob blob;
@@ -503,16 +508,28 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
     std::vector<StateTensor> tensors;
     for (const v1::StateTensor& t : st.state()) {
       const std::vector<int64_t> shape(t.shape().begin(), t.shape().end());
-      int64_t n = 1;
-      for (int64_t d : shape) n = (n < 0 || d < 0 || d > (int64_t{1} << 20)) ? -1 : n * d;
+      // The element count is bounded as it is formed: dimensions that multiply past int64 once
+      // wrapped to 0 and passed the size check with no data (found by fuzz_snapshot_import).
+      int64_t n = shape.size() <= kMaxStateTensorDims ? 1 : -1;
+      for (int64_t d : shape) n = (n < 0 || d < 0 || (d > 0 && n > kMaxStateTensorElements / d)) ? -1 : n * d;
       if (n < 0 || t.data().size() != static_cast<size_t>(n) * 4) {
         return absl::DataLossError(
             absl::StrCat("session snapshot state tensor '", t.name(), "' has inconsistent shape and size"));
       }
-      tensors.push_back(
-          {t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()});
+      try {
+        tensors.push_back(
+            {t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()});
+      } catch (const std::exception& e) {
+        return absl::DataLossError(
+            absl::StrCat("session snapshot state tensor '", t.name(), "' does not load: ", e.what()));
+      }
     }
-    absl::StatusOr<LstmState> state = model->net->StateFromTensors(tensors, model->device);
+    absl::StatusOr<LstmState> state;
+    try {
+      state = model->net->StateFromTensors(tensors, model->device);
+    } catch (const std::exception& e) {
+      state = absl::InvalidArgumentError(e.what());
+    }
     if (!state.ok()) {
       return absl::FailedPreconditionError(
           absl::StrCat("session snapshot state does not fit the model: ", state.status().message()));

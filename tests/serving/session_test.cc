@@ -246,6 +246,47 @@ TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
   EXPECT_TRUE(sessions.Import(good.SerializeAsString(), registry, "a").ok()) << "the unedited snapshot imports";
 }
 
+// Issue 17, found by fuzz_snapshot_import: a signed state tensor whose dimensions multiply past
+// int64 once wrapped to 0 elements, passed the size check with no data and aborted the server in
+// from_blob. Every such tensor is now DATA_LOSS naming it.
+TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash) {
+  const std::string key(40, 'k');
+  SessionManager sessions(
+      {}, [] { return absl::Now(); }, SnapshotKeys{{key}});
+  ModelRegistry registry("unused", torch::kCPU);
+  registry.Add(TinyModel());
+  auto s = sessions.Create(TinyModel(), "a").value();
+  const LstmState initial = TinyModel()->net->InitialState(1);
+  s->WriteState(s->ReadState().generation, {initial.h + 1, initial.c + 1});
+  v1::SessionSnapshotBlob good;
+  ASSERT_TRUE(good.ParseFromString(sessions.Export(s->id(), "a").value()));
+  ASSERT_TRUE(sessions.Close(s->id(), "a").value());
+  const int64_t big = int64_t{1} << 20;
+  const std::vector<std::pair<std::vector<int64_t>, std::string>> shapes = {
+      {{big, big, big, big}, "product 2^80 wraps to 0"},
+      {{big, big, 64, 0}, "zero after an overflowing product"},
+      {{1, 1, 1, 1, 1, 1, 1, 1, 1, 1}, "ten dimensions"},
+      {{-1, 4}, "negative dimension"},
+      {{big, big}, "2^40 elements"},
+  };
+  for (const auto& [shape, why] : shapes) {
+    v1::SessionState state;
+    ASSERT_TRUE(state.ParseFromString(good.state()));
+    ASSERT_EQ(state.state_size(), 2);
+    state.mutable_state(0)->clear_shape();
+    for (int64_t d : shape) state.mutable_state(0)->add_shape(d);
+    state.mutable_state(0)->clear_data();
+    v1::SessionSnapshotBlob blob = good;
+    blob.set_state(state.SerializeAsString());
+    blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
+    blob.set_hmac_sha256(HmacSha256(key, blob.state()));
+    absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(blob.SerializeAsString(), registry, "a");
+    EXPECT_EQ(imported.status().code(), absl::StatusCode::kDataLoss) << why << ": " << imported.status();
+    EXPECT_NE(imported.status().message().find(state.state(0).name()), std::string::npos) << imported.status();
+  }
+  EXPECT_TRUE(sessions.Import(good.SerializeAsString(), registry, "a").ok()) << "the unedited snapshot imports";
+}
+
 // Issue 17 (RSS creep): why a session went is remembered for the newest sessions only, so a server
 // that opens and closes sessions for months holds a bounded table.
 TEST(SessionManager, RemembersWhyOnlyTheNewestGoneSessionsWent) {
