@@ -4,8 +4,6 @@
 
 #include <grpcpp/generic/generic_stub.h>
 
-#include <condition_variable>
-#include <mutex>
 #include <thread>
 
 #include "absl/strings/str_cat.h"
@@ -66,19 +64,20 @@ absl::StatusOr<int> CheckHealth(const std::shared_ptr<grpc::Channel>& channel, c
   Prepare(&ctx, options, options.unary_deadline);
   grpc::Slice empty("");
   grpc::ByteBuffer request(&empty, 1), response;
-  std::mutex m;
-  std::condition_variable cv;
-  bool done = false;
   grpc::Status status;
-  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response,
-                    [&](grpc::Status s) {
-                      std::lock_guard<std::mutex> l(m);
-                      status = s;
-                      done = true;
-                      cv.notify_one();
-                    });
-  std::unique_lock<std::mutex> l(m);
-  cv.wait(l, [&] { return done; });
+  // On a completion queue of our own: the answer is read on this thread (no callback thread to
+  // hand it over from).
+  grpc::CompletionQueue cq;
+  std::unique_ptr<grpc::GenericClientAsyncResponseReader> call =
+      generic.PrepareUnaryCall(&ctx, "/grpc.health.v1.Health/Check", request, &cq);
+  call->StartCall();
+  call->Finish(&response, &status, &cq);
+  void* tag = nullptr;
+  bool ok = false;
+  if (!cq.Next(&tag, &ok) || !ok) return absl::UnavailableError("health check: the call did not complete");
+  cq.Shutdown();
+  while (cq.Next(&tag, &ok)) {
+  }
   if (!status.ok()) return FromGrpc(status);
   std::vector<grpc::Slice> slices;
   response.Dump(&slices);

@@ -6,9 +6,11 @@
 # Debian's, not instrumented: ASan still catches our out-of-bounds and use-after-free, TSan sees our
 # threads' accesses; abseil's mutexes get their happens-before edges from tests/sanitizer/
 # tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make sanitize` runs both; `make test`
-# runs thread (ctest tsan_serving, SANITIZE_BUILD=build/tsan, about 5 min from nothing); address is
-# another build of everything and 10 min more, past CI's budget.
+# runs thread with SANITIZE_QUICK=1 (ctest tsan_serving, SANITIZE_BUILD=build/tsan, about 7 min from
+# nothing); address is another build of everything and 10 min more, past CI's budget.
 #   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
+#   SANITIZE_QUICK=1: server_test and client_test run only their concurrency cases (streams, resume,
+#   drain, reload, eviction), as CI does; the thread tests run in two lanes (2 cores).
 #   scripts/sanitize.sh --configure address|thread DIR  (configure only; scripts/fuzz.sh uses it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -46,13 +48,13 @@ case "$kind" in
     tests=(model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test losses_test metrics_test
       kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test session_test session_store_test
       session_stream_test batcher_test serving_metrics_test server_test client_test) ;;
-  # The threaded code of core/serving: sessions, session streams, the store, the batcher's workers.
-  # Not server_test or client_test: gRPC's callback code is inline in our binaries but synchronises
-  # through Debian's uninstrumented libgrpc, so TSan reports its own hand-offs in every handler
-  # (docs/RELIABILITY.md). The server library is built too, for the thread-safety analysis.
+  # The threaded code of core/serving (sessions, session streams, the store, the batcher's workers)
+  # and the gRPC layer over it (server/ and client/: reactors, drain, resume). gRPC's own hand-offs
+  # inside Debian's uninstrumented libgrpc are suppressed in tests/sanitizer/tsan.supp, each pattern
+  # justified there; our code's accesses stay checked (docs/RELIABILITY.md).
   thread) dir=${SANITIZE_BUILD:-build-tsan}
-    tests=(session_test session_store_test session_stream_test batcher_test)
-    also_build=(depth_server_lib tsan_absl_sync_check) ;;
+    tests=(server_test session_test session_store_test session_stream_test batcher_test client_test)
+    also_build=(depth_server_lib depth_client tsan_absl_sync_check tsan_grpc_check) ;;
   *) echo "sanitize: address or thread, not '$kind'" >&2; exit 2 ;;
 esac
 [ $# -gt 0 ] && tests=("$@")
@@ -79,15 +81,57 @@ if [ "$kind" = thread ]; then
     exit 1
   fi
   echo "sanitize: the abseil shim passes its check (a locked counter is silent, an unlocked one reported)"
-fi
-for t in "${tests[@]}"; do
-  start=$(date +%s)
-  if (cd "$dir/tests" && "./$t" > "../$t.log" 2>&1); then
-    echo "sanitize: $t passed ($(( $(date +%s) - start )) s)"
-  else
-    echo "sanitize: $t FAILED under $kind sanitizer ($dir/$t.log):" >&2
-    grep -E "ERROR: |WARNING: ThreadSanitizer|runtime error|SUMMARY|FAILED" "$dir/$t.log" | head -20 >&2 || true
-    status=1
+  # The gRPC suppressions must keep a correctly locked handler silent and still report a racy one
+  # (two calls' callbacks on two gRPC threads; tried three times, in case one thread served all).
+  if ! "$dir/tests/tsan_grpc_check" > "$dir/tsan_grpc_check.log" 2>&1; then
+    echo "sanitize: TSan reports a race in a correctly locked gRPC handler ($dir/tsan_grpc_check.log):" >&2
+    echo "the suppressions in tests/sanitizer/tsan.supp miss one of gRPC's hand-offs" >&2
+    exit 1
   fi
-done
+  reported=0
+  for attempt in 1 2 3; do
+    "$dir/tests/tsan_grpc_check" racy > "$dir/tsan_grpc_check.racy.log" 2>&1 || true
+    if grep -q "EchoReactor::OnReadDone(bool) .*tsan_grpc_check.cc" "$dir/tsan_grpc_check.racy.log"; then
+      reported=1
+      break
+    fi
+  done
+  if [ $reported = 0 ]; then
+    echo "sanitize: TSan missed a deliberate race in a gRPC handler: tests/sanitizer/tsan.supp hides races" >&2
+    exit 1
+  fi
+  echo "sanitize: the gRPC suppressions pass their check (a locked handler is silent, a racy one reported)"
+fi
+# What CI runs of the gRPC tests under TSan (SANITIZE_QUICK=1): the cases where threads meet.
+quick_filter() {
+  case "$1" in
+    server_test) echo "--gtest_filter=*OpenStreamCloseAndStateContinuity:*ResumeAfterDroppedStream*:*AResumeWhileTheDroppedFrame*:*HealthModelsAndDrainWithSnapshotAndRestore:*DrainWithoutAStore*:*DropOldest*:*HotReload*:*EvictionAndCap:*BadInputsGiveClearErrors*" ;;
+    client_test) echo "--gtest_filter=*ServerRestartMidStream*:*SessionLostWithTheServer*" ;;
+  esac
+}
+
+run_test() {  # test
+  local start filter
+  start=$(date +%s)
+  filter=$([ "${SANITIZE_QUICK:-0}" = 1 ] && quick_filter "$1" || true)
+  if (cd "$dir/tests" && "./$1" ${filter:+"$filter"} > "../$1.log" 2>&1); then
+    echo "sanitize: $1 passed ($(( $(date +%s) - start )) s${filter:+, the cases CI runs})"
+  else
+    echo "sanitize: $1 FAILED under $kind sanitizer ($dir/$1.log):" >&2
+    grep -E "ERROR: |WARNING: ThreadSanitizer|runtime error|SUMMARY|FAILED" "$dir/$1.log" | head -20 >&2 || true
+    return 1
+  fi
+}
+
+if [ "$kind" = thread ] && [ ${#tests[@]} -gt 1 ]; then
+  # Two lanes: the first test (server_test, the longest) beside the rest, one after another; the
+  # gRPC tests spend much of their time waiting on the network and timers, so two fill 2 cores.
+  lane=("${tests[@]:1}")
+  run_test "${tests[0]}" &
+  first=$!
+  for t in "${lane[@]}"; do run_test "$t" || status=1; done
+  wait "$first" || status=1
+else
+  for t in "${tests[@]}"; do run_test "$t" || status=1; done
+fi
 exit $status

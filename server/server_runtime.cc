@@ -318,6 +318,11 @@ DepthServer::~DepthServer() {
   if (housekeeping_.joinable()) housekeeping_.join();
   if (server_ && !drained_) server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
   batcher_.reset();
+  // Shutdown returns after every stream's OnDone, whose last touch of the service is this counter:
+  // waiting for it here makes that order visible to ThreadSanitizer (the hand-off is inside
+  // libgrpc, which is not instrumented) and keeps the service alive should a reactor lag.
+  for (int i = 0; service_ && service_->active_streams() > 0 && i < 200; ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
 }
 
 }  // namespace depth::server

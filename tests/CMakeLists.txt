@@ -10,6 +10,11 @@ function(depth_add_test name)
   add_executable(${name} ${ARGN})
   target_link_libraries(${name} PRIVATE depth_test_main depth::options depth::tcmalloc)
   depth_reuse_torch_pch(${name})
+  # Test code does little work itself (the libraries it calls keep -O3): -O1 compiles the large
+  # test files about a third faster (server_test.cc 37 -> 24 s), which CI's budget notices.
+  if(CMAKE_BUILD_TYPE STREQUAL "Release")
+    target_compile_options(${name} PRIVATE -O1)
+  endif()
   if(DEPTH_SANITIZE STREQUAL "thread")  # abseil's locks made visible to TSan (see the file)
     target_sources(${name} PRIVATE sanitizer/tsan_absl_sync.cc)
   endif()
@@ -89,24 +94,29 @@ depth_add_test(precision_test serving/precision_test.cc)
 target_link_libraries(precision_test PRIVATE depth::serving)
 target_compile_definitions(precision_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 
-# ThreadSanitizer builds: the check that tests/sanitizer/tsan_absl_sync.cc makes abseil's locks
-# visible without hiding real races (scripts/sanitize.sh thread runs it first).
+# ThreadSanitizer builds: the checks that tests/sanitizer/tsan_absl_sync.cc makes abseil's locks
+# visible and that tests/sanitizer/tsan.supp silences gRPC's hand-offs, neither hiding real races
+# (scripts/sanitize.sh thread runs them first).
 if(DEPTH_SANITIZE STREQUAL "thread")
   add_executable(tsan_absl_sync_check sanitizer/tsan_absl_sync_check.cc sanitizer/tsan_absl_sync.cc)
   target_link_libraries(tsan_absl_sync_check PRIVATE absl::synchronization depth::options)
+  add_executable(tsan_grpc_check sanitizer/tsan_grpc_check.cc sanitizer/tsan_absl_sync.cc)
+  target_link_libraries(tsan_grpc_check PRIVATE gRPC::grpc++ absl::synchronization depth::options)
 endif()
 
 # Issue 17, sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
 #  - fuzz_smoke: the three libFuzzer targets over the server's wire decoding, 10 s each from the seed
 #    corpora, clang-14 with ASan + UBSan in <build>/fuzz (no LibTorch to build: about a minute);
-#  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) under ThreadSanitizer
-#    in <build>/tsan (about 5 min from nothing), whose build also runs clang's thread-safety
-#    analysis (-Werror=thread-safety) over core/serving and server/.
+#  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) and the concurrency
+#    cases of server_test and client_test (SANITIZE_QUICK: streams, resume, drain, reload, eviction;
+#    `make sanitize` runs them whole) under ThreadSanitizer in <build>/tsan (about 7 min from
+#    nothing), whose build also runs clang's thread-safety analysis (-Werror=thread-safety) over
+#    core/serving and server/.
 # Any report fails the test. The C++ suite under ASan + UBSan and the model-file and snapshot fuzz
 # targets need another build of everything (10 min more, which would take `make test` to about 38
 # min): `make sanitize` and `make fuzz`.
 add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/fuzz" FUZZ_SECONDS=10
          bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh" fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
-add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan"
+add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan" SANITIZE_QUICK=1
          bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
 set_tests_properties(fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)

@@ -276,7 +276,7 @@ TEST_F(ClientTest, BadArgumentsGiveClearUsageErrors) {
       1);
   EXPECT_NE(out.find("--odometry needs a KITTI drive"), std::string::npos);
   Start();
-  EXPECT_EQ(Run("health --server=" + Target(), &out), 0);
+  EXPECT_EQ(Run("health --server=" + Target(), &out), 0) << out;
   EXPECT_NE(out.find("SERVING"), std::string::npos);
   EXPECT_EQ(Run("models --server=" + Target(), &out), 0);
   EXPECT_NE(out.find("selfsup (default)"), std::string::npos) << out;
