@@ -22,6 +22,26 @@ namespace {
 using testing_util::NewSession;
 using testing_util::TinyModel;
 
+// What a server holding `key` writes for `state`: `blob` with the state, its checksum and signature.
+std::string SignedSnapshot(v1::SessionSnapshotBlob blob, const v1::SessionState& state, const std::string& key) {
+  blob.set_state(state.SerializeAsString());
+  blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
+  blob.set_hmac_sha256(HmacSha256(key, blob.state()));
+  return blob.SerializeAsString();
+}
+
+// The export of a new session of owner "a" that has streamed, so that its snapshot holds the
+// hidden and cell tensors; the session stays open (its id in `id`).
+v1::SessionSnapshotBlob ExportStreamedSession(SessionManager& sessions, std::string* id) {
+  auto s = sessions.Create(TinyModel(), "a").value();
+  const LstmState initial = TinyModel()->net->InitialState(1);
+  s->WriteState(s->ReadState().generation, {initial.h + 1, initial.c + 1});
+  v1::SessionSnapshotBlob blob;
+  EXPECT_TRUE(blob.ParseFromString(sessions.Export(s->id(), "a").value()));
+  *id = s->id();
+  return blob;
+}
+
 TEST(Session, AResetDuringTheForwardPassWinsOverTheStateItComputes) {
   auto session = NewSession(QueuePolicy::kBlock);
   const LstmState initial = TinyModel()->net->InitialState(1);
@@ -116,22 +136,16 @@ TEST(SessionManager, ASnapshotWithFieldsThisServerDoesNotKnowIsRefusedNotImporte
       {}, [] { return absl::Now(); }, SnapshotKeys{{key}});
   ModelRegistry registry("unused", torch::kCPU);
   registry.Add(TinyModel());
-  auto s = sessions.Create(TinyModel(), "a").value();
-  const LstmState initial = TinyModel()->net->InitialState(1);
-  s->WriteState(s->ReadState().generation, {initial.h + 1, initial.c + 1});
-  v1::SessionSnapshotBlob blob;
-  ASSERT_TRUE(blob.ParseFromString(sessions.Export(s->id(), "a").value()));
+  std::string id;
+  const v1::SessionSnapshotBlob blob = ExportStreamedSession(sessions, &id);
   v1::SessionState state;
   ASSERT_TRUE(state.ParseFromString(blob.state()));
   EXPECT_EQ(state.state_size(), 2) << "hidden and cell, by name";
   // What an older server wrote: the state in field 12/13 instead of named tensors.
   state.clear_state();
   state.GetReflection()->MutableUnknownFields(&state)->AddLengthDelimited(12, std::string(64, '\0'));
-  blob.set_state(state.SerializeAsString());
-  blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
-  blob.set_hmac_sha256(HmacSha256(key, blob.state()));
-  ASSERT_TRUE(sessions.Close(s->id(), "a").value());
-  absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(blob.SerializeAsString(), registry, "a");
+  ASSERT_TRUE(sessions.Close(id, "a").value());
+  absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(SignedSnapshot(blob, state, key), registry, "a");
   EXPECT_EQ(imported.status().code(), absl::StatusCode::kFailedPrecondition) << imported.status();
 }
 
@@ -235,11 +249,8 @@ TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
     v1::SessionState state;
     ASSERT_TRUE(state.ParseFromString(good.state()));
     edit(&state);
-    v1::SessionSnapshotBlob blob = good;
-    blob.set_state(state.SerializeAsString());
-    blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
-    blob.set_hmac_sha256(HmacSha256(key, blob.state()));
-    absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(blob.SerializeAsString(), registry, "a");
+    absl::StatusOr<std::shared_ptr<Session>> imported =
+        sessions.Import(SignedSnapshot(good, state, key), registry, "a");
     EXPECT_EQ(imported.status().code(), absl::StatusCode::kDataLoss) << message << ": " << imported.status();
     EXPECT_NE(imported.status().message().find(message), std::string::npos) << imported.status();
   }
@@ -255,12 +266,9 @@ TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash)
       {}, [] { return absl::Now(); }, SnapshotKeys{{key}});
   ModelRegistry registry("unused", torch::kCPU);
   registry.Add(TinyModel());
-  auto s = sessions.Create(TinyModel(), "a").value();
-  const LstmState initial = TinyModel()->net->InitialState(1);
-  s->WriteState(s->ReadState().generation, {initial.h + 1, initial.c + 1});
-  v1::SessionSnapshotBlob good;
-  ASSERT_TRUE(good.ParseFromString(sessions.Export(s->id(), "a").value()));
-  ASSERT_TRUE(sessions.Close(s->id(), "a").value());
+  std::string id;
+  const v1::SessionSnapshotBlob good = ExportStreamedSession(sessions, &id);
+  ASSERT_TRUE(sessions.Close(id, "a").value());
   const int64_t big = int64_t{1} << 20;
   const std::vector<std::pair<std::vector<int64_t>, std::string>> shapes = {
       {{big, big, big, big}, "product 2^80 wraps to 0"},
@@ -276,11 +284,8 @@ TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash)
     state.mutable_state(0)->clear_shape();
     for (int64_t d : shape) state.mutable_state(0)->add_shape(d);
     state.mutable_state(0)->clear_data();
-    v1::SessionSnapshotBlob blob = good;
-    blob.set_state(state.SerializeAsString());
-    blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
-    blob.set_hmac_sha256(HmacSha256(key, blob.state()));
-    absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(blob.SerializeAsString(), registry, "a");
+    absl::StatusOr<std::shared_ptr<Session>> imported =
+        sessions.Import(SignedSnapshot(good, state, key), registry, "a");
     EXPECT_EQ(imported.status().code(), absl::StatusCode::kDataLoss) << why << ": " << imported.status();
     EXPECT_NE(imported.status().message().find(state.state(0).name()), std::string::npos) << imported.status();
   }
