@@ -34,7 +34,8 @@ fuzz: deps
 	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
 
 # Our code's tests under AddressSanitizer + UBSan (build-asan/) and ThreadSanitizer (build-tsan/),
-# clang-14 (scripts/sanitize.sh). `make test` runs the TSan part (ctest tsan_serving); the ASan
+# clang-14 (scripts/sanitize.sh). `make test` runs the TSan part (ctest tsan_serving, with the server
+# and client tests' concurrency cases only: SANITIZE_QUICK); the ASan
 # part is another build of everything, about 10 min more on 2 cores (docs/RELIABILITY.md).
 sanitize: deps
 	bash scripts/sanitize.sh address
