@@ -206,8 +206,8 @@ absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h
 // StreamDepth: open or resume, then frames; one response per frame, in order.
 namespace {
 
-// How long a resume waits for a frame of the stream it replaces to leave the forward pass.
-constexpr absl::Duration kResumeSettleTimeout = absl::Seconds(10);
+// How long a resume or an export waits for a frame of the session to leave the forward pass.
+constexpr absl::Duration kSettleTimeout = absl::Seconds(10);
 
 // The answer a session keeps for replay, compact: the DepthFrame as sent, except that `data` holds
 // the model-resolution float32 depth it was encoded from and `format` is left unset (a sent answer
@@ -270,10 +270,10 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
         // A stream that broke may still have a frame in the forward pass: wait for its answer (on
         // this gRPC thread: one forward pass, normally), so that the progress and replay below
         // include it and a resent frame is not refused as a second one in flight.
-        if (request_.has_resume() && !(*s)->FramesSettled(kResumeSettleTimeout)) {
+        if (request_.has_resume() && !(*s)->FramesSettled(kSettleTimeout)) {
           return FailLocked(absl::UnavailableError(
               absl::StrCat("session ", ShortId((*s)->id()), " still has a frame in the forward pass after ",
-                           absl::FormatDuration(kResumeSettleTimeout), " (the server is overloaded): resume again")));
+                           absl::FormatDuration(kSettleTimeout), " (the server is overloaded): resume again")));
         }
         stream_.emplace(*s, service_->options_.drop_queue_frames);
         const bool awaiting = request_.has_resume() && request_.resume().has_awaiting_frame_index();
@@ -616,6 +616,15 @@ grpc::ServerUnaryReactor* DepthServiceImpl::ExportSession(grpc::CallbackServerCo
                                                           const v1::ExportSessionRequest* req,
                                                           v1::SessionSnapshot* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
+  // A frame in the forward pass has written its state before its answer advances the counters: an
+  // export in between would carry the state after that frame with the index before it, and the
+  // imported session would apply the resent frame twice. Wait for it (one forward pass, normally).
+  if (auto s = sessions_.Get(req->session_id(), *identity); s.ok() && !(*s)->FramesSettled(kSettleTimeout)) {
+    reactor->Finish(ToGrpc(absl::UnavailableError(
+        absl::StrCat("session ", ShortId((*s)->id()), " still has a frame in the forward pass after ",
+                     absl::FormatDuration(kSettleTimeout), " (the server is overloaded): export again"))));
+    return reactor;
+  }
   absl::StatusOr<std::string> blob = sessions_.Export(req->session_id(), *identity);
   if (blob.ok()) {
     resp->set_blob(*blob);

@@ -345,6 +345,40 @@ TEST_F(ServerTest, AResumeWhileTheDroppedFrameIsInTheForwardPassGetsItsAnswer) {
   EXPECT_TRUE(s->Finish().ok());
 }
 
+// Issue 17 (faults): a frame's state is written before its answer advances the counters, so an
+// export between the two would pair the state after the frame with the index before it (and the
+// imported session would apply the resent frame twice). The export waits for the frame's answer.
+TEST_F(ServerTest, AnExportWhileAFrameIsInTheForwardPassWaitsForItsAnswer) {
+  v1::ServerConfig config;
+  config.set_max_queue_delay_us(1'500'000);  // with two streams open, a lone frame waits 1.5 s for company
+  StartServer(config);
+  grpc::ClientContext ctx, idle_ctx;
+  v1::SessionInfo info, idle_info;
+  auto s = OpenStream(&ctx, &info);
+  Send(s.get(), 0, 2);
+  auto idle = OpenStream(&idle_ctx, &idle_info);  // the company the batcher waits for
+  ASSERT_TRUE(s->Write(FrameRequest(2, (*frames_)[2])));
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));  // frame 2 is read, then held
+  grpc::ClientContext ec;
+  v1::ExportSessionRequest ex;
+  ex.set_session_id(info.session_id());
+  v1::SessionSnapshot snap;
+  ASSERT_TRUE(stub_->ExportSession(&ec, ex, &snap).ok());
+  v1::SessionSnapshotBlob blob;
+  ASSERT_TRUE(blob.ParseFromString(snap.blob()));
+  v1::SessionState state;
+  ASSERT_TRUE(state.ParseFromString(blob.state()));
+  EXPECT_EQ(state.next_frame_index(), 3) << "the export waited for frame 2's answer";
+  EXPECT_EQ(state.frames_processed(), 3);
+  v1::StreamResponse answer;
+  ASSERT_TRUE(s->Read(&answer));
+  EXPECT_EQ(answer.depth().frame_index(), 2);
+  idle->WritesDone();
+  idle->Finish();
+  s->WritesDone();
+  EXPECT_TRUE(s->Finish().ok());
+}
+
 TEST_F(ServerTest, ExportImportMovesASession) {
   StartServer();
   grpc::ClientContext ctx;
