@@ -206,8 +206,16 @@ absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h
 // StreamDepth: open or resume, then frames; one response per frame, in order.
 namespace {
 
-// How long a resume or an export waits for a frame of the session to leave the forward pass.
-constexpr absl::Duration kSettleTimeout = absl::Seconds(10);
+// A resume or an export of `session` waits (up to 10 s, on the calling gRPC thread: one forward
+// pass, normally) until no frame of it is between decode and committed answer, so that what it
+// reports or saves includes that frame; UNAVAILABLE "<what> again" if one still is.
+absl::Status WaitForFramesToSettle(const Session& session, absl::string_view what) {
+  constexpr absl::Duration kSettleTimeout = absl::Seconds(10);
+  if (session.FramesSettled(kSettleTimeout)) return absl::OkStatus();
+  return absl::UnavailableError(
+      absl::StrCat("session ", ShortId(session.id()), " still has a frame in the forward pass after ",
+                   absl::FormatDuration(kSettleTimeout), " (the server is overloaded): ", what, " again"));
+}
 
 // The answer a session keeps for replay, compact: the DepthFrame as sent, except that `data` holds
 // the model-resolution float32 depth it was encoded from and `format` is left unset (a sent answer
@@ -267,13 +275,10 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
                                 : service_->sessions_.Resume(request_.resume().session_id(),
                                                              request_.resume().resume_token(), identity_, &origin);
         if (!s.ok()) return FailLocked(s.status());
-        // A stream that broke may still have a frame in the forward pass: wait for its answer (on
-        // this gRPC thread: one forward pass, normally), so that the progress and replay below
-        // include it and a resent frame is not refused as a second one in flight.
-        if (request_.has_resume() && !(*s)->FramesSettled(kSettleTimeout)) {
-          return FailLocked(absl::UnavailableError(
-              absl::StrCat("session ", ShortId((*s)->id()), " still has a frame in the forward pass after ",
-                           absl::FormatDuration(kSettleTimeout), " (the server is overloaded): resume again")));
+        // A stream that broke may still have a frame in the forward pass: its answer goes into the
+        // progress and replay below, and a resent frame is not refused as a second one in flight.
+        if (request_.has_resume()) {
+          if (absl::Status settled = WaitForFramesToSettle(**s, "resume"); !settled.ok()) return FailLocked(settled);
         }
         stream_.emplace(*s, service_->options_.drop_queue_frames);
         const bool awaiting = request_.has_resume() && request_.resume().has_awaiting_frame_index();
@@ -616,20 +621,15 @@ grpc::ServerUnaryReactor* DepthServiceImpl::ExportSession(grpc::CallbackServerCo
                                                           const v1::ExportSessionRequest* req,
                                                           v1::SessionSnapshot* resp) {
   DEPTH_UNARY_IDENTITY(ctx, reactor);
+  absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Get(req->session_id(), *identity);
   // A frame in the forward pass has written its state before its answer advances the counters: an
   // export in between would carry the state after that frame with the index before it, and the
-  // imported session would apply the resent frame twice. Wait for it (one forward pass, normally).
-  if (auto s = sessions_.Get(req->session_id(), *identity); s.ok() && !(*s)->FramesSettled(kSettleTimeout)) {
-    reactor->Finish(ToGrpc(absl::UnavailableError(
-        absl::StrCat("session ", ShortId((*s)->id()), " still has a frame in the forward pass after ",
-                     absl::FormatDuration(kSettleTimeout), " (the server is overloaded): export again"))));
-    return reactor;
-  }
-  absl::StatusOr<std::string> blob = sessions_.Export(req->session_id(), *identity);
+  // imported session would apply the resent frame twice.
+  absl::Status settled = s.ok() ? WaitForFramesToSettle(**s, "export") : s.status();
+  absl::StatusOr<std::string> blob = settled.ok() ? sessions_.Export(req->session_id(), *identity) : settled;
   if (blob.ok()) {
     resp->set_blob(*blob);
-    auto s = sessions_.Get(req->session_id(), *identity);
-    if (s.ok()) resp->set_model_version((*s)->model()->version);
+    resp->set_model_version((*s)->model()->version);
   }
   reactor->Finish(ToGrpc(blob.status()));
   return reactor;

@@ -524,12 +524,7 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
             absl::StrCat("session snapshot state tensor '", t.name(), "' does not load: ", e.what()));
       }
     }
-    absl::StatusOr<LstmState> state;
-    try {
-      state = model->net->StateFromTensors(tensors, model->device);
-    } catch (const std::exception& e) {
-      state = absl::InvalidArgumentError(e.what());
-    }
+    absl::StatusOr<LstmState> state = model->net->StateFromTensors(tensors, model->device);
     if (!state.ok()) {
       return absl::FailedPreconditionError(
           absl::StrCat("session snapshot state does not fit the model: ", state.status().message()));

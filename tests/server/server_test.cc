@@ -138,6 +138,12 @@ class ServerTest : public ::testing::Test {
   }
 
   // Streams frames [first, last) on a stream already opened; returns their depth maps.
+  grpc::Status Export(const std::string& session_id, v1::SessionSnapshot* snap) {
+    grpc::ClientContext ctx;
+    v1::ExportSessionRequest req;
+    req.set_session_id(session_id);
+    return stub_->ExportSession(&ctx, req, snap);
+  }
   std::vector<std::vector<float>> Send(Stream* s, int first, int last) {
     std::vector<std::vector<float>> out;
     for (int i = first; i < last; ++i) {
@@ -359,11 +365,8 @@ TEST_F(ServerTest, AnExportWhileAFrameIsInTheForwardPassWaitsForItsAnswer) {
   auto idle = OpenStream(&idle_ctx, &idle_info);  // the company the batcher waits for
   ASSERT_TRUE(s->Write(FrameRequest(2, (*frames_)[2])));
   std::this_thread::sleep_for(std::chrono::milliseconds(300));  // frame 2 is read, then held
-  grpc::ClientContext ec;
-  v1::ExportSessionRequest ex;
-  ex.set_session_id(info.session_id());
   v1::SessionSnapshot snap;
-  ASSERT_TRUE(stub_->ExportSession(&ec, ex, &snap).ok());
+  ASSERT_TRUE(Export(info.session_id(), &snap).ok());
   v1::SessionSnapshotBlob blob;
   ASSERT_TRUE(blob.ParseFromString(snap.blob()));
   v1::SessionState state;
@@ -387,11 +390,8 @@ TEST_F(ServerTest, ExportImportMovesASession) {
   Send(s.get(), 0, 2);
   s->WritesDone();
   s->Finish();
-  grpc::ClientContext ec;
-  v1::ExportSessionRequest ex;
-  ex.set_session_id(info.session_id());
   v1::SessionSnapshot snap;
-  ASSERT_TRUE(stub_->ExportSession(&ec, ex, &snap).ok());
+  ASSERT_TRUE(Export(info.session_id(), &snap).ok());
   EXPECT_EQ(snap.model_version(), "v1");
   // Corrupted blobs are refused with a clear error.
   grpc::ClientContext ic0;
@@ -1132,11 +1132,8 @@ TEST_F(ServerTest, AReplayedAnswerIsTheSentOneByteForByteAndIsKeptCompact) {
     s->Finish();
     ASSERT_EQ(sent.depth().frame_index(), 2);
     // Kept compact: the snapshot (which carries the kept answer) is far smaller than a float32 answer.
-    grpc::ClientContext ec;
-    v1::ExportSessionRequest ereq;
-    ereq.set_session_id(info.session_id());
     v1::SessionSnapshot snap;
-    ASSERT_TRUE(stub_->ExportSession(&ec, ereq, &snap).ok());
+    ASSERT_TRUE(Export(info.session_id(), &snap).ok());
     EXPECT_LT(snap.blob().size(), size_t{1242} * 375 * 4 / 4) << "the kept answer is not the full-size map";
     grpc::ClientContext rc;
     rc.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));

@@ -30,6 +30,18 @@ std::string SignedSnapshot(v1::SessionSnapshotBlob blob, const v1::SessionState&
   return blob.SerializeAsString();
 }
 
+// A session manager that signs its snapshots with `key`, and a registry with the tiny model.
+struct SigningServer {
+  SigningServer()
+      : sessions(
+            {}, [] { return absl::Now(); }, SnapshotKeys{{key}}) {
+    registry.Add(TinyModel());
+  }
+  const std::string key = std::string(40, 'k');  // before `sessions`, which is built with it
+  SessionManager sessions;
+  ModelRegistry registry{"unused", torch::kCPU};
+};
+
 // The export of a new session of owner "a" that has streamed, so that its snapshot holds the
 // hidden and cell tensors; the session stays open (its id in `id`).
 v1::SessionSnapshotBlob ExportStreamedSession(SessionManager& sessions, std::string* id) {
@@ -131,21 +143,18 @@ TEST(SessionManager, EvictsByItsClockIdleAndUnresumedSessionsButNotStreamingOnes
 }
 
 TEST(SessionManager, ASnapshotWithFieldsThisServerDoesNotKnowIsRefusedNotImportedAsFresh) {
-  const std::string key(40, 'k');
-  SessionManager sessions(
-      {}, [] { return absl::Now(); }, SnapshotKeys{{key}});
-  ModelRegistry registry("unused", torch::kCPU);
-  registry.Add(TinyModel());
+  SigningServer server;
   std::string id;
-  const v1::SessionSnapshotBlob blob = ExportStreamedSession(sessions, &id);
+  const v1::SessionSnapshotBlob blob = ExportStreamedSession(server.sessions, &id);
   v1::SessionState state;
   ASSERT_TRUE(state.ParseFromString(blob.state()));
   EXPECT_EQ(state.state_size(), 2) << "hidden and cell, by name";
   // What an older server wrote: the state in field 12/13 instead of named tensors.
   state.clear_state();
   state.GetReflection()->MutableUnknownFields(&state)->AddLengthDelimited(12, std::string(64, '\0'));
-  ASSERT_TRUE(sessions.Close(id, "a").value());
-  absl::StatusOr<std::shared_ptr<Session>> imported = sessions.Import(SignedSnapshot(blob, state, key), registry, "a");
+  ASSERT_TRUE(server.sessions.Close(id, "a").value());
+  absl::StatusOr<std::shared_ptr<Session>> imported =
+      server.sessions.Import(SignedSnapshot(blob, state, server.key), server.registry, "a");
   EXPECT_EQ(imported.status().code(), absl::StatusCode::kFailedPrecondition) << imported.status();
 }
 
@@ -261,14 +270,10 @@ TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
 // int64 once wrapped to 0 elements, passed the size check with no data and aborted the server in
 // from_blob. Every such tensor is now DATA_LOSS naming it.
 TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash) {
-  const std::string key(40, 'k');
-  SessionManager sessions(
-      {}, [] { return absl::Now(); }, SnapshotKeys{{key}});
-  ModelRegistry registry("unused", torch::kCPU);
-  registry.Add(TinyModel());
+  SigningServer server;
   std::string id;
-  const v1::SessionSnapshotBlob good = ExportStreamedSession(sessions, &id);
-  ASSERT_TRUE(sessions.Close(id, "a").value());
+  const v1::SessionSnapshotBlob good = ExportStreamedSession(server.sessions, &id);
+  ASSERT_TRUE(server.sessions.Close(id, "a").value());
   const int64_t big = int64_t{1} << 20;
   const std::vector<std::pair<std::vector<int64_t>, std::string>> shapes = {
       {{big, big, big, big}, "product 2^80 wraps to 0"},
@@ -285,11 +290,12 @@ TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash)
     for (int64_t d : shape) state.mutable_state(0)->add_shape(d);
     state.mutable_state(0)->clear_data();
     absl::StatusOr<std::shared_ptr<Session>> imported =
-        sessions.Import(SignedSnapshot(good, state, key), registry, "a");
+        server.sessions.Import(SignedSnapshot(good, state, server.key), server.registry, "a");
     EXPECT_EQ(imported.status().code(), absl::StatusCode::kDataLoss) << why << ": " << imported.status();
     EXPECT_NE(imported.status().message().find(state.state(0).name()), std::string::npos) << imported.status();
   }
-  EXPECT_TRUE(sessions.Import(good.SerializeAsString(), registry, "a").ok()) << "the unedited snapshot imports";
+  EXPECT_TRUE(server.sessions.Import(good.SerializeAsString(), server.registry, "a").ok())
+      << "the unedited snapshot imports";
 }
 
 // Issue 17 (RSS creep): why a session went is remembered for the newest sessions only, so a server
