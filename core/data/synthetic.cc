@@ -347,10 +347,10 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
   // Moving cars: one ahead in the camera's lane at about its speed (the case auto-masking exists for),
   // and oncoming traffic in the other lane.
   std::vector<Object>& movers = scene->movers;
-  if (rng.Chance(0.75)) {
+  if (rng.Chance(opt.lead_car_probability)) {
     // Draws in GCC's former argument order (right to left; see the facades above).
     const auto lead_speed = static_cast<float>(scene->speed * rng.Uniform(1.0, 1.15));
-    const auto lead_z = static_cast<float>(rng.Uniform(12, 25));
+    const auto lead_z = static_cast<float>(rng.Uniform(opt.lead_car_min_m, opt.lead_car_max_m));
     AddCar(&movers, rng, kLaneX, lead_z, lead_speed);
   }
   const int oncoming = static_cast<int>(rng.Uniform(1, 5));
@@ -541,6 +541,13 @@ absl::StatusOr<std::unique_ptr<SyntheticSequence>> SyntheticSequence::Create(con
   }
   if (options.num_frames < 1) return absl::InvalidArgumentError("synthetic sequence needs at least one frame");
   if (!(options.fps > 0)) return absl::InvalidArgumentError("synthetic fps must be positive");
+  if (!(options.lead_car_probability >= 0 && options.lead_car_probability <= 1) ||
+      !(options.lead_car_min_m >= 4 && options.lead_car_min_m < options.lead_car_max_m &&
+        options.lead_car_max_m <= 200)) {
+    return absl::InvalidArgumentError(absl::StrCat("lead car: probability ", options.lead_car_probability,
+                                                   " must be in [0, 1] and 4 <= min ", options.lead_car_min_m,
+                                                   " < max ", options.lead_car_max_m, " <= 200 m"));
+  }
   if (options.lidar_azimuth_steps < 90) return absl::InvalidArgumentError("lidar_azimuth_steps must be >= 90");
   std::unique_ptr<SyntheticSequence> seq(new SyntheticSequence());
   seq->options_ = options;

@@ -31,6 +31,10 @@ struct SyntheticOptions {
   int lidar_azimuth_steps = 1800;  // returns per ring over 360 degrees (KITTI: about 1,750)
   // Focal length relative to the KITTI-like default (fx 0.58 w, fy 1.92 h): 1.5 = a longer lens.
   double focal_scale = 1.0;
+  // The car ahead in the camera's lane: chance per sequence and the range of its centre's initial
+  // distance (its rear is about 2 m nearer).
+  double lead_car_probability = 0.75;
+  double lead_car_min_m = 12, lead_car_max_m = 25;
 };
 
 // What the seed chose for a sequence (for logs and docs).

@@ -13,15 +13,17 @@ torch::Tensor ResizeBilinear(const torch::Tensor& x, int64_t height, int64_t wid
 
 namespace {
 
-// Depth berHu over the scales, each upsampled to the target's resolution, averaged.
-torch::Tensor MultiScaleBerHu(const std::vector<torch::Tensor>& disparities, const torch::Tensor& target,
-                              const LossOptions& options) {
+// A depth error (berHu, or L1 on log depth) over the scales, each upsampled to the target's
+// resolution, averaged.
+torch::Tensor MultiScaleDepthError(const std::vector<torch::Tensor>& disparities, const torch::Tensor& target,
+                                   const LossOptions& options, SupervisedTerm term_kind) {
   const torch::Tensor mask = target > 0;
   torch::Tensor total;
   for (const auto& disp : disparities) {
     const torch::Tensor depth =
         DisparityToDepth(ResizeBilinear(disp, target.size(2), target.size(3)), options.min_depth, options.max_depth);
-    const torch::Tensor term = BerHuLoss(depth, target, mask);
+    const torch::Tensor term = term_kind == SupervisedTerm::kLogL1 ? LogDepthL1Loss(depth, target, mask)
+                                                                   : BerHuLoss(depth, target, mask);
     total = total.defined() ? total + term : term;
   }
   return total / static_cast<double>(disparities.size());
@@ -32,7 +34,7 @@ torch::Tensor MultiScaleBerHu(const std::vector<torch::Tensor>& disparities, con
 LossBreakdown SupervisedLoss(const std::vector<torch::Tensor>& disparities, const torch::Tensor& ground_truth,
                              const LossOptions& options) {
   LossBreakdown out;
-  out.berhu = MultiScaleBerHu(disparities, ground_truth, options);
+  out.berhu = MultiScaleDepthError(disparities, ground_truth, options, options.supervised_term);
   out.total = out.berhu;
   return out;
 }
@@ -71,7 +73,7 @@ LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, 
 LossBreakdown CompletionLoss(const std::vector<torch::Tensor>& disparities, const ViewSynthesisBatch& batch,
                              const torch::Tensor& sparse_depth, int64_t iteration, const LossOptions& options) {
   LossBreakdown out = SelfSupervisedLoss(disparities, batch, options);
-  out.sparse_berhu = MultiScaleBerHu(disparities, sparse_depth, options);
+  out.sparse_berhu = MultiScaleDepthError(disparities, sparse_depth, options, SupervisedTerm::kBerHu);
   out.sparse_weight = SparseBerHuWeight(iteration, options.sparse_ramp_steps);
   out.total = out.total + out.sparse_weight * out.sparse_berhu;
   return out;

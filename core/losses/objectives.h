@@ -1,5 +1,5 @@
 // The paper's three total losses, as the trainer calls them:
-//   supervised       (Eq. 3):  berHu on LiDAR ground truth;
+//   supervised       (Eq. 3):  berHu on LiDAR ground truth (or, as an option, L1 on log depth);
 //   self-supervised  (Eq. 8):  mu * L_vs + nu * L_smooth;
 //   completion       (Eq. 10): lambda(i) * sparse berHu + mu * L_vs + nu * L_smooth.
 // Every term is computed on each decoder scale upsampled to the input resolution, then averaged
@@ -14,6 +14,10 @@
 
 namespace depth {
 
+// The term on ground truth (supervised, and completion's optional supervision): berHu on metres
+// (the paper) or L1 on log depth.
+enum class SupervisedTerm { kBerHu, kLogL1 };
+
 struct LossOptions {
   double ssim_weight = 0.85;        // alpha of the photometric error
   double smoothness_weight = 1e-3;  // nu
@@ -21,6 +25,7 @@ struct LossOptions {
   double min_depth = 0.1;           // disparity-to-depth range, metres
   double max_depth = 100.0;
   int64_t sparse_ramp_steps = 1000;  // completion: lambda reaches 1e-2 after this many iterations
+  SupervisedTerm supervised_term = SupervisedTerm::kBerHu;
 };
 
 // What the loss functions return: the total to backpropagate and each term for logging.
@@ -29,7 +34,7 @@ struct LossBreakdown {
   torch::Tensor total;
   torch::Tensor photometric;
   torch::Tensor smoothness;
-  torch::Tensor berhu;         // supervised: on ground truth
+  torch::Tensor berhu;         // supervised: on ground truth (berHu or log L1: supervised_term)
   torch::Tensor sparse_berhu;  // completion: on the sparse input (before lambda)
   torch::Tensor automask_ratio;
   torch::Tensor state_gain;    // stage 2 with contraction_weight: mean one-step gain of a state difference

@@ -107,6 +107,8 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
   t->loss_options_.smoothness_weight = config.smoothness_weight();
   t->loss_options_.sparse_ramp_steps = config.sparse_ramp_steps();
   t->loss_options_.automask = !config.disable_automask();
+  t->loss_options_.supervised_term =
+      config.supervised_loss() == "log_l1" ? SupervisedTerm::kLogL1 : SupervisedTerm::kBerHu;
   t->loss_options_.min_depth = config.model().min_depth_m();
   t->loss_options_.max_depth = config.model().max_depth_m();
   t->BuildOptimizer();

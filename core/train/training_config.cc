@@ -48,6 +48,23 @@ absl::StatusOr<v1::TrainingConfig> ReadTrainingConfig(const std::string& path) {
   return ParseTrainingConfig(text.str(), path);
 }
 
+namespace {
+
+v1::DataSource WithDefaults(v1::DataSource s) {
+  if (s.has_synthetic()) {
+    v1::SyntheticData* d = s.mutable_synthetic();
+    if (d->sequences() == 0) d->set_sequences(8);
+    if (d->frames() == 0) d->set_frames(60);
+    if (d->seed() == 0) d->set_seed(1);
+    if (d->lead_car_probability() == 0) d->set_lead_car_probability(0.75f);
+    if (d->lead_car_min_m() == 0) d->set_lead_car_min_m(12);
+    if (d->lead_car_max_m() == 0) d->set_lead_car_max_m(25);
+  }
+  return s;
+}
+
+}  // namespace
+
 v1::TrainingConfig WithDefaults(v1::TrainingConfig c) {
   *c.mutable_model() = WithDefaults(c.model());
   if (c.batch_size() == 0) c.set_batch_size(12);
@@ -63,6 +80,7 @@ v1::TrainingConfig WithDefaults(v1::TrainingConfig c) {
   if (c.validation_sparse_pattern().empty()) {
     c.set_validation_sparse_pattern(c.sparse_pattern() == "mix" ? "lines8" : c.sparse_pattern());
   }
+  if (c.supervised_loss().empty()) c.set_supervised_loss("berhu");
   if (c.log_every() == 0) c.set_log_every(1);
   if (c.seed() == 0) c.set_seed(1);
   if (c.device().empty()) c.set_device("cpu");
@@ -72,12 +90,7 @@ v1::TrainingConfig WithDefaults(v1::TrainingConfig c) {
   }
   for (auto* list : {c.mutable_train(), c.mutable_validation()}) {
     for (v1::DataSource& s : *list) {
-      if (s.has_synthetic()) {
-        v1::SyntheticData* d = s.mutable_synthetic();
-        if (d->sequences() == 0) d->set_sequences(8);
-        if (d->frames() == 0) d->set_frames(60);
-        if (d->seed() == 0) d->set_seed(1);
-      }
+      s = WithDefaults(s);
     }
   }
   return c;
@@ -94,6 +107,19 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
       if (s.first_frame() < 0 || s.last_frame() < 0 || (s.last_frame() > 0 && s.last_frame() <= s.first_frame())) {
         return absl::InvalidArgumentError(
             absl::StrCat("bad frame range [", s.first_frame(), ", ", s.last_frame(), ")"));
+      }
+      if (s.has_synthetic()) {
+        const v1::DataSource filled = WithDefaults(s);
+        const v1::SyntheticData& d = filled.synthetic();
+        if (!(d.lead_car_probability() >= 0 && d.lead_car_probability() <= 1)) {
+          return absl::InvalidArgumentError(
+              absl::StrCat("synthetic lead_car_probability ", d.lead_car_probability(), " must be in [0, 1]"));
+        }
+        // Below 4 m the car's rear would be at the camera; beyond 200 m the renderer's far limit.
+        if (!(d.lead_car_min_m() >= 4 && d.lead_car_min_m() < d.lead_car_max_m() && d.lead_car_max_m() <= 200)) {
+          return absl::InvalidArgumentError(absl::StrCat("synthetic lead car range [", d.lead_car_min_m(), ", ",
+                                                         d.lead_car_max_m(), "] m must satisfy 4 <= min < max <= 200"));
+        }
       }
       if (s.repeat() < 0) return absl::InvalidArgumentError(absl::StrCat("repeat must be >= 0, got ", s.repeat()));
       if (s.has_video() && c.model().setting() != v1::SELF_SUPERVISED) {
@@ -136,6 +162,13 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
       (c.completion_supervision_weight() > 0 && c.model().setting() != v1::COMPLETION)) {
     return absl::InvalidArgumentError("completion_supervision_weight must be >= 0 and applies to completion only");
   }
+  if (!c.supervised_loss().empty() && c.supervised_loss() != "berhu" && c.supervised_loss() != "log_l1") {
+    return absl::InvalidArgumentError(
+        absl::StrCat("supervised_loss '", c.supervised_loss(), "' (expected berhu or log_l1)"));
+  }
+  if (c.supervised_loss() == "log_l1" && c.model().setting() == v1::SELF_SUPERVISED) {
+    return absl::InvalidArgumentError("supervised_loss applies to supervised training (and completion_supervision_weight)");
+  }
   if (c.subsequence_length() < 1) return absl::InvalidArgumentError("subsequence_length must be >= 1");
   if (!(c.learning_rate() > 0)) return absl::InvalidArgumentError("learning_rate must be > 0");
   if (c.out_dir().empty()) return absl::InvalidArgumentError("out_dir is required");
@@ -164,6 +197,10 @@ absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<
         o.height = model.input_height();
         o.num_frames = s.synthetic().frames();
         o.seed = s.synthetic().seed() + static_cast<uint64_t>(k);
+        // Zero keeps the generator's default (a config that skipped WithDefaults).
+        if (s.synthetic().lead_car_probability() > 0) o.lead_car_probability = s.synthetic().lead_car_probability();
+        if (s.synthetic().lead_car_min_m() > 0) o.lead_car_min_m = s.synthetic().lead_car_min_m();
+        if (s.synthetic().lead_car_max_m() > 0) o.lead_car_max_m = s.synthetic().lead_car_max_m();
         // LiDAR only where something reads it (completion input); supervised uses dense depth.
         o.lidar = model.setting() == v1::COMPLETION;
         DEPTH_ASSIGN_OR_RETURN(auto seq, SyntheticSequence::Create(o));

@@ -1,6 +1,8 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <cmath>
+
 #include "core/geometry/camera.h"
 #include "core/losses/berhu.h"
 #include "core/losses/objectives.h"
@@ -43,6 +45,19 @@ TEST(BerHu, ZeroResidualsAndEmptyMaskHaveFiniteGradients) {
   EXPECT_FALSE(torch::isnan(pred.grad()).any().item<bool>());
   const torch::Tensor empty = BerHuLoss(pred, torch::ones({4}), torch::zeros({4}));
   EXPECT_EQ(empty.item<float>(), 0.0f);
+}
+
+TEST(LogDepthL1, WeighsErrorsRelativeToDepthWhereBerHuWeighsMetres) {
+  // 2 m against 1 m and 40 m against 20 m: the same log error (log 2), 1 m against 20 m in metres.
+  const torch::Tensor pred = torch::tensor({2.0f, 40.0f, 7.0f});
+  const torch::Tensor target = torch::tensor({1.0f, 20.0f, 3.0f});
+  const torch::Tensor mask = torch::tensor({true, true, false});
+  EXPECT_NEAR(LogDepthL1Loss(pred, target, mask).item<double>(), std::log(2.0), 1e-6);
+  const torch::Tensor near_only = torch::tensor({true, false, false}), far_only = torch::tensor({false, true, false});
+  EXPECT_NEAR(LogDepthL1Loss(pred, target, near_only).item<double>(),
+              LogDepthL1Loss(pred, target, far_only).item<double>(), 1e-6);
+  EXPECT_GT(BerHuLoss(pred, target, far_only).item<double>(), 10 * BerHuLoss(pred, target, near_only).item<double>());
+  EXPECT_EQ(LogDepthL1Loss(pred, target, torch::zeros({3})).item<float>(), 0.0f);
 }
 
 TEST(BerHu, SparseWeightRampsLinearlyOverTheFirstThousandIterations) {
@@ -130,6 +145,16 @@ TEST(Objectives, SupervisedIsZeroForAPerfectPredictionAndCompletionRampsTheSpars
   EXPECT_DOUBLE_EQ(early.sparse_weight, 0.0);
   EXPECT_DOUBLE_EQ(late.sparse_weight, 1e-2);
   EXPECT_NEAR(late.total.item<double>() - early.total.item<double>(), 1e-2 * late.sparse_berhu.item<double>(), 1e-5);
+}
+
+TEST(Objectives, TheSupervisedTermIsBerHuOrLogL1AsConfigured) {
+  const torch::Tensor gt = torch::full({1, 1, 8, 8}, 10.0);
+  const std::vector<torch::Tensor> twice = {DispFor(gt * 2, 0.1, 100)};
+  LossOptions log_l1;
+  log_l1.supervised_term = SupervisedTerm::kLogL1;
+  EXPECT_NEAR(SupervisedLoss(twice, gt, log_l1).berhu.item<double>(), std::log(2.0), 1e-3);
+  // berHu with every residual 10 m: c = 2, (10^2 + 2^2) / (2 * 2) = 26.
+  EXPECT_NEAR(SupervisedLoss(twice, gt, LossOptions{}).berhu.item<double>(), 26.0, 0.1);
 }
 
 }  // namespace

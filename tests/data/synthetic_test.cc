@@ -257,3 +257,61 @@ TEST(Synthetic, FocalScaleRendersTheSameSceneThroughALongerLens) {
 
 }  // namespace
 }  // namespace depth
+
+namespace depth {
+namespace {
+
+// Frame 0's pixels in the middle half of the columns nearer than 5 m, and the nearest of them (sky, 0,
+// excluded).
+struct NearAhead {
+  int pixels = 0;
+  double nearest = 1e9;
+};
+NearAhead Within5mAhead(const SyntheticOptions& o) {
+  const Frame f = SyntheticSequence::Create(o).value()->LoadFrame(0).value();
+  const cv::Mat centre = f.depth(cv::Rect(f.depth.cols / 4, 0, f.depth.cols / 2, f.depth.rows));
+  NearAhead out;
+  for (int r = 0; r < centre.rows; ++r) {
+    for (int c = 0; c < centre.cols; ++c) {
+      const float d = centre.at<float>(r, c);
+      if (d > 0 && d < 5) {
+        ++out.pixels;
+        out.nearest = std::min<double>(out.nearest, d);
+      }
+    }
+  }
+  return out;
+}
+
+// Issue 23: the lead car's range is an option. A lead car centred 6-6.5 m ahead shows its rear
+// (3.6-4.6 m: half of a 3.8-4.8 m car nearer) over more than 1,000 pixels ahead, where the default
+// range (12-25 m) leaves little nearer than 5 m (the road at the bottom row is about 6.5 m away).
+TEST(Synthetic, ANearLeadCarFillsTheViewAhead) {
+  for (uint64_t seed : {1, 2, 3, 4, 5, 6, 7, 8}) {
+    SyntheticOptions o;
+    o.width = 320;
+    o.height = 96;
+    o.num_frames = 60;
+    o.seed = seed;
+    o.lidar = false;
+    const NearAhead by_default = Within5mAhead(o);
+    o.lead_car_probability = 1;
+    o.lead_car_min_m = 6;
+    o.lead_car_max_m = 6.5;
+    const NearAhead near_car = Within5mAhead(o);
+    EXPECT_GT(near_car.pixels, by_default.pixels + 1000) << "seed " << seed;
+    EXPECT_GT(near_car.nearest, 3.4) << "seed " << seed;
+  }
+  SyntheticOptions bad;
+  bad.lead_car_min_m = 3;
+  EXPECT_FALSE(SyntheticSequence::Create(bad).ok());
+  bad = {};
+  bad.lead_car_max_m = bad.lead_car_min_m;
+  EXPECT_FALSE(SyntheticSequence::Create(bad).ok());
+  bad = {};
+  bad.lead_car_probability = 1.5;
+  EXPECT_FALSE(SyntheticSequence::Create(bad).ok());
+}
+
+}  // namespace
+}  // namespace depth

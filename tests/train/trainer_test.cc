@@ -77,6 +77,24 @@ TEST_P(EverySetting, AFewIterationsReduceTheTrainingLoss) {
 INSTANTIATE_TEST_SUITE_P(Settings, EverySetting,
                          ::testing::Values(v1::SUPERVISED, v1::SELF_SUPERVISED, v1::COMPLETION));
 
+TEST(Trainer, LogL1SupervisionIsWhatTheStepMinimises) {
+  torch::manual_seed(0);
+  v1::TrainingConfig c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, Scratch("log_l1"));
+  c.set_supervised_loss("log_l1");
+  auto t = MakeTrainer(c);
+  const Batch batch = FirstBatch(*t, 1);
+  std::vector<double> losses;
+  for (int i = 0; i < 8; ++i) {
+    auto loss = t->Step(batch, 1);
+    ASSERT_TRUE(loss.ok()) << loss.status();
+    losses.push_back(loss->total.item<double>());
+  }
+  // A log error: of order 1 for an untrained network (initial depth ~0.2 m against 5-50 m), not the
+  // tens of metres berHu gives; and it falls.
+  EXPECT_LT(losses.front(), 6.0);
+  EXPECT_LT(losses.back(), losses.front()) << "first " << losses.front() << " last " << losses.back();
+}
+
 TEST(Trainer, Stage1TrainsTheInitialStateStage2KeepsItAndTrainsTheLstm) {
   auto t = MakeTrainer(TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("stages")));
   const torch::Tensor h0 = t->net()->initial_hidden().detach().clone();
@@ -210,6 +228,16 @@ TEST(Trainer, ConfigErrorsAreClear) {
   c.set_contraction_weight(1);
   c.set_contraction_target(std::nan(""));
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("contraction_target nan"), std::string::npos);
+  c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, "/tmp/x");
+  c.set_supervised_loss("l2");
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("supervised_loss 'l2'"), std::string::npos);
+  c.set_supervised_loss("log_l1");
+  EXPECT_TRUE(ValidateTrainingConfig(c).ok());
+  c.mutable_train(0)->mutable_synthetic()->set_lead_car_min_m(30);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("lead car range [30, 25]"), std::string::npos);
+  c.mutable_train(0)->mutable_synthetic()->set_lead_car_min_m(5);
+  c.mutable_train(0)->mutable_synthetic()->set_lead_car_probability(-0.5);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("lead_car_probability -0.5"), std::string::npos);
 }
 
 TEST(Trainer, ZeroEpochsAreKeptUnsetEpochsTakeThePaperSchedule) {
