@@ -22,8 +22,8 @@ torch::Tensor MultiScaleDepthError(const std::vector<torch::Tensor>& disparities
   for (const auto& disp : disparities) {
     const torch::Tensor depth =
         DisparityToDepth(ResizeBilinear(disp, target.size(2), target.size(3)), options.min_depth, options.max_depth);
-    const torch::Tensor term = term_kind == SupervisedTerm::kLogL1 ? LogDepthL1Loss(depth, target, mask)
-                                                                   : BerHuLoss(depth, target, mask);
+    const torch::Tensor term =
+        term_kind == SupervisedTerm::kLogL1 ? LogDepthL1Loss(depth, target, mask) : BerHuLoss(depth, target, mask);
     total = total.defined() ? total + term : term;
   }
   return total / static_cast<double>(disparities.size());

@@ -167,7 +167,8 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
         absl::StrCat("supervised_loss '", c.supervised_loss(), "' (expected berhu or log_l1)"));
   }
   if (c.supervised_loss() == "log_l1" && c.model().setting() == v1::SELF_SUPERVISED) {
-    return absl::InvalidArgumentError("supervised_loss applies to supervised training (and completion_supervision_weight)");
+    return absl::InvalidArgumentError(
+        "supervised_loss applies to supervised training (and completion_supervision_weight)");
   }
   if (c.subsequence_length() < 1) return absl::InvalidArgumentError("subsequence_length must be >= 1");
   if (!(c.learning_rate() > 0)) return absl::InvalidArgumentError("learning_rate must be > 0");
