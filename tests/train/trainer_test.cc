@@ -59,18 +59,26 @@ Batch FirstBatch(Trainer& t, int stage) {
   return std::move(**b);
 }
 
+// The total loss of each of `steps` stage-1 steps on one fixed batch (fewer where a step failed).
+std::vector<double> LossesOnOneBatch(Trainer& t, int steps) {
+  const Batch batch = FirstBatch(t, 1);
+  std::vector<double> losses;
+  for (int i = 0; i < steps; ++i) {
+    auto loss = t.Step(batch, 1);
+    EXPECT_TRUE(loss.ok()) << loss.status();
+    if (!loss.ok()) break;
+    losses.push_back(loss->total.item<double>());
+  }
+  return losses;
+}
+
 class EverySetting : public ::testing::TestWithParam<v1::Setting> {};
 
 TEST_P(EverySetting, AFewIterationsReduceTheTrainingLoss) {
   torch::manual_seed(0);
   auto t = MakeTrainer(TinyConfig(GetParam(), v1::RECURRENT, Scratch("loss")));
-  const Batch batch = FirstBatch(*t, 1);
-  std::vector<double> losses;
-  for (int i = 0; i < 8; ++i) {
-    auto loss = t->Step(batch, 1);
-    ASSERT_TRUE(loss.ok()) << loss.status();
-    losses.push_back(loss->total.item<double>());
-  }
+  const std::vector<double> losses = LossesOnOneBatch(*t, 8);
+  ASSERT_EQ(losses.size(), 8u);
   EXPECT_LT(losses.back(), losses.front())
       << "setting " << GetParam() << ": first " << losses.front() << " last " << losses.back();
 }
@@ -82,13 +90,8 @@ TEST(Trainer, LogL1SupervisionIsWhatTheStepMinimises) {
   v1::TrainingConfig c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, Scratch("log_l1"));
   c.set_supervised_loss("log_l1");
   auto t = MakeTrainer(c);
-  const Batch batch = FirstBatch(*t, 1);
-  std::vector<double> losses;
-  for (int i = 0; i < 8; ++i) {
-    auto loss = t->Step(batch, 1);
-    ASSERT_TRUE(loss.ok()) << loss.status();
-    losses.push_back(loss->total.item<double>());
-  }
+  const std::vector<double> losses = LossesOnOneBatch(*t, 8);
+  ASSERT_EQ(losses.size(), 8u);
   // A log error: of order 1 for an untrained network (initial depth ~0.2 m against 5-50 m), not the
   // tens of metres berHu gives; and it falls.
   EXPECT_LT(losses.front(), 6.0);
