@@ -56,9 +56,10 @@ v1::DataSource WithDefaults(v1::DataSource s) {
     if (d->sequences() == 0) d->set_sequences(8);
     if (d->frames() == 0) d->set_frames(60);
     if (d->seed() == 0) d->set_seed(1);
-    if (d->lead_car_probability() == 0) d->set_lead_car_probability(0.75f);
-    if (d->lead_car_min_m() == 0) d->set_lead_car_min_m(12);
-    if (d->lead_car_max_m() == 0) d->set_lead_car_max_m(25);
+    const SyntheticOptions generator;  // the generator's own defaults
+    if (!d->has_lead_car_probability()) d->set_lead_car_probability(static_cast<float>(generator.lead_car_probability));
+    if (d->lead_car_min_m() == 0) d->set_lead_car_min_m(static_cast<float>(generator.lead_car_min_m));
+    if (d->lead_car_max_m() == 0) d->set_lead_car_max_m(static_cast<float>(generator.lead_car_max_m));
   }
   return s;
 }
@@ -198,10 +199,10 @@ absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<
         o.height = model.input_height();
         o.num_frames = s.synthetic().frames();
         o.seed = s.synthetic().seed() + static_cast<uint64_t>(k);
-        // Zero keeps the generator's default (a config that skipped WithDefaults).
-        if (s.synthetic().lead_car_probability() > 0) o.lead_car_probability = s.synthetic().lead_car_probability();
-        if (s.synthetic().lead_car_min_m() > 0) o.lead_car_min_m = s.synthetic().lead_car_min_m();
-        if (s.synthetic().lead_car_max_m() > 0) o.lead_car_max_m = s.synthetic().lead_car_max_m();
+        const v1::SyntheticData d = WithDefaults(s).synthetic();
+        o.lead_car_probability = d.lead_car_probability();
+        o.lead_car_min_m = d.lead_car_min_m();
+        o.lead_car_max_m = d.lead_car_max_m();
         // LiDAR only where something reads it (completion input); supervised uses dense depth.
         o.lidar = model.setting() == v1::COMPLETION;
         DEPTH_ASSIGN_OR_RETURN(auto seq, SyntheticSequence::Create(o));
@@ -244,8 +245,16 @@ std::string DescribeData(const google::protobuf::RepeatedPtrField<v1::DataSource
                             : "";
     if (s.repeat() > 1) absl::StrAppend(&range, " x", s.repeat());
     if (s.has_synthetic()) {
-      parts.push_back(absl::StrCat("synthetic ", s.synthetic().sequences(), "x", s.synthetic().frames(), " seed ",
-                                   s.synthetic().seed(), range));
+      const v1::SyntheticData& d = s.synthetic();
+      const v1::SyntheticData filled = WithDefaults(s).synthetic();
+      // Say so where the scenes' lead car is not the generator's default one.
+      const SyntheticOptions generator;
+      const bool default_lead = filled.lead_car_probability() == static_cast<float>(generator.lead_car_probability) &&
+                                filled.lead_car_min_m() == static_cast<float>(generator.lead_car_min_m) &&
+                                filled.lead_car_max_m() == static_cast<float>(generator.lead_car_max_m);
+      const std::string lead = default_lead ? "" : absl::StrCat(" lead car p ", filled.lead_car_probability(), " at ",
+                                                                filled.lead_car_min_m(), "-", filled.lead_car_max_m(), " m");
+      parts.push_back(absl::StrCat("synthetic ", d.sequences(), "x", d.frames(), " seed ", d.seed(), lead, range));
     } else if (s.has_video()) {
       parts.push_back(absl::StrCat("video ", s.video().path(), range));
       video = true;

@@ -302,6 +302,17 @@ TEST(Synthetic, ANearLeadCarFillsTheViewAhead) {
     EXPECT_GT(near_car.pixels, by_default.pixels + 1000) << "seed " << seed;
     EXPECT_GT(near_car.nearest, 3.4) << "seed " << seed;
   }
+  // Probability 0: no lead car, whatever the range.
+  SyntheticOptions none;
+  none.width = 320;
+  none.height = 96;
+  none.num_frames = 60;
+  none.seed = 1;
+  none.lidar = false;
+  none.lead_car_probability = 0;
+  none.lead_car_min_m = 6;
+  none.lead_car_max_m = 6.5;
+  EXPECT_EQ(Within5mAhead(none).pixels, 0);
   SyntheticOptions bad;
   bad.lead_car_min_m = 3;
   EXPECT_FALSE(SyntheticSequence::Create(bad).ok());

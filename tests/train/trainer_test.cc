@@ -243,6 +243,18 @@ TEST(Trainer, ConfigErrorsAreClear) {
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("lead_car_probability -0.5"), std::string::npos);
 }
 
+TEST(Trainer, TheDataDescriptionNamesANonDefaultLeadCar) {
+  v1::TrainingConfig c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, "/tmp/x");
+  std::string licence;
+  EXPECT_EQ(DescribeData(c.train(), &licence), "synthetic 2x10 seed 40");
+  c.mutable_train(0)->mutable_synthetic()->set_lead_car_probability(0);
+  EXPECT_EQ(DescribeData(c.train(), &licence), "synthetic 2x10 seed 40 lead car p 0 at 12-25 m");
+  c.mutable_train(0)->mutable_synthetic()->set_lead_car_probability(1);
+  c.mutable_train(0)->mutable_synthetic()->set_lead_car_min_m(5);
+  EXPECT_EQ(DescribeData(c.train(), &licence), "synthetic 2x10 seed 40 lead car p 1 at 5-25 m");
+  EXPECT_EQ(licence, "project synthetic data (no third-party licence)");
+}
+
 TEST(Trainer, ZeroEpochsAreKeptUnsetEpochsTakeThePaperSchedule) {
   auto c = ParseTrainingConfig("model { setting: SUPERVISED variant: RECURRENT }\nstage2_epochs: 0\n", "cfg");
   ASSERT_TRUE(c.ok()) << c.status();
