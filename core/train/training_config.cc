@@ -252,8 +252,9 @@ std::string DescribeData(const google::protobuf::RepeatedPtrField<v1::DataSource
       const bool default_lead = filled.lead_car_probability() == static_cast<float>(generator.lead_car_probability) &&
                                 filled.lead_car_min_m() == static_cast<float>(generator.lead_car_min_m) &&
                                 filled.lead_car_max_m() == static_cast<float>(generator.lead_car_max_m);
-      const std::string lead = default_lead ? "" : absl::StrCat(" lead car p ", filled.lead_car_probability(), " at ",
-                                                                filled.lead_car_min_m(), "-", filled.lead_car_max_m(), " m");
+      const std::string lead = default_lead ? ""
+                                            : absl::StrCat(" lead car p ", filled.lead_car_probability(), " at ",
+                                                           filled.lead_car_min_m(), "-", filled.lead_car_max_m(), " m");
       parts.push_back(absl::StrCat("synthetic ", d.sequences(), "x", d.frames(), " seed ", d.seed(), lead, range));
     } else if (s.has_video()) {
       parts.push_back(absl::StrCat("video ", s.video().path(), range));
