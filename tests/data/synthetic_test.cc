@@ -224,16 +224,22 @@ TEST(Synthetic, RejectsBadOptions) {
 namespace depth {
 namespace {
 
+// A 320x96 sequence without the LiDAR simulation.
+SyntheticOptions CameraOnly(uint64_t seed, int frames) {
+  SyntheticOptions o;
+  o.width = 320;
+  o.height = 96;
+  o.num_frames = frames;
+  o.seed = seed;
+  o.lidar = false;
+  return o;
+}
+
 // A longer lens (focal_scale 2) magnifies the same scene: intrinsics double, the ray through the
 // principal point is the same (same depth there), and the 2x render's centre looks like the 1x
 // render's centre region upsampled.
 TEST(Synthetic, FocalScaleRendersTheSameSceneThroughALongerLens) {
-  SyntheticOptions o;
-  o.width = 320;
-  o.height = 96;
-  o.num_frames = 3;
-  o.seed = 5;
-  o.lidar = false;
+  SyntheticOptions o = CameraOnly(5, 3);
   auto wide = SyntheticSequence::Create(o).value();
   o.focal_scale = 2.0;
   auto tele = SyntheticSequence::Create(o).value();
@@ -288,12 +294,7 @@ NearAhead Within5mAhead(const SyntheticOptions& o) {
 // range (12-25 m) leaves little nearer than 5 m (the road at the bottom row is about 6.5 m away).
 TEST(Synthetic, ANearLeadCarFillsTheViewAhead) {
   for (uint64_t seed : {1, 2, 3, 4, 5, 6, 7, 8}) {
-    SyntheticOptions o;
-    o.width = 320;
-    o.height = 96;
-    o.num_frames = 60;
-    o.seed = seed;
-    o.lidar = false;
+    SyntheticOptions o = CameraOnly(seed, 60);
     const NearAhead by_default = Within5mAhead(o);
     o.lead_car_probability = 1;
     o.lead_car_min_m = 6;
@@ -303,12 +304,7 @@ TEST(Synthetic, ANearLeadCarFillsTheViewAhead) {
     EXPECT_GT(near_car.nearest, 3.4) << "seed " << seed;
   }
   // Probability 0: no lead car, whatever the range.
-  SyntheticOptions none;
-  none.width = 320;
-  none.height = 96;
-  none.num_frames = 60;
-  none.seed = 1;
-  none.lidar = false;
+  SyntheticOptions none = CameraOnly(1, 60);
   none.lead_car_probability = 0;
   none.lead_car_min_m = 6;
   none.lead_car_max_m = 6.5;
