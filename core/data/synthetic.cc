@@ -531,6 +531,17 @@ const std::vector<double>& SyntheticLidarElevationsDeg() {
 
 SyntheticSequence::~SyntheticSequence() = default;
 
+absl::Status CheckLeadCar(double probability, double min_m, double max_m) {
+  if (!(probability >= 0 && probability <= 1)) {
+    return absl::InvalidArgumentError(absl::StrCat("lead_car_probability ", probability, " must be in [0, 1]"));
+  }
+  if (!(min_m >= 4 && min_m < max_m && max_m <= 200)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("lead car range [", min_m, ", ", max_m, "] m must satisfy 4 <= min < max <= 200"));
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<std::unique_ptr<SyntheticSequence>> SyntheticSequence::Create(const SyntheticOptions& options) {
   if (!(options.focal_scale > 0.05 && options.focal_scale < 20)) {
     return absl::InvalidArgumentError(absl::StrCat("focal_scale ", options.focal_scale, " outside (0.05, 20)"));
@@ -541,13 +552,7 @@ absl::StatusOr<std::unique_ptr<SyntheticSequence>> SyntheticSequence::Create(con
   }
   if (options.num_frames < 1) return absl::InvalidArgumentError("synthetic sequence needs at least one frame");
   if (!(options.fps > 0)) return absl::InvalidArgumentError("synthetic fps must be positive");
-  if (!(options.lead_car_probability >= 0 && options.lead_car_probability <= 1) ||
-      !(options.lead_car_min_m >= 4 && options.lead_car_min_m < options.lead_car_max_m &&
-        options.lead_car_max_m <= 200)) {
-    return absl::InvalidArgumentError(absl::StrCat("lead car: probability ", options.lead_car_probability,
-                                                   " must be in [0, 1] and 4 <= min ", options.lead_car_min_m,
-                                                   " < max ", options.lead_car_max_m, " <= 200 m"));
-  }
+  DEPTH_RETURN_IF_ERROR(CheckLeadCar(options.lead_car_probability, options.lead_car_min_m, options.lead_car_max_m));
   if (options.lidar_azimuth_steps < 90) return absl::InvalidArgumentError("lidar_azimuth_steps must be >= 90");
   std::unique_ptr<SyntheticSequence> seq(new SyntheticSequence());
   seq->options_ = options;

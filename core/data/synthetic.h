@@ -37,6 +37,10 @@ struct SyntheticOptions {
   double lead_car_min_m = 12, lead_car_max_m = 25;
 };
 
+// INVALID_ARGUMENT unless 0 <= probability <= 1 and 4 <= min_m < max_m <= 200 (nearer than 4 m the
+// car's rear would be at the camera; beyond 200 m is the renderer's far limit).
+absl::Status CheckLeadCar(double probability, double min_m, double max_m);
+
 // What the seed chose for a sequence (for logs and docs).
 struct SyntheticSceneSummary {
   double speed_mps = 0;                                  // mean forward speed

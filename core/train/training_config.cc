@@ -110,16 +110,10 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
             absl::StrCat("bad frame range [", s.first_frame(), ", ", s.last_frame(), ")"));
       }
       if (s.has_synthetic()) {
-        const v1::DataSource filled = WithDefaults(s);
-        const v1::SyntheticData& d = filled.synthetic();
-        if (!(d.lead_car_probability() >= 0 && d.lead_car_probability() <= 1)) {
-          return absl::InvalidArgumentError(
-              absl::StrCat("synthetic lead_car_probability ", d.lead_car_probability(), " must be in [0, 1]"));
-        }
-        // Below 4 m the car's rear would be at the camera; beyond 200 m the renderer's far limit.
-        if (!(d.lead_car_min_m() >= 4 && d.lead_car_min_m() < d.lead_car_max_m() && d.lead_car_max_m() <= 200)) {
-          return absl::InvalidArgumentError(absl::StrCat("synthetic lead car range [", d.lead_car_min_m(), ", ",
-                                                         d.lead_car_max_m(), "] m must satisfy 4 <= min < max <= 200"));
+        const v1::SyntheticData d = WithDefaults(s).synthetic();
+        if (absl::Status lead = CheckLeadCar(d.lead_car_probability(), d.lead_car_min_m(), d.lead_car_max_m());
+            !lead.ok()) {
+          return absl::InvalidArgumentError(absl::StrCat("synthetic ", lead.message()));
         }
       }
       if (s.repeat() < 0) return absl::InvalidArgumentError(absl::StrCat("repeat must be >= 0, got ", s.repeat()));
@@ -193,13 +187,13 @@ absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<
   for (const v1::DataSource& s : sources) {
     SourceList opened;
     if (s.has_synthetic()) {
-      for (int k = 0; k < s.synthetic().sequences(); ++k) {
+      const v1::SyntheticData d = WithDefaults(s).synthetic();
+      for (int k = 0; k < d.sequences(); ++k) {
         SyntheticOptions o;
         o.width = model.input_width();
         o.height = model.input_height();
-        o.num_frames = s.synthetic().frames();
-        o.seed = s.synthetic().seed() + static_cast<uint64_t>(k);
-        const v1::SyntheticData d = WithDefaults(s).synthetic();
+        o.num_frames = d.frames();
+        o.seed = d.seed() + static_cast<uint64_t>(k);
         o.lead_car_probability = d.lead_car_probability();
         o.lead_car_min_m = d.lead_car_min_m();
         o.lead_car_max_m = d.lead_car_max_m();
