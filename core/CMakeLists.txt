@@ -75,12 +75,13 @@ add_library(depth_serving STATIC
   serving/metrics.cc
   serving/session_store.cc
   util/hmac.cc
+  util/heap_stats.cc
 )
 add_library(depth::serving ALIAS depth_serving)
 depth_reuse_torch_pch(depth_serving)
 depth_thread_safety_analysis(depth_serving)
 target_link_libraries(depth_serving PUBLIC depth::core absl::time absl::synchronization prometheus-cpp::core
-  PRIVATE OpenSSL::Crypto ${HIREDIS_LINK_LIBRARIES} depth::options)
+  PRIVATE OpenSSL::Crypto ${HIREDIS_LINK_LIBRARIES} ${CMAKE_DL_LIBS} depth::options)
 # hiredis's headers without its pkg-config -D_FILE_OFFSET_BITS=64 (a no-op on 64-bit Linux, but a
 # macro that would keep these files from reusing depth_core's precompiled header).
 target_include_directories(depth_serving SYSTEM PRIVATE ${HIREDIS_INCLUDE_DIRS})

@@ -5,12 +5,14 @@
 # and runs the tests chosen for it (below). LibTorch, gRPC, protobuf, OpenCV and abseil are
 # Debian's, not instrumented: ASan still catches our out-of-bounds and use-after-free, TSan sees our
 # threads' accesses; abseil's mutexes get their happens-before edges from tests/sanitizer/
-# tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make sanitize` runs both; `make test`
-# runs thread with SANITIZE_QUICK=1 (ctest tsan_serving, SANITIZE_BUILD=build/tsan, about 7 min from
-# nothing); address is another build of everything and 10 min more, past CI's budget.
+# tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make sanitize` runs both, whole;
+# `make test` runs both too (ctest asan_suite, SANITIZE_BUILD=build/asan, about 9 min from nothing,
+# whose folder the five fuzz targets of ctest fuzz_smoke then share; ctest tsan_serving,
+# SANITIZE_QUICK=1, SANITIZE_BUILD=build/tsan, about 5 min).
 #   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
-#   SANITIZE_QUICK=1: server_test and client_test run only their concurrency cases (streams, resume,
-#   drain, reload, eviction), as CI does; the thread tests run in two lanes (2 cores).
+#   SANITIZE_QUICK=1 (thread only): server_test and client_test run only their concurrency cases
+#   (streams, resume, drain, reload, eviction), as CI does.
+#   The tests run in two lanes (2 cores): the gRPC tests, the longest, beside the rest.
 #   scripts/sanitize.sh --configure address|thread DIR  (configure only; scripts/fuzz.sh uses it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -44,17 +46,20 @@ case "$kind" in
   # Every C++ test but those whose work is LibTorch's rather than ours (trainer_test and
   # distributed_test train for minutes, reproducibility_test and precision_test run a real model for
   # hundreds of frames: 20x slower under ASan's allocator, and the batcher they drive is in batcher_test).
+  # The first `first_lane` tests run in one lane, the rest beside them in another.
   address) dir=${SANITIZE_BUILD:-build-asan}
-    tests=(model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test losses_test metrics_test
-      kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test session_test session_store_test
-      session_stream_test batcher_test serving_metrics_test server_test client_test) ;;
+    tests=(server_test client_test model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test
+      losses_test metrics_test kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test
+      state_contraction_test session_test session_store_test session_stream_test batcher_test serving_metrics_test)
+    first_lane=2 ;;
   # The threaded code of core/serving (sessions, session streams, the store, the batcher's workers)
   # and the gRPC layer over it (server/ and client/: reactors, drain, resume). gRPC's own hand-offs
   # inside Debian's uninstrumented libgrpc are suppressed in tests/sanitizer/tsan.supp, each pattern
   # justified there; our code's accesses stay checked (docs/RELIABILITY.md).
   thread) dir=${SANITIZE_BUILD:-build-tsan}
     tests=(server_test session_test session_store_test session_stream_test batcher_test client_test)
-    also_build=(depth_server_lib depth_client tsan_absl_sync_check tsan_grpc_check) ;;
+    also_build=(depth_server_lib depth_client tsan_absl_sync_check tsan_grpc_check)
+    first_lane=1 ;;
   *) echo "sanitize: address or thread, not '$kind'" >&2; exit 2 ;;
 esac
 [ $# -gt 0 ] && tests=("$@")
@@ -113,7 +118,7 @@ quick_filter() {
 run_test() {  # test
   local start filter
   start=$(date +%s)
-  filter=$([ "${SANITIZE_QUICK:-0}" = 1 ] && quick_filter "$1" || true)
+  filter=$([ "${SANITIZE_QUICK:-0}" = 1 ] && [ "$kind" = thread ] && quick_filter "$1" || true)
   if (cd "$dir/tests" && "./$1" ${filter:+"$filter"} > "../$1.log" 2>&1); then
     echo "sanitize: $1 passed ($(( $(date +%s) - start )) s${filter:+, the cases CI runs})"
   else
@@ -123,13 +128,12 @@ run_test() {  # test
   fi
 }
 
-if [ "$kind" = thread ] && [ ${#tests[@]} -gt 1 ]; then
-  # Two lanes: the first test (server_test, the longest) beside the rest, one after another; the
-  # gRPC tests spend much of their time waiting on the network and timers, so two fill 2 cores.
-  lane=("${tests[@]:1}")
-  run_test "${tests[0]}" &
+if [ ${#tests[@]} -gt "$first_lane" ]; then
+  # Two lanes: the gRPC tests (the longest, and much of their time spent waiting on the network and
+  # timers) beside the rest, one after another in each: two fill 2 cores.
+  (status=0; for t in "${tests[@]:0:$first_lane}"; do run_test "$t" || status=1; done; exit $status) &
   first=$!
-  for t in "${lane[@]}"; do run_test "$t" || status=1; done
+  for t in "${tests[@]:$first_lane}"; do run_test "$t" || status=1; done
   wait "$first" || status=1
 else
   for t in "${tests[@]}"; do run_test "$t" || status=1; done

@@ -8,7 +8,9 @@ Starts build/server/depth_server with the shipped models on a free port, then at
   - clients that open a session and then sit idle on the stream;
   - a decompression-bomb mix: PNGs declaring 20000 x 20000 pixels, sent again and again (each must
     be refused with INVALID_ARGUMENT before any decoding).
-It samples the server's RSS every 0.5 s and writes OUT/rss.csv, OUT/rss.png (RSS over time) and
+It samples the server's RSS every 0.5 s, and from its /metrics what tcmalloc holds (bytes allocated,
+freed bytes kept mapped: RSS alone cannot tell a leak from an allocator's high-water mark), and
+writes OUT/rss.csv, OUT/rss.png (all three over time) and
 OUT/summary.txt: errors by class, frames answered exactly once in order, the normal clients'
 round trip p50/p99, throughput, RSS after warm-up and at the end. Bounded: every wait has a timeout.
 
@@ -20,6 +22,7 @@ import struct
 import sys
 import threading
 import time
+import urllib.request
 import zlib
 
 import cv2
@@ -28,7 +31,7 @@ import numpy as np
 
 from depth.v1 import depth_service_pb2 as pb
 from depth.v1 import depth_service_pb2_grpc as rpc
-from local_server import LocalServer
+from local_server import LocalServer, free_port
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODEL = "selfsup-recurrent"  # a camera-only model: the clip has no sparse depth
@@ -171,8 +174,28 @@ def bomb_client(channel, stop, stats):
         stop.wait(timeout=0.05)
 
 
+def read_heap(metrics_port):
+    """(allocated MB, free-but-mapped MB, sessions held) from the server's /metrics; NaN if unreadable."""
+    values = {}
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=2) as r:
+            for line in r.read().decode().splitlines():
+                name, _, value = line.partition(" ")
+                if name in ("depth_heap_allocated_bytes", "depth_heap_free_bytes", "depth_active_sessions"):
+                    values[name] = float(value)
+    except OSError:
+        pass
+    nan = float("nan")
+    return (values.get("depth_heap_allocated_bytes", nan) / 2**20, values.get("depth_heap_free_bytes", nan) / 2**20,
+            values.get("depth_active_sessions", nan))
+
+
+SERIES = [(1, "RSS", (200, 60, 0)), (2, "allocated (tcmalloc)", (40, 150, 40)), (3, "freed, kept mapped", (0, 130, 230))]
+
+
 def plot(samples, path, marks):
-    """RSS over time as a PNG (OpenCV drawing: no plotting library on this machine)."""
+    """RSS and tcmalloc's allocated and kept-free bytes over time as a PNG (OpenCV drawing: no
+    plotting library on this machine)."""
     w, h, m = 900, 420, 60
     img = np.full((h, w, 3), 255, np.uint8)
     t = [s[0] for s in samples]
@@ -188,13 +211,17 @@ def plot(samples, path, marks):
         cv2.putText(img, f"{rr:.0f}", (5, xy(0, rr)[1] + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
         tt = t_max * k / 4
         cv2.putText(img, f"{tt:.0f}s", (xy(tt, 0)[0] - 10, h - m + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    for (t0, r0), (t1, r1) in zip(samples, samples[1:]):
-        cv2.line(img, xy(t0, r0), xy(t1, r1), (200, 60, 0), 2)
+    for column, label, colour in SERIES:
+        for a, b in zip(samples, samples[1:]):
+            if a[column] == a[column] and b[column] == b[column]:  # skip NaN (metrics not read)
+                cv2.line(img, xy(a[0], a[column]), xy(b[0], b[column]), colour, 2)
+    for k, (_, label, colour) in enumerate(SERIES):
+        cv2.putText(img, label, (w - 230, 60 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
     for tt, label in marks:
         x = xy(tt, 0)[0]
         cv2.line(img, (x, 20), (x, h - m), (120, 120, 120), 1)
         cv2.putText(img, label, (x + 3, 35), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (90, 90, 90), 1)
-    cv2.putText(img, "depth_server RSS (MB) over time, soak run", (m, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
+    cv2.putText(img, "depth_server memory (MB) over time, soak run", (m, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
                 (0, 0, 0), 1)
     cv2.imwrite(path, img)
 
@@ -226,8 +253,10 @@ def main():
 
     total = a.streams + a.never_reading + a.idle + a.bombs
     try:
+        metrics_port = free_port()
         server = LocalServer(a.build, [f"--model_dir={os.path.join(ROOT, 'deploy', 'models')}", "--threads=2",
-                                       "--max_batch=8"], os.path.join(a.out, "server.log"))
+                                       "--max_batch=8", f"--metrics_listen=127.0.0.1:{metrics_port}"],
+                             os.path.join(a.out, "server.log"))
     except RuntimeError as e:
         sys.exit(f"soak: {e}")
     port = server.port
@@ -239,7 +268,7 @@ def main():
 
         def sample():
             while not sampling.is_set():
-                samples.append((time.monotonic() - t_start, server.rss_mb()))
+                samples.append((time.monotonic() - t_start, server.rss_mb(), *read_heap(metrics_port)))
                 sampling.wait(timeout=0.5)
 
         sampler = threading.Thread(target=sample, daemon=True)
@@ -281,13 +310,17 @@ def main():
         server.stop()
 
     with open(os.path.join(a.out, "rss.csv"), "w") as f:
-        f.write("seconds,rss_mb\n")
-        for t, r in samples:
-            f.write(f"{t:.2f},{r:.1f}\n")
+        f.write("seconds,rss_mb,allocated_mb,free_mapped_mb,sessions\n")
+        for t, r, allocated, free, held in samples:
+            f.write(f"{t:.2f},{r:.1f},{allocated:.1f},{free:.1f},{held:.0f}\n")
     plot(samples, os.path.join(a.out, "rss.png"), marks)
     lat = sorted(stats.latencies)
     pct = (lambda q: lat[min(len(lat) - 1, int(q / 100.0 * len(lat)))]) if lat else (lambda q: float("nan"))
-    warm = [r for t, r in samples if marks[0][0] + 10 <= t <= marks[1][0]]
+    warm = [r for t, r, *_ in samples if marks[0][0] + 10 <= t <= marks[1][0]]
+    in_load = [x for x in samples if marks[0][0] + 10 <= x[0] <= marks[1][0]]
+
+    def heap_line(label, x):
+        return f"{label}: RSS {x[1]:.0f} MB, allocated {x[2]:.0f} MB, freed but mapped {x[3]:.0f} MB, {x[4]:.0f} sessions"
     lines = [
         f"soak {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: {a.streams} normal streams x {a.frames} frames, "
         f"{a.never_reading} never-reading, {a.idle} idle, {a.bombs} bomb clients ({total} in all)",
@@ -298,8 +331,11 @@ def main():
         f"bombs refused with INVALID_ARGUMENT: {stats.bombs_refused}",
         f"errors: {stats.errors if stats.errors else 'none'}",
         f"server RSS: {samples[0][1]:.0f} MB idle, {min(warm) if warm else 0:.0f}-{max(warm) if warm else 0:.0f} MB "
-        f"under load after 10 s, {max(r for _, r in samples):.0f} MB peak, {samples[-1][1]:.0f} MB after the clients left",
+        f"under load after 10 s, {max(x[1] for x in samples):.0f} MB peak, {samples[-1][1]:.0f} MB after the clients left",
     ]
+    if in_load:
+        lines += [heap_line("10 s into the load", in_load[0]), heap_line("end of the load", in_load[-1])]
+    lines.append(heap_line("after the clients left", samples[-1]))
     with open(os.path.join(a.out, "summary.txt"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -79,9 +79,9 @@ add_test(NAME faults_script COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scri
          --build "${CMAKE_BINARY_DIR}" --out "${CMAKE_BINARY_DIR}/faults")
 set_tests_properties(faults_script PROPERTIES TIMEOUT 600 ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python")
 
-# Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_k8s.py"
          "${PROJECT_SOURCE_DIR}/deploy/k8s")
+# Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)
 
 # Answers independent of thread count and batch company over 300 frames (issue 17 item 7).
@@ -105,18 +105,22 @@ if(DEPTH_SANITIZE STREQUAL "thread")
 endif()
 
 # Issue 17, sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
-#  - fuzz_smoke: the three libFuzzer targets over the server's wire decoding, 10 s each from the seed
-#    corpora, clang-14 with ASan + UBSan in <build>/fuzz (no LibTorch to build: about a minute);
+#  - asan_suite: every C++ test but those whose work is LibTorch's (trainer_test, distributed_test,
+#    reproducibility_test, precision_test) under AddressSanitizer + UBSan, clang-14, in <build>/asan
+#    (about 9 min from nothing: a second build of core/, server/ and client/);
+#  - fuzz_smoke: the five libFuzzer targets (wire decoding, model files, session snapshots), 10 s each
+#    from the seed corpora, in the same folder (its libraries are already built);
 #  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) and the concurrency
 #    cases of server_test and client_test (SANITIZE_QUICK: streams, resume, drain, reload, eviction;
-#    `make sanitize` runs them whole) under ThreadSanitizer in <build>/tsan (about 7 min from
+#    `make sanitize` runs them whole) under ThreadSanitizer in <build>/tsan (about 5 min from
 #    nothing), whose build also runs clang's thread-safety analysis (-Werror=thread-safety) over
 #    core/serving and server/.
-# Any report fails the test. The C++ suite under ASan + UBSan and the model-file and snapshot fuzz
-# targets need another build of everything (10 min more, which would take `make test` to about 38
-# min): `make sanitize` and `make fuzz`.
-add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/fuzz" FUZZ_SECONDS=10
-         bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh" fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
+# Any report fails the test.
+add_test(NAME asan_suite COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/asan"
+         bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" address)
+add_test(NAME fuzz_smoke COMMAND env "FUZZ_BUILD=${CMAKE_BINARY_DIR}/asan" FUZZ_SECONDS=10
+         bash "${PROJECT_SOURCE_DIR}/scripts/fuzz.sh")
+set_tests_properties(fuzz_smoke PROPERTIES DEPENDS asan_suite)
 add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan" SANITIZE_QUICK=1
          bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
-set_tests_properties(fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
+set_tests_properties(asan_suite fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)

@@ -3,9 +3,11 @@
 #include <prometheus/gauge.h>
 #include <prometheus/text_serializer.h>
 
+#include <optional>
 #include <vector>
 
 #include "core/serving/session.h"
+#include "core/util/heap_stats.h"
 
 namespace depth {
 namespace {
@@ -47,6 +49,16 @@ class ServingCollectable : public prometheus::Collectable {
       evictions.metric.push_back(m);
     }
     out.push_back(evictions);
+    // The allocator's view beside RSS: allocated bytes that keep growing are a leak; free bytes
+    // that grow are tcmalloc keeping the high-water mark of concurrent allocations (not returned).
+    if (const std::optional<HeapStats> heap = ReadHeapStats()) {
+      out.push_back(Gauge("depth_heap_allocated_bytes", "Bytes the server has allocated (tcmalloc).",
+                          static_cast<double>(heap->allocated_bytes)));
+      out.push_back(Gauge("depth_heap_free_bytes", "Freed bytes tcmalloc keeps mapped for reuse (part of RSS).",
+                          static_cast<double>(heap->free_bytes)));
+      out.push_back(Gauge("depth_heap_unmapped_bytes", "Freed bytes tcmalloc has given back to the OS.",
+                          static_cast<double>(heap->unmapped_bytes)));
+    }
     for (prometheus::MetricFamily& f : registry_->Collect()) out.push_back(std::move(f));
     return out;
   }

@@ -4,9 +4,12 @@
 
 #include <gtest/gtest.h>
 
+#include <cstring>
+#include <memory>
 #include <string>
 
 #include "core/serving/session.h"
+#include "core/util/heap_stats.h"
 
 namespace depth {
 namespace {
@@ -35,6 +38,43 @@ TEST(ServingMetrics, CountersHistogramsAndSessionGaugesInThePrometheusTextFormat
   EXPECT_TRUE(Has(text, "# TYPE depth_active_sessions gauge")) << text;
   EXPECT_TRUE(Has(text, "depth_active_sessions 0")) << text;
   EXPECT_TRUE(Has(text, "depth_session_state_bytes 0")) << text;
+}
+
+// The sanitizer builds replace the allocator (no tcmalloc there); every other build links tcmalloc.
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+constexpr bool kOnTcmalloc = false;
+#elif defined(__has_feature)
+#if __has_feature(address_sanitizer) || __has_feature(thread_sanitizer)
+constexpr bool kOnTcmalloc = false;
+#else
+constexpr bool kOnTcmalloc = true;
+#endif
+#else
+constexpr bool kOnTcmalloc = true;
+#endif
+
+TEST(HeapStats, AllocatedBytesFollowAnAllocationAndMetricsServeThem) {
+  if (!kOnTcmalloc) GTEST_SKIP() << "sanitizer build: its own allocator, no tcmalloc statistics";
+  const std::optional<HeapStats> before = ReadHeapStats();
+  ASSERT_TRUE(before.has_value()) << "this test binary links tcmalloc (depth::tcmalloc) but its C API was not found";
+  constexpr size_t kBytes = 64 << 20;
+  auto block = std::make_unique<char[]>(kBytes);
+  std::memset(block.get(), 1, kBytes);
+  const std::optional<HeapStats> during = ReadHeapStats();
+  ASSERT_TRUE(during.has_value());
+  EXPECT_GE(during->allocated_bytes, before->allocated_bytes + kBytes - (1 << 20));
+  EXPECT_GE(during->heap_bytes, during->allocated_bytes);
+  block.reset();
+  const std::optional<HeapStats> after = ReadHeapStats();
+  ASSERT_TRUE(after.has_value());
+  EXPECT_LE(after->allocated_bytes + kBytes - (1 << 20), during->allocated_bytes);
+
+  SessionManager sessions({});
+  ServingMetrics metrics(sessions);
+  const std::string text = metrics.Render();
+  EXPECT_TRUE(Has(text, "# TYPE depth_heap_allocated_bytes gauge")) << text;
+  EXPECT_TRUE(Has(text, "# TYPE depth_heap_free_bytes gauge")) << text;
+  EXPECT_TRUE(Has(text, "# TYPE depth_heap_unmapped_bytes gauge")) << text;
 }
 
 }  // namespace
