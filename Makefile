@@ -28,15 +28,15 @@ demo: build
 	VIDEO="$(VIDEO)" KITTI="$(KITTI)" bash scripts/demo.sh
 
 # libFuzzer targets over the wire decoding, model files and session snapshots (clang, ASan + UBSan),
-# FUZZ_SECONDS per target (default 60); `make test` runs the three wire-decoding targets for 10 s
-# each (ctest fuzz_smoke; the other two need a clang build of everything).
+# FUZZ_SECONDS per target (default 60); `make test` runs all five for 10 s each (ctest fuzz_smoke,
+# in the folder of ctest asan_suite).
 fuzz: deps
 	FUZZ_SECONDS="$(FUZZ_SECONDS)" bash scripts/fuzz.sh
 
 # Our code's tests under AddressSanitizer + UBSan (build-asan/) and ThreadSanitizer (build-tsan/),
-# clang-14 (scripts/sanitize.sh). `make test` runs the TSan part (ctest tsan_serving, with the server
-# and client tests' concurrency cases only: SANITIZE_QUICK); the ASan
-# part is another build of everything, about 10 min more on 2 cores (docs/RELIABILITY.md).
+# clang-14 (scripts/sanitize.sh). `make test` runs both: the ASan part whole (ctest asan_suite) and
+# the TSan part with the server and client tests' concurrency cases only (ctest tsan_serving,
+# SANITIZE_QUICK); docs/RELIABILITY.md says what runs where and how long.
 sanitize: deps
 	bash scripts/sanitize.sh address
 	bash scripts/sanitize.sh thread

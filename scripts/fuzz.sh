@@ -3,8 +3,8 @@
 # in build-fuzz/ and runs each for FUZZ_SECONDS (default 60) from the seeds in
 # tests/fuzz/corpus/<target>. New inputs go to build-fuzz/corpus/<target> (the seeds stay as they
 # are), crashes to build-fuzz/artifacts/. `make fuzz` runs all five for a minute each by default;
-# `make test` runs the three wire-decoding ones (no LibTorch to build) for 10 s each (ctest
-# fuzz_smoke, FUZZ_BUILD=build/fuzz).
+# `make test` runs all five for 10 s each (ctest fuzz_smoke, FUZZ_BUILD=build/asan: the folder of
+# ctest asan_suite, whose libraries they link, already built).
 #   scripts/fuzz.sh [target ...]     default: all five
 set -euo pipefail
 cd "$(dirname "$0")/.."

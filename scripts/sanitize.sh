@@ -6,7 +6,7 @@
 # Debian's, not instrumented: ASan still catches our out-of-bounds and use-after-free, TSan sees our
 # threads' accesses; abseil's mutexes get their happens-before edges from tests/sanitizer/
 # tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make sanitize` runs both, whole;
-# `make test` runs both too (ctest asan_suite, SANITIZE_BUILD=build/asan, about 9 min from nothing,
+# `make test` runs both too (ctest asan_suite, SANITIZE_BUILD=build/asan, about 7 min from nothing,
 # whose folder the five fuzz targets of ctest fuzz_smoke then share; ctest tsan_serving,
 # SANITIZE_QUICK=1, SANITIZE_BUILD=build/tsan, about 5 min).
 #   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
@@ -51,6 +51,9 @@ case "$kind" in
     tests=(server_test client_test model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test
       losses_test metrics_test kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test
       state_contraction_test session_test session_store_test session_stream_test batcher_test serving_metrics_test)
+    # The fuzz targets share this folder (scripts/fuzz.sh): built here, where they fill the second
+    # core while the large test binaries link, rather than in a build of their own afterwards.
+    also_build=(fuzz_image_decode fuzz_sparse_decode fuzz_stream_request fuzz_checkpoint_parse fuzz_snapshot_import)
     first_lane=2 ;;
   # The threaded code of core/serving (sessions, session streams, the store, the batcher's workers)
   # and the gRPC layer over it (server/ and client/: reactors, drain, resume). gRPC's own hand-offs

@@ -107,9 +107,9 @@ endif()
 # Issue 17, sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
 #  - asan_suite: every C++ test but those whose work is LibTorch's (trainer_test, distributed_test,
 #    reproducibility_test, precision_test) under AddressSanitizer + UBSan, clang-14, in <build>/asan
-#    (about 9 min from nothing: a second build of core/, server/ and client/);
+#    (about 7 min from nothing: a second build of core/, server/ and client/, and the fuzz targets);
 #  - fuzz_smoke: the five libFuzzer targets (wire decoding, model files, session snapshots), 10 s each
-#    from the seed corpora, in the same folder (its libraries are already built);
+#    from the seed corpora, in the same folder (built by asan_suite);
 #  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) and the concurrency
 #    cases of server_test and client_test (SANITIZE_QUICK: streams, resume, drain, reload, eviction;
 #    `make sanitize` runs them whole) under ThreadSanitizer in <build>/tsan (about 5 min from
