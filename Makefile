@@ -47,7 +47,7 @@ faults: build
 	PYTHONPATH=$(BUILD_DIR)/python /usr/bin/python3 scripts/faults.py --build $(BUILD_DIR)
 
 # Load and soak (scripts/soak.py): 64 streams x 300 frames beside never-reading, idle and
-# decompression-bomb clients; RSS curve and summary in out/soak. Minutes: not part of `make test`.
+# decompression-bomb clients; RSS and tcmalloc's heap over time, and a summary, in out/soak. Minutes: not part of `make test`.
 soak: build
 	PYTHONPATH=$(BUILD_DIR)/python /usr/bin/python3 scripts/soak.py --build $(BUILD_DIR)
 
