@@ -77,6 +77,16 @@ double CameraDepthScale(const v1::ModelConfig& model, const v1::TrainingMetadata
 bool IsRecurrent(const v1::ModelConfig& c) { return c.variant() == v1::RECURRENT; }
 bool TakesSparseDepth(const v1::ModelConfig& c) { return c.setting() == v1::COMPLETION; }
 
+bool SameDepthNetwork(const v1::ModelConfig& a, const v1::ModelConfig& b) {
+  if (TakesSparseDepth(a) != TakesSparseDepth(b)) return false;
+  v1::ModelConfig a_layers = a, b_layers = b;
+  if (!TakesSparseDepth(a)) {
+    a_layers.clear_setting();
+    b_layers.clear_setting();
+  }
+  return a_layers.SerializeAsString() == b_layers.SerializeAsString();
+}
+
 std::string SettingName(v1::Setting s) {
   switch (s) {
     case v1::SUPERVISED:

@@ -32,6 +32,10 @@ double CameraDepthScale(const v1::ModelConfig& model, const v1::TrainingMetadata
 
 bool IsRecurrent(const v1::ModelConfig& config);
 bool TakesSparseDepth(const v1::ModelConfig& config);
+// Whether networks built from `a` and `b` have the same layers and meaning, so one's weights may start
+// the other: identical configs, or supervised and self-supervised ones that differ only in setting
+// (one depth network; the setting changes the loss, not the layers). Completion's sparse stem differs.
+bool SameDepthNetwork(const v1::ModelConfig& a, const v1::ModelConfig& b);
 
 // Short human-readable names ("self_supervised", "recurrent", "elu").
 std::string SettingName(v1::Setting setting);

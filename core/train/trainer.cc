@@ -13,6 +13,7 @@
 #include "absl/strings/str_format.h"
 #include "core/eval/evaluator.h"
 #include "core/model/checkpoint.h"
+#include "core/model/model_config.h"
 #include "core/train/state_contraction.h"
 #include "core/util/random.h"
 #include "core/util/status.h"
@@ -20,6 +21,14 @@
 namespace depth {
 namespace fs = std::filesystem;
 namespace {
+
+// Copies `from`'s parameters and buffers into `to`, a module with the same layers.
+void CopyWeights(const torch::nn::Module& from, torch::nn::Module& to) {
+  torch::NoGradGuard no_grad;
+  const auto params = from.named_parameters(), buffers = from.named_buffers();
+  for (auto& p : to.named_parameters()) p.value().copy_(params[p.key()]);
+  for (auto& b : to.named_buffers()) b.value().copy_(buffers[b.key()]);
+}
 
 std::string UtcNow() {
   const std::time_t t = std::time(nullptr);
@@ -92,15 +101,17 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
   if (!config.init_checkpoint().empty()) {
     const std::string& path = config.init_checkpoint();
     DEPTH_ASSIGN_OR_RETURN(LoadedCheckpoint ck, LoadCheckpoint(path, t->device_));
-    if (ck.header.model().SerializeAsString() != config.model().SerializeAsString()) {
+    if (!SameDepthNetwork(ck.header.model(), config.model())) {
       return absl::FailedPreconditionError(
-          absl::StrCat("init_checkpoint ", path, " holds a different model configuration than the config"));
+          absl::StrCat("init_checkpoint ", path, " holds a different depth network than the config: {",
+                       ck.header.model().ShortDebugString(), "} against {", config.model().ShortDebugString(), "}"));
     }
     if (!t->pose_.is_empty() && ck.pose.is_empty()) {
       return absl::FailedPreconditionError(absl::StrCat(
           "init_checkpoint ", path, " has no pose network (a serving export?): use a training checkpoint"));
     }
-    t->net_ = ck.net;
+    // Copied into the network built above, which keeps this config's setting for its checkpoints.
+    CopyWeights(*ck.net, *t->net_);
     if (!t->pose_.is_empty()) t->pose_ = ck.pose;
   }
   t->loss_options_.ssim_weight = config.ssim_weight();

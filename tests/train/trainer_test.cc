@@ -181,9 +181,41 @@ TEST(Trainer, InitCheckpointStartsFromAnotherRunsNetworks) {
   ASSERT_TRUE(train.ok());
   auto mismatch = Trainer::Create(tune, *train, {});
   ASSERT_FALSE(mismatch.ok());
-  EXPECT_NE(mismatch.status().ToString().find("different model configuration"), std::string::npos) << mismatch.status();
+  EXPECT_NE(mismatch.status().ToString().find("different depth network"), std::string::npos) << mismatch.status();
   fs::remove_all(c.out_dir());
   fs::remove_all(tune.out_dir());
+}
+
+TEST(Trainer, ASupervisedRunMayStartFromASelfSupervisedDepthNetworkNotACompletionOne) {
+  // One depth network serves both settings, so self-supervised geometry can warm-start supervision.
+  v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::IMAGE_BASED, Scratch("warm_a"));
+  c.set_max_steps_per_epoch(2);
+  auto first = MakeTrainer(c);
+  ASSERT_TRUE(first->Run().ok());
+  const std::string ckpt = (fs::path(c.out_dir()) / "final.ckpt").string();
+
+  v1::TrainingConfig tune = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, Scratch("warm_b"));
+  tune.set_init_checkpoint(ckpt);
+  auto second = MakeTrainer(tune);
+  ASSERT_NE(second, nullptr);
+  const auto a = first->net()->named_parameters(), b = second->net()->named_parameters();
+  ASSERT_EQ(a.size(), b.size());
+  for (const auto& p : a) EXPECT_TRUE(torch::equal(p.value(), b[p.key()])) << p.key();
+  ASSERT_TRUE(second->Run().ok());
+  auto header = ReadCheckpointHeader((fs::path(tune.out_dir()) / "final.ckpt").string());
+  ASSERT_TRUE(header.ok()) << header.status();
+  EXPECT_EQ(header->model().setting(), v1::SUPERVISED) << "its checkpoints keep the run's own setting";
+
+  v1::TrainingConfig completion = TinyConfig(v1::COMPLETION, v1::IMAGE_BASED, Scratch("warm_c"));
+  completion.set_init_checkpoint(ckpt);
+  auto train = OpenSources(completion.train(), completion.model());
+  ASSERT_TRUE(train.ok());
+  auto refused = Trainer::Create(completion, *train, {});
+  ASSERT_FALSE(refused.ok());
+  EXPECT_NE(refused.status().ToString().find("different depth network"), std::string::npos) << refused.status();
+  fs::remove_all(c.out_dir());
+  fs::remove_all(tune.out_dir());
+  fs::remove_all(completion.out_dir());
 }
 
 TEST(Trainer, TheContractionPenaltyIsLoggedAndLowersTheStateGain) {
