@@ -1,5 +1,7 @@
 #include "core/model/depth_decoder.h"
 
+#include "core/model/fast_elu.h"
+
 #include <cmath>
 
 #include <string>
@@ -62,11 +64,31 @@ torch::Tensor UpsampleConcatPad(const torch::Tensor& x, const torch::Tensor& ski
   return out;
 }
 
+torch::Tensor EluPad(const torch::Tensor& x) {
+  if (x.requires_grad()) return ReflectionPad1(torch::elu(x));  // out= functions do not record autograd
+  const int64_t h = x.size(2), w = x.size(3);
+  TORCH_CHECK(h >= 2 && w >= 2, "reflection padding needs at least 2x2, got ", x.sizes());
+  torch::Tensor out = EmptyPadded(x, x.size(1), h, w);
+  torch::Tensor interior = out.narrow(2, 1, h).narrow(3, 1, w);
+  EluOut(interior, x);
+  ReflectBorder(out);
+  return out;
+}
+
 torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) { return ForwardPadded(ReflectionPad1(x)); }
 
 torch::Tensor ConvBlockImpl::ForwardPadded(const torch::Tensor& padded) {
   torch::Tensor y = conv_(padded);
-  return elu_ ? torch::elu(y) : y;
+  if (!elu_) return y;
+  if (y.requires_grad()) return torch::elu(y);
+  torch::Tensor out = torch::empty_like(y);
+  EluOut(out, y);
+  return out;
+}
+
+torch::Tensor ConvBlockImpl::ForwardPaddedToPadded(const torch::Tensor& padded) {
+  TORCH_CHECK(elu_, "ForwardPaddedToPadded is for blocks with ELU");
+  return EluPad(conv_(padded));
 }
 
 DepthDecoderImpl::DepthDecoderImpl(std::array<int64_t, 5> enc) {
@@ -106,20 +128,18 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
                                                      const torch::Tensor& prior_logit, double correction_scale) {
   TORCH_CHECK(features.size() == 5, "decoder expects 5 feature levels, got ", features.size());
   std::vector<torch::Tensor> disparities(kNumScales);
+  if (!is_training()) {
+    disparities[0] = InferFullResolution(features, prior_logit, correction_scale);
+    return disparities;
+  }
   torch::Tensor x = features[4];
   for (int i = 4; i >= 0; --i) {
     x = upconv0_[i]->forward(x);
     const torch::Tensor skip = i > 0 ? features[i - 1] : torch::Tensor();
-    if (is_training()) {
-      x = torch::upsample_nearest2d(x, {x.size(2) * 2, x.size(3) * 2});
-      if (skip.defined()) x = torch::cat({x, skip}, 1);
-      x = upconv1_[i]->forward(x);
-    } else {
-      // Inference: the same values, written in one pass instead of three (upsample, cat, pad).
-      x = upconv1_[i]->ForwardPadded(UpsampleConcatPad(x, skip));
-    }
-    // Only training's multi-scale losses read the coarser heads.
-    if (i == 0 || (i < kNumScales && is_training())) {
+    x = torch::upsample_nearest2d(x, {x.size(2) * 2, x.size(3) * 2});
+    if (skip.defined()) x = torch::cat({x, skip}, 1);
+    x = upconv1_[i]->forward(x);
+    if (i < kNumScales) {
       // The heads' logits and sigmoid in float32 whatever the convolutions ran in.
       torch::Tensor logit = dispconv_[i]->forward(x).to(torch::kFloat32);
       if (prior_logit.defined()) {
@@ -131,6 +151,24 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
     }
   }
   return disparities;
+}
+
+torch::Tensor DepthDecoderImpl::InferFullResolution(const std::vector<torch::Tensor>& features,
+                                                    const torch::Tensor& prior_logit, double correction_scale) {
+  // The same values as training's path, with fewer passes over memory: every tensor a convolution
+  // reads is written padded in the pass that produces it (upsample + concatenate + pad in one,
+  // ELU + pad in one), and only the full-resolution head is computed.
+  torch::Tensor padded = ReflectionPad1(features[4]);
+  for (int i = 4; i >= 0; --i) {
+    const torch::Tensor skip = i > 0 ? features[i - 1] : torch::Tensor();
+    padded = upconv1_[i]->ForwardPaddedToPadded(UpsampleConcatPad(upconv0_[i]->ForwardPadded(padded), skip));
+  }
+  torch::Tensor logit = dispconv_[0]->ForwardPadded(padded).to(torch::kFloat32);
+  if (prior_logit.defined()) {
+    if (correction_scale != 1.0) logit = logit * correction_scale;
+    logit = logit + prior_logit;
+  }
+  return torch::sigmoid(logit);
 }
 
 int64_t DepthDecoderImpl::Macs(int64_t h, int64_t w) const {

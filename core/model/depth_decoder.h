@@ -15,6 +15,8 @@ namespace depth {
 torch::Tensor ReflectionPad1(const torch::Tensor& x);
 // ReflectionPad1(cat(upsample_nearest2d(x, 2x), skip)) in one pass; skip may be undefined.
 torch::Tensor UpsampleConcatPad(const torch::Tensor& x, const torch::Tensor& skip);
+// ReflectionPad1(elu(x)) in one pass.
+torch::Tensor EluPad(const torch::Tensor& x);
 
 // Reflection-padded 3x3 convolution followed (optionally) by ELU.
 class ConvBlockImpl : public torch::nn::Module {
@@ -23,6 +25,9 @@ class ConvBlockImpl : public torch::nn::Module {
   torch::Tensor forward(const torch::Tensor& x);
   // The same on an input padded already.
   torch::Tensor ForwardPadded(const torch::Tensor& padded);
+  // ReflectionPad1(ForwardPadded(padded)), for a block with ELU whose output the next block reads
+  // padded: the activation is written straight into the padded tensor.
+  torch::Tensor ForwardPaddedToPadded(const torch::Tensor& padded);
   int64_t Macs(int64_t h, int64_t w) const { return conv_->weight.numel() * h * w; }
   const torch::Tensor& weight() const { return conv_->weight; }
 
@@ -56,6 +61,10 @@ class DepthDecoderImpl : public torch::nn::Module {
   int64_t Macs(int64_t h, int64_t w) const;
 
  private:
+  // Eval mode's path: the full-resolution disparity only.
+  torch::Tensor InferFullResolution(const std::vector<torch::Tensor>& features, const torch::Tensor& prior_logit,
+                                    double correction_scale);
+
   std::array<ConvBlock, 5> upconv0_{nullptr, nullptr, nullptr, nullptr, nullptr};
   std::array<ConvBlock, 5> upconv1_{nullptr, nullptr, nullptr, nullptr, nullptr};
   std::array<ConvBlock, kNumScales> dispconv_{nullptr, nullptr, nullptr, nullptr};

@@ -1,9 +1,14 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <cmath>
+#include <limits>
+
 #include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
+#include "core/model/depth_decoder.h"
 #include "core/model/depth_net.h"
+#include "core/model/fast_elu.h"
 #include "core/model/model_config.h"
 #include "core/model/pose_net.h"
 #include "core/model/resnet_encoder.h"
@@ -145,8 +150,75 @@ TEST(DepthDecoder, UpsampleConcatPadIsTheThreeStepsInOne) {
   }
 }
 
+// The fast bf16 ELU against LibTorch's: the same bf16 value for nearly every element, never more
+// than one bf16 step (2^-7 relative) apart; special values as ELU defines them; strided outputs.
+TEST(FastElu, MatchesLibTorchInBf16WithinOneLastBit) {
+  torch::manual_seed(5);
+  torch::Tensor x = torch::cat({torch::randn({2, 32, 9, 11}) * 4, torch::randn({2, 32, 9, 11}) * 1e-3}, 2);
+  x.view(-1).narrow(0, 0, 8).copy_(
+      torch::tensor({0.0f, -0.0f, 1e-30f, -1e-30f, -100.0f, std::nanf(""), -std::numeric_limits<float>::infinity(),
+                     std::numeric_limits<float>::infinity()}));
+  const torch::Tensor a = x.to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
+  torch::Tensor out = torch::empty_like(a);
+  if (!FastEluApplies(out, a)) GTEST_SKIP() << "this CPU has no AVX512BW/VL: EluOut is at::elu_out here";
+  EluOut(out, a);
+  // The reference: ELU in float64 of the same bf16 inputs, rounded to bf16. (LibTorch's float32 and
+  // bf16 ELU are further off for |x| < 1e-5: their vector path rounds exp(x) - 1 in float32.)
+  const torch::Tensor expected = torch::elu(a.to(torch::kFloat64)).to(torch::kBFloat16).to(torch::kFloat32);
+  const torch::Tensor got = out.to(torch::kFloat32);
+  const torch::Tensor finite = torch::isfinite(expected);
+  EXPECT_TRUE(torch::equal(torch::isnan(got), torch::isnan(expected)));
+  EXPECT_TRUE(torch::equal(got.masked_select(torch::isinf(expected)), expected.masked_select(torch::isinf(expected))));
+  // (LibTorch flushes elu(-1e-30) to 0; the kernel keeps -1e-30: both right to 1e-20.)
+  const torch::Tensor rel = ((got - expected).abs() / expected.abs().clamp_min(1e-20)).masked_select(finite);
+  EXPECT_LE(rel.max().item<float>(), 1.0f / 128) << "at most one bf16 step apart";
+  EXPECT_GE((rel == 0).to(torch::kFloat32).mean().item<float>(), 0.99f) << "the same bf16 value nearly always";
+  EXPECT_EQ(got[0][0][0][0].item<float>(), 0.0f);
+  EXPECT_EQ(got.reshape(-1)[4].item<float>(), -1.0f) << "elu(-100)";
+
+  // Into the interior of a padded tensor (the decoder's use); the border is left alone.
+  torch::Tensor padded = torch::zeros({2, 32, 20, 13}, a.options()).contiguous(torch::MemoryFormat::ChannelsLast);
+  torch::Tensor interior = padded.narrow(2, 1, 18).narrow(3, 1, 11);
+  ASSERT_TRUE(FastEluApplies(interior, a));
+  EluOut(interior, a);
+  const torch::Tensor same =
+      torch::nan_to_num(interior.to(torch::kFloat32)) == torch::nan_to_num(out.to(torch::kFloat32));
+  EXPECT_TRUE(same.all().item<bool>()) << (~same).sum().item<int64_t>() << " differ";
+  EXPECT_EQ(padded.narrow(2, 0, 1).abs().sum().item<float>(), 0.0f);
+  EXPECT_EQ(padded.narrow(3, 12, 1).abs().sum().item<float>(), 0.0f);
+}
+
+TEST(FastElu, OtherTensorsTakeLibTorchsElu) {
+  const torch::Tensor f = torch::randn({1, 16, 4, 5});
+  torch::Tensor out = torch::empty_like(f);
+  EXPECT_FALSE(FastEluApplies(out, f)) << "float32";
+  EluOut(out, f);
+  EXPECT_TRUE(torch::equal(out, torch::elu(f)));
+  const torch::Tensor nchw = f.to(torch::kBFloat16);
+  torch::Tensor out16 = torch::empty_like(nchw);
+  EXPECT_FALSE(FastEluApplies(out16, nchw)) << "channels not contiguous";
+  EluOut(out16, nchw);
+  EXPECT_TRUE(torch::equal(out16, torch::elu(nchw)));
+}
+
+TEST(DepthDecoder, EluPadIsEluThenPaddingInOne) {
+  const torch::Tensor x = torch::randn({2, 6, 5, 7}) * 3;
+  for (const auto dtype : {torch::kFloat32, torch::kBFloat16}) {
+    for (const auto format : {torch::MemoryFormat::Contiguous, torch::MemoryFormat::ChannelsLast}) {
+      const torch::Tensor a = x.to(dtype).contiguous(format);
+      const torch::Tensor expected = ReflectionPad1(torch::elu(a));
+      const torch::Tensor fused = EluPad(a);
+      // float32 may differ in the last bit: a strided row's tail takes the scalar expm1, not the vector one.
+      EXPECT_TRUE(dtype == torch::kBFloat16 ? torch::equal(fused, expected)
+                                            : torch::allclose(fused, expected, /*rtol=*/1e-6, /*atol=*/1e-7))
+          << "dtype " << dtype << " format " << static_cast<int>(format);
+      EXPECT_TRUE(fused.is_contiguous(format)) << "keeps the input's layout";
+    }
+  }
+}
+
 // Inference takes the one-pass path; training the three-step one. Their full-resolution
-// disparities agree exactly (only copies differ).
+// disparities agree to float rounding (only copies differ, and ELU's vector or scalar expm1).
 TEST(DepthDecoder, InferenceAndTrainingPathsGiveTheSameDisparity) {
   torch::manual_seed(3);
   DepthDecoder decoder(std::array<int64_t, 5>{64, 64, 128, 256, 512});
@@ -160,7 +232,13 @@ TEST(DepthDecoder, InferenceAndTrainingPathsGiveTheSameDisparity) {
   const torch::Tensor trained = decoder->forward(features)[0];
   decoder->eval();
   const torch::Tensor served = decoder->forward(features)[0];
-  EXPECT_TRUE(torch::equal(trained, served));
+  EXPECT_TRUE(torch::allclose(trained, served, /*rtol=*/1e-5, /*atol=*/1e-6));
+  const torch::Tensor prior = torch::randn({1, 1, 64, 128});
+  decoder->train();
+  const torch::Tensor trained_with_prior = decoder->forward(features, prior, 0.5)[0];
+  decoder->eval();
+  EXPECT_TRUE(torch::allclose(trained_with_prior, decoder->forward(features, prior, 0.5)[0], 1e-5, 1e-6));
+  EXPECT_FALSE(torch::equal(served, trained_with_prior)) << "the prior is used";
 }
 
 TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
