@@ -7,7 +7,7 @@ batches and thread counts, eager mode. Written for this project (not Monodepth2'
     LD_PRELOAD=/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4 /usr/bin/python3 scripts/bench_peer.py \
         [--sizes paper,shipped] [--variants recurrent,image] [--batches 1,8] [--threads 1,2] \
         [--precisions fp32,bf16] [--steps 20]
-    ... scripts/bench_peer.py --train [--sizes paper] [--batches 4] [--threads 2] [--steps 10]
+    ... scripts/bench_peer.py --train [--sizes paper] [--batches 4] [--threads 2] [--precisions fp32] [--steps 10]
 
 bf16 = torch.autocast("cpu", dtype=torch.bfloat16) with channels_last model and input (PyTorch's best
 CPU setting here).
@@ -16,8 +16,10 @@ CPU setting here).
 network and a pose network (ResNet-18 on the two frames' 6 channels, Monodepth2's pose decoder),
 Monodepth2's self-supervised objective (per-pixel minimum of SSIM + L1 reprojection over the two
 neighbours with auto-masking, edge-aware smoothness, four scales upsampled to full resolution),
-backward and Adam, the ConvLSTM state carried (detached) from the previous step, float32. Prints the same columns as depth_bench: the median step time of --steps after 3
-warm-ups. Needs Debian's python3-torch and python3-torchvision (weights=None: nothing is downloaded).
+backward and Adam, the ConvLSTM state carried (detached) from the previous step, float32 (with
+--precisions bf16 as well: the forward passes under bf16 autocast, the losses in float32; what
+mixed-precision training would give the peer). Prints the same columns as depth_bench: the median
+step time of --steps after 3 warm-ups. Needs Debian's python3-torch and python3-torchvision (weights=None: nothing is downloaded).
 """
 import argparse
 import statistics
@@ -201,14 +203,15 @@ def self_supervised_loss(disparities, target, sources, poses, K, inv_K):
 
 def train_bench(args):
     print(f"bench_peer --train: PyTorch {torch.__version__} eager, stage-2 step (self-supervised recurrent, "
-          f"depth + pose nets, Adam, fp32), median of {args.steps} steps")
-    print(f"{'size':8s} {'batch':>5s} {'threads':>7s} {'step ms':>10s} {'ms/sample':>10s}")
+          f"depth + pose nets, Adam), median of {args.steps} steps")
+    print(f"{'size':8s} {'batch':>5s} {'threads':>7s} {'prec':5s} {'step ms':>10s} {'ms/sample':>10s}")
     for threads in [int(t) for t in args.threads.split(",")]:
         torch.set_num_threads(threads)
         for size in args.sizes.split(","):
             paper = size == "paper"
             height, width, hidden = (192, 640, 512) if paper else (96, 320, 128)
-            for batch in [int(b) for b in args.batches.split(",")]:
+            for batch, precision in [(int(b), p) for b in args.batches.split(",") for p in args.precisions.split(",")]:
+                bf16 = precision == "bf16"
                 torch.manual_seed(0)
                 net, pose = DepthNet(True, hidden).train(), PoseNet().train()
                 optimizer = torch.optim.Adam(list(net.parameters()) + list(pose.parameters()), lr=1e-4)
@@ -222,8 +225,12 @@ def train_bench(args):
                 for step in range(3 + args.steps):
                     t = time.perf_counter()
                     optimizer.zero_grad()
-                    disparities, new_state = net(image, state)
-                    poses = [transform(*pose(prev, image), invert=True), transform(*pose(image, nxt), invert=False)]
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                        disparities, new_state = net(image, state)
+                        poses = [transform(*pose(prev, image), invert=True), transform(*pose(image, nxt), invert=False)]
+                    disparities = [d.float() for d in disparities]
+                    poses = [m.float() for m in poses]
+                    new_state = tuple(s.float() for s in new_state)
                     loss = self_supervised_loss(disparities, image, [prev, nxt], poses, K, inv_K)
                     loss.backward()
                     optimizer.step()
@@ -231,7 +238,7 @@ def train_bench(args):
                     if step >= 3:
                         times.append((time.perf_counter() - t) * 1e3)
                 ms = statistics.median(times)
-                print(f"{size:8s} {batch:5d} {threads:7d} {ms:10.1f} {ms / batch:10.1f}", flush=True)
+                print(f"{size:8s} {batch:5d} {threads:7d} {precision:5s} {ms:10.1f} {ms / batch:10.1f}", flush=True)
 
 
 def main():
