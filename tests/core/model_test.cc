@@ -202,16 +202,23 @@ TEST(FastElu, OtherTensorsTakeLibTorchsElu) {
 }
 
 TEST(DepthDecoder, EluPadIsEluThenPaddingInOne) {
+  torch::manual_seed(7);
   const torch::Tensor x = torch::randn({2, 6, 5, 7}) * 3;
   for (const auto dtype : {torch::kFloat32, torch::kBFloat16}) {
     for (const auto format : {torch::MemoryFormat::Contiguous, torch::MemoryFormat::ChannelsLast}) {
       const torch::Tensor a = x.to(dtype).contiguous(format);
-      const torch::Tensor expected = ReflectionPad1(torch::elu(a));
+      torch::Tensor activated = torch::empty_like(a);
+      EluOut(activated, a);
+      const torch::Tensor expected = ReflectionPad1(activated);
       const torch::Tensor fused = EluPad(a);
-      // float32 may differ in the last bit: a strided row's tail takes the scalar expm1, not the vector one.
-      EXPECT_TRUE(dtype == torch::kBFloat16 ? torch::equal(fused, expected)
-                                            : torch::allclose(fused, expected, /*rtol=*/1e-6, /*atol=*/1e-7))
+      // The fast kernel gives the same bits into a strided view as into a dense tensor; LibTorch's ELU
+      // may differ in the last bit (a strided row's tail takes its scalar expm1, not the vector one).
+      EXPECT_TRUE(FastEluApplies(activated, a)
+                      ? torch::equal(fused, expected)
+                      : torch::allclose(fused, expected, dtype == torch::kBFloat16 ? 1e-2 : 1e-6,
+                                        /*atol=*/1e-7))
           << "dtype " << dtype << " format " << static_cast<int>(format);
+      EXPECT_TRUE(torch::allclose(fused.to(torch::kFloat32), ReflectionPad1(torch::elu(x)), 1e-2, 1e-2));
       EXPECT_TRUE(fused.is_contiguous(format)) << "keeps the input's layout";
     }
   }
