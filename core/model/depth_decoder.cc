@@ -1,10 +1,9 @@
 #include "core/model/depth_decoder.h"
 
-#include "core/model/fast_elu.h"
-
 #include <cmath>
-
 #include <string>
+
+#include "core/model/fast_elu.h"
 
 namespace depth {
 namespace {
