@@ -56,6 +56,9 @@ ABSL_FLAG(std::string, online_scale, "",
           "and the frames' speeds: KITTI OXTS, synthetic exact); comma-separated");
 ABSL_FLAG(std::string, scale_sparse, "rand100", "Sparse pattern the online 'sparse' scale source measures on");
 ABSL_FLAG(double, camera_height_m, 1.65, "Camera height above the road for the online 'camera_height' source");
+ABSL_FLAG(std::string, ground_model, "level",
+          "The 'camera_height' source's road: level (normal = the camera's down axis, as sessions use) | fitted "
+          "(RANSAC over the normal too)");
 ABSL_FLAG(bool, rescale_to_camera, false,
           "Scale each prediction for the test frame's camera as the server does for a session camera");
 
@@ -223,6 +226,10 @@ int main(int argc, char** argv) {
   if (!(absl::GetFlag(FLAGS_camera_height_m) > 0)) {
     return Fail(absl::InvalidArgumentError("--camera_height_m must be positive"));
   }
+  const std::string ground_model = absl::GetFlag(FLAGS_ground_model);
+  if (ground_model != "level" && ground_model != "fitted") {
+    return Fail(absl::InvalidArgumentError(absl::StrCat("--ground_model=", ground_model, ": level | fitted")));
+  }
   auto scale_pattern = depth::SparsePattern::Parse(absl::GetFlag(FLAGS_scale_sparse));
   if (!scale_pattern.ok()) return Fail(scale_pattern.status());
 
@@ -318,6 +325,7 @@ int main(int argc, char** argv) {
       for (depth::ScaleSource source : online_sources) {
         depth::GroundPlaneOptions plane;
         plane.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
+        plane.model = ground_model == "level" ? depth::GroundModel::kLevel : depth::GroundModel::kFitted;
         depth::OnlineScaledPredictor online(*m.predictor, source, plane, 10, m.pose);
         depth::EvalOptions eo = base;
         eo.metrics.garg_crop = garg_crop;

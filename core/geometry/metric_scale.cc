@@ -99,15 +99,84 @@ std::optional<ScaleMeasurement> ScaleFromSparse(const cv::Mat& predicted, const 
   return m;
 }
 
-std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, const CameraIntrinsics& k,
-                                                      const GroundPlaneOptions& o) {
-  if (predicted.empty() || predicted.type() != CV_32FC1 || !(k.fx > 0) || !(k.fy > 0) || !(o.camera_height_m > 0)) {
-    return std::nullopt;
-  }
-  // The camera intrinsics may describe another resolution than the prediction's.
+namespace {
+
+// Intrinsics at the prediction's resolution (the camera's may describe another).
+struct PixelCamera {
+  double fx, fy, cx, cy;
+};
+
+PixelCamera AtResolution(const CameraIntrinsics& k, const cv::Mat& predicted) {
   const double sx = k.width > 0 ? static_cast<double>(predicted.cols) / k.width : 1.0;
   const double sy = k.height > 0 ? static_cast<double>(predicted.rows) / k.height : 1.0;
-  const double fx = k.fx * sx, fy = k.fy * sy, cx = k.cx * sx, cy = k.cy * sy;
+  return {k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy};
+}
+
+// Least-squares slope of y against x.
+double Slope(const std::vector<double>& x, const std::vector<double>& y) {
+  const double n = static_cast<double>(x.size());
+  double sx = 0, sy = 0, sxx = 0, sxy = 0;
+  for (size_t i = 0; i < x.size(); ++i) {
+    sx += x[i];
+    sy += y[i];
+    sxx += x[i] * x[i];
+    sxy += x[i] * y[i];
+  }
+  const double var = sxx - sx * sx / n;
+  return var > 0 ? (sxy - sx * sy / n) / var : 0.0;
+}
+
+std::optional<ScaleMeasurement> ScaleFromLevelRoad(const cv::Mat& predicted, const PixelCamera& c,
+                                                   const GroundPlaneOptions& o) {
+  const double h = o.camera_height_m;
+  const int margin = static_cast<int>(predicted.cols * o.side_margin);
+  const int stride = std::max(1, o.stride);
+  std::vector<double> log_scales;                // one per pixel: log(height / the pixel's height below the camera)
+  std::vector<double> log_rows, log_row_depths;  // per row: log(row - horizon), log(median depth)
+  std::vector<double> row_depths;
+  for (int y = 0; y < predicted.rows; y += stride) {
+    const double below = (y + 0.5 - c.cy) / c.fy;  // tan of the ray's angle below the horizon
+    if (!(below > 0) || h / below < o.near_m || h / below > o.far_m) continue;
+    const float* p = predicted.ptr<float>(y);
+    row_depths.clear();
+    for (int x = margin; x < predicted.cols - margin; x += stride) {
+      const double z = p[x];
+      if (!(z > 0) || !std::isfinite(z)) continue;
+      log_scales.push_back(std::log(h / (z * below)));
+      row_depths.push_back(z);
+    }
+    if (row_depths.size() >= 3) {
+      log_rows.push_back(std::log(below));
+      log_row_depths.push_back(std::log(Median(row_depths)));
+    }
+  }
+  if (log_scales.size() < 30 || log_rows.size() < 3) return std::nullopt;
+  // A road recedes towards the horizon; a wall or a car filling the view does not.
+  if (-Slope(log_rows, log_row_depths) < o.min_recession) return std::nullopt;
+  // The consensus: the window of width 2 x tolerance (in log scale) holding the most pixels.
+  std::sort(log_scales.begin(), log_scales.end());
+  const double width = 2 * std::log1p(o.level_tolerance);
+  size_t best_begin = 0, best_count = 0;
+  for (size_t begin = 0, end = 0; begin < log_scales.size(); ++begin) {
+    while (end < log_scales.size() && log_scales[end] <= log_scales[begin] + width) ++end;
+    if (end - begin > best_count) {
+      best_count = end - begin;
+      best_begin = begin;
+    }
+  }
+  const double fraction = static_cast<double>(best_count) / static_cast<double>(log_scales.size());
+  if (fraction < o.level_min_inlier_fraction) return std::nullopt;
+  ScaleMeasurement m;
+  m.source = ScaleSource::kCameraHeight;
+  m.scale = std::exp(log_scales[best_begin + best_count / 2]);  // the inliers' median (they are sorted)
+  m.support = static_cast<int>(best_count);
+  m.confidence = std::min(1.0, fraction / 0.6);  // as the fitted plane's
+  return m;
+}
+
+std::optional<ScaleMeasurement> ScaleFromFittedPlane(const cv::Mat& predicted, const PixelCamera& c,
+                                                     const GroundPlaneOptions& o) {
+  const double fx = c.fx, fy = c.fy, cx = c.cx, cy = c.cy;
   std::vector<cv::Vec3d> points;
   const int first_row = static_cast<int>(predicted.rows * (1.0 - o.lower_fraction));
   const int margin = static_cast<int>(predicted.cols * o.side_margin);
@@ -166,6 +235,17 @@ std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, 
   m.support = static_cast<int>(inliers.size());
   m.confidence = std::min(1.0, fraction / 0.6);  // a road filling 60 % of the searched pixels is full confidence
   return m;
+}
+
+}  // namespace
+
+std::optional<ScaleMeasurement> ScaleFromCameraHeight(const cv::Mat& predicted, const CameraIntrinsics& k,
+                                                      const GroundPlaneOptions& o) {
+  if (predicted.empty() || predicted.type() != CV_32FC1 || !(k.fx > 0) || !(k.fy > 0) || !(o.camera_height_m > 0)) {
+    return std::nullopt;
+  }
+  const PixelCamera c = AtResolution(k, predicted);
+  return o.model == GroundModel::kLevel ? ScaleFromLevelRoad(predicted, c, o) : ScaleFromFittedPlane(predicted, c, o);
 }
 
 absl::Status CheckOdometryFollows(const OdometryReading& earlier, const OdometryReading& later) {

@@ -1,8 +1,8 @@
 // Online metric scale for self-supervised depth (issue 20): a monocular network predicts depth up to
 // an unknown factor s (metres = s x prediction). Without ground truth, s is measured per frame from
 //   - sparse depth the client sends (any pattern): a robust median of metric / predicted ratios;
-//   - the camera's height above the road: the road plane fitted (RANSAC) to the back-projected lower
-//     part of the prediction lies at distance d from the camera, so s = height / d;
+//   - the camera's height above the road: the road plane (level, or fitted by RANSAC) under the
+//     back-projected prediction lies at distance d from the camera, so s = height / d;
 //   - odometry: the pose network (trained with the depth network, so in the same unknown units)
 //     moves the camera by |t| between two frames while the vehicle travelled D metres: s = D / |t|;
 // and smoothed over time by ScaleTracker, which a session carries in its state. Torch-free.
@@ -43,11 +43,32 @@ struct SparseScaleOptions {
 std::optional<ScaleMeasurement> ScaleFromSparse(const cv::Mat& predicted, const cv::Mat& sparse,
                                                 const SparseScaleOptions& options = {});
 
+// How the road's orientation is found.
+enum class GroundModel {
+  // The road's normal is the camera's down axis (a camera mounted level, as KITTI's and most vehicles'):
+  // each road pixel alone says s = height / (its height below the camera in network units), and the
+  // road is the largest set of pixels that agree. Needs only the predicted road's distance right where
+  // it is searched, not its slope: self-supervised networks here predict a road that recedes too
+  // slowly, which tilts a fitted plane (docs/RESULTS.md, "camera height with a level road").
+  kLevel,
+  // RANSAC over the plane's normal too: any mount, but needs a predicted road of the right shape.
+  kFitted,
+};
+
 struct GroundPlaneOptions {
   double camera_height_m = 1.65;  // KITTI's camera above the road
+  GroundModel model = GroundModel::kLevel;
+  double side_margin = 0.1;  // columns trimmed at each side
+  int stride = 2;            // pixel subsampling
+  // kLevel: the rows where a level road lies between near_m and far_m ahead (drive 0009, validation).
+  double near_m = 8, far_m = 20;
+  double level_tolerance = 0.10;           // pixels whose scale is within this factor of the consensus agree
+  double level_min_inlier_fraction = 0.2;  // fewer agree: no road
+  // The prediction must recede with the row: log(depth) against log(row - horizon) falls at least this
+  // steeply (a level road: 1; a wall or a car filling the view: 0).
+  double min_recession = 0.1;
+  // kFitted
   double lower_fraction = 0.45;   // rows of the lower part of the image searched for the road
-  double side_margin = 0.1;       // columns trimmed at each side
-  int stride = 2;                 // pixel subsampling
   int iterations = 150;           // RANSAC hypotheses
   double inlier_relative = 0.05;  // |distance to plane| < this x camera-to-plane distance
   double max_tilt_deg = 20;       // plane normal within this angle of the camera's down axis (+y)

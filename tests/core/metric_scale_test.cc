@@ -5,8 +5,10 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdio>
 #include <random>
 
+#include "absl/strings/str_format.h"
 #include "core/data/kitti_raw.h"
 #include "core/data/sparse_pattern.h"
 #include "core/data/synthetic.h"
@@ -81,27 +83,55 @@ TEST(ScaleFromSparse, TooFewPointsGiveNoMeasurement) {
 
 TEST(ScaleFromCameraHeight, RecoversTheScaleFromTheRoadPlane) {
   auto scene = Scene(302, 30);
-  int measured = 0;
-  for (int f = 0; f < 30; f += 3) {
-    auto frame = scene->LoadFrame(f);
-    ASSERT_TRUE(frame.ok());
-    const double truth = 0.04;  // the prediction is 25x too large
-    const cv::Mat predicted = Prediction(frame->depth, truth, 100 + f);
-    auto m = ScaleFromCameraHeight(predicted, frame->camera);
-    if (!m) continue;
-    ++measured;
-    EXPECT_EQ(m->source, ScaleSource::kCameraHeight);
-    // The synthetic camera pitches up to a few degrees and the road has a camber: within 6 %.
-    EXPECT_NEAR(m->scale / truth, 1.0, 0.06) << "frame " << f;
+  for (GroundModel model : {GroundModel::kLevel, GroundModel::kFitted}) {
+    GroundPlaneOptions o;
+    o.model = model;
+    int measured = 0;
+    for (int f = 0; f < 30; f += 3) {
+      auto frame = scene->LoadFrame(f);
+      ASSERT_TRUE(frame.ok());
+      const double truth = 0.04;  // the prediction is 25x too large
+      const cv::Mat predicted = Prediction(frame->depth, truth, 100 + f);
+      auto m = ScaleFromCameraHeight(predicted, frame->camera, o);
+      if (!m) continue;
+      ++measured;
+      EXPECT_EQ(m->source, ScaleSource::kCameraHeight);
+      // The synthetic camera pitches a little and the road has a camber: within 6 %.
+      EXPECT_NEAR(m->scale / truth, 1.0, 0.06) << "frame " << f << " model " << static_cast<int>(model);
+    }
+    EXPECT_GE(measured, 8) << "the road is visible in nearly every frame";
   }
-  EXPECT_GE(measured, 8) << "the road is visible in nearly every frame";
+}
+
+// What the level model is for: a network whose road recedes too slowly (its depth grows with distance
+// to the power 0.7 here, about what the self-supervised models of docs/RESULTS.md do). Right at 12 m
+// (where prediction = truth), so the level road's scale stays within 15 % of 1 (its rows span 8-20 m),
+// while a fitted plane tilts with the prediction and comes out far lower.
+TEST(ScaleFromCameraHeight, ALevelRoadToleratesARoadThatRecedesTooSlowly) {
+  auto scene = Scene(302, 6);
+  auto frame = scene->LoadFrame(0);
+  ASSERT_TRUE(frame.ok());
+  cv::Mat compressed;
+  cv::pow(frame->depth / 12.0f, 0.7, compressed);
+  compressed *= 12.0f;
+  GroundPlaneOptions level, fitted;
+  fitted.model = GroundModel::kFitted;
+  auto a = ScaleFromCameraHeight(compressed, frame->camera, level);
+  ASSERT_TRUE(a.has_value());
+  EXPECT_NEAR(a->scale, 1.0, 0.15);
+  auto b = ScaleFromCameraHeight(compressed, frame->camera, fitted);
+  std::printf("a road receding too slowly: level %.3f, fitted %s\n", a->scale,
+              b ? absl::StrFormat("%.3f", b->scale).c_str() : "none");
+  if (b) {
+    EXPECT_GT(std::abs(std::log(b->scale)), std::abs(std::log(a->scale))) << "fitted " << b->scale;
+  }
 }
 
 // On real data: drive 0005's projected LiDAR (metres) divided by a known factor, with KITTI's stated
 // camera height of 1.65 m. This checks the estimator on a real street (camber, kerbs, cars in the
 // searched rows), not a network's prediction. Measured: the fitted road lies 1.73-1.86 m below the
-// camera (scale 3-11 % low, about 6 % on average), so the stated 1.65 m is itself a few % off for this
-// data; the test bounds each frame at 12 % and the mean at 8 %.
+// camera (the level road: about 7 % low on average; the fitted plane: 6 %), so the stated 1.65 m is itself a few % off
+// for this data; the test bounds each frame at 12 % and the mean at 8 %.
 TEST(ScaleFromCameraHeight, RecoversTheScaleOfRealLidarDepth) {
   auto drive = KittiDrive::Open(testing_data::TrainingDriveDir());
   ASSERT_TRUE(drive.ok()) << drive.status();
@@ -127,13 +157,16 @@ TEST(ScaleFromCameraHeight, RecoversTheScaleOfRealLidarDepth) {
 }
 
 TEST(ScaleFromCameraHeight, NoRoadNoMeasurement) {
-  // A wall facing the camera (constant depth): its plane is vertical, not a road.
+  // A wall facing the camera (constant depth): its plane is vertical, not a road, and it does not recede.
   cv::Mat wall(96, 320, CV_32FC1, cv::Scalar(5.0f));
   CameraIntrinsics k{180, 180, 160, 48, 320, 96};
-  EXPECT_FALSE(ScaleFromCameraHeight(wall, k).has_value());
-  GroundPlaneOptions bad;
-  bad.camera_height_m = -1;
-  EXPECT_FALSE(ScaleFromCameraHeight(wall, k, bad).has_value());
+  for (GroundModel model : {GroundModel::kLevel, GroundModel::kFitted}) {
+    GroundPlaneOptions o;
+    o.model = model;
+    EXPECT_FALSE(ScaleFromCameraHeight(wall, k, o).has_value()) << static_cast<int>(model);
+    o.camera_height_m = -1;
+    EXPECT_FALSE(ScaleFromCameraHeight(wall, k, o).has_value()) << static_cast<int>(model);
+  }
 }
 
 // The motion between frames as a pose network up to scale would see it: the camera's true translation.
