@@ -112,47 +112,51 @@ PixelCamera AtResolution(const CameraIntrinsics& k, const cv::Mat& predicted) {
   return {k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy};
 }
 
-// Least-squares slope of y against x.
-double Slope(const std::vector<double>& x, const std::vector<double>& y) {
-  const double n = static_cast<double>(x.size());
-  double sx = 0, sy = 0, sxx = 0, sxy = 0;
-  for (size_t i = 0; i < x.size(); ++i) {
-    sx += x[i];
-    sy += y[i];
-    sxx += x[i] * x[i];
-    sxy += x[i] * y[i];
+// The pixels of the rows where a level road lies near_m..far_m ahead (10 % side margins) that look like
+// road: their depth recedes up the column as a road's does (an obstacle's stays constant). Each gives
+// log(height / the pixel's height below the camera in network units).
+struct RoadPixels {
+  std::vector<double> log_scales;
+  int searched = 0;  // pixels with a depth in those rows
+};
+
+RoadPixels CollectRoadPixels(const cv::Mat& predicted, const PixelCamera& c, const GroundPlaneOptions& o, double near_m,
+                             double far_m) {
+  const double h = o.camera_height_m;
+  const double min_log_recession = o.min_recession * std::log(o.recession_step);
+  const int margin = static_cast<int>(predicted.cols * o.side_margin);
+  const int stride = std::max(1, o.stride);
+  RoadPixels road;
+  for (int y = 0; y < predicted.rows; y += stride) {
+    const double below = (y + 0.5 - c.cy) / c.fy;  // tan of the ray's angle below the horizon
+    if (!(below > 0) || h / below < near_m || h / below > far_m) continue;
+    // The row whose ray meets a level road recession_step times farther away.
+    const int up = static_cast<int>(std::lround(c.cy + (y + 0.5 - c.cy) / o.recession_step - 0.5));
+    if (up < 0 || up >= y) continue;
+    const float* p = predicted.ptr<float>(y);
+    const float* q = predicted.ptr<float>(up);
+    for (int x = margin; x < predicted.cols - margin; x += stride) {
+      const double z = p[x], z_up = q[x];
+      if (!(z > 0) || !std::isfinite(z)) continue;
+      ++road.searched;
+      if (!(z_up > 0) || !std::isfinite(z_up) || std::log(z_up / z) < min_log_recession) continue;
+      road.log_scales.push_back(std::log(h / (z * below)));
+    }
   }
-  const double var = sxx - sx * sx / n;
-  return var > 0 ? (sxy - sx * sy / n) / var : 0.0;
+  return road;
 }
 
 std::optional<ScaleMeasurement> ScaleFromLevelRoad(const cv::Mat& predicted, const PixelCamera& c,
                                                    const GroundPlaneOptions& o) {
-  const double h = o.camera_height_m;
-  const int margin = static_cast<int>(predicted.cols * o.side_margin);
-  const int stride = std::max(1, o.stride);
-  std::vector<double> log_scales;                // one per pixel: log(height / the pixel's height below the camera)
-  std::vector<double> log_rows, log_row_depths;  // per row: log(row - horizon), log(median depth)
-  std::vector<double> row_depths;
-  for (int y = 0; y < predicted.rows; y += stride) {
-    const double below = (y + 0.5 - c.cy) / c.fy;  // tan of the ray's angle below the horizon
-    if (!(below > 0) || h / below < o.near_m || h / below > o.far_m) continue;
-    const float* p = predicted.ptr<float>(y);
-    row_depths.clear();
-    for (int x = margin; x < predicted.cols - margin; x += stride) {
-      const double z = p[x];
-      if (!(z > 0) || !std::isfinite(z)) continue;
-      log_scales.push_back(std::log(h / (z * below)));
-      row_depths.push_back(z);
-    }
-    if (row_depths.size() >= 3) {
-      log_rows.push_back(std::log(below));
-      log_row_depths.push_back(std::log(Median(row_depths)));
-    }
+  constexpr size_t kMinPixels = 30;
+  RoadPixels road = CollectRoadPixels(predicted, c, o, o.near_m, o.far_m);
+  if (road.log_scales.size() < kMinPixels ||
+      static_cast<double>(road.log_scales.size()) < o.min_road_share * road.searched) {
+    // Traffic hides the road in those rows: search the nearer rows as well, down to the image's bottom.
+    road = CollectRoadPixels(predicted, c, o, 0.0, o.far_m);
   }
-  if (log_scales.size() < 30 || log_rows.size() < 3) return std::nullopt;
-  // A road recedes towards the horizon; a wall or a car filling the view does not.
-  if (-Slope(log_rows, log_row_depths) < o.min_recession) return std::nullopt;
+  std::vector<double>& log_scales = road.log_scales;
+  if (log_scales.size() < kMinPixels) return std::nullopt;
   // The consensus: the window of width 2 x tolerance (in log scale) holding the most pixels.
   std::sort(log_scales.begin(), log_scales.end());
   const double width = 2 * std::log1p(o.level_tolerance);
@@ -164,13 +168,15 @@ std::optional<ScaleMeasurement> ScaleFromLevelRoad(const cv::Mat& predicted, con
       best_begin = begin;
     }
   }
-  const double fraction = static_cast<double>(best_count) / static_cast<double>(log_scales.size());
-  if (fraction < o.level_min_inlier_fraction) return std::nullopt;
+  if (static_cast<double>(best_count) < o.level_min_inlier_fraction * static_cast<double>(log_scales.size())) {
+    return std::nullopt;
+  }
   ScaleMeasurement m;
   m.source = ScaleSource::kCameraHeight;
   m.scale = std::exp(log_scales[best_begin + best_count / 2]);  // the inliers' median (they are sorted)
   m.support = static_cast<int>(best_count);
-  m.confidence = std::min(1.0, fraction / 0.6);  // as the fitted plane's
+  // As the fitted plane's: a road filling 60 % of the searched pixels is full confidence.
+  m.confidence = std::min(1.0, static_cast<double>(best_count) / road.searched / 0.6);
   return m;
 }
 

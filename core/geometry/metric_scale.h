@@ -60,13 +60,18 @@ struct GroundPlaneOptions {
   GroundModel model = GroundModel::kLevel;
   double side_margin = 0.1;  // columns trimmed at each side
   int stride = 2;            // pixel subsampling
-  // kLevel: the rows where a level road lies between near_m and far_m ahead (drive 0009, validation).
+  // kLevel: the rows where a level road lies between near_m and far_m ahead (chosen on drives 0009 and
+  // 0005); where traffic hides it there (fewer than min_road_share of their pixels look like road), the
+  // rows down to the image's bottom as well.
   double near_m = 8, far_m = 20;
-  double level_tolerance = 0.10;           // pixels whose scale is within this factor of the consensus agree
-  double level_min_inlier_fraction = 0.2;  // fewer agree: no road
-  // The prediction must recede with the row: log(depth) against log(row - horizon) falls at least this
-  // steeply (a level road: 1; a wall or a car filling the view: 0).
-  double min_recession = 0.1;
+  double min_road_share = 0.15;
+  // A pixel looks like road when its depth recedes up the column: the pixel whose ray meets a level road
+  // recession_step times farther is at least recession_step^min_recession times deeper (a level road:
+  // exponent 1; an obstacle, a wall: 0).
+  double recession_step = 1.25;
+  double min_recession = 0.3;
+  double level_tolerance = 0.10;           // road pixels whose scale is within this factor of the consensus agree
+  double level_min_inlier_fraction = 0.2;  // fewer of the road pixels agree: no measurement
   // kFitted
   double lower_fraction = 0.45;   // rows of the lower part of the image searched for the road
   int iterations = 150;           // RANSAC hypotheses

@@ -127,6 +127,34 @@ TEST(ScaleFromCameraHeight, ALevelRoadToleratesARoadThatRecedesTooSlowly) {
   }
 }
 
+// Traffic: the back of a truck 8 m ahead fills the middle of the view above the row where it meets the
+// road, so the rows where a level road lies 8-20 m ahead show the truck, not the road (as on the
+// evaluation drive). Its pixels stand (their depth does not recede up the column) and are not road;
+// the road is then found in the nearer rows. Counting the truck as road takes its distance for the
+// road's and overestimates the scale (measured: 1.102; the road below the truck: 0.989).
+TEST(ScaleFromCameraHeight, ALevelRoadIsFoundBelowTheVehicleAhead) {
+  auto scene = Scene(302, 6);
+  auto frame = scene->LoadFrame(0);
+  ASSERT_TRUE(frame.ok());
+  const double truth = 0.04;
+  cv::Mat predicted = frame->depth / truth;
+  const double fy = frame->camera.fy * predicted.rows / frame->camera.height;
+  const double cy = frame->camera.cy * predicted.rows / frame->camera.height;
+  const int contact = static_cast<int>(cy + 1.65 * fy / 8.0);  // where a level road is 8 m ahead
+  const int left = predicted.cols * 15 / 100, right = predicted.cols * 85 / 100;
+  predicted(cv::Range(0, contact), cv::Range(left, right)).setTo(cv::Scalar(8.0 / truth));
+  GroundPlaneOptions o;
+  auto m = ScaleFromCameraHeight(predicted, frame->camera, o);
+  ASSERT_TRUE(m.has_value());
+  EXPECT_NEAR(m->scale / truth, 1.0, 0.03);
+  o.min_recession = -1e9;  // every pixel counts as road
+  auto blind = ScaleFromCameraHeight(predicted, frame->camera, o);
+  ASSERT_TRUE(blind.has_value());
+  EXPECT_GT(blind->scale / truth, 1.08) << "the truck taken for the road";
+  std::printf("the road below a truck: %.3f of the truth (every pixel as road: %.3f)\n", m->scale / truth,
+              blind->scale / truth);
+}
+
 // On real data: drive 0005's projected LiDAR (metres) divided by a known factor, with KITTI's stated
 // camera height of 1.65 m. This checks the estimator on a real street (camber, kerbs, cars in the
 // searched rows), not a network's prediction. Measured: the fitted road lies 1.73-1.86 m below the
