@@ -56,7 +56,8 @@ target_link_libraries(server_test PRIVATE depth::server depth::client)
 target_compile_definitions(server_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 depth_add_test(client_test client/client_test.cc)
 target_link_libraries(client_test PRIVATE depth::server depth::client)
-target_compile_definitions(client_test PRIVATE DEPTH_CLIENT_BINARY="$<TARGET_FILE:depth_client>")
+target_compile_definitions(client_test PRIVATE DEPTH_CLIENT_BINARY="$<TARGET_FILE:depth_client>"
+                                               DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_dependencies(client_test depth_client)
 add_test(NAME python_client_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/client/python_client_test.sh"
          "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}" "${PROJECT_SOURCE_DIR}/../shared/data")

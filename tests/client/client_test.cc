@@ -158,6 +158,33 @@ TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromAModelWithAPoseNetwo
   EXPECT_NE(out.find("has no OXTS speed"), std::string::npos) << out;
 }
 
+// --camera_height_m: the shipped self-supervised model on real KITTI frames answers metric depth
+// scaled from the road (SCALE_CAMERA_HEIGHT in frames.csv); an unusable height is the server's
+// INVALID_ARGUMENT naming the field, printed by the CLI.
+TEST_F(ClientTest, CameraHeightGetsMetricDepthFromTheRoad) {
+  fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt",
+                dir_ / "models" / "shipped.ckpt");
+  Start();
+  std::string out;
+  ASSERT_EQ(Run("stream --server=" + Target() + " --model=shipped --camera_height_m=1.65 --input=" +
+                    testing_data::SharedDriveDir() + " --max_frames=3 --out=" + (dir_ / "road").string(),
+                &out),
+            0)
+      << out;
+  std::ifstream csv(dir_ / "road" / "frames.csv");
+  std::vector<std::string> rows;
+  for (std::string l; std::getline(csv, l);) rows.push_back(l);
+  ASSERT_EQ(rows.size(), 4u);
+  int from_road = 0;
+  for (size_t i = 1; i < rows.size(); ++i) from_road += rows[i].find(",1,SCALE_CAMERA_HEIGHT,") != std::string::npos;
+  EXPECT_GE(from_road, 1) << rows[1] << "\n" << rows[2] << "\n" << rows[3];
+  EXPECT_EQ(Run("stream --server=" + Target() + " --model=shipped --camera_height_m=-1 --input=" +
+                    testing_data::SharedDriveDir() + " --max_frames=1 --out=" + (dir_ / "bad").string(),
+                &out),
+            1);
+  EXPECT_NE(out.find("options.camera_height_m -1"), std::string::npos) << out;
+}
+
 TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
   const std::vector<cv::Mat> images = SyntheticBgrFrames(6);
   std::vector<v1::Frame> frames;

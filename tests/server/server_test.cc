@@ -801,11 +801,11 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromOdometry) {
   EXPECT_TRUE(plain->Finish().ok());
 }
 
-// The road-plane scale end to end (issue 20): the shipped self-supervised model on real frames of
-// the KITTI camera, 1.65 m above the road. The model finds the road in some frames (depth_eval:
-// 3 of this drive's first 8); from the first of them on, answers are metric from
-// SCALE_CAMERA_HEIGHT with a plausible scale, before it they say no source and not metric.
-TEST_F(ServerTest, ACameraHeightSessionOnRealFramesGetsARoadPlaneScale) {
+// The camera-height scale end to end (issue 20): the shipped self-supervised model on real frames of
+// the KITTI camera, 1.65 m above the road. The level road is found in most frames (depth_eval: all
+// 78 of this drive's); from the first of them on, answers are metric from SCALE_CAMERA_HEIGHT with a
+// plausible scale, before it they say no source and not metric.
+TEST_F(ServerTest, ACameraHeightSessionOnRealFramesGetsAScaleFromTheRoad) {
   const fs::path models = *dir_ / "models_shipped";
   fs::create_directories(models);
   fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt", models / "selfsup.ckpt");
@@ -839,7 +839,7 @@ TEST_F(ServerTest, ACameraHeightSessionOnRealFramesGetsARoadPlaneScale) {
       EXPECT_FALSE(r.depth().metric()) << "frame " << i;
     }
   }
-  EXPECT_GE(from_road, 1) << "no road plane in 8 real frames";
+  EXPECT_GE(from_road, 4) << "the road in fewer than half of 8 real frames";
   s->WritesDone();
   EXPECT_TRUE(s->Finish().ok());
 }
