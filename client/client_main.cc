@@ -1,7 +1,7 @@
 // depth_client: the CLI over the client library.
 //   depth_client stream --server=HOST:PORT --input=VIDEO|IMAGE_DIR|KITTI_DRIVE --out=DIR [--model=NAME]
 //                       [--sparse=lines:64|lines:8|rand:500] [--odometry] [--camera_height_m=M]
-//                       [--max_frames=N] [--realtime]
+//                       [--camera_pitch_deg=D] [--max_frames=N] [--realtime]
 //   depth_client health --server=HOST:PORT
 //   depth_client models --server=HOST:PORT
 //   depth_client bench  --server=HOST:PORT --input=VIDEO --sessions=N --frames=M
@@ -47,6 +47,8 @@ ABSL_FLAG(bool, odometry, false,
 ABSL_FLAG(double, camera_height_m, 0,
           "stream, self-supervised models: the camera's height above the road in metres (KITTI: 1.65), so the "
           "server scales depth to metres from the road (0 = not given)");
+ABSL_FLAG(double, camera_pitch_deg, 0,
+          "stream, with --camera_height_m: the camera's optical axis below the horizon in degrees (0 = level)");
 ABSL_FLAG(int, max_frames, 0, "Stop after this many frames (0 = all)");
 ABSL_FLAG(bool, realtime, false, "Pace frames at the input's frame rate");
 ABSL_FLAG(int, sessions, 4, "bench: concurrent sessions");
@@ -192,6 +194,7 @@ int Stream() {
   options.set_format(depth::v1::DEPTH_KITTI_PNG);
   // Any value but 0 goes to the server, whose INVALID_ARGUMENT names the field when it is unusable.
   if (absl::GetFlag(FLAGS_camera_height_m) != 0) options.set_camera_height_m(absl::GetFlag(FLAGS_camera_height_m));
+  options.set_camera_pitch_deg(absl::GetFlag(FLAGS_camera_pitch_deg));
   auto info = stream.Open(options);
   if (!info.ok()) return Fail(info.status());
   std::printf("session %s on %s@%s (%s depth, network %dx%d)\n", info->session_id().c_str(), info->model().c_str(),

@@ -131,6 +131,7 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   settings.output_height = o.output_height();
   settings.depth_format = o.format();
   settings.camera_height_m = o.has_camera_height_m() ? o.camera_height_m() : 0;
+  settings.camera_pitch_deg = o.camera_pitch_deg();
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_.Create(model, owner, camera, settings);
   if (s.ok()) {
     metrics_.CountSessionOpened();

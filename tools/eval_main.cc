@@ -56,6 +56,8 @@ ABSL_FLAG(std::string, online_scale, "",
           "and the frames' speeds: KITTI OXTS, synthetic exact); comma-separated");
 ABSL_FLAG(std::string, scale_sparse, "rand100", "Sparse pattern the online 'sparse' scale source measures on");
 ABSL_FLAG(double, camera_height_m, 1.65, "Camera height above the road for the online 'camera_height' source");
+ABSL_FLAG(double, camera_pitch_deg, 0,
+          "The camera's optical axis below the horizon (degrees) for the 'camera_height' source's level road");
 ABSL_FLAG(std::string, ground_model, "level",
           "The 'camera_height' source's road: level (normal = the camera's down axis, as sessions use) | fitted "
           "(RANSAC over the normal too)");
@@ -226,6 +228,9 @@ int main(int argc, char** argv) {
   if (!(absl::GetFlag(FLAGS_camera_height_m) > 0)) {
     return Fail(absl::InvalidArgumentError("--camera_height_m must be positive"));
   }
+  if (!(std::abs(absl::GetFlag(FLAGS_camera_pitch_deg)) <= 30)) {
+    return Fail(absl::InvalidArgumentError("--camera_pitch_deg must be in [-30, 30]"));
+  }
   const std::string ground_model = absl::GetFlag(FLAGS_ground_model);
   if (ground_model != "level" && ground_model != "fitted") {
     return Fail(absl::InvalidArgumentError(absl::StrCat("--ground_model=", ground_model, ": level | fitted")));
@@ -325,6 +330,7 @@ int main(int argc, char** argv) {
       for (depth::ScaleSource source : online_sources) {
         depth::GroundPlaneOptions plane;
         plane.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
+        plane.camera_pitch_deg = absl::GetFlag(FLAGS_camera_pitch_deg);
         plane.model = ground_model == "level" ? depth::GroundModel::kLevel : depth::GroundModel::kFitted;
         depth::OnlineScaledPredictor online(*m.predictor, source, plane, 10, m.pose);
         depth::EvalOptions eo = base;

@@ -124,14 +124,18 @@ RoadPixels CollectRoadPixels(const cv::Mat& predicted, const PixelCamera& c, con
                              double far_m) {
   const double h = o.camera_height_m;
   const double min_log_recession = o.min_recession * std::log(o.recession_step);
+  // A ray at image row y' = (y - cy) / fy meets a road h below the camera at depth h / below(y'), with
+  // below = y' cos(pitch) + sin(pitch): the component of the ray along the road's normal.
+  const double pitch = o.camera_pitch_deg * M_PI / 180.0, cos_p = std::cos(pitch), sin_p = std::sin(pitch);
   const int margin = static_cast<int>(predicted.cols * o.side_margin);
   const int stride = std::max(1, o.stride);
   RoadPixels road;
   for (int y = 0; y < predicted.rows; y += stride) {
-    const double below = (y + 0.5 - c.cy) / c.fy;  // tan of the ray's angle below the horizon
+    const double below = (y + 0.5 - c.cy) / c.fy * cos_p + sin_p;
     if (!(below > 0) || h / below < near_m || h / below > far_m) continue;
-    // The row whose ray meets a level road recession_step times farther away.
-    const int up = static_cast<int>(std::lround(c.cy + (y + 0.5 - c.cy) / o.recession_step - 0.5));
+    // The row whose ray meets the road recession_step times farther away.
+    const double up_ray = (below / o.recession_step - sin_p) / cos_p;
+    const int up = static_cast<int>(std::lround(c.cy + up_ray * c.fy - 0.5));
     if (up < 0 || up >= y) continue;
     const float* p = predicted.ptr<float>(y);
     const float* q = predicted.ptr<float>(up);

@@ -45,9 +45,10 @@ std::optional<ScaleMeasurement> ScaleFromSparse(const cv::Mat& predicted, const 
 
 // How the road's orientation is found.
 enum class GroundModel {
-  // The road's normal is the camera's down axis (a camera mounted level, as KITTI's and most vehicles'):
-  // each road pixel alone says s = height / (its height below the camera in network units), and the
-  // road is the largest set of pixels that agree. Needs only the predicted road's distance right where
+  // The road's normal is the camera's down axis (a camera mounted level, as KITTI's and most
+  // vehicles'), or that axis tilted by a known pitch: each road pixel alone says s = height / (its
+  // height below the camera in network units), and the road is the largest set of pixels that
+  // agree. Needs only the predicted road's distance right where
   // it is searched, not its slope: self-supervised networks here predict a road that recedes too
   // slowly, which tilts a fitted plane (docs/RESULTS.md, "camera height with a level road").
   kLevel,
@@ -57,6 +58,9 @@ enum class GroundModel {
 
 struct GroundPlaneOptions {
   double camera_height_m = 1.65;  // KITTI's camera above the road
+  // kLevel: the optical axis this many degrees below the horizon (positive: looking down; a camera
+  // mounted level: 0). The road's normal is then the camera's down axis tilted by this angle.
+  double camera_pitch_deg = 0;
   GroundModel model = GroundModel::kLevel;
   double side_margin = 0.1;  // columns trimmed at each side
   int stride = 2;            // pixel subsampling

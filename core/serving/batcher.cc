@@ -25,6 +25,7 @@ ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, cons
   const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.camera(), predicted.cols, predicted.rows);
   GroundPlaneOptions plane;
   plane.camera_height_m = session.settings().camera_height_m;
+  plane.camera_pitch_deg = session.settings().camera_pitch_deg;
   const std::optional<ScaleMeasurement> m =
       MeasureScale(predicted, sparse_map, height_given ? &k : nullptr, plane, odometry);
   const ScaleTracker::State state = session.UpdateScale(generation, m);

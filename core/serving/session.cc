@@ -434,6 +434,7 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
   st.set_output_height(s->settings().output_height);
   st.set_depth_format(s->settings().depth_format);
   st.set_camera_height_m(s->settings().camera_height_m);
+  st.set_camera_pitch_deg(s->settings().camera_pitch_deg);
   v1::ScaleTrackerState* scale = st.mutable_scale();
   scale->set_log_scale(saved.scale.log_scale);
   scale->set_weight(saved.scale.weight);
@@ -561,10 +562,12 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   settings.output_height = st.output_height();
   settings.depth_format = st.depth_format();
   settings.camera_height_m = st.camera_height_m();
+  settings.camera_pitch_deg = st.camera_pitch_deg();
   const v1::ScaleTrackerState& scale = st.scale();
   if (!std::isfinite(scale.log_scale()) || !(scale.weight() >= 0) || scale.source() < 0 || scale.source() > 3 ||
-      !std::isfinite(settings.camera_height_m) || settings.camera_height_m < 0 || settings.camera_height_m > 100) {
-    return absl::DataLossError("session snapshot metric scale or camera height is out of range");
+      !std::isfinite(settings.camera_height_m) || settings.camera_height_m < 0 || settings.camera_height_m > 100 ||
+      !(std::abs(settings.camera_pitch_deg) <= 30)) {
+    return absl::DataLossError("session snapshot metric scale or camera height or pitch is out of range");
   }
   saved.scale = {scale.log_scale(), scale.weight(), static_cast<ScaleSource>(scale.source()), scale.confidence(),
                  scale.measurements()};

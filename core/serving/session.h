@@ -44,6 +44,7 @@ struct StreamSettings {
   int output_width = 0, output_height = 0;  // 0: the input image's size
   int depth_format = 0;                     // the wire's DepthFormat number (server/ encodes answers)
   double camera_height_m = 0;               // self-supervised: the camera above the road (0: not given)
+  double camera_pitch_deg = 0;              // and its optical axis below the horizon (degrees)
 };
 
 // One client's session. Two locks, for two jobs that must not wait for each other:

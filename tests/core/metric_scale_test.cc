@@ -155,6 +155,31 @@ TEST(ScaleFromCameraHeight, ALevelRoadIsFoundBelowTheVehicleAhead) {
               blind->scale / truth);
 }
 
+// A camera looking 6 degrees down at a flat road (depth rendered analytically, no other object):
+// told its pitch, the level road recovers the scale; assuming a level camera, it does not.
+TEST(ScaleFromCameraHeight, APitchedCameraIsMeasuredWithItsPitch) {
+  const CameraIntrinsics k{186, 184, 160, 44, 320, 96};
+  const double pitch = 6 * M_PI / 180, h = 1.65, truth = 0.04;
+  cv::Mat predicted(96, 320, CV_32FC1, cv::Scalar(0.0f));
+  for (int y = 0; y < predicted.rows; ++y) {
+    const double below = (y + 0.5 - k.cy) / k.fy * std::cos(pitch) + std::sin(pitch);
+    if (below <= 0) continue;
+    predicted.row(y).setTo(cv::Scalar(std::min(h / below, 200.0) / truth));
+  }
+  GroundPlaneOptions o;
+  o.camera_pitch_deg = 6;
+  auto told = ScaleFromCameraHeight(predicted, k, o);
+  ASSERT_TRUE(told.has_value());
+  EXPECT_NEAR(told->scale / truth, 1.0, 0.01);
+  o.camera_pitch_deg = 0;
+  auto level = ScaleFromCameraHeight(predicted, k, o);
+  if (level) {
+    EXPECT_GT(std::abs(level->scale / truth - 1.0), 0.2) << level->scale / truth;
+  }
+  std::printf("a camera 6 degrees down: told %.3f, assumed level %s\n", told->scale / truth,
+              level ? absl::StrFormat("%.3f", level->scale / truth).c_str() : "no road");
+}
+
 // On real data: drive 0005's projected LiDAR (metres) divided by a known factor, with KITTI's stated
 // camera height of 1.65 m. This checks the estimator on a real street (camber, kerbs, cars in the
 // searched rows), not a network's prediction. Measured: the fitted road lies 1.73-1.86 m below the

@@ -615,6 +615,8 @@ TEST_F(ServerTest, InvalidSessionOptionsAreRefusedBeforeTheSessionExists) {
       {camera(0.58f, 1.9f, 1.5f), "options.camera.cx_norm 1.5 puts the principal point outside"},
       {[](v1::SessionOptions* o) { o->set_camera_height_m(-1.65); }, "options.camera_height_m -1.65"},
       {[](v1::SessionOptions* o) { o->set_camera_height_m(std::nan("")); }, "options.camera_height_m nan"},
+      {[](v1::SessionOptions* o) { o->set_camera_pitch_deg(45); }, "options.camera_pitch_deg 45 must be in [-30, 30]"},
+      {[](v1::SessionOptions* o) { o->set_camera_pitch_deg(std::nan("")); }, "options.camera_pitch_deg nan"},
   };
   for (const Case& c : cases) {
     v1::StreamRequest open = Open();

@@ -200,6 +200,7 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   registry.Add(TinyModel());
   StreamSettings settings;
   settings.camera_height_m = 1.65;
+  settings.camera_pitch_deg = 2.5;
   auto s = sessions.Create(TinyModel(), "a", SessionCamera{}, settings).value();
   s->UpdateScale(s->ReadState().generation, ScaleMeasurement{ScaleSource::kCameraHeight, 0.04, 0.8, 500});
   const std::string snapshot = sessions.Export(s->id(), "a").value();
@@ -207,6 +208,7 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   auto imported = sessions.Import(snapshot, registry, "a");
   ASSERT_TRUE(imported.ok()) << imported.status();
   EXPECT_EQ((*imported)->settings().camera_height_m, 1.65);
+  EXPECT_EQ((*imported)->settings().camera_pitch_deg, 2.5);
   const ScaleTracker::State st = (*imported)->UpdateScale((*imported)->ReadState().generation, std::nullopt);
   EXPECT_NEAR(std::exp(st.log_scale), 0.04, 1e-12);
   EXPECT_EQ(st.source, ScaleSource::kCameraHeight);
@@ -253,6 +255,7 @@ TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
        },
        "frame counters"},
       {[](v1::SessionState* st) { st->set_camera_height_m(1e9); }, "camera height"},
+      {[](v1::SessionState* st) { st->set_camera_pitch_deg(std::nan("")); }, "pitch"},
   };
   for (const auto& [edit, message] : cases) {
     v1::SessionState state;
