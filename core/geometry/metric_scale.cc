@@ -112,7 +112,7 @@ PixelCamera AtResolution(const CameraIntrinsics& k, const cv::Mat& predicted) {
   return {k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy};
 }
 
-// The pixels of the rows where a level road lies near_m..far_m ahead (10 % side margins) that look like
+// The pixels of the rows where the road lies near_m..far_m ahead (side margins trimmed) that look like
 // road: their depth recedes up the column as a road's does (an obstacle's stays constant). Each gives
 // log(height / the pixel's height below the camera in network units).
 struct RoadPixels {
