@@ -63,6 +63,22 @@ torch::Tensor UpsampleConcatPad(const torch::Tensor& x, const torch::Tensor& ski
   return out;
 }
 
+namespace {
+
+// A head's disparity from its logits, in float32 whatever the convolutions ran in; with a prior
+// (completion), the logits are a correction to the prior's, pooled to the head's resolution.
+torch::Tensor Disparity(const torch::Tensor& head, const torch::Tensor& prior_logit, double correction_scale) {
+  torch::Tensor logit = head.to(torch::kFloat32);
+  if (prior_logit.defined()) {
+    if (correction_scale != 1.0) logit = logit * correction_scale;
+    const bool same_size = prior_logit.size(2) == logit.size(2) && prior_logit.size(3) == logit.size(3);
+    logit = logit + (same_size ? prior_logit : torch::adaptive_avg_pool2d(prior_logit, {logit.size(2), logit.size(3)}));
+  }
+  return torch::sigmoid(logit);
+}
+
+}  // namespace
+
 torch::Tensor EluPad(const torch::Tensor& x) {
   if (x.requires_grad()) return ReflectionPad1(torch::elu(x));  // out= functions do not record autograd
   const int64_t h = x.size(2), w = x.size(3);
@@ -139,14 +155,7 @@ std::vector<torch::Tensor> DepthDecoderImpl::forward(const std::vector<torch::Te
     if (skip.defined()) x = torch::cat({x, skip}, 1);
     x = upconv1_[i]->forward(x);
     if (i < kNumScales) {
-      // The heads' logits and sigmoid in float32 whatever the convolutions ran in.
-      torch::Tensor logit = dispconv_[i]->forward(x).to(torch::kFloat32);
-      if (prior_logit.defined()) {
-        if (correction_scale != 1.0) logit = logit * correction_scale;
-        logit =
-            logit + (i == 0 ? prior_logit : torch::adaptive_avg_pool2d(prior_logit, {logit.size(2), logit.size(3)}));
-      }
-      disparities[i] = torch::sigmoid(logit);
+      disparities[i] = Disparity(dispconv_[i]->forward(x), prior_logit, correction_scale);
     }
   }
   return disparities;
@@ -162,12 +171,7 @@ torch::Tensor DepthDecoderImpl::InferFullResolution(const std::vector<torch::Ten
     const torch::Tensor skip = i > 0 ? features[i - 1] : torch::Tensor();
     padded = upconv1_[i]->ForwardPaddedToPadded(UpsampleConcatPad(upconv0_[i]->ForwardPadded(padded), skip));
   }
-  torch::Tensor logit = dispconv_[0]->ForwardPadded(padded).to(torch::kFloat32);
-  if (prior_logit.defined()) {
-    if (correction_scale != 1.0) logit = logit * correction_scale;
-    logit = logit + prior_logit;
-  }
-  return torch::sigmoid(logit);
+  return Disparity(dispconv_[0]->ForwardPadded(padded), prior_logit, correction_scale);
 }
 
 int64_t DepthDecoderImpl::Macs(int64_t h, int64_t w) const {
