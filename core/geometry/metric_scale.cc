@@ -112,16 +112,16 @@ PixelCamera AtResolution(const CameraIntrinsics& k, const cv::Mat& predicted) {
   return {k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy};
 }
 
-// The pixels of the rows where the road lies near_m..far_m ahead (side margins trimmed) that look like
+// The pixels of the rows where the road lies up to far_m ahead (side margins trimmed) that look like
 // road: their depth recedes up the column as a road's does (an obstacle's stays constant). Each gives
-// log(height / the pixel's height below the camera in network units).
+// log(height / the pixel's height below the camera in network units); those of the rows near_m..far_m
+// ahead (the preferred ones) and those nearer apart.
 struct RoadPixels {
-  std::vector<double> log_scales;
-  int searched = 0;  // pixels with a depth in those rows
+  std::vector<double> in_band, nearer;
+  int searched_in_band = 0, searched_nearer = 0;  // pixels with a depth in those rows
 };
 
-RoadPixels CollectRoadPixels(const cv::Mat& predicted, const PixelCamera& c, const GroundPlaneOptions& o, double near_m,
-                             double far_m) {
+RoadPixels CollectRoadPixels(const cv::Mat& predicted, const PixelCamera& c, const GroundPlaneOptions& o) {
   const double h = o.camera_height_m;
   const double min_log_recession = o.min_recession * std::log(o.recession_step);
   // A ray at image row y' = (y - cy) / fy meets a road h below the camera at depth h / below(y'), with
@@ -132,7 +132,9 @@ RoadPixels CollectRoadPixels(const cv::Mat& predicted, const PixelCamera& c, con
   RoadPixels road;
   for (int y = 0; y < predicted.rows; y += stride) {
     const double below = (y + 0.5 - c.cy) / c.fy * cos_p + sin_p;
-    if (!(below > 0) || h / below < near_m || h / below > far_m) continue;
+    if (!(below > 0) || h / below > o.far_m) continue;
+    const bool in_band = h / below >= o.near_m;
+    std::vector<double>& out = in_band ? road.in_band : road.nearer;
     // The row whose ray meets the road recession_step times farther away.
     const double up_ray = (below / o.recession_step - sin_p) / cos_p;
     const int up = static_cast<int>(std::lround(c.cy + up_ray * c.fy - 0.5));
@@ -142,9 +144,9 @@ RoadPixels CollectRoadPixels(const cv::Mat& predicted, const PixelCamera& c, con
     for (int x = margin; x < predicted.cols - margin; x += stride) {
       const double z = p[x], z_up = q[x];
       if (!(z > 0) || !std::isfinite(z)) continue;
-      ++road.searched;
+      ++(in_band ? road.searched_in_band : road.searched_nearer);
       if (!(z_up > 0) || !std::isfinite(z_up) || std::log(z_up / z) < min_log_recession) continue;
-      road.log_scales.push_back(std::log(h / (z * below)));
+      out.push_back(std::log(h / (z * below)));
     }
   }
   return road;
@@ -153,13 +155,15 @@ RoadPixels CollectRoadPixels(const cv::Mat& predicted, const PixelCamera& c, con
 std::optional<ScaleMeasurement> ScaleFromLevelRoad(const cv::Mat& predicted, const PixelCamera& c,
                                                    const GroundPlaneOptions& o) {
   constexpr size_t kMinPixels = 30;
-  RoadPixels road = CollectRoadPixels(predicted, c, o, o.near_m, o.far_m);
-  if (road.log_scales.size() < kMinPixels ||
-      static_cast<double>(road.log_scales.size()) < o.min_road_share * road.searched) {
-    // Traffic hides the road in those rows: search the nearer rows as well, down to the image's bottom.
-    road = CollectRoadPixels(predicted, c, o, 0.0, o.far_m);
+  RoadPixels road = CollectRoadPixels(predicted, c, o);
+  int searched = road.searched_in_band;
+  if (road.in_band.size() < kMinPixels ||
+      static_cast<double>(road.in_band.size()) < o.min_road_share * road.searched_in_band) {
+    // Traffic hides the road in those rows: the nearer rows count as well, down to the image's bottom.
+    road.in_band.insert(road.in_band.end(), road.nearer.begin(), road.nearer.end());
+    searched += road.searched_nearer;
   }
-  std::vector<double>& log_scales = road.log_scales;
+  std::vector<double>& log_scales = road.in_band;
   if (log_scales.size() < kMinPixels) return std::nullopt;
   // The consensus: the window of width 2 x tolerance (in log scale) holding the most pixels.
   std::sort(log_scales.begin(), log_scales.end());
@@ -180,7 +184,7 @@ std::optional<ScaleMeasurement> ScaleFromLevelRoad(const cv::Mat& predicted, con
   m.scale = std::exp(log_scales[best_begin + best_count / 2]);  // the inliers' median (they are sorted)
   m.support = static_cast<int>(best_count);
   // As the fitted plane's: a road filling 60 % of the searched pixels is full confidence.
-  m.confidence = std::min(1.0, static_cast<double>(best_count) / road.searched / 0.6);
+  m.confidence = std::min(1.0, static_cast<double>(best_count) / searched / 0.6);
   return m;
 }
 
