@@ -222,9 +222,9 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
     return absl::InvalidArgumentError(
         absl::StrCat("options.camera_height_m ", o.camera_height_m(), " must be in (0, 100] metres"));
   }
-  if (!(std::abs(o.camera_pitch_deg()) <= 30)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("options.camera_pitch_deg ", o.camera_pitch_deg(), " must be in [-30, 30] degrees"));
+  if (!(std::abs(o.camera_pitch_deg()) <= kMaxCameraPitchDeg)) {
+    return absl::InvalidArgumentError(absl::StrCat("options.camera_pitch_deg ", o.camera_pitch_deg(), " must be in [-",
+                                                   kMaxCameraPitchDeg, ", ", kMaxCameraPitchDeg, "] degrees"));
   }
   const v1::CameraIntrinsics& c = o.camera();
   if (absl::Status s = ValidateClientCamera({c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()}); !s.ok()) {

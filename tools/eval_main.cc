@@ -228,8 +228,9 @@ int main(int argc, char** argv) {
   if (!(absl::GetFlag(FLAGS_camera_height_m) > 0)) {
     return Fail(absl::InvalidArgumentError("--camera_height_m must be positive"));
   }
-  if (!(std::abs(absl::GetFlag(FLAGS_camera_pitch_deg)) <= 30)) {
-    return Fail(absl::InvalidArgumentError("--camera_pitch_deg must be in [-30, 30]"));
+  if (!(std::abs(absl::GetFlag(FLAGS_camera_pitch_deg)) <= depth::kMaxCameraPitchDeg)) {
+    return Fail(absl::InvalidArgumentError(absl::StrCat("--camera_pitch_deg must be in [-", depth::kMaxCameraPitchDeg,
+                                                        ", ", depth::kMaxCameraPitchDeg, "]")));
   }
   const std::string ground_model = absl::GetFlag(FLAGS_ground_model);
   if (ground_model != "level" && ground_model != "fitted") {

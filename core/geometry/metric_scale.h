@@ -56,6 +56,9 @@ enum class GroundModel {
   kFitted,
 };
 
+// The camera pitches accepted from clients, snapshots and flags (degrees, either way).
+inline constexpr double kMaxCameraPitchDeg = 30;
+
 struct GroundPlaneOptions {
   double camera_height_m = 1.65;  // KITTI's camera above the road
   // kLevel: the optical axis this many degrees below the horizon (positive: looking down; a camera

@@ -566,7 +566,7 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   const v1::ScaleTrackerState& scale = st.scale();
   if (!std::isfinite(scale.log_scale()) || !(scale.weight() >= 0) || scale.source() < 0 || scale.source() > 3 ||
       !std::isfinite(settings.camera_height_m) || settings.camera_height_m < 0 || settings.camera_height_m > 100 ||
-      !(std::abs(settings.camera_pitch_deg) <= 30)) {
+      !(std::abs(settings.camera_pitch_deg) <= kMaxCameraPitchDeg)) {
     return absl::DataLossError("session snapshot metric scale or camera height or pitch is out of range");
   }
   saved.scale = {scale.log_scale(), scale.weight(), static_cast<ScaleSource>(scale.source()), scale.confidence(),
