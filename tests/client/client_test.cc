@@ -27,6 +27,14 @@ void WriteModel(const fs::path& dir, const std::string& name, v1::Setting settin
   testing_util::WriteTinyModel(dir, name, setting, name + "-test", 5);
 }
 
+// The lines of a stream's frames.csv (header first).
+std::vector<std::string> CsvRows(const fs::path& path) {
+  std::ifstream csv(path);
+  std::vector<std::string> rows;
+  for (std::string l; std::getline(csv, l);) rows.push_back(l);
+  return rows;
+}
+
 // The first n frames of a 192x64 synthetic clip as BGR images.
 std::vector<cv::Mat> SyntheticBgrFrames(int n) {
   SyntheticOptions so;
@@ -107,9 +115,7 @@ TEST_F(ClientTest, StreamsTheDashcamClipToPngsAndAVideo) {
   f = last;
   EXPECT_EQ(frames, 24);
   EXPECT_EQ(f.cols, 960 + 960 + std::max(60, 960 / 12)) << "input | depth | colour bar";
-  std::ifstream csv(o / "frames.csv");
-  int lines = 0;
-  for (std::string l; std::getline(csv, l);) ++lines;
+  const int lines = static_cast<int>(CsvRows(o / "frames.csv").size());
   EXPECT_EQ(lines, 25);
 }
 
@@ -142,9 +148,7 @@ TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromAModelWithAPoseNetwo
                 &out),
             0)
       << out;
-  std::ifstream csv(dir_ / "odometry" / "frames.csv");
-  std::vector<std::string> rows;
-  for (std::string l; std::getline(csv, l);) rows.push_back(l);
+  const std::vector<std::string> rows = CsvRows(dir_ / "odometry" / "frames.csv");
   ASSERT_EQ(rows.size(), 4u);
   EXPECT_NE(rows[0].find("metric,scale_source,scale"), std::string::npos) << rows[0];
   EXPECT_NE(rows[1].find(",0,SCALE_SOURCE_NONE,"), std::string::npos) << "one frame: no motion yet: " << rows[1];
@@ -171,9 +175,7 @@ TEST_F(ClientTest, CameraHeightGetsMetricDepthFromTheRoad) {
                 &out),
             0)
       << out;
-  std::ifstream csv(dir_ / "road" / "frames.csv");
-  std::vector<std::string> rows;
-  for (std::string l; std::getline(csv, l);) rows.push_back(l);
+  const std::vector<std::string> rows = CsvRows(dir_ / "road" / "frames.csv");
   ASSERT_EQ(rows.size(), 4u);
   int from_road = 0;
   for (size_t i = 1; i < rows.size(); ++i) from_road += rows[i].find(",1,SCALE_CAMERA_HEIGHT,") != std::string::npos;
