@@ -33,6 +33,7 @@ add_library(depth_core STATIC
   model/depth_net.cc
   model/checkpoint.cc
   model/inference_precision.cc
+  model/packed_conv.cc
   geometry/camera.cc
   geometry/pose.cc
   geometry/metric_scale.cc

@@ -54,17 +54,13 @@ torch::Tensor ConvLstmCellImpl::Activate(const torch::Tensor& x) const {
   }
 }
 
-void ConvLstmCellImpl::PackForInference() {
-  torch::NoGradGuard no_grad;
-  packed_weight_ =
-      at::mkldnn_reorder_conv2d_weight(conv_->weight.detach().to_mkldnn(), {padding_, padding_}, {1, 1}, {1, 1}, 1);
+void ConvLstmCellImpl::PackForInference(torch::ScalarType dtype) {
+  packed_gates_ = PackedConv::Pack(*conv_, nullptr, /*relu=*/false, dtype);
 }
 
 torch::Tensor ConvLstmCellImpl::Gates(const torch::Tensor& input) {
-  if (!packed_weight_.defined() || input.scalar_type() != conv_->weight.scalar_type()) return conv_->forward(input);
-  return at::mkldnn_convolution(input.to_mkldnn(), packed_weight_, conv_->bias.detach(), {padding_, padding_}, {1, 1},
-                                {1, 1}, 1)
-      .to_dense();
+  if (is_training() || !packed_gates_.Accepts(input)) return conv_->forward(input);
+  return packed_gates_(input.contiguous(torch::MemoryFormat::ChannelsLast));
 }
 
 std::pair<torch::Tensor, LstmState> ConvLstmCellImpl::forward(const torch::Tensor& x, const LstmState& state) {

@@ -16,6 +16,7 @@
 #include <utility>
 #include <vector>
 
+#include "core/model/packed_conv.h"
 #include "depth/v1/model.pb.h"
 
 namespace depth {
@@ -57,10 +58,10 @@ class ConvLstmCellImpl : public torch::nn::Module {
   // The gate convolution, in the order i, f, o, g along its output channels.
   const torch::nn::Conv2d& gate_conv() const { return conv_; }
 
-  // Inference only (after its weights are cast to bf16): keeps the gate weights in oneDNN's own
-  // blocked layout, so that a step does not reorder them (at paper size 19 M weights, read once per
-  // frame: the reorder was a quarter of the ConvLSTM's time). Training must not follow.
-  void PackForInference();
+  // Inference only: the gate convolution as a PackedConv for inputs of `dtype`, so that a step does
+  // not reorder its weights (at paper size 19 M weights, read once per frame: the reorder was a
+  // quarter of the ConvLSTM's time). Training must not follow.
+  void PackForInference(torch::ScalarType dtype);
 
  private:
   torch::Tensor Activate(const torch::Tensor& x) const;
@@ -70,7 +71,7 @@ class ConvLstmCellImpl : public torch::nn::Module {
   int64_t padding_;  // "same" padding of the gate convolution
   v1::LstmActivation activation_;
   torch::nn::Conv2d conv_{nullptr};
-  torch::Tensor packed_weight_;  // oneDNN layout; undefined unless PackForInference ran
+  PackedConv packed_gates_;
 };
 TORCH_MODULE(ConvLstmCell);
 

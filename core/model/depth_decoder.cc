@@ -92,8 +92,16 @@ torch::Tensor EluPad(const torch::Tensor& x) {
 
 torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) { return ForwardPadded(ReflectionPad1(x)); }
 
+void ConvBlockImpl::PackForInference(torch::ScalarType dtype) {
+  packed_ = PackedConv::Pack(*conv_, nullptr, /*relu=*/false, dtype);
+}
+
+torch::Tensor ConvBlockImpl::Convolve(const torch::Tensor& padded) {
+  return !is_training() && packed_.Accepts(padded) ? packed_(padded) : conv_(padded);
+}
+
 torch::Tensor ConvBlockImpl::ForwardPadded(const torch::Tensor& padded) {
-  torch::Tensor y = conv_(padded);
+  torch::Tensor y = Convolve(padded);
   if (!elu_) return y;
   if (y.requires_grad()) return torch::elu(y);
   torch::Tensor out = torch::empty_like(y);
@@ -103,7 +111,7 @@ torch::Tensor ConvBlockImpl::ForwardPadded(const torch::Tensor& padded) {
 
 torch::Tensor ConvBlockImpl::ForwardPaddedToPadded(const torch::Tensor& padded) {
   TORCH_CHECK(elu_, "ForwardPaddedToPadded is for blocks with ELU");
-  return EluPad(conv_(padded));
+  return EluPad(Convolve(padded));
 }
 
 DepthDecoderImpl::DepthDecoderImpl(std::array<int64_t, 5> enc) {

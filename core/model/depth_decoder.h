@@ -9,6 +9,8 @@
 #include <array>
 #include <vector>
 
+#include "core/model/packed_conv.h"
+
 namespace depth {
 
 // Pads [B, C, H, W] by one pixel on each side, mirroring (as PyTorch's reflection padding), in any dtype.
@@ -30,9 +32,14 @@ class ConvBlockImpl : public torch::nn::Module {
   torch::Tensor ForwardPaddedToPadded(const torch::Tensor& padded);
   int64_t Macs(int64_t h, int64_t w) const { return conv_->weight.numel() * h * w; }
   const torch::Tensor& weight() const { return conv_->weight; }
+  // Inference only: the convolution as a PackedConv for inputs of `dtype` (eval mode runs it).
+  void PackForInference(torch::ScalarType dtype);
 
  private:
+  torch::Tensor Convolve(const torch::Tensor& padded);
+
   bool elu_;
+  PackedConv packed_;
   torch::nn::Conv2d conv_{nullptr};
 };
 TORCH_MODULE(ConvBlock);

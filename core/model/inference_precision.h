@@ -1,8 +1,9 @@
 // Inference precision, a serving choice (the model file stays float32/float16/int8 storage):
-//   fp32  float32, contiguous (NCHW) tensors
-//   bf16  convolution weights cast to bfloat16 once, channels_last activations: oneDNN's bf16
-//         convolutions, needs the CPU's AVX512-BF16 instructions (detected at run time). Batch norm
-//         statistics, the recurrent state and the disparity heads' sigmoid stay float32.
+//   fp32  float32 convolutions
+//   bf16  bfloat16 convolutions (oneDNN's), needs the CPU's AVX512-BF16 instructions (detected at
+//         run time). Batch norm statistics, the recurrent state and the disparity heads' sigmoid
+//         stay float32.
+// Both run channels_last activations through convolutions packed once at load (PackedConv).
 #pragma once
 
 #include <torch/torch.h>
@@ -22,9 +23,13 @@ absl::Status CheckPrecisionSupported(InferencePrecision precision);
 // The fastest precision this CPU supports.
 InferencePrecision FastestPrecision();
 
-// Casts the module's convolutions to the precision once (bf16, channels_last; no-op for fp32), so
-// that no forward pass converts weights. An inference-only change: do not train the module after it.
+// Packs the module's convolutions for the precision (PackForInference) and, for bf16, casts the
+// rest to bf16 once, so that no forward pass converts or reorders weights. An inference-only
+// change: do not train the module after it (eval mode would keep answering with the packed weights).
 void PrepareModule(torch::nn::Module& module, InferencePrecision precision);
+// Every encoder block, stem, decoder block and ConvLSTM in `module` packs its convolutions for
+// eval-mode inputs of `dtype` in channels_last layout (core/model/packed_conv.h).
+void PackForInference(torch::nn::Module& module, torch::ScalarType dtype);
 // An input batch [B, C, H, W] in the precision's dtype and layout.
 torch::Tensor PrepareInput(const torch::Tensor& x, InferencePrecision precision);
 

@@ -32,7 +32,21 @@ BasicBlockImpl::BasicBlockImpl(int64_t in_channels, int64_t out_channels, int64_
   }
 }
 
+void BasicBlockImpl::PackForInference(torch::ScalarType dtype) {
+  packed1_ = PackedConv::Pack(*conv1_, bn1_.get(), /*relu=*/true, dtype);
+  packed2_ = PackedConv::Pack(*conv2_, bn2_.get(), /*relu=*/false, dtype);
+  if (downsample_) {
+    packed_downsample_ = PackedConv::Pack(*downsample_->ptr(0)->as<nn::Conv2d>(),
+                                          downsample_->ptr(1)->as<nn::BatchNorm2d>(), /*relu=*/false, dtype);
+  }
+}
+
 torch::Tensor BasicBlockImpl::forward(const torch::Tensor& x) {
+  if (!is_training() && packed1_.Accepts(x)) {
+    torch::Tensor out = packed2_(packed1_(x));
+    out.add_(downsample_ ? packed_downsample_(x) : x);
+    return out.relu_();
+  }
   torch::Tensor out = torch::relu(bn1_(conv1_(x)));
   out = bn2_(conv2_(out));
   out += downsample_ ? downsample_->forward(x) : x;
@@ -71,15 +85,15 @@ std::vector<torch::Tensor> ResNetEncoderImpl::forward(const torch::Tensor& image
               "encoder input height and width must be multiples of 32, got ", image.sizes());
   std::vector<torch::Tensor> features;
   features.reserve(5);
-  torch::Tensor x = torch::relu(bn1_(conv1_((image - 0.45) / 0.225)));
+  torch::Tensor x = Stem((image - 0.45) / 0.225, packed_stem_, conv1_, bn1_);
   if (has_sparse_stem()) {
     TORCH_CHECK(sparse.defined() && sparse.dim() == 4 && sparse.size(1) == sparse_conv1_->options.in_channels() &&
                     sparse.size(0) == image.size(0) && sparse.size(2) == image.size(2) &&
                     sparse.size(3) == image.size(3),
                 "sparse input must be [B, ", sparse_conv1_->options.in_channels(), ", H, W] matching the image ",
                 image.sizes(), ", got ", sparse.defined() ? sparse.sizes() : c10::IntArrayRef{});
-    torch::Tensor s = torch::relu(sparse_bn1_(sparse_conv1_(sparse)));
-    s = torch::relu(sparse_bn2_(sparse_conv2_(s)));
+    torch::Tensor s = Stem(sparse, packed_sparse1_, sparse_conv1_, sparse_bn1_);
+    s = Stem(s, packed_sparse2_, sparse_conv2_, sparse_bn2_);
     x = torch::cat({x, s}, 1);
   }
   features.push_back(x);
@@ -89,6 +103,20 @@ std::vector<torch::Tensor> ResNetEncoderImpl::forward(const torch::Tensor& image
   features.push_back(layer3_->forward(features.back()));
   features.push_back(layer4_->forward(features.back()));
   return features;
+}
+
+torch::Tensor ResNetEncoderImpl::Stem(const torch::Tensor& x, const PackedConv& packed, nn::Conv2d& conv,
+                                      nn::BatchNorm2d& bn) {
+  if (!is_training() && packed.Accepts(x)) return packed(x);
+  return torch::relu(bn(conv(x)));
+}
+
+void ResNetEncoderImpl::PackForInference(torch::ScalarType dtype) {
+  packed_stem_ = PackedConv::Pack(*conv1_, bn1_.get(), /*relu=*/true, dtype);
+  if (has_sparse_stem()) {
+    packed_sparse1_ = PackedConv::Pack(*sparse_conv1_, sparse_bn1_.get(), /*relu=*/true, dtype);
+    packed_sparse2_ = PackedConv::Pack(*sparse_conv2_, sparse_bn2_.get(), /*relu=*/true, dtype);
+  }
 }
 
 int64_t ResNetEncoderImpl::Macs(int64_t h, int64_t w) const {

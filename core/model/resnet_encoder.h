@@ -8,6 +8,8 @@
 
 #include <vector>
 
+#include "core/model/packed_conv.h"
+
 namespace depth {
 
 // torchvision's BasicBlock: two 3x3 conv + BN, identity or 1x1-conv shortcut.
@@ -17,9 +19,13 @@ class BasicBlockImpl : public torch::nn::Module {
   torch::Tensor forward(const torch::Tensor& x);
   // Multiply-accumulates for an input of h x w pixels.
   int64_t Macs(int64_t h, int64_t w) const;
+  // Inference only: each convolution with its batch norm (and ReLU) as one PackedConv for inputs of
+  // `dtype`; forward in eval mode then runs those. Training must not follow.
+  void PackForInference(torch::ScalarType dtype);
 
  private:
   int64_t stride_;
+  PackedConv packed1_, packed2_, packed_downsample_;
   torch::nn::Conv2d conv1_{nullptr}, conv2_{nullptr};
   torch::nn::BatchNorm2d bn1_{nullptr}, bn2_{nullptr};
   torch::nn::Sequential downsample_{nullptr};  // null when the shortcut is the identity
@@ -42,8 +48,15 @@ class ResNetEncoderImpl : public torch::nn::Module {
 
   int64_t Macs(int64_t h, int64_t w) const;
   bool has_sparse_stem() const { return !sparse_conv1_.is_empty(); }
+  // Inference only: the stems as PackedConvs (the blocks pack themselves; see BasicBlockImpl).
+  void PackForInference(torch::ScalarType dtype);
 
  private:
+  // conv + bn + ReLU of a stem, packed or not.
+  torch::Tensor Stem(const torch::Tensor& x, const PackedConv& packed, torch::nn::Conv2d& conv,
+                     torch::nn::BatchNorm2d& bn);
+
+  PackedConv packed_stem_, packed_sparse1_, packed_sparse2_;
   torch::nn::Conv2d conv1_{nullptr};
   torch::nn::BatchNorm2d bn1_{nullptr};
   torch::nn::Conv2d sparse_conv1_{nullptr}, sparse_conv2_{nullptr};

@@ -9,7 +9,9 @@
 #include "core/model/depth_decoder.h"
 #include "core/model/depth_net.h"
 #include "core/model/fast_elu.h"
+#include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
+#include "core/model/packed_conv.h"
 #include "core/model/pose_net.h"
 #include "core/model/resnet_encoder.h"
 
@@ -246,6 +248,81 @@ TEST(DepthDecoder, InferenceAndTrainingPathsGiveTheSameDisparity) {
   decoder->eval();
   EXPECT_TRUE(torch::allclose(trained_with_prior, decoder->forward(features, prior, 0.5)[0], 1e-5, 1e-6));
   EXPECT_FALSE(torch::equal(served, trained_with_prior)) << "the prior is used";
+}
+
+// Batch norms with statistics and affine parameters away from their initial (1, 0), so that folding
+// them into the convolutions is actually exercised.
+void RandomizeBatchNorms(torch::nn::Module& module) {
+  torch::NoGradGuard no_grad;
+  for (const auto& m : module.modules()) {
+    if (auto* bn = m->as<torch::nn::BatchNorm2dImpl>()) {
+      bn->running_mean.uniform_(-0.5, 0.5);
+      bn->running_var.uniform_(0.5, 2.0);
+      bn->weight.uniform_(0.5, 1.5);
+      bn->bias.uniform_(-0.2, 0.2);
+    }
+  }
+}
+
+TEST(PackedConv, IsConvolutionBatchNormAndReluInOne) {
+  torch::manual_seed(5);
+  torch::nn::Conv2d conv(torch::nn::Conv2dOptions(8, 16, 3).stride(2).padding(1).bias(false));
+  torch::nn::BatchNorm2d bn(16);
+  RandomizeBatchNorms(*bn);
+  bn->eval();
+  torch::NoGradGuard no_grad;
+  const torch::Tensor x = torch::randn({2, 8, 20, 30}).contiguous(torch::MemoryFormat::ChannelsLast);
+  const torch::Tensor expected = torch::relu(bn(conv(x)));
+  const PackedConv packed = PackedConv::Pack(*conv, bn.get(), /*relu=*/true, torch::kFloat32);
+  ASSERT_TRUE(packed.Accepts(x));
+  const torch::Tensor got = packed(x);
+  EXPECT_TRUE(got.is_contiguous(torch::MemoryFormat::ChannelsLast));
+  EXPECT_TRUE(torch::allclose(got, expected, 1e-4, 1e-5)) << (got - expected).abs().max().item<float>();
+  EXPECT_GT((expected == 0).sum().item<int64_t>(), 0) << "the ReLU clips something";
+
+  // With a bias and no batch norm or ReLU (the decoder's blocks), and in bf16 (the serving path).
+  torch::nn::Conv2d biased(torch::nn::Conv2dOptions(8, 4, 3));
+  const PackedConv plain = PackedConv::Pack(*biased, nullptr, /*relu=*/false, torch::kFloat32);
+  EXPECT_TRUE(torch::allclose(plain(x), biased(x), 1e-4, 1e-5));
+  const PackedConv half = PackedConv::Pack(*conv, bn.get(), /*relu=*/true, torch::kBFloat16);
+  EXPECT_FALSE(half.Accepts(x)) << "a float32 input is not the packed dtype";
+  const torch::Tensor from_half = half(x.to(torch::kBFloat16)).to(torch::kFloat32);
+  EXPECT_TRUE(torch::allclose(from_half, expected, 3e-2, 3e-2)) << (from_half - expected).abs().max().item<float>();
+}
+
+// A packed network in eval mode answers what the unpacked one does (float32, so up to rounding),
+// for every setting and variant; training mode keeps the unpacked modules (autograd needs them).
+TEST(PackedConv, APackedDepthNetAnswersAsTheUnpackedOne) {
+  for (const auto setting : {v1::SELF_SUPERVISED, v1::COMPLETION}) {
+    for (const auto variant : {v1::IMAGE_BASED, v1::RECURRENT}) {
+      torch::manual_seed(11);
+      DepthNet net(SmallConfig(setting, variant));
+      RandomizeBatchNorms(*net);
+      net->eval();
+      const torch::Tensor image = torch::rand({2, 3, 64, 128}).contiguous(torch::MemoryFormat::ChannelsLast);
+      torch::Tensor sparse;
+      if (setting == v1::COMPLETION) sparse = torch::rand({2, 1, 64, 128}) * (torch::rand({2, 1, 64, 128}) > 0.9) * 50;
+      torch::NoGradGuard no_grad;
+      const DepthNetOutput before = net->forward(image, sparse, net->InitialState(2));
+      PackForInference(*net, torch::kFloat32);
+      // Every convolution must now run packed: the modules' own weights no longer matter.
+      for (const auto& m : net->modules()) {
+        if (auto* conv = m->as<torch::nn::Conv2dImpl>()) conv->weight.zero_();
+      }
+      const DepthNetOutput after = net->forward(image, sparse, net->InitialState(2));
+      const std::string what = std::to_string(setting) + "/" + std::to_string(variant);
+      EXPECT_TRUE(torch::allclose(after.disparities[0], before.disparities[0], 1e-4, 1e-5))
+          << what << ": " << (after.disparities[0] - before.disparities[0]).abs().max().item<float>();
+      if (variant == v1::RECURRENT) {
+        EXPECT_TRUE(torch::allclose(after.state.h, before.state.h, 1e-4, 1e-5)) << what;
+        EXPECT_TRUE(torch::allclose(after.state.c, before.state.c, 1e-4, 1e-5)) << what;
+      }
+      net->train();
+      EXPECT_FALSE(torch::allclose(net->forward(image, sparse, net->InitialState(2)).disparities[0],
+                                   before.disparities[0], 1e-2, 1e-3))
+          << what << ": training mode runs the modules (zeroed here), not the packed copies";
+    }
+  }
 }
 
 TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {

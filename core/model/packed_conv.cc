@@ -1,0 +1,82 @@
+#include "core/model/packed_conv.h"
+
+#include <ATen/core/dispatch/Dispatcher.h>
+
+#include <string>
+#include <vector>
+
+namespace depth {
+namespace {
+
+// LibTorch registers these operators (ATen/native/mkldnn/ConvPrepack) but installs no C++ header
+// for their context type, so they are called boxed, the context held as an IValue.
+const c10::OperatorHandle& PrepackOp() {
+  static const c10::OperatorHandle op =
+      c10::Dispatcher::singleton().findSchemaOrThrow("mkldnn_prepacked::conv2d_prepack", "");
+  return op;
+}
+
+const c10::OperatorHandle& RunOp() {
+  static const c10::OperatorHandle op =
+      c10::Dispatcher::singleton().findSchemaOrThrow("mkldnn_prepacked::conv2d_run", "");
+  return op;
+}
+
+std::vector<int64_t> Pair(const torch::ExpandingArray<2>& a) { return {(*a)[0], (*a)[1]}; }
+
+}  // namespace
+
+std::pair<torch::Tensor, torch::Tensor> FoldBatchNorm(const torch::nn::Conv2dImpl& conv,
+                                                      const torch::nn::BatchNorm2dImpl& bn) {
+  torch::NoGradGuard no_grad;
+  const int64_t channels = conv.weight.size(0);
+  TORCH_CHECK(bn.running_mean.defined() && bn.running_mean.numel() == channels, "batch norm of ",
+              bn.running_mean.numel(), " channels after a convolution of ", channels);
+  const auto f32 = [](const torch::Tensor& t) { return t.detach().to(torch::kFloat32); };
+  const torch::Tensor gamma = bn.weight.defined() ? f32(bn.weight) : torch::ones({channels});
+  const torch::Tensor beta = bn.bias.defined() ? f32(bn.bias) : torch::zeros({channels});
+  const torch::Tensor scale = gamma * torch::rsqrt(f32(bn.running_var) + bn.options.eps());
+  const torch::Tensor bias = conv.bias.defined() ? f32(conv.bias) : torch::zeros({channels});
+  return {f32(conv.weight) * scale.view({-1, 1, 1, 1}), (bias - f32(bn.running_mean)) * scale + beta};
+}
+
+PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::BatchNorm2dImpl* bn, bool relu,
+                            torch::ScalarType dtype) {
+  torch::NoGradGuard no_grad;
+  const torch::nn::detail::ConvNdOptions<2>& o = conv.options;
+  TORCH_CHECK(!o.transposed() && c10::holds_alternative<torch::enumtype::kZeros>(o.padding_mode()) &&
+                  c10::holds_alternative<torch::ExpandingArray<2>>(o.padding()),
+              "PackedConv packs plain zero-padded convolutions");
+  torch::Tensor weight = conv.weight.detach().to(torch::kFloat32);
+  torch::Tensor bias = conv.bias.defined() ? conv.bias.detach().to(torch::kFloat32) : torch::Tensor();
+  if (bn != nullptr) std::tie(weight, bias) = FoldBatchNorm(conv, *bn);
+
+  // The planned input size only picks oneDNN's weight layout, which at these shapes does not depend
+  // on the image size (measured: the same time for a 16x16 plan and the real 3x10 ... 96x320 input).
+  const int64_t plan = 32;
+  torch::jit::Stack stack;
+  stack.emplace_back(weight.to(dtype).contiguous(torch::MemoryFormat::ChannelsLast));
+  // The bias stays float32: oneDNN adds it to the float32 accumulator, so a folded batch norm's
+  // shift is not rounded to bf16.
+  stack.emplace_back(bias.defined() ? c10::IValue(bias) : c10::IValue());
+  stack.emplace_back(Pair(o.stride()));
+  stack.emplace_back(Pair(c10::get<torch::ExpandingArray<2>>(o.padding())));
+  stack.emplace_back(Pair(o.dilation()));
+  stack.emplace_back(o.groups());
+  stack.emplace_back(std::vector<int64_t>{1, o.in_channels(), plan, plan});
+  stack.emplace_back(std::string(relu ? "relu" : "none"));
+  PrepackOp().callBoxed(&stack);
+  PackedConv packed;
+  packed.context_ = std::move(stack.at(0));
+  packed.dtype_ = dtype;
+  return packed;
+}
+
+torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
+  TORCH_CHECK(Accepts(x), "PackedConv for ", dtype_, " got a ", x.scalar_type(), " input");
+  torch::jit::Stack stack{x, context_};
+  RunOp().callBoxed(&stack);
+  return stack.at(0).toTensor();
+}
+
+}  // namespace depth
