@@ -33,6 +33,7 @@
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
+#include "core/model/packed_conv.h"
 #include "core/train/trainer.h"
 #include "core/train/training_config.h"
 #include "core/util/threads.h"
@@ -76,16 +77,15 @@ double TimeMs(int steps, Fn&& fn) {
 }
 
 // GFLOP/s of one large 3x3 convolution (256 -> 256 channels at 48x160, 9.1 GFLOP), the kind of
-// work that reaches oneDNN's best: the ceiling a network of 3x3 convolutions can approach.
+// work that reaches oneDNN's best: the ceiling a network of 3x3 convolutions can approach. Packed as
+// the network's convolutions are, so that the ceiling is the same operator at its best shape.
 double CeilingGflops(depth::InferencePrecision precision, int steps) {
   torch::NoGradGuard no_grad;
   torch::nn::Conv2d conv(torch::nn::Conv2dOptions(256, 256, 3).padding(1));
-  conv->eval();
-  torch::Tensor x = torch::rand({1, 256, 48, 160});
-  depth::PrepareModule(*conv, precision);
-  x = depth::PrepareInput(x, precision);
+  const torch::Tensor x = depth::PrepareInput(torch::rand({1, 256, 48, 160}), precision);
+  const depth::PackedConv packed = depth::PackedConv::Pack(*conv, nullptr, /*relu=*/false, x.scalar_type());
   const double flop = 2.0 * 256 * 256 * 9 * 48 * 160;
-  const double ms = TimeMs(steps, [&] { conv->forward(x); });
+  const double ms = TimeMs(steps, [&] { packed(x); });
   return flop / (ms * 1e6);
 }
 
