@@ -60,7 +60,7 @@ void ConvLstmCellImpl::PackForInference(torch::ScalarType dtype) {
 
 torch::Tensor ConvLstmCellImpl::Gates(const torch::Tensor& input) {
   if (is_training() || !packed_gates_.Accepts(input)) return conv_->forward(input);
-  return packed_gates_(input.contiguous(torch::MemoryFormat::ChannelsLast));
+  return packed_gates_(input);
 }
 
 std::pair<torch::Tensor, LstmState> ConvLstmCellImpl::forward(const torch::Tensor& x, const LstmState& state) {

@@ -74,7 +74,9 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
 
 torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
   TORCH_CHECK(Accepts(x), "PackedConv for ", dtype_, " got a ", x.scalar_type(), " input");
-  torch::jit::Stack stack{x, context_};
+  // LibTorch's NCHW branch of this operator runs oneDNN in its blocked layout and converts back:
+  // measured 20x slower than one copy to channels_last first (3-channel 96x320 input: 2.5 ms against 0.12).
+  torch::jit::Stack stack{x.contiguous(torch::MemoryFormat::ChannelsLast), context_};
   RunOp().callBoxed(&stack);
   return stack.at(0).toTensor();
 }

@@ -21,7 +21,7 @@ class PackedConv {
   bool defined() const { return !context_.isNone(); }
   // Whether x can run here (the packed dtype); otherwise the caller runs its unpacked modules.
   bool Accepts(const torch::Tensor& x) const { return defined() && x.scalar_type() == dtype_; }
-  // x: [B, C, H, W] channels_last in the packed dtype; the output is channels_last too.
+  // x: [B, C, H, W] in the packed dtype, any layout (computed channels_last); the output is channels_last.
   torch::Tensor operator()(const torch::Tensor& x) const;
 
  private:

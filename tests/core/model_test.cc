@@ -279,6 +279,10 @@ TEST(PackedConv, IsConvolutionBatchNormAndReluInOne) {
   EXPECT_TRUE(got.is_contiguous(torch::MemoryFormat::ChannelsLast));
   EXPECT_TRUE(torch::allclose(got, expected, 1e-4, 1e-5)) << (got - expected).abs().max().item<float>();
   EXPECT_GT((expected == 0).sum().item<int64_t>(), 0) << "the ReLU clips something";
+  const torch::Tensor from_nchw = packed(x.contiguous());
+  EXPECT_TRUE(from_nchw.is_contiguous(torch::MemoryFormat::ChannelsLast))
+      << "computed channels_last whatever the input";
+  EXPECT_TRUE(torch::allclose(from_nchw, expected, 1e-4, 1e-5));
 
   // With a bias and no batch norm or ReLU (the decoder's blocks), and in bf16 (the serving path).
   torch::nn::Conv2d biased(torch::nn::Conv2dOptions(8, 4, 3));
