@@ -52,7 +52,7 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
   if (bn != nullptr) std::tie(weight, bias) = FoldBatchNorm(conv, *bn);
 
   // The planned input size only picks oneDNN's weight layout, which at these shapes does not depend
-  // on the image size (measured: the same time for a 16x16 plan and the real 3x10 ... 96x320 input).
+  // on the image size (measured: a 16x16 plan ran as fast as planning the real 3x10 ... 96x320 input).
   const int64_t plan = 32;
   torch::jit::Stack stack;
   stack.emplace_back(weight.to(dtype).contiguous(torch::MemoryFormat::ChannelsLast));
