@@ -150,6 +150,72 @@ int TrainBench(int steps) {
   return 0;
 }
 
+// One network (setting, size, variant) at every --batches, one row each, with its profile and
+// breakdown when asked. Returns 2 on a bad batch flag.
+int BenchNetwork(bool completion, const std::string& size, const std::string& variant,
+                 depth::InferencePrecision precision, const std::string& precision_name, int threads,
+                 const std::string& threads_flag, double ceiling, int steps) {
+  const std::string setting = completion ? "completion" : "selfsup";
+  depth::v1::ModelConfig c;
+  c.set_setting(completion ? depth::v1::COMPLETION : depth::v1::SELF_SUPERVISED);
+  c.set_classical_fill_prior(completion);
+  c.set_variant(variant == "image" ? depth::v1::IMAGE_BASED : depth::v1::RECURRENT);
+  const bool paper = size == "paper";
+  c.set_input_height(paper ? 192 : 96);
+  c.set_input_width(paper ? 640 : 320);
+  c.set_lstm_hidden_channels(paper ? 512 : 128);
+  depth::DepthNet net(depth::WithDefaults(c));
+  net->eval();
+  torch::NoGradGuard no_grad;
+  depth::PrepareModule(*net, precision);
+  for (const std::string& batch_flag : List(absl::GetFlag(FLAGS_batches))) {
+    int batch = 1;
+    if (!absl::SimpleAtoi(batch_flag, &batch) || batch < 1) return 2;
+    torch::Tensor image = depth::PrepareInput(torch::rand({batch, 3, c.input_height(), c.input_width()}), precision);
+    // Completion: 8 scan lines' worth of points (every 12th row, every other column), 5-80 m.
+    torch::Tensor sparse;
+    if (completion) {
+      sparse = torch::zeros({batch, 1, c.input_height(), c.input_width()});
+      sparse.slice(2, 0, c.input_height(), 12).slice(3, 0, c.input_width(), 2).uniform_(5, 80);
+    }
+    depth::LstmState state = net->StateOrInitial({}, batch);
+    const auto step = [&] {
+      depth::DepthNetOutput out = net->forward(image, sparse, state);
+      torch::Tensor depth = net->ToDepth(out.disparities[0]).to(torch::kFloat32);
+      if (out.state.defined()) state = out.state;
+    };
+    const double ms = TimeMs(steps, step);
+    const double gflops = 2.0 * static_cast<double>(net->Macs()) * batch / (ms * 1e6);
+    std::printf("%-10s %-8s %-9s %5d %7d %-5s %10.2f %9.2f %8.1f %8.1f %8.0f%%\n", setting.c_str(), size.c_str(),
+                variant.c_str(), batch, threads, precision_name.c_str(), ms, ms / batch, gflops, ceiling,
+                100 * gflops / ceiling);
+    if (const std::string profile = absl::GetFlag(FLAGS_profile); !profile.empty()) {
+      const std::string path = profile + (completion ? ".completion." : ".") + size + "." + variant + ".b" +
+                               batch_flag + ".t" + threads_flag + "." + precision_name + ".json";
+      {
+        torch::autograd::profiler::RecordProfile record(path);
+        for (int i = 0; i < steps; ++i) step();
+      }
+      std::printf("  profile: %s\n", path.c_str());
+    }
+    if (absl::GetFlag(FLAGS_breakdown) && !completion) {  // the encoder alone takes no sparse input here
+      const torch::Tensor input = image.to(net->ComputeDtype());
+      std::vector<torch::Tensor> features = net->encoder()->forward(input, {});
+      const double encoder_ms = TimeMs(steps, [&] { net->encoder()->forward(input, {}); });
+      double lstm_ms = 0;
+      if (net->recurrent()) {
+        lstm_ms = TimeMs(steps, [&] { net->lstm()->forward(features[4], state); });
+        features[4] = net->lstm()->forward(features[4], state).first.to(net->ComputeDtype());
+      }
+      const double decoder_ms = TimeMs(steps, [&] { net->decoder()->forward(features); });
+      std::printf("  breakdown: encoder %.2f ms, ConvLSTM %.2f ms, decoder %.2f ms (sum %.2f)\n", encoder_ms, lstm_ms,
+                  decoder_ms, encoder_ms + lstm_ms + decoder_ms);
+    }
+    std::fflush(stdout);
+  }
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -185,63 +251,10 @@ int main(int argc, char** argv) {
         }
         for (const std::string& size : List(absl::GetFlag(FLAGS_sizes))) {
           for (const std::string& variant : List(absl::GetFlag(FLAGS_variants))) {
-            depth::v1::ModelConfig c;
-            c.set_setting(completion ? depth::v1::COMPLETION : depth::v1::SELF_SUPERVISED);
-            c.set_classical_fill_prior(completion);
-            c.set_variant(variant == "image" ? depth::v1::IMAGE_BASED : depth::v1::RECURRENT);
-            const bool paper = size == "paper";
-            c.set_input_height(paper ? 192 : 96);
-            c.set_input_width(paper ? 640 : 320);
-            c.set_lstm_hidden_channels(paper ? 512 : 128);
-            depth::DepthNet net(depth::WithDefaults(c));
-            net->eval();
-            torch::NoGradGuard no_grad;
-            depth::PrepareModule(*net, *precision);
-            for (const std::string& batch_flag : List(absl::GetFlag(FLAGS_batches))) {
-              int batch = 1;
-              if (!absl::SimpleAtoi(batch_flag, &batch) || batch < 1) return 2;
-              torch::Tensor image =
-                  depth::PrepareInput(torch::rand({batch, 3, c.input_height(), c.input_width()}), *precision);
-              // Completion: 8 scan lines' worth of points (every 12th row, every other column), 5-80 m.
-              torch::Tensor sparse;
-              if (completion) {
-                sparse = torch::zeros({batch, 1, c.input_height(), c.input_width()});
-                sparse.slice(2, 0, c.input_height(), 12).slice(3, 0, c.input_width(), 2).uniform_(5, 80);
-              }
-              depth::LstmState state = net->StateOrInitial({}, batch);
-              const auto step = [&] {
-                depth::DepthNetOutput out = net->forward(image, sparse, state);
-                torch::Tensor depth = net->ToDepth(out.disparities[0]).to(torch::kFloat32);
-                if (out.state.defined()) state = out.state;
-              };
-              const double ms = TimeMs(steps, step);
-              const double gflops = 2.0 * static_cast<double>(net->Macs()) * batch / (ms * 1e6);
-              std::printf("%-10s %-8s %-9s %5d %7d %-5s %10.2f %9.2f %8.1f %8.1f %8.0f%%\n", setting.c_str(),
-                          size.c_str(), variant.c_str(), batch, threads, precision_name.c_str(), ms, ms / batch, gflops,
-                          ceiling, 100 * gflops / ceiling);
-              if (const std::string profile = absl::GetFlag(FLAGS_profile); !profile.empty()) {
-                const std::string path = profile + (completion ? ".completion." : ".") + size + "." + variant + ".b" +
-                                         batch_flag + ".t" + threads_flag + "." + precision_name + ".json";
-                {
-                  torch::autograd::profiler::RecordProfile record(path);
-                  for (int i = 0; i < steps; ++i) step();
-                }
-                std::printf("  profile: %s\n", path.c_str());
-              }
-              if (absl::GetFlag(FLAGS_breakdown) && !completion) {  // the encoder alone takes no sparse input here
-                const torch::Tensor input = image.to(net->ComputeDtype());
-                std::vector<torch::Tensor> features = net->encoder()->forward(input, {});
-                const double encoder_ms = TimeMs(steps, [&] { net->encoder()->forward(input, {}); });
-                double lstm_ms = 0;
-                if (net->recurrent()) {
-                  lstm_ms = TimeMs(steps, [&] { net->lstm()->forward(features[4], state); });
-                  features[4] = net->lstm()->forward(features[4], state).first.to(net->ComputeDtype());
-                }
-                const double decoder_ms = TimeMs(steps, [&] { net->decoder()->forward(features); });
-                std::printf("  breakdown: encoder %.2f ms, ConvLSTM %.2f ms, decoder %.2f ms (sum %.2f)\n", encoder_ms,
-                            lstm_ms, decoder_ms, encoder_ms + lstm_ms + decoder_ms);
-              }
-              std::fflush(stdout);
+            if (const int rc = BenchNetwork(completion, size, variant, *precision, precision_name, threads,
+                                            threads_flag, ceiling, steps);
+                rc != 0) {
+              return rc;
             }
           }
         }

@@ -3,6 +3,7 @@
 #include <ATen/core/dispatch/Dispatcher.h>
 
 #include <string>
+#include <utility>
 #include <vector>
 
 namespace depth {
@@ -24,8 +25,8 @@ const c10::OperatorHandle& RunOp() {
 
 std::vector<int64_t> Pair(const torch::ExpandingArray<2>& a) { return {(*a)[0], (*a)[1]}; }
 
-}  // namespace
-
+// The weight and bias of `conv` followed by `bn` in eval mode as one convolution, in float32:
+// w' = w * gamma / sqrt(var + eps), b' = (b - mean) * gamma / sqrt(var + eps) + beta.
 std::pair<torch::Tensor, torch::Tensor> FoldBatchNorm(const torch::nn::Conv2dImpl& conv,
                                                       const torch::nn::BatchNorm2dImpl& bn) {
   torch::NoGradGuard no_grad;
@@ -39,6 +40,8 @@ std::pair<torch::Tensor, torch::Tensor> FoldBatchNorm(const torch::nn::Conv2dImp
   const torch::Tensor bias = conv.bias.defined() ? f32(conv.bias) : torch::zeros({channels});
   return {f32(conv.weight) * scale.view({-1, 1, 1, 1}), (bias - f32(bn.running_mean)) * scale + beta};
 }
+
+}  // namespace
 
 PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::BatchNorm2dImpl* bn, bool relu,
                             torch::ScalarType dtype) {

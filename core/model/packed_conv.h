@@ -29,9 +29,4 @@ class PackedConv {
   torch::ScalarType dtype_ = torch::kFloat32;
 };
 
-// The weight and bias of `conv` followed by `bn` in eval mode as one convolution, in float32:
-// w' = w * gamma / sqrt(var + eps), b' = (b - mean) * gamma / sqrt(var + eps) + beta.
-std::pair<torch::Tensor, torch::Tensor> FoldBatchNorm(const torch::nn::Conv2dImpl& conv,
-                                                      const torch::nn::BatchNorm2dImpl& bn);
-
 }  // namespace depth
