@@ -135,15 +135,24 @@ int TrainBench(int steps) {
         b.next_target = b.next.clone();
         b.K = depth::IntrinsicsMatrix({}, w, h).unsqueeze(0).repeat({batch, 1, 1});  // KITTI's camera
         bool failed = false;
-        const double ms = TimeMs(steps, [&] {
+        const auto step = [&] {
           absl::StatusOr<depth::LossBreakdown> loss = (*trainer)->Step(b, 2);
           failed = failed || !loss.ok();
           b.sequence_start = false;  // later steps carry the state, as stage 2 does
           ++b.step;
-        });
+        };
+        const double ms = TimeMs(steps, step);
         if (failed) return 1;
         std::printf("%-8s %5d %7d %10.1f %10.1f\n", size.c_str(), batch, threads, ms, ms / batch);
         std::fflush(stdout);
+        if (const std::string profile = absl::GetFlag(FLAGS_profile); !profile.empty()) {
+          const std::string path = profile + ".train." + size + ".b" + batch_flag + ".t" + threads_flag + ".json";
+          {
+            torch::autograd::profiler::RecordProfile record(path);
+            for (int i = 0; i < steps; ++i) step();
+          }
+          std::printf("  profile: %s\n", path.c_str());
+        }
       }
     }
   }

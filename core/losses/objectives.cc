@@ -45,6 +45,9 @@ LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, 
               "view synthesis needs one pose per source frame");
   const int64_t h = batch.target.size(2), w = batch.target.size(3);
   torch::Tensor photometric, smoothness, automask;
+  const PhotometricTarget target(batch.target);
+  const std::vector<torch::Tensor> identity =
+      options.automask ? IdentityErrors(target, batch.sources, options.ssim_weight) : std::vector<torch::Tensor>{};
   for (size_t scale = 0; scale < disparities.size(); ++scale) {
     const torch::Tensor& disp = disparities[scale];
     const torch::Tensor depth = DisparityToDepth(ResizeBilinear(disp, h, w), options.min_depth, options.max_depth);
@@ -52,8 +55,7 @@ LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, 
     for (size_t s = 0; s < batch.sources.size(); ++s) {
       warped.push_back(WarpWithDepth(batch.sources[s], depth, batch.K, batch.inv_K, batch.target_to_source[s]));
     }
-    const MinReprojection reprojection =
-        MinReprojectionError(batch.target, warped, batch.sources, options.automask, options.ssim_weight);
+    const MinReprojection reprojection = MinReprojectionError(target, warped, identity, options.ssim_weight);
     const torch::Tensor vs = reprojection.loss.mean();
     const torch::Tensor image = ResizeBilinear(batch.target, disp.size(2), disp.size(3));
     const torch::Tensor smooth = EdgeAwareSmoothness(disp, image) * (options.smoothness_weight / double(1 << scale));

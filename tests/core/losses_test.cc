@@ -20,6 +20,43 @@ TEST(Photometric, IdenticalImagesGiveZeroLoss) {
   EXPECT_EQ(PhotometricError(x, y).sizes(), (std::vector<int64_t>{2, 1, 16, 20}));
 }
 
+TEST(Photometric, BoxMeanIsAvgPoolWithItsGradient) {
+  torch::manual_seed(3);
+  const torch::Tensor x = torch::rand({2, 3, 9, 13}, torch::TensorOptions().dtype(torch::kFloat64).requires_grad(true));
+  const torch::Tensor weights = torch::rand({2, 3, 7, 11}, torch::kFloat64);
+  const torch::Tensor ours = BoxMean3(x), reference = torch::avg_pool2d(x, 3, 1);
+  EXPECT_TRUE(torch::allclose(ours, reference, 1e-12, 1e-12));
+  const torch::Tensor grad = torch::autograd::grad({(ours * weights).sum()}, {x})[0];
+  const torch::Tensor reference_grad = torch::autograd::grad({(reference * weights).sum()}, {x})[0];
+  EXPECT_TRUE(torch::allclose(grad, reference_grad, 1e-12, 1e-12));
+}
+
+// SSIM as Monodepth2 writes it, with avg_pool2d: what the shared-statistics version must equal.
+torch::Tensor ReferenceSsim(const torch::Tensor& x_in, const torch::Tensor& y_in) {
+  const auto pool = [](const torch::Tensor& t) { return torch::avg_pool2d(t, 3, 1); };
+  const torch::Tensor x = torch::reflection_pad2d(x_in, {1, 1, 1, 1}), y = torch::reflection_pad2d(y_in, {1, 1, 1, 1});
+  const torch::Tensor mu_x = pool(x), mu_y = pool(y);
+  const torch::Tensor sx = pool(x * x) - mu_x * mu_x, sy = pool(y * y) - mu_y * mu_y, sxy = pool(x * y) - mu_x * mu_y;
+  const torch::Tensor n = (2 * mu_x * mu_y + 1e-4) * (2 * sxy + 9e-4);
+  const torch::Tensor d = (mu_x * mu_x + mu_y * mu_y + 1e-4) * (sx + sy + 9e-4);
+  return torch::clamp((1 - n / d) / 2, 0, 1);
+}
+
+TEST(Photometric, SsimWithSharedTargetStatisticsIsTheReferenceWithItsGradient) {
+  torch::manual_seed(4);
+  const torch::Tensor x =
+      torch::rand({2, 3, 12, 16}, torch::TensorOptions().dtype(torch::kFloat64).requires_grad(true));
+  const torch::Tensor y = torch::rand({2, 3, 12, 16}, torch::kFloat64);
+  const PhotometricTarget target(y);
+  const torch::Tensor ours = SsimDissimilarity(x, target), reference = ReferenceSsim(x, y);
+  EXPECT_GT(reference.mean().item<double>(), 0.1);
+  EXPECT_TRUE(torch::allclose(ours, reference, 1e-10, 1e-12));
+  const torch::Tensor grad = torch::autograd::grad({ours.sum()}, {x})[0];
+  const torch::Tensor reference_grad = torch::autograd::grad({reference.sum()}, {x})[0];
+  EXPECT_GT(reference_grad.abs().mean().item<double>(), 1e-3);
+  EXPECT_TRUE(torch::allclose(grad, reference_grad, 1e-9, 1e-12));
+}
+
 TEST(Photometric, L1PartHasWeightOneMinusAlpha) {
   // Constant images: SSIM's structure terms vanish; only the luminance term and L1 remain.
   const torch::Tensor a = torch::full({1, 3, 8, 8}, 0.5, torch::kFloat64),
