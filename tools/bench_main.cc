@@ -4,13 +4,14 @@
 //
 //   depth_bench [--sizes=paper,shipped] [--variants=recurrent,image] [--batches=1,8]
 //               [--threads=1,2] [--precisions=fp32,bf16] [--steps=20] [--breakdown]
-//   depth_bench --train [--sizes=paper] [--batches=4] [--threads=2] [--steps=10]
+//   depth_bench --train [--sizes=paper] [--batches=4] [--threads=2] [--precisions=fp32,bf16] [--steps=10]
 //
 // --breakdown adds, per configuration, the encoder, ConvLSTM and decoder timed on their own (the
 // profile behind the step time). --train times a stage-2 training step instead (issue 22 item 5):
 // the self-supervised recurrent model with its pose network, view-synthesis loss over two
 // neighbours at four scales, backward and Adam, the state carried from the previous step, on
-// random images (float32: the trainer's only precision); scripts/bench_peer.py --train is its peer.
+// random images, per --precisions (bf16: the trainer's mixed precision, forward passes under
+// autocast); scripts/bench_peer.py --train is its peer.
 //
 // paper: 192x640, ConvLSTM 512 (Patil et al.); shipped: 96x320, ConvLSTM 128 (deploy/models).
 // The network is randomly initialised (speed does not depend on the weights). A recurrent step
@@ -94,64 +95,72 @@ double CeilingGflops(depth::InferencePrecision precision, int steps) {
 // --train: one stage-2 optimisation step of the trainer, median of `steps` after 3 warm-ups.
 int TrainBench(int steps) {
   std::printf(
-      "depth_bench --train: stage-2 step (self-supervised recurrent, depth + pose nets, Adam, fp32), "
-      "median of %d steps\n",
+      "depth_bench --train: stage-2 step (self-supervised recurrent, depth + pose nets, Adam; bf16 = forward "
+      "passes under autocast), median of %d steps\n",
       steps);
-  std::printf("%-8s %5s %7s %10s %10s\n", "size", "batch", "threads", "step ms", "ms/sample");
+  std::printf("%-8s %5s %7s %-5s %10s %10s\n", "size", "batch", "threads", "prec", "step ms", "ms/sample");
   for (const std::string& threads_flag : List(absl::GetFlag(FLAGS_threads))) {
     int threads = 1;
     if (!absl::SimpleAtoi(threads_flag, &threads) || threads < 1) return 2;
     for (const std::string& size : List(absl::GetFlag(FLAGS_sizes))) {
       for (const std::string& batch_flag : List(absl::GetFlag(FLAGS_batches))) {
-        int batch = 1;
-        if (!absl::SimpleAtoi(batch_flag, &batch) || batch < 1) return 2;
-        const bool paper = size == "paper";
-        const int h = paper ? 192 : 96, w = paper ? 640 : 320;
-        absl::StatusOr<depth::v1::TrainingConfig> config = depth::ParseTrainingConfig(
-            "model { setting: SELF_SUPERVISED variant: RECURRENT } train { synthetic { sequences: 1 frames: 64 } } "
-            "stage1_epochs: 0 stage2_epochs: 1 subsequence_length: 8 workers: 1 disable_augmentation: true "
-            "out_dir: \"unused\"");
-        if (!config.ok()) return 2;
-        config->mutable_model()->set_input_height(h);
-        config->mutable_model()->set_input_width(w);
-        config->mutable_model()->set_lstm_hidden_channels(paper ? 512 : 128);
-        config->set_batch_size(batch);
-        config->set_threads(threads);
-        *config = depth::WithDefaults(*config);
-        absl::StatusOr<depth::SourceList> sources = depth::OpenSources(config->train(), config->model());
-        if (!sources.ok()) return 2;
-        absl::StatusOr<std::unique_ptr<depth::Trainer>> trainer = depth::Trainer::Create(*config, *sources, {});
-        if (!trainer.ok()) {
-          std::fprintf(stderr, "depth_bench: %s\n", std::string(trainer.status().message()).c_str());
-          return 1;
-        }
-        depth::ConfigureTorchThreads(threads);
-        depth::Batch b;
-        b.image = torch::rand({batch, 3, h, w});
-        b.target = b.image.clone();
-        b.prev = torch::rand({batch, 3, h, w});
-        b.next = torch::rand({batch, 3, h, w});
-        b.prev_target = b.prev.clone();
-        b.next_target = b.next.clone();
-        b.K = depth::IntrinsicsMatrix({}, w, h).unsqueeze(0).repeat({batch, 1, 1});  // KITTI's camera
-        bool failed = false;
-        const auto step = [&] {
-          absl::StatusOr<depth::LossBreakdown> loss = (*trainer)->Step(b, 2);
-          failed = failed || !loss.ok();
-          b.sequence_start = false;  // later steps carry the state, as stage 2 does
-          ++b.step;
-        };
-        const double ms = TimeMs(steps, step);
-        if (failed) return 1;
-        std::printf("%-8s %5d %7d %10.1f %10.1f\n", size.c_str(), batch, threads, ms, ms / batch);
-        std::fflush(stdout);
-        if (const std::string profile = absl::GetFlag(FLAGS_profile); !profile.empty()) {
-          const std::string path = profile + ".train." + size + ".b" + batch_flag + ".t" + threads_flag + ".json";
-          {
-            torch::autograd::profiler::RecordProfile record(path);
-            for (int i = 0; i < steps; ++i) step();
+        for (const std::string& precision : List(absl::GetFlag(FLAGS_precisions))) {
+          int batch = 1;
+          if (!absl::SimpleAtoi(batch_flag, &batch) || batch < 1) return 2;
+          const bool paper = size == "paper";
+          const int h = paper ? 192 : 96, w = paper ? 640 : 320;
+          absl::StatusOr<depth::v1::TrainingConfig> config = depth::ParseTrainingConfig(
+              "model { setting: SELF_SUPERVISED variant: RECURRENT } train { synthetic { sequences: 1 frames: 64 } } "
+              "stage1_epochs: 0 stage2_epochs: 1 subsequence_length: 8 workers: 1 disable_augmentation: true "
+              "out_dir: \"unused\"");
+          if (!config.ok()) return 2;
+          config->mutable_model()->set_input_height(h);
+          config->mutable_model()->set_input_width(w);
+          config->mutable_model()->set_lstm_hidden_channels(paper ? 512 : 128);
+          config->set_batch_size(batch);
+          config->set_threads(threads);
+          config->set_precision(precision);
+          *config = depth::WithDefaults(*config);
+          absl::StatusOr<depth::SourceList> sources = depth::OpenSources(config->train(), config->model());
+          if (!sources.ok()) return 2;
+          absl::StatusOr<std::unique_ptr<depth::Trainer>> trainer = depth::Trainer::Create(*config, *sources, {});
+          if (!trainer.ok()) {
+            std::fprintf(stderr, "depth_bench: %s\n", std::string(trainer.status().message()).c_str());
+            return 1;
           }
-          std::printf("  profile: %s\n", path.c_str());
+          depth::ConfigureTorchThreads(threads);
+          depth::Batch b;
+          b.image = torch::rand({batch, 3, h, w});
+          b.target = b.image.clone();
+          b.prev = torch::rand({batch, 3, h, w});
+          b.next = torch::rand({batch, 3, h, w});
+          b.prev_target = b.prev.clone();
+          b.next_target = b.next.clone();
+          b.K = depth::IntrinsicsMatrix({}, w, h).unsqueeze(0).repeat({batch, 1, 1});  // KITTI's camera
+          absl::Status failed;
+          const auto step = [&] {
+            absl::StatusOr<depth::LossBreakdown> loss = (*trainer)->Step(b, 2);
+            if (!loss.ok()) failed = loss.status();
+            b.sequence_start = false;  // later steps carry the state, as stage 2 does
+            ++b.step;
+          };
+          const double ms = TimeMs(steps, step);
+          if (!failed.ok()) {
+            std::fprintf(stderr, "depth_bench: %s\n", std::string(failed.message()).c_str());
+            return 1;
+          }
+          std::printf("%-8s %5d %7d %-5s %10.1f %10.1f\n", size.c_str(), batch, threads, precision.c_str(), ms,
+                      ms / batch);
+          std::fflush(stdout);
+          if (const std::string profile = absl::GetFlag(FLAGS_profile); !profile.empty()) {
+            const std::string path =
+                profile + ".train." + size + ".b" + batch_flag + ".t" + threads_flag + "." + precision + ".json";
+            {
+              torch::autograd::profiler::RecordProfile record(path);
+              for (int i = 0; i < steps; ++i) step();
+            }
+            std::printf("  profile: %s\n", path.c_str());
+          }
         }
       }
     }

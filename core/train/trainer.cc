@@ -1,6 +1,7 @@
 #include "core/train/trainer.h"
 
 #include <ATen/CPUGeneratorImpl.h>
+#include <ATen/autocast_mode.h>
 #include <unistd.h>
 
 #include <chrono>
@@ -12,7 +13,9 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/eval/evaluator.h"
+#include "core/geometry/pose.h"
 #include "core/model/checkpoint.h"
+#include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
 #include "core/train/state_contraction.h"
 #include "core/util/random.h"
@@ -72,6 +75,30 @@ LstmState ConcatLanes(const std::vector<LstmState>& parts) {
   return {torch::cat(h, 0), torch::cat(c, 0)};
 }
 
+// precision "bf16": LibTorch's CPU autocast for the scope's forward passes (what
+// torch.autocast("cpu", dtype=torch.bfloat16) does in Python).
+class AutocastScope {
+ public:
+  explicit AutocastScope(bool enabled) : enabled_(enabled) {
+    if (!enabled_) return;
+    at::autocast::set_autocast_cpu_dtype(at::kBFloat16);
+    at::autocast::set_cpu_enabled(true);
+    at::autocast::increment_nesting();
+  }
+  ~AutocastScope() {
+    if (!enabled_) return;
+    at::autocast::set_cpu_enabled(false);
+    if (at::autocast::decrement_nesting() == 0) at::autocast::clear_cache();
+  }
+  AutocastScope(const AutocastScope&) = delete;
+  AutocastScope& operator=(const AutocastScope&) = delete;
+
+ private:
+  bool enabled_;
+};
+
+torch::Tensor Float32(const torch::Tensor& t) { return t.defined() ? t.to(torch::kFloat32) : t; }
+
 }  // namespace
 
 absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfig& config, SourceList train,
@@ -88,6 +115,10 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
   if (t->device_.is_cuda() && !torch::cuda::is_available()) {
     return absl::FailedPreconditionError(
         absl::StrCat("device ", config.device(), " requested but CUDA is not available"));
+  }
+  if (config.precision() == "bf16") {
+    if (t->device_.is_cuda()) return absl::InvalidArgumentError("precision bf16 is a CPU mode; use fp32 on CUDA");
+    DEPTH_RETURN_IF_ERROR(CheckPrecisionSupported(InferencePrecision::kBFloat16));
   }
   DEPTH_RETURN_IF_ERROR(CallGuarded("building the networks", [&] {
     torch::manual_seed(config.seed());
@@ -261,7 +292,17 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
       state = LstmState{perturbed(state.h), perturbed(state.c)};
     }
   }
-  DepthNetOutput out = net_->forward(image, sparse, state);
+  const bool bf16 = config_.precision() == "bf16";
+  DepthNetOutput out;
+  {
+    AutocastScope autocast(bf16);
+    out = net_->forward(image, sparse, state);
+  }
+  if (bf16) {
+    for (torch::Tensor& d : out.disparities) d = Float32(d);
+    out.bottleneck = Float32(out.bottleneck);
+    if (out.state.defined()) out.state = LstmState{Float32(out.state.h), Float32(out.state.c)};
+  }
   torch::Tensor contraction, state_gain;
   if (stage == 2 && net_->recurrent()) {
     *next = out.state.Detached();
@@ -288,7 +329,16 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
                   "ground_truth_pose: a frame of this batch or a neighbour has no pose (", batch.ids.front(), ", ...)");
       vs.target_to_source = {batch.target_to_prev.to(device_), batch.target_to_next.to(device_)};
     } else {
-      vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next_image, +1)};
+      // PoseNet::TargetToSource, with the network under autocast and the rotation built in float32.
+      const auto target_to = [&](const torch::Tensor& source, bool earlier) {
+        std::pair<torch::Tensor, torch::Tensor> motion;
+        {
+          AutocastScope autocast(bf16);
+          motion = earlier ? pose_->forward(source, image) : pose_->forward(image, source);
+        }
+        return TransformFromParameters(Float32(motion.first), Float32(motion.second), /*invert=*/earlier);
+      };
+      vs.target_to_source = {target_to(prev, true), target_to(next_image, false)};
     }
     vs.K = batch.K.to(device_);
     vs.inv_K = torch::inverse(vs.K);

@@ -140,6 +140,9 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
   if (c.contraction_weight() > 0 && c.model().variant() != v1::RECURRENT) {
     return absl::InvalidArgumentError("contraction_weight applies to recurrent models only");
   }
+  if (!c.precision().empty() && c.precision() != "fp32" && c.precision() != "bf16") {
+    return absl::InvalidArgumentError(absl::StrCat("precision '", c.precision(), "' is not fp32 or bf16"));
+  }
   if (c.micro_batch_size() < 0 || (c.micro_batch_size() > 0 && c.batch_size() % c.micro_batch_size() != 0)) {
     return absl::InvalidArgumentError(
         absl::StrCat("micro_batch_size ", c.micro_batch_size(), " must be 0 or divide batch_size ", c.batch_size()));

@@ -8,6 +8,7 @@
 #include <sstream>
 
 #include "core/model/checkpoint.h"
+#include "core/model/inference_precision.h"
 #include "core/train/trainer.h"
 #include "core/train/training_config.h"
 
@@ -84,6 +85,25 @@ TEST_P(EverySetting, AFewIterationsReduceTheTrainingLoss) {
 }
 INSTANTIATE_TEST_SUITE_P(Settings, EverySetting,
                          ::testing::Values(v1::SUPERVISED, v1::SELF_SUPERVISED, v1::COMPLETION));
+
+TEST(Trainer, Bf16MixedPrecisionFollowsTheFp32LossAndKeepsFloat32Weights) {
+  if (!CheckPrecisionSupported(InferencePrecision::kBFloat16).ok()) {
+    GTEST_SKIP() << "this CPU has no AVX512-BF16: precision bf16 is refused here";
+  }
+  std::vector<std::vector<double>> losses;
+  for (const char* precision : {"fp32", "bf16"}) {
+    torch::manual_seed(0);
+    v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch(precision));
+    c.set_precision(precision);
+    auto t = MakeTrainer(c);
+    losses.push_back(LossesOnOneBatch(*t, 8));
+    for (const torch::Tensor& p : t->net()->parameters()) EXPECT_EQ(p.scalar_type(), torch::kFloat32);
+  }
+  ASSERT_EQ(losses[1].size(), 8u);
+  // The same weights and batch: the first losses differ only by bf16 rounding in the forward pass.
+  EXPECT_NEAR(losses[1].front(), losses[0].front(), 0.02 * losses[0].front());
+  EXPECT_LT(losses[1].back(), losses[1].front()) << "first " << losses[1].front() << " last " << losses[1].back();
+}
 
 TEST(Trainer, LogL1SupervisionIsWhatTheStepMinimises) {
   torch::manual_seed(0);
@@ -268,6 +288,11 @@ TEST(Trainer, ConfigErrorsAreClear) {
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("supervised_loss 'l2'"), std::string::npos);
   c.set_supervised_loss("log_l1");
   EXPECT_TRUE(ValidateTrainingConfig(c).ok());
+  c.set_precision("fp16");
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("precision 'fp16'"), std::string::npos);
+  c.set_precision("bf16");
+  EXPECT_TRUE(ValidateTrainingConfig(c).ok());
+  c.clear_precision();
   c.mutable_train(0)->mutable_synthetic()->set_lead_car_min_m(30);
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("lead car range [30, 25]"), std::string::npos);
   c.mutable_train(0)->mutable_synthetic()->set_lead_car_min_m(5);
