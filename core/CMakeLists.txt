@@ -53,6 +53,9 @@ add_library(depth_core STATIC
 add_library(depth::core ALIAS depth_core)
 target_include_directories(depth_core PUBLIC "${PROJECT_SOURCE_DIR}")
 target_compile_options(depth_core PUBLIC ${TORCH_CXX_FLAGS})
+# omp_set_num_threads (util/threads.cc): the OpenMP runtime LibTorch runs its kernels on.
+find_library(GOMP_LIBRARY NAMES gomp libgomp.so.1 REQUIRED)
+target_link_libraries(depth_core PUBLIC ${GOMP_LIBRARY})
 target_link_libraries(depth_core
   PUBLIC
     depth::data

@@ -14,6 +14,7 @@
 #include "core/model/model_config.h"
 #include "core/serving/session_stream.h"
 #include "core/util/status.h"
+#include "core/util/threads.h"
 
 namespace depth::server {
 namespace {
@@ -55,6 +56,7 @@ grpc::Status ToGrpc(const absl::Status& s) {
 WorkPool::WorkPool(int threads) {
   for (int i = 0; i < std::max(1, threads); ++i) {
     threads_.emplace_back([this] {
+      RunTorchSeriallyOnThisThread();  // frames' tensors; the batcher's thread runs the forward passes
       for (;;) {
         std::function<void()> task;
         {

@@ -62,6 +62,7 @@ int main(int argc, char** argv) {
     return 2;
   }
   const int threads = depth::ConfigureTorchThreads(config.threads());
+  depth::RunTorchSeriallyOnThisThread();  // model loading; the batcher's thread runs the forward passes
   std::signal(SIGTERM, OnSignal);
   std::signal(SIGINT, OnSignal);
   auto server = depth::server::DepthServer::Start(config);

@@ -22,6 +22,7 @@
 #include "absl/strings/strip.h"
 #include "core/util/files.h"
 #include "core/util/status.h"
+#include "core/util/threads.h"
 
 namespace depth::server {
 namespace fs = std::filesystem;
@@ -281,6 +282,7 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
 
   // Housekeeping: evict expired sessions every second, rescan models when configured.
   s->housekeeping_ = std::thread([srv = s.get()] {
+    RunTorchSeriallyOnThisThread();  // model reloads
     auto last_reload = std::chrono::steady_clock::now();
     while (!srv->stop_housekeeping_) {
       std::this_thread::sleep_for(std::chrono::milliseconds(200));

@@ -5,6 +5,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/data/tensors.h"
 #include "core/util/status.h"
+#include "core/util/threads.h"
 
 namespace depth {
 
@@ -115,7 +116,10 @@ absl::StatusOr<std::unique_ptr<BatchLoader>> BatchLoader::Start(Sources sources,
   loader->plan_ = std::move(plan);
   loader->options_ = options;
   for (int i = 0; i < std::max(1, options.workers); ++i)
-    loader->workers_.emplace_back([l = loader.get()] { l->Work(); });
+    loader->workers_.emplace_back([l = loader.get()] {
+      RunTorchSeriallyOnThisThread();  // batches' tensors; the training step runs in parallel
+      l->Work();
+    });
   return loader;
 }
 

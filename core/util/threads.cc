@@ -1,6 +1,7 @@
 #include "core/util/threads.h"
 
 #include <ATen/Parallel.h>
+#include <omp.h>
 
 #include <thread>
 
@@ -10,6 +11,13 @@ int ConfigureTorchThreads(int n) {
   if (n <= 0) n = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   at::set_num_threads(n);
   return at::get_num_threads();
+}
+
+void RunTorchSeriallyOnThisThread() {
+  // LibTorch sets the thread's OpenMP thread count from the process's at its first kernel on each
+  // thread; do that first, so that it cannot undo the count of one set after it.
+  at::internal::lazy_init_num_threads();
+  omp_set_num_threads(1);
 }
 
 }  // namespace depth

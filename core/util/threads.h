@@ -7,4 +7,13 @@ namespace depth {
 // Sets LibTorch's intra-op threads. n <= 0 means "all hardware threads". Returns the count in force.
 int ConfigureTorchThreads(int n);
 
+// LibTorch kernels called from this thread from now on run serially (one thread), whatever the
+// process's count. For every thread that touches tensors but is not the one running forward passes
+// or training steps (request workers, model loading, data loaders). libgomp keeps a thread pool for
+// each thread that ever ran a parallel kernel; once its pools hold more threads than the machine has
+// CPUs, it stops spinning between parallel regions, and every region of a forward pass then wakes
+// its worker through the kernel. Measured on 2 cores: the shipped model's step 7.2 ms alone, 8.2 ms
+// with one more pool in the process (27,000 context switches in 300 steps against 8).
+void RunTorchSeriallyOnThisThread();
+
 }  // namespace depth

@@ -1,8 +1,11 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <ATen/Parallel.h>
+
 #include <cmath>
 #include <limits>
+#include <thread>
 
 #include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
@@ -14,6 +17,7 @@
 #include "core/model/packed_conv.h"
 #include "core/model/pose_net.h"
 #include "core/model/resnet_encoder.h"
+#include "core/util/threads.h"
 
 namespace depth {
 namespace {
@@ -400,6 +404,32 @@ TEST(ModelConfig, ValidationNamesTheBadField) {
   c = SmallConfig(v1::SUPERVISED, v1::RECURRENT);
   c.clear_setting();
   EXPECT_NE(ValidateModelConfig(c).message().find("setting"), std::string::npos);
+}
+
+}  // namespace
+}  // namespace depth
+
+namespace depth {
+namespace {
+
+// The intra-op thread count LibTorch's kernels use on the calling thread, read after one has run
+// (LibTorch sets a thread's count at its first kernel there).
+int ThreadsAfterAKernel() {
+  EXPECT_TRUE(torch::allclose((torch::ones({1 << 18}) * 2).sum(), torch::tensor(double(1 << 19))));
+  return at::get_num_threads();
+}
+
+TEST(Threads, ASerialThreadRunsKernelsAloneAndLeavesTheOthersParallel) {
+  ASSERT_EQ(ConfigureTorchThreads(2), 2);  // the test main's count
+  int serial = 0, other = 0;
+  std::thread([&] {
+    RunTorchSeriallyOnThisThread();
+    serial = ThreadsAfterAKernel();
+  }).join();
+  std::thread([&] { other = ThreadsAfterAKernel(); }).join();
+  EXPECT_EQ(serial, 1);
+  EXPECT_EQ(other, 2) << "a thread that did not ask keeps the process's count";
+  EXPECT_EQ(ThreadsAfterAKernel(), 2);
 }
 
 }  // namespace
