@@ -26,6 +26,7 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
+#include "absl/status/status.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_split.h"
 #include "core/data/batch_loader.h"
@@ -124,6 +125,11 @@ int TrainBench(int steps) {
           absl::StatusOr<depth::SourceList> sources = depth::OpenSources(config->train(), config->model());
           if (!sources.ok()) return 2;
           absl::StatusOr<std::unique_ptr<depth::Trainer>> trainer = depth::Trainer::Create(*config, *sources, {});
+          if (absl::IsFailedPrecondition(trainer.status())) {  // bf16 on a CPU without AVX512-BF16
+            std::printf("%-8s %5d %7d %-5s skipped: %s\n", size.c_str(), batch, threads, precision.c_str(),
+                        std::string(trainer.status().message()).c_str());
+            continue;
+          }
           if (!trainer.ok()) {
             std::fprintf(stderr, "depth_bench: %s\n", std::string(trainer.status().message()).c_str());
             return 1;

@@ -29,7 +29,9 @@ namespace depth {
 struct BatcherOptions {
   int max_batch = 8;                                       // requests per forward pass
   absl::Duration max_queue_delay = absl::Milliseconds(2);  // the oldest request waits at most this for company
-  int workers = 1;  // forward passes in parallel (each uses the intra-op thread pool)
+  // Forward passes in parallel, each with its own OpenMP pool of the intra-op threads: more pool
+  // threads than CPUs make libgomp stop spinning between kernels (core/util/threads.h).
+  int workers = 1;
   // How many requests could be pending at most right now (the server: its open streams). A batch
   // goes as soon as that many are queued, so a lone stream never waits max_queue_delay for company
   // that cannot come. Unset: always wait up to max_queue_delay for a full batch.

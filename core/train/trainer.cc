@@ -79,7 +79,10 @@ LstmState ConcatLanes(const std::vector<LstmState>& parts) {
 // torch.autocast("cpu", dtype=torch.bfloat16) does in Python).
 class AutocastScope {
  public:
-  explicit AutocastScope(bool enabled) : enabled_(enabled) {
+  explicit AutocastScope(bool enabled)
+      : enabled_(enabled),
+        was_enabled_(at::autocast::is_cpu_enabled()),
+        dtype_(at::autocast::get_autocast_cpu_dtype()) {
     if (!enabled_) return;
     at::autocast::set_autocast_cpu_dtype(at::kBFloat16);
     at::autocast::set_cpu_enabled(true);
@@ -87,14 +90,16 @@ class AutocastScope {
   }
   ~AutocastScope() {
     if (!enabled_) return;
-    at::autocast::set_cpu_enabled(false);
+    at::autocast::set_cpu_enabled(was_enabled_);
+    at::autocast::set_autocast_cpu_dtype(dtype_);
     if (at::autocast::decrement_nesting() == 0) at::autocast::clear_cache();
   }
   AutocastScope(const AutocastScope&) = delete;
   AutocastScope& operator=(const AutocastScope&) = delete;
 
  private:
-  bool enabled_;
+  bool enabled_, was_enabled_;
+  at::ScalarType dtype_;
 };
 
 torch::Tensor Float32(const torch::Tensor& t) { return t.defined() ? t.to(torch::kFloat32) : t; }
