@@ -1,5 +1,7 @@
 #include "core/model/pose_net.h"
 
+#include <c10/core/impl/LocalDispatchKeySet.h>
+
 #include "core/geometry/pose.h"
 
 namespace depth {
@@ -24,12 +26,12 @@ std::pair<torch::Tensor, torch::Tensor> PoseNetImpl::forward(const torch::Tensor
 }
 
 torch::Tensor PoseNetImpl::TargetToSource(const torch::Tensor& target, const torch::Tensor& source, int source_offset) {
-  if (source_offset < 0) {
-    auto [axis_angle, translation] = forward(source, target);
-    return TransformFromParameters(axis_angle, translation, /*invert=*/true);
-  }
-  auto [axis_angle, translation] = forward(target, source);
-  return TransformFromParameters(axis_angle, translation, /*invert=*/false);
+  const bool earlier = source_offset < 0;
+  auto [axis_angle, translation] = earlier ? forward(source, target) : forward(target, source);
+  // The rotation in float32 even under mixed-precision training's autocast (which would run its
+  // matrix products in bf16).
+  const c10::impl::ExcludeDispatchKeyGuard no_autocast(c10::DispatchKey::AutocastCPU);
+  return TransformFromParameters(axis_angle.to(torch::kFloat32), translation.to(torch::kFloat32), /*invert=*/earlier);
 }
 
 torch::Tensor PoseNetImpl::TranslationNorm(const torch::Tensor& earlier, const torch::Tensor& later) {

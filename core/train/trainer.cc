@@ -13,7 +13,6 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/eval/evaluator.h"
-#include "core/geometry/pose.h"
 #include "core/model/checkpoint.h"
 #include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
@@ -334,16 +333,8 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
                   "ground_truth_pose: a frame of this batch or a neighbour has no pose (", batch.ids.front(), ", ...)");
       vs.target_to_source = {batch.target_to_prev.to(device_), batch.target_to_next.to(device_)};
     } else {
-      // PoseNet::TargetToSource, with the network under autocast and the rotation built in float32.
-      const auto target_to = [&](const torch::Tensor& source, bool earlier) {
-        std::pair<torch::Tensor, torch::Tensor> motion;
-        {
-          AutocastScope autocast(bf16);
-          motion = earlier ? pose_->forward(source, image) : pose_->forward(image, source);
-        }
-        return TransformFromParameters(Float32(motion.first), Float32(motion.second), /*invert=*/earlier);
-      };
-      vs.target_to_source = {target_to(prev, true), target_to(next_image, false)};
+      AutocastScope autocast(bf16);
+      vs.target_to_source = {pose_->TargetToSource(image, prev, -1), pose_->TargetToSource(image, next_image, +1)};
     }
     vs.K = batch.K.to(device_);
     vs.inv_K = torch::inverse(vs.K);

@@ -2,6 +2,7 @@
 #include <torch/torch.h>
 
 #include <ATen/Parallel.h>
+#include <ATen/autocast_mode.h>
 
 #include <cmath>
 #include <limits>
@@ -86,6 +87,22 @@ TEST(PoseNet, SixChannelEncoderAndPoseDecoder) {
   // The previous-frame transform is the inverse of the one the network predicts for (b, a).
   const torch::Tensor T_prev = pose->TargetToSource(b, a, -1);
   EXPECT_TRUE(torch::allclose(torch::matmul(T, T_prev), torch::eye(4).expand({2, 4, 4}), 1e-5, 1e-5));
+  // Under bf16 autocast (mixed-precision training) the network runs in bf16, the rotation in float32:
+  // the transform of the predicted motion is still a rigid one to float32 precision.
+  {
+    torch::NoGradGuard no_grad;  // rotations of tenths of a radian, where bf16 rounding would show
+    for (auto& p : pose->named_parameters())
+      if (p.key().rfind("pose2.", 0) == 0) p.value().mul_(300);
+  }
+  at::autocast::set_autocast_cpu_dtype(at::kBFloat16);
+  at::autocast::set_cpu_enabled(true);
+  const torch::Tensor T_mixed = pose->TargetToSource(a, b, +1);
+  at::autocast::set_cpu_enabled(false);
+  at::autocast::clear_cache();
+  EXPECT_EQ(T_mixed.scalar_type(), torch::kFloat32);
+  const torch::Tensor R = T_mixed.narrow(1, 0, 3).narrow(2, 0, 3);
+  EXPECT_GT((R - torch::eye(3)).abs().max().item<float>(), 0.05f);
+  EXPECT_TRUE(torch::allclose(torch::matmul(R, R.transpose(1, 2)), torch::eye(3).expand({2, 3, 3}), 1e-5, 1e-5));
 }
 
 class DepthNetShapes : public testing::TestWithParam<std::tuple<v1::Setting, v1::Variant>> {};
