@@ -19,8 +19,9 @@ configure: $(BUILD_DIR)/CMakeCache.txt
 build: deps configure
 	cmake --build $(BUILD_DIR) -j $(JOBS)
 
+# Two lanes (tests/CMakeLists.txt): the sanitizer chain beside the other tests.
 test: build
-	cd $(BUILD_DIR) && ctest --output-on-failure -j 1
+	cd $(BUILD_DIR) && ctest --output-on-failure -j 2
 
 # Starts the server with the shipped models, streams a clip (VIDEO=path or KITTI=drive to choose),
 # writes out/demo and stops the server.

@@ -12,7 +12,7 @@
 #   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
 #   SANITIZE_QUICK=1 (thread only): server_test and client_test run only their concurrency cases
 #   (streams, resume, drain, reload, eviction), as CI does.
-#   The tests run in two lanes (2 cores): the gRPC tests, the longest, beside the rest.
+#   The tests run in two lanes (2 cores), split by their times (the lists below).
 #   scripts/sanitize.sh --configure address|thread DIR  (configure only; scripts/fuzz.sh uses it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -46,9 +46,11 @@ case "$kind" in
   # Every C++ test but those whose work is LibTorch's rather than ours (trainer_test and
   # distributed_test train for minutes, reproducibility_test and precision_test run a real model for
   # hundreds of frames: 20x slower under ASan's allocator, and the batcher they drive is in batcher_test).
-  # The first `first_lane` tests run in one lane, the rest beside them in another.
+  # The first `first_lane` tests run in one lane, the rest beside them in another (balanced by their
+  # times in CI, 2026-12-22: server_test 194 s + checkpoint_test 56 s against client_test 93 s + the
+  # rest 159 s).
   address) dir=${SANITIZE_BUILD:-build-asan}
-    tests=(server_test client_test model_test conv_lstm_test checkpoint_test geometry_test metric_scale_test
+    tests=(server_test checkpoint_test client_test model_test conv_lstm_test geometry_test metric_scale_test
       losses_test metrics_test kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test
       state_contraction_test session_test session_store_test session_stream_test batcher_test serving_metrics_test)
     # The fuzz targets share this folder (scripts/fuzz.sh): built here, where they fill the second
@@ -132,8 +134,8 @@ run_test() {  # test
 }
 
 if [ ${#tests[@]} -gt "$first_lane" ]; then
-  # Two lanes: the gRPC tests (the longest, and much of their time spent waiting on the network and
-  # timers) beside the rest, one after another in each: two fill 2 cores.
+  # Two lanes, one after another in each: the first `first_lane` tests (led by server_test, the
+  # longest) beside the rest; two fill 2 cores.
   (status=0; for t in "${tests[@]:0:$first_lane}"; do run_test "$t" || status=1; done; exit $status) &
   first=$!
   for t in "${tests[@]:$first_lane}"; do run_test "$t" || status=1; done

@@ -125,3 +125,21 @@ set_tests_properties(fuzz_smoke PROPERTIES DEPENDS asan_suite)
 add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan" SANITIZE_QUICK=1
          bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
 set_tests_properties(asan_suite fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
+
+# Two lanes for `make test` (ctest -j 2): the sanitizer builds and runs above (asan_suite,
+# tsan_serving: they keep both cores busy) beside the other tests one after another (on average
+# those keep 1.1 of the 2 cores busy: 449 CPU-s in 401 s, 2026-12-22; fuzz_smoke, one core, is one
+# of them, once asan_suite has built its folder). 22 min of tests became 17. A lock per lane
+# keeps each lane serial, so no two tests of one lane meet; the sanitizer lane starts first (COST),
+# being the longer. OpenMP threads that wait sleep instead of spinning: with the other lane's work on
+# the same cores, a spinning LibTorch thread holds a core its partner needs (measured: 40 frames of
+# reproducibility_test beside one busy process 28.1 s, passive 13.8 s; alone 11.4 s either way).
+get_property(depth_all_tests DIRECTORY PROPERTY TESTS)
+foreach(t IN LISTS depth_all_tests)
+  set_property(TEST ${t} APPEND PROPERTY ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE")
+  if(t MATCHES "^(asan_suite|tsan_serving)$")
+    set_tests_properties(${t} PROPERTIES RESOURCE_LOCK sanitizer_lane COST 1000)
+  else()
+    set_tests_properties(${t} PROPERTIES RESOURCE_LOCK main_lane)
+  endif()
+endforeach()
