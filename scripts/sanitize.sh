@@ -129,6 +129,10 @@ run_test() {  # test
   else
     echo "sanitize: $1 FAILED under $kind sanitizer ($dir/$1.log):" >&2
     grep -E "ERROR: |WARNING: ThreadSanitizer|runtime error|SUMMARY|FAILED" "$dir/$1.log" | head -20 >&2 || true
+    # CI keeps only this output, not the log: the case that ran and the first report, whole.
+    grep -E "^\[ RUN      \]" "$dir/$1.log" | tail -1 >&2 || true
+    sed -n '/^WARNING: ThreadSanitizer\|ERROR: AddressSanitizer\|runtime error/,/^SUMMARY/p' "$dir/$1.log" |
+      head -120 >&2 || true
     return 1
   fi
 }
