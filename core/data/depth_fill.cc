@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <vector>
 
 namespace depth {
@@ -62,9 +63,40 @@ void FillColumns(cv::Mat& depth, int max_gap) {
 
 }  // namespace
 
+bool LooksLikeScanLines(const cv::Mat& sparse) {
+  CV_Assert(sparse.type() == CV_32FC1);
+  constexpr int kReach = 3;
+  const auto measured_at = [&](int y, int x) {
+    return y >= 0 && y < sparse.rows && x >= 0 && x < sparse.cols && sparse.at<float>(y, x) > 0;
+  };
+  int64_t measured = 0, in_row = 0, in_column = 0;
+  for (int y = 0; y < sparse.rows; ++y) {
+    for (int x = 0; x < sparse.cols; ++x) {
+      if (sparse.at<float>(y, x) <= 0) continue;
+      ++measured;
+      bool row = false, column = false;
+      for (int d = 1; d <= kReach; ++d) {
+        row = row || measured_at(y, x - d) || measured_at(y, x + d);
+        column = column || measured_at(y - d, x) || measured_at(y + d, x);
+      }
+      in_row += row;
+      in_column += column;
+    }
+  }
+  // Lines: most points have a neighbour along their row, and far more often than across it
+  // (random points are isotropic), or nearly all do (a dense map, where either pipeline does).
+  const bool mostly_in_rows = 2 * in_row > measured;
+  return mostly_in_rows && (in_row > 2 * in_column || 10 * in_row > 9 * measured);
+}
+
 cv::Mat ClassicalFill(const cv::Mat& sparse, const ClassicalFillOptions& options) {
   CV_Assert(sparse.type() == CV_32FC1);
   if (cv::countNonZero(sparse > 0) == 0) return cv::Mat(sparse.size(), CV_32FC1, cv::Scalar(0));
+  if (options.nearest_for_scattered_points && !LooksLikeScanLines(sparse)) {
+    cv::Mat filled = NearestFill(sparse);
+    if (options.median_blur) cv::medianBlur(filled, filled, 5);
+    return filled;
+  }
   const float far = options.max_depth_m;
   // Inverted depth: larger = nearer, 0 = empty, so max-filters prefer the nearest surface.
   cv::Mat inverted(sparse.size(), CV_32FC1, cv::Scalar(0));

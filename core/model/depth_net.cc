@@ -32,7 +32,10 @@ torch::Tensor DepthNetImpl::ClassicalFillPrior(const torch::Tensor& sparse_depth
   torch::NoGradGuard no_grad;
   const torch::Tensor cpu = sparse_depth.detach().to(torch::kCPU, torch::kFloat32);
   std::vector<torch::Tensor> filled;
-  for (int64_t b = 0; b < cpu.size(0); ++b) filled.push_back(MapToTensor(ClassicalFill(TensorToMap(cpu[b][0]))));
+  ClassicalFillOptions options;
+  options.nearest_for_scattered_points = config_.scattered_points_nearest_fill();
+  for (int64_t b = 0; b < cpu.size(0); ++b)
+    filled.push_back(MapToTensor(ClassicalFill(TensorToMap(cpu[b][0]), options)));
   return torch::stack(filled).to(sparse_depth.device(), sparse_depth.scalar_type());
 }
 

@@ -69,8 +69,9 @@ class DepthNetImpl : public torch::nn::Module {
   // The dtype the convolutions run in (float32; bfloat16 after PrepareModule for bf16).
   torch::ScalarType ComputeDtype() const;
 
-  // Completion with classical_fill_prior: ClassicalFill of each sparse map ([B, 1, H, W] metres), on
-  // the CPU (OpenCV), returned on the input's device; and a depth map as the disparity heads' logit.
+  // Completion with classical_fill_prior: ClassicalFill of each sparse map ([B, 1, H, W] metres; the
+  // version the config names, see scattered_points_nearest_fill), on the CPU (OpenCV), returned on the
+  // input's device; and a depth map as the disparity heads' logit.
   torch::Tensor ClassicalFillPrior(const torch::Tensor& sparse_depth) const;
   torch::Tensor DepthToLogit(const torch::Tensor& depth) const;
 

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <limits>
 #include <thread>
+#include <vector>
 
 #include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
@@ -357,6 +358,36 @@ TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
                c10::Error);
   EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), {}, net->InitialState(1)), c10::Error);
   EXPECT_THROW(net->forward(torch::rand({1, 3, 64, 128}), torch::zeros({1, 1, 64, 128}), {}), c10::Error);
+}
+
+// The prior follows the fill version the model names: with scattered_points_nearest_fill an untrained
+// network answers the fill that treats scattered points as such (nearest fill, median-blurred);
+// without it, the line pipeline it was trained with before that existed. The two differ.
+TEST(DepthNet, CompletionPriorOnScatteredPointsIsTheVersionTheModelNames) {
+  cv::Mat sparse(64, 128, CV_32FC1, cv::Scalar(0));
+  cv::RNG rng(4);
+  for (int i = 0; i < 60; ++i)
+    sparse.at<float>(rng.uniform(0, 64), rng.uniform(0, 128)) = static_cast<float>(rng.uniform(4.0, 40.0));
+  ASSERT_FALSE(LooksLikeScanLines(sparse));
+  std::vector<torch::Tensor> answers;
+  for (bool scattered_nearest : {false, true}) {
+    v1::ModelConfig c = SmallConfig(v1::COMPLETION, v1::IMAGE_BASED);
+    c.set_classical_fill_prior(true);
+    c.set_scattered_points_nearest_fill(scattered_nearest);
+    torch::manual_seed(5);
+    DepthNet net(c);
+    net->eval();
+    ClassicalFillOptions options;
+    options.nearest_for_scattered_points = scattered_nearest;
+    const torch::Tensor expected = MapToTensor(ClassicalFill(sparse, options))[0];
+    torch::NoGradGuard no_grad;
+    DepthNetOutput out =
+        net->forward(torch::rand({1, 3, 64, 128}), MapToTensor(sparse).unsqueeze(0), net->InitialState(1));
+    const torch::Tensor depth = net->ToDepth(out.disparities[0])[0][0];
+    EXPECT_LT(((depth - expected).abs() / expected).max().item<double>(), 2e-3) << "nearest " << scattered_nearest;
+    answers.push_back(depth);
+  }
+  EXPECT_GT(((answers[0] - answers[1]).abs() / answers[1]).mean().item<double>(), 0.05);
 }
 
 // The completion network with the classical-fill prior starts as good as the fill: untrained, it

@@ -1,6 +1,8 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdint>
+#include <string>
 
 #include "core/data/depth_fill.h"
 #include "core/data/kitti_raw.h"
@@ -56,35 +58,83 @@ TEST(ClassicalFill, RecoversARoadBetweenScanLinesAndKeepsTheNearObject) {
   EXPECT_NEAR(classical.at<float>(60, 160), 6.0f, 0.3f);  // inside the car
 }
 
-// On real frames of the validation drive (never the evaluation drive), 8 lines at the network
-// resolution: the classical fill beats nearest fill on the held-out ground truth.
-TEST(ClassicalFill, BeatsNearestFillOnTheValidationDrive) {
-  auto drive = KittiDrive::Open(testing_data::KittiRawRoot() + "/2011_09_26/2011_09_26_drive_0009_sync");
-  ASSERT_TRUE(drive.ok()) << drive.status();
-  const SparsePattern lines8 = SparsePattern::Parse("lines8").value();
+// Held-out abs_rel of ClassicalFill and NearestFill on every 10th frame of the validation drive
+// (never the evaluation drive) at 320x96, for one sparse pattern.
+struct FillErrors {
   double classical = 0, nearest = 0;
-  int n = 0;
+  int pixels = 0;
+};
+FillErrors FillErrorsOnTheValidationDrive(const std::string& pattern) {
+  FillErrors e;
+  auto drive = KittiDrive::Open(testing_data::KittiRawRoot() + "/2011_09_26/2011_09_26_drive_0009_sync");
+  EXPECT_TRUE(drive.ok()) << drive.status();
+  if (!drive.ok()) return e;
+  const SparsePattern p = SparsePattern::Parse(pattern).value();
   for (int i = 0; i < (*drive)->num_frames(); i += 10) {
     auto native = (*drive)->LoadFrame(i);
-    ASSERT_TRUE(native.ok()) << native.status();
+    EXPECT_TRUE(native.ok()) << native.status();
+    if (!native.ok()) return e;
     const Frame f = ResizeFrame(*native, 320, 96);
-    const cv::Mat sparse = MakeSparseDepth(f, lines8, 0).value();
+    const cv::Mat sparse = MakeSparseDepth(f, p, static_cast<uint64_t>(i)).value();
     const cv::Mat c = ClassicalFill(sparse), nn = NearestFill(sparse);
     for (int v = 0; v < f.depth.rows; ++v) {
       for (int u = 0; u < f.depth.cols; ++u) {
         const float t = f.depth.at<float>(v, u);
         if (t <= 0 || sparse.at<float>(v, u) > 0) continue;
-        classical += std::abs(c.at<float>(v, u) - t) / t;
-        nearest += std::abs(nn.at<float>(v, u) - t) / t;
-        ++n;
+        e.classical += std::abs(c.at<float>(v, u) - t) / t;
+        e.nearest += std::abs(nn.at<float>(v, u) - t) / t;
+        ++e.pixels;
       }
     }
   }
-  ASSERT_GT(n, 1000);
-  classical /= n;
-  nearest /= n;
-  std::printf("held-out abs_rel at 320x96, lines8: classical %.4f, nearest %.4f (%d px)\n", classical, nearest, n);
-  EXPECT_LT(classical, nearest);
+  if (e.pixels > 0) {
+    e.classical /= e.pixels;
+    e.nearest /= e.pixels;
+  }
+  std::printf("held-out abs_rel at 320x96, %s: classical %.4f, nearest %.4f (%d px)\n", pattern.c_str(), e.classical,
+              e.nearest, e.pixels);
+  return e;
+}
+
+// Scan lines: the classical fill beats nearest fill.
+TEST(ClassicalFill, BeatsNearestFillOnTheValidationDrive) {
+  const FillErrors e = FillErrorsOnTheValidationDrive("lines8");
+  ASSERT_GT(e.pixels, 1000);
+  EXPECT_LT(e.classical, e.nearest);
+}
+
+// Scattered points: the column step of the line pipeline made the fill three times worse than
+// nearest fill at 500 points (0.356 against 0.103 on this drive at 640x192); now it is nearest
+// fill, median-blurred, within a few per cent of it.
+TEST(ClassicalFill, ScatteredPointsAreFilledAsWellAsByNearestFill) {
+  for (const char* pattern : {"rand100", "rand500", "rand2000"}) {
+    const FillErrors e = FillErrorsOnTheValidationDrive(pattern);
+    ASSERT_GT(e.pixels, 1000) << pattern;
+    EXPECT_LT(e.classical, 1.03 * e.nearest) << pattern;
+  }
+}
+
+// Which pipeline a map gets: every line pattern reads as lines and every random one as scattered,
+// at the network sizes, on real LiDAR of the validation drive.
+TEST(ClassicalFill, TellsScanLinesFromScatteredPoints) {
+  auto drive = KittiDrive::Open(testing_data::KittiRawRoot() + "/2011_09_26/2011_09_26_drive_0009_sync");
+  ASSERT_TRUE(drive.ok()) << drive.status();
+  for (int i : {0, 25, 50}) {
+    auto native = (*drive)->LoadFrame(i);
+    ASSERT_TRUE(native.ok()) << native.status();
+    for (const cv::Size size : {cv::Size(320, 96), cv::Size(640, 192)}) {
+      const Frame f = ResizeFrame(*native, size.width, size.height);
+      for (const char* pattern : {"lines4", "lines8", "lines16", "lines32", "lines64", "full"}) {
+        const cv::Mat sparse = MakeSparseDepth(f, SparsePattern::Parse(pattern).value(), 1).value();
+        EXPECT_TRUE(LooksLikeScanLines(sparse)) << pattern << " at " << size << ", frame " << i;
+      }
+      for (const char* pattern : {"rand100", "rand500", "rand1000", "rand2000"}) {
+        const cv::Mat sparse = MakeSparseDepth(f, SparsePattern::Parse(pattern).value(), 1).value();
+        EXPECT_FALSE(LooksLikeScanLines(sparse)) << pattern << " at " << size << ", frame " << i;
+      }
+    }
+  }
+  EXPECT_FALSE(LooksLikeScanLines(cv::Mat::zeros(4, 4, CV_32FC1)));
 }
 
 }  // namespace
