@@ -169,13 +169,14 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
   const auto start = std::chrono::steady_clock::now();
   Prepared p;
   DEPTH_ASSIGN_OR_RETURN(p.odometry, ReadOdometry(frame));
-  DEPTH_ASSIGN_OR_RETURN(cv::Mat rgb, DecodeImage(frame.image(), options_.limits));
-  p.width = rgb.cols;
-  p.height = rgb.rows;
+  const cv::Size decode_at_least = options_.reduced_jpeg_decode ? cv::Size(model.width(), model.height()) : cv::Size();
+  DEPTH_ASSIGN_OR_RETURN(DecodedImage image, DecodeImage(frame.image(), options_.limits, decode_at_least));
+  p.width = image.width;
+  p.height = image.height;
   cv::Mat sparse;
   if (frame.has_sparse()) {
     // Decoded even where the model ignores it: a malformed sparse map is a client bug worth reporting.
-    DEPTH_ASSIGN_OR_RETURN(sparse, DecodeSparse(frame.sparse(), rgb.cols, rgb.rows, options_.limits));
+    DEPTH_ASSIGN_OR_RETURN(sparse, DecodeSparse(frame.sparse(), image.width, image.height, options_.limits));
   }
   const bool completion = model.header.model().setting() == v1::COMPLETION;
   if (completion && sparse.empty()) {
@@ -183,7 +184,7 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
   }
   // A supervised model has no use for it; a self-supervised session measures its metric scale on it.
   const bool wants_sparse = completion || model.header.model().setting() == v1::SELF_SUPERVISED;
-  p.input = PrepareModelInput(rgb, wants_sparse ? sparse : cv::Mat(), model.width(), model.height());
+  p.input = PrepareModelInput(image.rgb, wants_sparse ? sparse : cv::Mat(), model.width(), model.height());
   p.decode_us = MicrosSince(start);
   return p;
 }

@@ -49,6 +49,7 @@ struct ServiceOptions {
   int drop_queue_frames = 2;                   // DROP_OLDEST: frames kept waiting per session
   std::map<std::string, std::string> tokens;   // bearer token -> identity; empty = no auth
   int decode_threads = 2;                      // decode / encode pool
+  bool reduced_jpeg_decode = true;             // large JPEGs decode at the scale the model needs
 };
 
 grpc::Status ToGrpc(const absl::Status& status);

@@ -91,8 +91,17 @@ absl::StatusOr<ImageHeader> ReadJpegHeader(const std::string& b) {
   return absl::InvalidArgumentError("JPEG without a frame header");
 }
 
-absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& limits) {
-  cv::Mat rgb;
+int JpegReduction(int width, int height, cv::Size at_least) {
+  if (at_least.width <= 0 || at_least.height <= 0) return 1;
+  for (int f : {8, 4, 2}) {
+    // libjpeg's scaled size rounds up.
+    if ((width + f - 1) / f >= at_least.width && (height + f - 1) / f >= at_least.height) return f;
+  }
+  return 1;
+}
+
+absl::StatusOr<DecodedImage> DecodeImage(const v1::Image& image, const CodecLimits& limits, cv::Size at_least) {
+  DecodedImage out;
   if (image.has_raw()) {
     const v1::RawRgb8& raw = image.raw();
     if (raw.width() <= 0 || raw.height() <= 0 || raw.width() > limits.max_image_dimension ||
@@ -105,9 +114,11 @@ absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& l
       return absl::InvalidArgumentError(absl::StrCat("raw RGB8 image of ", raw.width(), "x", raw.height(), " needs ",
                                                      expected, " bytes, got ", raw.rgb().size()));
     }
-    rgb = cv::Mat(raw.height(), raw.width(), CV_8UC3);
-    std::memcpy(rgb.data, raw.rgb().data(), expected);
-    return rgb;
+    out.rgb = cv::Mat(raw.height(), raw.width(), CV_8UC3);
+    std::memcpy(out.rgb.data, raw.rgb().data(), expected);
+    out.width = raw.width();
+    out.height = raw.height();
+    return out;
   }
   const std::string* bytes = image.has_jpeg() ? &image.jpeg() : image.has_png() ? &image.png() : nullptr;
   if (bytes == nullptr || bytes->empty()) return absl::InvalidArgumentError("frame has no image data");
@@ -116,14 +127,25 @@ absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& l
   if (!header.ok())
     return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind, ": ", header.status().message()));
   DEPTH_RETURN_IF_ERROR(CheckDimensions(*header, kind, limits));
-  cv::Mat bgr = DecodeBytes(*bytes, cv::IMREAD_COLOR);
+  // Only JPEG scales while decoding; OpenCV would decode a PNG whole and then resize it.
+  const int reduction = image.has_jpeg() ? JpegReduction(header->width, header->height, at_least) : 1;
+  const int flags = reduction == 8   ? cv::IMREAD_REDUCED_COLOR_8
+                    : reduction == 4 ? cv::IMREAD_REDUCED_COLOR_4
+                    : reduction == 2 ? cv::IMREAD_REDUCED_COLOR_2
+                                     : cv::IMREAD_COLOR;
+  cv::Mat bgr = DecodeBytes(*bytes, flags);
   if (bgr.empty()) return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind));
-  if (bgr.cols != header->width || bgr.rows != header->height) {
-    return absl::InvalidArgumentError(absl::StrCat(kind, " decodes to ", bgr.cols, "x", bgr.rows,
-                                                   " but its header says ", header->width, "x", header->height));
+  const int expected_w = (header->width + reduction - 1) / reduction,
+            expected_h = (header->height + reduction - 1) / reduction;
+  if (bgr.cols != expected_w || bgr.rows != expected_h) {
+    return absl::InvalidArgumentError(absl::StrCat(kind, " decodes to ", bgr.cols * reduction, "x",
+                                                   bgr.rows * reduction, " but its header says ", header->width, "x",
+                                                   header->height));
   }
-  cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
-  return rgb;
+  cv::cvtColor(bgr, out.rgb, cv::COLOR_BGR2RGB);
+  out.width = header->width;
+  out.height = header->height;
+  return out;
 }
 
 absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, int height, const CodecLimits& limits) {

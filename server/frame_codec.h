@@ -27,9 +27,22 @@ struct ImageHeader {
 absl::StatusOr<ImageHeader> ReadPngHeader(const std::string& bytes);
 absl::StatusOr<ImageHeader> ReadJpegHeader(const std::string& bytes);
 
-// RGB CV_8UC3. INVALID_ARGUMENT naming the problem for undecodable or oversized images; the size is
-// checked from the header before decoding.
-absl::StatusOr<cv::Mat> DecodeImage(const v1::Image& image, const CodecLimits& limits);
+// A frame's image as decoded: `rgb` (CV_8UC3) has the image's own `width` x `height`, or is a
+// reduced decode of it (DecodeImage's `at_least`).
+struct DecodedImage {
+  cv::Mat rgb;
+  int width = 0, height = 0;
+};
+// INVALID_ARGUMENT naming the problem for undecodable or oversized images; the size is checked from
+// the header before decoding. `at_least`: the network input size the image is for (empty: any).
+// A JPEG at least twice as large in both directions is decoded at 1/2, 1/4 or 1/8 of its size
+// (libjpeg's DCT-domain scaling; the smallest that still covers `at_least`), since the network
+// sees it shrunk anyway: a 960x540 frame for a 320x96 input took 1.5 ms instead of 2.6 (decode,
+// colour order and resize; docs/PERFORMANCE.md).
+absl::StatusOr<DecodedImage> DecodeImage(const v1::Image& image, const CodecLimits& limits,
+                                         cv::Size at_least = cv::Size());
+// The 1, 2, 4 or 8 a JPEG of width x height decodes reduced by for a network input of `at_least`.
+int JpegReduction(int width, int height, cv::Size at_least);
 // CV_32FC1 metres at width x height (0 = missing). Rejects NaN/inf/negative depths, size mismatches,
 // points outside the image, too many points.
 absl::StatusOr<cv::Mat> DecodeSparse(const v1::SparseDepth& sparse, int width, int height, const CodecLimits& limits);

@@ -135,6 +135,7 @@ ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
   o.service.default_policy = c.default_queue_policy() == "drop_oldest" ? v1::DROP_OLDEST : v1::BLOCK;
   o.service.drop_queue_frames = c.drop_queue_frames();
   o.service.decode_threads = c.decode_threads();
+  o.service.reduced_jpeg_decode = !c.full_size_jpeg_decode();
   for (const auto& t : c.tokens()) o.service.tokens[t.token()] = t.identity();
   return o;
 }

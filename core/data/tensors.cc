@@ -1,5 +1,7 @@
 #include "core/data/tensors.h"
 
+#include <opencv2/imgproc.hpp>
+
 #include "core/data/frame.h"
 
 namespace depth {
@@ -43,25 +45,28 @@ cv::Mat TensorToMap(const torch::Tensor& map) {
 namespace depth {
 
 ModelInput PrepareModelInput(const cv::Mat& rgb, const cv::Mat& sparse, int width, int height) {
-  Frame frame;
-  frame.rgb = rgb;
-  frame.camera.width = rgb.cols;  // only the size matters for resizing
-  frame.camera.height = rgb.rows;
-  const bool resize = rgb.cols != width || rgb.rows != height;
-  if (!sparse.empty()) {
-    CV_Assert(sparse.type() == CV_32FC1 && sparse.size() == rgb.size());
-    frame.depth = sparse;
-    // The points are needed only to re-rasterise at another size (ResizeFrame passes same-size frames through).
-    for (int y = 0; resize && y < sparse.rows; ++y) {
-      const float* row = sparse.ptr<float>(y);
-      for (int x = 0; x < sparse.cols; ++x)
-        if (row[x] > 0) frame.lidar.push_back({static_cast<float>(x), static_cast<float>(y), row[x]});
-    }
-  }
-  const Frame resized = ResizeFrame(frame, width, height);
   ModelInput input;
-  input.image = ImageToTensor(resized.rgb);
-  if (!sparse.empty()) input.sparse = MapToTensor(resized.depth);
+  // Colour and points resized apart, as ResizeFrame resizes each: the image may already be smaller
+  // than the camera whose pixels the points are in.
+  cv::Mat sized = rgb;
+  if (rgb.cols != width || rgb.rows != height) cv::resize(rgb, sized, cv::Size(width, height), 0, 0, cv::INTER_AREA);
+  input.image = ImageToTensor(sized);
+  if (sparse.empty()) return input;
+  CV_Assert(sparse.type() == CV_32FC1);
+  if (sparse.cols == width && sparse.rows == height) {
+    input.sparse = MapToTensor(sparse);
+    return input;
+  }
+  CameraIntrinsics native;  // only the size matters for rasterising
+  native.width = sparse.cols;
+  native.height = sparse.rows;
+  std::vector<ProjectedPoint> points;
+  for (int y = 0; y < sparse.rows; ++y) {
+    const float* row = sparse.ptr<float>(y);
+    for (int x = 0; x < sparse.cols; ++x)
+      if (row[x] > 0) points.push_back({static_cast<float>(x), static_cast<float>(y), row[x]});
+  }
+  input.sparse = MapToTensor(RasterizePoints(points, native, width, height));
   return input;
 }
 

@@ -20,9 +20,10 @@ struct ModelInput {
   torch::Tensor image;   // [3, height, width] RGB in [0, 1]
   torch::Tensor sparse;  // [1, height, width] metres (0 = none), or undefined without sparse depth
 };
-// rgb: CV_8UC3 at the camera's resolution; sparse: CV_32FC1 metres at the same size (0 = no point),
-// or empty. Resized as ResizeFrame does for training: colour with INTER_AREA, sparse points
-// re-rasterised at the network resolution with the nearest point winning (RasterizePoints).
+// rgb: CV_8UC3 at the camera's resolution, or smaller (a JPEG decoded reduced); sparse: CV_32FC1
+// metres at the camera's resolution (0 = no point), or empty. Resized as ResizeFrame does for
+// training: colour with INTER_AREA, sparse points re-rasterised at the network resolution with the
+// nearest point winning (RasterizePoints).
 ModelInput PrepareModelInput(const cv::Mat& rgb, const cv::Mat& sparse, int width, int height);
 
 }  // namespace depth

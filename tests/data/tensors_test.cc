@@ -4,6 +4,8 @@
 
 #include <gtest/gtest.h>
 
+#include <opencv2/imgproc.hpp>
+
 #include "core/data/frame.h"
 
 namespace depth {
@@ -35,6 +37,29 @@ TEST(PrepareModelInput, SparseDepthIsReRasterisedAsTrainingDoes) {
 
   const ModelInput camera_only = PrepareModelInput(rgb, cv::Mat(), 40, 20);
   EXPECT_FALSE(camera_only.sparse.defined());
+}
+
+// A JPEG decoded at half size (server/frame_codec.h) comes with sparse depth at the camera's full
+// size: the points are rasterised from their own size, the colour resized from the smaller image.
+TEST(PrepareModelInput, AnImageSmallerThanItsSparseDepthGivesTheSameSparseInput) {
+  cv::Mat rgb(40, 80, CV_8UC3);
+  cv::randu(rgb, 0, 255);
+  cv::Mat sparse(40, 80, CV_32FC1, cv::Scalar(0));
+  sparse.at<float>(10, 21) = 7.0f;
+  sparse.at<float>(10, 20) = 5.0f;
+  sparse.at<float>(30, 61) = 12.0f;
+  cv::Mat half;
+  cv::resize(rgb, half, cv::Size(40, 20), 0, 0, cv::INTER_AREA);
+  const ModelInput whole = PrepareModelInput(rgb, sparse, 20, 10);
+  const ModelInput reduced = PrepareModelInput(half, sparse, 20, 10);
+  EXPECT_TRUE(torch::equal(reduced.sparse, whole.sparse));
+  EXPECT_EQ(reduced.sparse.gt(0).sum().item<int64_t>(), 2);
+  cv::Mat expected;
+  cv::resize(half, expected, cv::Size(20, 10), 0, 0, cv::INTER_AREA);
+  EXPECT_TRUE(torch::equal(reduced.image, ImageToTensor(expected)));
+  const ModelInput at_network_size = PrepareModelInput(half, sparse, 40, 20);
+  EXPECT_TRUE(torch::equal(at_network_size.image, ImageToTensor(half))) << "no resize at the network's size";
+  EXPECT_EQ(at_network_size.sparse.gt(0).sum().item<int64_t>(), 2) << "(10, 20) and (10, 21) meet at (5, 10)";
 }
 
 }  // namespace

@@ -31,5 +31,6 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     }
   }
   (void)depth::server::DecodeImage(image, limits);
+  (void)depth::server::DecodeImage(image, limits, cv::Size(1, 1));  // a JPEG decodes at 1/8 of its size
   return 0;
 }

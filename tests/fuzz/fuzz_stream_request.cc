@@ -26,7 +26,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     (void)depth::server::ReadOdometry(request.frame());
     auto image = depth::server::DecodeImage(request.frame().image(), limits);
     if (image.ok() && request.frame().has_sparse()) {
-      (void)depth::server::DecodeSparse(request.frame().sparse(), image->cols, image->rows, limits);
+      (void)depth::server::DecodeSparse(request.frame().sparse(), image->width, image->height, limits);
     }
   }
   return 0;

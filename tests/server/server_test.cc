@@ -12,6 +12,7 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
 #include <condition_variable>
 #include <cstring>
@@ -26,6 +27,7 @@
 #include "absl/strings/str_format.h"
 #include "client/depth_stream.h"
 #include "core/data/synthetic.h"
+#include "core/data/tensors.h"
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
 #include "core/serving/batcher.h"
@@ -34,6 +36,7 @@
 #include "core/util/hmac.h"
 #include "depth/v1/depth_service.grpc.pb.h"
 #include "depth/v1/session_state.pb.h"
+#include "server/frame_codec.h"
 #include "server/server_runtime.h"
 #include "tests/serving_test_util.h"
 #include "tests/test_data.h"
@@ -844,6 +847,86 @@ TEST_F(ServerTest, ACameraHeightSessionOnRealFramesGetsAScaleFromTheRoad) {
   EXPECT_GE(from_road, 4) << "the road in fewer than half of 8 real frames";
   s->WritesDone();
   EXPECT_TRUE(s->Finish().ok());
+}
+
+// A JPEG four times the model's 96x64 input decodes at 1/4 (server/frame_codec.h) unless the
+// config asks for whole decoding; either way the answer has the frame's own size and nearly the
+// same depth.
+TEST_F(ServerTest, AJpegFourTimesTheModelInputDecodesReducedAndIsAnsweredAtItsOwnSize) {
+  SyntheticOptions o;
+  o.width = 384;
+  o.height = 256;
+  o.num_frames = 1;
+  o.seed = 4;
+  cv::Mat bgr;
+  cv::cvtColor(SyntheticSequence::Create(o).value()->LoadFrame(0)->rgb, bgr, cv::COLOR_RGB2BGR);
+  std::vector<uchar> jpeg;
+  ASSERT_TRUE(cv::imencode(".jpg", bgr, jpeg, {cv::IMWRITE_JPEG_QUALITY, 95}));
+  const auto answer = [&](bool full_size) {
+    v1::ServerConfig c;
+    c.set_full_size_jpeg_decode(full_size);
+    StartServer(c);
+    grpc::ClientContext ctx;
+    v1::SessionInfo info;
+    auto s = OpenStream(&ctx, &info);
+    v1::StreamRequest r;
+    r.mutable_frame()->set_frame_index(0);
+    r.mutable_frame()->mutable_image()->set_jpeg(std::string(jpeg.begin(), jpeg.end()));
+    EXPECT_TRUE(s->Write(r));
+    v1::StreamResponse response;
+    EXPECT_TRUE(s->Read(&response));
+    EXPECT_EQ(response.depth().width(), 384);
+    EXPECT_EQ(response.depth().height(), 256);
+    s->WritesDone();
+    EXPECT_TRUE(s->Finish().ok());
+    server_.reset();
+    return Floats(response.depth());
+  };
+  const std::vector<float> reduced = answer(false), whole = answer(true);
+  ASSERT_EQ(reduced.size(), 384u * 256u);
+  ASSERT_EQ(whole.size(), reduced.size());
+  std::vector<double> relative;
+  for (size_t i = 0; i < whole.size(); ++i) relative.push_back(std::abs(reduced[i] - whole[i]) / whole[i]);
+  std::sort(relative.begin(), relative.end());
+  EXPECT_GT(relative.back(), 0.0) << "the option decides how the frame is decoded";
+  EXPECT_LT(relative[relative.size() / 2], 0.02) << "median relative difference";
+}
+
+TEST(FrameCodec, JpegReductionIsTheSmallestScaleThatStillCoversTheNetworkInput) {
+  EXPECT_EQ(server::JpegReduction(1242, 375, cv::Size(320, 96)), 2);  // 311 columns at 1/4 would not do
+  EXPECT_EQ(server::JpegReduction(1242, 375, cv::Size(640, 192)), 1);
+  EXPECT_EQ(server::JpegReduction(639, 192, cv::Size(320, 96)), 2) << "libjpeg rounds up: 320 columns";
+  EXPECT_EQ(server::JpegReduction(637, 192, cv::Size(320, 96)), 1);
+  EXPECT_EQ(server::JpegReduction(2560, 768, cv::Size(320, 96)), 8);
+  EXPECT_EQ(server::JpegReduction(2560, 768, cv::Size()), 1) << "no network size: the whole image";
+}
+
+// A real KITTI JPEG frame (1242x375) for the shipped 320x96 input decodes at half size: the model
+// sees nearly the same input, and the answer keeps the frame's own size.
+TEST(FrameCodec, AJpegTwiceTheNetworkInputDecodesAtHalfSizeAndKeepsItsOwnSize) {
+  std::ifstream file(testing_data::TrainingDriveDir() + "/image_02/data/0000000000.jpg", std::ios::binary);
+  ASSERT_TRUE(file) << "needs the shared KITTI drive 0005";
+  v1::Image jpeg;
+  jpeg.set_jpeg(std::string(std::istreambuf_iterator<char>(file), {}));
+  const server::CodecLimits limits;
+  auto whole = server::DecodeImage(jpeg, limits);
+  auto reduced = server::DecodeImage(jpeg, limits, cv::Size(320, 96));
+  ASSERT_TRUE(whole.ok() && reduced.ok()) << whole.status() << reduced.status();
+  EXPECT_EQ(whole->rgb.size(), cv::Size(1242, 375));
+  EXPECT_EQ(reduced->rgb.size(), cv::Size(621, 188));
+  EXPECT_EQ(cv::Size(reduced->width, reduced->height), cv::Size(1242, 375));
+  const torch::Tensor a = PrepareModelInput(whole->rgb, cv::Mat(), 320, 96).image;
+  const torch::Tensor b = PrepareModelInput(reduced->rgb, cv::Mat(), 320, 96).image;
+  const double mean_diff = (a - b).abs().mean().item<double>() * 255;
+  EXPECT_LT(mean_diff, 3.0) << "grey levels (measured 2.2)";
+  EXPECT_GT(mean_diff, 0.0) << "the reduced decode is a different (DCT-domain) filter";
+  std::vector<uchar> png;
+  ASSERT_TRUE(cv::imencode(".png", whole->rgb, png));
+  v1::Image as_png;
+  as_png.set_png(std::string(png.begin(), png.end()));
+  auto png_decoded = server::DecodeImage(as_png, limits, cv::Size(320, 96));
+  ASSERT_TRUE(png_decoded.ok()) << png_decoded.status();
+  EXPECT_EQ(png_decoded->rgb.size(), cv::Size(1242, 375)) << "a PNG does not scale while decoding";
 }
 
 // Secure by default: loopback unless configured; another address needs tokens, TLS or an explicit
