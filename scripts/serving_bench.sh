@@ -4,6 +4,7 @@
 # once batched (max_batch 8) and once with max_batch 1. Prints frames/s, round trip p50/p95/p99 and
 # the server's own breakdown per run.
 #   scripts/serving_bench.sh [FRAMES=40] [SESSIONS="1 4 8 16 64"] [BATCHES="8 1"] [PRECISION=auto]
+#                            [JPEG_DECODE=reduced|full (the server's full_size_jpeg_decode)]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD=${BUILD:-build}
@@ -11,6 +12,7 @@ FRAMES=${FRAMES:-40}
 SESSIONS=${SESSIONS:-"1 4 8 16 64"}
 BATCHES=${BATCHES:-"8 1"}
 PRECISION=${PRECISION:-auto}
+JPEG_DECODE=${JPEG_DECODE:-reduced}
 CLIP=${CLIP:-../shared/data/video/solidWhiteRight.mp4}
 [ -f "$CLIP" ] || { echo "serving_bench: no clip at $CLIP (CLIP=...)"; exit 2; }
 bench_dir=$(mktemp -d /tmp/serving_bench.XXXXXX)
@@ -27,10 +29,15 @@ cleanup() {
   rmdir "$bench_dir" 2>/dev/null || true
 }
 trap cleanup EXIT
-echo "serving_bench: $(date -u +%FT%TZ), $(nproc) cores, clip $CLIP, $FRAMES frames per session"
+echo "serving_bench: $(date -u +%FT%TZ), $(nproc) cores, clip $CLIP, $FRAMES frames per session, JPEG decode $JPEG_DECODE"
 # The deployed configuration, with room for 64 sessions of one (loopback) identity.
 sed -e 's/^max_sessions: .*/max_sessions: 128/' deploy/server.textproto > "$bench_dir/server.textproto"
 echo "max_sessions_per_identity: 128" >> "$bench_dir/server.textproto"
+case "$JPEG_DECODE" in
+  reduced) ;;
+  full) echo "full_size_jpeg_decode: true" >> "$bench_dir/server.textproto" ;;
+  *) echo "serving_bench: JPEG_DECODE must be reduced or full"; exit 2 ;;
+esac
 for batch in $BATCHES; do
   log="$bench_dir/server_$batch.log"
   "$BUILD/server/depth_server" --config="$bench_dir/server.textproto" --model_dir=deploy/models --listen=127.0.0.1:0 \
