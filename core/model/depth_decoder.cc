@@ -1,6 +1,7 @@
 #include "core/model/depth_decoder.h"
 
 #include <cmath>
+#include <cstring>
 #include <string>
 
 #include "core/model/fast_elu.h"
@@ -16,10 +17,33 @@ ConvBlockImpl::ConvBlockImpl(int64_t in_channels, int64_t out_channels, bool elu
 
 namespace {
 
+// ReflectBorder for a dense channels_last tensor outside autograd, by pointer: each border pixel is
+// C contiguous values. At the shipped size the generic version's 4 copies and 12 views per tensor
+// cost more in dispatch than in bytes (about 0.5 ms of a 7 ms step, in 11 calls).
+bool ReflectBorderChannelsLast(torch::Tensor& padded) {
+  if (padded.requires_grad() || !padded.is_contiguous(torch::MemoryFormat::ChannelsLast)) return false;
+  const int64_t batch = padded.size(0), rows = padded.size(2), cols = padded.size(3);
+  const int64_t h = rows - 2, w = cols - 2;
+  const size_t pixel = static_cast<size_t>(padded.size(1)) * padded.element_size();
+  char* const data = static_cast<char*>(padded.data_ptr());
+  for (int64_t n = 0; n < batch; ++n) {
+    char* const image = data + static_cast<size_t>(n * rows * cols) * pixel;
+    const auto at = [&](int64_t y, int64_t x) { return image + static_cast<size_t>(y * cols + x) * pixel; };
+    std::memcpy(at(0, 1), at(2, 1), static_cast<size_t>(w) * pixel);
+    std::memcpy(at(h + 1, 1), at(h - 1, 1), static_cast<size_t>(w) * pixel);
+    for (int64_t y = 0; y < rows; ++y) {
+      std::memcpy(at(y, 0), at(y, 2), pixel);
+      std::memcpy(at(y, w + 1), at(y, w - 1), pixel);
+    }
+  }
+  return true;
+}
+
 // Fills the one-pixel border of `padded` ([B, C, H + 2, W + 2]) by mirroring its interior, as
 // reflection padding does: the two border rows first, then (from the padded rows, so that the
 // corners reflect too) the two border columns.
 void ReflectBorder(torch::Tensor& padded) {
+  if (ReflectBorderChannelsLast(padded)) return;
   const int64_t h = padded.size(2) - 2, w = padded.size(3) - 2;
   padded.narrow(2, 0, 1).narrow(3, 1, w).copy_(padded.narrow(2, 2, 1).narrow(3, 1, w));
   padded.narrow(2, h + 1, 1).narrow(3, 1, w).copy_(padded.narrow(2, h - 1, 1).narrow(3, 1, w));

@@ -155,6 +155,19 @@ TEST(DepthDecoder, ReflectionPaddingIsTheSameInEveryDtypeAndLayout) {
     EXPECT_EQ(padded.sizes(), expected.sizes());
     EXPECT_TRUE(padded.is_contiguous(format)) << "keeps the input's layout";
     EXPECT_TRUE(torch::equal(padded, expected.to(torch::kBFloat16))) << "format " << static_cast<int>(format);
+    // In training (bf16 autocast) the border copies carry gradients as reflection_pad2d's do.
+    const torch::Tensor leaf = half.detach().requires_grad_(true);
+    const torch::Tensor weights = torch::rand(expected.sizes()).to(torch::kBFloat16);
+    (ReflectionPad1(leaf).to(torch::kFloat32) * weights.to(torch::kFloat32)).sum().backward();
+    const torch::Tensor reference = x.detach().requires_grad_(true);
+    (torch::reflection_pad2d(reference, {1, 1, 1, 1}) * weights.to(torch::kFloat32)).sum().backward();
+    EXPECT_TRUE(torch::allclose(leaf.grad().to(torch::kFloat32), reference.grad(), 2e-2, 2e-2));
+  }
+  // Batches, one channel (where both layouts are the same bytes) and the smallest 2x2 interior.
+  for (const auto& sizes : {std::vector<int64_t>{3, 1, 2, 2}, std::vector<int64_t>{2, 16, 2, 9}}) {
+    const torch::Tensor y = torch::rand(sizes).to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
+    EXPECT_TRUE(torch::equal(ReflectionPad1(y).to(torch::kFloat32),
+                             torch::reflection_pad2d(y.to(torch::kFloat32), {1, 1, 1, 1})));
   }
 }
 
