@@ -128,8 +128,9 @@ run_test() {  # test
     echo "sanitize: $1 passed ($(( $(date +%s) - start )) s${filter:+, the cases CI runs})"
   else
     echo "sanitize: $1 FAILED under $kind sanitizer ($dir/$1.log):" >&2
-    grep -E "ERROR: |WARNING: ThreadSanitizer|runtime error|SUMMARY|FAILED" "$dir/$1.log" | head -20 >&2 || true
-    # CI keeps only this output, not the log: the case that ran and the first report, whole.
+    # CI keeps only this output, not the log: one line per report and failed case, then the case
+    # that ran last and the first report, whole.
+    grep -E "SUMMARY|FAILED" "$dir/$1.log" | head -20 >&2 || true
     grep -E "^\[ RUN      \]" "$dir/$1.log" | tail -1 >&2 || true
     sed -n '/^WARNING: ThreadSanitizer\|ERROR: AddressSanitizer\|runtime error/,/^SUMMARY/p' "$dir/$1.log" |
       head -120 >&2 || true

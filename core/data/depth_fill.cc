@@ -61,6 +61,28 @@ void FillColumns(cv::Mat& depth, int max_gap) {
   }
 }
 
+// The line pipeline before the median blur: invert, dilate, close, fill the columns, nearest fill
+// for what is left, invert back.
+cv::Mat FillScanLines(const cv::Mat& sparse, const ClassicalFillOptions& options) {
+  const float far = options.max_depth_m;
+  // Inverted depth: larger = nearer, 0 = empty, so max-filters prefer the nearest surface.
+  cv::Mat inverted(sparse.size(), CV_32FC1, cv::Scalar(0));
+  for (int y = 0; y < sparse.rows; ++y)
+    for (int x = 0; x < sparse.cols; ++x)
+      if (float d = sparse.at<float>(y, x); d > 0) inverted.at<float>(y, x) = std::max(far - std::min(d, far), 1e-3f);
+  // Ku et al.'s kernels are 5 px at KITTI's 375 rows; scale them with the image, at least 3.
+  const int k = std::max(3, 2 * static_cast<int>(std::lround(2.5 * sparse.rows / 375.0)) + 1);
+  cv::dilate(inverted, inverted, DiamondKernel(k));
+  cv::morphologyEx(inverted, inverted, cv::MORPH_CLOSE, cv::Mat::ones(k, k, CV_8UC1));
+  cv::Mat filled(sparse.size(), CV_32FC1, cv::Scalar(0));
+  for (int y = 0; y < sparse.rows; ++y)
+    for (int x = 0; x < sparse.cols; ++x)
+      if (float v = inverted.at<float>(y, x); v > 0) filled.at<float>(y, x) = far - v;
+  FillColumns(filled, static_cast<int>(options.max_interpolated_gap * sparse.rows));
+  if (cv::countNonZero(filled <= 0) > 0) filled = NearestFill(filled);
+  return filled;
+}
+
 }  // namespace
 
 bool LooksLikeScanLines(const cv::Mat& sparse) {
@@ -92,27 +114,8 @@ bool LooksLikeScanLines(const cv::Mat& sparse) {
 cv::Mat ClassicalFill(const cv::Mat& sparse, const ClassicalFillOptions& options) {
   CV_Assert(sparse.type() == CV_32FC1);
   if (cv::countNonZero(sparse > 0) == 0) return cv::Mat(sparse.size(), CV_32FC1, cv::Scalar(0));
-  if (options.nearest_for_scattered_points && !LooksLikeScanLines(sparse)) {
-    cv::Mat filled = NearestFill(sparse);
-    if (options.median_blur) cv::medianBlur(filled, filled, 5);
-    return filled;
-  }
-  const float far = options.max_depth_m;
-  // Inverted depth: larger = nearer, 0 = empty, so max-filters prefer the nearest surface.
-  cv::Mat inverted(sparse.size(), CV_32FC1, cv::Scalar(0));
-  for (int y = 0; y < sparse.rows; ++y)
-    for (int x = 0; x < sparse.cols; ++x)
-      if (float d = sparse.at<float>(y, x); d > 0) inverted.at<float>(y, x) = std::max(far - std::min(d, far), 1e-3f);
-  // Ku et al.'s kernels are 5 px at KITTI's 375 rows; scale them with the image, at least 3.
-  const int k = std::max(3, 2 * static_cast<int>(std::lround(2.5 * sparse.rows / 375.0)) + 1);
-  cv::dilate(inverted, inverted, DiamondKernel(k));
-  cv::morphologyEx(inverted, inverted, cv::MORPH_CLOSE, cv::Mat::ones(k, k, CV_8UC1));
-  cv::Mat filled(sparse.size(), CV_32FC1, cv::Scalar(0));
-  for (int y = 0; y < sparse.rows; ++y)
-    for (int x = 0; x < sparse.cols; ++x)
-      if (float v = inverted.at<float>(y, x); v > 0) filled.at<float>(y, x) = far - v;
-  FillColumns(filled, static_cast<int>(options.max_interpolated_gap * sparse.rows));
-  if (cv::countNonZero(filled <= 0) > 0) filled = NearestFill(filled);
+  const bool scattered = options.nearest_for_scattered_points && !LooksLikeScanLines(sparse);
+  cv::Mat filled = scattered ? NearestFill(sparse) : FillScanLines(sparse, options);
   if (options.median_blur) cv::medianBlur(filled, filled, 5);
   return filled;
 }
