@@ -28,7 +28,7 @@ add_library(depth_core STATIC
   model/resnet_encoder.cc
   model/conv_lstm.cc
   model/depth_decoder.cc
-  model/fast_elu.cc
+  model/fast_kernels.cc
   model/pose_net.cc
   model/depth_net.cc
   model/checkpoint.cc

@@ -1,10 +1,12 @@
 #include "core/model/depth_decoder.h"
 
+#include <ATen/Parallel.h>
+
 #include <cmath>
 #include <cstring>
 #include <string>
 
-#include "core/model/fast_elu.h"
+#include "core/model/fast_kernels.h"
 
 namespace depth {
 namespace {
@@ -69,12 +71,53 @@ torch::Tensor ReflectionPad1(const torch::Tensor& x) {
   return out;
 }
 
+namespace {
+
+// UpsampleConcatPad's interior for dense channels_last tensors outside autograd, by pointer: each
+// output pixel is its input pixel's channels then its skip pixel's, written once. LibTorch's
+// broadcast copy through a 6-d view ran at a quarter of memory speed (0.5 ms for the paper size's
+// last 16x192x640 upsampling).
+bool UpsampleConcatChannelsLast(const torch::Tensor& x, const torch::Tensor& skip, torch::Tensor& out) {
+  const auto cl = torch::MemoryFormat::ChannelsLast;
+  if (x.requires_grad() || !x.is_contiguous(cl) || !out.is_contiguous(cl) ||
+      (skip.defined() && (skip.requires_grad() || !skip.is_contiguous(cl) || skip.scalar_type() != x.scalar_type()))) {
+    return false;
+  }
+  const int64_t b = x.size(0), h = x.size(2), w = x.size(3), cols = out.size(3);
+  const size_t es = x.element_size();
+  const size_t up_bytes = static_cast<size_t>(x.size(1)) * es;
+  const size_t skip_bytes = skip.defined() ? static_cast<size_t>(skip.size(1)) * es : 0;
+  const size_t out_pixel = up_bytes + skip_bytes;
+  const char* const src = static_cast<const char*>(x.data_ptr());
+  const char* const skip_src = skip.defined() ? static_cast<const char*>(skip.data_ptr()) : nullptr;
+  char* const dst = static_cast<char*>(out.data_ptr());
+  at::parallel_for(0, b * 2 * h, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {  // r: an output row of the interior
+      const int64_t n = r / (2 * h), y = r % (2 * h);
+      const char* in_row = src + static_cast<size_t>((n * h + y / 2) * w) * up_bytes;
+      const char* skip_row = skip_src ? skip_src + static_cast<size_t>((n * 2 * h + y) * 2 * w) * skip_bytes : nullptr;
+      char* out_row = dst + (static_cast<size_t>((n * (2 * h + 2) + y + 1) * cols) + 1) * out_pixel;
+      for (int64_t xo = 0; xo < 2 * w; ++xo) {
+        std::memcpy(out_row + xo * out_pixel, in_row + (xo / 2) * up_bytes, up_bytes);
+        if (skip_row) std::memcpy(out_row + xo * out_pixel + up_bytes, skip_row + xo * skip_bytes, skip_bytes);
+      }
+    }
+  });
+  return true;
+}
+
+}  // namespace
+
 torch::Tensor UpsampleConcatPad(const torch::Tensor& x, const torch::Tensor& skip) {
   const int64_t b = x.size(0), c = x.size(1), h = x.size(2), w = x.size(3);
   const int64_t skip_channels = skip.defined() ? skip.size(1) : 0;
   TORCH_CHECK(!skip.defined() || (skip.size(0) == b && skip.size(2) == 2 * h && skip.size(3) == 2 * w), "skip feature ",
               skip.sizes(), " does not fit twice ", x.sizes());
   torch::Tensor out = EmptyPadded(x, c + skip_channels, 2 * h, 2 * w);
+  if (UpsampleConcatChannelsLast(x, skip, out)) {
+    ReflectBorder(out);
+    return out;
+  }
   torch::Tensor interior = out.narrow(2, 1, 2 * h).narrow(3, 1, 2 * w);
   // The upsampled channels seen as [B, C, h, 2, w, 2]: each input pixel broadcast to its 2x2 block.
   torch::Tensor up = interior.narrow(1, 0, c);
@@ -121,7 +164,11 @@ void ConvBlockImpl::PackForInference(torch::ScalarType dtype) {
 }
 
 torch::Tensor ConvBlockImpl::Convolve(const torch::Tensor& padded) {
-  return !is_training() && packed_.Accepts(padded) ? packed_(padded) : conv_(padded);
+  if (is_training()) return conv_(padded);
+  // A disparity head in bf16 gives float32 logits (its sums are float32 anyway; Disparity wants them).
+  if (SingleChannelConv3x3Applies(padded, conv_->weight))
+    return SingleChannelConv3x3(padded, conv_->weight, conv_->bias);
+  return packed_.Accepts(padded) ? packed_(padded) : conv_(padded);
 }
 
 torch::Tensor ConvBlockImpl::ForwardPadded(const torch::Tensor& padded) {

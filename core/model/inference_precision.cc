@@ -1,24 +1,12 @@
 #include "core/model/inference_precision.h"
 
-#include <cpuid.h>
-
 #include "absl/strings/str_cat.h"
 #include "core/model/conv_lstm.h"
 #include "core/model/depth_decoder.h"
+#include "core/model/fast_kernels.h"
 #include "core/model/resnet_encoder.h"
 
 namespace depth {
-namespace {
-
-// CPUID leaf 7, sub-leaf 1, EAX bit 5: AVX512_BF16.
-bool CpuHasAvx512Bf16() {
-  unsigned eax = 0, ebx = 0, ecx = 0, edx = 0;
-  if (!__get_cpuid_count(7, 1, &eax, &ebx, &ecx, &edx)) return false;
-  return (eax >> 5) & 1u;
-}
-
-}  // namespace
-
 absl::StatusOr<InferencePrecision> ParseInferencePrecision(const std::string& name) {
   if (name == "fp32") return InferencePrecision::kFloat32;
   if (name == "bf16") return InferencePrecision::kBFloat16;

@@ -1,5 +1,7 @@
 #include "core/model/resnet_encoder.h"
 
+#include "core/model/fast_kernels.h"
+
 namespace depth {
 namespace {
 
@@ -97,7 +99,7 @@ std::vector<torch::Tensor> ResNetEncoderImpl::forward(const torch::Tensor& image
     x = torch::cat({x, s}, 1);
   }
   features.push_back(x);
-  x = torch::max_pool2d(x, 3, 2, 1);
+  x = !is_training() && MaxPool3x3Stride2Applies(x) ? MaxPool3x3Stride2(x) : torch::max_pool2d(x, 3, 2, 1);
   features.push_back(layer1_->forward(x));
   features.push_back(layer2_->forward(features.back()));
   features.push_back(layer3_->forward(features.back()));

@@ -13,7 +13,7 @@
 #include "core/data/tensors.h"
 #include "core/model/depth_decoder.h"
 #include "core/model/depth_net.h"
-#include "core/model/fast_elu.h"
+#include "core/model/fast_kernels.h"
 #include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
 #include "core/model/packed_conv.h"
@@ -236,6 +236,50 @@ TEST(FastElu, OtherTensorsTakeLibTorchsElu) {
   EXPECT_FALSE(FastEluApplies(out16, nchw)) << "channels not contiguous";
   EluOut(out16, nchw);
   EXPECT_TRUE(torch::equal(out16, torch::elu(nchw)));
+}
+
+// The disparity head's kernel against a float64 convolution of the same bf16 values: float32 sums
+// of 144 products, so equal to float32 rounding; widths with and without a scalar tail, two images.
+TEST(FastKernels, SingleChannelConv3x3IsTheHeadsConvolution) {
+  torch::manual_seed(11);
+  for (const int64_t width : {32, 37}) {
+    const torch::Tensor padded =
+        (torch::randn({2, 16, 7, width + 2}) * 2).to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
+    const torch::Tensor weight = (torch::randn({1, 16, 3, 3}) * 0.1).to(torch::kBFloat16);
+    const torch::Tensor bias = torch::tensor({0.25f});
+    if (!SingleChannelConv3x3Applies(padded, weight)) GTEST_SKIP() << "this CPU has no AVX512_BF16";
+    const torch::Tensor got = SingleChannelConv3x3(padded, weight, bias);
+    ASSERT_EQ(got.sizes(), (std::vector<int64_t>{2, 1, 5, width}));
+    EXPECT_EQ(got.scalar_type(), torch::kFloat32);
+    const torch::Tensor expected =
+        torch::conv2d(padded.to(torch::kFloat64), weight.to(torch::kFloat64), bias.to(torch::kFloat64));
+    const float worst = (got.to(torch::kFloat64) - expected).abs().max().item<float>();
+    EXPECT_LT(worst, 1e-5f) << "width " << width;
+  }
+  const torch::Tensor nchw = torch::randn({1, 16, 5, 5}).to(torch::kBFloat16);
+  EXPECT_FALSE(SingleChannelConv3x3Applies(nchw, torch::randn({1, 16, 3, 3}))) << "channels not contiguous";
+  const torch::Tensor eight =
+      torch::randn({1, 8, 5, 5}).to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
+  EXPECT_FALSE(SingleChannelConv3x3Applies(eight, torch::randn({1, 8, 3, 3}))) << "8 channels";
+}
+
+// The stem's max pooling: exactly LibTorch's values (a maximum rounds nothing), negative values,
+// odd and even sizes, channel counts with a masked tail.
+TEST(FastKernels, MaxPool3x3Stride2IsLibTorchs) {
+  torch::manual_seed(12);
+  for (const int64_t channels : {64, 40}) {
+    for (const int64_t h : {6, 7}) {
+      const torch::Tensor x =
+          torch::randn({2, channels, h, 9}).to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
+      if (!MaxPool3x3Stride2Applies(x)) GTEST_SKIP() << "this CPU has no AVX512BW";
+      const torch::Tensor got = MaxPool3x3Stride2(x);
+      const torch::Tensor expected = torch::max_pool2d(x.to(torch::kFloat32), 3, 2, 1);
+      ASSERT_EQ(got.sizes(), expected.sizes());
+      EXPECT_TRUE(got.is_contiguous(torch::MemoryFormat::ChannelsLast));
+      EXPECT_TRUE(torch::equal(got.to(torch::kFloat32), expected)) << channels << " channels, height " << h;
+    }
+  }
+  EXPECT_FALSE(MaxPool3x3Stride2Applies(torch::randn({1, 4, 5, 5}))) << "float32";
 }
 
 TEST(DepthDecoder, EluPadIsEluThenPaddingInOne) {

@@ -1,0 +1,244 @@
+#include "core/model/fast_kernels.h"
+
+#include <ATen/Parallel.h>
+#include <cpuid.h>
+#include <immintrin.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+
+namespace depth {
+namespace {
+
+bool CpuHasAvx512BwVl() {
+  static const bool has =
+      __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512vl");
+  return has;
+}
+
+// elu(x) on 16 floats. For x <= 0, exp(x) - 1 = 2^n (1 + q(r)) - 1 = 2^n q(r) + (2^n - 1), with
+// r = x - n ln2 in [-ln2/2, ln2/2] and q(r) = exp(r) - 1 as a degree-6 polynomial: relative error
+// about 1e-7 also near x = 0 (no cancellation: for n = 0 the answer is q itself), far below bf16's 2^-9.
+__attribute__((target("avx512f,avx512bw,avx512vl"))) inline __m512 Elu16(__m512 x) {
+  const __m512 clamped = _mm512_max_ps(x, _mm512_set1_ps(-87.0f));
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(clamped, _mm512_set1_ps(1.44269504f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145752f), clamped);  // ln2, high part
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.42860677e-6f), r);             // ln2, low part
+  __m512 q = _mm512_set1_ps(1.0f / 720);
+  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f / 120));
+  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f / 24));
+  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f / 6));
+  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(0.5f));
+  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f));
+  q = _mm512_mul_ps(q, r);
+  const __m512 two_n = _mm512_scalef_ps(_mm512_set1_ps(1.0f), n);
+  const __m512 em1 = _mm512_fmadd_ps(two_n, q, _mm512_sub_ps(two_n, _mm512_set1_ps(1.0f)));
+  // x > 0 (and NaN, which compares false) keeps x.
+  const __mmask16 negative = _mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_LE_OQ);
+  return _mm512_mask_blend_ps(negative, x, em1);
+}
+
+__attribute__((target("avx512f,avx512bw,avx512vl"))) inline __m512 LoadBf16(const uint16_t* p, __mmask16 m) {
+  const __m256i h = _mm256_maskz_loadu_epi16(m, p);
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+}
+
+// float -> bf16, round to nearest even (as c10::BFloat16's conversion); NaN stays NaN.
+__attribute__((target("avx512f,avx512bw,avx512vl"))) inline void StoreBf16(uint16_t* p, __m512 v, __mmask16 m) {
+  const __m512i bits = _mm512_castps_si512(v);
+  const __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(bits, 16), _mm512_set1_epi32(1));
+  __m512i rounded = _mm512_add_epi32(bits, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF)));
+  const __mmask16 nan = _mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q);
+  rounded = _mm512_mask_mov_epi32(rounded, nan, _mm512_set1_epi32(0x7FC00000));
+  _mm256_mask_storeu_epi16(p, m, _mm512_cvtepi32_epi16(_mm512_srli_epi32(rounded, 16)));
+}
+
+__attribute__((target("avx512f,avx512bw,avx512vl"))) void EluRow(uint16_t* out, const uint16_t* in, int64_t n) {
+  int64_t i = 0;
+  for (; i + 16 <= n; i += 16) StoreBf16(out + i, Elu16(LoadBf16(in + i, 0xFFFF)), 0xFFFF);
+  if (i < n) {
+    const __mmask16 m = static_cast<__mmask16>((1u << (n - i)) - 1);
+    StoreBf16(out + i, Elu16(LoadBf16(in + i, m)), m);
+  }
+}
+
+// The head's dot products, for 16 output pixels of one row. Each dpbf16 multiplies two adjacent
+// pixels' 16 channels (32 bf16, one load) by the tap's weights and adds channel pairs into 8 float
+// lanes per pixel; acc[k] holds pixels 2k and 2k + 1. Three rounds of "add the even lanes of (u, v)
+// to their odd lanes" then leave the 16 pixels' sums in order.
+__attribute__((target("avx512f,avx512bw,avx512bf16"))) inline __m512 PairSum(__m512 u, __m512 v) {
+  const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+  const __m512i odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
+  return _mm512_add_ps(_mm512_permutex2var_ps(u, even, v), _mm512_permutex2var_ps(u, odd, v));
+}
+
+__attribute__((target("avx512f,avx512bw,avx512bf16"))) void HeadRow(float* out, const uint16_t* const rows[3],
+                                                                    const __m512i taps[9], float bias, int64_t width,
+                                                                    const float* taps_float) {
+  constexpr int64_t kChannels = 16;
+  int64_t x = 0;
+  for (; x + 16 <= width; x += 16) {
+    __m512 acc[8];
+    for (int k = 0; k < 8; ++k) {
+      acc[k] = _mm512_setzero_ps();
+      for (int dy = 0; dy < 3; ++dy) {
+        const uint16_t* p = rows[dy] + (x + 2 * k) * kChannels;
+        for (int dx = 0; dx < 3; ++dx) {
+          const __m512i a = _mm512_loadu_si512(p + dx * kChannels);
+          acc[k] =
+              _mm512_dpbf16_ps(acc[k], reinterpret_cast<__m512bh>(a), reinterpret_cast<__m512bh>(taps[dy * 3 + dx]));
+        }
+      }
+    }
+    const __m512 sums = PairSum(PairSum(PairSum(acc[0], acc[1]), PairSum(acc[2], acc[3])),
+                                PairSum(PairSum(acc[4], acc[5]), PairSum(acc[6], acc[7])));
+    _mm512_storeu_ps(out + x, _mm512_add_ps(sums, _mm512_set1_ps(bias)));
+  }
+  for (; x < width; ++x) {  // the row's last pixels when the width is no multiple of 16
+    float sum = bias;
+    for (int dy = 0; dy < 3; ++dy)
+      for (int dx = 0; dx < 3; ++dx)
+        for (int64_t c = 0; c < kChannels; ++c) {
+          const uint32_t bits = static_cast<uint32_t>(rows[dy][(x + dx) * kChannels + c]) << 16;
+          float v;
+          std::memcpy(&v, &bits, sizeof v);
+          sum += v * taps_float[(dy * 3 + dx) * kChannels + c];
+        }
+    out[x] = sum;
+  }
+}
+
+// bf16 as a 16-bit integer whose signed order is the number's order (sign-magnitude to two's
+// complement); the map is its own inverse.
+__attribute__((target("avx512f,avx512bw"))) inline __m512i OrderedBf16(__m512i v) {
+  return _mm512_xor_si512(v, _mm512_and_si512(_mm512_srai_epi16(v, 15), _mm512_set1_epi16(0x7FFF)));
+}
+
+__attribute__((target("avx512f,avx512bw"))) void MaxPoolRow(uint16_t* out, const uint16_t* const rows[3], int row_count,
+                                                            int64_t in_width, int64_t out_width, int64_t channels) {
+  for (int64_t ox = 0; ox < out_width; ++ox) {
+    const int64_t x0 = std::max<int64_t>(0, 2 * ox - 1), x1 = std::min<int64_t>(in_width - 1, 2 * ox + 1);
+    for (int64_t c = 0; c < channels; c += 32) {
+      const __mmask32 m =
+          channels - c >= 32 ? ~__mmask32{0} : static_cast<__mmask32>((uint64_t{1} << (channels - c)) - 1);
+      __m512i best = _mm512_set1_epi16(std::numeric_limits<int16_t>::min());
+      for (int r = 0; r < row_count; ++r)
+        for (int64_t x = x0; x <= x1; ++x)
+          best = _mm512_max_epi16(best, OrderedBf16(_mm512_maskz_loadu_epi16(m, rows[r] + x * channels + c)));
+      _mm512_mask_storeu_epi16(out + ox * channels + c, m, OrderedBf16(best));
+    }
+  }
+}
+
+bool DenseChannelsLastBf16(const torch::Tensor& x) {
+  return x.dim() == 4 && x.scalar_type() == torch::kBFloat16 && !x.requires_grad() &&
+         x.is_contiguous(torch::MemoryFormat::ChannelsLast);
+}
+
+}  // namespace
+
+bool CpuHasAvx512Bf16() {
+  static const bool has = [] {
+    unsigned eax = 0, ebx = 0, ecx = 0, edx = 0;
+    return __get_cpuid_count(7, 1, &eax, &ebx, &ecx, &edx) && ((eax >> 5) & 1u) && CpuHasAvx512BwVl();
+  }();
+  return has;
+}
+
+bool SingleChannelConv3x3Applies(const torch::Tensor& padded, const torch::Tensor& weight) {
+  return CpuHasAvx512Bf16() && DenseChannelsLastBf16(padded) && padded.size(1) == 16 && padded.size(2) >= 3 &&
+         padded.size(3) >= 3 && weight.dim() == 4 && weight.size(0) == 1 && weight.size(1) == 16 &&
+         weight.size(2) == 3 && weight.size(3) == 3 && !(torch::GradMode::is_enabled() && weight.requires_grad());
+}
+
+torch::Tensor SingleChannelConv3x3(const torch::Tensor& padded, const torch::Tensor& weight,
+                                   const torch::Tensor& bias) {
+  TORCH_CHECK(SingleChannelConv3x3Applies(padded, weight), "SingleChannelConv3x3 does not take ", padded.sizes(),
+              " with weight ", weight.sizes());
+  const int64_t batch = padded.size(0), h = padded.size(2) - 2, w = padded.size(3) - 2, cols = padded.size(3);
+  // Each tap's 16 weights twice (the two pixels of a dpbf16), rounded to bf16 as the packed
+  // convolutions round theirs; float copies for the scalar tail.
+  const torch::Tensor wf = weight.to(torch::kFloat32).contiguous();                     // [1, 16, 3, 3]
+  const torch::Tensor wb = wf.permute({0, 2, 3, 1}).contiguous().to(torch::kBFloat16);  // [1, 3, 3, 16]
+  const torch::Tensor taps_float = wb.to(torch::kFloat32).contiguous();
+  const auto* wbits = reinterpret_cast<const uint16_t*>(wb.data_ptr<at::BFloat16>());
+  alignas(64) uint16_t tap_bits[9][32];
+  for (int t = 0; t < 9; ++t)
+    for (int c = 0; c < 32; ++c) tap_bits[t][c] = wbits[t * 16 + c % 16];
+  __m512i taps[9];
+  for (int t = 0; t < 9; ++t) std::memcpy(&taps[t], tap_bits[t], sizeof taps[t]);
+  const float b = bias.defined() ? bias.to(torch::kFloat32).item<float>() : 0.0f;
+  torch::Tensor out = torch::empty({batch, 1, h, w}, padded.options().dtype(torch::kFloat32));
+  const auto* in = reinterpret_cast<const uint16_t*>(padded.data_ptr<at::BFloat16>());
+  float* dst = out.data_ptr<float>();
+  const float* tf = taps_float.data_ptr<float>();
+  at::parallel_for(0, batch * h, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t n = r / h, y = r % h;
+      const uint16_t* image = in + n * (h + 2) * cols * 16;
+      const uint16_t* rows[3] = {image + y * cols * 16, image + (y + 1) * cols * 16, image + (y + 2) * cols * 16};
+      HeadRow(dst + r * w, rows, taps, b, w, tf);
+    }
+  });
+  return out;
+}
+
+bool MaxPool3x3Stride2Applies(const torch::Tensor& x) {
+  return CpuHasAvx512BwVl() && DenseChannelsLastBf16(x) && x.size(2) >= 1 && x.size(3) >= 1;
+}
+
+torch::Tensor MaxPool3x3Stride2(const torch::Tensor& x) {
+  TORCH_CHECK(MaxPool3x3Stride2Applies(x), "MaxPool3x3Stride2 does not take ", x.sizes(), " ", x.scalar_type());
+  const int64_t batch = x.size(0), c = x.size(1), h = x.size(2), w = x.size(3);
+  const int64_t oh = (h - 1) / 2 + 1, ow = (w - 1) / 2 + 1;  // floor((h + 2 - 3) / 2) + 1
+  torch::Tensor out = torch::empty({batch, c, oh, ow}, x.options().memory_format(torch::MemoryFormat::ChannelsLast));
+  const auto* in = reinterpret_cast<const uint16_t*>(x.data_ptr<at::BFloat16>());
+  auto* dst = reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>());
+  at::parallel_for(0, batch * oh, 4, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t n = r / oh, oy = r % oh;
+      const uint16_t* rows[3];
+      int count = 0;
+      for (int64_t y = std::max<int64_t>(0, 2 * oy - 1); y <= std::min<int64_t>(h - 1, 2 * oy + 1); ++y)
+        rows[count++] = in + ((n * h + y) * w) * c;
+      MaxPoolRow(dst + r * ow * c, rows, count, w, ow, c);
+    }
+  });
+  return out;
+}
+
+bool FastEluApplies(const torch::Tensor& out, const torch::Tensor& x) {
+  return CpuHasAvx512BwVl() && x.dim() == 4 && x.scalar_type() == torch::kBFloat16 &&
+         out.scalar_type() == torch::kBFloat16 && out.sizes() == x.sizes() && x.stride(1) == 1 && out.stride(1) == 1 &&
+         !x.requires_grad();
+}
+
+void EluOut(torch::Tensor& out, const torch::Tensor& x) {
+  if (!FastEluApplies(out, x)) {
+    at::elu_out(out, x);
+    return;
+  }
+  const int64_t b = x.size(0), c = x.size(1), h = x.size(2), w = x.size(3);
+  const auto* in = reinterpret_cast<const uint16_t*>(x.data_ptr<at::BFloat16>());
+  auto* dst = reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>());
+  const auto xs = x.strides(), os = out.strides();
+  // A row's pixels are one contiguous run of w * c values in both tensors when their pixel stride is
+  // c (channels_last, also the interior of a padded tensor); else each pixel's c channels are.
+  const bool rows_contiguous = xs[3] == c && os[3] == c;
+  at::parallel_for(0, b * h, std::max<int64_t>(1, 16384 / (w * c)), [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const uint16_t* src_row = in + (r / h) * xs[0] + (r % h) * xs[2];
+      uint16_t* dst_row = dst + (r / h) * os[0] + (r % h) * os[2];
+      if (rows_contiguous) {
+        EluRow(dst_row, src_row, w * c);
+      } else {
+        for (int64_t wi = 0; wi < w; ++wi) EluRow(dst_row + wi * os[3], src_row + wi * xs[3], c);
+      }
+    }
+  });
+}
+
+}  // namespace depth

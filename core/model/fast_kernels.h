@@ -1,0 +1,34 @@
+// Hand-written kernels for the bf16 inference path, where LibTorch 1.13 has none or a slow one
+// (each measured in docs/PERFORMANCE.md). Every one runs only for bf16, channels_last tensors
+// outside autograd on a CPU with the AVX512 extensions it needs (checked at run time); its
+// `...Applies` function says whether it would, and the callers keep LibTorch's operator otherwise.
+#pragma once
+
+#include <torch/torch.h>
+
+namespace depth {
+
+// Whether this CPU has AVX512_BF16 (CPUID leaf 7, sub-leaf 1).
+bool CpuHasAvx512Bf16();
+
+// ELU. LibTorch's bf16 ELU evaluates a full-precision expm1 per element and costs about eight ReLU
+// passes (1.2 ms on 16x192x640, 6 % of the paper-size step); bfloat16 keeps 8 significant bits, so
+// a short exp polynomial gives the same bf16 values but for an occasional last-bit rounding difference.
+// out = elu(x) (alpha 1), `out` of x's shape, possibly a strided view (the interior of a padded
+// tensor); anything the kernel does not take goes to at::elu_out.
+void EluOut(torch::Tensor& out, const torch::Tensor& x);
+bool FastEluApplies(const torch::Tensor& out, const torch::Tensor& x);
+
+// A 3x3 convolution to one channel over an already padded input (the decoder's disparity head):
+// padded [B, 16, H + 2, W + 2] bf16 channels_last, weight [1, 16, 3, 3], bias [1] -> float32 logits
+// [B, 1, H, W], accumulated in float32 by AVX512_BF16 dot products. oneDNN runs this shape at a
+// twentieth of its speed for 16 output channels (0.74 ms at 192x640).
+torch::Tensor SingleChannelConv3x3(const torch::Tensor& padded, const torch::Tensor& weight, const torch::Tensor& bias);
+bool SingleChannelConv3x3Applies(const torch::Tensor& padded, const torch::Tensor& weight);
+
+// max_pool2d(x, 3, stride 2, padding 1), the ResNet stem's, on a dense bf16 channels_last tensor
+// (LibTorch's own kernel for it runs at about a quarter of memory speed). NaN does not propagate.
+torch::Tensor MaxPool3x3Stride2(const torch::Tensor& x);
+bool MaxPool3x3Stride2Applies(const torch::Tensor& x);
+
+}  // namespace depth
