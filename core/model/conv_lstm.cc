@@ -1,5 +1,7 @@
 #include "core/model/conv_lstm.h"
 
+#include "core/model/fast_kernels.h"
+
 namespace depth {
 
 LstmState LstmState::Stack(const std::vector<LstmState>& states) {
@@ -70,7 +72,15 @@ std::pair<torch::Tensor, LstmState> ConvLstmCellImpl::forward(const torch::Tenso
               "ConvLSTM state ", state.h.sizes(), " does not match input ", x.sizes(), " with ", hidden_channels_,
               " hidden channels");
   // The gates' convolution runs in the input's dtype; the cell arithmetic in the state's (float32).
-  const torch::Tensor gates = Gates(torch::cat({x, state.h.to(x.scalar_type())}, 1)).to(state.c.scalar_type());
+  torch::Tensor gates = Gates(torch::cat({x, state.h.to(x.scalar_type())}, 1));
+  if (activation_ != v1::LSTM_TANH && !is_training() && FusedLstmCellApplies(gates, state.c)) {
+    const LstmCellResult next = FusedLstmCell(gates, state.c,
+                                              activation_ == v1::LSTM_NONE   ? LstmActivationKind::kIdentity
+                                              : activation_ == v1::LSTM_RELU ? LstmActivationKind::kRelu
+                                                                             : LstmActivationKind::kElu);
+    return {next.h, LstmState{next.h, next.c}};
+  }
+  gates = gates.to(state.c.scalar_type());
   const auto chunks = gates.chunk(4, 1);
   const torch::Tensor i = torch::sigmoid(chunks[0]);
   const torch::Tensor f = torch::sigmoid(chunks[1]);

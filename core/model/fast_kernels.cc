@@ -18,27 +18,42 @@ bool CpuHasAvx512BwVl() {
   return has;
 }
 
-// elu(x) on 16 floats. For x <= 0, exp(x) - 1 = 2^n (1 + q(r)) - 1 = 2^n q(r) + (2^n - 1), with
-// r = x - n ln2 in [-ln2/2, ln2/2] and q(r) = exp(r) - 1 as a degree-6 polynomial: relative error
-// about 1e-7 also near x = 0 (no cancellation: for n = 0 the answer is q itself), far below bf16's 2^-9.
-__attribute__((target("avx512f,avx512bw,avx512vl"))) inline __m512 Elu16(__m512 x) {
-  const __m512 clamped = _mm512_max_ps(x, _mm512_set1_ps(-87.0f));
-  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(clamped, _mm512_set1_ps(1.44269504f)),
+// exp(x) = 2^n (1 + q(r)), with r = x - n ln2 in [-ln2/2, ln2/2] and q(r) = exp(r) - 1 as a degree-6
+// polynomial: relative error about 1e-7. x must lie in [-87, 88].
+__attribute__((target("avx512f,avx512bw,avx512vl"))) inline void ExpParts(__m512 x, __m512* two_n, __m512* q) {
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504f)),
                                         _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145752f), clamped);  // ln2, high part
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.42860677e-6f), r);             // ln2, low part
-  __m512 q = _mm512_set1_ps(1.0f / 720);
-  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f / 120));
-  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f / 24));
-  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f / 6));
-  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(0.5f));
-  q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(1.0f));
-  q = _mm512_mul_ps(q, r);
-  const __m512 two_n = _mm512_scalef_ps(_mm512_set1_ps(1.0f), n);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145752f), x);  // ln2, high part
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.42860677e-6f), r);       // ln2, low part
+  __m512 p = _mm512_set1_ps(1.0f / 720);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  *q = _mm512_mul_ps(p, r);
+  *two_n = _mm512_scalef_ps(_mm512_set1_ps(1.0f), n);
+}
+
+// elu(x) on 16 floats. For x <= 0, exp(x) - 1 = 2^n q(r) + (2^n - 1): relative error about 1e-7
+// also near x = 0 (no cancellation: for n = 0 the answer is q itself), far below bf16's 2^-9.
+__attribute__((target("avx512f,avx512bw,avx512vl"))) inline __m512 Elu16(__m512 x) {
+  __m512 two_n, q;
+  ExpParts(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), &two_n, &q);
   const __m512 em1 = _mm512_fmadd_ps(two_n, q, _mm512_sub_ps(two_n, _mm512_set1_ps(1.0f)));
   // x > 0 (and NaN, which compares false) keeps x.
   const __mmask16 negative = _mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_LE_OQ);
   return _mm512_mask_blend_ps(negative, x, em1);
+}
+
+// 1 / (1 + exp(-x)); saturates to 0 and 1 (within 1e-38) outside [-87, 87].
+__attribute__((target("avx512f,avx512bw,avx512vl"))) inline __m512 Sigmoid16(__m512 x) {
+  __m512 two_n, q;
+  const __m512 minus_x = _mm512_min_ps(_mm512_max_ps(_mm512_sub_ps(_mm512_setzero_ps(), x), _mm512_set1_ps(-87.0f)),
+                                       _mm512_set1_ps(87.0f));
+  ExpParts(minus_x, &two_n, &q);
+  const __m512 one = _mm512_set1_ps(1.0f);
+  return _mm512_div_ps(one, _mm512_add_ps(one, _mm512_fmadd_ps(two_n, q, two_n)));
 }
 
 __attribute__((target("avx512f,avx512bw,avx512vl"))) inline __m512 LoadBf16(const uint16_t* p, __mmask16 m) {
@@ -56,12 +71,31 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) inline void StoreBf16(uint1
   _mm256_mask_storeu_epi16(p, m, _mm512_cvtepi32_epi16(_mm512_srli_epi32(rounded, 16)));
 }
 
+// float -> bf16 by the CPU's own conversion (round to nearest even; denormals flush to zero): a
+// third of StoreBf16's instructions.
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) inline void StoreBf16Native(uint16_t* p, __m512 v,
+                                                                                            __mmask16 m) {
+  const __m256bh bf = _mm512_cvtneps_pbh(v);
+  _mm256_mask_storeu_epi16(p, m, reinterpret_cast<const __m256i&>(bf));
+}
+
 __attribute__((target("avx512f,avx512bw,avx512vl"))) void EluRow(uint16_t* out, const uint16_t* in, int64_t n) {
   int64_t i = 0;
   for (; i + 16 <= n; i += 16) StoreBf16(out + i, Elu16(LoadBf16(in + i, 0xFFFF)), 0xFFFF);
   if (i < n) {
     const __mmask16 m = static_cast<__mmask16>((1u << (n - i)) - 1);
     StoreBf16(out + i, Elu16(LoadBf16(in + i, m)), m);
+  }
+}
+
+// EluRow with the CPU's conversion (the target attribute must be the caller's for it to inline).
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void EluRowNative(uint16_t* out, const uint16_t* in,
+                                                                                  int64_t n) {
+  int64_t i = 0;
+  for (; i + 16 <= n; i += 16) StoreBf16Native(out + i, Elu16(LoadBf16(in + i, 0xFFFF)), 0xFFFF);
+  if (i < n) {
+    const __mmask16 m = static_cast<__mmask16>((1u << (n - i)) - 1);
+    StoreBf16Native(out + i, Elu16(LoadBf16(in + i, m)), m);
   }
 }
 
@@ -130,6 +164,56 @@ __attribute__((target("avx512f,avx512bw"))) void MaxPoolRow(uint16_t* out, const
           best = _mm512_max_epi16(best, OrderedBf16(_mm512_maskz_loadu_epi16(m, rows[r] + x * channels + c)));
       _mm512_mask_storeu_epi16(out + ox * channels + c, m, OrderedBf16(best));
     }
+  }
+}
+
+__attribute__((target("avx512f,avx512bw,avx512vl"))) inline __m512 Activate16(__m512 x, LstmActivationKind kind) {
+  switch (kind) {
+    case LstmActivationKind::kElu:
+      return Elu16(x);
+    case LstmActivationKind::kRelu:
+      return _mm512_max_ps(x, _mm512_setzero_ps());
+    default:
+      return x;
+  }
+}
+
+// One pixel's cell: c' = sigmoid(f) c + sigmoid(i) act(g), h' = sigmoid(o) act(c').
+__attribute__((target("avx512f,avx512bw,avx512vl"))) void LstmPixel(float* h, float* c, const uint16_t* gates,
+                                                                    const float* c_prev, int64_t hidden,
+                                                                    LstmActivationKind kind) {
+  for (int64_t k = 0; k < hidden; k += 16) {
+    const __mmask16 m = hidden - k >= 16 ? __mmask16{0xFFFF} : static_cast<__mmask16>((1u << (hidden - k)) - 1);
+    const __m512 i = Sigmoid16(LoadBf16(gates + k, m));
+    const __m512 f = Sigmoid16(LoadBf16(gates + hidden + k, m));
+    const __m512 o = Sigmoid16(LoadBf16(gates + 2 * hidden + k, m));
+    const __m512 g = Activate16(LoadBf16(gates + 3 * hidden + k, m), kind);
+    const __m512 c_new = _mm512_fmadd_ps(f, _mm512_maskz_loadu_ps(m, c_prev + k), _mm512_mul_ps(i, g));
+    _mm512_mask_storeu_ps(c + k, m, c_new);
+    _mm512_mask_storeu_ps(h + k, m, _mm512_mul_ps(o, Activate16(c_new, kind)));
+  }
+}
+
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void AddReluRun(uint16_t* out, const uint16_t* residual,
+                                                                                int64_t n) {
+  int64_t i = 0;
+  for (; i + 32 <= n; i += 32) {
+    const __m512i a = _mm512_loadu_si512(out + i), b = _mm512_loadu_si512(residual + i);
+    const __m512 alo = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(a)), 16));
+    const __m512 ahi =
+        _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(a, 1)), 16));
+    const __m512 blo = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(b)), 16));
+    const __m512 bhi =
+        _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(b, 1)), 16));
+    const __m512 zero = _mm512_setzero_ps();
+    const __m512bh r =
+        _mm512_cvtne2ps_pbh(_mm512_max_ps(_mm512_add_ps(ahi, bhi), zero), _mm512_max_ps(_mm512_add_ps(alo, blo), zero));
+    _mm512_storeu_si512(out + i, reinterpret_cast<const __m512i&>(r));
+  }
+  for (; i < n; i += 16) {
+    const __mmask16 m = n - i >= 16 ? __mmask16{0xFFFF} : static_cast<__mmask16>((1u << (n - i)) - 1);
+    const __m512 sum = _mm512_add_ps(LoadBf16(out + i, m), LoadBf16(residual + i, m));
+    StoreBf16(out + i, _mm512_max_ps(sum, _mm512_setzero_ps()), m);
   }
 }
 
@@ -210,6 +294,43 @@ torch::Tensor MaxPool3x3Stride2(const torch::Tensor& x) {
   return out;
 }
 
+void AddReluInPlace(torch::Tensor& out, const torch::Tensor& residual) {
+  if (!(CpuHasAvx512Bf16() && DenseChannelsLastBf16(out) && DenseChannelsLastBf16(residual) &&
+        out.sizes() == residual.sizes())) {
+    out.add_(residual).relu_();
+    return;
+  }
+  auto* o = reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>());
+  const auto* r = reinterpret_cast<const uint16_t*>(residual.data_ptr<at::BFloat16>());
+  at::parallel_for(0, out.numel(), 16384,
+                   [&](int64_t begin, int64_t end) { AddReluRun(o + begin, r + begin, end - begin); });
+}
+
+bool FusedLstmCellApplies(const torch::Tensor& gates, const torch::Tensor& cell) {
+  return CpuHasAvx512BwVl() && DenseChannelsLastBf16(gates) && cell.dim() == 4 &&
+         cell.scalar_type() == torch::kFloat32 && !(torch::GradMode::is_enabled() && cell.requires_grad()) &&
+         cell.size(0) == gates.size(0) && 4 * cell.size(1) == gates.size(1) && cell.size(2) == gates.size(2) &&
+         cell.size(3) == gates.size(3);
+}
+
+LstmCellResult FusedLstmCell(const torch::Tensor& gates, const torch::Tensor& cell, LstmActivationKind activation) {
+  TORCH_CHECK(FusedLstmCellApplies(gates, cell), "FusedLstmCell does not take gates ", gates.sizes(), " ",
+              gates.scalar_type(), " with cell ", cell.sizes(), " ", cell.scalar_type());
+  const auto cl = torch::MemoryFormat::ChannelsLast;
+  const torch::Tensor c_prev = cell.contiguous(cl);
+  LstmCellResult out{torch::empty_like(c_prev, c_prev.options(), cl), torch::empty_like(c_prev, c_prev.options(), cl)};
+  const int64_t hidden = cell.size(1), pixels = cell.size(0) * cell.size(2) * cell.size(3);
+  const auto* g = reinterpret_cast<const uint16_t*>(gates.data_ptr<at::BFloat16>());
+  const float* cp = c_prev.data_ptr<float>();
+  float* h = out.h.data_ptr<float>();
+  float* c = out.c.data_ptr<float>();
+  at::parallel_for(0, pixels, std::max<int64_t>(1, 4096 / hidden), [&](int64_t begin, int64_t end) {
+    for (int64_t p = begin; p < end; ++p)
+      LstmPixel(h + p * hidden, c + p * hidden, g + p * 4 * hidden, cp + p * hidden, hidden, activation);
+  });
+  return out;
+}
+
 bool FastEluApplies(const torch::Tensor& out, const torch::Tensor& x) {
   return CpuHasAvx512BwVl() && x.dim() == 4 && x.scalar_type() == torch::kBFloat16 &&
          out.scalar_type() == torch::kBFloat16 && out.sizes() == x.sizes() && x.stride(1) == 1 && out.stride(1) == 1 &&
@@ -228,14 +349,15 @@ void EluOut(torch::Tensor& out, const torch::Tensor& x) {
   // A row's pixels are one contiguous run of w * c values in both tensors when their pixel stride is
   // c (channels_last, also the interior of a padded tensor); else each pixel's c channels are.
   const bool rows_contiguous = xs[3] == c && os[3] == c;
+  const auto row = CpuHasAvx512Bf16() ? EluRowNative : EluRow;
   at::parallel_for(0, b * h, std::max<int64_t>(1, 16384 / (w * c)), [&](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const uint16_t* src_row = in + (r / h) * xs[0] + (r % h) * xs[2];
       uint16_t* dst_row = dst + (r / h) * os[0] + (r % h) * os[2];
       if (rows_contiguous) {
-        EluRow(dst_row, src_row, w * c);
+        row(dst_row, src_row, w * c);
       } else {
-        for (int64_t wi = 0; wi < w; ++wi) EluRow(dst_row + wi * os[3], src_row + wi * xs[3], c);
+        for (int64_t wi = 0; wi < w; ++wi) row(dst_row + wi * os[3], src_row + wi * xs[3], c);
       }
     }
   });

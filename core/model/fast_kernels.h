@@ -31,4 +31,19 @@ bool SingleChannelConv3x3Applies(const torch::Tensor& padded, const torch::Tenso
 torch::Tensor MaxPool3x3Stride2(const torch::Tensor& x);
 bool MaxPool3x3Stride2Applies(const torch::Tensor& x);
 
+// out = relu(out + residual) in one pass (a ResNet block's end) for dense bf16 channels_last tensors
+// of one shape; the sum is rounded to bf16 once, as LibTorch's add_ rounds it. Otherwise add_ and relu_.
+void AddReluInPlace(torch::Tensor& out, const torch::Tensor& residual);
+
+// The ConvLSTM cell's arithmetic after its gate convolution, in one pass: gates [B, 4H, h, w] bf16
+// channels_last (input, forget, output gates, candidate), cell [B, H, h, w] float32 -> the new
+// hidden and cell states, float32 channels_last. LibTorch needs eleven operator calls for it (0.4 ms
+// of the paper-size step, mostly dispatch on 61k-element tensors).
+enum class LstmActivationKind { kIdentity, kRelu, kElu };
+struct LstmCellResult {
+  torch::Tensor h, c;
+};
+LstmCellResult FusedLstmCell(const torch::Tensor& gates, const torch::Tensor& cell, LstmActivationKind activation);
+bool FusedLstmCellApplies(const torch::Tensor& gates, const torch::Tensor& cell);
+
 }  // namespace depth

@@ -46,8 +46,8 @@ void BasicBlockImpl::PackForInference(torch::ScalarType dtype) {
 torch::Tensor BasicBlockImpl::forward(const torch::Tensor& x) {
   if (!is_training() && packed1_.Accepts(x)) {
     torch::Tensor out = packed2_(packed1_(x));
-    out.add_(downsample_ ? packed_downsample_(x) : x);
-    return out.relu_();
+    AddReluInPlace(out, downsample_ ? packed_downsample_(x) : x);
+    return out;
   }
   torch::Tensor out = torch::relu(bn1_(conv1_(x)));
   out = bn2_(conv2_(out));

@@ -282,6 +282,50 @@ TEST(FastKernels, MaxPool3x3Stride2IsLibTorchs) {
   EXPECT_FALSE(MaxPool3x3Stride2Applies(torch::randn({1, 4, 5, 5}))) << "float32";
 }
 
+// The fused ConvLSTM cell against LibTorch's eleven operators on the same bf16 gates, for each
+// activation it takes; hidden sizes with and without a masked tail, saturating gates.
+TEST(FastKernels, FusedLstmCellIsTheCellsArithmetic) {
+  torch::manual_seed(13);
+  for (const int64_t hidden : {32, 20}) {
+    torch::Tensor g = torch::randn({2, 4 * hidden, 3, 5}) * 3;
+    g.view(-1).narrow(0, 0, 4).copy_(torch::tensor({100.0f, -100.0f, 0.0f, -1e-6f}));
+    const torch::Tensor gates = g.to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
+    const torch::Tensor cell = torch::randn({2, hidden, 3, 5});  // NCHW: the kernel takes any layout
+    if (!FusedLstmCellApplies(gates, cell)) GTEST_SKIP() << "this CPU has no AVX512BW/VL";
+    const auto chunks = gates.to(torch::kFloat32).chunk(4, 1);
+    for (const auto kind : {LstmActivationKind::kElu, LstmActivationKind::kRelu, LstmActivationKind::kIdentity}) {
+      const auto act = [kind](const torch::Tensor& x) {
+        return kind == LstmActivationKind::kElu    ? torch::elu(x)
+               : kind == LstmActivationKind::kRelu ? torch::relu(x)
+                                                   : x;
+      };
+      const torch::Tensor c = torch::sigmoid(chunks[1]) * cell + torch::sigmoid(chunks[0]) * act(chunks[3]);
+      const torch::Tensor h = torch::sigmoid(chunks[2]) * act(c);
+      const LstmCellResult got = FusedLstmCell(gates, cell, kind);
+      EXPECT_TRUE(got.c.is_contiguous(torch::MemoryFormat::ChannelsLast));
+      EXPECT_TRUE(torch::allclose(got.c, c, 1e-5, 1e-6)) << (got.c - c).abs().max().item<float>();
+      EXPECT_TRUE(torch::allclose(got.h, h, 1e-5, 1e-6)) << (got.h - h).abs().max().item<float>();
+    }
+  }
+  EXPECT_FALSE(FusedLstmCellApplies(torch::randn({1, 64, 2, 2}), torch::randn({1, 16, 2, 2}))) << "float32 gates";
+}
+
+// A residual block's end: the same bf16 values as LibTorch's add_ then relu_ (one rounding each way).
+TEST(FastKernels, AddReluInPlaceIsAddThenRelu) {
+  torch::manual_seed(14);
+  const auto cl = torch::MemoryFormat::ChannelsLast;
+  const torch::Tensor a = torch::randn({2, 24, 5, 7}).to(torch::kBFloat16).contiguous(cl);
+  const torch::Tensor b = torch::randn({2, 24, 5, 7}).to(torch::kBFloat16).contiguous(cl);
+  torch::Tensor expected = a.clone();
+  expected.add_(b).relu_();
+  torch::Tensor got = a.clone();
+  AddReluInPlace(got, b);
+  EXPECT_TRUE(torch::equal(got.to(torch::kFloat32), expected.to(torch::kFloat32)));
+  torch::Tensor f = a.to(torch::kFloat32);  // float32 takes LibTorch's operators
+  AddReluInPlace(f, b.to(torch::kFloat32));
+  EXPECT_TRUE(torch::equal(f, (a.to(torch::kFloat32) + b.to(torch::kFloat32)).relu()));
+}
+
 TEST(DepthDecoder, EluPadIsEluThenPaddingInOne) {
   torch::manual_seed(7);
   const torch::Tensor x = torch::randn({2, 6, 5, 7}) * 3;
