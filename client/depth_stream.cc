@@ -204,7 +204,7 @@ absl::StatusOr<v1::DepthFrame> DepthStream::Send(const v1::Frame& frame) {
     v1::StreamResponse response;
     if (stream_->Write(request) && stream_->Read(&response)) {
       if (!response.has_depth()) return absl::InternalError("unexpected message on the stream");
-      return response.depth();
+      return std::move(*response.mutable_depth());  // the depth bytes are megabytes: not copied
     }
     absl::Status s = FromGrpc(stream_->Finish());
     stream_.reset();

@@ -193,10 +193,7 @@ absl::Status DepthServiceImpl::Encode(const cv::Mat& depth, int out_w, int out_h
                                       v1::DepthFrame* out) const {
   std::string data;
   DEPTH_RETURN_IF_ERROR(CallGuarded("encoding the depth map", [&]() -> absl::Status {
-    cv::Mat sized = depth;
-    if (depth.cols != out_w || depth.rows != out_h)
-      cv::resize(depth, sized, cv::Size(out_w, out_h), 0, 0, cv::INTER_LINEAR);
-    DEPTH_ASSIGN_OR_RETURN(data, EncodeDepth(sized, format));
+    DEPTH_ASSIGN_OR_RETURN(data, EncodeDepth(depth, cv::Size(out_w, out_h), format));
     return absl::OkStatus();
   }));
   out->set_width(out_w);

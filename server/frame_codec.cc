@@ -255,11 +255,21 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
   return absl::OkStatus();
 }
 
-absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, v1::DepthFormat format) {
+absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth_map, cv::Size size, v1::DepthFormat format) {
+  if (format == v1::DEPTH_FORMAT_UNSPECIFIED || format == v1::DEPTH_FLOAT32) {
+    // Resized straight into the answer's bytes: a float32 frame-sized map is megabytes.
+    std::string bytes(static_cast<size_t>(size.area()) * sizeof(float), '\0');
+    cv::Mat into(size, CV_32FC1, bytes.data());
+    if (depth_map.size() == size) {
+      depth_map.copyTo(into);
+    } else {
+      cv::resize(depth_map, into, size, 0, 0, cv::INTER_LINEAR);
+    }
+    return bytes;
+  }
+  cv::Mat depth = depth_map;
+  if (depth_map.size() != size) cv::resize(depth_map, depth, size, 0, 0, cv::INTER_LINEAR);
   switch (format) {
-    case v1::DEPTH_FORMAT_UNSPECIFIED:
-    case v1::DEPTH_FLOAT32:
-      return std::string(reinterpret_cast<const char*>(depth.data), depth.total() * sizeof(float));
     case v1::DEPTH_FLOAT16: {
       cv::Mat half;
       depth.convertTo(half, CV_16F);

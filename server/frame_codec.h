@@ -55,7 +55,7 @@ absl::StatusOr<std::optional<OdometryReading>> ReadOdometry(const v1::Frame& fra
 // otherwise finite, fx and fy > 0, principal point inside the image). INVALID_ARGUMENT naming the field.
 absl::Status ValidateSessionOptions(const v1::SessionOptions& options, const CodecLimits& limits);
 
-// Depth (CV_32FC1 metres) in the requested format.
-absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, v1::DepthFormat format);
+// Depth (CV_32FC1 metres) at `size` (bilinear when it is not the map's own) in the requested format.
+absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, cv::Size size, v1::DepthFormat format);
 
 }  // namespace depth::server

@@ -19,7 +19,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
       // A valid format must encode any depth map (here a small ramp).
       cv::Mat depth(8, 8, CV_32FC1);
       for (int i = 0; i < 64; ++i) depth.at<float>(i / 8, i % 8) = 0.5f * static_cast<float>(i);
-      (void)depth::server::EncodeDepth(depth, options.format());
+      (void)depth::server::EncodeDepth(depth, cv::Size(5, 3), options.format());
     }
   }
   if (request.has_frame()) {
