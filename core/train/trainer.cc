@@ -128,7 +128,7 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
     torch::manual_seed(config.seed());
     t->net_ = DepthNet(config.model());
     t->net_->to(t->device_);
-    if (config.model().setting() != v1::SUPERVISED) {
+    if (config.model().setting() != v1::SUPERVISED || config.view_synthesis_weight() > 0) {
       t->pose_ = PoseNet();
       t->pose_->to(t->device_);
     }
@@ -232,7 +232,7 @@ LoaderOptions Trainer::loader_options() const {
   LoaderOptions o;
   o.width = config_.model().input_width();
   o.height = config_.model().input_height();
-  o.neighbours = config_.model().setting() != v1::SUPERVISED;
+  o.neighbours = config_.model().setting() != v1::SUPERVISED || config_.view_synthesis_weight() > 0;
   if (config_.model().setting() == v1::COMPLETION) o.sparse = SparsePattern::Parse(config_.sparse_pattern()).value();
   o.augment.enabled = !config_.disable_augmentation();
   o.seed = config_.seed();
@@ -321,9 +321,9 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
   }
 
   LossBreakdown loss;
-  if (setting == v1::SUPERVISED) {
-    loss = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_);
-  } else {
+  const double view_synthesis = setting == v1::SUPERVISED ? config_.view_synthesis_weight() : 1.0;
+  if (setting == v1::SUPERVISED) loss = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_);
+  if (view_synthesis > 0) {
     ViewSynthesisBatch vs;
     vs.target = batch.target.to(device_);
     vs.sources = {batch.prev_target.to(device_), batch.next_target.to(device_)};
@@ -338,8 +338,17 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
     }
     vs.K = batch.K.to(device_);
     vs.inv_K = torch::inverse(vs.K);
-    loss = setting == v1::SELF_SUPERVISED ? SelfSupervisedLoss(out.disparities, vs, loss_options_)
-                                          : CompletionLoss(out.disparities, vs, sparse, step_, loss_options_);
+    if (setting == v1::SUPERVISED) {
+      // Semi-supervised: the ground-truth term plus the weighted view-synthesis objective.
+      const LossBreakdown frames = SelfSupervisedLoss(out.disparities, vs, loss_options_);
+      loss.total = loss.total + view_synthesis * frames.total;
+      loss.photometric = frames.photometric;
+      loss.smoothness = frames.smoothness;
+      loss.automask_ratio = frames.automask_ratio;
+    } else {
+      loss = setting == v1::SELF_SUPERVISED ? SelfSupervisedLoss(out.disparities, vs, loss_options_)
+                                            : CompletionLoss(out.disparities, vs, sparse, step_, loss_options_);
+    }
     if (setting == v1::COMPLETION && config_.completion_supervision_weight() > 0) {
       loss.berhu = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_).berhu;
       loss.total = loss.total + config_.completion_supervision_weight() * loss.berhu;

@@ -160,6 +160,10 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
       (c.completion_supervision_weight() > 0 && c.model().setting() != v1::COMPLETION)) {
     return absl::InvalidArgumentError("completion_supervision_weight must be >= 0 and applies to completion only");
   }
+  if (!(c.view_synthesis_weight() >= 0) || (c.view_synthesis_weight() > 0 && c.model().setting() != v1::SUPERVISED)) {
+    return absl::InvalidArgumentError(absl::StrCat("view_synthesis_weight ", c.view_synthesis_weight(),
+                                                   ": must be >= 0 and applies to supervised training only"));
+  }
   if (!c.supervised_loss().empty() && c.supervised_loss() != "berhu" && c.supervised_loss() != "log_l1") {
     return absl::InvalidArgumentError(
         absl::StrCat("supervised_loss '", c.supervised_loss(), "' (expected berhu or log_l1)"));

@@ -118,6 +118,36 @@ TEST(Trainer, LogL1SupervisionIsWhatTheStepMinimises) {
   EXPECT_LT(losses.back(), losses.front()) << "first " << losses.front() << " last " << losses.back();
 }
 
+// Semi-supervised: the step minimises the ground-truth term plus the weighted view-synthesis
+// objective, and the pose network that objective needs is built and trained.
+TEST(Trainer, ViewSynthesisWeightAddsTheFramesObjectiveToTheSupervisedOne) {
+  torch::manual_seed(0);
+  v1::TrainingConfig c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, Scratch("semi"));
+  c.set_supervised_loss("log_l1");
+  c.set_view_synthesis_weight(2.0);
+  auto t = MakeTrainer(c);
+  ASSERT_TRUE(t->loader_options().neighbours) << "view synthesis needs the neighbouring frames";
+  const Batch batch = FirstBatch(*t, 1);
+  ASSERT_TRUE(batch.prev.defined() && batch.next.defined());
+  ASSERT_FALSE(t->pose().is_empty());
+  const torch::Tensor pose_weight = t->pose()->parameters().front().detach().clone();
+  auto first = t->Step(batch, 1);
+  ASSERT_TRUE(first.ok()) << first.status();
+  ASSERT_TRUE(first->photometric.defined() && first->berhu.defined());
+  // The total is the ground-truth term plus twice the frames' objective (photometric + weighted smoothness).
+  const double frames = first->photometric.item<double>() + first->smoothness.item<double>();
+  EXPECT_NEAR(first->total.item<double>(), first->berhu.item<double>() + 2.0 * frames,
+              1e-4 * first->total.item<double>());
+  std::vector<double> losses = {first->total.item<double>()};
+  for (int i = 0; i < 7; ++i) {
+    auto loss = t->Step(batch, 1);
+    ASSERT_TRUE(loss.ok()) << loss.status();
+    losses.push_back(loss->total.item<double>());
+  }
+  EXPECT_LT(losses.back(), losses.front()) << "first " << losses.front() << " last " << losses.back();
+  EXPECT_FALSE(torch::equal(t->pose()->parameters().front(), pose_weight)) << "the pose network trains";
+}
+
 TEST(Trainer, Stage1TrainsTheInitialStateStage2KeepsItAndTrainsTheLstm) {
   auto t = MakeTrainer(TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, Scratch("stages")));
   const torch::Tensor h0 = t->net()->initial_hidden().detach().clone();
@@ -275,6 +305,9 @@ TEST(Trainer, ConfigErrorsAreClear) {
   c = TinyConfig(v1::SUPERVISED, v1::IMAGE_BASED, "");
   EXPECT_FALSE(ValidateTrainingConfig(c).ok()) << "out_dir required";
   c = TinyConfig(v1::SELF_SUPERVISED, v1::IMAGE_BASED, "/tmp/x");
+  c.set_view_synthesis_weight(1);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("supervised training only"), std::string::npos);
+  c.clear_view_synthesis_weight();
   c.set_contraction_weight(1);
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("recurrent models only"), std::string::npos);
   c = TinyConfig(v1::SELF_SUPERVISED, v1::RECURRENT, "/tmp/x");
@@ -288,6 +321,11 @@ TEST(Trainer, ConfigErrorsAreClear) {
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("supervised_loss 'l2'"), std::string::npos);
   c.set_supervised_loss("log_l1");
   EXPECT_TRUE(ValidateTrainingConfig(c).ok());
+  c.set_view_synthesis_weight(-1);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("view_synthesis_weight -1"), std::string::npos);
+  c.set_view_synthesis_weight(0.5);
+  EXPECT_TRUE(ValidateTrainingConfig(c).ok());
+  c.clear_view_synthesis_weight();
   c.set_precision("fp16");
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("precision 'fp16'"), std::string::npos);
   c.set_precision("bf16");
