@@ -161,13 +161,13 @@ torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) { return ForwardPad
 
 void ConvBlockImpl::PackForInference(torch::ScalarType dtype) {
   packed_ = PackedConv::Pack(*conv_, nullptr, /*relu=*/false, dtype);
+  head_ = dtype == torch::kBFloat16 ? HeadWeights::Pack(conv_->weight, conv_->bias) : std::nullopt;
 }
 
 torch::Tensor ConvBlockImpl::Convolve(const torch::Tensor& padded) {
   if (is_training()) return conv_(padded);
   // A disparity head in bf16 gives float32 logits (its sums are float32 anyway; Disparity wants them).
-  if (SingleChannelConv3x3Applies(padded, conv_->weight))
-    return SingleChannelConv3x3(padded, conv_->weight, conv_->bias);
+  if (head_ && SingleChannelConv3x3Applies(padded)) return SingleChannelConv3x3(padded, *head_);
   return packed_.Accepts(padded) ? packed_(padded) : conv_(padded);
 }
 

@@ -7,8 +7,10 @@
 #include <torch/torch.h>
 
 #include <array>
+#include <optional>
 #include <vector>
 
+#include "core/model/fast_kernels.h"
 #include "core/model/packed_conv.h"
 
 namespace depth {
@@ -40,6 +42,7 @@ class ConvBlockImpl : public torch::nn::Module {
 
   bool elu_;
   PackedConv packed_;
+  std::optional<HeadWeights> head_;  // a one-channel bf16 head's weights for SingleChannelConv3x3
   torch::nn::Conv2d conv_{nullptr};
 };
 TORCH_MODULE(ConvBlock);

@@ -18,6 +18,11 @@ bool CpuHasAvx512BwVl() {
   return has;
 }
 
+// The lanes of a 16-wide step that lie before `left` (all of them from 16 on).
+inline __mmask16 FirstLanes(int64_t left) {
+  return left >= 16 ? __mmask16{0xFFFF} : static_cast<__mmask16>((1u << left) - 1);
+}
+
 // exp(x) = 2^n (1 + q(r)), with r = x - n ln2 in [-ln2/2, ln2/2] and q(r) = exp(r) - 1 as a degree-6
 // polynomial: relative error about 1e-7. x must lie in [-87, 88].
 __attribute__((target("avx512f,avx512bw,avx512vl"))) inline void ExpParts(__m512 x, __m512* two_n, __m512* q) {
@@ -83,7 +88,7 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) void EluRow(uint16_t* out, 
   int64_t i = 0;
   for (; i + 16 <= n; i += 16) StoreBf16(out + i, Elu16(LoadBf16(in + i, 0xFFFF)), 0xFFFF);
   if (i < n) {
-    const __mmask16 m = static_cast<__mmask16>((1u << (n - i)) - 1);
+    const __mmask16 m = FirstLanes(n - i);
     StoreBf16(out + i, Elu16(LoadBf16(in + i, m)), m);
   }
 }
@@ -94,7 +99,7 @@ __attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void EluRowNativ
   int64_t i = 0;
   for (; i + 16 <= n; i += 16) StoreBf16Native(out + i, Elu16(LoadBf16(in + i, 0xFFFF)), 0xFFFF);
   if (i < n) {
-    const __mmask16 m = static_cast<__mmask16>((1u << (n - i)) - 1);
+    const __mmask16 m = FirstLanes(n - i);
     StoreBf16Native(out + i, Elu16(LoadBf16(in + i, m)), m);
   }
 }
@@ -110,9 +115,11 @@ __attribute__((target("avx512f,avx512bw,avx512bf16"))) inline __m512 PairSum(__m
 }
 
 __attribute__((target("avx512f,avx512bw,avx512bf16"))) void HeadRow(float* out, const uint16_t* const rows[3],
-                                                                    const __m512i taps[9], float bias, int64_t width,
-                                                                    const float* taps_float) {
+                                                                    const HeadWeights& weights, int64_t width) {
   constexpr int64_t kChannels = 16;
+  __m512i taps[9];
+  for (int t = 0; t < 9; ++t) taps[t] = _mm512_loadu_si512(weights.taps.data() + t * 32);
+  const float* taps_float = weights.taps_float.data();
   int64_t x = 0;
   for (; x + 16 <= width; x += 16) {
     __m512 acc[8];
@@ -129,10 +136,10 @@ __attribute__((target("avx512f,avx512bw,avx512bf16"))) void HeadRow(float* out, 
     }
     const __m512 sums = PairSum(PairSum(PairSum(acc[0], acc[1]), PairSum(acc[2], acc[3])),
                                 PairSum(PairSum(acc[4], acc[5]), PairSum(acc[6], acc[7])));
-    _mm512_storeu_ps(out + x, _mm512_add_ps(sums, _mm512_set1_ps(bias)));
+    _mm512_storeu_ps(out + x, _mm512_add_ps(sums, _mm512_set1_ps(weights.bias)));
   }
   for (; x < width; ++x) {  // the row's last pixels when the width is no multiple of 16
-    float sum = bias;
+    float sum = weights.bias;
     for (int dy = 0; dy < 3; ++dy)
       for (int dx = 0; dx < 3; ++dx)
         for (int64_t c = 0; c < kChannels; ++c) {
@@ -183,7 +190,7 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) void LstmPixel(float* h, fl
                                                                     const float* c_prev, int64_t hidden,
                                                                     LstmActivationKind kind) {
   for (int64_t k = 0; k < hidden; k += 16) {
-    const __mmask16 m = hidden - k >= 16 ? __mmask16{0xFFFF} : static_cast<__mmask16>((1u << (hidden - k)) - 1);
+    const __mmask16 m = FirstLanes(hidden - k);
     const __m512 i = Sigmoid16(LoadBf16(gates + k, m));
     const __m512 f = Sigmoid16(LoadBf16(gates + hidden + k, m));
     const __m512 o = Sigmoid16(LoadBf16(gates + 2 * hidden + k, m));
@@ -196,24 +203,10 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) void LstmPixel(float* h, fl
 
 __attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void AddReluRun(uint16_t* out, const uint16_t* residual,
                                                                                 int64_t n) {
-  int64_t i = 0;
-  for (; i + 32 <= n; i += 32) {
-    const __m512i a = _mm512_loadu_si512(out + i), b = _mm512_loadu_si512(residual + i);
-    const __m512 alo = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(a)), 16));
-    const __m512 ahi =
-        _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(a, 1)), 16));
-    const __m512 blo = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(b)), 16));
-    const __m512 bhi =
-        _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(b, 1)), 16));
-    const __m512 zero = _mm512_setzero_ps();
-    const __m512bh r =
-        _mm512_cvtne2ps_pbh(_mm512_max_ps(_mm512_add_ps(ahi, bhi), zero), _mm512_max_ps(_mm512_add_ps(alo, blo), zero));
-    _mm512_storeu_si512(out + i, reinterpret_cast<const __m512i&>(r));
-  }
-  for (; i < n; i += 16) {
-    const __mmask16 m = n - i >= 16 ? __mmask16{0xFFFF} : static_cast<__mmask16>((1u << (n - i)) - 1);
+  for (int64_t i = 0; i < n; i += 16) {
+    const __mmask16 m = FirstLanes(n - i);
     const __m512 sum = _mm512_add_ps(LoadBf16(out + i, m), LoadBf16(residual + i, m));
-    StoreBf16(out + i, _mm512_max_ps(sum, _mm512_setzero_ps()), m);
+    StoreBf16Native(out + i, _mm512_max_ps(sum, _mm512_setzero_ps()), m);
   }
 }
 
@@ -232,39 +225,41 @@ bool CpuHasAvx512Bf16() {
   return has;
 }
 
-bool SingleChannelConv3x3Applies(const torch::Tensor& padded, const torch::Tensor& weight) {
-  return CpuHasAvx512Bf16() && DenseChannelsLastBf16(padded) && padded.size(1) == 16 && padded.size(2) >= 3 &&
-         padded.size(3) >= 3 && weight.dim() == 4 && weight.size(0) == 1 && weight.size(1) == 16 &&
-         weight.size(2) == 3 && weight.size(3) == 3 && !(torch::GradMode::is_enabled() && weight.requires_grad());
+std::optional<HeadWeights> HeadWeights::Pack(const torch::Tensor& weight, const torch::Tensor& bias) {
+  if (weight.dim() != 4 || weight.size(0) != 1 || weight.size(1) != 16 || weight.size(2) != 3 || weight.size(3) != 3) {
+    return std::nullopt;
+  }
+  torch::NoGradGuard no_grad;
+  // [1, 16, 3, 3] -> [3, 3, 16]: a tap's 16 channels side by side, as a channels_last pixel holds them.
+  const torch::Tensor rounded = weight.to(torch::kBFloat16).permute({0, 2, 3, 1}).contiguous();
+  const torch::Tensor as_float = rounded.to(torch::kFloat32).contiguous();
+  const auto* bits = reinterpret_cast<const uint16_t*>(rounded.data_ptr<at::BFloat16>());
+  HeadWeights w;
+  for (int t = 0; t < 9; ++t)
+    for (int c = 0; c < 32; ++c) w.taps[t * 32 + c] = bits[t * 16 + c % 16];
+  std::memcpy(w.taps_float.data(), as_float.data_ptr<float>(), sizeof(float) * w.taps_float.size());
+  w.bias = bias.defined() ? bias.to(torch::kFloat32).item<float>() : 0.0f;
+  return w;
 }
 
-torch::Tensor SingleChannelConv3x3(const torch::Tensor& padded, const torch::Tensor& weight,
-                                   const torch::Tensor& bias) {
-  TORCH_CHECK(SingleChannelConv3x3Applies(padded, weight), "SingleChannelConv3x3 does not take ", padded.sizes(),
-              " with weight ", weight.sizes());
+bool SingleChannelConv3x3Applies(const torch::Tensor& padded) {
+  return CpuHasAvx512Bf16() && DenseChannelsLastBf16(padded) && padded.size(1) == 16 && padded.size(2) >= 3 &&
+         padded.size(3) >= 3;
+}
+
+torch::Tensor SingleChannelConv3x3(const torch::Tensor& padded, const HeadWeights& weights) {
+  TORCH_CHECK(SingleChannelConv3x3Applies(padded), "SingleChannelConv3x3 does not take ", padded.sizes(), " ",
+              padded.scalar_type());
   const int64_t batch = padded.size(0), h = padded.size(2) - 2, w = padded.size(3) - 2, cols = padded.size(3);
-  // Each tap's 16 weights twice (the two pixels of a dpbf16), rounded to bf16 as the packed
-  // convolutions round theirs; float copies for the scalar tail.
-  const torch::Tensor wf = weight.to(torch::kFloat32).contiguous();                     // [1, 16, 3, 3]
-  const torch::Tensor wb = wf.permute({0, 2, 3, 1}).contiguous().to(torch::kBFloat16);  // [1, 3, 3, 16]
-  const torch::Tensor taps_float = wb.to(torch::kFloat32).contiguous();
-  const auto* wbits = reinterpret_cast<const uint16_t*>(wb.data_ptr<at::BFloat16>());
-  alignas(64) uint16_t tap_bits[9][32];
-  for (int t = 0; t < 9; ++t)
-    for (int c = 0; c < 32; ++c) tap_bits[t][c] = wbits[t * 16 + c % 16];
-  __m512i taps[9];
-  for (int t = 0; t < 9; ++t) std::memcpy(&taps[t], tap_bits[t], sizeof taps[t]);
-  const float b = bias.defined() ? bias.to(torch::kFloat32).item<float>() : 0.0f;
   torch::Tensor out = torch::empty({batch, 1, h, w}, padded.options().dtype(torch::kFloat32));
   const auto* in = reinterpret_cast<const uint16_t*>(padded.data_ptr<at::BFloat16>());
   float* dst = out.data_ptr<float>();
-  const float* tf = taps_float.data_ptr<float>();
   at::parallel_for(0, batch * h, 8, [&](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const int64_t n = r / h, y = r % h;
       const uint16_t* image = in + n * (h + 2) * cols * 16;
       const uint16_t* rows[3] = {image + y * cols * 16, image + (y + 1) * cols * 16, image + (y + 2) * cols * 16};
-      HeadRow(dst + r * w, rows, taps, b, w, tf);
+      HeadRow(dst + r * w, rows, weights, w);
     }
   });
   return out;

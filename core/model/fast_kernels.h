@@ -6,6 +6,10 @@
 
 #include <torch/torch.h>
 
+#include <array>
+#include <cstdint>
+#include <optional>
+
 namespace depth {
 
 // Whether this CPU has AVX512_BF16 (CPUID leaf 7, sub-leaf 1).
@@ -20,11 +24,18 @@ void EluOut(torch::Tensor& out, const torch::Tensor& x);
 bool FastEluApplies(const torch::Tensor& out, const torch::Tensor& x);
 
 // A 3x3 convolution to one channel over an already padded input (the decoder's disparity head):
-// padded [B, 16, H + 2, W + 2] bf16 channels_last, weight [1, 16, 3, 3], bias [1] -> float32 logits
-// [B, 1, H, W], accumulated in float32 by AVX512_BF16 dot products. oneDNN runs this shape at a
-// twentieth of its speed for 16 output channels (0.74 ms at 192x640).
-torch::Tensor SingleChannelConv3x3(const torch::Tensor& padded, const torch::Tensor& weight, const torch::Tensor& bias);
-bool SingleChannelConv3x3Applies(const torch::Tensor& padded, const torch::Tensor& weight);
+// padded [B, 16, H + 2, W + 2] bf16 channels_last -> float32 logits [B, 1, H, W], accumulated in
+// float32 by AVX512_BF16 dot products. oneDNN runs this shape at a twentieth of its speed for 16
+// output channels (0.74 ms at 192x640). Its weights are laid out once, when a model is packed.
+struct HeadWeights {
+  // nullopt unless weight is [1, 16, 3, 3]; weights rounded to bf16 as the packed convolutions' are.
+  static std::optional<HeadWeights> Pack(const torch::Tensor& weight, const torch::Tensor& bias);
+  std::array<uint16_t, 9 * 32> taps;     // per tap its 16 channels' bf16 bits, twice (two pixels a dot product)
+  std::array<float, 9 * 16> taps_float;  // the same weights as floats, for a row's scalar tail
+  float bias = 0;
+};
+torch::Tensor SingleChannelConv3x3(const torch::Tensor& padded, const HeadWeights& weights);
+bool SingleChannelConv3x3Applies(const torch::Tensor& padded);
 
 // max_pool2d(x, 3, stride 2, padding 1), the ResNet stem's, on a dense bf16 channels_last tensor
 // (LibTorch's own kernel for it runs at about a quarter of memory speed). NaN does not propagate.

@@ -321,9 +321,8 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
   }
 
   LossBreakdown loss;
-  const double view_synthesis = setting == v1::SUPERVISED ? config_.view_synthesis_weight() : 1.0;
   if (setting == v1::SUPERVISED) loss = SupervisedLoss(out.disparities, batch.depth.to(device_), loss_options_);
-  if (view_synthesis > 0) {
+  if (setting != v1::SUPERVISED || config_.view_synthesis_weight() > 0) {
     ViewSynthesisBatch vs;
     vs.target = batch.target.to(device_);
     vs.sources = {batch.prev_target.to(device_), batch.next_target.to(device_)};
@@ -341,7 +340,7 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
     if (setting == v1::SUPERVISED) {
       // Semi-supervised: the ground-truth term plus the weighted view-synthesis objective.
       const LossBreakdown frames = SelfSupervisedLoss(out.disparities, vs, loss_options_);
-      loss.total = loss.total + view_synthesis * frames.total;
+      loss.total = loss.total + config_.view_synthesis_weight() * frames.total;
       loss.photometric = frames.photometric;
       loss.smoothness = frames.smoothness;
       loss.automask_ratio = frames.automask_ratio;

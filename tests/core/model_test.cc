@@ -6,6 +6,7 @@
 
 #include <cmath>
 #include <limits>
+#include <optional>
 #include <thread>
 #include <vector>
 
@@ -247,8 +248,10 @@ TEST(FastKernels, SingleChannelConv3x3IsTheHeadsConvolution) {
         (torch::randn({2, 16, 7, width + 2}) * 2).to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
     const torch::Tensor weight = (torch::randn({1, 16, 3, 3}) * 0.1).to(torch::kBFloat16);
     const torch::Tensor bias = torch::tensor({0.25f});
-    if (!SingleChannelConv3x3Applies(padded, weight)) GTEST_SKIP() << "this CPU has no AVX512_BF16";
-    const torch::Tensor got = SingleChannelConv3x3(padded, weight, bias);
+    if (!SingleChannelConv3x3Applies(padded)) GTEST_SKIP() << "this CPU has no AVX512_BF16";
+    const std::optional<HeadWeights> packed = HeadWeights::Pack(weight, bias);
+    ASSERT_TRUE(packed.has_value());
+    const torch::Tensor got = SingleChannelConv3x3(padded, *packed);
     ASSERT_EQ(got.sizes(), (std::vector<int64_t>{2, 1, 5, width}));
     EXPECT_EQ(got.scalar_type(), torch::kFloat32);
     const torch::Tensor expected =
@@ -257,10 +260,11 @@ TEST(FastKernels, SingleChannelConv3x3IsTheHeadsConvolution) {
     EXPECT_LT(worst, 1e-5f) << "width " << width;
   }
   const torch::Tensor nchw = torch::randn({1, 16, 5, 5}).to(torch::kBFloat16);
-  EXPECT_FALSE(SingleChannelConv3x3Applies(nchw, torch::randn({1, 16, 3, 3}))) << "channels not contiguous";
+  EXPECT_FALSE(SingleChannelConv3x3Applies(nchw)) << "channels not contiguous";
   const torch::Tensor eight =
       torch::randn({1, 8, 5, 5}).to(torch::kBFloat16).contiguous(torch::MemoryFormat::ChannelsLast);
-  EXPECT_FALSE(SingleChannelConv3x3Applies(eight, torch::randn({1, 8, 3, 3}))) << "8 channels";
+  EXPECT_FALSE(SingleChannelConv3x3Applies(eight)) << "8 channels";
+  EXPECT_FALSE(HeadWeights::Pack(torch::randn({1, 8, 3, 3}), {}).has_value()) << "8 channels";
 }
 
 // The stem's max pooling: exactly LibTorch's values (a maximum rounds nothing), negative values,
