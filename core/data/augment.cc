@@ -10,13 +10,13 @@
 namespace depth {
 
 std::string AugmentParams::ToString() const {
-  return absl::StrFormat("flip=%d jitter=%d b=%.3f c=%.3f s=%.3f h=%.3f", flip, jitter, brightness, contrast,
-                         saturation, hue);
+  return absl::StrFormat("flip=%d jitter=%d b=%.3f c=%.3f s=%.3f h=%.3f zoom=%.3f", flip, jitter, brightness, contrast,
+                         saturation, hue, zoom);
 }
 
 bool AugmentParams::operator==(const AugmentParams& o) const {
   return flip == o.flip && jitter == o.jitter && brightness == o.brightness && contrast == o.contrast &&
-         saturation == o.saturation && hue == o.hue;
+         saturation == o.saturation && hue == o.hue && zoom == o.zoom;
 }
 
 AugmentParams DrawAugmentParams(const AugmentOptions& options, uint64_t seed) {
@@ -30,6 +30,11 @@ AugmentParams DrawAugmentParams(const AugmentOptions& options, uint64_t seed) {
     p.contrast = static_cast<float>(g.Uniform(1 - options.contrast, 1 + options.contrast));
     p.saturation = static_cast<float>(g.Uniform(1 - options.saturation, 1 + options.saturation));
     p.hue = static_cast<float>(g.Uniform(-options.hue, options.hue));
+  }
+  if (options.zoom_probability > 0) {
+    // Its own stream, so that runs without zoom draw exactly what they drew before it existed.
+    SplitMix64 z{MixSeed(seed, 0x200e)};
+    if (z.Chance(options.zoom_probability)) p.zoom = static_cast<float>(z.Uniform(1, options.zoom_max));
   }
   return p;
 }
@@ -62,6 +67,44 @@ cv::Mat ApplyColorJitter(const cv::Mat& rgb, const AugmentParams& p) {
   }
   cv::Mat out;
   f.convertTo(out, CV_8UC3, 255.0);
+  return out;
+}
+
+Frame ZoomFrame(const Frame& frame, double zoom) {
+  if (zoom == 1) return frame;
+  Frame out = frame;
+  out.rgb = cv::Mat();  // fresh buffers (the copy shares pixels with `frame`)
+  out.depth = cv::Mat();
+  out.moving_mask = cv::Mat();
+  const double cx = frame.camera.cx, cy = frame.camera.cy;
+  // Output pixel p' = zoom * (p - c) + c.
+  const cv::Matx23d to_zoomed(zoom, 0, cx * (1 - zoom), 0, zoom, cy * (1 - zoom));
+  const cv::Size size = frame.rgb.size();
+  cv::warpAffine(frame.rgb, out.rgb, to_zoomed, size, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+  if (!frame.moving_mask.empty())
+    cv::warpAffine(frame.moving_mask, out.moving_mask, to_zoomed, size, cv::INTER_NEAREST);
+  out.lidar.clear();
+  const float z = static_cast<float>(zoom);
+  for (ProjectedPoint p : frame.lidar) {
+    p.u = static_cast<float>(zoom * (p.u - cx) + cx);
+    p.v = static_cast<float>(zoom * (p.v - cy) + cy);
+    p.depth /= z;
+    if (p.u > -0.5f && p.v > -0.5f && p.u < size.width - 0.5f && p.v < size.height - 0.5f) out.lidar.push_back(p);
+  }
+  if (!frame.depth.empty()) {
+    if (frame.dense_depth || frame.lidar.empty()) {
+      cv::warpAffine(frame.depth, out.depth, to_zoomed, frame.depth.size(), cv::INTER_NEAREST);
+      out.depth /= zoom;
+    } else {
+      out.depth = RasterizePoints(out.lidar, frame.camera, frame.depth.cols, frame.depth.rows);
+    }
+  }
+  out.camera.fx *= zoom;
+  out.camera.fy *= zoom;
+  if (frame.camera_to_world) {
+    for (int r = 0; r < 3; ++r) out.camera_to_world->operator()(r, 3) /= zoom;
+  }
+  if (frame.speed_mps) *out.speed_mps /= zoom;
   return out;
 }
 

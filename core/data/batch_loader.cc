@@ -191,6 +191,14 @@ absl::StatusOr<std::shared_ptr<const Frame>> BatchLoader::LoadResized(FrameRef r
   return resized;
 }
 
+absl::StatusOr<std::shared_ptr<const Frame>> BatchLoader::LoadAugmented(FrameRef ref, const AugmentParams& augment) {
+  if (augment.zoom == 1) return LoadResized(ref);
+  // Zoomed from the native frame, not from the cached small one: a 2x zoom of 96x320 would be blurred.
+  const SequenceSource& source = *sources_[static_cast<size_t>(ref.sequence)];
+  DEPTH_ASSIGN_OR_RETURN(Frame frame, source.LoadFrame(ref.frame));
+  return std::make_shared<const Frame>(ResizeFrame(ZoomFrame(frame, augment.zoom), options_.width, options_.height));
+}
+
 absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
   std::vector<torch::Tensor> image, target, prev, next, prev_t, next_t, depth, sparse, moving, K;
   std::vector<torch::Tensor> to_prev, to_next;
@@ -210,7 +218,7 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
       return absl::OutOfRangeError(
           absl::StrCat("frame ", item.ref.frame, " of ", source.name(), " has no room for the requested neighbours"));
     }
-    DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> centre, LoadResized(item.ref));
+    DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> centre, LoadAugmented(item.ref, item.augment));
     Frame f = item.augment.flip ? FlipFrame(*centre) : *centre;
     image_pair(f, item.augment, &image, &target);
     depth.push_back(f.depth.empty() ? torch::zeros({1, h, w}) : MapToTensor(f.depth));
@@ -223,7 +231,7 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
     if (options_.neighbours) {
       for (int offset : {-stride, stride}) {
         DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const Frame> n,
-                               LoadResized({item.ref.sequence, item.ref.frame + offset}));
+                               LoadAugmented({item.ref.sequence, item.ref.frame + offset}, item.augment));
         const Frame nf = item.augment.flip ? FlipFrame(*n) : *n;
         image_pair(nf, item.augment, offset < 0 ? &prev : &next, offset < 0 ? &prev_t : &next_t);
         if (centre->camera_to_world && n->camera_to_world) {

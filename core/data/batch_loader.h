@@ -101,6 +101,8 @@ class BatchLoader {
  private:
   BatchLoader() = default;
   absl::StatusOr<std::shared_ptr<const Frame>> LoadResized(FrameRef ref);
+  // LoadResized, or a zoomed frame (ZoomFrame, not cached) when `augment` asks for one.
+  absl::StatusOr<std::shared_ptr<const Frame>> LoadAugmented(FrameRef ref, const AugmentParams& augment);
   void Work();
 
   Sources sources_;

@@ -235,6 +235,8 @@ LoaderOptions Trainer::loader_options() const {
   o.neighbours = config_.model().setting() != v1::SUPERVISED || config_.view_synthesis_weight() > 0;
   if (config_.model().setting() == v1::COMPLETION) o.sparse = SparsePattern::Parse(config_.sparse_pattern()).value();
   o.augment.enabled = !config_.disable_augmentation();
+  o.augment.zoom_probability = config_.zoom_probability();
+  o.augment.zoom_max = config_.zoom_max();
   o.seed = config_.seed();
   o.workers = config_.workers();
   o.cache_frames = std::max(96, 4 * config_.batch_size());

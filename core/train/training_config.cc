@@ -164,6 +164,16 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
     return absl::InvalidArgumentError(absl::StrCat("view_synthesis_weight ", c.view_synthesis_weight(),
                                                    ": must be >= 0 and applies to supervised training only"));
   }
+  if (!(c.zoom_probability() >= 0 && c.zoom_probability() <= 1)) {
+    return absl::InvalidArgumentError(absl::StrCat("zoom_probability ", c.zoom_probability(), ": must be in [0, 1]"));
+  }
+  if (c.zoom_probability() > 0 && !(c.zoom_max() >= 1 && c.zoom_max() <= 3)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("zoom_max ", c.zoom_max(), ": must be in [1, 3] when zoom_probability > 0"));
+  }
+  if (c.zoom_probability() > 0 && c.disable_augmentation()) {
+    return absl::InvalidArgumentError("zoom_probability > 0 with disable_augmentation: augmentation is off");
+  }
   if (!c.supervised_loss().empty() && c.supervised_loss() != "berhu" && c.supervised_loss() != "log_l1") {
     return absl::InvalidArgumentError(
         absl::StrCat("supervised_loss '", c.supervised_loss(), "' (expected berhu or log_l1)"));

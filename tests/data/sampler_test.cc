@@ -119,6 +119,87 @@ TEST(Augment, ParametersFollowMonodepth2Ranges) {
   EXPECT_NEAR(cyan[2], 200, 1);
 }
 
+// Scale augmentation: drawn on its own stream (runs without it draw what they drew before), the factor
+// in [1, zoom_max] with the given probability.
+TEST(Augment, ZoomIsDrawnInItsRangeWithoutChangingTheOtherDraws) {
+  AugmentOptions plain, zoomed;
+  zoomed.zoom_probability = 0.5;
+  zoomed.zoom_max = 1.8;
+  int n_zoomed = 0;
+  for (uint64_t s = 0; s < 2000; ++s) {
+    AugmentParams a = DrawAugmentParams(plain, s), b = DrawAugmentParams(zoomed, s);
+    EXPECT_EQ(a.zoom, 1.0f);
+    if (b.zoom != 1) {
+      ++n_zoomed;
+      EXPECT_GE(b.zoom, 1.0f);
+      EXPECT_LT(b.zoom, 1.8f);
+    }
+    b.zoom = 1;
+    EXPECT_EQ(a, b) << a.ToString() << " vs " << b.ToString();
+  }
+  EXPECT_NEAR(n_zoomed / 2000.0, 0.5, 0.05);
+}
+
+// A zoomed frame: every ground-truth pixel p moves to zoom * (p - c) + c with its depth divided by
+// zoom, the focal lengths grow by zoom, the principal point stays, points leaving the image go.
+TEST(Augment, ZoomFrameMovesPixelsAwayFromThePrincipalPointAndBringsThemNearer) {
+  SyntheticOptions o;
+  o.seed = 3;
+  o.num_frames = 1;
+  o.width = 320;
+  o.height = 96;
+  const Frame f = SyntheticSequence::Create(o).value()->LoadFrame(0).value();
+  const double z = 1.5;
+  const Frame g = ZoomFrame(f, z);
+  EXPECT_DOUBLE_EQ(g.camera.fx, z * f.camera.fx);
+  EXPECT_DOUBLE_EQ(g.camera.fy, z * f.camera.fy);
+  EXPECT_DOUBLE_EQ(g.camera.cx, f.camera.cx);
+  EXPECT_DOUBLE_EQ(g.camera.cy, f.camera.cy);
+  ASSERT_EQ(g.rgb.size(), f.rgb.size());
+  ASSERT_EQ(g.depth.size(), f.depth.size());
+  int checked = 0, agree = 0;
+  for (int v = 0; v < g.depth.rows; v += 7) {
+    for (int u = 0; u < g.depth.cols; u += 7) {
+      // Output pixel (u, v) samples input (c + (p - c) / z); nearest, so compare where the input is
+      // smooth (its 3x3 neighbourhood within 1 %).
+      const int su = static_cast<int>(std::lround(f.camera.cx + (u - f.camera.cx) / z));
+      const int sv = static_cast<int>(std::lround(f.camera.cy + (v - f.camera.cy) / z));
+      if (su < 1 || sv < 1 || su >= f.depth.cols - 1 || sv >= f.depth.rows - 1) continue;
+      double lo = 1e9, hi = 0;
+      for (int dv = -1; dv <= 1; ++dv)
+        for (int du = -1; du <= 1; ++du) {
+          lo = std::min(lo, static_cast<double>(f.depth.at<float>(sv + dv, su + du)));
+          hi = std::max(hi, static_cast<double>(f.depth.at<float>(sv + dv, su + du)));
+        }
+      if (lo <= 0 || hi > 1.01 * lo) continue;
+      ++checked;
+      agree += std::abs(g.depth.at<float>(v, u) - f.depth.at<float>(sv, su) / z) < 0.01 * lo;
+    }
+  }
+  EXPECT_GT(checked, 100);
+  EXPECT_GE(agree, checked - checked / 50) << agree << " of " << checked;
+  EXPECT_LT(g.lidar.size(), f.lidar.size()) << "the border's points leave the image";
+  // The moved LiDAR points lie on the moved dense depth (median ratio; nearest resampling moves
+  // silhouettes by a pixel, so single points may not).
+  auto point_over_depth = [](const Frame& frame) {
+    const cv::Mat r = RasterizePoints(frame.lidar, frame.camera, frame.depth.cols, frame.depth.rows);
+    std::vector<float> ratios;
+    for (int v = 0; v < r.rows; ++v)
+      for (int u = 0; u < r.cols; ++u)
+        if (r.at<float>(v, u) > 0 && frame.depth.at<float>(v, u) > 0)
+          ratios.push_back(r.at<float>(v, u) / frame.depth.at<float>(v, u));
+    if (ratios.empty()) return 0.0f;
+    std::nth_element(ratios.begin(), ratios.begin() + static_cast<long>(ratios.size() / 2), ratios.end());
+    return ratios[ratios.size() / 2];
+  };
+  EXPECT_NEAR(point_over_depth(f), 1.0f, 0.01f);
+  EXPECT_NEAR(point_over_depth(g), 1.0f, 0.01f);
+  ASSERT_TRUE(g.camera_to_world && f.camera_to_world);
+  EXPECT_NEAR((*g.camera_to_world)(0, 3), (*f.camera_to_world)(0, 3) / z, 1e-9);
+  EXPECT_NEAR((*g.camera_to_world)(2, 3), (*f.camera_to_world)(2, 3) / z, 1e-9);
+  EXPECT_EQ(ZoomFrame(f, 1).depth.data, f.depth.data) << "zoom 1 is the frame itself";
+}
+
 class LoaderTest : public ::testing::Test {
  protected:
   void SetUp() override {
@@ -198,14 +279,16 @@ TEST_F(LoaderTest, BatchesArriveInPlanOrderWithShapesAndOneAugmentationPerSample
 // The known relative poses (ground_truth_pose diagnostics): warping each neighbour into the target
 // with the true depth and target_to_prev / target_to_next reproduces the target on static pixels
 // seen by both cameras far better than warping with the reversed motion, and a flipped sample
-// (mirrored images, mirrored motion) warps exactly as well as the plain one.
-TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
+// (mirrored images, mirrored motion) and a zoomed one (longer lens, depths and translations divided
+// by the zoom) warp as well as the plain one: the zoom keeps view synthesis exact.
+TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlippedOrZoomed) {
   const LoaderOptions lo = PlainOptions();
   BatchSpec spec;
-  for (bool flip : {false, true}) {
+  for (int lane = 0; lane < 3; ++lane) {
     BatchItem item;
     item.ref = {0, 5};
-    item.augment.flip = flip;
+    item.augment.flip = lane == 1;
+    item.augment.zoom = lane == 2 ? 1.4f : 1.0f;
     spec.items.push_back(item);
   }
   auto loader = BatchLoader::Start(sources_, {spec}, lo);
@@ -214,7 +297,9 @@ TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
   ASSERT_TRUE(b.ok() && b->has_value()) << b.status();
   const Batch& batch = **b;
   ASSERT_TRUE(batch.target_to_prev.defined());
-  ASSERT_EQ(batch.target_to_next.sizes(), (std::vector<int64_t>{2, 4, 4}));
+  ASSERT_EQ(batch.target_to_next.sizes(), (std::vector<int64_t>{3, 4, 4}));
+  EXPECT_NEAR(batch.K[2][0][0].item<float>(), 1.4f * batch.K[0][0][0].item<float>(), 1e-3);
+  EXPECT_NEAR(batch.target_to_next[2][2][3].item<float>(), batch.target_to_next[0][2][3].item<float>() / 1.4f, 1e-5);
   const torch::Tensor inv_K = torch::inverse(batch.K);
   const torch::Tensor points = BackprojectDepth(batch.depth, inv_K);
   for (const auto& [source, motion] :
@@ -229,11 +314,13 @@ TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlipped) {
       return ((warped[lane] - batch.target[lane]).abs().mean(0, true) * m).sum().item<double>() /
              m.sum().item<double>();
     };
-    const double plain = error(motion, 0), flipped = error(motion, 1);
-    const double reversed = error(torch::inverse(motion), 0);
+    const double plain = error(motion, 0), flipped = error(motion, 1), zoomed = error(motion, 2);
+    const double reversed = error(torch::inverse(motion), 0), zoomed_reversed = error(torch::inverse(motion), 2);
     EXPECT_GT(valid[0].sum().item<double>(), 0.3 * 96 * 320);
     EXPECT_LT(plain, 0.5 * reversed) << "plain " << plain << " reversed " << reversed;
     EXPECT_NEAR(flipped, plain, 0.1 * plain);
+    EXPECT_LT(zoomed, 0.5 * zoomed_reversed) << "zoomed " << zoomed << " reversed " << zoomed_reversed;
+    EXPECT_LT(zoomed, 1.5 * plain) << "zoomed " << zoomed << " plain " << plain;
   }
 }
 

@@ -326,6 +326,17 @@ TEST(Trainer, ConfigErrorsAreClear) {
   c.set_view_synthesis_weight(0.5);
   EXPECT_TRUE(ValidateTrainingConfig(c).ok());
   c.clear_view_synthesis_weight();
+  c.set_zoom_probability(1.5);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("zoom_probability 1.5"), std::string::npos);
+  c.set_zoom_probability(0.5);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("zoom_max 0"), std::string::npos);
+  c.set_zoom_max(1.8);
+  EXPECT_NE(ValidateTrainingConfig(c).ToString().find("augmentation is off"), std::string::npos);
+  c.set_disable_augmentation(false);
+  EXPECT_TRUE(ValidateTrainingConfig(c).ok());
+  c.set_disable_augmentation(true);
+  c.clear_zoom_probability();
+  c.clear_zoom_max();
   c.set_precision("fp16");
   EXPECT_NE(ValidateTrainingConfig(c).ToString().find("precision 'fp16'"), std::string::npos);
   c.set_precision("bf16");
