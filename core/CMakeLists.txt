@@ -37,6 +37,7 @@ add_library(depth_core STATIC
   geometry/camera.cc
   geometry/pose.cc
   geometry/metric_scale.cc
+  geometry/motion_alignment.cc
   losses/photometric.cc
   losses/berhu.cc
   losses/objectives.cc

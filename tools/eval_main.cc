@@ -50,10 +50,12 @@ ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0 = all cores)");
 ABSL_FLAG(std::string, precision, "fp32", "Inference precision, as the server runs it: fp32 | bf16");
 ABSL_FLAG(uint64_t, seed, 0, "Seed for rand-N sparse inputs");
 ABSL_FLAG(double, synthetic_focal_scale, 1.0, "Render the synthetic test sequences with this focal length factor");
-ABSL_FLAG(std::string, online_scale, "",
-          "Self-supervised models: also evaluate with the scale estimated online instead of by ground truth, one "
-          "row per source: camera_height, sparse (on --scale_sparse points), odometry (the checkpoint's pose network "
-          "and the frames' speeds: KITTI OXTS, synthetic exact); comma-separated");
+ABSL_FLAG(
+    std::string, online_scale, "",
+    "Self-supervised models: also evaluate with the scale estimated online instead of by ground truth, one "
+    "row per source: camera_height, sparse (on --scale_sparse points), odometry (the frames' speeds, KITTI OXTS or "
+    "synthetic exact, against the motion found by aligning consecutive frames through the prediction), "
+    "odometry_pose (the same with the checkpoint's pose network's translation); comma-separated");
 ABSL_FLAG(std::string, scale_sparse, "rand100", "Sparse pattern the online 'sparse' scale source measures on");
 ABSL_FLAG(double, camera_height_m, 1.65, "Camera height above the road for the online 'camera_height' source");
 ABSL_FLAG(double, camera_pitch_deg, 0,
@@ -206,23 +208,29 @@ int main(int argc, char** argv) {
   auto pattern = depth::SparsePattern::Parse(pattern_text);
   if (!pattern.ok()) return Fail(pattern.status());
 
-  std::vector<depth::ScaleSource> online_sources;
+  struct OnlineSource {
+    depth::ScaleSource source;
+    bool pose_network = false;  // odometry: the pose network's translation instead of the alignment's motion
+  };
+  std::vector<OnlineSource> online_sources;
   for (absl::string_view name : absl::StrSplit(absl::GetFlag(FLAGS_online_scale), ',', absl::SkipEmpty())) {
     if (name == "camera_height") {
-      online_sources.push_back(depth::ScaleSource::kCameraHeight);
+      online_sources.push_back({depth::ScaleSource::kCameraHeight});
     } else if (name == "sparse") {
-      online_sources.push_back(depth::ScaleSource::kSparse);
+      online_sources.push_back({depth::ScaleSource::kSparse});
     } else if (name == "odometry") {
-      online_sources.push_back(depth::ScaleSource::kOdometry);
+      online_sources.push_back({depth::ScaleSource::kOdometry});
+    } else if (name == "odometry_pose") {
+      online_sources.push_back({depth::ScaleSource::kOdometry, true});
       for (const Model& m : models) {
         if (m.setting == depth::v1::SELF_SUPERVISED && !m.baseline && m.pose.is_empty()) {
-          return Fail(absl::InvalidArgumentError(
-              absl::StrCat("--online_scale=odometry: ", m.path, " holds no pose network (export with --with_pose)")));
+          return Fail(absl::InvalidArgumentError(absl::StrCat("--online_scale=odometry_pose: ", m.path,
+                                                              " holds no pose network (export with --with_pose)")));
         }
       }
     } else {
-      return Fail(absl::InvalidArgumentError(
-          absl::StrCat("--online_scale: unknown source '", name, "' (camera_height, sparse, odometry)")));
+      return Fail(absl::InvalidArgumentError(absl::StrCat("--online_scale: unknown source '", name,
+                                                          "' (camera_height, sparse, odometry, odometry_pose)")));
     }
   }
   if (!(absl::GetFlag(FLAGS_camera_height_m) > 0)) {
@@ -328,17 +336,21 @@ int main(int argc, char** argv) {
         curves.push_back({label, report->accumulated_rmse});
       }
       if (m.setting != depth::v1::SELF_SUPERVISED || m.baseline) continue;
-      for (depth::ScaleSource source : online_sources) {
+      for (const OnlineSource& online_source : online_sources) {
+        const depth::ScaleSource source = online_source.source;
+        const std::string source_name =
+            depth::ScaleSourceName(source) + (online_source.pose_network ? " (pose network)" : "");
         depth::GroundPlaneOptions plane;
         plane.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
         plane.camera_pitch_deg = absl::GetFlag(FLAGS_camera_pitch_deg);
         plane.model = ground_model == "level" ? depth::GroundModel::kLevel : depth::GroundModel::kFitted;
-        depth::OnlineScaledPredictor online(*m.predictor, source, plane, 10, m.pose);
+        depth::OnlineScaledPredictor online(*m.predictor, source, plane, 10,
+                                            online_source.pose_network ? m.pose : depth::PoseNet(nullptr));
         depth::EvalOptions eo = base;
         eo.metrics.garg_crop = garg_crop;
         if (source == depth::ScaleSource::kSparse) eo.sparse = *scale_pattern;
         const std::string label =
-            absl::StrCat(m.label, " (online ", depth::ScaleSourceName(source),
+            absl::StrCat(m.label, " (online ", source_name,
                          source == depth::ScaleSource::kSparse ? " " + scale_pattern->ToString() : "", ")");
         auto report = depth::EvaluateSequence(online, *test.source, eo);
         if (!report.ok()) return Fail(report.status());
@@ -346,7 +358,7 @@ int main(int argc, char** argv) {
         curves.push_back({label, report->accumulated_rmse});
         // Against the per-frame median-GT scale of the median-scaled run above, when there was one.
         if (oracle_scales.size() == online.applied_scales().size()) {
-          depth::PlotSeries errors{absl::StrCat(m.label, ": ", depth::ScaleSourceName(source)), {}};
+          depth::PlotSeries errors{absl::StrCat(m.label, ": ", source_name), {}};
           double sum = 0;
           int measured = 0;
           for (size_t i = 0; i < oracle_scales.size(); ++i) {

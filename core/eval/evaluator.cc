@@ -8,6 +8,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/data/depth_fill.h"
 #include "core/data/tensors.h"
+#include "core/geometry/motion_alignment.h"
 #include "core/model/model_config.h"
 #include "core/util/status.h"
 
@@ -99,22 +100,29 @@ void OnlineScaledPredictor::Reset() {
   measured_.clear();
 }
 
-std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Frame& frame) {
-  if (pose_.is_empty() || !frame.speed_mps) return std::nullopt;
+std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Frame& frame, const cv::Mat& depth) {
+  if (!frame.speed_mps) return std::nullopt;
   const OdometryReading reading{frame.timestamp_s, std::nullopt, frame.speed_mps};
   torch::NoGradGuard no_grad;
   // The network input a session's frame becomes (the batcher keeps the same tensor for the next frame).
-  const torch::Tensor image = PrepareModelInput(frame.rgb, cv::Mat(), frame.rgb.cols, frame.rgb.rows).image;
+  const torch::Tensor image = pose_.is_empty()
+                                  ? torch::Tensor()
+                                  : PrepareModelInput(frame.rgb, cv::Mat(), frame.rgb.cols, frame.rgb.rows).image;
   std::optional<ScaleMeasurement> m;
   if (previous_) {
-    if (const std::optional<double> travelled = TravelledBetween(previous_->second, reading)) {
-      const double motion =
-          pose_->TranslationNorm(previous_->first.unsqueeze(0).to(device_), image.unsqueeze(0).to(device_))
-              .item<double>();
-      m = ScaleFromOdometry(motion, *travelled);
+    if (const std::optional<double> travelled = TravelledBetween(previous_->reading, reading)) {
+      if (!pose_.is_empty()) {
+        const double motion =
+            pose_->TranslationNorm(previous_->image.unsqueeze(0).to(device_), image.unsqueeze(0).to(device_))
+                .item<double>();
+        m = ScaleFromOdometry(motion, *travelled);
+      } else if (const std::optional<AlignedMotion> motion =
+                     AlignForwardMotion(depth, previous_->rgb, frame.rgb, frame.camera)) {
+        m = ScaleFromOdometry(motion->forward, *travelled);
+      }
     }
   }
-  previous_ = {image, reading};
+  previous_ = PreviousFrame{image, frame.rgb, reading};
   return m;
 }
 
@@ -125,7 +133,7 @@ absl::StatusOr<cv::Mat> OnlineScaledPredictor::Predict(const Frame& frame, const
   if (source_ == ScaleSource::kSparse) {
     m = MeasureScale(depth, sparse, nullptr);
   } else if (source_ == ScaleSource::kOdometry) {
-    m = MeasureOdometry(frame);
+    m = MeasureOdometry(frame, depth);
   } else {
     m = MeasureScale(depth, cv::Mat(), &frame.camera, plane_);
   }

@@ -94,8 +94,9 @@ class FillBaseline final : public Predictor {
 class OnlineScaledPredictor final : public Predictor {
  public:
   // kSparse measures on the evaluation's sparse input; kCameraHeight on the prediction and the
-  // frame's camera; kOdometry with `pose` (the model's pose network) between consecutive frames and the
-  // frames' speeds (Frame.speed_mps and timestamps), as a session sent them.
+  // frame's camera; kOdometry between consecutive frames against the frames' speeds (Frame.speed_mps
+  // and timestamps), as a session sent them: the motion by aligning the frames through the prediction
+  // (core/geometry/motion_alignment.h), or, when `pose` is given, the pose network's translation.
   OnlineScaledPredictor(Predictor& inner, ScaleSource source, GroundPlaneOptions plane = {}, double memory = 10,
                         PoseNet pose = nullptr);
   void Reset() override;
@@ -115,9 +116,14 @@ class OnlineScaledPredictor final : public Predictor {
   PoseNet pose_;
   torch::Device device_{torch::kCPU};
   ScaleTracker tracker_;
-  std::optional<std::pair<torch::Tensor, OdometryReading>> previous_;  // kOdometry: the last frame with a speed
+  struct PreviousFrame {
+    torch::Tensor image;  // the network input (pose network)
+    cv::Mat rgb;          // the frame at the model resolution (alignment)
+    OdometryReading reading;
+  };
+  std::optional<PreviousFrame> previous_;  // kOdometry: the last frame with a speed
   std::vector<double> applied_, measured_;
-  std::optional<ScaleMeasurement> MeasureOdometry(const Frame& frame);
+  std::optional<ScaleMeasurement> MeasureOdometry(const Frame& frame, const cv::Mat& depth);
 };
 
 struct EvalOptions {

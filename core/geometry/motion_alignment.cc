@@ -1,0 +1,154 @@
+#include "core/geometry/motion_alignment.h"
+
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace depth {
+namespace {
+
+cv::Mat Gray(const cv::Mat& image, cv::Size size) {
+  cv::Mat f, g, out;
+  image.convertTo(f, CV_32F, image.depth() == CV_8U ? 1.0 / 255 : 1.0);
+  if (f.channels() == 3) {
+    cv::cvtColor(f, g, cv::COLOR_BGR2GRAY);
+  } else {
+    g = f;
+  }
+  cv::resize(g, out, size, 0, 0, cv::INTER_AREA);
+  return out;
+}
+
+// Monodepth2's photometric error per pixel: 0.85 x (1 - SSIM) / 2 over 3x3 windows + 0.15 x |a - b|.
+class PhotometricError {
+ public:
+  explicit PhotometricError(const cv::Mat& target) : b_(target) {
+    cv::blur(b_, mu_b_, cv::Size(3, 3));
+    cv::blur(b_.mul(b_), bb_, cv::Size(3, 3));
+  }
+  cv::Mat operator()(const cv::Mat& a) const {
+    constexpr double kC1 = 0.01 * 0.01, kC2 = 0.03 * 0.03;
+    cv::Mat mu_a, aa, ab;
+    cv::blur(a, mu_a, cv::Size(3, 3));
+    cv::blur(a.mul(a), aa, cv::Size(3, 3));
+    cv::blur(a.mul(b_), ab, cv::Size(3, 3));
+    const cv::Mat mu_ab = mu_a.mul(mu_b_);
+    const cv::Mat var_a = aa - mu_a.mul(mu_a), var_b = bb_ - mu_b_.mul(mu_b_), cov = ab - mu_ab;
+    cv::Mat num = (2 * mu_ab + kC1).mul(2 * cov + kC2);
+    cv::Mat den = (mu_a.mul(mu_a) + mu_b_.mul(mu_b_) + kC1).mul(var_a + var_b + kC2);
+    cv::Mat ssim_term = (1 - num / den) * 0.5;
+    cv::max(ssim_term, 0, ssim_term);
+    cv::min(ssim_term, 1, ssim_term);
+    return 0.85 * ssim_term + 0.15 * cv::abs(a - b_);
+  }
+
+ private:
+  cv::Mat b_, mu_b_, bb_;
+};
+
+}  // namespace
+
+std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, const cv::Mat& earlier,
+                                                const cv::Mat& later, const CameraIntrinsics& camera,
+                                                const MotionAlignmentOptions& o) {
+  if (later_depth.empty() || earlier.empty() || later.empty() || later_depth.type() != CV_32FC1) return std::nullopt;
+  if (earlier.size() != later.size() || camera.width <= 0 || camera.height <= 0) return std::nullopt;
+  const double aspect = static_cast<double>(later_depth.rows) / later_depth.cols;
+  if (std::abs(static_cast<double>(later.rows) / later.cols / aspect - 1) > 0.02) return std::nullopt;
+  const int w = std::max(16, o.width), h = std::max(8, static_cast<int>(std::lround(w * aspect)));
+  const CameraIntrinsics k = camera.Resized(w, h);
+  const cv::Mat a = Gray(earlier, {w, h}), b = Gray(later, {w, h});
+  cv::Mat depth;
+  cv::resize(later_depth, depth, {w, h}, 0, 0, cv::INTER_NEAREST);
+
+  // The later frame's pixels in 3-D (network units); pixels without depth take no part.
+  std::vector<cv::Point3f> points;
+  std::vector<int> index;
+  std::vector<double> depths;
+  for (int y = 0; y < h; ++y) {
+    for (int x = 0; x < w; ++x) {
+      const float d = depth.at<float>(y, x);
+      if (!(d > 0) || !std::isfinite(d)) continue;
+      points.emplace_back(static_cast<float>((x - k.cx) / k.fx * d), static_cast<float>((y - k.cy) / k.fy * d), d);
+      index.push_back(y * w + x);
+      depths.push_back(d);
+    }
+  }
+  if (points.size() < 64) return std::nullopt;
+  std::nth_element(depths.begin(), depths.begin() + static_cast<long>(depths.size() / 2), depths.end());
+  const double median = depths[depths.size() / 2];
+
+  const PhotometricError error_against_later(b);
+  const cv::Mat still = error_against_later(a);  // not moving at all
+  cv::Mat map_x(h, w, CV_32F, cv::Scalar(-1)), map_y(h, w, CV_32F, cv::Scalar(-1)), warped;
+  std::vector<uint8_t> inside(points.size());
+  double still_on_inside = 0;
+  // Mean over the pixels that land inside the earlier frame of min(warp error, not-moving error):
+  // Monodepth2's auto-mask, so that what moves with the camera (or does not move) does not vote.
+  auto cost = [&](double forward, double yaw) {
+    const double c = std::cos(yaw), s = std::sin(yaw);
+    for (size_t i = 0; i < points.size(); ++i) {
+      const cv::Point3f& p = points[i];
+      // The point seen from the earlier camera: turned back by the yaw, and `forward` farther.
+      const double xe = c * p.x + s * p.z, ze = -s * p.x + c * p.z + forward;
+      float u = -1, v = -1;
+      if (ze > 1e-6) {
+        u = static_cast<float>(k.fx * xe / ze + k.cx);
+        v = static_cast<float>(k.fy * p.y / ze + k.cy);
+      }
+      inside[i] = u >= 0 && v >= 0 && u <= w - 1 && v <= h - 1;
+      map_x.at<float>(index[i]) = u;
+      map_y.at<float>(index[i]) = v;
+    }
+    cv::remap(a, warped, map_x, map_y, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+    const cv::Mat e = error_against_later(warped);
+    double sum = 0, still_sum = 0;
+    int n = 0;
+    for (size_t i = 0; i < points.size(); ++i) {
+      if (!inside[i]) continue;
+      const float ei = e.at<float>(index[i]), si = still.at<float>(index[i]);
+      sum += std::min(ei, si);
+      still_sum += si;
+      ++n;
+    }
+    still_on_inside = n > 0 ? still_sum / n : 0;
+    return n > static_cast<int>(points.size() / 4) ? sum / n : std::numeric_limits<double>::infinity();
+  };
+
+  double best_forward = 0, best_yaw = 0, best = std::numeric_limits<double>::infinity(), best_still = 0;
+  auto consider = [&](double forward, double yaw) {
+    const double c = cost(forward, yaw);
+    if (c < best) {
+      best = c;
+      best_forward = forward;
+      best_yaw = yaw;
+      best_still = still_on_inside;
+    }
+  };
+  const int coarse = std::max(2, o.coarse_steps);
+  const double lo = std::log(o.min_motion * median), hi = std::log(o.max_motion * median);
+  const double step = (hi - lo) / (coarse - 1);
+  for (int i = 0; i < coarse; ++i) consider(std::exp(lo + step * i), 0);
+  if (!std::isfinite(best)) return std::nullopt;
+  double log_span = step, yaw_span = o.max_yaw_rad;
+  for (int r = 0; r < o.refinements; ++r) {
+    const double forward = best_forward, yaw = best_yaw;
+    for (int j = -4; j <= 4; ++j)
+      if (j != 0) consider(forward, yaw + yaw_span * j / 4);
+    const double f = best_forward, y = best_yaw;
+    for (int j = -4; j <= 4; ++j)
+      if (j != 0) consider(f * std::exp(log_span * j / 4), y);
+    log_span /= 4;
+    yaw_span /= 2;
+  }
+  AlignedMotion m;
+  m.forward = best_forward;
+  m.yaw_rad = best_yaw;
+  m.improvement = best_still > 0 ? 1 - best / best_still : 0;
+  if (m.improvement < o.min_improvement) return std::nullopt;
+  return m;
+}
+
+}  // namespace depth

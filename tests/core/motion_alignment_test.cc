@@ -1,0 +1,116 @@
+// The forward motion found by aligning two frames through a predicted depth (issue 20's odometry):
+// on synthetic sequences whose depth and motion are exact (rendered), the prediction being the depth
+// divided by a known scale, with noise.
+#include "core/geometry/motion_alignment.h"
+
+#include <gtest/gtest.h>
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <random>
+#include <vector>
+
+#include "core/data/synthetic.h"
+#include "core/geometry/metric_scale.h"
+
+namespace depth {
+namespace {
+
+std::unique_ptr<SyntheticSequence> Scene(uint64_t seed, int frames) {
+  SyntheticOptions o;
+  o.seed = seed;
+  o.num_frames = frames;
+  o.width = 320;
+  o.height = 96;
+  auto s = SyntheticSequence::Create(o);
+  EXPECT_TRUE(s.ok()) << s.status();
+  return std::move(s).value();
+}
+
+// Rendered depth / scale, with 5 % multiplicative noise per pixel.
+cv::Mat Prediction(const cv::Mat& depth, double scale, uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::normal_distribution<float> noise(0.0f, 0.05f);
+  cv::Mat p(depth.size(), CV_32FC1);
+  for (int y = 0; y < depth.rows; ++y)
+    for (int x = 0; x < depth.cols; ++x) {
+      const float d = depth.at<float>(y, x);
+      p.at<float>(y, x) = d > 0 ? static_cast<float>(d / scale) * std::exp(noise(rng)) : 0.0f;
+    }
+  return p;
+}
+
+double TrueMotion(const Frame& earlier, const Frame& later) {
+  const cv::Matx44d relative = earlier.camera_to_world->inv() * *later.camera_to_world;
+  return std::sqrt(relative(0, 3) * relative(0, 3) + relative(1, 3) * relative(1, 3) + relative(2, 3) * relative(2, 3));
+}
+
+OdometryReading ReadingOf(const Frame& f) { return {f.timestamp_s, std::nullopt, f.speed_mps}; }
+
+// Every pair of consecutive frames: the aligned motion x the scale against the true motion, and the
+// scale a session tracks from it and the frames' speeds.
+TEST(AlignForwardMotion, RecoversTheMotionAndTheScaleOnSyntheticSequences) {
+  for (uint64_t seed : {305u, 311u}) {
+    auto scene = Scene(seed, 30);
+    const double truth = 7.5;
+    ScaleTracker tracker;
+    std::vector<double> errors;
+    std::optional<Frame> previous;
+    for (int i = 0; i < scene->num_frames(); ++i) {
+      auto frame = scene->LoadFrame(i);
+      ASSERT_TRUE(frame.ok()) << frame.status();
+      if (previous) {
+        const std::optional<AlignedMotion> motion = AlignForwardMotion(Prediction(frame->depth, truth, seed * 100 + i),
+                                                                       previous->rgb, frame->rgb, frame->camera);
+        ASSERT_TRUE(motion.has_value()) << "seed " << seed << " frame " << i;
+        errors.push_back(motion->forward * truth / TrueMotion(*previous, *frame) - 1);
+        const std::optional<double> travelled = TravelledBetween(ReadingOf(*previous), ReadingOf(*frame));
+        ASSERT_TRUE(travelled.has_value());
+        if (auto m = ScaleFromOdometry(motion->forward, *travelled)) tracker.Update(*m);
+      }
+      previous = std::move(*frame);
+    }
+    std::vector<double> abs_errors;
+    for (double e : errors) abs_errors.push_back(std::abs(e));
+    std::sort(abs_errors.begin(), abs_errors.end());
+    const double median = abs_errors[abs_errors.size() / 2];
+    std::printf("seed %lu: median |motion error| %.1f %%, worst %.1f %%, tracked scale %.3f (truth %.1f)\n",
+                static_cast<unsigned long>(seed), 100 * median, 100 * abs_errors.back(), tracker.scale(), truth);
+    EXPECT_LT(median, 0.05) << "seed " << seed;
+    EXPECT_NEAR(tracker.scale() / truth, 1.0, 0.05) << "seed " << seed;
+  }
+}
+
+// The motion is in the prediction's units: the same frames with the prediction doubled move twice as far.
+TEST(AlignForwardMotion, TheMotionIsInThePredictionsUnits) {
+  auto scene = Scene(305, 6);
+  auto a = scene->LoadFrame(3), b = scene->LoadFrame(4);
+  ASSERT_TRUE(a.ok() && b.ok());
+  const cv::Mat predicted = Prediction(b->depth, 4.0, 1);
+  const auto once = AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera);
+  const auto twice = AlignForwardMotion(predicted * 2, a->rgb, b->rgb, b->camera);
+  ASSERT_TRUE(once.has_value() && twice.has_value());
+  EXPECT_NEAR(twice->forward / once->forward, 2.0, 0.04);
+  EXPECT_GT(once->improvement, 0.1) << "the warp explains the frames far better than standing still";
+}
+
+TEST(AlignForwardMotion, NoMeasurementWithoutVisibleMotionOrWithBadInput) {
+  auto scene = Scene(305, 6);
+  auto a = scene->LoadFrame(3), b = scene->LoadFrame(4);
+  ASSERT_TRUE(a.ok() && b.ok());
+  const cv::Mat predicted = Prediction(b->depth, 4.0, 1);
+  EXPECT_FALSE(AlignForwardMotion(predicted, b->rgb, b->rgb, b->camera).has_value()) << "standing still";
+  const cv::Mat grey(b->rgb.size(), b->rgb.type(), cv::Scalar::all(128));
+  EXPECT_FALSE(AlignForwardMotion(predicted, grey, grey, b->camera).has_value()) << "nothing to align";
+  EXPECT_FALSE(AlignForwardMotion(cv::Mat::zeros(predicted.size(), CV_32FC1), a->rgb, b->rgb, b->camera).has_value())
+      << "no depth";
+  cv::Mat square;
+  cv::resize(predicted, square, cv::Size(96, 96));
+  EXPECT_FALSE(AlignForwardMotion(square, a->rgb, b->rgb, b->camera).has_value()) << "another aspect ratio";
+  EXPECT_FALSE(AlignForwardMotion(predicted, a->rgb, cv::Mat(), b->camera).has_value());
+}
+
+}  // namespace
+}  // namespace depth
