@@ -5,61 +5,49 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/geometry/metric_scale.h"
+#include "core/geometry/motion_alignment.h"
 
 namespace depth {
 namespace {
 
+// A frame as the network saw it ([3, H, W] float RGB), as an image: what the alignment compares.
+cv::Mat ImageOf(const torch::Tensor& chw) {
+  const torch::Tensor hwc = chw.to(torch::kCPU, torch::kFloat32).permute({1, 2, 0}).contiguous();
+  return cv::Mat(static_cast<int>(hwc.size(0)), static_cast<int>(hwc.size(1)), CV_32FC3, hwc.data_ptr<float>()).clone();
+}
+
 // A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
-// by its odometry, else on the road plane when it gave its camera height; the session's tracker
-// smooths it, and the depth (at the model resolution, after the camera rescaling) is multiplied by the
-// result once one exists.
-ScaleTracker::State ApplyOnlineScale(Session& session, uint64_t generation, const torch::Tensor& sparse,
-                                     const std::optional<ScaleMeasurement>& odometry, torch::Tensor& depth) {
+// by its odometry (the motion from its previous odometry frame, found by aligning the two through
+// this frame's depth, against the distance travelled), else on the road plane when it gave its camera
+// height; the session's tracker smooths it, and the depth (at the model resolution, after the camera
+// rescaling) is multiplied by the result once one exists.
+ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Session::StateRead& read,
+                                     torch::Tensor& depth) {
+  Session& session = *request.session;
   const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
                           depth.data_ptr<float>());
-  const torch::Tensor points =
-      sparse.defined() ? sparse.to(torch::kCPU, torch::kFloat32).contiguous() : torch::Tensor();
+  const torch::Tensor points = request.sparse.defined()
+                                   ? request.sparse.to(torch::kCPU, torch::kFloat32).contiguous()
+                                   : torch::Tensor();
   const cv::Mat sparse_map =
       points.defined() ? cv::Mat(predicted.rows, predicted.cols, CV_32FC1, points.data_ptr<float>()) : cv::Mat();
   const bool height_given = session.settings().camera_height_m > 0;
   const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.camera(), predicted.cols, predicted.rows);
+  std::optional<ScaleMeasurement> odometry;
+  if (request.odometry && read.previous && sparse_map.empty()) {
+    if (const std::optional<double> travelled = TravelledBetween(read.previous->reading, *request.odometry)) {
+      if (const std::optional<AlignedMotion> motion =
+              AlignForwardMotion(predicted, ImageOf(read.previous->image), ImageOf(request.image), k)) {
+        odometry = ScaleFromOdometry(motion->forward, *travelled);
+      }
+    }
+  }
   GroundPlaneOptions plane;
   plane.camera_height_m = session.settings().camera_height_m;
   plane.camera_pitch_deg = session.settings().camera_pitch_deg;
   const std::optional<ScaleMeasurement> m =
       MeasureScale(predicted, sparse_map, height_given ? &k : nullptr, plane, odometry);
-  const ScaleTracker::State state = session.UpdateScale(generation, m);
-  if (state.weight > 0) depth.mul_(std::exp(state.log_scale));
-  return state;
-}
-
-// Sessions of a model with a pose network that sent odometry with this frame and with an earlier one:
-// the pose network's motion from that frame to this one against the distance travelled.
-std::vector<std::optional<ScaleMeasurement>> MeasureOdometry(const ServedModel& model,
-                                                             const std::vector<InferenceRequest>& batch,
-                                                             const std::vector<Session::StateRead>& reads) {
-  std::vector<std::optional<ScaleMeasurement>> out(batch.size());
-  if (!model.odometry()) return out;
-  std::vector<size_t> rows;
-  std::vector<double> travelled;
-  std::vector<torch::Tensor> earlier, later;
-  for (size_t i = 0; i < batch.size(); ++i) {
-    if (!batch[i].session || !batch[i].odometry || !reads[i].previous) continue;
-    const std::optional<double> d = TravelledBetween(reads[i].previous->reading, *batch[i].odometry);
-    if (!d) continue;
-    rows.push_back(i);
-    travelled.push_back(*d);
-    earlier.push_back(reads[i].previous->image);
-    later.push_back(batch[i].image);
-  }
-  if (rows.empty()) return out;
-  const torch::Tensor norms = model.pose
-                                  ->TranslationNorm(torch::stack(earlier).to(model.device, torch::kFloat32),
-                                                    torch::stack(later).to(model.device, torch::kFloat32))
-                                  .to(torch::kCPU, torch::kDouble)
-                                  .contiguous();
-  for (size_t j = 0; j < rows.size(); ++j) out[rows[j]] = ScaleFromOdometry(norms.data_ptr<double>()[j], travelled[j]);
-  return out;
+  return session.UpdateScale(read.generation, m);
 }
 
 const ServedModel* ModelOf(const InferenceRequest& r) { return r.session ? r.session->model().get() : r.model.get(); }
@@ -174,7 +162,6 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     if (state.defined()) state = {state.h.to(device), state.c.to(device)};
     DepthNetOutput out = model->net->forward(x, s, state);
     torch::Tensor depth = model->net->ToDepth(out.disparities[0]).to(torch::kCPU, torch::kFloat32);
-    const std::vector<std::optional<ScaleMeasurement>> odometry = MeasureOdometry(*model, batch, reads);
     const int64_t infer_us =
         std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - start).count();
     for (size_t i = 0; i < batch.size(); ++i) {
@@ -183,9 +170,9 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
       results[i].depth = depth[row][0].contiguous();
       if (scale != 1.0) results[i].depth.mul_(scale);
       if (batch[i].session && model->header.model().setting() == v1::SELF_SUPERVISED) {
-        results[i].scale =
-            ApplyOnlineScale(*batch[i].session, reads[i].generation, batch[i].sparse, odometry[i], results[i].depth);
-        if (model->odometry() && batch[i].odometry) {
+        results[i].scale = ApplyOnlineScale(batch[i], reads[i], results[i].depth);
+        if (results[i].scale->weight > 0) results[i].depth.mul_(std::exp(results[i].scale->log_scale));
+        if (batch[i].odometry) {
           batch[i].session->RememberFrame(reads[i].generation, {batch[i].image, *batch[i].odometry});
         }
       }

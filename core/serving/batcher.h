@@ -54,8 +54,8 @@ struct InferenceRequest {
   // [1, H, W] metres or undefined: a completion model's input; a self-supervised session's evidence
   // for its metric scale.
   torch::Tensor sparse;
-  // What the vehicle knows of its motion at this frame: a self-supervised session on a model with a
-  // pose network measures its metric scale on it (Session::AdmitOdometry has checked it).
+  // What the vehicle knows of its motion at this frame: a self-supervised session measures its metric
+  // scale on it (Session::AdmitOdometry has checked it).
   std::optional<OdometryReading> odometry;
   std::function<void(absl::StatusOr<InferenceResult>)> done;  // called on a batcher thread
 };

@@ -25,12 +25,6 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::st
   for (torch::Tensor& p : m->net->parameters()) p.set_requires_grad(false);
   m->precision = precision;
   PrepareModule(*m->net, precision);
-  // Kept only where a session can use it: a self-supervised model's odometry scale.
-  if (!ck.pose.is_empty() && !m->metric()) {
-    m->pose = ck.pose;
-    m->pose->eval();
-    for (torch::Tensor& p : m->pose->parameters()) p.set_requires_grad(false);
-  }
   return m;
 }
 

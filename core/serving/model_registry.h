@@ -15,7 +15,6 @@
 #include "absl/status/statusor.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
-#include "core/model/pose_net.h"
 #include "depth/v1/checkpoint.pb.h"
 
 namespace depth {
@@ -26,13 +25,12 @@ struct ServedModel {
   // Eval mode, on the serving device. Mutable: forward() is non-const in LibTorch, but in eval mode
   // under NoGradGuard it changes nothing, so concurrent batches may share it.
   mutable DepthNet net{nullptr};
-  // Self-supervised models exported with their pose network (depth_model_info --with_pose): sessions
-  // that send odometry get their metric scale from it. Runs in float32 whatever `precision` is.
-  mutable PoseNet pose{nullptr};
   torch::Device device{torch::kCPU};
   InferencePrecision precision = InferencePrecision::kFloat32;  // how the batcher runs it
   bool metric() const { return header.model().setting() != v1::SELF_SUPERVISED; }
-  bool odometry() const { return !pose.is_empty(); }
+  // Self-supervised sessions that send odometry get their metric scale from it: the motion between
+  // frames is found by aligning them through the predicted depth (core/geometry/motion_alignment.h).
+  bool odometry() const { return !metric(); }
   int width() const { return header.model().input_width(); }
   int height() const { return header.model().input_height(); }
 };

@@ -91,7 +91,7 @@ class Session {
   absl::Status AdmitOdometry(const OdometryReading& reading) ABSL_LOCKS_EXCLUDED(progress_mutex_);
 
   // Self-supervised sessions that send odometry: the last frame that carried a reading, at the model
-  // resolution, for the pose network's motion from it to the next one. Not in snapshots (the first
+  // resolution, for the motion from it to the next one (found by aligning the two). Not in snapshots (the first
   // frame after an import or a restart measures no motion).
   struct OdometryFrame {
     torch::Tensor image;  // [3, H, W] as the batcher got it

@@ -136,11 +136,12 @@ TEST_F(ClientTest, KittiDriveWithLinePatternSendsSparseDepthToACompletionModel) 
   EXPECT_NE(out.find("needs sparse depth"), std::string::npos) << out;
 }
 
-// Issue 20: --odometry sends a KITTI drive's OXTS speeds and timestamps; a self-supervised model exported
-// with its pose network then answers metric depth from the second frame on, and frames.csv says so.
-TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromAModelWithAPoseNetwork) {
-  testing_util::WriteTinyModel(dir_ / "models", "odometry", v1::SELF_SUPERVISED, "odometry-test", 5,
-                               /*with_pose=*/true);
+// Issue 20: --odometry sends a KITTI drive's OXTS speeds and timestamps; the shipped self-supervised
+// model then answers metric depth from the second frame on (the motion between frames found by
+// aligning them through its depth), and frames.csv says so.
+TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromTheAlignedMotion) {
+  fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt",
+                dir_ / "models" / "odometry.ckpt");
   Start();
   std::string out;
   ASSERT_EQ(Run("stream --server=" + Target() + " --model=odometry --odometry --input=" +

@@ -745,23 +745,25 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromSparseDepth) {
   EXPECT_TRUE(s->Finish().ok());
 }
 
-// Issue 20, odometry: a self-supervised model exported with its pose network says so (ModelInfo.odometry);
-// a session sending its odometer gets SCALE_ODOMETRY from the second frame on, and an odometer that
-// goes backwards is INVALID_ARGUMENT naming the field. The same frames on a model without a pose
-// network back no scale.
+// Issue 20, odometry: self-supervised models say they take it (ModelInfo.odometry), metric ones do not;
+// a session sending its odometer with consecutive frames of a synthetic drive gets SCALE_ODOMETRY from
+// the second frame on (the motion found by aligning the frames), and an odometer that goes backwards is
+// INVALID_ARGUMENT naming the field.
 TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromOdometry) {
   const fs::path models = *dir_ / "models_odometry";
   fs::create_directories(models);
-  WriteModel(models, "selfsup", v1::SELF_SUPERVISED, "o1", /*with_pose=*/true);
+  WriteModel(models, "selfsup", v1::SELF_SUPERVISED, "o1");
+  WriteModel(models, "sup", v1::SUPERVISED, "s1");
   v1::ServerConfig config;
   config.set_model_dir(models.string());
   StartServer(config);
-  {
+  for (const char* name : {"selfsup", "sup"}) {
     grpc::ClientContext ctx;
     v1::GetModelInfoRequest req;
+    req.set_model(name);
     v1::ModelInfo info;
     ASSERT_TRUE(stub_->GetModelInfo(&ctx, req, &info).ok());
-    EXPECT_TRUE(info.odometry());
+    EXPECT_EQ(info.odometry(), std::string(name) == "selfsup") << name;
   }
   const auto with_odometer = [](int64_t index, double odometer) {
     v1::StreamRequest r = FrameRequest(index, (*frames_)[static_cast<size_t>(index)]);
@@ -786,24 +788,6 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromOdometry) {
   ExpectStreamError(s.get(), &ctx, with_odometer(2, 51.0), grpc::StatusCode::INVALID_ARGUMENT,
                     "frame.odometer_m 51 goes backwards");
   server_.reset();
-
-  StartServer();  // the suite's self-supervised model has no pose network
-  {
-    grpc::ClientContext info_ctx;
-    v1::GetModelInfoRequest req;
-    v1::ModelInfo model;
-    ASSERT_TRUE(stub_->GetModelInfo(&info_ctx, req, &model).ok());
-    EXPECT_FALSE(model.odometry());
-  }
-  grpc::ClientContext ctx2;
-  auto plain = OpenStream(&ctx2, &info, Open(""));
-  for (int i = 0; i < 2; ++i) {
-    ASSERT_TRUE(plain->Write(with_odometer(i, 50.0 + 1.2 * i)));
-    ASSERT_TRUE(plain->Read(&r));
-    EXPECT_EQ(r.depth().scale().source(), v1::SCALE_SOURCE_NONE);
-  }
-  plain->WritesDone();
-  EXPECT_TRUE(plain->Finish().ok());
 }
 
 // The camera-height scale end to end (issue 20): the shipped self-supervised model on real frames of

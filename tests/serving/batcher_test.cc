@@ -14,6 +14,9 @@
 #include <string>
 #include <vector>
 
+#include "core/data/synthetic.h"
+#include "core/data/tensors.h"
+#include "core/geometry/motion_alignment.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"
 #include "tests/serving_test_util.h"
@@ -231,51 +234,54 @@ TEST(Batcher, ASelfSupervisedSessionWithSparseDepthAnswersMetricDepth) {
   EXPECT_LT(unscaled->scale->confidence, answer->scale->confidence);
 }
 
-// Issue 20, odometry: a session on a self-supervised model exported with its pose network, sending its
-// odometer with each frame, is scaled by travelled distance / the pose network's motion from its
-// previous frame (the untrained network's motion is small but definite); the first frame, and the first
-// after a reset, have no previous frame and measure nothing. Without a pose network the readings are
-// ignored.
-TEST(Batcher, ASelfSupervisedSessionWithOdometryIsScaledByThePoseNetworksMotion) {
-  auto model = Model("v", /*with_pose=*/true);
-  ASSERT_TRUE(model->odometry());
+// Issue 20, odometry: a self-supervised session sending its odometer with each frame is scaled by the
+// travelled distance over the motion found by aligning its previous frame with this one through this
+// frame's predicted depth (two consecutive frames of a synthetic drive); the first frame, and the first
+// after a reset, have no previous frame and measure nothing.
+TEST(Batcher, ASelfSupervisedSessionWithOdometryIsScaledByTheAlignedMotion) {
+  auto model = Model("v");
+  ASSERT_TRUE(model->odometry()) << "every self-supervised model";
   SessionManager sessions({});
   Batcher batcher({});
   auto session = sessions.Create(model, "").value();
-  torch::manual_seed(5);
-  const torch::Tensor a = torch::rand({3, 64, 96}), b = torch::rand({3, 64, 96}), c = torch::rand({3, 64, 96});
+  SyntheticOptions o;
+  o.seed = 305;
+  o.num_frames = 4;
+  o.width = model->width();
+  o.height = model->height();
+  auto scene = SyntheticSequence::Create(o).value();
+  std::vector<cv::Mat> rgb;
+  std::vector<torch::Tensor> images;
+  for (int i = 0; i < 3; ++i) {
+    rgb.push_back(scene->LoadFrame(i).value().rgb);
+    images.push_back(ImageToTensor(rgb.back()));
+  }
   const auto reading = [](double t, double odometer) { return OdometryReading{t, odometer, std::nullopt}; };
 
-  std::optional<InferenceResult> first = RunAlone(batcher, session, a, {}, reading(0.0, 100.0));
+  std::optional<InferenceResult> first = RunAlone(batcher, session, images[0], {}, reading(0.0, 100.0));
   ASSERT_TRUE(first.has_value() && first->scale.has_value());
   EXPECT_EQ(first->scale->weight, 0) << "no previous frame: nothing measured";
-  EXPECT_GT(session->state_bytes(), a.numel() * 4) << "the frame is kept for the next one (and counted)";
+  EXPECT_GT(session->state_bytes(), images[0].numel() * 4) << "the frame is kept for the next one (and counted)";
 
-  std::optional<InferenceResult> second = RunAlone(batcher, session, b, {}, reading(0.1, 101.5));
+  std::optional<InferenceResult> second = RunAlone(batcher, session, images[1], {}, reading(0.1, 101.5));
   ASSERT_TRUE(second.has_value() && second->scale.has_value());
-  EXPECT_EQ(second->scale->source, ScaleSource::kOdometry);
-  double motion = 0;
-  {
-    torch::NoGradGuard no_grad;
-    motion = model->pose->TranslationNorm(a.unsqueeze(0), b.unsqueeze(0)).item<double>();
-  }
-  ASSERT_GT(motion, 1e-6);
-  EXPECT_NEAR(std::exp(second->scale->log_scale) / (1.5 / motion), 1.0, 1e-4);
+  ASSERT_EQ(second->scale->source, ScaleSource::kOdometry);
+  // The same alignment on the answer's depth before the scale, at the model resolution.
+  const double scale = std::exp(second->scale->log_scale);
+  const torch::Tensor unscaled = (second->depth / scale).contiguous();
+  const cv::Mat predicted(static_cast<int>(unscaled.size(0)), static_cast<int>(unscaled.size(1)), CV_32FC1,
+                          unscaled.data_ptr<float>());
+  const std::optional<AlignedMotion> motion =
+      AlignForwardMotion(predicted, rgb[0], rgb[1], SessionIntrinsics(*model, session->camera(), model->width(),
+                                                                      model->height()));
+  ASSERT_TRUE(motion.has_value());
+  EXPECT_NEAR(scale / (1.5 / motion->forward), 1.0, 0.02);
 
   // Reset: the previous frame goes with the state.
   session->ResetState();
-  std::optional<InferenceResult> after_reset = RunAlone(batcher, session, c, {}, reading(0.2, 103.0));
+  std::optional<InferenceResult> after_reset = RunAlone(batcher, session, images[2], {}, reading(0.2, 103.0));
   ASSERT_TRUE(after_reset.has_value() && after_reset->scale.has_value());
   EXPECT_EQ(after_reset->scale->weight, 0);
-
-  // The same readings on a model without a pose network back no scale.
-  auto plain = Model("p");
-  ASSERT_FALSE(plain->odometry());
-  auto other = sessions.Create(plain, "").value();
-  RunAlone(batcher, other, a, {}, reading(0.0, 100.0));
-  std::optional<InferenceResult> ignored = RunAlone(batcher, other, b, {}, reading(0.1, 101.5));
-  ASSERT_TRUE(ignored.has_value() && ignored->scale.has_value());
-  EXPECT_EQ(ignored->scale->weight, 0);
 }
 
 }  // namespace
