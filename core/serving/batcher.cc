@@ -26,9 +26,8 @@ ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Sess
   Session& session = *request.session;
   const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
                           depth.data_ptr<float>());
-  const torch::Tensor points = request.sparse.defined()
-                                   ? request.sparse.to(torch::kCPU, torch::kFloat32).contiguous()
-                                   : torch::Tensor();
+  const torch::Tensor points =
+      request.sparse.defined() ? request.sparse.to(torch::kCPU, torch::kFloat32).contiguous() : torch::Tensor();
   const cv::Mat sparse_map =
       points.defined() ? cv::Mat(predicted.rows, predicted.cols, CV_32FC1, points.data_ptr<float>()) : cv::Mat();
   const bool height_given = session.settings().camera_height_m > 0;

@@ -271,9 +271,8 @@ TEST(Batcher, ASelfSupervisedSessionWithOdometryIsScaledByTheAlignedMotion) {
   const torch::Tensor unscaled = (second->depth / scale).contiguous();
   const cv::Mat predicted(static_cast<int>(unscaled.size(0)), static_cast<int>(unscaled.size(1)), CV_32FC1,
                           unscaled.data_ptr<float>());
-  const std::optional<AlignedMotion> motion =
-      AlignForwardMotion(predicted, rgb[0], rgb[1], SessionIntrinsics(*model, session->camera(), model->width(),
-                                                                      model->height()));
+  const std::optional<AlignedMotion> motion = AlignForwardMotion(
+      predicted, rgb[0], rgb[1], SessionIntrinsics(*model, session->camera(), model->width(), model->height()));
   ASSERT_TRUE(motion.has_value());
   EXPECT_NEAR(scale / (1.5 / motion->forward), 1.0, 0.02);
 
