@@ -1,5 +1,5 @@
 // Shared by the server and client tests: a tiny recurrent model with a non-trivial learned initial
-// state (and, with_pose, its untrained pose network), written as <dir>/<name>.ckpt.
+// state, written as <dir>/<name>.ckpt.
 #pragma once
 
 #include <gtest/gtest.h>
@@ -15,7 +15,7 @@ namespace depth::testing_util {
 
 // The training camera is KITTI's (fx 0.58, fy 1.92 of the image size; principal point centred).
 inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& name, v1::Setting setting,
-                           const std::string& version, uint64_t seed, bool with_pose = false) {
+                           const std::string& version, uint64_t seed) {
   v1::ModelConfig c;
   c.set_setting(setting);
   c.set_variant(v1::RECURRENT);
@@ -35,10 +35,7 @@ inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& 
   meta.set_fy_norm(1.92f);
   meta.set_cx_norm(0.5f);
   meta.set_cy_norm(0.5f);
-  PoseNet pose;
-  CheckpointWriteOptions options;
-  if (with_pose) options.pose = &pose;
-  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta, options).ok());
+  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
 }
 
 }  // namespace depth::testing_util

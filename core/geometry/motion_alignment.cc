@@ -21,31 +21,46 @@ cv::Mat Gray(const cv::Mat& image, cv::Size size) {
   return out;
 }
 
-// Monodepth2's photometric error per pixel: 0.85 x (1 - SSIM) / 2 over 3x3 windows + 0.15 x |a - b|.
+// Monodepth2's photometric error, 0.85 x (1 - SSIM) / 2 over 3x3 windows + 0.15 x |a - b|, of images
+// against one target, at chosen pixels. One box filter over (a, a^2, a b) per image: the alignment
+// scores some seventy warps per frame pair.
 class PhotometricError {
  public:
   explicit PhotometricError(const cv::Mat& target) : b_(target) {
-    cv::blur(b_, mu_b_, cv::Size(3, 3));
-    cv::blur(b_.mul(b_), bb_, cv::Size(3, 3));
+    cv::Mat stats = Stack(b_, b_);  // b, b^2, b^2
+    cv::blur(stats, target_stats_, cv::Size(3, 3));
   }
-  cv::Mat operator()(const cv::Mat& a) const {
-    constexpr double kC1 = 0.01 * 0.01, kC2 = 0.03 * 0.03;
-    cv::Mat mu_a, aa, ab;
-    cv::blur(a, mu_a, cv::Size(3, 3));
-    cv::blur(a.mul(a), aa, cv::Size(3, 3));
-    cv::blur(a.mul(b_), ab, cv::Size(3, 3));
-    const cv::Mat mu_ab = mu_a.mul(mu_b_);
-    const cv::Mat var_a = aa - mu_a.mul(mu_a), var_b = bb_ - mu_b_.mul(mu_b_), cov = ab - mu_ab;
-    cv::Mat num = (2 * mu_ab + kC1).mul(2 * cov + kC2);
-    cv::Mat den = (mu_a.mul(mu_a) + mu_b_.mul(mu_b_) + kC1).mul(var_a + var_b + kC2);
-    cv::Mat ssim_term = (1 - num / den) * 0.5;
-    cv::max(ssim_term, 0, ssim_term);
-    cv::min(ssim_term, 1, ssim_term);
-    return 0.85 * ssim_term + 0.15 * cv::abs(a - b_);
+  // Error of `a` at each pixel of `index` (row-major offsets) into `out`.
+  void At(const cv::Mat& a, const std::vector<int>& index, std::vector<float>& out) const {
+    constexpr float kC1 = 0.01f * 0.01f, kC2 = 0.03f * 0.03f;
+    cv::Mat stats = Stack(a, b_), blurred;
+    cv::blur(stats, blurred, cv::Size(3, 3));
+    const auto* s = blurred.ptr<cv::Vec3f>();
+    const auto* t = target_stats_.ptr<cv::Vec3f>();
+    const float* av = a.ptr<float>();
+    const float* bv = b_.ptr<float>();
+    out.resize(index.size());
+    for (size_t i = 0; i < index.size(); ++i) {
+      const int p = index[i];
+      const float mu_a = s[p][0], mu_b = t[p][0];
+      const float var_a = s[p][1] - mu_a * mu_a, var_b = t[p][1] - mu_b * mu_b, cov = s[p][2] - mu_a * mu_b;
+      const float ssim =
+          ((2 * mu_a * mu_b + kC1) * (2 * cov + kC2)) / ((mu_a * mu_a + mu_b * mu_b + kC1) * (var_a + var_b + kC2));
+      out[i] = 0.85f * std::clamp((1 - ssim) * 0.5f, 0.0f, 1.0f) + 0.15f * std::abs(av[p] - bv[p]);
+    }
   }
 
  private:
-  cv::Mat b_, mu_b_, bb_;
+  // (a, a^2, a b) per pixel.
+  static cv::Mat Stack(const cv::Mat& a, const cv::Mat& b) {
+    cv::Mat out(a.size(), CV_32FC3);
+    const float* av = a.ptr<float>();
+    const float* bv = b.ptr<float>();
+    auto* o = out.ptr<cv::Vec3f>();
+    for (int i = 0; i < static_cast<int>(a.total()); ++i) o[i] = {av[i], av[i] * av[i], av[i] * bv[i]};
+    return out;
+  }
+  cv::Mat b_, target_stats_;
 };
 
 }  // namespace
@@ -81,7 +96,8 @@ std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, cons
   const double median = depths[depths.size() / 2];
 
   const PhotometricError error_against_later(b);
-  const cv::Mat still = error_against_later(a);  // not moving at all
+  std::vector<float> still, e;  // per point: not moving at all; the warp being scored
+  error_against_later.At(a, index, still);
   cv::Mat map_x(h, w, CV_32F, cv::Scalar(-1)), map_y(h, w, CV_32F, cv::Scalar(-1)), warped;
   std::vector<uint8_t> inside(points.size());
   double still_on_inside = 0;
@@ -103,14 +119,13 @@ std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, cons
       map_y.at<float>(index[i]) = v;
     }
     cv::remap(a, warped, map_x, map_y, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
-    const cv::Mat e = error_against_later(warped);
+    error_against_later.At(warped, index, e);
     double sum = 0, still_sum = 0;
     int n = 0;
     for (size_t i = 0; i < points.size(); ++i) {
       if (!inside[i]) continue;
-      const float ei = e.at<float>(index[i]), si = still.at<float>(index[i]);
-      sum += std::min(ei, si);
-      still_sum += si;
+      sum += std::min(e[i], still[i]);
+      still_sum += still[i];
       ++n;
     }
     still_on_inside = n > 0 ? still_sum / n : 0;

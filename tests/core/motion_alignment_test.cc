@@ -7,6 +7,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <random>
@@ -57,13 +58,17 @@ TEST(AlignForwardMotion, RecoversTheMotionAndTheScaleOnSyntheticSequences) {
     const double truth = 7.5;
     ScaleTracker tracker;
     std::vector<double> errors;
+    double seconds = 0;  // printed, not asserted: docs/PERFORMANCE.md has the cost
     std::optional<Frame> previous;
     for (int i = 0; i < scene->num_frames(); ++i) {
       auto frame = scene->LoadFrame(i);
       ASSERT_TRUE(frame.ok()) << frame.status();
       if (previous) {
-        const std::optional<AlignedMotion> motion = AlignForwardMotion(Prediction(frame->depth, truth, seed * 100 + i),
-                                                                       previous->rgb, frame->rgb, frame->camera);
+        const cv::Mat predicted = Prediction(frame->depth, truth, seed * 100 + i);
+        const auto start = std::chrono::steady_clock::now();
+        const std::optional<AlignedMotion> motion =
+            AlignForwardMotion(predicted, previous->rgb, frame->rgb, frame->camera);
+        seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
         ASSERT_TRUE(motion.has_value()) << "seed " << seed << " frame " << i;
         errors.push_back(motion->forward * truth / TrueMotion(*previous, *frame) - 1);
         const std::optional<double> travelled = TravelledBetween(ReadingOf(*previous), ReadingOf(*frame));
@@ -76,8 +81,10 @@ TEST(AlignForwardMotion, RecoversTheMotionAndTheScaleOnSyntheticSequences) {
     for (double e : errors) abs_errors.push_back(std::abs(e));
     std::sort(abs_errors.begin(), abs_errors.end());
     const double median = abs_errors[abs_errors.size() / 2];
-    std::printf("seed %lu: median |motion error| %.1f %%, worst %.1f %%, tracked scale %.3f (truth %.1f)\n",
-                static_cast<unsigned long>(seed), 100 * median, 100 * abs_errors.back(), tracker.scale(), truth);
+    std::printf(
+        "seed %lu: median |motion error| %.1f %%, worst %.1f %%, tracked scale %.3f (truth %.1f); %.2f ms per pair\n",
+        static_cast<unsigned long>(seed), 100 * median, 100 * abs_errors.back(), tracker.scale(), truth,
+        1000 * seconds / static_cast<double>(errors.size()));
     EXPECT_LT(median, 0.05) << "seed " << seed;
     EXPECT_NEAR(tracker.scale() / truth, 1.0, 0.05) << "seed " << seed;
   }

@@ -45,9 +45,8 @@ namespace depth {
 namespace {
 namespace fs = std::filesystem;
 
-void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version,
-                bool with_pose = false) {
-  testing_util::WriteTinyModel(dir, name, setting, version, 3, with_pose);
+void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version) {
+  testing_util::WriteTinyModel(dir, name, setting, version, 3);
 }
 
 std::string Png(const cv::Mat& rgb) {

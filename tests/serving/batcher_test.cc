@@ -25,10 +25,10 @@ namespace depth {
 namespace {
 namespace fs = std::filesystem;
 
-std::shared_ptr<const ServedModel> Model(const std::string& version, bool with_pose = false) {
+std::shared_ptr<const ServedModel> Model(const std::string& version) {
   const fs::path dir = fs::temp_directory_path() / ("batcher_test_" + std::to_string(::getpid()) + version);
   fs::create_directories(dir);
-  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, version, 3, with_pose);
+  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, version, 3);
   auto model = LoadServedModel((dir / "m.ckpt").string(), "m", torch::kCPU).value();
   fs::remove_all(dir);
   return model;
