@@ -104,19 +104,21 @@ std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, cons
   // Mean over the pixels that land inside the earlier frame of min(warp error, not-moving error):
   // Monodepth2's auto-mask, so that what moves with the camera (or does not move) does not vote.
   auto cost = [&](double forward, double yaw) {
-    const double c = std::cos(yaw), s = std::sin(yaw);
+    const float c = static_cast<float>(std::cos(yaw)), s = static_cast<float>(std::sin(yaw)),
+                f = static_cast<float>(forward);
+    const float fx = static_cast<float>(k.fx), fy = static_cast<float>(k.fy), cx = static_cast<float>(k.cx),
+                cy = static_cast<float>(k.cy), max_u = static_cast<float>(w - 1), max_v = static_cast<float>(h - 1);
+    float* mx = map_x.ptr<float>();
+    float* my = map_y.ptr<float>();
     for (size_t i = 0; i < points.size(); ++i) {
       const cv::Point3f& p = points[i];
       // The point seen from the earlier camera: turned back by the yaw, and `forward` farther.
-      const double xe = c * p.x + s * p.z, ze = -s * p.x + c * p.z + forward;
-      float u = -1, v = -1;
-      if (ze > 1e-6) {
-        u = static_cast<float>(k.fx * xe / ze + k.cx);
-        v = static_cast<float>(k.fy * p.y / ze + k.cy);
-      }
-      inside[i] = u >= 0 && v >= 0 && u <= w - 1 && v <= h - 1;
-      map_x.at<float>(index[i]) = u;
-      map_y.at<float>(index[i]) = v;
+      const float xe = c * p.x + s * p.z, ze = -s * p.x + c * p.z + f;
+      const float inv = ze > 1e-6f ? 1.0f / ze : 0.0f;
+      const float u = ze > 1e-6f ? fx * xe * inv + cx : -1.0f, v = ze > 1e-6f ? fy * p.y * inv + cy : -1.0f;
+      inside[i] = u >= 0 && v >= 0 && u <= max_u && v <= max_v;
+      mx[index[i]] = u;
+      my[index[i]] = v;
     }
     cv::remap(a, warped, map_x, map_y, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
     error_against_later.At(warped, index, e);

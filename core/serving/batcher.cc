@@ -161,8 +161,6 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     if (state.defined()) state = {state.h.to(device), state.c.to(device)};
     DepthNetOutput out = model->net->forward(x, s, state);
     torch::Tensor depth = model->net->ToDepth(out.disparities[0]).to(torch::kCPU, torch::kFloat32);
-    const int64_t infer_us =
-        std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - start).count();
     for (size_t i = 0; i < batch.size(); ++i) {
       const int64_t row = static_cast<int64_t>(i);
       const double scale = batch[i].session ? CameraDepthScale(*model, batch[i].session->camera()) : 1.0;
@@ -176,13 +174,16 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
         }
       }
       results[i].batch_size = static_cast<int>(batch.size());
-      results[i].infer_us = infer_us;
       if (recurrent && batch[i].session) {
         // Sessions keep float32 state whatever precision computed it.
         const LstmState next = out.state.Row(row);
         batch[i].session->WriteState(reads[i].generation, {next.h.to(torch::kFloat32), next.c.to(torch::kFloat32)});
       }
     }
+    // The forward pass and the sessions' online scale (an odometry frame's alignment takes ~7 ms).
+    const int64_t infer_us =
+        std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - start).count();
+    for (InferenceResult& r : results) r.infer_us = infer_us;
   } catch (const std::exception& e) {
     Release(batch);
     for (InferenceRequest& r : batch) r.done(absl::InternalError(absl::StrCat("inference failed: ", e.what())));
