@@ -13,6 +13,7 @@
 #include "core/data/sparse_pattern.h"
 #include "core/data/synthetic.h"
 #include "tests/test_data.h"
+#include "tests/up_to_scale_prediction.h"
 
 namespace depth {
 namespace {
@@ -29,19 +30,7 @@ std::unique_ptr<SyntheticSequence> Scene(uint64_t seed, int frames = 12) {
   return std::move(s).value();
 }
 
-// Rendered depth / scale, with 5 % multiplicative noise per pixel: an up-to-scale "prediction".
-cv::Mat Prediction(const cv::Mat& depth, double scale, uint64_t seed) {
-  std::mt19937_64 rng(seed);
-  std::normal_distribution<float> noise(0.0f, 0.05f);
-  cv::Mat p(depth.size(), CV_32FC1);
-  for (int y = 0; y < depth.rows; ++y) {
-    for (int x = 0; x < depth.cols; ++x) {
-      const float d = depth.at<float>(y, x);
-      p.at<float>(y, x) = d > 0 ? static_cast<float>(d / scale) * std::exp(noise(rng)) : 0.0f;
-    }
-  }
-  return p;
-}
+using testing_util::UpToScalePrediction;
 
 TEST(ScaleFromSparse, RecoversTheScaleDespiteOutliersForEveryPattern) {
   auto scene = Scene(301);
@@ -52,7 +41,7 @@ TEST(ScaleFromSparse, RecoversTheScaleDespiteOutliersForEveryPattern) {
       auto frame = scene->LoadFrame(f);
       ASSERT_TRUE(frame.ok());
       const double truth = 23.0;
-      const cv::Mat predicted = Prediction(frame->depth, truth, 10 + f);
+      const cv::Mat predicted = UpToScalePrediction(frame->depth, truth, 10 + f);
       auto made = MakeSparseDepth(*frame, *pattern, 5 + f);
       ASSERT_TRUE(made.ok()) << made.status();
       cv::Mat sparse = *made;
@@ -91,7 +80,7 @@ TEST(ScaleFromCameraHeight, RecoversTheScaleFromTheRoadPlane) {
       auto frame = scene->LoadFrame(f);
       ASSERT_TRUE(frame.ok());
       const double truth = 0.04;  // the prediction is 25x too large
-      const cv::Mat predicted = Prediction(frame->depth, truth, 100 + f);
+      const cv::Mat predicted = UpToScalePrediction(frame->depth, truth, 100 + f);
       auto m = ScaleFromCameraHeight(predicted, frame->camera, o);
       if (!m) continue;
       ++measured;

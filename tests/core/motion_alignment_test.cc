@@ -15,6 +15,7 @@
 
 #include "core/data/synthetic.h"
 #include "core/geometry/metric_scale.h"
+#include "tests/up_to_scale_prediction.h"
 
 namespace depth {
 namespace {
@@ -30,18 +31,7 @@ std::unique_ptr<SyntheticSequence> Scene(uint64_t seed, int frames) {
   return std::move(s).value();
 }
 
-// Rendered depth / scale, with 5 % multiplicative noise per pixel.
-cv::Mat Prediction(const cv::Mat& depth, double scale, uint64_t seed) {
-  std::mt19937_64 rng(seed);
-  std::normal_distribution<float> noise(0.0f, 0.05f);
-  cv::Mat p(depth.size(), CV_32FC1);
-  for (int y = 0; y < depth.rows; ++y)
-    for (int x = 0; x < depth.cols; ++x) {
-      const float d = depth.at<float>(y, x);
-      p.at<float>(y, x) = d > 0 ? static_cast<float>(d / scale) * std::exp(noise(rng)) : 0.0f;
-    }
-  return p;
-}
+using testing_util::UpToScalePrediction;
 
 double TrueMotion(const Frame& earlier, const Frame& later) {
   const cv::Matx44d relative = earlier.camera_to_world->inv() * *later.camera_to_world;
@@ -64,7 +54,7 @@ TEST(AlignForwardMotion, RecoversTheMotionAndTheScaleOnSyntheticSequences) {
       auto frame = scene->LoadFrame(i);
       ASSERT_TRUE(frame.ok()) << frame.status();
       if (previous) {
-        const cv::Mat predicted = Prediction(frame->depth, truth, seed * 100 + i);
+        const cv::Mat predicted = UpToScalePrediction(frame->depth, truth, seed * 100 + i);
         const auto start = std::chrono::steady_clock::now();
         const std::optional<AlignedMotion> motion =
             AlignForwardMotion(predicted, previous->rgb, frame->rgb, frame->camera);
@@ -95,7 +85,7 @@ TEST(AlignForwardMotion, TheMotionIsInThePredictionsUnits) {
   auto scene = Scene(305, 6);
   auto a = scene->LoadFrame(3), b = scene->LoadFrame(4);
   ASSERT_TRUE(a.ok() && b.ok());
-  const cv::Mat predicted = Prediction(b->depth, 4.0, 1);
+  const cv::Mat predicted = UpToScalePrediction(b->depth, 4.0, 1);
   const auto once = AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera);
   const auto twice = AlignForwardMotion(predicted * 2, a->rgb, b->rgb, b->camera);
   ASSERT_TRUE(once.has_value() && twice.has_value());
@@ -107,7 +97,7 @@ TEST(AlignForwardMotion, NoMeasurementWithoutVisibleMotionOrWithBadInput) {
   auto scene = Scene(305, 6);
   auto a = scene->LoadFrame(3), b = scene->LoadFrame(4);
   ASSERT_TRUE(a.ok() && b.ok());
-  const cv::Mat predicted = Prediction(b->depth, 4.0, 1);
+  const cv::Mat predicted = UpToScalePrediction(b->depth, 4.0, 1);
   EXPECT_FALSE(AlignForwardMotion(predicted, b->rgb, b->rgb, b->camera).has_value()) << "standing still";
   const cv::Mat grey(b->rgb.size(), b->rgb.type(), cv::Scalar::all(128));
   EXPECT_FALSE(AlignForwardMotion(predicted, grey, grey, b->camera).has_value()) << "nothing to align";
