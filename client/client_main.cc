@@ -1,6 +1,6 @@
 // depth_client: the CLI over the client library.
 //   depth_client stream --server=HOST:PORT --input=VIDEO|IMAGE_DIR|KITTI_DRIVE --out=DIR [--model=NAME]
-//                       [--sparse=lines:64|lines:8|rand:500] [--odometry] [--camera_height_m=M]
+//                       [--sparse=lines:64|lines:8|rand:500] [--odometry | --speed_mps=V] [--camera_height_m=M]
 //                       [--camera_pitch_deg=D] [--max_frames=N] [--realtime]
 //   depth_client health --server=HOST:PORT
 //   depth_client models --server=HOST:PORT
@@ -43,7 +43,11 @@ ABSL_FLAG(std::string, model, "", "Model name (default: the server's default)");
 ABSL_FLAG(std::string, sparse, "", "KITTI inputs: sparse depth from the scans, lines:L or rand:N");
 ABSL_FLAG(bool, odometry, false,
           "KITTI inputs with oxts/: send each frame's OXTS speed with its timestamp (Frame.speed_mps), so a "
-          "self-supervised session on a model with a pose network answers metric depth");
+          "self-supervised session answers metric depth");
+ABSL_FLAG(double, speed_mps, 0,
+          "stream, any input: send this constant ground speed in m/s with every frame, timestamped at the input's "
+          "frame rate (a video whose speed is known), so a self-supervised session answers metric depth "
+          "(0 = not sent)");
 ABSL_FLAG(double, camera_height_m, 0,
           "stream, self-supervised models: the camera's height above the road in metres (KITTI: 1.65), so the "
           "server scales depth to metres from the road (0 = not given)");
@@ -184,6 +188,8 @@ int Stream() {
   const std::string input_path = absl::GetFlag(FLAGS_input), out = absl::GetFlag(FLAGS_out);
   if (input_path.empty()) return Usage("stream needs --input");
   if (out.empty()) return Usage("stream needs --out");
+  const double speed = absl::GetFlag(FLAGS_speed_mps);
+  if (speed != 0 && absl::GetFlag(FLAGS_odometry)) return Usage("--odometry and --speed_mps exclude each other");
   auto input = Input::Open(input_path, absl::GetFlag(FLAGS_sparse), absl::GetFlag(FLAGS_odometry));
   if (!input.ok()) return Fail(input.status());
   auto channel = depth::client::MakeChannel(Connection());
@@ -217,6 +223,8 @@ int Stream() {
     depth::v1::Frame frame;
     frame.set_frame_index(sent);
     frame.set_timestamp_s(sent / (*input)->fps());
+    // Any value but 0 goes to the server, whose INVALID_ARGUMENT names the field when it is unusable.
+    if (speed != 0) frame.set_speed_mps(speed);
     absl::StatusOr<bool> more = (*input)->Next(&bgr, &sparse, &frame);
     if (!more.ok()) return Fail(more.status());
     if (!*more) break;

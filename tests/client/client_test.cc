@@ -163,6 +163,37 @@ TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromTheAlignedMotion) {
   EXPECT_NE(out.find("has no OXTS speed"), std::string::npos) << out;
 }
 
+// --speed_mps: a constant speed sent with the frames of any input (here a plain folder of drive 0005's
+// frames, which moves at 3-6 m/s) gets metric depth from the aligned motion; a negative speed is the
+// server's INVALID_ARGUMENT naming the field, and --odometry with it is a usage error.
+TEST_F(ClientTest, AConstantSpeedGetsMetricDepthForAnyInput) {
+  fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt",
+                dir_ / "models" / "speed.ckpt");
+  Start();
+  const std::string folder = testing_data::TrainingDriveDir() + "/image_02/data";
+  std::string out;
+  ASSERT_EQ(Run("stream --server=" + Target() + " --model=speed --speed_mps=5 --input=" + folder +
+                    " --max_frames=3 --out=" + (dir_ / "speed").string(),
+                &out),
+            0)
+      << out;
+  const std::vector<std::string> rows = CsvRows(dir_ / "speed" / "frames.csv");
+  ASSERT_EQ(rows.size(), 4u);
+  EXPECT_NE(rows[1].find(",0,SCALE_SOURCE_NONE,"), std::string::npos) << "one frame: no motion yet: " << rows[1];
+  EXPECT_NE(rows[2].find(",1,SCALE_ODOMETRY,"), std::string::npos) << rows[2];
+  EXPECT_NE(rows[3].find(",1,SCALE_ODOMETRY,"), std::string::npos) << rows[3];
+  EXPECT_EQ(Run("stream --server=" + Target() + " --model=speed --speed_mps=-2 --input=" + folder +
+                    " --max_frames=1 --out=" + (dir_ / "negative").string(),
+                &out),
+            1);
+  EXPECT_NE(out.find("frame.speed_mps -2"), std::string::npos) << out;
+  EXPECT_EQ(Run("stream --server=" + Target() + " --model=speed --speed_mps=5 --odometry --input=" +
+                    testing_data::TrainingDriveDir() + " --max_frames=1 --out=" + (dir_ / "both").string(),
+                &out),
+            2);
+  EXPECT_NE(out.find("exclude each other"), std::string::npos) << out;
+}
+
 // --camera_height_m: the shipped self-supervised model on real KITTI frames answers metric depth
 // scaled from the road (SCALE_CAMERA_HEIGHT in frames.csv); an unusable height is the server's
 // INVALID_ARGUMENT naming the field, printed by the CLI.
