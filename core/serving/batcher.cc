@@ -10,7 +10,8 @@
 namespace depth {
 namespace {
 
-// A frame as the network saw it ([3, H, W] float RGB), as an image: what the alignment compares.
+// A frame as the network saw it ([3, H, W] float RGB), as an image: what the alignment compares and an
+// odometry session keeps for its next frame (converted once per frame).
 cv::Mat ImageOf(const torch::Tensor& chw) {
   const torch::Tensor hwc = chw.to(torch::kCPU, torch::kFloat32).permute({1, 2, 0}).contiguous();
   return cv::Mat(static_cast<int>(hwc.size(0)), static_cast<int>(hwc.size(1)), CV_32FC3, hwc.data_ptr<float>()).clone();
@@ -20,9 +21,10 @@ cv::Mat ImageOf(const torch::Tensor& chw) {
 // by its odometry (the motion from its previous odometry frame, found by aligning the two through
 // this frame's depth, against the distance travelled), else on the road plane when it gave its camera
 // height; the session's tracker smooths it, and the depth (at the model resolution, after the camera
-// rescaling) is multiplied by the result once one exists.
+// rescaling) is multiplied by the result once one exists. `image`: this frame as ImageOf gives it, when
+// it carries odometry.
 ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Session::StateRead& read,
-                                     torch::Tensor& depth) {
+                                     const cv::Mat& image, torch::Tensor& depth) {
   Session& session = *request.session;
   const cv::Mat predicted(static_cast<int>(depth.size(0)), static_cast<int>(depth.size(1)), CV_32FC1,
                           depth.data_ptr<float>());
@@ -33,10 +35,9 @@ ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Sess
   const bool height_given = session.settings().camera_height_m > 0;
   const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.camera(), predicted.cols, predicted.rows);
   std::optional<ScaleMeasurement> odometry;
-  if (request.odometry && read.previous && sparse_map.empty()) {
+  if (request.odometry && read.previous && sparse_map.empty() && !image.empty()) {
     if (const std::optional<double> travelled = TravelledBetween(read.previous->reading, *request.odometry)) {
-      if (const std::optional<AlignedMotion> motion =
-              AlignForwardMotion(predicted, ImageOf(read.previous->image), ImageOf(request.image), k)) {
+      if (const std::optional<AlignedMotion> motion = AlignForwardMotion(predicted, read.previous->image, image, k)) {
         odometry = ScaleFromOdometry(motion->forward, *travelled);
       }
     }
@@ -167,11 +168,10 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
       results[i].depth = depth[row][0].contiguous();
       if (scale != 1.0) results[i].depth.mul_(scale);
       if (batch[i].session && model->header.model().setting() == v1::SELF_SUPERVISED) {
-        results[i].scale = ApplyOnlineScale(batch[i], reads[i], results[i].depth);
+        const cv::Mat image = batch[i].odometry ? ImageOf(batch[i].image) : cv::Mat();
+        results[i].scale = ApplyOnlineScale(batch[i], reads[i], image, results[i].depth);
         if (results[i].scale->weight > 0) results[i].depth.mul_(std::exp(results[i].scale->log_scale));
-        if (batch[i].odometry) {
-          batch[i].session->RememberFrame(reads[i].generation, {batch[i].image, *batch[i].odometry});
-        }
+        if (batch[i].odometry) batch[i].session->RememberFrame(reads[i].generation, {image, *batch[i].odometry});
       }
       results[i].batch_size = static_cast<int>(batch.size());
       if (recurrent && batch[i].session) {

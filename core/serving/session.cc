@@ -134,7 +134,7 @@ Session::StateRead Session::ReadState() const {
 }
 
 void Session::CountBytesLocked() {
-  const int64_t image = previous_ ? previous_->image.numel() * previous_->image.element_size() : 0;
+  const int64_t image = previous_ ? static_cast<int64_t>(previous_->image.total() * previous_->image.elemSize()) : 0;
   state_bytes_.store(state_.bytes() + image, std::memory_order_relaxed);
 }
 

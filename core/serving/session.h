@@ -4,6 +4,7 @@
 #pragma once
 
 #include <torch/torch.h>
+#include <opencv2/core.hpp>
 
 #include <atomic>
 #include <cstdint>
@@ -94,7 +95,7 @@ class Session {
   // resolution, for the motion from it to the next one (found by aligning the two). Not in snapshots (the first
   // frame after an import or a restart measures no motion).
   struct OdometryFrame {
-    torch::Tensor image;  // [3, H, W] as the batcher got it
+    cv::Mat image;  // CV_32FC3 RGB in [0, 1] at the model resolution, as the alignment reads it
     OdometryReading reading;
   };
 
