@@ -104,7 +104,7 @@ std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Fra
   if (!frame.speed_mps) return std::nullopt;
   const OdometryReading reading{frame.timestamp_s, std::nullopt, frame.speed_mps};
   torch::NoGradGuard no_grad;
-  // The network input a session's frame becomes (the batcher keeps the same tensor for the next frame).
+  // The pose network reads the network input (PrepareModelInput); the alignment reads the frame itself.
   const torch::Tensor image = pose_.is_empty()
                                   ? torch::Tensor()
                                   : PrepareModelInput(frame.rgb, cv::Mat(), frame.rgb.cols, frame.rgb.rows).image;
