@@ -69,8 +69,13 @@ case "$kind" in
 esac
 [ $# -gt 0 ] && tests=("$@")
 configure "$kind" "$dir"
-echo "sanitize: building ${#tests[@]} tests with $kind sanitizer in $dir"
-cmake --build "$dir" -j "$(nproc)" --target "${tests[@]}" "${also_build[@]}"
+echo "sanitize: building ${#tests[@]} tests with $kind sanitizer in $dir (log: $dir.build.log)"
+# The build's lines go to its log, not to CI's output, where they pushed a failure's report out of
+# what CI keeps (2026-12-24); a failed build prints its last lines.
+build_start=$(date +%s)
+cmake --build "$dir" -j "$(nproc)" --target "${tests[@]}" "${also_build[@]}" > "$dir.build.log" 2>&1 ||
+  { tail -40 "$dir.build.log" >&2; echo "sanitize: the $kind build failed ($dir.build.log)" >&2; exit 1; }
+echo "sanitize: built in $(( $(date +%s) - build_start )) s ($(grep -c 'warning:' "$dir.build.log" || true) compiler warnings)"
 
 supp="$PWD/tests/sanitizer"
 # halt_on_error: the first report fails the test; leak checking stays on (suppressions justified there).
@@ -132,8 +137,9 @@ run_test() {  # test
     # that ran last and the first report, whole.
     grep -E "SUMMARY|FAILED" "$dir/$1.log" | head -20 >&2 || true
     grep -E "^\[ RUN      \]" "$dir/$1.log" | tail -1 >&2 || true
+    # Frames without their BuildId and cut at 200 characters, so both accesses' stacks fit.
     sed -n '/^WARNING: ThreadSanitizer\|ERROR: AddressSanitizer\|runtime error/,/^SUMMARY/p' "$dir/$1.log" |
-      head -120 >&2 || true
+      sed -e 's/ (BuildId: [0-9a-f]*)//' | cut -c1-200 | head -120 >&2 || true
     return 1
   fi
 }
