@@ -10,9 +10,10 @@ for the sessions, no creation rate limit, sessions kept for an hour), then:
   3. checks every session is still held (GetSession) and that a sample of the idle ones, resumed
      awaiting their frame, get the same answer replayed byte for byte.
 Prints RSS per idle and per never-streamed session (the slope of RSS over the count) and writes
-OUT/idle_rss.csv. Bounded: every call has a deadline.
+OUT/idle_rss.csv. Bounded: every call has a deadline. With --speed_mps the frame carries odometry, so
+each idle session also keeps that frame for the next one's motion alignment (issue 20).
 
-    PYTHONPATH=build/python /usr/bin/python3 scripts/idle_sessions.py [--sessions 10000] [--out out/bench]
+    PYTHONPATH=build/python /usr/bin/python3 scripts/idle_sessions.py [--sessions 10000] [--speed_mps 10] [--out out/bench]
 """
 import argparse
 import os
@@ -44,10 +45,13 @@ def slope(points):
     return sum((x - mx) * (y - my) for x, y in points) / sxx if sxx else 0.0
 
 
-def one_frame_session(stub, jpeg):
+def one_frame_session(stub, jpeg, speed_mps=None):
     """Opens a session, streams one frame, reads the answer, ends the stream. Returns (info, answer)."""
+    frame = pb.Frame(frame_index=0, image=pb.Image(jpeg=jpeg))
+    if speed_mps is not None:
+        frame.speed_mps = speed_mps
     requests = [pb.StreamRequest(open=pb.OpenSession(options=pb.SessionOptions(model=MODEL))),
-                pb.StreamRequest(frame=pb.Frame(frame_index=0, image=pb.Image(jpeg=jpeg)))]
+                pb.StreamRequest(frame=frame)]
     responses = list(stub.StreamDepth(iter(requests), timeout=60))
     if len(responses) != 2 or not responses[0].HasField("session") or not responses[1].HasField("depth"):
         raise RuntimeError(f"unexpected stream: {[r.WhichOneof('kind') for r in responses]}")
@@ -61,6 +65,7 @@ def main():
     p.add_argument("--never_streamed", type=int, default=2000)
     p.add_argument("--every", type=int, default=500)
     p.add_argument("--replays", type=int, default=20)
+    p.add_argument("--speed_mps", type=float, default=None, help="odometry with the frame (kept for alignment)")
     p.add_argument("--out", default=os.path.join(ROOT, "out", "bench"))
     a = p.parse_args()
     os.makedirs(a.out, exist_ok=True)
@@ -93,7 +98,7 @@ def main():
             kept = []  # (info, crc of the answer)
             t0 = time.monotonic()
             for i in range(1, a.sessions + 1):
-                info, answer = one_frame_session(stub, jpeg)
+                info, answer = one_frame_session(stub, jpeg, a.speed_mps)
                 if random.random() < 4 * a.replays / a.sessions:
                     kept.append((info, zlib.crc32(answer.SerializeToString())))
                 if i % a.every == 0 or i == a.sessions:
@@ -127,7 +132,8 @@ def main():
             f.write(f"{kind},{n},{mb:.1f}\n")
     idle = [(n, mb) for kind, n, mb in rows if kind == "idle"]
     never = [(n, mb - idle_rss) for kind, n, mb in rows if kind == "never_streamed"] + [(0, 0.0)]
-    print(f"idle_sessions: {a.sessions} idle sessions (one 1242x375 float32 answer each): RSS {base:.0f} -> "
+    odometry = f", odometry {a.speed_mps} m/s" if a.speed_mps is not None else ""
+    print(f"idle_sessions: {a.sessions} idle sessions (one 1242x375 float32 answer each{odometry}): RSS {base:.0f} -> "
           f"{idle_rss:.0f} MB, {1024 * slope(idle):.0f} KB per idle session (slope); {a.never_streamed} "
           f"never-streamed sessions: {1024 * slope(never):.1f} KB each; server alive: {held}; "
           f"{listed}/{len(kept)} sampled sessions held, {replayed}/{min(a.replays, len(kept))} replays "
