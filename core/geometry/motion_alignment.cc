@@ -9,7 +9,14 @@
 namespace depth {
 namespace {
 
+cv::Size AlignmentSize(double aspect, const MotionAlignmentOptions& o) {
+  const int w = std::max(16, o.width);
+  return {w, std::max(8, static_cast<int>(std::lround(w * aspect)))};
+}
+
+// Grey float at `size`; an image already so is used as it is.
 cv::Mat Gray(const cv::Mat& image, cv::Size size) {
+  if (image.type() == CV_32FC1 && image.size() == size) return image;
   cv::Mat f, g, out;
   image.convertTo(f, CV_32F, image.depth() == CV_8U ? 1.0 / 255 : 1.0);
   if (f.channels() == 3) {
@@ -65,6 +72,11 @@ class PhotometricError {
 
 }  // namespace
 
+cv::Mat AlignmentImage(const cv::Mat& frame, const MotionAlignmentOptions& o) {
+  if (frame.empty() || frame.cols <= 0) return cv::Mat();
+  return Gray(frame, AlignmentSize(static_cast<double>(frame.rows) / frame.cols, o)).clone();
+}
+
 std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, const cv::Mat& earlier,
                                                 const cv::Mat& later, const CameraIntrinsics& camera,
                                                 const MotionAlignmentOptions& o) {
@@ -72,7 +84,8 @@ std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, cons
   if (earlier.size() != later.size() || camera.width <= 0 || camera.height <= 0) return std::nullopt;
   const double aspect = static_cast<double>(later_depth.rows) / later_depth.cols;
   if (std::abs(static_cast<double>(later.rows) / later.cols / aspect - 1) > 0.02) return std::nullopt;
-  const int w = std::max(16, o.width), h = std::max(8, static_cast<int>(std::lround(w * aspect)));
+  const cv::Size size = AlignmentSize(aspect, o);
+  const int w = size.width, h = size.height;
   const CameraIntrinsics k = camera.Resized(w, h);
   const cv::Mat a = Gray(earlier, {w, h}), b = Gray(later, {w, h});
   cv::Mat depth;

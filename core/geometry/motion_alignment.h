@@ -33,10 +33,15 @@ struct AlignedMotion {
   double improvement = 0;  // 1 - (error of the best warp) / (error of not moving)
 };
 
-// `later_depth`: CV_32FC1 depth of the later frame up to scale; `earlier`, `later`: the two frames
-// (CV_8UC3 or CV_32FC3 in [0, 1], any channel order, any size: they are resized); `camera`: intrinsics of
-// any of them (normalised by its own size). nullopt when the sizes disagree in aspect, the depth has no
-// valid pixel, or no motion explains the frames (see min_improvement).
+// A frame as the alignment compares it: grey CV_32FC1 in [0, 1] at `options.width` (height in
+// proportion), from CV_8UC3 or CV_32FC3 in [0, 1] (any channel order) or an image this already made.
+// A session keeps its previous frame this way (30 KB at 160x48 instead of 368 KB of 320x96 colour).
+cv::Mat AlignmentImage(const cv::Mat& frame, const MotionAlignmentOptions& options = {});
+
+// `later_depth`: CV_32FC1 depth of the later frame up to scale; `earlier`, `later`: the two frames, of
+// one size (as above, or from AlignmentImage: the same result, without converting them again);
+// `camera`: intrinsics of any of them (normalised by its own size). nullopt when the sizes disagree
+// in aspect, the depth has no valid pixel, or no motion explains the frames (see min_improvement).
 std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, const cv::Mat& earlier,
                                                 const cv::Mat& later, const CameraIntrinsics& camera,
                                                 const MotionAlignmentOptions& options = {});

@@ -10,19 +10,20 @@
 namespace depth {
 namespace {
 
-// A frame as the network saw it ([3, H, W] float RGB), as an image: what the alignment compares and an
-// odometry session keeps for its next frame (converted once per frame).
-cv::Mat ImageOf(const torch::Tensor& chw) {
+// A frame as the network saw it ([3, H, W] float RGB) as the alignment compares it (AlignmentImage:
+// small grey), which an odometry session also keeps for its next frame: converted once per frame.
+cv::Mat AlignmentImageOf(const torch::Tensor& chw) {
   const torch::Tensor hwc = chw.to(torch::kCPU, torch::kFloat32).permute({1, 2, 0}).contiguous();
-  return cv::Mat(static_cast<int>(hwc.size(0)), static_cast<int>(hwc.size(1)), CV_32FC3, hwc.data_ptr<float>()).clone();
+  return AlignmentImage(
+      cv::Mat(static_cast<int>(hwc.size(0)), static_cast<int>(hwc.size(1)), CV_32FC3, hwc.data_ptr<float>()));
 }
 
 // A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
 // by its odometry (the motion from its previous odometry frame, found by aligning the two through
 // this frame's depth, against the distance travelled), else on the road plane when it gave its camera
 // height; the session's tracker smooths it, and the depth (at the model resolution, after the camera
-// rescaling) is multiplied by the result once one exists. `image`: this frame as ImageOf gives it, when
-// it carries odometry.
+// rescaling) is multiplied by the result once one exists. `image`: this frame as AlignmentImageOf gives
+// it, when it carries odometry.
 ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Session::StateRead& read,
                                      const cv::Mat& image, torch::Tensor& depth) {
   Session& session = *request.session;
@@ -168,7 +169,7 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
       results[i].depth = depth[row][0].contiguous();
       if (scale != 1.0) results[i].depth.mul_(scale);
       if (batch[i].session && model->header.model().setting() == v1::SELF_SUPERVISED) {
-        const cv::Mat image = batch[i].odometry ? ImageOf(batch[i].image) : cv::Mat();
+        const cv::Mat image = batch[i].odometry ? AlignmentImageOf(batch[i].image) : cv::Mat();
         results[i].scale = ApplyOnlineScale(batch[i], reads[i], image, results[i].depth);
         if (results[i].scale->weight > 0) results[i].depth.mul_(std::exp(results[i].scale->log_scale));
         if (batch[i].odometry) batch[i].session->RememberFrame(reads[i].generation, {image, *batch[i].odometry});

@@ -91,11 +91,11 @@ class Session {
   // INVALID_ARGUMENT naming the field otherwise. Checked when the frame starts, before inference.
   absl::Status AdmitOdometry(const OdometryReading& reading) ABSL_LOCKS_EXCLUDED(progress_mutex_);
 
-  // Self-supervised sessions that send odometry: the last frame that carried a reading, at the model
-  // resolution, for the motion from it to the next one (found by aligning the two). Not in snapshots (the first
-  // frame after an import or a restart measures no motion).
+  // Self-supervised sessions that send odometry: the last frame that carried a reading, for the motion
+  // from it to the next one (found by aligning the two). Not in snapshots (the first frame after an
+  // import or a restart measures no motion).
   struct OdometryFrame {
-    cv::Mat image;  // CV_32FC3 RGB in [0, 1] at the model resolution, as the alignment reads it
+    cv::Mat image;  // as the alignment compares it (AlignmentImage: grey, 160x48 at the shipped size)
     OdometryReading reading;
   };
 

@@ -93,6 +93,29 @@ TEST(AlignForwardMotion, TheMotionIsInThePredictionsUnits) {
   EXPECT_GT(once->improvement, 0.1) << "the warp explains the frames far better than standing still";
 }
 
+// What a session keeps of its previous frame: the small grey image the alignment compares, which
+// gives exactly the motion the colour frames give.
+TEST(AlignForwardMotion, FramesKeptAsAlignmentImagesGiveTheSameMotion) {
+  auto scene = Scene(305, 6);
+  auto a = scene->LoadFrame(3), b = scene->LoadFrame(4);
+  ASSERT_TRUE(a.ok() && b.ok());
+  const cv::Mat predicted = UpToScalePrediction(b->depth, 4.0, 1);
+  const cv::Mat small_a = AlignmentImage(a->rgb), small_b = AlignmentImage(b->rgb);
+  EXPECT_EQ(small_a.type(), CV_32FC1);
+  EXPECT_EQ(small_a.size(), cv::Size(160, 48));
+  cv::Mat rgb_float;  // the frame as a session kept it before
+  a->rgb.convertTo(rgb_float, CV_32FC3, 1.0 / 255);
+  EXPECT_LT(small_a.total() * small_a.elemSize(), rgb_float.total() * rgb_float.elemSize() / 10);
+  EXPECT_EQ(cv::norm(AlignmentImage(rgb_float), small_a, cv::NORM_INF), 0) << "uint8 or float [0, 1] alike";
+  EXPECT_EQ(cv::norm(AlignmentImage(small_a), small_a, cv::NORM_INF), 0) << "an alignment image stays as it is";
+  const auto colour = AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera);
+  const auto kept = AlignForwardMotion(predicted, small_a, small_b, b->camera);
+  ASSERT_TRUE(colour.has_value() && kept.has_value());
+  EXPECT_EQ(kept->forward, colour->forward);
+  EXPECT_EQ(kept->yaw_rad, colour->yaw_rad);
+  EXPECT_TRUE(AlignmentImage(cv::Mat()).empty());
+}
+
 TEST(AlignForwardMotion, NoMeasurementWithoutVisibleMotionOrWithBadInput) {
   auto scene = Scene(305, 6);
   auto a = scene->LoadFrame(3), b = scene->LoadFrame(4);

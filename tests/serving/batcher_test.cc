@@ -261,7 +261,11 @@ TEST(Batcher, ASelfSupervisedSessionWithOdometryIsScaledByTheAlignedMotion) {
   std::optional<InferenceResult> first = RunAlone(batcher, session, images[0], {}, reading(0.0, 100.0));
   ASSERT_TRUE(first.has_value() && first->scale.has_value());
   EXPECT_EQ(first->scale->weight, 0) << "no previous frame: nothing measured";
-  EXPECT_GT(session->state_bytes(), images[0].numel() * 4) << "the frame is kept for the next one (and counted)";
+  // The frame is kept for the next one, as the small grey image the alignment compares (and counted).
+  auto plain = sessions.Create(model, "").value();
+  ASSERT_TRUE(RunAlone(batcher, plain, images[0]).has_value());
+  EXPECT_EQ(session->state_bytes() - plain->state_bytes(),
+            static_cast<int64_t>(AlignmentImage(rgb[0]).total() * sizeof(float)));
 
   std::optional<InferenceResult> second = RunAlone(batcher, session, images[1], {}, reading(0.1, 101.5));
   ASSERT_TRUE(second.has_value() && second->scale.has_value());
