@@ -108,6 +108,8 @@ std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Fra
   const torch::Tensor image = pose_.is_empty()
                                   ? torch::Tensor()
                                   : PrepareModelInput(frame.rgb, cv::Mat(), frame.rgb.cols, frame.rgb.rows).image;
+  // As a session does: the frame made grey and small once, compared now and kept for the next one.
+  const cv::Mat aligned = pose_.is_empty() ? AlignmentImage(frame.rgb) : cv::Mat();
   std::optional<ScaleMeasurement> m;
   if (previous_) {
     if (const std::optional<double> travelled = TravelledBetween(previous_->reading, reading)) {
@@ -117,12 +119,12 @@ std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Fra
                 .item<double>();
         m = ScaleFromOdometry(motion, *travelled);
       } else if (const std::optional<AlignedMotion> motion =
-                     AlignForwardMotion(depth, previous_->rgb, frame.rgb, frame.camera)) {
+                     AlignForwardMotion(depth, previous_->aligned, aligned, frame.camera)) {
         m = ScaleFromOdometry(motion->forward, *travelled);
       }
     }
   }
-  previous_ = PreviousFrame{image, frame.rgb, reading};
+  previous_ = PreviousFrame{image, aligned, reading};
   return m;
 }
 

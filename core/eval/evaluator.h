@@ -118,7 +118,7 @@ class OnlineScaledPredictor final : public Predictor {
   ScaleTracker tracker_;
   struct PreviousFrame {
     torch::Tensor image;  // the network input (pose network)
-    cv::Mat rgb;          // the frame at the model resolution (alignment)
+    cv::Mat aligned;      // the frame as the alignment compares it (AlignmentImage)
     OdometryReading reading;
   };
   std::optional<PreviousFrame> previous_;  // kOdometry: the last frame with a speed

@@ -73,8 +73,10 @@ class PhotometricError {
 }  // namespace
 
 cv::Mat AlignmentImage(const cv::Mat& frame, const MotionAlignmentOptions& o) {
-  if (frame.empty() || frame.cols <= 0) return cv::Mat();
-  return Gray(frame, AlignmentSize(static_cast<double>(frame.rows) / frame.cols, o)).clone();
+  if (frame.empty()) return cv::Mat();
+  const cv::Size size = AlignmentSize(static_cast<double>(frame.rows) / frame.cols, o);
+  // Gray makes a new image, except from one already so: that one is copied, not shared.
+  return frame.type() == CV_32FC1 && frame.size() == size ? frame.clone() : Gray(frame, size);
 }
 
 std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, const cv::Mat& earlier,

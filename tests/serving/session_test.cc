@@ -215,7 +215,7 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
 
   // An odometry-backed scale travels too (the previous odometry frame does not: see Session::OdometryFrame).
   (*imported)->UpdateScale((*imported)->ReadState().generation, ScaleMeasurement{ScaleSource::kOdometry, 30.0, 1.0, 1});
-  (*imported)->RememberFrame((*imported)->ReadState().generation, {cv::Mat::zeros(4, 4, CV_32FC3), OdometryReading{}});
+  (*imported)->RememberFrame((*imported)->ReadState().generation, {cv::Mat::zeros(4, 4, CV_32FC1), OdometryReading{}});
   const std::string again = sessions.Export((*imported)->id(), "a").value();
   ASSERT_TRUE(sessions.Close((*imported)->id(), "a").value());
   auto moved = sessions.Import(again, registry, "a");
