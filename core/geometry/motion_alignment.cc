@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <vector>
 
 namespace depth {
@@ -13,6 +14,14 @@ cv::Size AlignmentSize(double aspect, const MotionAlignmentOptions& o) {
   const int w = std::max(16, o.width);
   return {w, std::max(8, static_cast<int>(std::lround(w * aspect)))};
 }
+
+// A motion the search scores, and its score.
+struct Candidate {
+  double forward, yaw;
+};
+struct Score {
+  double cost, still_on_inside;
+};
 
 // Grey float at `size`; an image already so is used as it is.
 cv::Mat Gray(const cv::Mat& image, cv::Size size) {
@@ -111,67 +120,92 @@ std::optional<AlignedMotion> AlignForwardMotion(const cv::Mat& later_depth, cons
   const double median = depths[depths.size() / 2];
 
   const PhotometricError error_against_later(b);
-  std::vector<float> still, e;  // per point: not moving at all; the warp being scored
+  std::vector<float> still;  // per point: the error of not moving at all
   error_against_later.At(a, index, still);
-  cv::Mat map_x(h, w, CV_32F, cv::Scalar(-1)), map_y(h, w, CV_32F, cv::Scalar(-1)), warped;
-  std::vector<uint8_t> inside(points.size());
-  double still_on_inside = 0;
+
+  struct Scratch {  // a scoring's buffers
+    cv::Mat map_x, map_y, warped;
+    std::vector<uint8_t> inside;
+    std::vector<float> e;
+  };
   // Mean over the pixels that land inside the earlier frame of min(warp error, not-moving error):
   // Monodepth2's auto-mask, so that what moves with the camera (or does not move) does not vote.
-  auto cost = [&](double forward, double yaw) {
-    const float c = static_cast<float>(std::cos(yaw)), s = static_cast<float>(std::sin(yaw)),
-                f = static_cast<float>(forward);
+  auto cost = [&](const Candidate& candidate, Scratch& s) -> Score {
+    if (s.map_x.empty()) {
+      s.map_x = cv::Mat(h, w, CV_32F, cv::Scalar(-1));
+      s.map_y = cv::Mat(h, w, CV_32F, cv::Scalar(-1));
+      s.inside.resize(points.size());
+    }
+    const float c = static_cast<float>(std::cos(candidate.yaw)), sn = static_cast<float>(std::sin(candidate.yaw)),
+                f = static_cast<float>(candidate.forward);
     const float fx = static_cast<float>(k.fx), fy = static_cast<float>(k.fy), cx = static_cast<float>(k.cx),
                 cy = static_cast<float>(k.cy), max_u = static_cast<float>(w - 1), max_v = static_cast<float>(h - 1);
-    float* mx = map_x.ptr<float>();
-    float* my = map_y.ptr<float>();
+    float* mx = s.map_x.ptr<float>();
+    float* my = s.map_y.ptr<float>();
     for (size_t i = 0; i < points.size(); ++i) {
       const cv::Point3f& p = points[i];
       // The point seen from the earlier camera: turned back by the yaw, and `forward` farther.
-      const float xe = c * p.x + s * p.z, ze = -s * p.x + c * p.z + f;
+      const float xe = c * p.x + sn * p.z, ze = -sn * p.x + c * p.z + f;
       const float inv = ze > 1e-6f ? 1.0f / ze : 0.0f;
       const float u = ze > 1e-6f ? fx * xe * inv + cx : -1.0f, v = ze > 1e-6f ? fy * p.y * inv + cy : -1.0f;
-      inside[i] = u >= 0 && v >= 0 && u <= max_u && v <= max_v;
+      s.inside[i] = u >= 0 && v >= 0 && u <= max_u && v <= max_v;
       mx[index[i]] = u;
       my[index[i]] = v;
     }
-    cv::remap(a, warped, map_x, map_y, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
-    error_against_later.At(warped, index, e);
+    cv::remap(a, s.warped, s.map_x, s.map_y, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+    error_against_later.At(s.warped, index, s.e);
     double sum = 0, still_sum = 0;
     int n = 0;
     for (size_t i = 0; i < points.size(); ++i) {
-      if (!inside[i]) continue;
-      sum += std::min(e[i], still[i]);
+      if (!s.inside[i]) continue;
+      sum += std::min(s.e[i], still[i]);
       still_sum += still[i];
       ++n;
     }
-    still_on_inside = n > 0 ? still_sum / n : 0;
-    return n > static_cast<int>(points.size() / 4) ? sum / n : std::numeric_limits<double>::infinity();
+    const double still_on_inside = n > 0 ? still_sum / n : 0;
+    return {n > static_cast<int>(points.size() / 4) ? sum / n : std::numeric_limits<double>::infinity(),
+            still_on_inside};
   };
-
+  // Scores every candidate (perhaps in parallel), then takes the best in the order given.
   double best_forward = 0, best_yaw = 0, best = std::numeric_limits<double>::infinity(), best_still = 0;
-  auto consider = [&](double forward, double yaw) {
-    const double c = cost(forward, yaw);
-    if (c < best) {
-      best = c;
-      best_forward = forward;
-      best_yaw = yaw;
-      best_still = still_on_inside;
+  auto consider = [&](const std::vector<Candidate>& candidates) {
+    std::vector<Score> scores(candidates.size());
+    auto score = [&](int begin, int end) {
+      Scratch scratch;  // one per chunk: chunks may run at once
+      for (int i = begin; i < end; ++i)
+        scores[static_cast<size_t>(i)] = cost(candidates[static_cast<size_t>(i)], scratch);
+    };
+    if (o.parallel_for) {
+      o.parallel_for(static_cast<int>(candidates.size()), score);
+    } else {
+      score(0, static_cast<int>(candidates.size()));
+    }
+    for (size_t i = 0; i < candidates.size(); ++i) {
+      if (scores[i].cost < best) {
+        best = scores[i].cost;
+        best_forward = candidates[i].forward;
+        best_yaw = candidates[i].yaw;
+        best_still = scores[i].still_on_inside;
+      }
     }
   };
   const int coarse = std::max(2, o.coarse_steps);
   const double lo = std::log(o.min_motion * median), hi = std::log(o.max_motion * median);
   const double step = (hi - lo) / (coarse - 1);
-  for (int i = 0; i < coarse; ++i) consider(std::exp(lo + step * i), 0);
+  std::vector<Candidate> candidates;
+  for (int i = 0; i < coarse; ++i) candidates.push_back({std::exp(lo + step * i), 0});
+  consider(candidates);
   if (!std::isfinite(best)) return std::nullopt;
   double log_span = step, yaw_span = o.max_yaw_rad;
   for (int r = 0; r < o.refinements; ++r) {
-    const double forward = best_forward, yaw = best_yaw;
+    candidates.clear();
     for (int j = -4; j <= 4; ++j)
-      if (j != 0) consider(forward, yaw + yaw_span * j / 4);
-    const double f = best_forward, y = best_yaw;
+      if (j != 0) candidates.push_back({best_forward, best_yaw + yaw_span * j / 4});
+    consider(candidates);
+    candidates.clear();
     for (int j = -4; j <= 4; ++j)
-      if (j != 0) consider(f * std::exp(log_span * j / 4), y);
+      if (j != 0) candidates.push_back({best_forward * std::exp(log_span * j / 4), best_yaw});
+    consider(candidates);
     log_span /= 4;
     yaw_span /= 2;
   }

@@ -8,6 +8,7 @@
 
 #include <opencv2/core.hpp>
 
+#include <functional>
 #include <optional>
 
 #include "core/data/frame.h"
@@ -25,6 +26,11 @@ struct MotionAlignmentOptions {
   // No measurement when the best warp lowers the photometric error of not moving at all by less than
   // this fraction: a standing car, a textureless view, or depth that fits no motion.
   double min_improvement = 0.02;
+  // Scores the candidate warps, which are independent, in parallel: runs body(begin, end) over
+  // disjoint chunks that cover [0, n) and returns when all are done (a server passes its LibTorch
+  // thread pool, whose threads would otherwise spin idle between forward passes). Unset: in order on
+  // the calling thread. The answer does not depend on it: the best candidate is taken in a fixed order.
+  std::function<void(int n, const std::function<void(int begin, int end)>& body)> parallel_for;
 };
 
 struct AlignedMotion {

@@ -18,6 +18,20 @@ cv::Mat AlignmentImageOf(const torch::Tensor& chw) {
       cv::Mat(static_cast<int>(hwc.size(0)), static_cast<int>(hwc.size(1)), CV_32FC3, hwc.data_ptr<float>()));
 }
 
+// The alignment's candidate warps on this thread's LibTorch pool: the threads of the forward pass that
+// just ran, which would otherwise spin idle beside it (a thread of its own gained nothing here).
+const MotionAlignmentOptions& AlignmentOnTorchThreads() {
+  static const MotionAlignmentOptions* options = [] {
+    auto* o = new MotionAlignmentOptions;
+    o->parallel_for = [](int n, const std::function<void(int, int)>& body) {
+      at::parallel_for(0, n, 1,
+                       [&](int64_t begin, int64_t end) { body(static_cast<int>(begin), static_cast<int>(end)); });
+    };
+    return o;
+  }();
+  return *options;
+}
+
 // A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
 // by its odometry (the motion from its previous odometry frame, found by aligning the two through
 // this frame's depth, against the distance travelled), else on the road plane when it gave its camera
@@ -38,7 +52,8 @@ ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Sess
   std::optional<ScaleMeasurement> odometry;
   if (request.odometry && read.previous && sparse_map.empty() && !image.empty()) {
     if (const std::optional<double> travelled = TravelledBetween(read.previous->reading, *request.odometry)) {
-      if (const std::optional<AlignedMotion> motion = AlignForwardMotion(predicted, read.previous->image, image, k)) {
+      if (const std::optional<AlignedMotion> motion =
+              AlignForwardMotion(predicted, read.previous->image, image, k, AlignmentOnTorchThreads())) {
         odometry = ScaleFromOdometry(motion->forward, *travelled);
       }
     }

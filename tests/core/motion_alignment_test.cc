@@ -10,7 +10,9 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <functional>
 #include <random>
+#include <thread>
 #include <vector>
 
 #include "core/data/synthetic.h"
@@ -114,6 +116,48 @@ TEST(AlignForwardMotion, FramesKeptAsAlignmentImagesGiveTheSameMotion) {
   EXPECT_EQ(kept->forward, colour->forward);
   EXPECT_EQ(kept->yaw_rad, colour->yaw_rad);
   EXPECT_TRUE(AlignmentImage(cv::Mat()).empty());
+}
+
+// The candidate warps scored in parallel chunks (here one thread per chunk): the answer is the one
+// the calling thread alone gives, bit for bit, however the candidates are split.
+TEST(AlignForwardMotion, ScoringInParallelChunksDoesNotChangeTheAnswer) {
+  auto scene = Scene(311, 8);
+  auto chunked = [](int chunks) {
+    MotionAlignmentOptions o;
+    o.parallel_for = [chunks](int n, const std::function<void(int, int)>& body) {
+      std::vector<std::thread> threads;
+      for (int c = 0; c < chunks; ++c) threads.emplace_back(body, n * c / chunks, n * (c + 1) / chunks);
+      for (std::thread& t : threads) t.join();
+    };
+    return o;
+  };
+  double serial_s = 0, two_s = 0;  // printed, not asserted: docs/PERFORMANCE.md has the cost
+  auto timed = [](double& total, auto&& f) {
+    const auto start = std::chrono::steady_clock::now();
+    auto r = f();
+    total += std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    return r;
+  };
+  for (int i = 1; i < scene->num_frames(); ++i) {
+    auto a = scene->LoadFrame(i - 1), b = scene->LoadFrame(i);
+    ASSERT_TRUE(a.ok() && b.ok());
+    const cv::Mat predicted = UpToScalePrediction(b->depth, 6.0, 7 + i);
+    const auto serial = timed(serial_s, [&] { return AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera); });
+    ASSERT_TRUE(serial.has_value()) << "frame " << i;
+    for (int chunks : {2, 3, 5}) {
+      double unused = 0;
+      const auto parallel = timed(chunks == 2 ? two_s : unused, [&] {
+        return AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera, chunked(chunks));
+      });
+      ASSERT_TRUE(parallel.has_value()) << "frame " << i << ", " << chunks << " chunks";
+      EXPECT_EQ(parallel->forward, serial->forward) << "frame " << i << ", " << chunks << " chunks";
+      EXPECT_EQ(parallel->yaw_rad, serial->yaw_rad) << "frame " << i << ", " << chunks << " chunks";
+      EXPECT_EQ(parallel->improvement, serial->improvement) << "frame " << i << ", " << chunks << " chunks";
+    }
+  }
+  const double pairs = scene->num_frames() - 1;
+  std::printf("alignment: %.2f ms per pair on the calling thread, %.2f ms in two chunks on two threads\n",
+              1000 * serial_s / pairs, 1000 * two_s / pairs);
 }
 
 TEST(AlignForwardMotion, NoMeasurementWithoutVisibleMotionOrWithBadInput) {
