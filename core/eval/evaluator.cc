@@ -11,6 +11,7 @@
 #include "core/geometry/motion_alignment.h"
 #include "core/model/model_config.h"
 #include "core/util/status.h"
+#include "core/util/threads.h"
 
 namespace depth {
 
@@ -111,6 +112,8 @@ std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Fra
   // As a session does: the frame made grey and small once, compared now and kept for the next one.
   const cv::Mat aligned = pose_.is_empty() ? AlignmentImage(frame.rgb) : cv::Mat();
   std::optional<ScaleMeasurement> m;
+  MotionAlignmentOptions alignment;  // as sessions do: the candidates on LibTorch's threads
+  alignment.parallel_for = ParallelForOnTorchThreads;
   if (previous_) {
     if (const std::optional<double> travelled = TravelledBetween(previous_->reading, reading)) {
       if (!pose_.is_empty()) {
@@ -119,7 +122,7 @@ std::optional<ScaleMeasurement> OnlineScaledPredictor::MeasureOdometry(const Fra
                 .item<double>();
         m = ScaleFromOdometry(motion, *travelled);
       } else if (const std::optional<AlignedMotion> motion =
-                     AlignForwardMotion(depth, previous_->aligned, aligned, frame.camera)) {
+                     AlignForwardMotion(depth, previous_->aligned, aligned, frame.camera, alignment)) {
         m = ScaleFromOdometry(motion->forward, *travelled);
       }
     }

@@ -6,6 +6,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/geometry/metric_scale.h"
 #include "core/geometry/motion_alignment.h"
+#include "core/util/threads.h"
 
 namespace depth {
 namespace {
@@ -16,20 +17,6 @@ cv::Mat AlignmentImageOf(const torch::Tensor& chw) {
   const torch::Tensor hwc = chw.to(torch::kCPU, torch::kFloat32).permute({1, 2, 0}).contiguous();
   return AlignmentImage(
       cv::Mat(static_cast<int>(hwc.size(0)), static_cast<int>(hwc.size(1)), CV_32FC3, hwc.data_ptr<float>()));
-}
-
-// The alignment's candidate warps on this thread's LibTorch pool: the threads of the forward pass that
-// just ran, which would otherwise spin idle beside it (a thread of its own gained nothing here).
-const MotionAlignmentOptions& AlignmentOnTorchThreads() {
-  static const MotionAlignmentOptions* options = [] {
-    auto* o = new MotionAlignmentOptions;
-    o->parallel_for = [](int n, const std::function<void(int, int)>& body) {
-      at::parallel_for(0, n, 1,
-                       [&](int64_t begin, int64_t end) { body(static_cast<int>(begin), static_cast<int>(end)); });
-    };
-    return o;
-  }();
-  return *options;
 }
 
 // A self-supervised session's metric scale for this frame: measured on the sparse depth it sent, else
@@ -50,10 +37,13 @@ ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Sess
   const bool height_given = session.settings().camera_height_m > 0;
   const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.camera(), predicted.cols, predicted.rows);
   std::optional<ScaleMeasurement> odometry;
+  // The candidate warps on the threads of the forward pass that just ran (they would spin idle).
+  MotionAlignmentOptions alignment;
+  alignment.parallel_for = ParallelForOnTorchThreads;
   if (request.odometry && read.previous && sparse_map.empty() && !image.empty()) {
     if (const std::optional<double> travelled = TravelledBetween(read.previous->reading, *request.odometry)) {
       if (const std::optional<AlignedMotion> motion =
-              AlignForwardMotion(predicted, read.previous->image, image, k, AlignmentOnTorchThreads())) {
+              AlignForwardMotion(predicted, read.previous->image, image, k, alignment)) {
         odometry = ScaleFromOdometry(motion->forward, *travelled);
       }
     }

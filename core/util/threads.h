@@ -2,6 +2,8 @@
 // sets it explicitly.
 #pragma once
 
+#include <functional>
+
 namespace depth {
 
 // Sets LibTorch's intra-op threads. n <= 0 means "all hardware threads". Returns the count in force.
@@ -15,5 +17,10 @@ int ConfigureTorchThreads(int n);
 // its worker through the kernel. Measured on 2 cores: the shipped model's step 7.2 ms alone, 8.2 ms
 // with one more pool in the process (27,000 context switches in 300 steps against 8).
 void RunTorchSeriallyOnThisThread();
+
+// Runs body(begin, end) over disjoint chunks covering [0, n) on this thread's LibTorch intra-op threads
+// (its OpenMP pool; serially where it has one thread, or inside a parallel region), returning when all
+// are done: for work of our own between forward passes, on the threads that would spin idle then.
+void ParallelForOnTorchThreads(int n, const std::function<void(int begin, int end)>& body);
 
 }  // namespace depth

@@ -4,9 +4,12 @@
 #include <ATen/Parallel.h>
 #include <ATen/autocast_mode.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
+#include <mutex>
 #include <optional>
+#include <set>
 #include <thread>
 #include <vector>
 
@@ -583,6 +586,41 @@ TEST(Threads, ASerialThreadRunsKernelsAloneAndLeavesTheOthersParallel) {
   EXPECT_EQ(serial, 1);
   EXPECT_EQ(other, 2) << "a thread that did not ask keeps the process's count";
   EXPECT_EQ(ThreadsAfterAKernel(), 2);
+}
+
+// Our own loops on LibTorch's threads: every index once, on two threads where the thread has two. The
+// project's GCC build compiles with OpenMP, without which at::parallel_for (a header template) would
+// run everything on the caller (it did, until 2026-12-24); the clang sanitizer builds have none.
+TEST(Threads, OurParallelLoopsRunOnLibTorchsThreads) {
+  ASSERT_EQ(ConfigureTorchThreads(2), 2);
+  std::vector<int> visits(64, 0);
+  std::mutex mutex;
+  std::set<std::thread::id> threads;
+  ParallelForOnTorchThreads(static_cast<int>(visits.size()), [&](int begin, int end) {
+    {
+      std::lock_guard<std::mutex> lock(mutex);
+      threads.insert(std::this_thread::get_id());
+    }
+    for (int i = begin; i < end; ++i) ++visits[static_cast<size_t>(i)];
+  });
+  EXPECT_EQ(std::count(visits.begin(), visits.end(), 1), 64) << "every index exactly once";
+#if defined(__clang__)
+  EXPECT_EQ(threads.size(), 1u) << "the clang builds have no OpenMP: on the calling thread";
+#else
+  EXPECT_EQ(threads.size(), 2u) << "GCC builds compile with -fopenmp (core/CMakeLists.txt), so "
+                                   "at::parallel_for splits the range over LibTorch's two threads";
+#endif
+  int after = 0;  // a serial thread keeps it on one thread
+  std::thread([&] {
+    RunTorchSeriallyOnThisThread();
+    std::set<std::thread::id> seen;
+    ParallelForOnTorchThreads(64, [&](int, int) {
+      std::lock_guard<std::mutex> lock(mutex);
+      seen.insert(std::this_thread::get_id());
+    });
+    after = static_cast<int>(seen.size());
+  }).join();
+  EXPECT_EQ(after, 1);
 }
 
 }  // namespace
