@@ -131,33 +131,20 @@ TEST(AlignForwardMotion, ScoringInParallelChunksDoesNotChangeTheAnswer) {
     };
     return o;
   };
-  double serial_s = 0, two_s = 0;  // printed, not asserted: docs/PERFORMANCE.md has the cost
-  auto timed = [](double& total, auto&& f) {
-    const auto start = std::chrono::steady_clock::now();
-    auto r = f();
-    total += std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-    return r;
-  };
   for (int i = 1; i < scene->num_frames(); ++i) {
     auto a = scene->LoadFrame(i - 1), b = scene->LoadFrame(i);
     ASSERT_TRUE(a.ok() && b.ok());
     const cv::Mat predicted = UpToScalePrediction(b->depth, 6.0, 7 + i);
-    const auto serial = timed(serial_s, [&] { return AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera); });
+    const auto serial = AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera);
     ASSERT_TRUE(serial.has_value()) << "frame " << i;
     for (int chunks : {2, 3, 5}) {
-      double unused = 0;
-      const auto parallel = timed(chunks == 2 ? two_s : unused, [&] {
-        return AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera, chunked(chunks));
-      });
+      const auto parallel = AlignForwardMotion(predicted, a->rgb, b->rgb, b->camera, chunked(chunks));
       ASSERT_TRUE(parallel.has_value()) << "frame " << i << ", " << chunks << " chunks";
       EXPECT_EQ(parallel->forward, serial->forward) << "frame " << i << ", " << chunks << " chunks";
       EXPECT_EQ(parallel->yaw_rad, serial->yaw_rad) << "frame " << i << ", " << chunks << " chunks";
       EXPECT_EQ(parallel->improvement, serial->improvement) << "frame " << i << ", " << chunks << " chunks";
     }
   }
-  const double pairs = scene->num_frames() - 1;
-  std::printf("alignment: %.2f ms per pair on the calling thread, %.2f ms in two chunks on two threads\n",
-              1000 * serial_s / pairs, 1000 * two_s / pairs);
 }
 
 TEST(AlignForwardMotion, NoMeasurementWithoutVisibleMotionOrWithBadInput) {
