@@ -57,8 +57,9 @@ target_compile_options(depth_core PUBLIC ${TORCH_CXX_FLAGS})
 # at::parallel_for in our own code (fast_kernels.cc, the decoder, the batcher's alignment) is a header
 # template: it splits work over LibTorch's OpenMP threads only where the including file is compiled
 # with OpenMP, and otherwise runs the whole range on the calling thread. PUBLIC: the targets that
-# reuse depth_core's precompiled header must be compiled alike. GCC only: the clang sanitizer and
-# fuzzing builds have no OpenMP runtime for clang and keep those loops serial.
+# reuse depth_core's precompiled header must be compiled alike. GCC only: clang's OpenMP would bring
+# LLVM's runtime beside the libgomp LibTorch runs on, and ThreadSanitizer cannot see an OpenMP
+# runtime's hand-offs, so the clang sanitizer and fuzzing builds keep those loops serial.
 target_compile_options(depth_core PUBLIC $<$<CXX_COMPILER_ID:GNU>:-fopenmp>)
 # omp_set_num_threads (util/threads.cc): the OpenMP runtime LibTorch runs its kernels on.
 find_library(GOMP_LIBRARY NAMES gomp libgomp.so.1 REQUIRED)

@@ -590,7 +590,7 @@ TEST(Threads, ASerialThreadRunsKernelsAloneAndLeavesTheOthersParallel) {
 
 // Our own loops on LibTorch's threads: every index once, on two threads where the thread has two. The
 // project's GCC build compiles with OpenMP, without which at::parallel_for (a header template) would
-// run everything on the caller (it did, until 2026-12-24); the clang sanitizer builds have none.
+// run everything on the caller (it did, until 2026-12-24); the clang sanitizer builds keep it serial.
 TEST(Threads, OurParallelLoopsRunOnLibTorchsThreads) {
   ASSERT_EQ(ConfigureTorchThreads(2), 2);
   std::vector<int> visits(64, 0);
@@ -605,7 +605,7 @@ TEST(Threads, OurParallelLoopsRunOnLibTorchsThreads) {
   });
   EXPECT_EQ(std::count(visits.begin(), visits.end(), 1), 64) << "every index exactly once";
 #if defined(__clang__)
-  EXPECT_EQ(threads.size(), 1u) << "the clang builds have no OpenMP: on the calling thread";
+  EXPECT_EQ(threads.size(), 1u) << "the clang builds compile without OpenMP: on the calling thread";
 #else
   EXPECT_EQ(threads.size(), 2u) << "GCC builds compile with -fopenmp (core/CMakeLists.txt), so "
                                    "at::parallel_for splits the range over LibTorch's two threads";
