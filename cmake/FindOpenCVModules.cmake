@@ -1,10 +1,10 @@
-# Finds the OpenCV 4 modules the project uses (core, imgproc, imgcodecs, videoio) from Debian's
+# Finds the OpenCV 4 modules the project uses (core, imgproc, imgcodecs, videoio, calib3d) from Debian's
 # per-module -dev packages, which ship headers and libraries but no CMake config or pkg-config file
 # (those come only with libopencv-dev, which pulls in VTK, MPI and every other module).
 # Defines the imported target OpenCV::opencv.
 find_path(OpenCVModules_INCLUDE_DIR opencv2/core.hpp PATH_SUFFIXES opencv4)
 set(_cv_libs)
-foreach(_m core imgproc imgcodecs videoio)
+foreach(_m core imgproc imgcodecs videoio calib3d)
   find_library(OpenCVModules_${_m}_LIBRARY NAMES opencv_${_m})
   list(APPEND _cv_libs OpenCVModules_${_m}_LIBRARY)
 endforeach()

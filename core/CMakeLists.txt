@@ -14,10 +14,11 @@ add_library(depth_data_lib STATIC
   data/sampler.cc
   data/augment.cc
   data/sources.cc
+  data/lens_camera.cc
 )
 add_library(depth::data ALIAS depth_data_lib)
 target_include_directories(depth_data_lib PUBLIC "${PROJECT_SOURCE_DIR}")
-target_link_libraries(depth_data_lib PUBLIC OpenCV::opencv absl::status absl::statusor absl::strings absl::str_format
+target_link_libraries(depth_data_lib PUBLIC depth::proto OpenCV::opencv absl::status absl::statusor absl::strings absl::str_format
   PRIVATE depth::options)
 
 # depth_core: the library everything else is built on (model, geometry, losses, eval; data and

@@ -1,6 +1,7 @@
 # The wire and file contracts. depth_proto holds the protobuf messages only (no gRPC), so that
 # core/ can use the model and checkpoint messages without depending on the RPC stack.
 set(DEPTH_PROTO_FILES
+  depth/v1/camera.proto
   depth/v1/model.proto
   depth/v1/checkpoint.proto
   depth/v1/training.proto

@@ -13,7 +13,7 @@ PACKAGES=(
   # RPC and serialisation.
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   # Image and video I/O.
-  libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev
+  libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev libopencv-calib3d-dev
   libabsl-dev libgtest-dev libgmock-dev
   # clang-format; the clang builds of scripts/sanitize.sh and scripts/fuzz.sh (tests: asan_suite,
   # fuzz_smoke, tsan_serving; thread-safety analysis, sanitizer and libFuzzer runtimes), which use

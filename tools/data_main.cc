@@ -5,6 +5,9 @@
 //       per-frame statistics: LiDAR points, ground-truth pixels, depth range, sparse-pattern sizes
 //   depth_data export  --drive=DIR --out=DIR [--every=1]
 //       ground truth as KITTI uint16 PNGs and colourised previews (RGB above depth, with a colour bar)
+//   depth_data calibrate --chessboard=9x6 [--ignore_bottom_rows=N] [--out=camera.textproto] DIR
+//       intrinsics and lens distortion from chessboard images, written as the depth.v1.LensCamera
+//       text proto that video sources (camera_file) read
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -19,9 +22,11 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/data/depth_io.h"
 #include "core/data/kitti_raw.h"
+#include "core/data/lens_camera.h"
 #include "core/data/sparse_pattern.h"
 #include "core/data/synthetic.h"
 
@@ -36,6 +41,8 @@ ABSL_FLAG(std::string, drive, "", "inspect / export: a KITTI raw (or rendered) d
 ABSL_FLAG(std::string, kitti_root, "", "inspect: every drive under this KITTI raw root");
 ABSL_FLAG(int64_t, synthetic_seed, -1, "inspect: an in-memory synthetic sequence with this seed");
 ABSL_FLAG(int, every, 1, "export: write every N-th frame");
+ABSL_FLAG(std::string, chessboard, "9x6", "calibrate: inner corners per row x per column");
+ABSL_FLAG(int, ignore_bottom_rows, 0, "calibrate: rows at the bottom of the calibration images that show the vehicle (a hood)");
 
 namespace fs = std::filesystem;
 using depth::Frame;
@@ -227,19 +234,58 @@ int Export() {
   return 0;
 }
 
+int Calibrate(const std::string& dir) {
+  int cols = 0, rows = 0;
+  if (std::sscanf(absl::GetFlag(FLAGS_chessboard).c_str(), "%dx%d", &cols, &rows) != 2) {
+    return Fail(absl::InvalidArgumentError(
+        absl::StrCat("--chessboard=", absl::GetFlag(FLAGS_chessboard), " is not COLSxROWS (inner corners, e.g. 9x6)")));
+  }
+  const auto start = std::chrono::steady_clock::now();
+  absl::StatusOr<depth::v1::LensCamera> camera =
+      depth::CalibrateFromChessboards(dir, cols, rows, [](const std::string& file, bool found) {
+        std::printf("  %-60s %s\n", file.c_str(), found ? "board found" : "no board (skipped)");
+        std::fflush(stdout);
+      });
+  if (!camera.ok()) return Fail(camera.status());
+  const int hood = absl::GetFlag(FLAGS_ignore_bottom_rows);
+  if (hood < 0 || hood >= camera->height() / 2) {
+    return Fail(absl::InvalidArgumentError(absl::StrCat("--ignore_bottom_rows=", hood, " not in [0, ", camera->height() / 2, ")")));
+  }
+  camera->set_ignore_bottom_norm(static_cast<double>(hood) / camera->height());
+  const double w = camera->width(), h = camera->height();
+  std::printf("\n%d boards, RMS reprojection error %.3f px (%.1f s)\n", camera->boards_used(),
+              camera->rms_reprojection_px(), Seconds(start));
+  std::printf("fx %.1f  fy %.1f  cx %.1f  cy %.1f  (pixels of %dx%d)\n", camera->fx_norm() * w, camera->fy_norm() * h,
+              camera->cx_norm() * w, camera->cy_norm() * h, camera->width(), camera->height());
+  std::printf("distortion k1 %.4f  k2 %.4f  p1 %.5f  p2 %.5f  k3 %.4f\n", camera->distortion(0), camera->distortion(1),
+              camera->distortion(2), camera->distortion(3), camera->distortion(4));
+  const std::string out = absl::GetFlag(FLAGS_out).empty() ? "camera.textproto" : absl::GetFlag(FLAGS_out);
+  if (absl::Status s = depth::WriteLensCameraFile(out, *camera); !s.ok()) return Fail(s);
+  std::printf("wrote %s\n", out.c_str());
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("depth_data render|inspect|export [flags]; see the header of tools/data_main.cc");
+  absl::SetProgramUsageMessage(
+      "depth_data render|inspect|export|calibrate [flags]; see the header of tools/data_main.cc");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
+  const std::string command = args.size() >= 2 ? args[1] : "";
+  if (command == "calibrate") {
+    if (args.size() != 3) {
+      std::fprintf(stderr, "usage: depth_data calibrate --chessboard=9x6 [--out=FILE] DIR\n");
+      return 2;
+    }
+    return Calibrate(args[2]);
+  }
   if (args.size() != 2) {
-    std::fprintf(stderr, "usage: depth_data render|inspect|export [flags] (--help for flags)\n");
+    std::fprintf(stderr, "usage: depth_data render|inspect|export|calibrate [flags] (--help for flags)\n");
     return 2;
   }
-  const std::string command = args[1];
   if (command == "render") return Render();
   if (command == "inspect") return Inspect();
   if (command == "export") return Export();
-  std::fprintf(stderr, "depth_data: unknown command '%s' (render, inspect, export)\n", command.c_str());
+  std::fprintf(stderr, "depth_data: unknown command '%s' (render, inspect, export, calibrate)\n", command.c_str());
   return 2;
 }

@@ -6,6 +6,7 @@
 
 #include <algorithm>
 #include <filesystem>
+#include <optional>
 
 #include "absl/strings/str_cat.h"
 #include "core/util/status.h"
@@ -29,16 +30,44 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
                                                                const VideoSourceOptions& options) {
   std::unique_ptr<VideoSource> source(new VideoSource());
   source->name_ = fs::path(path).filename().string();
+  std::optional<FrameRectifier> rectifier;
+  cv::Mat last_grey;
+  cv::Size first_size;
+  int decoded = 0;
+  absl::Status status;
   auto keep = [&](const cv::Mat& bgr) {
+    const int index = decoded++;
     cv::Mat rgb;
     cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+    if (options.has_lens) {
+      if (!rectifier) {
+        absl::StatusOr<FrameRectifier> r = FrameRectifier::Create(options.lens, rgb.cols, rgb.rows, options.target_aspect);
+        if (!r.ok()) {
+          status = r.status();
+          return;
+        }
+        rectifier = std::move(*r);
+      }
+      rgb = rectifier->Apply(rgb);
+    }
     if (options.resize_width > 0 && options.resize_height > 0 &&
         (rgb.cols != options.resize_width || rgb.rows != options.resize_height)) {
       cv::resize(rgb, rgb, cv::Size(options.resize_width, options.resize_height), 0, 0, cv::INTER_AREA);
     }
+    if (options.min_frame_difference > 0) {
+      cv::Mat grey;
+      cv::cvtColor(rgb, grey, cv::COLOR_RGB2GRAY);
+      cv::resize(grey, grey, cv::Size(std::max(1, grey.cols / 4), std::max(1, grey.rows / 4)), 0, 0, cv::INTER_AREA);
+      if (!last_grey.empty() && cv::norm(grey, last_grey, cv::NORM_L1) / grey.total() < options.min_frame_difference) {
+        ++source->skipped_still_;
+        return;
+      }
+      last_grey = grey;
+    }
     source->frames_.push_back(rgb);
+    source->decoded_index_.push_back(index);
   };
-  auto full = [&] { return options.max_frames > 0 && static_cast<int>(source->frames_.size()) >= options.max_frames; };
+  auto full = [&] { return options.max_frames > 0 && decoded >= options.max_frames; };
   std::error_code ec;
   if (fs::is_directory(path, ec)) {
     DEPTH_ASSIGN_OR_RETURN(const std::vector<std::string> files, ListImageFiles(path));
@@ -46,11 +75,14 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
       if (full()) break;
       cv::Mat bgr = cv::imread(f, cv::IMREAD_COLOR);
       if (bgr.empty()) return absl::DataLossError(absl::StrCat("cannot decode image ", f));
-      if (!source->frames_.empty() && options.resize_width == 0 && bgr.size() != source->frames_[0].size()) {
+      if (first_size.empty()) first_size = bgr.size();
+      // One frame size per clip where frames are kept native or share one lens mapping.
+      if ((options.resize_width == 0 || options.has_lens) && bgr.size() != first_size) {
         return absl::InvalidArgumentError(
             absl::StrCat("image ", f, " is ", bgr.cols, "x", bgr.rows, ", unlike the first"));
       }
       keep(bgr);
+      if (!status.ok()) return status;
     }
     source->fps_ = options.fps > 0 ? options.fps : 10.0;
   } else {
@@ -60,10 +92,15 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
     const double fps = capture.get(cv::CAP_PROP_FPS);
     source->fps_ = options.fps > 0 ? options.fps : (fps > 0 ? fps : 10.0);
     cv::Mat bgr;
-    while (!full() && capture.read(bgr)) keep(bgr);
+    while (!full() && capture.read(bgr) && status.ok()) keep(bgr);
+    if (!status.ok()) return status;
     if (source->frames_.empty()) return absl::DataLossError(absl::StrCat("video ", path, " has no decodable frames"));
   }
   const cv::Mat& first = source->frames_[0];
+  if (rectifier) {
+    source->camera_ = rectifier->output_camera().Resized(first.cols, first.rows);
+    return source;
+  }
   source->camera_.width = first.cols;
   source->camera_.height = first.rows;
   source->camera_.fx = options.fx_norm * first.cols;
@@ -80,7 +117,7 @@ absl::StatusOr<Frame> VideoSource::LoadFrame(int index) const {
   Frame f;
   f.id = absl::StrCat(name_, "/", index);
   f.index = index;
-  f.timestamp_s = index / fps_;
+  f.timestamp_s = decoded_index_[static_cast<size_t>(index)] / fps_;
   f.rgb = frames_[static_cast<size_t>(index)];
   f.camera = camera_;
   return f;

@@ -8,6 +8,7 @@
 
 #include "absl/status/statusor.h"
 #include "core/data/frame.h"
+#include "core/data/lens_camera.h"
 
 namespace depth {
 
@@ -21,6 +22,14 @@ struct VideoSourceOptions {
   int resize_width = 0, resize_height = 0;  // keep frames in memory at this size (0: native)
   int max_frames = 0;                       // 0 = all
   double fps = 0;                           // 0: the container's rate (10 Hz for image folders)
+  // A calibrated camera instead of the intrinsics above: frames are undistorted, the hood cut off and
+  // each frame cropped about the principal point to target_aspect (width / height; 0 = no crop)
+  // before resizing (FrameRectifier).
+  bool has_lens = false;
+  LensCamera lens;
+  double target_aspect = 0;
+  // Skip frames whose mean absolute grey difference to the last kept one is below this (0-255).
+  double min_frame_difference = 0;
 };
 
 // Decodes the whole clip into memory at open (training re-reads frames in random order).
@@ -31,10 +40,14 @@ class VideoSource final : public SequenceSource {
   const std::string& name() const override { return name_; }
   int num_frames() const override { return static_cast<int>(frames_.size()); }
   absl::StatusOr<Frame> LoadFrame(int index) const override;
+  // Frames dropped as near-duplicates of the one before (min_frame_difference).
+  int skipped_still_frames() const { return skipped_still_; }
 
  private:
   std::string name_;
   std::vector<cv::Mat> frames_;  // RGB
+  std::vector<int> decoded_index_;  // each kept frame's index in the clip (timestamps)
+  int skipped_still_ = 0;
   CameraIntrinsics camera_;
   double fps_ = 10;
 };

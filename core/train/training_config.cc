@@ -10,6 +10,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "core/data/kitti_raw.h"
+#include "core/data/lens_camera.h"
 #include "core/data/sources.h"
 #include "core/data/sparse_pattern.h"
 #include "core/data/synthetic.h"
@@ -120,6 +121,21 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
       if (s.has_video() && c.model().setting() != v1::SELF_SUPERVISED) {
         return absl::InvalidArgumentError("video sources have no ground truth or LiDAR: self-supervised only");
       }
+      if (s.has_video()) {
+        const v1::VideoData& v = s.video();
+        if (v.has_camera() && !v.camera_file().empty()) {
+          return absl::InvalidArgumentError("video: give camera or camera_file, not both");
+        }
+        if (v.has_camera()) {
+          if (absl::Status lens = ValidateLensCamera(v.camera()); !lens.ok()) {
+            return absl::InvalidArgumentError(absl::StrCat("video ", v.path(), ": ", lens.message()));
+          }
+        }
+        if (!(v.min_frame_difference() >= 0 && v.min_frame_difference() < 255)) {
+          return absl::InvalidArgumentError(
+              absl::StrCat("video ", v.path(), ": min_frame_difference ", v.min_frame_difference(), " not in [0, 255)"));
+        }
+      }
     }
   }
   if (c.batch_size() < 1) return absl::InvalidArgumentError("batch_size must be >= 1");
@@ -225,6 +241,16 @@ absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<
       if (s.video().fy_norm() > 0) o.fy_norm = s.video().fy_norm();
       if (s.video().cx_norm() > 0) o.cx_norm = s.video().cx_norm();
       if (s.video().cy_norm() > 0) o.cy_norm = s.video().cy_norm();
+      if (s.video().has_camera() || !s.video().camera_file().empty()) {
+        v1::LensCamera lens = s.video().camera();
+        if (!s.video().camera_file().empty()) {
+          DEPTH_ASSIGN_OR_RETURN(lens, ReadLensCameraFile(s.video().camera_file()));
+        }
+        DEPTH_ASSIGN_OR_RETURN(o.lens, LensCameraFromProto(lens));
+        o.has_lens = true;
+        o.target_aspect = static_cast<double>(model.input_width()) / model.input_height();
+      }
+      o.min_frame_difference = s.video().min_frame_difference();
       o.resize_width = model.input_width();
       o.resize_height = model.input_height();
       if (s.last_frame() > 0) o.max_frames = s.last_frame();

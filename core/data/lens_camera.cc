@@ -1,0 +1,227 @@
+#include "core/data/lens_camera.h"
+
+#include <google/protobuf/text_format.h>
+
+#include <opencv2/calib3d.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
+#include <cmath>
+#include <fstream>
+#include <sstream>
+
+#include "absl/strings/str_cat.h"
+#include "core/data/sources.h"
+
+namespace depth {
+
+bool LensCamera::distorted() const {
+  return std::any_of(distortion.begin(), distortion.end(), [](double d) { return d != 0; });
+}
+
+CameraIntrinsics LensCamera::At(int width, int height) const {
+  CameraIntrinsics k;
+  k.width = width;
+  k.height = height;
+  k.fx = fx_norm * width;
+  k.cx = cx_norm * width;
+  k.fy = fy_norm * height;
+  k.cy = cy_norm * height;
+  return k;
+}
+
+absl::Status ValidateLensCamera(const v1::LensCamera& c) {
+  auto in = [](double v, double lo, double hi) { return std::isfinite(v) && v > lo && v < hi; };
+  if (!in(c.fx_norm(), 0, 10)) return absl::InvalidArgumentError(absl::StrCat("camera.fx_norm ", c.fx_norm(), " not in (0, 10)"));
+  if (!in(c.fy_norm(), 0, 10)) return absl::InvalidArgumentError(absl::StrCat("camera.fy_norm ", c.fy_norm(), " not in (0, 10)"));
+  if (!in(c.cx_norm(), 0, 1)) return absl::InvalidArgumentError(absl::StrCat("camera.cx_norm ", c.cx_norm(), " not in (0, 1)"));
+  if (!in(c.cy_norm(), 0, 1)) return absl::InvalidArgumentError(absl::StrCat("camera.cy_norm ", c.cy_norm(), " not in (0, 1)"));
+  if (c.distortion_size() > 5) {
+    return absl::InvalidArgumentError(absl::StrCat("camera.distortion has ", c.distortion_size(),
+                                                   " coefficients; at most 5 (k1, k2, p1, p2, k3)"));
+  }
+  for (int i = 0; i < c.distortion_size(); ++i) {
+    if (!in(c.distortion(i), -10, 10)) {
+      return absl::InvalidArgumentError(absl::StrCat("camera.distortion[", i, "] ", c.distortion(i), " not in (-10, 10)"));
+    }
+  }
+  if (!(std::isfinite(c.ignore_bottom_norm()) && c.ignore_bottom_norm() >= 0 && c.ignore_bottom_norm() < 0.5)) {
+    return absl::InvalidArgumentError(absl::StrCat("camera.ignore_bottom_norm ", c.ignore_bottom_norm(), " not in [0, 0.5)"));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<LensCamera> LensCameraFromProto(const v1::LensCamera& c) {
+  if (absl::Status s = ValidateLensCamera(c); !s.ok()) return s;
+  LensCamera out;
+  out.fx_norm = c.fx_norm();
+  out.fy_norm = c.fy_norm();
+  out.cx_norm = c.cx_norm();
+  out.cy_norm = c.cy_norm();
+  for (int i = 0; i < c.distortion_size(); ++i) out.distortion[static_cast<size_t>(i)] = c.distortion(i);
+  out.ignore_bottom_norm = c.ignore_bottom_norm();
+  return out;
+}
+
+absl::StatusOr<v1::LensCamera> ReadLensCameraFile(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) return absl::NotFoundError(absl::StrCat("cannot read camera file ", path));
+  std::stringstream text;
+  text << in.rdbuf();
+  v1::LensCamera camera;
+  if (!google::protobuf::TextFormat::ParseFromString(text.str(), &camera)) {
+    return absl::InvalidArgumentError(absl::StrCat(path, " is not a depth.v1.LensCamera text proto"));
+  }
+  if (absl::Status s = ValidateLensCamera(camera); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": ", s.message()));
+  }
+  return camera;
+}
+
+absl::Status WriteLensCameraFile(const std::string& path, const v1::LensCamera& camera) {
+  std::string text;
+  if (!google::protobuf::TextFormat::PrintToString(camera, &text)) return absl::InternalError("cannot print camera");
+  std::ofstream out(path);
+  out << "# depth.v1.LensCamera (proto/depth/v1/camera.proto)\n" << text;
+  out.close();
+  if (!out) return absl::InternalError(absl::StrCat("cannot write ", path));
+  return absl::OkStatus();
+}
+
+absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
+    const std::string& dir, int inner_cols, int inner_rows,
+    const std::function<void(const std::string& file, bool found)>& progress) {
+  if (inner_cols < 2 || inner_rows < 2) {
+    return absl::InvalidArgumentError(absl::StrCat("chessboard ", inner_cols, "x", inner_rows, ": need >= 2x2 inner corners"));
+  }
+  absl::StatusOr<std::vector<std::string>> files = ListImageFiles(dir);
+  if (!files.ok()) return files.status();
+  const cv::Size pattern(inner_cols, inner_rows);
+  std::vector<cv::Point3f> board;
+  for (int r = 0; r < inner_rows; ++r) {
+    for (int c = 0; c < inner_cols; ++c) board.emplace_back(static_cast<float>(c), static_cast<float>(r), 0.f);
+  }
+  std::vector<std::vector<cv::Point3f>> object_points;
+  std::vector<std::vector<cv::Point2f>> image_points;
+  cv::Size size;
+  for (const std::string& f : *files) {
+    const cv::Mat grey = cv::imread(f, cv::IMREAD_GRAYSCALE);
+    if (grey.empty()) return absl::DataLossError(absl::StrCat("cannot decode image ", f));
+    if (size.empty()) size = grey.size();
+    // Some tools save a frame a pixel larger (1281x721): the extra row and column are dropped.
+    const int dw = grey.cols - size.width, dh = grey.rows - size.height;
+    if (dw < 0 || dh < 0 || dw > 2 || dh > 2) {
+      return absl::InvalidArgumentError(absl::StrCat(f, " is ", grey.cols, "x", grey.rows, ", unlike the first (",
+                                                     size.width, "x", size.height, ")"));
+    }
+    const cv::Mat board_image = grey(cv::Rect(0, 0, size.width, size.height));
+    std::vector<cv::Point2f> corners;
+    const bool found = cv::findChessboardCorners(
+        board_image, pattern, corners, cv::CALIB_CB_ADAPTIVE_THRESH | cv::CALIB_CB_NORMALIZE_IMAGE);
+    if (found) {
+      cv::cornerSubPix(board_image, corners, cv::Size(11, 11), cv::Size(-1, -1),
+                       cv::TermCriteria(cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 30, 1e-3));
+      image_points.push_back(corners);
+      object_points.push_back(board);
+    }
+    if (progress) progress(f, found);
+  }
+  if (image_points.size() < 3) {
+    return absl::FailedPreconditionError(absl::StrCat("found a ", inner_cols, "x", inner_rows, " chessboard in ",
+                                                      image_points.size(), " of ", files->size(),
+                                                      " images of ", dir, "; calibration needs at least 3"));
+  }
+  cv::Mat K, D;
+  std::vector<cv::Mat> rvecs, tvecs;
+  const double rms = cv::calibrateCamera(object_points, image_points, size, K, D, rvecs, tvecs);
+  v1::LensCamera camera;
+  camera.set_fx_norm(K.at<double>(0, 0) / size.width);
+  camera.set_fy_norm(K.at<double>(1, 1) / size.height);
+  camera.set_cx_norm(K.at<double>(0, 2) / size.width);
+  camera.set_cy_norm(K.at<double>(1, 2) / size.height);
+  for (int i = 0; i < 5; ++i) camera.add_distortion(D.at<double>(0, i));
+  camera.set_width(size.width);
+  camera.set_height(size.height);
+  camera.set_rms_reprojection_px(rms);
+  camera.set_boards_used(static_cast<int>(image_points.size()));
+  if (absl::Status s = ValidateLensCamera(camera); !s.ok()) {
+    return absl::InternalError(absl::StrCat("calibration gave an implausible camera: ", s.message()));
+  }
+  return camera;
+}
+
+absl::StatusOr<FrameRectifier> FrameRectifier::Create(const LensCamera& camera, int width, int height,
+                                                      double target_aspect) {
+  if (width < 8 || height < 8) return absl::InvalidArgumentError(absl::StrCat("frame ", width, "x", height, " too small"));
+  if (!(target_aspect >= 0 && std::isfinite(target_aspect))) {
+    return absl::InvalidArgumentError(absl::StrCat("target aspect ", target_aspect, " must be >= 0"));
+  }
+  const CameraIntrinsics k = camera.At(width, height);
+  const cv::Matx33d K(k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1);
+  cv::Mat full_x, full_y;
+  if (camera.distorted()) {
+    const cv::Mat D(1, 5, CV_64F, const_cast<double*>(camera.distortion.data()));
+    cv::initUndistortRectifyMap(K, D, cv::noArray(), K, cv::Size(width, height), CV_32FC1, full_x, full_y);
+  } else {
+    full_x.create(height, width, CV_32FC1);
+    full_y.create(height, width, CV_32FC1);
+    for (int v = 0; v < height; ++v) {
+      for (int u = 0; u < width; ++u) {
+        full_x.at<float>(v, u) = static_cast<float>(u);
+        full_y.at<float>(v, u) = static_cast<float>(v);
+      }
+    }
+  }
+  // The hood: the first undistorted row (from the top) any of whose pixels comes from a hood row.
+  const double hood_row = (1.0 - camera.ignore_bottom_norm) * height;
+  int bottom = height;
+  if (camera.ignore_bottom_norm > 0) {
+    for (int v = 0; v < height && bottom == height; ++v) {
+      const float* y = full_y.ptr<float>(v);
+      for (int u = 0; u < width; ++u) {
+        if (y[u] >= hood_row) {
+          bottom = v;
+          break;
+        }
+      }
+    }
+  }
+  cv::Rect crop(0, 0, width, bottom);
+  if (target_aspect > 0) {
+    const int rows = static_cast<int>(std::lround(width / target_aspect));
+    if (rows <= bottom) {  // keep every column, the rows about the principal point
+      const int top = std::clamp(static_cast<int>(std::lround(k.cy - rows / 2.0)), 0, bottom - rows);
+      crop = cv::Rect(0, top, width, rows);
+    } else {  // too few rows: keep them all, the columns about the principal point
+      const int cols = static_cast<int>(std::lround(bottom * target_aspect));
+      const int left = std::clamp(static_cast<int>(std::lround(k.cx - cols / 2.0)), 0, width - cols);
+      crop = cv::Rect(left, 0, cols, bottom);
+    }
+  }
+  if (crop.width < 8 || crop.height < 8) {
+    return absl::InvalidArgumentError(absl::StrCat("the camera leaves a ", crop.width, "x", crop.height,
+                                                   " picture after its hood and crop"));
+  }
+  FrameRectifier r;
+  r.width_ = width;
+  r.height_ = height;
+  r.map_x_ = full_x(crop).clone();
+  r.map_y_ = full_y(crop).clone();
+  r.crop_ = crop;
+  r.output_ = k;
+  r.output_.cx -= crop.x;
+  r.output_.cy -= crop.y;
+  r.output_.width = crop.width;
+  r.output_.height = crop.height;
+  return r;
+}
+
+cv::Mat FrameRectifier::Apply(const cv::Mat& image) const {
+  CV_Assert(image.cols == width_ && image.rows == height_);
+  cv::Mat out;
+  cv::remap(image, out, map_x_, map_y_, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+  return out;
+}
+
+}  // namespace depth

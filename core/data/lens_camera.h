@@ -1,0 +1,66 @@
+// A real camera with a lens (OpenCV's distortion model) and a hood at the bottom of its frames, and
+// the mapping of its frames into a pinhole camera of a given aspect ratio: undistort, cut off the
+// hood, crop about the principal point. The trainer's video sources use it, so that a network sees
+// the shape of frame it is served, not a squashed one. Torch-free.
+#pragma once
+
+#include <opencv2/core.hpp>
+
+#include <array>
+#include <functional>
+#include <string>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/data/frame.h"
+#include "depth/v1/camera.pb.h"
+
+namespace depth {
+
+struct LensCamera {
+  double fx_norm = 0, fy_norm = 0, cx_norm = 0, cy_norm = 0;  // by width (fx, cx) and height (fy, cy)
+  std::array<double, 5> distortion{};                         // k1, k2, p1, p2, k3
+  double ignore_bottom_norm = 0;                              // hood: this fraction of the rows
+
+  bool distorted() const;
+  // The pinhole part in pixels of a width x height image.
+  CameraIntrinsics At(int width, int height) const;
+};
+
+// Finite focal lengths in (0, 10), principal point inside the image, |distortion| < 10, at most 5
+// coefficients, hood fraction in [0, 0.5). The message names the field.
+absl::Status ValidateLensCamera(const v1::LensCamera& camera);
+absl::StatusOr<LensCamera> LensCameraFromProto(const v1::LensCamera& camera);
+
+// The text proto `depth_data calibrate` writes.
+absl::StatusOr<v1::LensCamera> ReadLensCameraFile(const std::string& path);
+absl::Status WriteLensCameraFile(const std::string& path, const v1::LensCamera& camera);
+
+// Calibrates from the chessboard images of a folder (OpenCV's findChessboardCorners with subpixel
+// refinement, then calibrateCamera with k1, k2, p1, p2, k3): `inner_cols` x `inner_rows` inner
+// corners. Every image must have the first one's size (up to 2 pixels more, cropped off); boards
+// not found are skipped (at least 3 must be found). `progress` (may be empty) hears each file and whether its board was found.
+absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
+    const std::string& dir, int inner_cols, int inner_rows,
+    const std::function<void(const std::string& file, bool found)>& progress = {});
+
+// Maps width x height frames of `camera` into the pinhole camera output_camera(): one remap per
+// frame (undistortion, hood cut and crop precomputed).
+class FrameRectifier {
+ public:
+  // target_aspect: output width / height (0: keep every row above the hood and every column).
+  static absl::StatusOr<FrameRectifier> Create(const LensCamera& camera, int width, int height, double target_aspect);
+
+  cv::Mat Apply(const cv::Mat& image) const;
+  const CameraIntrinsics& output_camera() const { return output_; }
+  // The output's rectangle in the undistorted full frame (same focal length as the input).
+  const cv::Rect& crop() const { return crop_; }
+
+ private:
+  int width_ = 0, height_ = 0;
+  cv::Mat map_x_, map_y_;  // output pixel -> input pixel (CV_32F), crop-sized
+  CameraIntrinsics output_;
+  cv::Rect crop_;
+};
+
+}  // namespace depth

@@ -1,0 +1,207 @@
+// Lens cameras: the rectifier's geometry (undistortion, hood, crop), calibration from the shared
+// chessboards, validation, and video sources that use them.
+#include "core/data/lens_camera.h"
+
+#include <gtest/gtest.h>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <cmath>
+#include <filesystem>
+
+#include "core/data/sources.h"
+#include "tests/test_data.h"
+
+namespace depth {
+namespace {
+
+namespace fs = std::filesystem;
+
+LensCamera Udacity() {  // the shared highway camera's published calibration (its README)
+  LensCamera c;
+  c.fx_norm = 1156.9 / 1280;
+  c.fy_norm = 1152.1 / 720;
+  c.cx_norm = 666.0 / 1280;
+  c.cy_norm = 388.8 / 720;
+  c.distortion = {-0.238, -0.085, -0.0008, -0.0001, 0.106};
+  c.ignore_bottom_norm = 65.0 / 720;
+  return c;
+}
+
+// Where OpenCV's model sends the pinhole point (u, v) of `camera` in the distorted frame.
+cv::Point2d Distort(const LensCamera& camera, int width, int height, double u, double v) {
+  const CameraIntrinsics k = camera.At(width, height);
+  const double x = (u - k.cx) / k.fx, y = (v - k.cy) / k.fy, r2 = x * x + y * y;
+  const auto& d = camera.distortion;
+  const double radial = 1 + d[0] * r2 + d[1] * r2 * r2 + d[4] * r2 * r2 * r2;
+  const double xd = x * radial + 2 * d[2] * x * y + d[3] * (r2 + 2 * x * x);
+  const double yd = y * radial + d[2] * (r2 + 2 * y * y) + 2 * d[3] * x * y;
+  return {xd * k.fx + k.cx, yd * k.fy + k.cy};
+}
+
+// An image whose pixels hold their own coordinates: the rectified image then shows, per output
+// pixel, where in the input it was sampled (bilinear interpolation of a ramp is exact).
+cv::Mat CoordinateImage(int width, int height) {
+  cv::Mat image(height, width, CV_32FC2);
+  for (int v = 0; v < height; ++v) {
+    for (int u = 0; u < width; ++u) image.at<cv::Vec2f>(v, u) = cv::Vec2f(static_cast<float>(u), static_cast<float>(v));
+  }
+  return image;
+}
+
+TEST(FrameRectifier, SamplesWhereTheLensModelSendsEachPinholePixel) {
+  const LensCamera camera = Udacity();
+  absl::StatusOr<FrameRectifier> r = FrameRectifier::Create(camera, 1280, 720, 320.0 / 96);
+  ASSERT_TRUE(r.ok()) << r.status();
+  const cv::Mat sampled = r->Apply(CoordinateImage(1280, 720));
+  ASSERT_EQ(sampled.cols, r->output_camera().width);
+  for (const auto& [u, v] : std::vector<std::pair<int, int>>{{0, 0}, {640, 190}, {1279, 383}, {100, 300}, {900, 20}}) {
+    const cv::Point2d want = Distort(camera, 1280, 720, u + r->crop().x, v + r->crop().y);
+    const cv::Vec2f got = sampled.at<cv::Vec2f>(v, u);
+    EXPECT_NEAR(got[0], want.x, 0.05) << u << "," << v;
+    EXPECT_NEAR(got[1], want.y, 0.05) << u << "," << v;
+  }
+}
+
+TEST(FrameRectifier, CropsToTheAspectAboutThePrincipalPointAboveTheHood) {
+  const LensCamera camera = Udacity();
+  absl::StatusOr<FrameRectifier> r = FrameRectifier::Create(camera, 1280, 720, 320.0 / 96);
+  ASSERT_TRUE(r.ok()) << r.status();
+  const CameraIntrinsics& k = r->output_camera();
+  EXPECT_EQ(k.width, 1280);
+  EXPECT_EQ(k.height, 384);  // 1280 / (320 / 96)
+  EXPECT_NEAR(k.fx, 1156.9, 1e-6);  // focal length kept: a crop, not a zoom
+  EXPECT_NEAR(k.cy, k.height / 2.0, 1.0);  // centred on the principal point (room above the hood)
+  const cv::Mat sampled = r->Apply(CoordinateImage(1280, 720));
+  double lowest = 0;
+  for (int u = 0; u < sampled.cols; ++u) lowest = std::max<double>(lowest, sampled.at<cv::Vec2f>(sampled.rows - 1, u)[1]);
+  EXPECT_LT(lowest, 720 - 65) << "the output shows the hood";
+}
+
+TEST(FrameRectifier, TooFewRowsAboveTheHoodCropsColumnsInstead) {
+  LensCamera camera;
+  camera.fx_norm = 0.6;
+  camera.fy_norm = 1.9;
+  camera.cx_norm = 0.5;
+  camera.cy_norm = 0.5;
+  camera.ignore_bottom_norm = 0.2;  // 100 rows left of 125
+  absl::StatusOr<FrameRectifier> r = FrameRectifier::Create(camera, 400, 125, 320.0 / 96);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->output_camera().height, 100);
+  EXPECT_EQ(r->output_camera().width, 333);
+  EXPECT_NEAR(r->output_camera().cx, r->output_camera().width / 2.0, 1.0);
+  const cv::Mat out = r->Apply(cv::Mat(125, 400, CV_8UC3, cv::Scalar(1, 2, 3)));
+  EXPECT_EQ(out.at<cv::Vec3b>(50, 50), cv::Vec3b(1, 2, 3));
+}
+
+TEST(LensCameraFile, RejectsImplausibleCamerasNamingTheField) {
+  v1::LensCamera c;
+  c.set_fx_norm(0.9);
+  c.set_fy_norm(1.6);
+  c.set_cx_norm(0.5);
+  c.set_cy_norm(0.5);
+  EXPECT_TRUE(ValidateLensCamera(c).ok());
+  v1::LensCamera bad = c;
+  bad.set_cy_norm(1.5);
+  EXPECT_NE(ValidateLensCamera(bad).message().find("cy_norm"), std::string::npos);
+  bad = c;
+  for (int i = 0; i < 6; ++i) bad.add_distortion(0.1);
+  EXPECT_NE(ValidateLensCamera(bad).message().find("distortion"), std::string::npos);
+  bad = c;
+  bad.set_ignore_bottom_norm(0.7);
+  EXPECT_NE(ValidateLensCamera(bad).message().find("ignore_bottom_norm"), std::string::npos);
+  bad = c;
+  bad.set_fx_norm(std::nan(""));
+  EXPECT_FALSE(ValidateLensCamera(bad).ok());
+}
+
+TEST(LensCameraFile, WritesWhatItReads) {
+  v1::LensCamera c;
+  c.set_fx_norm(0.9);
+  c.set_fy_norm(1.6);
+  c.set_cx_norm(0.52);
+  c.set_cy_norm(0.54);
+  c.add_distortion(-0.2);
+  c.set_ignore_bottom_norm(0.09);
+  const std::string path = (fs::temp_directory_path() / "lens_camera_test.textproto").string();
+  ASSERT_TRUE(WriteLensCameraFile(path, c).ok());
+  absl::StatusOr<v1::LensCamera> back = ReadLensCameraFile(path);
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ(back->SerializeAsString(), c.SerializeAsString());
+  fs::remove(path);
+  EXPECT_EQ(ReadLensCameraFile(path).status().code(), absl::StatusCode::kNotFound);
+}
+
+std::string UdacityDir() { return testing_data::SharedDataDir() + "/video/udacity_highway"; }
+
+TEST(CalibrateFromChessboards, RecoversThePublishedCalibrationOfTheSharedCamera) {
+  if (!fs::exists(UdacityDir() + "/camera_cal")) GTEST_SKIP() << UdacityDir() << "/camera_cal missing";
+  int found = 0, seen = 0;
+  absl::StatusOr<v1::LensCamera> c = CalibrateFromChessboards(UdacityDir() + "/camera_cal", 9, 6,
+                                                              [&](const std::string&, bool f) { ++seen, found += f; });
+  ASSERT_TRUE(c.ok()) << c.status();
+  EXPECT_EQ(seen, 20);
+  EXPECT_EQ(c->boards_used(), found);
+  EXPECT_GE(found, 15);
+  EXPECT_NEAR(c->fx_norm() * 1280, 1156.9, 0.01 * 1156.9);
+  EXPECT_NEAR(c->fy_norm() * 720, 1152.1, 0.01 * 1152.1);
+  EXPECT_NEAR(c->cx_norm() * 1280, 666.0, 15);
+  EXPECT_NEAR(c->cy_norm() * 720, 388.8, 15);
+  EXPECT_NEAR(c->distortion(0), -0.238, 0.03);
+  EXPECT_LT(c->rms_reprojection_px(), 2.0);
+}
+
+TEST(CalibrateFromChessboards, TooFewBoardsIsAClearError) {
+  const fs::path dir = fs::temp_directory_path() / "lens_camera_test_blank";
+  fs::create_directories(dir);
+  for (int i = 0; i < 3; ++i) cv::imwrite((dir / ("blank" + std::to_string(i) + ".png")).string(), cv::Mat(60, 80, CV_8UC1, cv::Scalar(128)));
+  absl::StatusOr<v1::LensCamera> c = CalibrateFromChessboards(dir.string(), 9, 6);
+  EXPECT_EQ(c.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(c.status().message().find("0 of 3"), std::string::npos) << c.status();
+  for (int i = 0; i < 3; ++i) fs::remove(dir / ("blank" + std::to_string(i) + ".png"));
+  fs::remove(dir);
+}
+
+TEST(VideoSource, ACalibratedClipComesUndistortedAndInTheModelsShape) {
+  const std::string clip = UdacityDir() + "/segment_a.mp4";
+  if (!fs::exists(clip)) GTEST_SKIP() << clip << " missing";
+  VideoSourceOptions o;
+  o.has_lens = true;
+  o.lens = Udacity();
+  o.target_aspect = 320.0 / 96;
+  o.resize_width = 320;
+  o.resize_height = 96;
+  o.max_frames = 10;
+  absl::StatusOr<std::unique_ptr<VideoSource>> v = VideoSource::Open(clip, o);
+  ASSERT_TRUE(v.ok()) << v.status();
+  absl::StatusOr<Frame> f = (*v)->LoadFrame(3);
+  ASSERT_TRUE(f.ok());
+  EXPECT_EQ(f->rgb.cols, 320);
+  EXPECT_EQ(f->rgb.rows, 96);
+  EXPECT_NEAR(f->camera.fx, 1156.9 * 320 / 1280, 1e-3);  // one scale in both axes: not squashed
+  EXPECT_NEAR(f->camera.fy, 1152.1 * 96 / 384, 1e-3);
+}
+
+TEST(VideoSource, SkipsFramesOfAVehicleStandingStill) {
+  const fs::path dir = fs::temp_directory_path() / "lens_camera_test_still";
+  fs::create_directories(dir);
+  cv::Mat a(48, 64, CV_8UC3, cv::Scalar(40, 80, 120)), b = a.clone();
+  cv::rectangle(b, cv::Rect(10, 10, 30, 20), cv::Scalar(250, 250, 250), cv::FILLED);
+  const std::vector<cv::Mat> frames = {a, a, a, b, b, a};
+  for (size_t i = 0; i < frames.size(); ++i) cv::imwrite((dir / ("f" + std::to_string(i) + ".png")).string(), frames[i]);
+  VideoSourceOptions o;
+  o.min_frame_difference = 2;
+  absl::StatusOr<std::unique_ptr<VideoSource>> v = VideoSource::Open(dir.string(), o);
+  ASSERT_TRUE(v.ok()) << v.status();
+  EXPECT_EQ((*v)->num_frames(), 3);  // a, b, a
+  EXPECT_EQ((*v)->skipped_still_frames(), 3);
+  absl::StatusOr<Frame> last = (*v)->LoadFrame(2);
+  ASSERT_TRUE(last.ok());
+  EXPECT_NEAR(last->timestamp_s, 5 / 10.0, 1e-9);  // its own time in the clip, not its kept index
+  for (size_t i = 0; i < frames.size(); ++i) fs::remove(dir / ("f" + std::to_string(i) + ".png"));
+  fs::remove(dir);
+}
+
+}  // namespace
+}  // namespace depth
