@@ -1,7 +1,7 @@
 // depth_client: the CLI over the client library.
 //   depth_client stream --server=HOST:PORT --input=VIDEO|IMAGE_DIR|KITTI_DRIVE --out=DIR [--model=NAME]
 //                       [--sparse=lines:64|lines:8|rand:500] [--odometry | --speed_mps=V] [--camera_height_m=M]
-//                       [--camera_pitch_deg=D] [--max_frames=N] [--realtime]
+//                       [--camera_pitch_deg=D] [--max_frames=N] [--realtime] [--reconnect_timeout_s=60]
 //   depth_client health --server=HOST:PORT
 //   depth_client models --server=HOST:PORT
 //   depth_client bench  --server=HOST:PORT --input=VIDEO --sessions=N --frames=M
@@ -63,6 +63,8 @@ ABSL_FLAG(std::string, tls_ca, "", "PEM file of the server's CA (enables TLS)");
 ABSL_FLAG(std::string, tls_cert, "", "Client certificate (mutual TLS)");
 ABSL_FLAG(std::string, tls_key, "", "Client key (mutual TLS)");
 ABSL_FLAG(std::string, tls_server_name, "", "Name to expect in the server certificate");
+ABSL_FLAG(double, reconnect_timeout_s, 60,
+          "stream, bench: after a broken stream, reconnect and resume for this many seconds before giving up");
 
 namespace fs = std::filesystem;
 using depth::client::ConnectionOptions;
@@ -89,6 +91,7 @@ ConnectionOptions Connection() {
   o.tls_cert = absl::GetFlag(FLAGS_tls_cert);
   o.tls_key = absl::GetFlag(FLAGS_tls_key);
   o.tls_server_name = absl::GetFlag(FLAGS_tls_server_name);
+  o.reconnect_timeout = std::chrono::milliseconds(static_cast<int64_t>(1000 * absl::GetFlag(FLAGS_reconnect_timeout_s)));
   return o;
 }
 

@@ -31,6 +31,11 @@ absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ConnectionOptio
   args.SetInt(GRPC_ARG_KEEPALIVE_TIME_MS, 20000);
   args.SetInt(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 10000);
   args.SetInt(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  // The channel's own reconnect backoff (default up to 120 s) would leave the stream's retries
+  // waiting on a channel in back-off long after the server is back: keep it short.
+  args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 100);
+  args.SetInt(GRPC_ARG_MIN_RECONNECT_BACKOFF_MS, 100);
+  args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 1000);
   args.SetMaxReceiveMessageSize(64 << 20);
   args.SetMaxSendMessageSize(64 << 20);
   std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
@@ -164,9 +169,14 @@ absl::Status DepthStream::Reconnect(int64_t awaiting, v1::DepthFrame* replayed, 
   const std::string id = session_.session_id(), token = session_.resume_token();
   auto backoff = options_.first_backoff;
   absl::Status last;
-  for (int attempt = 0; attempt < options_.max_reconnects; ++attempt) {
-    std::this_thread::sleep_for(backoff);
-    backoff = std::min(backoff * 2, std::chrono::milliseconds(5000));
+  const auto until = std::chrono::steady_clock::now() + options_.reconnect_timeout;
+  int attempts = 0;
+  while (std::chrono::steady_clock::now() < until) {
+    std::this_thread::sleep_for(std::min<std::chrono::steady_clock::duration>(
+        backoff, std::max<std::chrono::steady_clock::duration>(until - std::chrono::steady_clock::now(),
+                                                               std::chrono::milliseconds(1))));
+    backoff = std::min(backoff * 2, options_.max_backoff);
+    ++attempts;
     v1::StreamRequest r;
     r.mutable_resume()->set_session_id(id);
     r.mutable_resume()->set_resume_token(token);
@@ -193,14 +203,16 @@ absl::Status DepthStream::Reconnect(int64_t awaiting, v1::DepthFrame* replayed, 
     if (!Retryable(last)) return last;
   }
   return absl::UnavailableError(
-      absl::StrCat("could not resume session ", id, " after ", options_.max_reconnects, " attempts: ", last.message()));
+      absl::StrCat("could not resume session ", id, " within ", options_.reconnect_timeout.count() / 1000.0, " s (",
+                   attempts, " attempts): ", last.message()));
 }
 
 absl::StatusOr<v1::DepthFrame> DepthStream::Send(const v1::Frame& frame) {
   if (!stream_) return absl::FailedPreconditionError("open or resume a session first");
   v1::StreamRequest request;
   *request.mutable_frame() = frame;
-  for (int round = 0; round <= options_.max_reconnects; ++round) {
+  // Each round is one break of the stream; Reconnect bounds the time spent on each.
+  for (int round = 0; round < 100; ++round) {
     v1::StreamResponse response;
     if (stream_->Write(request) && stream_->Read(&response)) {
       if (!response.has_depth()) return absl::InternalError("unexpected message on the stream");

@@ -26,8 +26,11 @@ struct ConnectionOptions {
   std::string tls_server_name;    // override the name checked in the server certificate
   std::chrono::milliseconds unary_deadline{10000};
   std::chrono::milliseconds frame_deadline{30000};  // per frame on a stream
-  int max_reconnects = 8;
+  // After a stream breaks, reconnect and resume for this long (a server restart, an outage) with
+  // backoff from first_backoff doubling to max_backoff between tries, then give up.
+  std::chrono::milliseconds reconnect_timeout{60000};
   std::chrono::milliseconds first_backoff{100};
+  std::chrono::milliseconds max_backoff{2000};
   // When a reconnect finds the session gone (NOT_FOUND: the server was killed without a drain, or
   // the session expired), open a fresh session with the same options and carry on from the learned
   // initial state instead of failing; lost_sessions() counts it and lost_session_note() says why.

@@ -433,6 +433,15 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
         if (absl::Status size = stream_->CheckImageSize(shared_frame->frame_index(), p->width, p->height); !size.ok())
           p = size;
       }
+      if (p.ok()) {
+        const StreamSettings& settings = session->settings();
+        if (absl::Status fits = CheckAnswerFits(static_cast<v1::DepthFormat>(settings.depth_format),
+                                                settings.output_width > 0 ? settings.output_width : p->width,
+                                                settings.output_height > 0 ? settings.output_height : p->height,
+                                                service_->options_.limits);
+            !fits.ok())
+          p = fits;
+      }
       if (p.ok() && p->odometry) {
         if (absl::Status follows = session->AdmitOdometry(*p->odometry); !follows.ok()) p = follows;
       }
@@ -679,6 +688,9 @@ grpc::ServerUnaryReactor* DepthServiceImpl::Predict(grpc::CallbackServerContext*
   }
   pool_.Post([this, reactor, req, resp, model = *model] {
     absl::StatusOr<Prepared> p = Prepare(req->frame(), *model);
+    if (p.ok()) {
+      if (absl::Status fits = CheckAnswerFits(req->format(), p->width, p->height, options_.limits); !fits.ok()) p = fits;
+    }
     if (!p.ok()) return reactor->Finish(ToGrpc(p.status()));
     InferenceRequest r;
     r.model = model;

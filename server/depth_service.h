@@ -68,6 +68,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   int handed_off() const { return handed_off_; }  // sessions the streams handed off while draining
   int active_streams() const { return active_streams_; }
   const ServingMetrics& metrics() const { return metrics_; }
+  ServingMetrics& metrics() { return metrics_; }
 
   grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* StreamDepth(
       grpc::CallbackServerContext* ctx) override;

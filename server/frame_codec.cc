@@ -224,6 +224,30 @@ absl::StatusOr<std::optional<OdometryReading>> ReadOdometry(const v1::Frame& fra
   return r;
 }
 
+int64_t MaxAnswerBytes(v1::DepthFormat format, int width, int height) {
+  const int64_t pixels = static_cast<int64_t>(width) * height;
+  constexpr int64_t kMessage = 4096;  // the DepthFrame's other fields, timing, framing
+  switch (format) {
+    case v1::DEPTH_FLOAT16:
+      return 2 * pixels + kMessage;
+    case v1::DEPTH_KITTI_PNG:  // 16-bit grey, no worse than zlib's stored blocks (5 bytes per 16 KB)
+      return 2 * pixels + height + (2 * pixels + height) / 16384 * 5 + kMessage;
+    case v1::DEPTH_PREVIEW_JPEG:  // colour JPEG: bounded by the raw pixels plus headers
+      return 3 * pixels + kMessage;
+    default:
+      return 4 * pixels + kMessage;
+  }
+}
+
+absl::Status CheckAnswerFits(v1::DepthFormat format, int width, int height, const CodecLimits& limits) {
+  const int64_t bytes = MaxAnswerBytes(format, width, height);
+  if (bytes <= limits.max_message_bytes) return absl::OkStatus();
+  return absl::InvalidArgumentError(absl::StrCat(
+      "an answer of ", width, "x", height, " in ", v1::DepthFormat_Name(format), " takes up to ", bytes,
+      " bytes, above the server's message limit of ", limits.max_message_bytes,
+      ": ask for a smaller options.output_width/output_height or a smaller format (DEPTH_FLOAT16, DEPTH_KITTI_PNG)"));
+}
+
 absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimits& limits) {
   const int max = limits.max_image_dimension;
   if (o.output_width() < 0 || o.output_width() > max) {
@@ -235,6 +259,9 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
   if (!v1::DepthFormat_IsValid(o.format())) {
     return absl::InvalidArgumentError(
         absl::StrCat("options.format ", static_cast<int>(o.format()), " is not a DepthFormat"));
+  }
+  if (o.output_width() > 0 && o.output_height() > 0) {
+    DEPTH_RETURN_IF_ERROR(CheckAnswerFits(o.format(), o.output_width(), o.output_height(), limits));
   }
   if (!v1::QueuePolicy_IsValid(o.queue_policy())) {
     return absl::InvalidArgumentError(

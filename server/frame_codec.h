@@ -16,6 +16,7 @@ namespace depth::server {
 struct CodecLimits {
   int max_image_dimension = 4096;
   int max_sparse_points = 500000;
+  int64_t max_message_bytes = 64 << 20;  // the server's gRPC send and receive limit
 };
 
 // Width and height declared in a PNG's IHDR or a JPEG's SOF segment, read without decoding the
@@ -54,6 +55,11 @@ absl::StatusOr<std::optional<OdometryReading>> ReadOdometry(const v1::Frame& fra
 // 0..max_image_dimension, known format and queue policy, usable camera (all zero = the model's;
 // otherwise finite, fx and fy > 0, principal point inside the image). INVALID_ARGUMENT naming the field.
 absl::Status ValidateSessionOptions(const v1::SessionOptions& options, const CodecLimits& limits);
+// The most bytes an answer of width x height in `format` can take on the wire (the encoded map and
+// the message around it), and INVALID_ARGUMENT when that cannot fit limits.max_message_bytes: an
+// answer that cannot be sent must be refused before the session's state advances.
+int64_t MaxAnswerBytes(v1::DepthFormat format, int width, int height);
+absl::Status CheckAnswerFits(v1::DepthFormat format, int width, int height, const CodecLimits& limits);
 
 // Depth (CV_32FC1 metres) at `size` (bilinear when it is not the map's own) in the requested format.
 absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, cv::Size size, v1::DepthFormat format);

@@ -8,6 +8,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <chrono>
 #include <cstring>
@@ -94,6 +95,7 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.precision().empty()) c.set_precision("auto");
   if (c.session_store().empty() && !c.state_dir().empty()) c.set_session_store("dir:" + c.state_dir());
   if (c.session_store_ttl_s() == 0) c.set_session_store_ttl_s(3600);
+  if (c.listener_stall_ms() == 0) c.set_listener_stall_ms(1500);
   return c;
 }
 
@@ -122,6 +124,7 @@ ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
   ServingOptions o;
   o.sessions.max_sessions = c.max_sessions();
   o.sessions.max_output_dimension = c.max_image_dimension();
+  o.sessions.max_depth_format = v1::DepthFormat_MAX;
   o.sessions.idle_timeout = absl::Seconds(c.idle_timeout_s());
   o.sessions.resume_ttl = absl::Seconds(c.resume_ttl_s());
   o.sessions.max_sessions_per_identity = c.max_sessions_per_identity();
@@ -132,6 +135,7 @@ ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
   o.batcher.workers = c.inference_workers();
   o.service.limits.max_image_dimension = c.max_image_dimension();
   o.service.limits.max_sparse_points = c.max_sparse_points();
+  o.service.limits.max_message_bytes = c.max_message_bytes();
   o.service.default_policy = c.default_queue_policy() == "drop_oldest" ? v1::DROP_OLDEST : v1::BLOCK;
   o.service.drop_queue_frames = c.drop_queue_frames();
   o.service.decode_threads = c.decode_threads();
@@ -169,6 +173,10 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
   if (c.precision() != "auto") {
     DEPTH_ASSIGN_OR_RETURN(InferencePrecision p, ParseInferencePrecision(c.precision()));
     DEPTH_RETURN_IF_ERROR(CheckPrecisionSupported(p));
+  }
+  if (c.enable_reflection() && !c.tokens().empty()) {
+    return absl::InvalidArgumentError(
+        "enable_reflection with tokens: gRPC's reflection service answers without a token; turn one off");
   }
   if (c.tls_cert().empty() != c.tls_key().empty())
     return absl::InvalidArgumentError("tls_cert and tls_key go together");
@@ -251,8 +259,7 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   }
   grpc::EnableDefaultHealthCheckService(true);
   if (config.enable_reflection()) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
-  grpc::ServerBuilder builder;
-  std::shared_ptr<grpc::ServerCredentials> creds = grpc::InsecureServerCredentials();
+  s->credentials_ = grpc::InsecureServerCredentials();
   if (!config.tls_cert().empty()) {
     grpc::SslServerCredentialsOptions ssl(config.tls_client_ca().empty()
                                               ? GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE
@@ -263,15 +270,20 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
     if (!config.tls_client_ca().empty()) {
       DEPTH_ASSIGN_OR_RETURN(ssl.pem_root_certs, ReadFile(config.tls_client_ca()));
     }
-    creds = grpc::SslServerCredentials(ssl);
+    s->credentials_ = grpc::SslServerCredentials(ssl);
   }
-  builder.AddListeningPort(config.listen(), creds, &s->port_);
-  builder.SetMaxReceiveMessageSize(config.max_message_bytes());
-  builder.SetMaxSendMessageSize(config.max_message_bytes());
-  builder.RegisterService(s->service_.get());
-  s->server_ = builder.BuildAndStart();
-  if (!s->server_ || s->port_ == 0) return absl::UnavailableError(absl::StrCat("cannot listen on ", config.listen()));
-  s->server_->GetHealthCheckService()->SetServingStatus(true);
+  {
+    absl::MutexLock lock(&s->server_mu_);
+    s->server_ = s->BuildGrpcServer(config.listen(), &s->port_);
+    if (!s->server_ || s->port_ == 0) return absl::UnavailableError(absl::StrCat("cannot listen on ", config.listen()));
+    s->server_->GetHealthCheckService()->SetServingStatus(true);
+  }
+  if (config.listener_stall_ms() > 0) {
+    ListenerWatchdogOptions watchdog;
+    watchdog.stall = absl::Milliseconds(config.listener_stall_ms());
+    s->watchdog_ = std::make_unique<ListenerWatchdog>([srv = s.get()] { return srv->port_; }, watchdog,
+                                                      [srv = s.get()] { srv->RestartListener(); });
+  }
   if (!config.metrics_listen().empty()) {
     // prometheus-cpp's families, served by our small HTTP endpoint: its civetweb Exposer cannot
     // start threads in a process with LibTorch loaded here (its fixed thread stack is smaller than
@@ -299,7 +311,58 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
   return s;
 }
 
+namespace {
+
+// Keeps the reflection plugin, which linking grpc++_reflection registers with every builder, out
+// of servers whose config does not enable it.
+class WithoutReflection final : public grpc::ServerBuilderOption {
+ public:
+  void UpdateArguments(grpc::ChannelArguments*) override {}
+  void UpdatePlugins(std::vector<std::unique_ptr<grpc::ServerBuilderPlugin>>* plugins) override {
+    plugins->erase(std::remove_if(plugins->begin(), plugins->end(),
+                                  [](const std::unique_ptr<grpc::ServerBuilderPlugin>& p) {
+                                    return dynamic_cast<grpc::reflection::ProtoServerReflectionPlugin*>(p.get()) !=
+                                           nullptr;
+                                  }),
+                   plugins->end());
+  }
+};
+
+}  // namespace
+
+std::unique_ptr<grpc::Server> DepthServer::BuildGrpcServer(const std::string& listen, int* port) {
+  grpc::ServerBuilder builder;
+  builder.AddListeningPort(listen, credentials_, port);
+  builder.SetMaxReceiveMessageSize(config_.max_message_bytes());
+  builder.SetMaxSendMessageSize(config_.max_message_bytes());
+  if (!config_.enable_reflection()) builder.SetOption(std::make_unique<WithoutReflection>());
+  builder.RegisterService(service_.get());
+  return builder.BuildAndStart();
+}
+
+void DepthServer::RestartListener() {
+  absl::MutexLock lock(&server_mu_);
+  if (drained_) return;
+  // Calls on the old server end (streams detach; their clients resume on the new one).
+  server_->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(500));
+  server_->Wait();
+  const std::string listen = absl::StrCat(config_.listen().substr(0, config_.listen().rfind(':')), ":", port_);
+  int port = 0;
+  std::unique_ptr<grpc::Server> fresh = BuildGrpcServer(listen, &port);
+  if (!fresh || port != port_) {
+    std::cerr << "depth_server: cannot listen on " << listen << " again; the watchdog retries\n";
+    return;
+  }
+  fresh->GetHealthCheckService()->SetServingStatus(true);
+  retired_.push_back(std::move(server_));
+  server_ = std::move(fresh);
+  service_->metrics().CountListenerRestart();
+  std::cerr << "depth_server: listening on port " << port_ << " again\n";
+}
+
 absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
+  watchdog_.reset();  // no listener restarts while draining
+  absl::MutexLock lock(&server_mu_);
   if (drained_) return 0;
   drained_ = true;
   const absl::Time until = absl::Now() + deadline;
@@ -316,10 +379,14 @@ absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
 }
 
 DepthServer::~DepthServer() {
+  watchdog_.reset();
   metrics_.reset();
   stop_housekeeping_ = true;
   if (housekeeping_.joinable()) housekeeping_.join();
-  if (server_ && !drained_) server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
+  {
+    absl::MutexLock lock(&server_mu_);
+    if (server_ && !drained_) server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
+  }
   batcher_.reset();
   // Shutdown returns after every stream's OnDone, whose last touch of the service is this counter:
   // waiting for it here makes that order visible to ThreadSanitizer (the hand-off is inside

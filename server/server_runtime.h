@@ -11,6 +11,7 @@
 #include <thread>
 
 #include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "core/serving/batcher.h"
 #include "core/serving/model_registry.h"
@@ -18,6 +19,7 @@
 #include "core/serving/session_store.h"
 #include "depth/v1/server_config.pb.h"
 #include "server/depth_service.h"
+#include "server/listener_watchdog.h"
 #include "server/metrics_http.h"
 
 namespace depth::server {
@@ -56,7 +58,8 @@ class DepthServer {
   // to it (streams as soon as their in-flight frame is answered, then the detached ones), else waits
   // for streams to end (up to the deadline); shuts down. Returns how many sessions were stored.
   absl::StatusOr<int> Drain(absl::Duration deadline);
-  void Wait() { server_->Wait(); }
+  // How often the listener watchdog rebuilt the gRPC listener (server/listener_watchdog.h).
+  int listener_restarts() const { return watchdog_ ? watchdog_->restarts() : 0; }
 
   SessionManager& sessions() { return *sessions_; }
   ModelRegistry& registry() { return *registry_; }
@@ -64,18 +67,29 @@ class DepthServer {
 
  private:
   DepthServer() = default;
+  std::unique_ptr<grpc::Server> BuildGrpcServer(const std::string& listen, int* port)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(server_mu_);
+  // The watchdog's remedy: the gRPC server rebuilt on the same port around the same service.
+  void RestartListener();
+
   v1::ServerConfig config_;
   std::unique_ptr<ModelRegistry> registry_;
   std::unique_ptr<SessionStore> store_;  // before sessions_, which points to it
   std::unique_ptr<SessionManager> sessions_;
   std::unique_ptr<Batcher> batcher_;
   std::unique_ptr<DepthServiceImpl> service_;
-  std::unique_ptr<grpc::Server> server_;
+  std::shared_ptr<grpc::ServerCredentials> credentials_;
+  absl::Mutex server_mu_;
+  std::unique_ptr<grpc::Server> server_ ABSL_GUARDED_BY(server_mu_);
+  // Listeners the watchdog replaced, shut down but destroyed only with this object: destroying one
+  // right after its Shutdown, while its successor serves the same service, corrupted the heap here.
+  std::vector<std::unique_ptr<grpc::Server>> retired_ ABSL_GUARDED_BY(server_mu_);
+  std::unique_ptr<ListenerWatchdog> watchdog_;
   std::unique_ptr<MetricsHttpServer> metrics_;
   int port_ = 0;
   std::atomic<bool> stop_housekeeping_{false};
   std::thread housekeeping_;
-  bool drained_ = false;
+  bool drained_ ABSL_GUARDED_BY(server_mu_) = false;
 };
 
 }  // namespace depth::server

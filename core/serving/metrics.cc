@@ -82,6 +82,8 @@ ServingMetrics::ServingMetrics(const SessionManager& sessions) {
       AddCounter(r, "depth_store_frames_not_in_state_total",
                  "Answered frames a session restored from the store no longer had in its state.");
   store_errors_ = AddCounter(r, "depth_store_errors_total", "Periodic snapshots the session store refused.");
+  listener_restarts_ = AddCounter(r, "depth_listener_restarts_total",
+                                  "gRPC listeners rebuilt after they stopped accepting connections.");
   frame_latency_ms_ = AddHistogram(r, "depth_frame_latency_ms", "Frame received to answer ready, milliseconds.",
                                    {1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000});
   infer_ms_ = AddHistogram(r, "depth_infer_ms", "Forward pass per batch, milliseconds.",

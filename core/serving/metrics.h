@@ -28,6 +28,7 @@ class ServingMetrics {
     if (frames_not_in_state > 0) store_frames_not_in_state_->Increment(static_cast<double>(frames_not_in_state));
   }
   void CountStoreError() { store_errors_->Increment(); }
+  void CountListenerRestart() { listener_restarts_->Increment(); }
   void CountDropped(int frames) {
     if (frames > 0) dropped_frames_->Increment(frames);
   }
@@ -49,6 +50,7 @@ class ServingMetrics {
   prometheus::Counter* store_restores_;
   prometheus::Counter* store_frames_not_in_state_;
   prometheus::Counter* store_errors_;
+  prometheus::Counter* listener_restarts_;
   prometheus::Histogram* frame_latency_ms_;
   prometheus::Histogram* infer_ms_;
   prometheus::Histogram* queue_ms_;

@@ -10,6 +10,7 @@
 #include "core/model/model_config.h"
 #include "core/util/crc32.h"
 #include "core/util/hmac.h"
+#include "core/serving/session_stream.h"
 #include "core/util/status.h"
 #include "depth/v1/session_state.pb.h"
 
@@ -534,7 +535,8 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   }
   // Signed by a key of ours, and still checked as an open message is: a snapshot written by a
   // buggy or older server must not become a session that crashes on its next frame.
-  if (st.next_frame_index() < 0 || st.frames_processed() < 0 || st.frames_processed() > st.next_frame_index() ||
+  if (st.next_frame_index() < 0 || st.next_frame_index() > kMaxFrameIndex || st.frames_processed() < 0 ||
+      st.frames_processed() > st.next_frame_index() ||
       (!st.last_response().empty() &&
        (st.last_answered_index() < 0 || st.last_answered_index() >= st.next_frame_index()))) {
     return absl::DataLossError("session snapshot frame counters are inconsistent");
@@ -543,6 +545,9 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
       st.output_height() > limits_.max_output_dimension) {
     return absl::DataLossError(absl::StrCat("session snapshot output size ", st.output_width(), "x", st.output_height(),
                                             " outside 0..", limits_.max_output_dimension));
+  }
+  if (st.depth_format() < 0 || st.depth_format() > limits_.max_depth_format) {
+    return absl::DataLossError(absl::StrCat("session snapshot depth format ", st.depth_format(), " is unknown"));
   }
   if (st.queue_policy() != 0 && st.queue_policy() != 1) {
     return absl::DataLossError(absl::StrCat("session snapshot queue policy ", st.queue_policy(), " is unknown"));

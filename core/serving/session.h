@@ -11,6 +11,7 @@
 #include <deque>
 #include <functional>
 #include <map>
+#include <limits>
 #include <memory>
 #include <optional>
 #include <string>
@@ -167,6 +168,8 @@ struct SessionLimits {
   int creation_burst = 16;
   // Largest answer side an imported snapshot may ask for (the server's max_image_dimension).
   int max_output_dimension = 4096;
+  // Largest answer format number an imported snapshot may ask for (the server: the wire's DepthFormat_MAX).
+  int max_depth_format = std::numeric_limits<int>::max();
 };
 
 // Secrets that sign session snapshots (HMAC-SHA256). The first signs; every one verifies, so a key

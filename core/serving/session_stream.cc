@@ -5,9 +5,8 @@
 namespace depth {
 
 absl::Status ValidateFrameIndex(int64_t index) {
-  if (index < 0 || index == std::numeric_limits<int64_t>::max()) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("frame_index ", index, " outside 0..", std::numeric_limits<int64_t>::max() - 1));
+  if (index < 0 || index > kMaxFrameIndex) {
+    return absl::InvalidArgumentError(absl::StrCat("frame_index ", index, " outside 0..", kMaxFrameIndex));
   }
   return absl::OkStatus();
 }

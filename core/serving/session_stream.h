@@ -31,7 +31,9 @@
 
 namespace depth {
 
-// Frame indices are int64 and must leave room for index + 1.
+// Frame indices are int64 in 0..2^53 - 1: every index and the next one are exact in a double (JSON,
+// Python clients) and a session can always take one more frame (5e8 years at 10 Hz).
+inline constexpr int64_t kMaxFrameIndex = (int64_t{1} << 53) - 1;
 absl::Status ValidateFrameIndex(int64_t index);
 
 template <typename Frame>

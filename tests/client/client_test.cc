@@ -277,6 +277,52 @@ TEST_F(ClientTest, ServerRestartMidStreamIsResumedWithNoFrameLost) {
   EXPECT_TRUE(s.Close().ok());
 }
 
+// A server away for 20 s (drained, then started again on its port): the client keeps trying for
+// its reconnect timeout (default 60 s) and resumes; with a timeout shorter than the outage it gives
+// up in about that time, naming the session.
+TEST_F(ClientTest, AClientOutlastsATwentySecondOutageAndGivesUpAtItsTimeout) {
+  const std::vector<cv::Mat> frames = SyntheticBgrFrames(3);
+  Start();
+  const int port = server_->port();
+  client::ConnectionOptions co;
+  co.target = Target();
+  auto channel = client::MakeChannel(co).value();
+  client::DepthStream s(channel, co);
+  ASSERT_TRUE(s.Open({}).ok());
+  ASSERT_TRUE(s.SendImage(0, frames[0]).ok());
+  ASSERT_EQ(server_->Drain(absl::Milliseconds(300)).value(), 1);
+  server_.reset();
+  std::thread restart([&] {
+    std::this_thread::sleep_for(std::chrono::seconds(20));
+    Start(port);
+  });
+  const auto start = std::chrono::steady_clock::now();
+  auto d = s.SendImage(1, frames[1]);
+  restart.join();
+  ASSERT_TRUE(d.ok()) << d.status();
+  EXPECT_EQ(d->frame_index(), 1);
+  EXPECT_GE(std::chrono::steady_clock::now() - start, std::chrono::seconds(19));
+  EXPECT_EQ(s.session().next_frame_index(), 1) << "the session's state came back";
+
+  ASSERT_TRUE(s.Close().ok());
+
+  client::ConnectionOptions impatient = co;
+  impatient.reconnect_timeout = std::chrono::seconds(3);
+  client::DepthStream brief(channel, impatient);
+  ASSERT_TRUE(brief.Open({}).ok());
+  ASSERT_TRUE(brief.SendImage(0, frames[0]).ok());
+  ASSERT_EQ(server_->Drain(absl::Milliseconds(300)).value(), 1);
+  server_.reset();  // and not started again
+  const auto given = std::chrono::steady_clock::now();
+  auto lost = brief.SendImage(1, frames[1]);
+  const double waited = std::chrono::duration<double>(std::chrono::steady_clock::now() - given).count();
+  ASSERT_FALSE(lost.ok());
+  EXPECT_EQ(lost.status().code(), absl::StatusCode::kUnavailable) << lost.status();
+  EXPECT_NE(lost.status().message().find("within 3 s"), std::string::npos) << lost.status();
+  EXPECT_GE(waited, 2.9);
+  EXPECT_LT(waited, 8.0);
+}
+
 // A server killed without a drain (no snapshot; here: shut down and started again with no state)
 // loses the session: the client opens a fresh one with the same options, says so, and every frame
 // is still answered once, in order; with continue_on_lost_session off it fails naming the session.

@@ -38,24 +38,13 @@
 #include "depth/v1/session_state.pb.h"
 #include "server/frame_codec.h"
 #include "server/server_runtime.h"
+#include "tests/server/server_fixture.h"
 #include "tests/serving_test_util.h"
 #include "tests/test_data.h"
 
 namespace depth {
 namespace {
 namespace fs = std::filesystem;
-
-void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version) {
-  testing_util::WriteTinyModel(dir, name, setting, version, 3);
-}
-
-std::string Png(const cv::Mat& rgb) {
-  cv::Mat bgr;
-  cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
-  std::vector<uchar> out;
-  cv::imencode(".png", bgr, out);
-  return std::string(out.begin(), out.end());
-}
 
 // The PNG with its IHDR width and height replaced (the CRC no longer matches: a decoder that ran
 // would fail differently; the server must refuse from the header alone).
@@ -84,133 +73,6 @@ std::string JpegDeclaring(uint16_t width, uint16_t height) {
   return std::string(out.begin(), out.end());
 }
 
-class ServerTest : public ::testing::Test {
- protected:
-  static void SetUpTestSuite() {
-    dir_ = new fs::path(fs::temp_directory_path() / ("server_test_" + std::to_string(::getpid())));
-    fs::remove_all(*dir_);
-    fs::create_directories(*dir_ / "models");
-    WriteModel(*dir_ / "models", "selfsup", v1::SELF_SUPERVISED, "v1");
-    WriteModel(*dir_ / "models", "completion", v1::COMPLETION, "c1");
-    SyntheticOptions o;
-    o.width = 192;
-    o.height = 64;
-    o.num_frames = 6;
-    o.seed = 4;
-    auto seq = SyntheticSequence::Create(o).value();
-    frames_ = new std::vector<std::string>;
-    for (int i = 0; i < 6; ++i) frames_->push_back(Png(seq->LoadFrame(i)->rgb));
-  }
-  static void TearDownTestSuite() {
-    fs::remove_all(*dir_);
-    delete dir_;
-    delete frames_;
-  }
-
-  void StartServer(v1::ServerConfig extra = {}) {
-    v1::ServerConfig c = extra;
-    c.set_listen("127.0.0.1:0");
-    if (c.model_dir().empty()) c.set_model_dir((*dir_ / "models").string());
-    c.set_default_model("selfsup");
-    auto s = server::DepthServer::Start(c);
-    ASSERT_TRUE(s.ok()) << s.status();
-    server_ = std::move(s).value();
-    channel_ = grpc::CreateChannel("127.0.0.1:" + std::to_string(server_->port()), grpc::InsecureChannelCredentials());
-    stub_ = v1::DepthService::NewStub(channel_);
-  }
-  void TearDown() override { server_.reset(); }
-
-  using Stream = grpc::ClientReaderWriter<v1::StreamRequest, v1::StreamResponse>;
-
-  static v1::StreamRequest Open(const std::string& model = "") {
-    v1::StreamRequest r;
-    r.mutable_open()->mutable_options()->set_model(model);
-    return r;
-  }
-  static v1::StreamRequest FrameRequest(int64_t index, const std::string& png) {
-    v1::StreamRequest r;
-    r.mutable_frame()->set_frame_index(index);
-    r.mutable_frame()->mutable_image()->set_png(png);
-    return r;
-  }
-  static std::vector<float> Floats(const v1::DepthFrame& d) {
-    std::vector<float> v(d.data().size() / 4);
-    std::memcpy(v.data(), d.data().data(), v.size() * 4);
-    return v;
-  }
-
-  // Streams frames [first, last) on a stream already opened; returns their depth maps.
-  grpc::Status Export(const std::string& session_id, v1::SessionSnapshot* snap) {
-    grpc::ClientContext ctx;
-    v1::ExportSessionRequest req;
-    req.set_session_id(session_id);
-    return stub_->ExportSession(&ctx, req, snap);
-  }
-  std::vector<std::vector<float>> Send(Stream* s, int first, int last) {
-    std::vector<std::vector<float>> out;
-    for (int i = first; i < last; ++i) {
-      EXPECT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i)])));
-      v1::StreamResponse r;
-      EXPECT_TRUE(s->Read(&r));
-      EXPECT_TRUE(r.has_depth());
-      EXPECT_EQ(r.depth().frame_index(), i);
-      out.push_back(Floats(r.depth()));
-    }
-    return out;
-  }
-
-  // A whole stream on a session of its own: frames [0, frames), then the stream ends.
-  std::vector<std::vector<float>> StreamOnce(int frames, v1::SessionInfo* info) {
-    grpc::ClientContext ctx;
-    auto s = OpenStream(&ctx, info);
-    std::vector<std::vector<float>> out = Send(s.get(), 0, frames);
-    s->WritesDone();
-    s->Finish();
-    return out;
-  }
-
-  // Drains `server` while `open` (a stream on it) is idle: the stream must end without another
-  // answer; returns how it ended, and the drain's result in `stored`.
-  static grpc::Status DrainWithOpenStream(server::DepthServer& server, Stream* open, absl::StatusOr<int>* stored) {
-    std::thread drain([&] { *stored = server.Drain(absl::Seconds(10)); });
-    v1::StreamResponse none;
-    EXPECT_FALSE(open->Read(&none));
-    const grpc::Status ended = open->Finish();
-    drain.join();
-    return ended;
-  }
-
-  std::unique_ptr<Stream> OpenStream(grpc::ClientContext* ctx, v1::SessionInfo* info,
-                                     const v1::StreamRequest& first = Open()) {
-    auto s = stub_->StreamDepth(ctx);
-    EXPECT_TRUE(s->Write(first));
-    v1::StreamResponse r;
-    EXPECT_TRUE(s->Read(&r));
-    EXPECT_TRUE(r.has_session());
-    *info = r.session();
-    return s;
-  }
-
-  // Expects the stream to end with `code` and a message containing `text` after writing `bad`.
-  void ExpectStreamError(Stream* s, grpc::ClientContext*, const v1::StreamRequest& bad, grpc::StatusCode code,
-                         const std::string& text) {
-    s->Write(bad);
-    v1::StreamResponse r;
-    while (s->Read(&r)) {
-    }
-    grpc::Status st = s->Finish();
-    EXPECT_EQ(st.error_code(), code) << st.error_message();
-    EXPECT_NE(st.error_message().find(text), std::string::npos) << st.error_message();
-  }
-
-  static fs::path* dir_;
-  static std::vector<std::string>* frames_;
-  std::unique_ptr<server::DepthServer> server_;
-  std::shared_ptr<grpc::Channel> channel_;
-  std::unique_ptr<v1::DepthService::Stub> stub_;
-};
-fs::path* ServerTest::dir_ = nullptr;
-std::vector<std::string>* ServerTest::frames_ = nullptr;
 
 double MaxDiff(const std::vector<float>& a, const std::vector<float>& b) {
   double m = 0;
@@ -1088,41 +950,15 @@ TEST_F(ServerTest, HealthModelsAndDrainWithSnapshotAndRestore) {
   c.set_enable_reflection(true);
   StartServer(c);
   // grpc.health.v1.Health/Check with an empty service name: SERVING is field 1 = 1.
-  grpc::GenericStub generic(channel_);
   auto health = [&]() -> int {
     client::ConnectionOptions co;
     return client::CheckHealth(channel_, co).value_or(-1);
   };
   EXPECT_EQ(health(), 1) << "SERVING";
-  {  // Server reflection lists the service: ServerReflectionRequest{list_services: ""} = 0x3a 0x00.
-    grpc::CompletionQueue cq;
-    grpc::ClientContext rctx;
-    auto call = generic.PrepareCall(&rctx, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo", &cq);
-    void* tag;
-    bool ok = false;
-    call->StartCall(reinterpret_cast<void*>(1));
-    ASSERT_TRUE(cq.Next(&tag, &ok) && ok);
-    const char request_bytes[] = {0x3a, 0x00};
-    grpc::Slice slice(request_bytes, 2);
-    grpc::ByteBuffer request(&slice, 1);
-    call->Write(request, reinterpret_cast<void*>(2));
-    ASSERT_TRUE(cq.Next(&tag, &ok) && ok);
-    grpc::ByteBuffer response;
-    call->Read(&response, reinterpret_cast<void*>(3));
-    ASSERT_TRUE(cq.Next(&tag, &ok) && ok);
-    std::vector<grpc::Slice> slices;
-    response.Dump(&slices);
-    std::string bytes;
-    for (auto& sl : slices) bytes += std::string(reinterpret_cast<const char*>(sl.begin()), sl.size());
-    EXPECT_NE(bytes.find("depth.v1.DepthService"), std::string::npos);
-    rctx.TryCancel();
-    grpc::Status fs;
-    call->Finish(&fs, reinterpret_cast<void*>(4));
-    while (cq.Next(&tag, &ok) && tag != reinterpret_cast<void*>(4)) {
-    }
-    cq.Shutdown();
-    while (cq.Next(&tag, &ok)) {
-    }
+  {  // Server reflection lists the service.
+    absl::StatusOr<std::string> services = ListServicesByReflection(channel_);
+    ASSERT_TRUE(services.ok()) << services.status();
+    EXPECT_NE(services->find("depth.v1.DepthService"), std::string::npos);
   }
   grpc::ClientContext lc;
   v1::ListModelsResponse models;
