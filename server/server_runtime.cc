@@ -96,6 +96,9 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.session_store().empty() && !c.state_dir().empty()) c.set_session_store("dir:" + c.state_dir());
   if (c.session_store_ttl_s() == 0) c.set_session_store_ttl_s(3600);
   if (c.listener_stall_ms() == 0) c.set_listener_stall_ms(1500);
+  if (c.sessions_reserved_for_new_identities() == 0) {
+    c.set_sessions_reserved_for_new_identities(std::max(1, c.max_sessions() / 16));
+  }
   return c;
 }
 
@@ -128,6 +131,7 @@ ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
   o.sessions.idle_timeout = absl::Seconds(c.idle_timeout_s());
   o.sessions.resume_ttl = absl::Seconds(c.resume_ttl_s());
   o.sessions.max_sessions_per_identity = c.max_sessions_per_identity();
+  o.sessions.reserved_for_new_identities = c.sessions_reserved_for_new_identities();
   o.sessions.creations_per_second = c.session_creations_per_second();
   o.sessions.creation_burst = std::max(1, static_cast<int>(2 * c.session_creations_per_second()));
   o.batcher.max_batch = c.max_batch();
@@ -188,6 +192,11 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
   }
   if (c.max_sessions_per_identity() < 0 || c.session_creations_per_second() < 0) {
     return absl::InvalidArgumentError("max_sessions_per_identity and session_creations_per_second must be >= 0");
+  }
+  if (c.sessions_reserved_for_new_identities() < 0 || c.sessions_reserved_for_new_identities() >= c.max_sessions()) {
+    return absl::InvalidArgumentError(absl::StrCat("sessions_reserved_for_new_identities ",
+                                                   c.sessions_reserved_for_new_identities(), " must be in 0..",
+                                                   c.max_sessions() - 1, " (below max_sessions)"));
   }
   if (c.snapshot_every_frames() < 0 || c.session_store_ttl_s() < 0) {
     return absl::InvalidArgumentError("snapshot_every_frames and session_store_ttl_s must be >= 0");

@@ -255,17 +255,47 @@ int SessionManager::EvictExpired() {
   return EvictExpiredLocked(clock_());
 }
 
+bool SessionManager::ReapOwnDetachedLocked(const std::string& owner) {
+  auto oldest = sessions_.end();
+  for (auto it = sessions_.begin(); it != sessions_.end(); ++it) {
+    const Entry& e = it->second;
+    if (e.session->owner() != owner || e.attached > 0 || !e.was_attached) continue;
+    if (oldest == sessions_.end() || e.detached_at < oldest->second.detached_at) oldest = it;
+  }
+  if (oldest == sessions_.end()) return false;
+  MarkGoneLocked(oldest->first, "replaced: its identity opened a new session while it waited for a resume");
+  restored_.erase(oldest->first);
+  ++evictions_["replaced"];
+  sessions_.erase(oldest);
+  return true;
+}
+
 absl::Status SessionManager::AdmitLocked(const std::string& owner, absl::Time now) {
+  const int quota = limits_.max_sessions_per_identity > 0 ? limits_.max_sessions_per_identity : limits_.max_sessions;
+  auto held_by_owner = [&] {
+    int held = 0;
+    for (const auto& [id, e] : sessions_) held += e.session->owner() == owner ? 1 : 0;
+    return held;
+  };
+  int held = held_by_owner();
+  // A crashed client's broken streams hold its slots until their resume TTL: reuse them first.
+  while ((held >= quota || static_cast<int>(sessions_.size()) >= limits_.max_sessions) &&
+         ReapOwnDetachedLocked(owner)) {
+    --held;
+  }
   if (static_cast<int>(sessions_.size()) >= limits_.max_sessions) {
     return absl::ResourceExhaustedError(
         absl::StrCat("session limit reached (", limits_.max_sessions, " sessions); close one or retry later"));
   }
-  const int quota = limits_.max_sessions_per_identity > 0 ? limits_.max_sessions_per_identity : limits_.max_sessions;
-  int held = 0;
-  for (const auto& [id, e] : sessions_) held += e.session->owner() == owner ? 1 : 0;
   if (held >= quota) {
     return absl::ResourceExhaustedError(
         absl::StrCat("this identity holds ", held, " sessions, its limit; close one first"));
+  }
+  const int free_slots = limits_.max_sessions - static_cast<int>(sessions_.size());
+  if (held > 0 && free_slots <= limits_.reserved_for_new_identities) {
+    return absl::ResourceExhaustedError(absl::StrCat("the last ", limits_.reserved_for_new_identities,
+                                                     " free sessions are kept for identities that hold none; this one "
+                                                     "holds ", held, ": close one or retry later"));
   }
   if (limits_.creations_per_second > 0) {
     const double burst = std::max(1, limits_.creation_burst);

@@ -164,6 +164,8 @@ struct SessionLimits {
   // (0: max_sessions) and create them at most this fast: a token bucket refilled at
   // creations_per_second (0: unlimited) holding up to creation_burst.
   int max_sessions_per_identity = 0;
+  // The last this-many free slots go only to identities that hold no session (0: none kept).
+  int reserved_for_new_identities = 0;
   double creations_per_second = 0;
   int creation_burst = 16;
   // Largest answer side an imported snapshot may ask for (the server's max_image_dimension).
@@ -253,10 +255,14 @@ class SessionManager {
   };
   std::string NewId() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   int EvictExpiredLocked(absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  // Removes `owner`'s session that has waited longest for a resume; false when it has none.
+  bool ReapOwnDetachedLocked(const std::string& owner) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   // Records why a session is no longer here, keeping the newest max(kMinGoneRecords, 4 x max_sessions).
   void MarkGoneLocked(const std::string& id, std::string why) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   static constexpr size_t kMinGoneRecords = 4096;
-  // RESOURCE_EXHAUSTED when `owner` may not add a session now (cap, per-identity quota, rate).
+  // RESOURCE_EXHAUSTED when `owner` may not add a session now (cap, per-identity quota, reserve,
+  // rate). An owner at its quota or at the cap first gives up its own oldest session waiting for a
+  // resume (ReapOwnDetachedLocked).
   absl::Status AdmitLocked(const std::string& owner, absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   absl::StatusOr<std::shared_ptr<Session>> GetLocked(const std::string& id, const std::string& owner)
       ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);

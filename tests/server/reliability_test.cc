@@ -227,6 +227,51 @@ TEST(SessionManager, ASignedSnapshotIsRefusedWhenAFieldWouldBreakTheSession) {
   fs::remove_all(dir);
 }
 
+// Without tokens every local client is one identity, and a crashed client's broken streams wait
+// for a resume: restarting 40 times must not lock it (or its neighbours) out.
+TEST(SessionManager, ACrashingClientReusesItsOwnSlotsAndANewIdentityIsAlwaysServed) {
+  const fs::path dir = fs::temp_directory_path() / ("reliability_quota_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v1", 3);
+  ModelRegistry registry(dir.string(), torch::kCPU);
+  ASSERT_TRUE(registry.Rescan().ok());
+  auto model = registry.Latest("m").value();
+  absl::Time now = absl::FromUnixSeconds(1000);
+  SessionLimits limits;
+  limits.max_sessions = 8;
+  limits.max_sessions_per_identity = 4;
+  limits.reserved_for_new_identities = 2;
+  SessionManager manager(limits, [&now] { return now; });
+  std::string first;
+  for (int restart = 0; restart < 40; ++restart) {  // open, stream, crash (the stream breaks)
+    auto s = manager.Create(model, "anonymous@127.0.0.1");
+    ASSERT_TRUE(s.ok()) << "start " << restart + 1 << ": " << s.status();
+    if (first.empty()) first = (*s)->id();
+    manager.Attach((*s)->id());
+    manager.Detach((*s)->id());
+    now += absl::Seconds(1);
+  }
+  absl::Status gone = manager.Get(first, "anonymous@127.0.0.1").status();
+  EXPECT_EQ(gone.code(), absl::StatusCode::kNotFound);
+  EXPECT_NE(gone.message().find("replaced"), std::string::npos) << gone;
+  // The four newest broken streams are still resumable; a session in use is never replaced.
+  auto live = manager.Create(model, "other@host");
+  ASSERT_TRUE(live.ok());
+  manager.Attach((*live)->id());
+
+  SessionManager busy(limits, [&now] { return now; });  // two busy identities and the reserve
+  for (int i = 0; i < 4; ++i) ASSERT_TRUE(busy.Create(model, "a").ok());
+  ASSERT_TRUE(busy.Create(model, "b").ok());
+  ASSERT_TRUE(busy.Create(model, "b").ok());
+  absl::Status reserved = busy.Create(model, "b").status();  // 2 free: kept for new identities
+  EXPECT_EQ(reserved.code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_NE(reserved.message().find("kept for identities that hold none"), std::string::npos) << reserved;
+  EXPECT_TRUE(busy.Create(model, "c").ok());
+  EXPECT_TRUE(busy.Create(model, "d").ok());
+  EXPECT_EQ(busy.Create(model, "e").status().code(), absl::StatusCode::kResourceExhausted);  // full
+  fs::remove_all(dir);
+}
+
 TEST(FrameIndex, EveryAcceptedIndexLeavesRoomForTheNext) {
   EXPECT_TRUE(ValidateFrameIndex(kMaxFrameIndex).ok());
   EXPECT_FALSE(ValidateFrameIndex(kMaxFrameIndex + 1).ok());
