@@ -466,7 +466,12 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
             // The periodic snapshot (bounded loss if this replica dies), written while the answer goes out.
             if (absl::Status c = service_->sessions_.CheckpointIfDue(*session); !c.ok()) {
               service_->metrics_.CountStoreError();
-              std::cerr << "stream session " << ShortId(session->id()) << ": snapshot not stored: " << c << "\n";
+              if (std::optional<int64_t> quiet = service_->store_error_log_.Admit(absl::Now())) {
+                std::cerr << "stream session " << ShortId(session->id()) << ": snapshot not stored: " << c
+                          << (*quiet > 0 ? absl::StrCat(" (", *quiet, " more snapshots failed since the last line)")
+                                         : std::string())
+                          << "\n";
+              }
             }
           }
           session->FrameEnded();

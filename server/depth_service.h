@@ -20,6 +20,7 @@
 #include "core/data/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/metrics.h"
+#include "core/util/log_limiter.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"
 #include "depth/v1/depth_service.grpc.pb.h"
@@ -111,6 +112,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   Batcher& batcher_;
   ServiceOptions options_;
   ServingMetrics metrics_;  // before pool_: pool tasks count into it until the pool is joined
+  LogLimiter store_error_log_{absl::Seconds(10)};  // snapshot failures: one line per 10 s
   WorkPool pool_;
   std::atomic<bool> draining_{false};
   std::atomic<int> active_streams_{0};

@@ -253,8 +253,15 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
                       ? absl::StrCat(", a snapshot every ", config.snapshot_every_frames(), " frames")
                       : std::string(", snapshots on drain"))
               << "\n";
-    // A private store holds what this server left at its last drain (or crash): all of it comes back.
-    if (!s->store_->shared()) {
+    // With a shared store, the state_dir takes what a drain cannot hand to it (the store is down).
+    if (s->store_->shared() && !config.state_dir().empty()) {
+      DEPTH_ASSIGN_OR_RETURN(s->fallback_store_, OpenSessionStore("dir:" + config.state_dir(), store_options));
+      s->sessions_->UseFallbackStore(s->fallback_store_.get());
+      std::cerr << "depth_server: fallback for hand-offs: " << s->fallback_store_->Describe() << "\n";
+    }
+    // A private store (and the fallback) holds what this server left at its last drain (or crash):
+    // all of it comes back.
+    {
       std::vector<std::string> problems;
       DEPTH_ASSIGN_OR_RETURN(int restored, s->sessions_->RestoreAll(&problems));
       for (const std::string& p : problems) std::cerr << "depth_server: cannot restore session " << p << "\n";

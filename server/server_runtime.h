@@ -74,7 +74,8 @@ class DepthServer {
 
   v1::ServerConfig config_;
   std::unique_ptr<ModelRegistry> registry_;
-  std::unique_ptr<SessionStore> store_;  // before sessions_, which points to it
+  std::unique_ptr<SessionStore> store_;           // before sessions_, which points to them
+  std::unique_ptr<SessionStore> fallback_store_;  // state_dir beside a shared store
   std::unique_ptr<SessionManager> sessions_;
   std::unique_ptr<Batcher> batcher_;
   std::unique_ptr<DepthServiceImpl> service_;

@@ -682,7 +682,14 @@ absl::Status SessionManager::HandOff(const std::string& id) {
     s = it->second.session;
   }
   DEPTH_ASSIGN_OR_RETURN(std::string blob, Export(id, s->owner(), /*with_resume_token=*/true));
-  DEPTH_RETURN_IF_ERROR(store_->Put(id, blob));
+  if (absl::Status put = store_->Put(id, blob); !put.ok()) {
+    if (fallback_ == nullptr) return put;
+    if (absl::Status local = fallback_->Put(id, blob); !local.ok()) {
+      return absl::UnavailableError(absl::StrCat(put.message(), "; the fallback ", fallback_->Describe(),
+                                                 " refused it too: ", local.message()));
+    }
+    ++fallback_handoffs_;
+  }
   absl::MutexLock lock(&mutex_);
   if (auto it = sessions_.find(id); it != sessions_.end() && it->second.session == s) {
     sessions_.erase(it);
@@ -705,12 +712,25 @@ absl::Status SessionManager::CheckpointIfDue(const Session& session) {
   return store_->Put(session.id(), blob);
 }
 
+bool SessionManager::store_shared() const { return store_ != nullptr && store_->shared(); }
+
+int64_t SessionManager::fallback_handoffs() const { return fallback_handoffs_.load(); }
+
 absl::StatusOr<int> SessionManager::RestoreAll(std::vector<std::string>* problems) {
-  if (store_ == nullptr) return 0;
-  DEPTH_ASSIGN_OR_RETURN(std::vector<std::string> ids, store_->Ids());
+  int restored = 0;
+  for (SessionStore* store : {store_shared() ? nullptr : store_, fallback_}) {
+    if (store == nullptr) continue;
+    DEPTH_ASSIGN_OR_RETURN(int n, RestoreAllFrom(*store, problems));
+    restored += n;
+  }
+  return restored;
+}
+
+absl::StatusOr<int> SessionManager::RestoreAllFrom(SessionStore& store, std::vector<std::string>* problems) {
+  DEPTH_ASSIGN_OR_RETURN(std::vector<std::string> ids, store.Ids());
   int restored = 0;
   for (const std::string& id : ids) {
-    absl::StatusOr<std::string> blob = store_->Get(id);
+    absl::StatusOr<std::string> blob = store.Get(id);
     absl::StatusOr<std::shared_ptr<Session>> s =
         blob.ok() ? Import(*blob, *store_registry_, std::nullopt) : blob.status();
     if (s.ok()) {
@@ -721,7 +741,7 @@ absl::StatusOr<int> SessionManager::RestoreAll(std::vector<std::string>* problem
       problems->push_back(absl::StrCat(id.substr(0, 8), ": ", s.status().ToString()));
     }
     // Restored (it lives here now) or unusable: either way not left for a second start.
-    if (absl::Status r = store_->Remove(id); !r.ok() && problems) problems->push_back(r.ToString());
+    if (absl::Status r = store.Remove(id); !r.ok() && problems) problems->push_back(r.ToString());
   }
   return restored;
 }

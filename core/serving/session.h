@@ -227,6 +227,12 @@ class SessionManager {
   // session that is streaming. Set once, before serving.
   void UseStore(SessionStore* store, const ModelRegistry* registry, int checkpoint_every_frames);
   bool has_store() const { return store_ != nullptr; }
+  // A local store (the state_dir) that takes a hand-off when the shared store refuses it, so that
+  // a drain while Redis is down loses nothing; RestoreAll reads it back at the next start. Set
+  // once, before serving, after UseStore.
+  void UseFallbackStore(SessionStore* fallback) { fallback_ = fallback; }
+  // Hand-offs the fallback store took (the shared store had refused them).
+  int64_t fallback_handoffs() const;
   // Writes the session (state, resume token, last answer) to the store and lets it go here: the
   // next Resume, on any replica sharing the store, continues it.
   absl::Status HandOff(const std::string& id);
@@ -234,8 +240,9 @@ class SessionManager {
   int HandOffAll();
   // A copy in the store when the session's answered-frame count is a multiple of the interval.
   absl::Status CheckpointIfDue(const Session& session);
-  // Loads every snapshot of a store private to this server (start-up after a drain or crash) and
-  // removes it from there; returns how many, and what could not be restored in `problems`.
+  // Loads every snapshot of a store private to this server (start-up after a drain or crash; the
+  // fallback store, if any, too) and removes it from there; returns how many, and what could not be
+  // restored in `problems`.
   absl::StatusOr<int> RestoreAll(std::vector<std::string>* problems);
 
   // Evicts expired sessions; returns how many.
@@ -255,6 +262,8 @@ class SessionManager {
   };
   std::string NewId() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   int EvictExpiredLocked(absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  bool store_shared() const;
+  absl::StatusOr<int> RestoreAllFrom(SessionStore& store, std::vector<std::string>* problems);
   // Removes `owner`'s session that has waited longest for a resume; false when it has none.
   bool ReapOwnDetachedLocked(const std::string& owner) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   // Records why a session is no longer here, keeping the newest max(kMinGoneRecords, 4 x max_sessions).
@@ -294,7 +303,9 @@ class SessionManager {
   SnapshotKeys keys_;                                                       // set in the constructor, read-only after
   // Set by UseStore before serving, read-only after.
   SessionStore* store_ = nullptr;
+  SessionStore* fallback_ = nullptr;
   const ModelRegistry* store_registry_ = nullptr;
+  std::atomic<int64_t> fallback_handoffs_{0};
   int checkpoint_every_frames_ = 0;
 };
 

@@ -285,5 +285,37 @@ TEST(SessionManager, ResumeAcrossReplicasThroughARealRedis) {
   EXPECT_EQ((*resumed)->AnswerFor(0)->size(), size_t{2} << 20);
 }
 
+// A drain while Redis is down: the hand-off goes to the local fallback directory instead of being
+// lost, and the next start (here: another manager over that directory) restores it.
+TEST(SessionManager, AHandOffWhileRedisIsDownGoesToTheFallbackDirectory) {
+  if (::access(kRedis, X_OK) != 0) GTEST_SKIP() << "redis-server is not installed (scripts/install-deps.sh)";
+  TempDir dir;
+  auto fallback = OpenSessionStore((dir.path() / "state").string()).value();
+  auto redis = std::make_unique<RedisProcess>(FreePort());
+  SessionStoreOptions quick;
+  quick.timeout_ms = 300;
+  auto store = OpenSessionStore(redis->spec(), quick).value();
+  ASSERT_TRUE(store->shared());
+  Replicas r(store.get());
+  r.a.UseFallbackStore(fallback.get());
+  auto s = r.a.Create(TinyModel(), "owner").value();
+  s->CommitAnswer(0, "answer 0");
+  redis.reset();  // SIGKILL: the store is down
+  ASSERT_TRUE(r.a.HandOff(s->id()).ok());
+  EXPECT_EQ(r.a.fallback_handoffs(), 1);
+  EXPECT_EQ(fallback->Ids().value().size(), 1u);
+
+  SessionManager next{{}, [] { return absl::Now(); }, Replicas::Keys()};
+  next.UseStore(store.get(), &r.registry, 0);  // the shared store, still down
+  next.UseFallbackStore(fallback.get());
+  std::vector<std::string> problems;
+  EXPECT_EQ(next.RestoreAll(&problems).value(), 1);
+  EXPECT_TRUE(problems.empty());
+  auto resumed = next.Resume(s->id(), s->resume_token(), "owner");
+  ASSERT_TRUE(resumed.ok()) << resumed.status();
+  EXPECT_EQ(*(*resumed)->AnswerFor(0), "answer 0");
+  EXPECT_TRUE(fallback->Ids().value().empty()) << "restored once, not left for a second start";
+}
+
 }  // namespace
 }  // namespace depth
