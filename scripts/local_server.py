@@ -28,13 +28,19 @@ def rss_mb(pid):
 
 
 class LocalServer:
-    def __init__(self, build, args, log_path, start_timeout_s=60, port=None):
+    def __init__(self, build, args, log_path, start_timeout_s=60, port=None, nofile=None):
+        """`nofile`: the server's descriptor limit (soft and hard), as `prlimit --nofile` sets it."""
         self.port = port or free_port()
         self.log_path = log_path
         self._log = open(log_path, "w")
+
+        def limit_descriptors():
+            import resource
+            resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
+
         self.process = subprocess.Popen(
             [os.path.join(build, "server", "depth_server"), f"--listen=127.0.0.1:{self.port}", *args],
-            stdout=self._log, stderr=subprocess.STDOUT)
+            stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=limit_descriptors if nofile else None)
         deadline = time.monotonic() + start_timeout_s
         while True:
             try:
