@@ -1,7 +1,8 @@
 // depth_client: the CLI over the client library.
 //   depth_client stream --server=HOST:PORT --input=VIDEO|IMAGE_DIR|KITTI_DRIVE --out=DIR [--model=NAME]
 //                       [--sparse=lines:64|lines:8|rand:500] [--odometry | --speed_mps=V] [--camera_height_m=M]
-//                       [--camera_pitch_deg=D] [--max_frames=N] [--realtime] [--reconnect_timeout_s=60]
+//                       [--camera_pitch_deg=D] [--camera=FILE] [--max_frames=N] [--realtime]
+//                       [--reconnect_timeout_s=60]
 //   depth_client health --server=HOST:PORT
 //   depth_client models --server=HOST:PORT
 //   depth_client bench  --server=HOST:PORT --input=VIDEO --sessions=N --frames=M
@@ -33,6 +34,7 @@
 #include "client/depth_stream.h"
 #include "core/data/depth_io.h"
 #include "core/data/kitti_raw.h"
+#include "core/data/lens_camera.h"
 #include "core/data/sources.h"
 #include "core/data/sparse_pattern.h"
 
@@ -63,6 +65,9 @@ ABSL_FLAG(std::string, tls_ca, "", "PEM file of the server's CA (enables TLS)");
 ABSL_FLAG(std::string, tls_cert, "", "Client certificate (mutual TLS)");
 ABSL_FLAG(std::string, tls_key, "", "Client key (mutual TLS)");
 ABSL_FLAG(std::string, tls_server_name, "", "Name to expect in the server certificate");
+ABSL_FLAG(std::string, camera, "",
+          "stream: the input's camera (a depth.v1.LensCamera text proto, as `depth_data calibrate` writes): the "
+          "server maps frames into the model's own camera and the answers back; pixels it did not see are 0");
 ABSL_FLAG(double, reconnect_timeout_s, 60,
           "stream, bench: after a broken stream, reconnect and resume for this many seconds before giving up");
 
@@ -204,6 +209,17 @@ int Stream() {
   // Any value but 0 goes to the server, whose INVALID_ARGUMENT names the field when it is unusable.
   if (absl::GetFlag(FLAGS_camera_height_m) != 0) options.set_camera_height_m(absl::GetFlag(FLAGS_camera_height_m));
   options.set_camera_pitch_deg(absl::GetFlag(FLAGS_camera_pitch_deg));
+  if (const std::string file = absl::GetFlag(FLAGS_camera); !file.empty()) {
+    absl::StatusOr<depth::v1::LensCamera> camera = depth::ReadLensCameraFile(file);
+    if (!camera.ok()) return Fail(camera.status());
+    depth::v1::CameraIntrinsics* c = options.mutable_camera();
+    c->set_fx_norm(static_cast<float>(camera->fx_norm()));
+    c->set_fy_norm(static_cast<float>(camera->fy_norm()));
+    c->set_cx_norm(static_cast<float>(camera->cx_norm()));
+    c->set_cy_norm(static_cast<float>(camera->cy_norm()));
+    for (double d : camera->distortion()) c->add_distortion(static_cast<float>(d));
+    c->set_ignore_bottom_norm(static_cast<float>(camera->ignore_bottom_norm()));
+  }
   auto info = stream.Open(options);
   if (!info.ok()) return Fail(info.status());
   std::printf("session %s on %s@%s (%s depth, network %dx%d)\n", info->session_id().c_str(), info->model().c_str(),

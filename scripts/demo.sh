@@ -2,7 +2,8 @@
 # make demo: starts depth_server with the shipped default models (deploy/models), streams a clip
 # through depth_client and writes the depth maps, a side-by-side depth video and a latency summary
 # under out/demo (DEMO_OUT=dir to choose), then stops the server.
-#   make demo                     a synthetic clip rendered by our generator, through both models
+#   make demo                     the repository's real dashcam clip (demo/) through the camera-only model,
+#                                 and a synthetic drive with LiDAR through the completion model
 #   make demo VIDEO=clip.mp4      a video file, self-supervised model (relative depth, no LiDAR)
 #   make demo KITTI=drive_dir     a KITTI raw drive, completion model with 8 LiDAR lines
 # FRAMES=N limits the frames streamed (default 60).
@@ -64,11 +65,13 @@ if [ -n "$VIDEO" ]; then
 elif [ -n "$KITTI" ]; then
   stream kitti "$KITTI" "$COMPLETION_MODEL" --sparse=lines:8
 else
-  echo "demo: rendering a synthetic clip ($FRAMES frames, 640x192, seed 4242) -> $OUT/clip"
+  # Real video of a camera the models never saw, with its (guessed) camera: the server maps it into
+  # the model's own camera instead of squashing it.
+  stream selfsup demo/solid_white_right_tail.mp4 "$SELFSUP_MODEL" --camera=configs/cameras/solid_white_right.textproto
+  echo "demo: rendering a synthetic drive with LiDAR ($FRAMES frames, 640x192, seed 4242) -> $OUT/clip"
   "$BUILD/tools/depth_data" render --out="$OUT/clip" --count=1 --frames="$FRAMES" --width=640 --height=192 \
     --seed=4242 > /dev/null
   drive=$(ls -d "$OUT"/clip/*/*_sync | head -1)
-  stream selfsup "$drive" "$SELFSUP_MODEL"
   stream completion "$drive" "$COMPLETION_MODEL" --sparse=lines:8
 fi
 

@@ -125,6 +125,8 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   DEPTH_RETURN_IF_ERROR(ValidateSessionOptions(o, options_.limits));
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry_.Latest(o.model()));
   SessionCamera camera{o.camera().fx_norm(), o.camera().fy_norm(), o.camera().cx_norm(), o.camera().cy_norm()};
+  for (int i = 0; i < o.camera().distortion_size(); ++i) camera.distortion[static_cast<size_t>(i)] = o.camera().distortion(i);
+  camera.ignore_bottom_norm = o.camera().ignore_bottom_norm();
   StreamSettings settings;
   const v1::QueuePolicy policy =
       o.queue_policy() == v1::QUEUE_POLICY_UNSPECIFIED ? options_.default_policy : o.queue_policy();
@@ -157,15 +159,17 @@ void DepthServiceImpl::FillInfo(const Session& s, bool with_token, v1::SessionIn
 }
 
 absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::Frame& frame,
-                                                                     const ServedModel& model) const {
+                                                                     const ServedModel& model, Session* session) const {
   absl::StatusOr<Prepared> p;
-  const absl::Status guarded = CallGuarded("preparing the frame", [&] { p = PrepareUnguarded(frame, model); });
+  const absl::Status guarded =
+      CallGuarded("preparing the frame", [&] { p = PrepareUnguarded(frame, model, session); });
   if (!guarded.ok()) return guarded;
   return p;
 }
 
 absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(const v1::Frame& frame,
-                                                                              const ServedModel& model) const {
+                                                                              const ServedModel& model,
+                                                                              Session* session) const {
   const auto start = std::chrono::steady_clock::now();
   Prepared p;
   DEPTH_ASSIGN_OR_RETURN(p.odometry, ReadOdometry(frame));
@@ -184,7 +188,19 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
   }
   // A supervised model has no use for it; a self-supervised session measures its metric scale on it.
   const bool wants_sparse = completion || model.header.model().setting() == v1::SELF_SUPERVISED;
-  p.input = PrepareModelInput(image.rgb, wants_sparse ? sparse : cv::Mat(), model.width(), model.height());
+  cv::Mat rgb = image.rgb;
+  if (session != nullptr) {
+    const StreamSettings& settings = session->settings();
+    const cv::Size answer(settings.output_width > 0 ? settings.output_width : image.width,
+                          settings.output_height > 0 ? settings.output_height : image.height);
+    DEPTH_ASSIGN_OR_RETURN(p.view, session->CanonicalViewFor(rgb.cols, rgb.rows,
+                                                             static_cast<double>(model.width()) / model.height(), answer));
+  }
+  if (p.view) {
+    rgb = p.view->rectifier.Apply(rgb);
+    if (wants_sparse && !sparse.empty()) sparse = p.view->rectifier.MapSparse(sparse);
+  }
+  p.input = PrepareModelInput(rgb, wants_sparse ? sparse : cv::Mat(), model.width(), model.height());
   p.decode_us = MicrosSince(start);
   return p;
 }
@@ -427,7 +443,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     std::shared_ptr<Session> session = stream_->session();
     session->FrameStarted();  // ended below on every path, after the answer is committed
     service_->pool_.Post([this, shared_frame, session] {
-      absl::StatusOr<DepthServiceImpl::Prepared> p = service_->Prepare(*shared_frame, *session->model());
+      absl::StatusOr<DepthServiceImpl::Prepared> p = service_->Prepare(*shared_frame, *session->model(), session.get());
       std::unique_lock<std::mutex> lock(mutex_);
       if (p.ok()) {
         if (absl::Status size = stream_->CheckImageSize(shared_frame->frame_index(), p->width, p->height); !size.ok())
@@ -458,10 +474,11 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       request.odometry = p->odometry;
       const int width = p->width, height = p->height;
       const int64_t decode_us = p->decode_us;
-      request.done = [this, shared_frame, session, width, height, decode_us](absl::StatusOr<InferenceResult> r) {
-        service_->pool_.Post([this, shared_frame, session, width, height, decode_us, r = std::move(r)]() mutable {
+      std::shared_ptr<const Session::CanonicalView> view = p->view;
+      request.done = [this, shared_frame, session, width, height, decode_us, view](absl::StatusOr<InferenceResult> r) {
+        service_->pool_.Post([this, shared_frame, session, width, height, decode_us, view, r = std::move(r)]() mutable {
           std::unique_lock<std::mutex> lock(mutex_);
-          if (Respond(*shared_frame, *session, width, height, decode_us, r)) {
+          if (Respond(*shared_frame, *session, view.get(), width, height, decode_us, r)) {
             StartWriteLocked();
             // The periodic snapshot (bounded loss if this replica dies), written while the answer goes out.
             if (absl::Status c = service_->sessions_.CheckpointIfDue(*session); !c.ok()) {
@@ -497,8 +514,8 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   // Builds the answer into response_ and commits it; true when the caller should write it (false:
   // the stream failed or had already finished). A stream that ended while its frame was in the
   // forward pass still commits the answer: the state has advanced, and a resume replays it.
-  bool Respond(const v1::Frame& frame, const Session& session, int width, int height, int64_t decode_us,
-               const absl::StatusOr<InferenceResult>& r) {
+  bool Respond(const v1::Frame& frame, const Session& session, const Session::CanonicalView* view, int width,
+               int height, int64_t decode_us, const absl::StatusOr<InferenceResult>& r) {
     if (!r.ok()) {
       FailLocked(r.status());
       return false;
@@ -509,8 +526,13 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     v1::DepthFrame* out = response_.mutable_depth();
     const int out_w = settings.output_width > 0 ? settings.output_width : width;
     const int out_h = settings.output_height > 0 ? settings.output_height : height;
-    absl::Status s =
-        service_->Encode(TensorToMap(r->depth), out_w, out_h, static_cast<v1::DepthFormat>(settings.depth_format), out);
+    cv::Mat depth = TensorToMap(r->depth);
+    // Through the model's own camera: back onto the frame's pixels, NaN where the model saw nothing.
+    if (view != nullptr) {
+      const CameraIntrinsics& crop = view->rectifier.output_camera();
+      depth = FrameRectifier::MapBack(depth, view->back_map, cv::Size(crop.width, crop.height));
+    }
+    absl::Status s = service_->Encode(depth, out_w, out_h, static_cast<v1::DepthFormat>(settings.depth_format), out);
     if (!s.ok()) {
       stream_->Commit("");  // the state has advanced: so must the session's frame counter
       FailLocked(s);

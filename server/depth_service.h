@@ -97,10 +97,12 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
     int width = 0, height = 0;  // the decoded image
     int64_t decode_us = 0;
     std::optional<OdometryReading> odometry;  // Frame.odometer_m / speed_mps, checked
+    std::shared_ptr<const Session::CanonicalView> view;  // the session's camera mapping, if any
   };
   // Decode and resize; an exception anywhere (OpenCV, LibTorch) becomes a status for this frame only.
-  absl::StatusOr<Prepared> Prepare(const v1::Frame& frame, const ServedModel& model) const;
-  absl::StatusOr<Prepared> PrepareUnguarded(const v1::Frame& frame, const ServedModel& model) const;
+  // `session` (may be null: Predict) maps the frame into the model's own camera where it has one.
+  absl::StatusOr<Prepared> Prepare(const v1::Frame& frame, const ServedModel& model, Session* session = nullptr) const;
+  absl::StatusOr<Prepared> PrepareUnguarded(const v1::Frame& frame, const ServedModel& model, Session* session) const;
   absl::Status Encode(const cv::Mat& depth_at_model, int out_w, int out_h, v1::DepthFormat format,
                       v1::DepthFrame* out) const;
   absl::StatusOr<std::string> Identity(grpc::CallbackServerContext* ctx) const;

@@ -276,7 +276,14 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
                                                    kMaxCameraPitchDeg, ", ", kMaxCameraPitchDeg, "] degrees"));
   }
   const v1::CameraIntrinsics& c = o.camera();
-  if (absl::Status s = ValidateClientCamera({c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()}); !s.ok()) {
+  if (c.distortion_size() > 5) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("options.camera.distortion has ", c.distortion_size(), " coefficients; at most 5 (k1, k2, p1, p2, k3)"));
+  }
+  ClientCamera camera{c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()};
+  for (int i = 0; i < c.distortion_size(); ++i) camera.distortion[static_cast<size_t>(i)] = c.distortion(i);
+  camera.ignore_bottom_norm = c.ignore_bottom_norm();
+  if (absl::Status s = ValidateClientCamera(camera); !s.ok()) {
     return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
   }
   return absl::OkStatus();
@@ -304,7 +311,9 @@ absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth_map, cv::Size size,
     }
     case v1::DEPTH_KITTI_PNG: {
       cv::Mat u16;
-      depth.convertTo(u16, CV_16UC1, 256.0);
+      cv::Mat seen = depth.clone();
+      cv::patchNaNs(seen, 0);  // pixels the model did not see: 0, KITTI's "no depth"
+      seen.convertTo(u16, CV_16UC1, 256.0);
       std::vector<uchar> out;
       cv::imencode(".png", u16, out);
       return std::string(out.begin(), out.end());
@@ -313,7 +322,9 @@ absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth_map, cv::Size size,
       ColorizeOptions o;
       o.colour_bar = false;
       std::vector<uchar> out;
-      cv::imencode(".jpg", ColorizeDepth(depth, o), out, {cv::IMWRITE_JPEG_QUALITY, 85});
+      cv::Mat seen = depth.clone();
+      cv::patchNaNs(seen, 0);
+      cv::imencode(".jpg", ColorizeDepth(seen, o), out, {cv::IMWRITE_JPEG_QUALITY, 85});
       return std::string(out.begin(), out.end());
     }
     default:

@@ -96,9 +96,7 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.session_store().empty() && !c.state_dir().empty()) c.set_session_store("dir:" + c.state_dir());
   if (c.session_store_ttl_s() == 0) c.set_session_store_ttl_s(3600);
   if (c.listener_stall_ms() == 0) c.set_listener_stall_ms(1500);
-  if (c.sessions_reserved_for_new_identities() == 0) {
-    c.set_sessions_reserved_for_new_identities(std::max(1, c.max_sessions() / 16));
-  }
+  if (c.sessions_reserved_for_new_identities() == 0) c.set_sessions_reserved_for_new_identities(c.max_sessions() / 16);
   return c;
 }
 

@@ -58,6 +58,8 @@ target_link_libraries(server_test PRIVATE depth::server depth::client)
 target_compile_definitions(server_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 depth_add_test(reliability_test server/reliability_test.cc)
 target_link_libraries(reliability_test PRIVATE depth::server depth::client)
+depth_add_test(canonical_camera_test server/canonical_camera_test.cc)
+target_link_libraries(canonical_camera_test PRIVATE depth::server)
 depth_add_test(client_test client/client_test.cc)
 target_link_libraries(client_test PRIVATE depth::server depth::client)
 target_compile_definitions(client_test PRIVATE DEPTH_CLIENT_BINARY="$<TARGET_FILE:depth_client>"

@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <cmath>
 #include <fstream>
+#include <limits>
 #include <sstream>
 
 #include "absl/strings/str_cat.h"
@@ -206,6 +207,7 @@ absl::StatusOr<FrameRectifier> FrameRectifier::Create(const LensCamera& camera, 
   FrameRectifier r;
   r.width_ = width;
   r.height_ = height;
+  r.camera_ = camera;
   r.map_x_ = full_x(crop).clone();
   r.map_y_ = full_y(crop).clone();
   r.crop_ = crop;
@@ -222,6 +224,93 @@ cv::Mat FrameRectifier::Apply(const cv::Mat& image) const {
   cv::Mat out;
   cv::remap(image, out, map_x_, map_y_, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
   return out;
+}
+
+std::vector<cv::Point2f> FrameRectifier::Undistort(const std::vector<cv::Point2f>& pixels) const {
+  if (!camera_.distorted() || pixels.empty()) return pixels;
+  const CameraIntrinsics k = camera_.At(width_, height_);
+  const cv::Matx33d K(k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1);
+  const cv::Mat D(1, 5, CV_64F, const_cast<double*>(camera_.distortion.data()));
+  std::vector<cv::Point2f> out;
+  cv::undistortPoints(pixels, out, K, D, cv::noArray(), K);
+  return out;
+}
+
+cv::Mat FrameRectifier::MapSparse(const cv::Mat& sparse) const {
+  CV_Assert(sparse.type() == CV_32FC1);
+  // The sparse map may be at the frame's full size while this rectifier is for a reduced decode.
+  const double sx = static_cast<double>(width_) / sparse.cols, sy = static_cast<double>(height_) / sparse.rows;
+  const double hood_row = (1.0 - camera_.ignore_bottom_norm) * height_;
+  std::vector<cv::Point2f> pixels;
+  std::vector<float> depths;
+  for (int v = 0; v < sparse.rows && (v + 0.5) * sy - 0.5 < hood_row; ++v) {
+    const float* row = sparse.ptr<float>(v);
+    for (int u = 0; u < sparse.cols; ++u) {
+      if (row[u] > 0) {
+        pixels.emplace_back(static_cast<float>((u + 0.5) * sx - 0.5), static_cast<float>((v + 0.5) * sy - 0.5));
+        depths.push_back(row[u]);
+      }
+    }
+  }
+  const std::vector<cv::Point2f> undistorted = Undistort(pixels);
+  cv::Mat out(crop_.height, crop_.width, CV_32FC1, cv::Scalar(0));
+  for (size_t i = 0; i < undistorted.size(); ++i) {
+    const int u = static_cast<int>(std::lround(undistorted[i].x)) - crop_.x;
+    const int v = static_cast<int>(std::lround(undistorted[i].y)) - crop_.y;
+    if (u < 0 || v < 0 || u >= out.cols || v >= out.rows) continue;
+    float& d = out.at<float>(v, u);
+    if (d == 0 || depths[i] < d) d = depths[i];
+  }
+  return out;
+}
+
+cv::Mat FrameRectifier::BackMap(cv::Size size) const {
+  const double sx = static_cast<double>(width_) / size.width, sy = static_cast<double>(height_) / size.height;
+  const double hood_row = (1.0 - camera_.ignore_bottom_norm) * height_;
+  std::vector<cv::Point2f> pixels;
+  pixels.reserve(static_cast<size_t>(size.area()));
+  for (int v = 0; v < size.height; ++v) {
+    for (int u = 0; u < size.width; ++u) {
+      pixels.emplace_back(static_cast<float>((u + 0.5) * sx - 0.5), static_cast<float>((v + 0.5) * sy - 0.5));
+    }
+  }
+  const std::vector<cv::Point2f> undistorted = Undistort(pixels);
+  cv::Mat map(size, CV_32FC2);
+  for (int v = 0; v < size.height; ++v) {
+    for (int u = 0; u < size.width; ++u) {
+      const size_t i = static_cast<size_t>(v) * size.width + u;
+      const cv::Point2f p = undistorted[i] - cv::Point2f(static_cast<float>(crop_.x), static_cast<float>(crop_.y));
+      const bool seen = pixels[i].y < hood_row && p.x >= -0.5f && p.y >= -0.5f && p.x <= crop_.width - 0.5f &&
+                        p.y <= crop_.height - 0.5f;
+      map.at<cv::Vec2f>(v, u) = seen ? cv::Vec2f(p.x, p.y) : cv::Vec2f(-1, -1);
+    }
+  }
+  return map;
+}
+
+cv::Mat FrameRectifier::MapBack(const cv::Mat& depth, const cv::Mat& back_map, cv::Size crop_size) {
+  CV_Assert(depth.type() == CV_32FC1 && back_map.type() == CV_32FC2);
+  // Output pixels to `depth` pixels (depth may be the crop at the network's resolution).
+  const float sx = static_cast<float>(depth.cols) / crop_size.width, sy = static_cast<float>(depth.rows) / crop_size.height;
+  cv::Mat map(back_map.size(), CV_32FC2);
+  for (int v = 0; v < map.rows; ++v) {
+    const cv::Vec2f* in = back_map.ptr<cv::Vec2f>(v);
+    cv::Vec2f* out = map.ptr<cv::Vec2f>(v);
+    for (int u = 0; u < map.cols; ++u) {
+      out[u] = in[u][0] < 0 ? cv::Vec2f(-1e6f, -1e6f)
+                            : cv::Vec2f((in[u][0] + 0.5f) * sx - 0.5f, (in[u][1] + 0.5f) * sy - 0.5f);
+    }
+  }
+  cv::Mat result;
+  cv::remap(depth, result, map, cv::noArray(), cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+  for (int v = 0; v < map.rows; ++v) {
+    const cv::Vec2f* in = back_map.ptr<cv::Vec2f>(v);
+    float* r = result.ptr<float>(v);
+    for (int u = 0; u < map.cols; ++u) {
+      if (in[u][0] < 0) r[u] = std::numeric_limits<float>::quiet_NaN();
+    }
+  }
+  return result;
 }
 
 }  // namespace depth

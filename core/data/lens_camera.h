@@ -9,6 +9,7 @@
 #include <array>
 #include <functional>
 #include <string>
+#include <vector>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
@@ -52,12 +53,27 @@ class FrameRectifier {
   static absl::StatusOr<FrameRectifier> Create(const LensCamera& camera, int width, int height, double target_aspect);
 
   cv::Mat Apply(const cv::Mat& image) const;
+  // A sparse depth map of the input's camera, at any size (CV_32F metres, 0 = no point), moved point by point into
+  // the output's pixels (the nearest point wins a pixel); points in the hood or outside are dropped.
+  cv::Mat MapSparse(const cv::Mat& sparse) const;
+  // For each pixel of an answer of `size` in the input camera's pixels (the frame, resized to
+  // `size`), where it lies in the output (CV_32FC2, output pixels; -1, -1 where the output does not
+  // see it: the hood, the cropped rows or columns). Computed once per session and size.
+  cv::Mat BackMap(cv::Size size) const;
+  // `depth` (the output's view, at any resolution) sampled through a BackMap: NaN where unseen.
+  // `crop_size`: output_camera()'s width and height, the units of the BackMap.
+  static cv::Mat MapBack(const cv::Mat& depth, const cv::Mat& back_map, cv::Size crop_size);
   const CameraIntrinsics& output_camera() const { return output_; }
+  cv::Size input_size() const { return {width_, height_}; }
   // The output's rectangle in the undistorted full frame (same focal length as the input).
   const cv::Rect& crop() const { return crop_; }
 
  private:
+  // Undistorted pixel coordinates (same focal length as the input) of input pixels.
+  std::vector<cv::Point2f> Undistort(const std::vector<cv::Point2f>& pixels) const;
+
   int width_ = 0, height_ = 0;
+  LensCamera camera_;
   cv::Mat map_x_, map_y_;  // output pixel -> input pixel (CV_32F), crop-sized
   CameraIntrinsics output_;
   cv::Rect crop_;

@@ -35,7 +35,7 @@ ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Sess
   const cv::Mat sparse_map =
       points.defined() ? cv::Mat(predicted.rows, predicted.cols, CV_32FC1, points.data_ptr<float>()) : cv::Mat();
   const bool height_given = session.settings().camera_height_m > 0;
-  const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.camera(), predicted.cols, predicted.rows);
+  const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.model_camera(), predicted.cols, predicted.rows);
   std::optional<ScaleMeasurement> odometry;
   // The candidate warps on the threads of the forward pass that just ran (they would spin idle).
   MotionAlignmentOptions alignment;
@@ -170,7 +170,7 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     torch::Tensor depth = model->net->ToDepth(out.disparities[0]).to(torch::kCPU, torch::kFloat32);
     for (size_t i = 0; i < batch.size(); ++i) {
       const int64_t row = static_cast<int64_t>(i);
-      const double scale = batch[i].session ? CameraDepthScale(*model, batch[i].session->camera()) : 1.0;
+      const double scale = batch[i].session ? CameraDepthScale(*model, batch[i].session->model_camera()) : 1.0;
       results[i].depth = depth[row][0].contiguous();
       if (scale != 1.0) results[i].depth.mul_(scale);
       if (batch[i].session && model->header.model().setting() == v1::SELF_SUPERVISED) {

@@ -72,6 +72,42 @@ Session::Progress Session::progress() const {
   return progress_;
 }
 
+absl::StatusOr<std::shared_ptr<const Session::CanonicalView>> Session::CanonicalViewFor(int width, int height,
+                                                                                       double model_aspect,
+                                                                                       cv::Size answer) {
+  if (!camera_.given()) return std::shared_ptr<const CanonicalView>();
+  absl::MutexLock lock(&view_mutex_);
+  if (view_ && view_->rectifier.input_size() == cv::Size(width, height) && view_->back_map.size() == answer) return view_;
+  LensCamera lens;
+  lens.fx_norm = camera_.fx_norm;
+  lens.fy_norm = camera_.fy_norm;
+  lens.cx_norm = camera_.cx_norm;
+  lens.cy_norm = camera_.cy_norm;
+  for (size_t i = 0; i < lens.distortion.size(); ++i) lens.distortion[i] = camera_.distortion[i];
+  lens.ignore_bottom_norm = camera_.ignore_bottom_norm;
+  absl::StatusOr<FrameRectifier> rectifier = FrameRectifier::Create(lens, width, height, model_aspect);
+  if (!rectifier.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("frames of ", width, "x", height, " and this session's camera: ",
+                                                   rectifier.status().message()));
+  }
+  auto view = std::make_shared<CanonicalView>(CanonicalView{*std::move(rectifier), cv::Mat(), camera_});
+  view->back_map = view->rectifier.BackMap(answer);
+  const CameraIntrinsics& k = view->rectifier.output_camera();
+  view->model_camera.fx_norm = static_cast<float>(k.fx_norm());
+  view->model_camera.fy_norm = static_cast<float>(k.fy_norm());
+  view->model_camera.cx_norm = static_cast<float>(k.cx_norm());
+  view->model_camera.cy_norm = static_cast<float>(k.cy_norm());
+  view->model_camera.distortion = {};
+  view->model_camera.ignore_bottom_norm = 0;
+  view_ = view;
+  return view_;
+}
+
+SessionCamera Session::model_camera() const {
+  absl::MutexLock lock(&view_mutex_);
+  return view_ ? view_->model_camera : camera_;
+}
+
 absl::Status Session::PinImageSize(int64_t frame_index, int width, int height) {
   absl::MutexLock lock(&progress_mutex_);
   if (image_width_ == 0) {
@@ -460,6 +496,10 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
   st.set_fy_norm(s->camera().fy_norm);
   st.set_cx_norm(s->camera().cx_norm);
   st.set_cy_norm(s->camera().cy_norm);
+  if (s->camera().given()) {
+    for (float d : s->camera().distortion) st.add_distortion(d);
+    st.set_ignore_bottom_norm(s->camera().ignore_bottom_norm);
+  }
   st.set_queue_policy(s->settings().queue_policy == QueuePolicy::kDropOldest ? 1 : 0);
   st.set_output_width(s->settings().output_width);
   st.set_output_height(s->settings().output_height);
@@ -582,7 +622,13 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   if (st.queue_policy() != 0 && st.queue_policy() != 1) {
     return absl::DataLossError(absl::StrCat("session snapshot queue policy ", st.queue_policy(), " is unknown"));
   }
-  const SessionCamera camera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()};
+  SessionCamera camera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()};
+  if (st.distortion_size() > static_cast<int>(camera.distortion.size())) {
+    return absl::DataLossError(absl::StrCat("session snapshot camera has ", st.distortion_size(),
+                                            " distortion coefficients (at most 5)"));
+  }
+  for (int i = 0; i < st.distortion_size(); ++i) camera.distortion[static_cast<size_t>(i)] = st.distortion(i);
+  camera.ignore_bottom_norm = st.ignore_bottom_norm();
   if (absl::Status s = ValidateClientCamera(camera); !s.ok()) {
     return absl::DataLossError(absl::StrCat("session snapshot ", s.message()));
   }

@@ -22,6 +22,7 @@
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "core/data/client_camera.h"
+#include "core/data/lens_camera.h"
 #include "core/geometry/metric_scale.h"
 #include "core/model/conv_lstm.h"
 #include "core/serving/model_registry.h"
@@ -65,6 +66,21 @@ class Session {
   const std::shared_ptr<const ServedModel>& model() const { return model_; }
   const SessionCamera& camera() const { return camera_; }
   const StreamSettings& settings() const { return settings_; }
+
+  // Where a client gave its camera, frames reach the network through the model's own camera: the
+  // lens undistorted, the hood cut off, the frame cropped about the principal point to the model's
+  // aspect (FrameRectifier), and answers go back onto the frame's pixels through back_map (for the
+  // answer's size). Built for the first frame's size (then pinned), or null without a camera.
+  struct CanonicalView {
+    FrameRectifier rectifier;
+    cv::Mat back_map;
+    SessionCamera model_camera;  // the network input's camera, normalised by the crop
+  };
+  absl::StatusOr<std::shared_ptr<const CanonicalView>> CanonicalViewFor(int width, int height, double model_aspect,
+                                                                        cv::Size answer)
+      ABSL_LOCKS_EXCLUDED(view_mutex_);
+  // The camera the network's input shows: the canonical view's once built, else the client's.
+  SessionCamera model_camera() const ABSL_LOCKS_EXCLUDED(view_mutex_);
 
   struct Progress {
     int64_t next_frame_index = 0;  // frames must arrive with index >= this
@@ -136,6 +152,9 @@ class Session {
   const std::shared_ptr<const ServedModel> model_;
   const SessionCamera camera_;
   const StreamSettings settings_;
+
+  mutable absl::Mutex view_mutex_;
+  std::shared_ptr<const CanonicalView> view_ ABSL_GUARDED_BY(view_mutex_);
 
   mutable absl::Mutex progress_mutex_;
   Progress progress_ ABSL_GUARDED_BY(progress_mutex_);

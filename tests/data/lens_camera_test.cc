@@ -95,6 +95,52 @@ TEST(FrameRectifier, TooFewRowsAboveTheHoodCropsColumnsInstead) {
   EXPECT_EQ(out.at<cv::Vec3b>(50, 50), cv::Vec3b(1, 2, 3));
 }
 
+// Forward (frame -> the model's view) then back (the model's view -> the frame's pixels) is the
+// identity where the view sees the frame, at the network's resolution too; unseen pixels are NaN.
+TEST(FrameRectifier, AnswersGoBackToThePixelsTheyCameFrom) {
+  const LensCamera camera = Udacity();
+  absl::StatusOr<FrameRectifier> r = FrameRectifier::Create(camera, 1280, 720, 320.0 / 96);
+  ASSERT_TRUE(r.ok()) << r.status();
+  std::vector<cv::Mat> xy;
+  cv::split(r->Apply(CoordinateImage(1280, 720)), xy);  // the frame's u and v seen at each view pixel
+  const cv::Size crop(r->output_camera().width, r->output_camera().height);
+  const cv::Mat back = r->BackMap(cv::Size(1280, 720));
+  const cv::Mat u = FrameRectifier::MapBack(xy[0], back, crop);
+  for (const auto& [pu, pv] : std::vector<std::pair<int, int>>{{640, 390}, {100, 250}, {1200, 500}, {700, 560}}) {
+    EXPECT_NEAR(u.at<float>(pv, pu), pu, 0.5) << pu << "," << pv;
+  }
+  cv::Mat small;  // the same view at the network's resolution
+  cv::resize(xy[1], small, cv::Size(320, 96), 0, 0, cv::INTER_AREA);
+  const cv::Mat v = FrameRectifier::MapBack(small, back, crop);
+  EXPECT_NEAR(v.at<float>(390, 640), 390, 3.0);
+  EXPECT_TRUE(std::isnan(u.at<float>(700, 640))) << "the hood";
+  EXPECT_TRUE(std::isnan(u.at<float>(20, 640))) << "rows above the crop";
+}
+
+TEST(FrameRectifier, SparsePointsMoveWithTheirPixels) {
+  const LensCamera camera = Udacity();
+  absl::StatusOr<FrameRectifier> r = FrameRectifier::Create(camera, 1280, 720, 320.0 / 96);
+  ASSERT_TRUE(r.ok());
+  cv::Mat sparse(720, 1280, CV_32FC1, cv::Scalar(0));
+  sparse.at<float>(400, 900) = 12.5f;
+  sparse.at<float>(700, 640) = 3.0f;  // in the hood: dropped
+  const cv::Mat moved = r->MapSparse(sparse);
+  ASSERT_EQ(moved.size(), cv::Size(r->output_camera().width, r->output_camera().height));
+  EXPECT_EQ(cv::countNonZero(moved), 1);
+  std::vector<cv::Mat> xy;
+  cv::split(r->Apply(CoordinateImage(1280, 720)), xy);
+  cv::Point at;
+  cv::minMaxLoc(moved, nullptr, nullptr, nullptr, &at);
+  EXPECT_NEAR(xy[0].at<float>(at), 900, 1.0);
+  EXPECT_NEAR(xy[1].at<float>(at), 400, 1.0);
+  cv::Mat half;  // a sparse map at half the rectifier's size lands in the same place
+  cv::Mat small(360, 640, CV_32FC1, cv::Scalar(0));
+  small.at<float>(200, 450) = 12.5f;
+  cv::Point at_half;
+  cv::minMaxLoc(r->MapSparse(small), nullptr, nullptr, nullptr, &at_half);
+  EXPECT_LE(std::abs(at_half.x - at.x) + std::abs(at_half.y - at.y), 3);
+}
+
 TEST(LensCameraFile, RejectsImplausibleCamerasNamingTheField) {
   v1::LensCamera c;
   c.set_fx_norm(0.9);

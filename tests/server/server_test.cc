@@ -546,7 +546,13 @@ TEST_F(ServerTest, ClientCameraRescalesMonocularMetricDepth) {
     grpc::ClientContext ctx;
     v1::SessionInfo info;
     auto s = OpenStream(&ctx, &info, open);
-    v1::StreamRequest frame = FrameRequest(0, (*frames_)[0]);
+    // A frame of the model's aspect (96x64): the session's camera view then crops nothing, and only
+    // the focal length differs between the sessions compared.
+    cv::Mat rgb = cv::imdecode(std::vector<uchar>((*frames_)[0].begin(), (*frames_)[0].end()), cv::IMREAD_COLOR);
+    cv::resize(rgb, rgb, cv::Size(96, 64), 0, 0, cv::INTER_AREA);
+    std::vector<uchar> png;
+    cv::imencode(".png", rgb, png);
+    v1::StreamRequest frame = FrameRequest(0, std::string(png.begin(), png.end()));
     if (sparse) {
       auto* p = frame.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
       p->set_u(20);
