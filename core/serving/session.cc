@@ -308,12 +308,8 @@ bool SessionManager::ReapOwnDetachedLocked(const std::string& owner) {
 
 absl::Status SessionManager::AdmitLocked(const std::string& owner, absl::Time now) {
   const int quota = limits_.max_sessions_per_identity > 0 ? limits_.max_sessions_per_identity : limits_.max_sessions;
-  auto held_by_owner = [&] {
-    int held = 0;
-    for (const auto& [id, e] : sessions_) held += e.session->owner() == owner ? 1 : 0;
-    return held;
-  };
-  int held = held_by_owner();
+  int held = 0;
+  for (const auto& [id, e] : sessions_) held += e.session->owner() == owner ? 1 : 0;
   // A crashed client's broken streams hold its slots until their resume TTL: reuse them first.
   while ((held >= quota || static_cast<int>(sessions_.size()) >= limits_.max_sessions) &&
          ReapOwnDetachedLocked(owner)) {
