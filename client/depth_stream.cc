@@ -202,9 +202,9 @@ absl::Status DepthStream::Reconnect(int64_t awaiting, v1::DepthFrame* replayed, 
     }
     if (!Retryable(last)) return last;
   }
-  return absl::UnavailableError(
-      absl::StrCat("could not resume session ", id, " within ", options_.reconnect_timeout.count() / 1000.0, " s (",
-                   attempts, " attempts): ", last.message()));
+  return absl::UnavailableError(absl::StrCat("could not resume session ", id, " within ",
+                                             options_.reconnect_timeout.count() / 1000.0, " s (", attempts,
+                                             " attempts): ", last.message()));
 }
 
 absl::StatusOr<v1::DepthFrame> DepthStream::Send(const v1::Frame& frame) {

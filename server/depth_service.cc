@@ -125,7 +125,8 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   DEPTH_RETURN_IF_ERROR(ValidateSessionOptions(o, options_.limits));
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry_.Latest(o.model()));
   SessionCamera camera{o.camera().fx_norm(), o.camera().fy_norm(), o.camera().cx_norm(), o.camera().cy_norm()};
-  for (int i = 0; i < o.camera().distortion_size(); ++i) camera.distortion[static_cast<size_t>(i)] = o.camera().distortion(i);
+  for (int i = 0; i < o.camera().distortion_size(); ++i)
+    camera.distortion[static_cast<size_t>(i)] = o.camera().distortion(i);
   camera.ignore_bottom_norm = o.camera().ignore_bottom_norm();
   StreamSettings settings;
   const v1::QueuePolicy policy =
@@ -158,11 +159,10 @@ void DepthServiceImpl::FillInfo(const Session& s, bool with_token, v1::SessionIn
   info->set_input_height(s.model()->height());
 }
 
-absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::Frame& frame,
-                                                                     const ServedModel& model, Session* session) const {
+absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::Prepare(const v1::Frame& frame, const ServedModel& model,
+                                                                     Session* session) const {
   absl::StatusOr<Prepared> p;
-  const absl::Status guarded =
-      CallGuarded("preparing the frame", [&] { p = PrepareUnguarded(frame, model, session); });
+  const absl::Status guarded = CallGuarded("preparing the frame", [&] { p = PrepareUnguarded(frame, model, session); });
   if (!guarded.ok()) return guarded;
   return p;
 }
@@ -193,8 +193,9 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
     const StreamSettings& settings = session->settings();
     const cv::Size answer(settings.output_width > 0 ? settings.output_width : image.width,
                           settings.output_height > 0 ? settings.output_height : image.height);
-    DEPTH_ASSIGN_OR_RETURN(p.view, session->CanonicalViewFor(rgb.cols, rgb.rows,
-                                                             static_cast<double>(model.width()) / model.height(), answer));
+    DEPTH_ASSIGN_OR_RETURN(
+        p.view,
+        session->CanonicalViewFor(rgb.cols, rgb.rows, static_cast<double>(model.width()) / model.height(), answer));
   }
   if (p.view) {
     rgb = p.view->rectifier.Apply(rgb);
@@ -716,7 +717,8 @@ grpc::ServerUnaryReactor* DepthServiceImpl::Predict(grpc::CallbackServerContext*
   pool_.Post([this, reactor, req, resp, model = *model] {
     absl::StatusOr<Prepared> p = Prepare(req->frame(), *model);
     if (p.ok()) {
-      if (absl::Status fits = CheckAnswerFits(req->format(), p->width, p->height, options_.limits); !fits.ok()) p = fits;
+      if (absl::Status fits = CheckAnswerFits(req->format(), p->width, p->height, options_.limits); !fits.ok())
+        p = fits;
     }
     if (!p.ok()) return reactor->Finish(ToGrpc(p.status()));
     InferenceRequest r;

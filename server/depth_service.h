@@ -20,9 +20,9 @@
 #include "core/data/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/metrics.h"
-#include "core/util/log_limiter.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"
+#include "core/util/log_limiter.h"
 #include "depth/v1/depth_service.grpc.pb.h"
 #include "server/frame_codec.h"
 
@@ -96,7 +96,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
     ModelInput input;           // at the model's resolution (core/data/tensors.h, shared with training)
     int width = 0, height = 0;  // the decoded image
     int64_t decode_us = 0;
-    std::optional<OdometryReading> odometry;  // Frame.odometer_m / speed_mps, checked
+    std::optional<OdometryReading> odometry;             // Frame.odometer_m / speed_mps, checked
     std::shared_ptr<const Session::CanonicalView> view;  // the session's camera mapping, if any
   };
   // Decode and resize; an exception anywhere (OpenCV, LibTorch) becomes a status for this frame only.
@@ -113,7 +113,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   SessionManager& sessions_;
   Batcher& batcher_;
   ServiceOptions options_;
-  ServingMetrics metrics_;  // before pool_: pool tasks count into it until the pool is joined
+  ServingMetrics metrics_;                         // before pool_: pool tasks count into it until the pool is joined
   LogLimiter store_error_log_{absl::Seconds(10)};  // snapshot failures: one line per 10 s
   WorkPool pool_;
   std::atomic<bool> draining_{false};

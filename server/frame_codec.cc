@@ -277,8 +277,8 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
   }
   const v1::CameraIntrinsics& c = o.camera();
   if (c.distortion_size() > 5) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("options.camera.distortion has ", c.distortion_size(), " coefficients; at most 5 (k1, k2, p1, p2, k3)"));
+    return absl::InvalidArgumentError(absl::StrCat("options.camera.distortion has ", c.distortion_size(),
+                                                   " coefficients; at most 5 (k1, k2, p1, p2, k3)"));
   }
   ClientCamera camera{c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()};
   for (int i = 0; i < c.distortion_size(); ++i) camera.distortion[static_cast<size_t>(i)] = c.distortion(i);

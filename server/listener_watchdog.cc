@@ -90,9 +90,9 @@ void ListenerWatchdog::Run() {
     if (stalled_since == absl::InfiniteFuture()) stalled_since = now;
     if (now - stalled_since < options_.stall) continue;
     std::cerr << "depth_server: " << s->queued_connections << " connections waited "
-              << absl::FormatDuration(now - stalled_since)
-              << " in the accept queue with descriptors free (" << s->open_descriptors << " of "
-              << s->descriptor_limit << " open): the listener stopped accepting; restarting it\n";
+              << absl::FormatDuration(now - stalled_since) << " in the accept queue with descriptors free ("
+              << s->open_descriptors << " of " << s->descriptor_limit
+              << " open): the listener stopped accepting; restarting it\n";
     restart_();
     {
       absl::MutexLock lock(&mu_);

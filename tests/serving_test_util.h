@@ -5,11 +5,15 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <unistd.h>
+
 #include <filesystem>
+#include <memory>
 #include <string>
 
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
+#include "core/serving/model_registry.h"
 
 namespace depth::testing_util {
 
@@ -37,5 +41,25 @@ inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& 
   meta.set_cy_norm(0.5f);
   ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
 }
+
+// A folder of its own (under the temp directory, removed at the end) holding the tiny
+// self-supervised model "m", and a registry that has loaded it.
+class TinyModelRegistry {
+ public:
+  explicit TinyModelRegistry(const std::string& tag)
+      : dir_(std::filesystem::temp_directory_path() / (tag + "_" + std::to_string(::getpid()))) {
+    std::filesystem::create_directories(dir_);
+    WriteTinyModel(dir_, "m", v1::SELF_SUPERVISED, "v1", 3);
+    registry_ = std::make_unique<ModelRegistry>(dir_.string(), torch::kCPU);
+    EXPECT_TRUE(registry_->Rescan().ok());
+  }
+  ~TinyModelRegistry() { std::filesystem::remove_all(dir_); }
+  ModelRegistry& registry() { return *registry_; }
+  std::shared_ptr<const ServedModel> model() { return registry_->Latest("m").value(); }
+
+ private:
+  std::filesystem::path dir_;
+  std::unique_ptr<ModelRegistry> registry_;
+};
 
 }  // namespace depth::testing_util

@@ -42,7 +42,8 @@ ABSL_FLAG(std::string, kitti_root, "", "inspect: every drive under this KITTI ra
 ABSL_FLAG(int64_t, synthetic_seed, -1, "inspect: an in-memory synthetic sequence with this seed");
 ABSL_FLAG(int, every, 1, "export: write every N-th frame");
 ABSL_FLAG(std::string, chessboard, "9x6", "calibrate: inner corners per row x per column");
-ABSL_FLAG(int, ignore_bottom_rows, 0, "calibrate: rows at the bottom of the calibration images that show the vehicle (a hood)");
+ABSL_FLAG(int, ignore_bottom_rows, 0,
+          "calibrate: rows at the bottom of the calibration images that show the vehicle (a hood)");
 
 namespace fs = std::filesystem;
 using depth::Frame;
@@ -249,7 +250,8 @@ int Calibrate(const std::string& dir) {
   if (!camera.ok()) return Fail(camera.status());
   const int hood = absl::GetFlag(FLAGS_ignore_bottom_rows);
   if (hood < 0 || hood >= camera->height() / 2) {
-    return Fail(absl::InvalidArgumentError(absl::StrCat("--ignore_bottom_rows=", hood, " not in [0, ", camera->height() / 2, ")")));
+    return Fail(absl::InvalidArgumentError(
+        absl::StrCat("--ignore_bottom_rows=", hood, " not in [0, ", camera->height() / 2, ")")));
   }
   camera->set_ignore_bottom_norm(static_cast<double>(hood) / camera->height());
   const double w = camera->width(), h = camera->height();

@@ -9,15 +9,16 @@
 namespace depth {
 
 absl::Status ValidateClientCamera(const ClientCamera& c) {
-  const bool lens = c.ignore_bottom_norm != 0 || std::any_of(c.distortion.begin(), c.distortion.end(),
-                                                             [](float d) { return d != 0; });
+  const bool lens = c.ignore_bottom_norm != 0 ||
+                    std::any_of(c.distortion.begin(), c.distortion.end(), [](float d) { return d != 0; });
   if (c.fx_norm == 0 && c.fy_norm == 0 && c.cx_norm == 0 && c.cy_norm == 0) {
     if (lens) return absl::InvalidArgumentError("camera.distortion and camera.ignore_bottom_norm need the intrinsics");
     return absl::OkStatus();
   }
   for (size_t i = 0; i < c.distortion.size(); ++i) {
     if (!(std::abs(c.distortion[i]) < 10)) {
-      return absl::InvalidArgumentError(absl::StrCat("camera.distortion[", i, "] ", c.distortion[i], " must be in (-10, 10)"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("camera.distortion[", i, "] ", c.distortion[i], " must be in (-10, 10)"));
     }
   }
   if (!(c.ignore_bottom_norm >= 0 && c.ignore_bottom_norm < 0.5f)) {

@@ -34,21 +34,27 @@ CameraIntrinsics LensCamera::At(int width, int height) const {
 
 absl::Status ValidateLensCamera(const v1::LensCamera& c) {
   auto in = [](double v, double lo, double hi) { return std::isfinite(v) && v > lo && v < hi; };
-  if (!in(c.fx_norm(), 0, 10)) return absl::InvalidArgumentError(absl::StrCat("camera.fx_norm ", c.fx_norm(), " not in (0, 10)"));
-  if (!in(c.fy_norm(), 0, 10)) return absl::InvalidArgumentError(absl::StrCat("camera.fy_norm ", c.fy_norm(), " not in (0, 10)"));
-  if (!in(c.cx_norm(), 0, 1)) return absl::InvalidArgumentError(absl::StrCat("camera.cx_norm ", c.cx_norm(), " not in (0, 1)"));
-  if (!in(c.cy_norm(), 0, 1)) return absl::InvalidArgumentError(absl::StrCat("camera.cy_norm ", c.cy_norm(), " not in (0, 1)"));
+  if (!in(c.fx_norm(), 0, 10))
+    return absl::InvalidArgumentError(absl::StrCat("camera.fx_norm ", c.fx_norm(), " not in (0, 10)"));
+  if (!in(c.fy_norm(), 0, 10))
+    return absl::InvalidArgumentError(absl::StrCat("camera.fy_norm ", c.fy_norm(), " not in (0, 10)"));
+  if (!in(c.cx_norm(), 0, 1))
+    return absl::InvalidArgumentError(absl::StrCat("camera.cx_norm ", c.cx_norm(), " not in (0, 1)"));
+  if (!in(c.cy_norm(), 0, 1))
+    return absl::InvalidArgumentError(absl::StrCat("camera.cy_norm ", c.cy_norm(), " not in (0, 1)"));
   if (c.distortion_size() > 5) {
-    return absl::InvalidArgumentError(absl::StrCat("camera.distortion has ", c.distortion_size(),
-                                                   " coefficients; at most 5 (k1, k2, p1, p2, k3)"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("camera.distortion has ", c.distortion_size(), " coefficients; at most 5 (k1, k2, p1, p2, k3)"));
   }
   for (int i = 0; i < c.distortion_size(); ++i) {
     if (!in(c.distortion(i), -10, 10)) {
-      return absl::InvalidArgumentError(absl::StrCat("camera.distortion[", i, "] ", c.distortion(i), " not in (-10, 10)"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("camera.distortion[", i, "] ", c.distortion(i), " not in (-10, 10)"));
     }
   }
   if (!(std::isfinite(c.ignore_bottom_norm()) && c.ignore_bottom_norm() >= 0 && c.ignore_bottom_norm() < 0.5)) {
-    return absl::InvalidArgumentError(absl::StrCat("camera.ignore_bottom_norm ", c.ignore_bottom_norm(), " not in [0, 0.5)"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("camera.ignore_bottom_norm ", c.ignore_bottom_norm(), " not in [0, 0.5)"));
   }
   return absl::OkStatus();
 }
@@ -94,7 +100,8 @@ absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
     const std::string& dir, int inner_cols, int inner_rows,
     const std::function<void(const std::string& file, bool found)>& progress) {
   if (inner_cols < 2 || inner_rows < 2) {
-    return absl::InvalidArgumentError(absl::StrCat("chessboard ", inner_cols, "x", inner_rows, ": need >= 2x2 inner corners"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("chessboard ", inner_cols, "x", inner_rows, ": need >= 2x2 inner corners"));
   }
   absl::StatusOr<std::vector<std::string>> files = ListImageFiles(dir);
   if (!files.ok()) return files.status();
@@ -118,8 +125,8 @@ absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
     }
     const cv::Mat board_image = grey(cv::Rect(0, 0, size.width, size.height));
     std::vector<cv::Point2f> corners;
-    const bool found = cv::findChessboardCorners(
-        board_image, pattern, corners, cv::CALIB_CB_ADAPTIVE_THRESH | cv::CALIB_CB_NORMALIZE_IMAGE);
+    const bool found = cv::findChessboardCorners(board_image, pattern, corners,
+                                                 cv::CALIB_CB_ADAPTIVE_THRESH | cv::CALIB_CB_NORMALIZE_IMAGE);
     if (found) {
       cv::cornerSubPix(board_image, corners, cv::Size(11, 11), cv::Size(-1, -1),
                        cv::TermCriteria(cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 30, 1e-3));
@@ -130,8 +137,8 @@ absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
   }
   if (image_points.size() < 3) {
     return absl::FailedPreconditionError(absl::StrCat("found a ", inner_cols, "x", inner_rows, " chessboard in ",
-                                                      image_points.size(), " of ", files->size(),
-                                                      " images of ", dir, "; calibration needs at least 3"));
+                                                      image_points.size(), " of ", files->size(), " images of ", dir,
+                                                      "; calibration needs at least 3"));
   }
   cv::Mat K, D;
   std::vector<cv::Mat> rvecs, tvecs;
@@ -154,7 +161,8 @@ absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
 
 absl::StatusOr<FrameRectifier> FrameRectifier::Create(const LensCamera& camera, int width, int height,
                                                       double target_aspect) {
-  if (width < 8 || height < 8) return absl::InvalidArgumentError(absl::StrCat("frame ", width, "x", height, " too small"));
+  if (width < 8 || height < 8)
+    return absl::InvalidArgumentError(absl::StrCat("frame ", width, "x", height, " too small"));
   if (!(target_aspect >= 0 && std::isfinite(target_aspect))) {
     return absl::InvalidArgumentError(absl::StrCat("target aspect ", target_aspect, " must be >= 0"));
   }
@@ -201,8 +209,8 @@ absl::StatusOr<FrameRectifier> FrameRectifier::Create(const LensCamera& camera, 
     }
   }
   if (crop.width < 8 || crop.height < 8) {
-    return absl::InvalidArgumentError(absl::StrCat("the camera leaves a ", crop.width, "x", crop.height,
-                                                   " picture after its hood and crop"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("the camera leaves a ", crop.width, "x", crop.height, " picture after its hood and crop"));
   }
   FrameRectifier r;
   r.width_ = width;
@@ -291,7 +299,8 @@ cv::Mat FrameRectifier::BackMap(cv::Size size) const {
 cv::Mat FrameRectifier::MapBack(const cv::Mat& depth, const cv::Mat& back_map, cv::Size crop_size) {
   CV_Assert(depth.type() == CV_32FC1 && back_map.type() == CV_32FC2);
   // Output pixels to `depth` pixels (depth may be the crop at the network's resolution).
-  const float sx = static_cast<float>(depth.cols) / crop_size.width, sy = static_cast<float>(depth.rows) / crop_size.height;
+  const float sx = static_cast<float>(depth.cols) / crop_size.width,
+              sy = static_cast<float>(depth.rows) / crop_size.height;
   cv::Mat map(back_map.size(), CV_32FC2);
   for (int v = 0; v < map.rows; ++v) {
     const cv::Vec2f* in = back_map.ptr<cv::Vec2f>(v);

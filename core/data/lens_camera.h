@@ -40,7 +40,8 @@ absl::Status WriteLensCameraFile(const std::string& path, const v1::LensCamera& 
 // Calibrates from the chessboard images of a folder (OpenCV's findChessboardCorners with subpixel
 // refinement, then calibrateCamera with k1, k2, p1, p2, k3): `inner_cols` x `inner_rows` inner
 // corners. Every image must have the first one's size (up to 2 pixels more, cropped off); boards
-// not found are skipped (at least 3 must be found). `progress` (may be empty) hears each file and whether its board was found.
+// not found are skipped (at least 3 must be found). `progress` (may be empty) hears each file and whether its board was
+// found.
 absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
     const std::string& dir, int inner_cols, int inner_rows,
     const std::function<void(const std::string& file, bool found)>& progress = {});

@@ -41,7 +41,8 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
     cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
     if (options.has_lens) {
       if (!rectifier) {
-        absl::StatusOr<FrameRectifier> r = FrameRectifier::Create(options.lens, rgb.cols, rgb.rows, options.target_aspect);
+        absl::StatusOr<FrameRectifier> r =
+            FrameRectifier::Create(options.lens, rgb.cols, rgb.rows, options.target_aspect);
         if (!r.ok()) {
           status = r.status();
           return;

@@ -45,7 +45,7 @@ class VideoSource final : public SequenceSource {
 
  private:
   std::string name_;
-  std::vector<cv::Mat> frames_;  // RGB
+  std::vector<cv::Mat> frames_;     // RGB
   std::vector<int> decoded_index_;  // each kept frame's index in the clip (timestamps)
   int skipped_still_ = 0;
   CameraIntrinsics camera_;

@@ -35,7 +35,8 @@ ScaleTracker::State ApplyOnlineScale(const InferenceRequest& request, const Sess
   const cv::Mat sparse_map =
       points.defined() ? cv::Mat(predicted.rows, predicted.cols, CV_32FC1, points.data_ptr<float>()) : cv::Mat();
   const bool height_given = session.settings().camera_height_m > 0;
-  const CameraIntrinsics k = SessionIntrinsics(*session.model(), session.model_camera(), predicted.cols, predicted.rows);
+  const CameraIntrinsics k =
+      SessionIntrinsics(*session.model(), session.model_camera(), predicted.cols, predicted.rows);
   std::optional<ScaleMeasurement> odometry;
   // The candidate warps on the threads of the forward pass that just ran (they would spin idle).
   MotionAlignmentOptions alignment;

@@ -40,7 +40,8 @@ class ServingCollectable : public prometheus::Collectable {
     out.push_back(Gauge("depth_active_sessions", "Sessions currently held.", sessions_.size()));
     out.push_back(Gauge("depth_session_state_bytes", "Bytes of recurrent state held over all sessions.",
                         static_cast<double>(sessions_.StateBytes())));
-    out.push_back(Gauge("depth_store_fallback_handoffs", "Sessions handed off to the local state_dir because the "
+    out.push_back(Gauge("depth_store_fallback_handoffs",
+                        "Sessions handed off to the local state_dir because the "
                         "session store refused them (read back at the next start).",
                         static_cast<double>(sessions_.fallback_handoffs())));
     prometheus::MetricFamily evictions{

@@ -8,9 +8,9 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/model/model_config.h"
+#include "core/serving/session_stream.h"
 #include "core/util/crc32.h"
 #include "core/util/hmac.h"
-#include "core/serving/session_stream.h"
 #include "core/util/status.h"
 #include "depth/v1/session_state.pb.h"
 
@@ -73,11 +73,12 @@ Session::Progress Session::progress() const {
 }
 
 absl::StatusOr<std::shared_ptr<const Session::CanonicalView>> Session::CanonicalViewFor(int width, int height,
-                                                                                       double model_aspect,
-                                                                                       cv::Size answer) {
+                                                                                        double model_aspect,
+                                                                                        cv::Size answer) {
   if (!camera_.given()) return std::shared_ptr<const CanonicalView>();
   absl::MutexLock lock(&view_mutex_);
-  if (view_ && view_->rectifier.input_size() == cv::Size(width, height) && view_->back_map.size() == answer) return view_;
+  if (view_ && view_->rectifier.input_size() == cv::Size(width, height) && view_->back_map.size() == answer)
+    return view_;
   LensCamera lens;
   lens.fx_norm = camera_.fx_norm;
   lens.fy_norm = camera_.fy_norm;
@@ -87,8 +88,8 @@ absl::StatusOr<std::shared_ptr<const Session::CanonicalView>> Session::Canonical
   lens.ignore_bottom_norm = camera_.ignore_bottom_norm;
   absl::StatusOr<FrameRectifier> rectifier = FrameRectifier::Create(lens, width, height, model_aspect);
   if (!rectifier.ok()) {
-    return absl::InvalidArgumentError(absl::StrCat("frames of ", width, "x", height, " and this session's camera: ",
-                                                   rectifier.status().message()));
+    return absl::InvalidArgumentError(
+        absl::StrCat("frames of ", width, "x", height, " and this session's camera: ", rectifier.status().message()));
   }
   auto view = std::make_shared<CanonicalView>(CanonicalView{*std::move(rectifier), cv::Mat(), camera_});
   view->back_map = view->rectifier.BackMap(answer);
@@ -327,7 +328,8 @@ absl::Status SessionManager::AdmitLocked(const std::string& owner, absl::Time no
   if (held > 0 && free_slots <= limits_.reserved_for_new_identities) {
     return absl::ResourceExhaustedError(absl::StrCat("the last ", limits_.reserved_for_new_identities,
                                                      " free sessions are kept for identities that hold none; this one "
-                                                     "holds ", held, ": close one or retry later"));
+                                                     "holds ",
+                                                     held, ": close one or retry later"));
   }
   if (limits_.creations_per_second > 0) {
     const double burst = std::max(1, limits_.creation_burst);
@@ -620,8 +622,8 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   }
   SessionCamera camera{st.fx_norm(), st.fy_norm(), st.cx_norm(), st.cy_norm()};
   if (st.distortion_size() > static_cast<int>(camera.distortion.size())) {
-    return absl::DataLossError(absl::StrCat("session snapshot camera has ", st.distortion_size(),
-                                            " distortion coefficients (at most 5)"));
+    return absl::DataLossError(
+        absl::StrCat("session snapshot camera has ", st.distortion_size(), " distortion coefficients (at most 5)"));
   }
   for (int i = 0; i < st.distortion_size(); ++i) camera.distortion[static_cast<size_t>(i)] = st.distortion(i);
   camera.ignore_bottom_norm = st.ignore_bottom_norm();
@@ -727,8 +729,8 @@ absl::Status SessionManager::HandOff(const std::string& id) {
   if (absl::Status put = store_->Put(id, blob); !put.ok()) {
     if (fallback_ == nullptr) return put;
     if (absl::Status local = fallback_->Put(id, blob); !local.ok()) {
-      return absl::UnavailableError(absl::StrCat(put.message(), "; the fallback ", fallback_->Describe(),
-                                                 " refused it too: ", local.message()));
+      return absl::UnavailableError(
+          absl::StrCat(put.message(), "; the fallback ", fallback_->Describe(), " refused it too: ", local.message()));
     }
     ++fallback_handoffs_;
   }

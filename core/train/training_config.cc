@@ -132,8 +132,8 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
           }
         }
         if (!(v.min_frame_difference() >= 0 && v.min_frame_difference() < 255)) {
-          return absl::InvalidArgumentError(
-              absl::StrCat("video ", v.path(), ": min_frame_difference ", v.min_frame_difference(), " not in [0, 255)"));
+          return absl::InvalidArgumentError(absl::StrCat("video ", v.path(), ": min_frame_difference ",
+                                                         v.min_frame_difference(), " not in [0, 255)"));
         }
       }
     }

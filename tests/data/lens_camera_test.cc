@@ -70,12 +70,13 @@ TEST(FrameRectifier, CropsToTheAspectAboutThePrincipalPointAboveTheHood) {
   ASSERT_TRUE(r.ok()) << r.status();
   const CameraIntrinsics& k = r->output_camera();
   EXPECT_EQ(k.width, 1280);
-  EXPECT_EQ(k.height, 384);  // 1280 / (320 / 96)
-  EXPECT_NEAR(k.fx, 1156.9, 1e-6);  // focal length kept: a crop, not a zoom
+  EXPECT_EQ(k.height, 384);                // 1280 / (320 / 96)
+  EXPECT_NEAR(k.fx, 1156.9, 1e-6);         // focal length kept: a crop, not a zoom
   EXPECT_NEAR(k.cy, k.height / 2.0, 1.0);  // centred on the principal point (room above the hood)
   const cv::Mat sampled = r->Apply(CoordinateImage(1280, 720));
   double lowest = 0;
-  for (int u = 0; u < sampled.cols; ++u) lowest = std::max<double>(lowest, sampled.at<cv::Vec2f>(sampled.rows - 1, u)[1]);
+  for (int u = 0; u < sampled.cols; ++u)
+    lowest = std::max<double>(lowest, sampled.at<cv::Vec2f>(sampled.rows - 1, u)[1]);
   EXPECT_LT(lowest, 720 - 65) << "the output shows the hood";
 }
 
@@ -201,7 +202,8 @@ TEST(CalibrateFromChessboards, RecoversThePublishedCalibrationOfTheSharedCamera)
 TEST(CalibrateFromChessboards, TooFewBoardsIsAClearError) {
   const fs::path dir = fs::temp_directory_path() / "lens_camera_test_blank";
   fs::create_directories(dir);
-  for (int i = 0; i < 3; ++i) cv::imwrite((dir / ("blank" + std::to_string(i) + ".png")).string(), cv::Mat(60, 80, CV_8UC1, cv::Scalar(128)));
+  for (int i = 0; i < 3; ++i)
+    cv::imwrite((dir / ("blank" + std::to_string(i) + ".png")).string(), cv::Mat(60, 80, CV_8UC1, cv::Scalar(128)));
   absl::StatusOr<v1::LensCamera> c = CalibrateFromChessboards(dir.string(), 9, 6);
   EXPECT_EQ(c.status().code(), absl::StatusCode::kFailedPrecondition);
   EXPECT_NE(c.status().message().find("0 of 3"), std::string::npos) << c.status();
@@ -235,7 +237,8 @@ TEST(VideoSource, SkipsFramesOfAVehicleStandingStill) {
   cv::Mat a(48, 64, CV_8UC3, cv::Scalar(40, 80, 120)), b = a.clone();
   cv::rectangle(b, cv::Rect(10, 10, 30, 20), cv::Scalar(250, 250, 250), cv::FILLED);
   const std::vector<cv::Mat> frames = {a, a, a, b, b, a};
-  for (size_t i = 0; i < frames.size(); ++i) cv::imwrite((dir / ("f" + std::to_string(i) + ".png")).string(), frames[i]);
+  for (size_t i = 0; i < frames.size(); ++i)
+    cv::imwrite((dir / ("f" + std::to_string(i) + ".png")).string(), frames[i]);
   VideoSourceOptions o;
   o.min_frame_difference = 2;
   absl::StatusOr<std::unique_ptr<VideoSource>> v = VideoSource::Open(dir.string(), o);

@@ -94,7 +94,8 @@ bool ServedWithin(int port, std::chrono::seconds within, double* seconds) {
   while (std::chrono::steady_clock::now() < until) {
     grpc::ChannelArguments args;
     args.SetInt("grpc.use_local_subchannel_pool", 1);  // a connection of its own, not a pooled one
-    auto channel = grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials(), args);
+    auto channel =
+        grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials(), args);
     auto stub = v1::DepthService::NewStub(channel);
     grpc::ClientContext ctx;
     ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(500));
@@ -189,16 +190,14 @@ TEST(ServerConfig, ReflectionIsRefusedWhereTokensAreRequired) {
 // A snapshot whose signature is good (as if written by a buggy or older server with our key) but
 // whose fields would break the session later: refused at import, naming what is wrong.
 TEST(SessionManager, ASignedSnapshotIsRefusedWhenAFieldWouldBreakTheSession) {
-  const fs::path dir = fs::temp_directory_path() / ("reliability_test_" + std::to_string(::getpid()));
-  fs::create_directories(dir);
-  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v1", 3);
-  ModelRegistry registry(dir.string(), torch::kCPU);
-  ASSERT_TRUE(registry.Rescan().ok());
+  testing_util::TinyModelRegistry tiny("reliability_snapshot");
+  ModelRegistry& registry = tiny.registry();
   const std::string key(40, 'k');
   SessionLimits limits;
   limits.max_depth_format = v1::DepthFormat_MAX;
-  SessionManager manager(limits, [] { return absl::FromUnixSeconds(1000); }, SnapshotKeys{{key}});
-  auto session = manager.Create(registry.Latest("m").value(), "alice");
+  SessionManager manager(
+      limits, [] { return absl::FromUnixSeconds(1000); }, SnapshotKeys{{key}});
+  auto session = manager.Create(tiny.model(), "alice");
   ASSERT_TRUE(session.ok()) << session.status();
   v1::SessionSnapshotBlob blob;
   ASSERT_TRUE(blob.ParseFromString(manager.Export((*session)->id(), "alice").value()));
@@ -215,27 +214,24 @@ TEST(SessionManager, ASignedSnapshotIsRefusedWhenAFieldWouldBreakTheSession) {
   };
   EXPECT_TRUE(manager.Import(resigned([](v1::SessionState*) {}), registry, "alice").ok()) << "the unedited one imports";
   ASSERT_TRUE(manager.Close((*session)->id(), "alice").ok());
-  absl::Status format = manager.Import(resigned([](v1::SessionState* s) { s->set_depth_format(99); }), registry, "alice").status();
+  absl::Status format =
+      manager.Import(resigned([](v1::SessionState* s) { s->set_depth_format(99); }), registry, "alice").status();
   EXPECT_EQ(format.code(), absl::StatusCode::kDataLoss) << format;
   EXPECT_NE(format.message().find("depth format 99"), std::string::npos) << format;
-  absl::Status index = manager.Import(resigned([](v1::SessionState* s) {
-                                        s->set_next_frame_index(std::numeric_limits<int64_t>::max() - 1);
-                                      }),
-                                      registry, "alice")
-                           .status();
+  absl::Status index =
+      manager
+          .Import(
+              resigned([](v1::SessionState* s) { s->set_next_frame_index(std::numeric_limits<int64_t>::max() - 1); }),
+              registry, "alice")
+          .status();
   EXPECT_EQ(index.code(), absl::StatusCode::kDataLoss) << index;
-  fs::remove_all(dir);
 }
 
 // Without tokens every local client is one identity, and a crashed client's broken streams wait
 // for a resume: restarting 40 times must not lock it (or its neighbours) out.
 TEST(SessionManager, ACrashingClientReusesItsOwnSlotsAndANewIdentityIsAlwaysServed) {
-  const fs::path dir = fs::temp_directory_path() / ("reliability_quota_" + std::to_string(::getpid()));
-  fs::create_directories(dir);
-  testing_util::WriteTinyModel(dir, "m", v1::SELF_SUPERVISED, "v1", 3);
-  ModelRegistry registry(dir.string(), torch::kCPU);
-  ASSERT_TRUE(registry.Rescan().ok());
-  auto model = registry.Latest("m").value();
+  testing_util::TinyModelRegistry tiny("reliability_quota");
+  auto model = tiny.model();
   absl::Time now = absl::FromUnixSeconds(1000);
   SessionLimits limits;
   limits.max_sessions = 8;
@@ -269,7 +265,6 @@ TEST(SessionManager, ACrashingClientReusesItsOwnSlotsAndANewIdentityIsAlwaysServ
   EXPECT_TRUE(busy.Create(model, "c").ok());
   EXPECT_TRUE(busy.Create(model, "d").ok());
   EXPECT_EQ(busy.Create(model, "e").status().code(), absl::StatusCode::kResourceExhausted);  // full
-  fs::remove_all(dir);
 }
 
 TEST(FrameIndex, EveryAcceptedIndexLeavesRoomForTheNext) {

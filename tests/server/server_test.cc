@@ -73,7 +73,6 @@ std::string JpegDeclaring(uint16_t width, uint16_t height) {
   return std::string(out.begin(), out.end());
 }
 
-
 double MaxDiff(const std::vector<float>& a, const std::vector<float>& b) {
   double m = 0;
   for (size_t i = 0; i < a.size(); ++i) m = std::max(m, static_cast<double>(std::abs(a[i] - b[i])));
