@@ -81,7 +81,8 @@ TEST_P(InferencePrecisionTest, Bf16DepthMatchesFp32OnASyntheticSequence) {
 }
 
 INSTANTIATE_TEST_SUITE_P(ShippedModels, InferencePrecisionTest,
-                         testing::Values("selfsup-recurrent.ckpt", "completion-recurrent.ckpt"));
+                         testing::Values("selfsup-recurrent.ckpt", "completion-recurrent.ckpt",
+                                         "supervised-recurrent.ckpt"));
 
 }  // namespace
 }  // namespace depth

@@ -135,9 +135,13 @@ TEST_P(ShippedModel, ThreadCountAndBatchCompanyChangeOnlySummationOrder) {
       "alone vs batched with 2 others median %.2e p99 %.2e (max %.2e)\n",
       kFrames, tm, tp, kFrames - 1, last_threads, cm, cp, last_company);
 }
-INSTANTIATE_TEST_SUITE_P(Reproducibility, ShippedModel, ::testing::Values("selfsup-recurrent", "completion-recurrent"),
+INSTANTIATE_TEST_SUITE_P(Reproducibility, ShippedModel,
+                         ::testing::Values("selfsup-recurrent", "completion-recurrent", "supervised-recurrent"),
                          [](const ::testing::TestParamInfo<const char*>& p) {
-                           return std::string(p.param) == "selfsup-recurrent" ? "SelfSupervised" : "Completion";
+                           const std::string name = p.param;
+                           return name == "selfsup-recurrent"      ? "SelfSupervised"
+                                  : name == "completion-recurrent" ? "Completion"
+                                                                   : "Supervised";
                          });
 
 }  // namespace
