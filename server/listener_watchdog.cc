@@ -1,30 +1,37 @@
 #include "server/listener_watchdog.h"
 
 #include <dirent.h>
-#include <netinet/in.h>
-#include <netinet/tcp.h>
 #include <sys/resource.h>
-#include <sys/socket.h>
-#include <sys/stat.h>
 
 #include <cerrno>
-#include <cstdlib>
 #include <cstring>
+#include <fstream>
 #include <iostream>
+#include <sstream>
+#include <string>
 
 #include "absl/strings/str_cat.h"
 
 namespace depth::server {
 namespace {
 
-// The port a socket is bound to, or -1 (not an IPv4/IPv6 socket).
-int BoundPort(int fd) {
-  sockaddr_storage addr{};
-  socklen_t len = sizeof(addr);
-  if (getsockname(fd, reinterpret_cast<sockaddr*>(&addr), &len) != 0) return -1;
-  if (addr.ss_family == AF_INET) return ntohs(reinterpret_cast<sockaddr_in*>(&addr)->sin_port);
-  if (addr.ss_family == AF_INET6) return ntohs(reinterpret_cast<sockaddr_in6*>(&addr)->sin6_port);
-  return -1;
+// Listening TCP sockets on `port` in a /proc/net/tcp-format table, and the connections waiting in
+// their accept queues (for a LISTEN socket the kernel reports the queue's length as rx_queue).
+void ReadListeners(const char* table, int port, ListenerSample* sample) {
+  std::ifstream in(table);
+  std::string line;
+  std::getline(in, line);  // header
+  while (std::getline(in, line)) {
+    std::istringstream fields(line);
+    std::string slot, local, remote, state, queues;
+    if (!(fields >> slot >> local >> remote >> state >> queues)) continue;
+    if (state != "0A") continue;  // TCP_LISTEN
+    const size_t colon = local.rfind(':'), queue_colon = queues.find(':');
+    if (colon == std::string::npos || queue_colon == std::string::npos) continue;
+    if (std::stoi(local.substr(colon + 1), nullptr, 16) != port) continue;
+    ++sample->listening_sockets;
+    sample->queued_connections += static_cast<int>(std::stol(queues.substr(queue_colon + 1), nullptr, 16));
+  }
 }
 
 }  // namespace
@@ -33,30 +40,19 @@ absl::StatusOr<ListenerSample> SampleListener(int port) {
   ListenerSample sample;
   rlimit limit{};
   if (getrlimit(RLIMIT_NOFILE, &limit) == 0) sample.descriptor_limit = static_cast<int>(limit.rlim_cur);
+  // Counted by name only: the descriptors themselves belong to other threads and are not touched.
   DIR* dir = opendir("/proc/self/fd");
   if (dir == nullptr) {
     return absl::UnavailableError(absl::StrCat("cannot list /proc/self/fd: ", std::strerror(errno)));
   }
-  const int own = dirfd(dir);
   while (const dirent* e = readdir(dir)) {
-    if (e->d_name[0] == '.') continue;
-    const int fd = std::atoi(e->d_name);
-    if (fd == own) continue;
-    ++sample.open_descriptors;
-    struct stat st {};
-    if (fstat(fd, &st) != 0 || !S_ISSOCK(st.st_mode)) continue;
-    int listening = 0;
-    socklen_t len = sizeof(listening);
-    if (getsockopt(fd, SOL_SOCKET, SO_ACCEPTCONN, &listening, &len) != 0 || !listening) continue;
-    if (BoundPort(fd) != port) continue;
-    tcp_info info{};
-    len = sizeof(info);
-    if (getsockopt(fd, IPPROTO_TCP, TCP_INFO, &info, &len) != 0) continue;
-    ++sample.listening_sockets;
-    // For a listening socket Linux reports its accept queue's length in tcpi_unacked.
-    sample.queued_connections += static_cast<int>(info.tcpi_unacked);
+    if (e->d_name[0] != '.') ++sample.open_descriptors;
   }
   closedir(dir);
+  --sample.open_descriptors;  // the listing's own
+  // This network namespace's listeners on the port: a container's (or this test's) own.
+  ReadListeners("/proc/self/net/tcp", port, &sample);
+  ReadListeners("/proc/self/net/tcp6", port, &sample);
   return sample;
 }
 

@@ -1,7 +1,7 @@
 // Keeps the server reachable after a connection flood. gRPC 1.51's accept loop stops for good the
 // first time accept4 fails with EMFILE (the process reached its descriptor limit; grpc/grpc#16058):
 // every later client waits in the kernel's accept queue until the process restarts. The watchdog
-// samples the listening socket's accept queue (TCP_INFO) and, when connections have waited there
+// samples the listening socket's accept queue (/proc/net/tcp) and, when connections have waited there
 // for `stall` while descriptors are free again, calls `restart` (DepthServer rebuilds its gRPC
 // server on the same port; sessions live outside it, so clients resume).
 #pragma once
@@ -17,9 +17,9 @@
 
 namespace depth::server {
 
-// This process's listening TCP sockets on `port` and the connections waiting in their accept
-// queues; with the count of open descriptors and the soft limit. UNAVAILABLE when the scan itself
-// finds no free descriptor.
+// The listening TCP sockets on `port` in this network namespace (/proc/self/net/tcp and tcp6) and
+// the connections waiting in their accept queues; with this process's count of open descriptors
+// and its soft limit. UNAVAILABLE when no descriptor is free to read them with.
 struct ListenerSample {
   int listening_sockets = 0;
   int queued_connections = 0;
