@@ -1,5 +1,8 @@
 #include "server/depth_service.h"
 
+#include <grpcpp/support/proto_buffer_reader.h>
+#include <grpcpp/support/proto_buffer_writer.h>
+
 #include <opencv2/imgproc.hpp>
 
 #include <chrono>
@@ -252,7 +255,7 @@ std::string CompactAnswer(v1::DepthFrame& sent, const torch::Tensor& depth_at_mo
   return compact;
 }
 
-class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>,
+class StreamReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>,
                             public DepthServiceImpl::Drainable {
  public:
   StreamReactor(DepthServiceImpl* service, grpc::CallbackServerContext* ctx) : service_(service) {
@@ -265,7 +268,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
     }
     identity_ = *identity;
     reading_ = true;
-    StartRead(&request_);
+    StartRead(&raw_request_);
     service_->Register(this);
     if (service_->draining() && service_->sessions_.has_store()) HandOffWhenIdle();  // a drain began meanwhile
   }
@@ -278,6 +281,15 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
       read_closed_ = true;
       MaybeFinishLocked();
       return;
+    }
+    {
+      grpc::ProtoBufferReader reader(&raw_request_);
+      const bool parsed = request_.ParseFromZeroCopyStream(&reader);
+      raw_request_.Clear();
+      if (!parsed) {
+        return FailLocked(absl::InvalidArgumentError(
+            "the stream's message does not parse as a depth.v1.StreamRequest (truncated or not protobuf)"));
+      }
     }
     switch (request_.kind_case()) {
       case v1::StreamRequest::kOpen:
@@ -395,12 +407,19 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   void StartReadLocked() {
     if (reading_ || finished_ || read_closed_) return;
     reading_ = true;
-    StartRead(&request_);
+    StartRead(&raw_request_);
   }
 
   void StartWriteLocked() {
     writing_ = true;
-    StartWrite(&response_);
+    bool own_buffer = false;
+    raw_response_.Clear();
+    if (!grpc::GenericSerialize<grpc::ProtoBufferWriter, v1::StreamResponse>(response_, &raw_response_, &own_buffer)
+             .ok()) {
+      writing_ = false;
+      return FailLocked(absl::InternalError("cannot serialize the answer"));
+    }
+    StartWrite(&raw_response_);
   }
 
   void FailLocked(const absl::Status& status) {
@@ -570,6 +589,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<v1::StreamRequest, v1
   std::optional<SessionStream<v1::Frame>> stream_;  // once the session is opened or resumed
   v1::StreamRequest request_;
   v1::StreamResponse response_;
+  grpc::ByteBuffer raw_request_, raw_response_;  // the wire's bytes (StreamDepth is a raw method)
   std::optional<std::string> replay_;
   bool reading_ = false, writing_ = false, wrote_depth_ = false;
   bool read_closed_ = false, finished_ = false, done_ = false;
@@ -596,7 +616,7 @@ void DepthServiceImpl::StartDraining() {
   for (Drainable* stream : streams_) stream->HandOffWhenIdle();
 }
 
-grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* DepthServiceImpl::StreamDepth(
+grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* DepthServiceImpl::StreamDepth(
     grpc::CallbackServerContext* ctx) {
   return new StreamReactor(this, ctx);
 }

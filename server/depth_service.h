@@ -57,7 +57,16 @@ grpc::Status ToGrpc(const absl::Status& status);
 // Without tokens, a client is known by its host: sessions and quotas belong to "anonymous@<host>".
 std::string AnonymousIdentity(const std::string& peer);
 
-class DepthServiceImpl final : public v1::DepthService::CallbackService {
+// StreamDepth takes raw bytes and parses them itself: gRPC's typed callback API reports a message
+// it cannot parse exactly as the client's half-close, so garbage would end a stream with OK.
+using ServiceBase = v1::DepthService::WithRawCallbackMethod_StreamDepth<
+    v1::DepthService::WithCallbackMethod_CreateSession<v1::DepthService::WithCallbackMethod_GetSession<
+        v1::DepthService::WithCallbackMethod_ResetSession<v1::DepthService::WithCallbackMethod_CloseSession<
+            v1::DepthService::WithCallbackMethod_ExportSession<v1::DepthService::WithCallbackMethod_ImportSession<
+                v1::DepthService::WithCallbackMethod_ListModels<v1::DepthService::WithCallbackMethod_GetModelInfo<
+                    v1::DepthService::WithCallbackMethod_Predict<v1::DepthService::Service>>>>>>>>>>;
+
+class DepthServiceImpl final : public ServiceBase {
  public:
   DepthServiceImpl(ModelRegistry& registry, SessionManager& sessions, Batcher& batcher, ServiceOptions options);
 
@@ -71,8 +80,7 @@ class DepthServiceImpl final : public v1::DepthService::CallbackService {
   const ServingMetrics& metrics() const { return metrics_; }
   ServingMetrics& metrics() { return metrics_; }
 
-  grpc::ServerBidiReactor<v1::StreamRequest, v1::StreamResponse>* StreamDepth(
-      grpc::CallbackServerContext* ctx) override;
+  grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* StreamDepth(grpc::CallbackServerContext* ctx) override;
   grpc::ServerUnaryReactor* CreateSession(grpc::CallbackServerContext*, const v1::CreateSessionRequest*,
                                           v1::SessionInfo*) override;
   grpc::ServerUnaryReactor* GetSession(grpc::CallbackServerContext*, const v1::GetSessionRequest*,

@@ -175,6 +175,25 @@ TEST_F(ServerTest, ReflectionAnswersOnlyWhenTheConfigEnablesIt) {
   EXPECT_NE(on->find("depth.v1.DepthService"), std::string::npos);
 }
 
+// Random bytes and a truncated message on StreamDepth: INVALID_ARGUMENT, not the OK of a half-close.
+TEST_F(ServerTest, GarbageOnTheStreamIsInvalidArgument) {
+  StartServer();
+  std::string random(64, '\0');
+  for (size_t i = 0; i < random.size(); ++i) random[i] = static_cast<char>((i * 197 + 89) % 251);
+  const std::string truncated = FrameRequest(0, (*frames_)[0]).SerializeAsString().substr(0, 40);
+  for (const std::string& bad : {random, truncated}) {
+    absl::StatusOr<std::string> answer = RawStreamingCall(channel_, "/depth.v1.DepthService/StreamDepth", bad);
+    EXPECT_EQ(answer.status().code(), absl::StatusCode::kInvalidArgument) << answer.status();
+    EXPECT_NE(answer.status().message().find("does not parse"), std::string::npos) << answer.status();
+  }
+  // A well-formed open still works on the same server.
+  absl::StatusOr<std::string> open =
+      RawStreamingCall(channel_, "/depth.v1.DepthService/StreamDepth", Open().SerializeAsString());
+  ASSERT_TRUE(open.ok()) << open.status();
+  v1::StreamResponse info;
+  EXPECT_TRUE(info.ParseFromString(*open) && info.has_session());
+}
+
 TEST(ServerConfig, ReflectionIsRefusedWhereTokensAreRequired) {
   v1::ServerConfig c;
   c.set_model_dir("/nonexistent");

@@ -39,14 +39,15 @@ inline std::string Png(const cv::Mat& rgb) {
   return std::string(out.begin(), out.end());
 }
 
-// grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo with {list_services: ""} (bytes
-// 0x3a 0x00): the response's bytes, or the call's status when the server does not answer it.
-inline absl::StatusOr<std::string> ListServicesByReflection(const std::shared_ptr<grpc::Channel>& channel) {
+// One message of raw bytes on a bidirectional streaming `method`: the first response's bytes, or
+// the call's status when the server ends the call instead.
+inline absl::StatusOr<std::string> RawStreamingCall(const std::shared_ptr<grpc::Channel>& channel,
+                                                    const std::string& method, const std::string& message) {
   grpc::GenericStub generic(channel);
   grpc::CompletionQueue cq;
   grpc::ClientContext ctx;
   ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
-  auto call = generic.PrepareCall(&ctx, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo", &cq);
+  auto call = generic.PrepareCall(&ctx, method, &cq);
   void* tag;
   bool ok = false;
   auto step = [&](intptr_t want) { return cq.Next(&tag, &ok) && tag == reinterpret_cast<void*>(want) && ok; };
@@ -54,8 +55,7 @@ inline absl::StatusOr<std::string> ListServicesByReflection(const std::shared_pt
   call->StartCall(reinterpret_cast<void*>(1));
   bool answered = step(1);
   if (answered) {
-    const char request_bytes[] = {0x3a, 0x00};
-    grpc::Slice slice(request_bytes, 2);
+    grpc::Slice slice(message.data(), message.size());
     grpc::ByteBuffer request(&slice, 1);
     call->Write(request, reinterpret_cast<void*>(2));
     answered = step(2);
@@ -78,6 +78,12 @@ inline absl::StatusOr<std::string> ListServicesByReflection(const std::shared_pt
   }
   if (answered) return bytes;
   return absl::Status(static_cast<absl::StatusCode>(status.error_code()), status.error_message());
+}
+
+// grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo with {list_services: ""}.
+inline absl::StatusOr<std::string> ListServicesByReflection(const std::shared_ptr<grpc::Channel>& channel) {
+  return RawStreamingCall(channel, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+                          std::string("\x3a\x00", 2));
 }
 
 class ServerTest : public ::testing::Test {
