@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Latency of the control plane (GetSession, a /metrics scrape) while streams keep the batcher busy.
 
-Issue 18's measurement: with one mutex per session, a GetSession or a scrape could wait for a forward
+The measurement: with one mutex per session, a GetSession or a scrape could wait for a forward
 pass. Starts nothing itself; point it at a running depth_server:
 
     PYTHONPATH=build/python /usr/bin/python3 scripts/control_plane_latency.py \

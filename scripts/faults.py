@@ -1,5 +1,5 @@
 #!/usr/bin/python3
-"""Faults, scripted (issue 17): real depth_server processes on loopback, real frames, one run.
+"""Faults, scripted: real depth_server processes on loopback, real frames, one run.
 
 Every scenario streams the same frames (drive 0009's first --frames camera images, float32 depth)
 in lockstep (send a frame, wait for its answer) and compares each answer byte for byte with an

@@ -1,5 +1,5 @@
 #!/usr/bin/python3
-"""Memory per session of a real depth_server (issue 22, item 4), on loopback.
+"""Memory per session of a real depth_server, on loopback.
 
 Starts build/server/depth_server with the shipped models on a free port (a temporary config: room
 for the sessions, no creation rate limit, sessions kept for an hour), then:
@@ -11,7 +11,7 @@ for the sessions, no creation rate limit, sessions kept for an hour), then:
      awaiting their frame, get the same answer replayed byte for byte.
 Prints RSS per idle and per never-streamed session (the slope of RSS over the count) and writes
 OUT/idle_rss.csv. Bounded: every call has a deadline. With --speed_mps the frame carries odometry, so
-each idle session also keeps that frame for the next one's motion alignment (issue 20).
+each idle session also keeps that frame for the next one's motion alignment.
 
     PYTHONPATH=build/python /usr/bin/python3 scripts/idle_sessions.py [--sessions 10000] [--speed_mps 10] [--out out/bench]
 """

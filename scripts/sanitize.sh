@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Our code under a sanitizer (issue 17): builds the test suite with clang-14 and
+# Our code under a sanitizer: builds the test suite with clang-14 and
 #   address: AddressSanitizer + UndefinedBehaviorSanitizer (any UB report fails), in build-asan/
 #   thread:  ThreadSanitizer, in build-tsan/
 # and runs the tests chosen for it (below). LibTorch, gRPC, protobuf, OpenCV and abseil are

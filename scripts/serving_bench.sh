@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Serving benchmark (issue 22, item 3): a real depth_server on loopback with the shipped models, then
+# Serving benchmark: a real depth_server on loopback with the shipped models, then
 # `depth_client bench` with 1, 4, 8, 16 and 64 concurrent sessions of the dashcam clip's frames (JPEG),
 # once batched (max_batch 8) and once with max_batch 1. Prints frames/s, round trip p50/p95/p99 and
 # the server's own breakdown per run.

@@ -1,5 +1,5 @@
 #!/usr/bin/python3
-"""Load and soak of a real depth_server on loopback (issue 17): normal clients beside hostile ones.
+"""Load and soak of a real depth_server on loopback: normal clients beside hostile ones.
 
 Starts build/server/depth_server with the shipped models on a free port, then at once:
   - N normal clients, each streaming F frames of the dashcam clip (one session each, BLOCK policy:

@@ -91,7 +91,7 @@ add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}
 # Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)
 
-# Answers independent of thread count and batch company over 300 frames (issue 17 item 7).
+# Answers independent of thread count and batch company over 300 frames.
 depth_add_test(reproducibility_test serving/reproducibility_test.cc)
 target_link_libraries(reproducibility_test PRIVATE depth::serving)
 target_compile_definitions(reproducibility_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
@@ -111,7 +111,7 @@ if(DEPTH_SANITIZE STREQUAL "thread")
   target_link_libraries(tsan_grpc_check PRIVATE gRPC::grpc++ absl::synchronization depth::options)
 endif()
 
-# Issue 17, sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
+# Sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
 #  - asan_suite: every C++ test but those whose work is LibTorch's (trainer_test, distributed_test,
 #    reproducibility_test, precision_test) under AddressSanitizer + UBSan, clang-14, in <build>/asan
 #    (about 7 min from nothing: a second build of core/, server/ and client/, and the fuzz targets);

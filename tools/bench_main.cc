@@ -7,7 +7,7 @@
 //   depth_bench --train [--sizes=paper] [--batches=4] [--threads=2] [--precisions=fp32,bf16] [--steps=10]
 //
 // --breakdown adds, per configuration, the encoder, ConvLSTM and decoder timed on their own (the
-// profile behind the step time). --train times a stage-2 training step instead (issue 22 item 5):
+// profile behind the step time). --train times a stage-2 training step instead:
 // the self-supervised recurrent model with its pose network, view-synthesis loss over two
 // neighbours at four scales, backward and Adam, the state carried from the previous step, on
 // random images, per --precisions (bf16: the trainer's mixed precision, forward passes under

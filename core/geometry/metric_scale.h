@@ -1,4 +1,4 @@
-// Online metric scale for self-supervised depth (issue 20): a monocular network predicts depth up to
+// Online metric scale for self-supervised depth: a monocular network predicts depth up to
 // an unknown factor s (metres = s x prediction). Without ground truth, s is measured per frame from
 //   - sparse depth the client sends (any pattern): a robust median of metric / predicted ratios;
 //   - the camera's height above the road: the road plane (level, or fitted by RANSAC) under the

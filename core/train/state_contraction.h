@@ -1,5 +1,5 @@
-// How much the ConvLSTM amplifies a small difference in the state it carries from frame to frame
-// (issue 17 item 7). Summation-order differences (1e-7, from oneDNN's split of a convolution by
+// How much the ConvLSTM amplifies a small difference in the state it carries from frame to frame.
+// Summation-order differences (1e-7, from oneDNN's split of a convolution by
 // thread count and batch size) enter the state every frame; a recurrence whose one-step gain is
 // above 1 grows them until two servers answer the same stream differently. Training (stage 2,
 // TrainingConfig.contraction_weight) penalises a gain above a target so that they die out instead.

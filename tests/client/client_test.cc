@@ -136,7 +136,7 @@ TEST_F(ClientTest, KittiDriveWithLinePatternSendsSparseDepthToACompletionModel) 
   EXPECT_NE(out.find("needs sparse depth"), std::string::npos) << out;
 }
 
-// Issue 20: --odometry sends a KITTI drive's OXTS speeds and timestamps; the shipped self-supervised
+// --odometry sends a KITTI drive's OXTS speeds and timestamps; the shipped self-supervised
 // model then answers metric depth from the second frame on (the motion between frames found by
 // aligning them through its depth), and frames.csv says so.
 TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromTheAlignedMotion) {

@@ -246,7 +246,7 @@ v1::CheckpointHeader SmallHeader() {
   return header;
 }
 
-// Issue 17: hostile tensor tables found by tests/fuzz/fuzz_checkpoint_parse.cc, each refused or read
+// Hostile tensor tables found by tests/fuzz/fuzz_checkpoint_parse.cc, each refused or read
 // without undefined behaviour.
 TEST(ParseCheckpoint, EmptyHugeAndNonFiniteTensorsAreHandled) {
   {  // an empty tensor (no storage): read as empty, not a memcpy to null (UBSan report before)

@@ -1,4 +1,4 @@
-// Online metric scale (issue 20): each estimator recovers a known scale on synthetic sequences whose
+// Online metric scale: each estimator recovers a known scale on synthetic sequences whose
 // depth and motion are exact (rendered), the prediction being them divided by the scale, with noise.
 #include "core/geometry/metric_scale.h"
 

@@ -1,4 +1,4 @@
-// The forward motion found by aligning two frames through a predicted depth (issue 20's odometry):
+// The forward motion found by aligning two frames through a predicted depth (odometry):
 // on synthetic sequences whose depth and motion are exact (rendered), the prediction being the depth
 // divided by a known scale, with noise.
 #include "core/geometry/motion_alignment.h"

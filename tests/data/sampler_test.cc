@@ -324,7 +324,7 @@ TEST_F(LoaderTest, KnownPosesWarpNeighboursOntoTheTargetAlsoWhenFlippedOrZoomed)
   }
 }
 
-// max_frame_stride (issue 20): stage-1 samples take their neighbours k frames away, k in 1..max drawn
+// max_frame_stride: stage-1 samples take their neighbours k frames away, k in 1..max drawn
 // per sample and clamped to the sequence, and the loader delivers exactly those frames.
 TEST_F(LoaderTest, FrameStrideTakesNeighboursSeveralFramesAway) {
   LoaderOptions lo = PlainOptions();

@@ -289,7 +289,7 @@ NearAhead Within5mAhead(const SyntheticOptions& o) {
   return out;
 }
 
-// Issue 23: the lead car's range is an option. A lead car centred 6-6.5 m ahead shows its rear
+// The lead car's range is an option. A lead car centred 6-6.5 m ahead shows its rear
 // (3.6-4.6 m: half of a 3.8-4.8 m car nearer) over more than 1,000 pixels ahead, where the default
 // range (12-25 m) leaves little nearer than 5 m (the road at the bottom row is about 6.5 m away).
 TEST(Synthetic, ANearLeadCarFillsTheViewAhead) {

@@ -1,4 +1,4 @@
-# libFuzzer targets (issue 17), built only with -DDEPTH_FUZZ=ON and clang (scripts/fuzz.sh, `make fuzz`;
+# libFuzzer targets, built only with -DDEPTH_FUZZ=ON and clang (scripts/fuzz.sh, `make fuzz`;
 # `make test` runs them briefly as ctest fuzz_smoke): coverage-guided, with AddressSanitizer and UBSan.
 # The source a target is about is compiled into it, so that it alone carries libFuzzer's coverage
 # instrumentation; the libraries it needs are linked as they are (with ASan when DEPTH_SANITIZE is

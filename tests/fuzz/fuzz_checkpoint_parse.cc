@@ -1,4 +1,4 @@
-// libFuzzer target (issue 17): a checkpoint file from arbitrary bytes through every check the loader
+// libFuzzer target: a checkpoint file from arbitrary bytes through every check the loader
 // applies before it builds a network (ParseCheckpoint: framing, header, model configuration, tensor
 // table, byte ranges, INT8 scales, non-finite weights). The input is the file without its trailing
 // CRC-32, which is appended here so that mutations get past the checksum to the parser; a wrong

@@ -1,4 +1,4 @@
-// libFuzzer target (issue 17): the frame image decoder on arbitrary bytes. The first byte picks the
+// libFuzzer target: the frame image decoder on arbitrary bytes. The first byte picks the
 // container (PNG, JPEG, raw RGB8 with a 4-byte size header); the rest is the payload. Must never
 // crash, hang or allocate beyond the limits; errors are statuses.
 #include <cstddef>

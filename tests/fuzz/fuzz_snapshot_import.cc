@@ -1,4 +1,4 @@
-// libFuzzer target (issue 17): session snapshots (ImportSession's blob, a drain's state_dir file,
+// libFuzzer target: session snapshots (ImportSession's blob, a drain's state_dir file,
 // a Redis store entry) from arbitrary bytes through SessionManager::Import. The first input byte
 // picks the mode: bit 0 set, the rest is a SessionState that this harness signs with the server's
 // key (as a snapshot written by a buggy or older server would be), so mutations reach every field

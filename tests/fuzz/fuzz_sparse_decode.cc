@@ -1,4 +1,4 @@
-// libFuzzer target (issue 17): the sparse-depth decoder on arbitrary bytes. Byte 0 picks a KITTI
+// libFuzzer target: the sparse-depth decoder on arbitrary bytes. Byte 0 picks a KITTI
 // uint16 PNG or a list of points; bytes 1 and 3 give the frame size (1-256 each way); the rest is the
 // PNG, or (u, v, depth) float triples taken bit for bit (NaN, inf, huge values included).
 #include <cstddef>

@@ -1,4 +1,4 @@
-// libFuzzer target (issue 17): what a client can put in one StreamRequest, parsed from arbitrary
+// libFuzzer target: what a client can put in one StreamRequest, parsed from arbitrary
 // bytes and taken through every check the server applies before a session or a forward pass:
 // the open message's options, the frame's odometry, image and sparse depth, the answer's encoding.
 #include <cstddef>

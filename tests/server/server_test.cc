@@ -214,7 +214,7 @@ TEST_F(ServerTest, AResumeWhileTheDroppedFrameIsInTheForwardPassGetsItsAnswer) {
   EXPECT_TRUE(s->Finish().ok());
 }
 
-// Issue 17 (faults): a frame's state is written before its answer advances the counters, so an
+// A frame's state is written before its answer advances the counters, so an
 // export between the two would pair the state after the frame with the index before it (and the
 // imported session would apply the resent frame twice). The export waits for the frame's answer.
 TEST_F(ServerTest, AnExportWhileAFrameIsInTheForwardPassWaitsForItsAnswer) {
@@ -377,7 +377,7 @@ TEST_F(ServerTest, BadInputsGiveClearErrorsAndTheSessionStaysUsable) {
        },
        grpc::StatusCode::INVALID_ARGUMENT, "sparse depth map is 20000x20000"},
       {[] { return Open(); }, grpc::StatusCode::FAILED_PRECONDITION, "second open"},
-      // Odometry (issue 20): every model checks the values, whether or not it uses them.
+      // Odometry: every model checks the values, whether or not it uses them.
       {[] {
          auto r = FrameRequest(1, (*frames_)[1]);
          r.mutable_frame()->set_speed_mps(std::nan(""));
@@ -579,7 +579,7 @@ TEST_F(ServerTest, ClientCameraRescalesMonocularMetricDepth) {
   EXPECT_LT(MaxDiff(completion_own, completion_longer), 1e-5);
 }
 
-// Issue 20: a self-supervised session that sends sparse depth answers metric depth and says how;
+// A self-supervised session that sends sparse depth answers metric depth and says how;
 // without evidence the answer says NONE and metric false.
 TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromSparseDepth) {
   StartServer(v1::ServerConfig());
@@ -611,7 +611,7 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromSparseDepth) {
   EXPECT_TRUE(s->Finish().ok());
 }
 
-// Issue 20, odometry: self-supervised models say they take it (ModelInfo.odometry), metric ones do not;
+// Odometry: self-supervised models say they take it (ModelInfo.odometry), metric ones do not;
 // a session sending its odometer with consecutive frames of a synthetic drive gets SCALE_ODOMETRY from
 // the second frame on (the motion found by aligning the frames), and an odometer that goes backwards is
 // INVALID_ARGUMENT naming the field.
@@ -656,7 +656,7 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromOdometry) {
   server_.reset();
 }
 
-// The camera-height scale end to end (issue 20): the shipped self-supervised model on real frames of
+// The camera-height scale end to end: the shipped self-supervised model on real frames of
 // the KITTI camera, 1.65 m above the road. The level road is found in most frames (depth_eval: all
 // 78 of this drive's); from the first of them on, answers are metric from SCALE_CAMERA_HEIGHT with a
 // plausible scale, before it they say no source and not metric.

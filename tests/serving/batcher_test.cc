@@ -191,7 +191,7 @@ TEST(Batcher, BatchedEqualsUnbatched) {
   }
 }
 
-// Issue 20: a self-supervised session that sends sparse depth gets metric depth: the answer is
+// A self-supervised session that sends sparse depth gets metric depth: the answer is
 // scaled so that it agrees with the points (median of ratios), and says so.
 // One frame of `session` through the batcher, alone in its forward pass.
 std::optional<InferenceResult> RunAlone(Batcher& batcher, const std::shared_ptr<Session>& session,
@@ -234,7 +234,7 @@ TEST(Batcher, ASelfSupervisedSessionWithSparseDepthAnswersMetricDepth) {
   EXPECT_LT(unscaled->scale->confidence, answer->scale->confidence);
 }
 
-// Issue 20, odometry: a self-supervised session sending its odometer with each frame is scaled by the
+// Odometry: a self-supervised session sending its odometer with each frame is scaled by the
 // travelled distance over the motion found by aligning its previous frame with this one through this
 // frame's predicted depth (two consecutive frames of a synthetic drive); the first frame, and the first
 // after a reset, have no previous frame and measure nothing.

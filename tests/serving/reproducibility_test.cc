@@ -1,4 +1,4 @@
-// Issue 17, item 7: does a session's answer depend on the server's thread count, or on which other
+// Does a session's answer depend on the server's thread count, or on which other
 // sessions share its forward pass? Each shipped model (deploy/models), fp32, through the batcher, on
 // a synthetic sequence with the state carried (a completion model gets 8 LiDAR lines per frame):
 // 1 LibTorch thread against 2, and alone in its forward pass against batched with two other sessions

@@ -158,7 +158,7 @@ TEST(SessionManager, ASnapshotWithFieldsThisServerDoesNotKnowIsRefusedNotImporte
   EXPECT_EQ(imported.status().code(), absl::StatusCode::kFailedPrecondition) << imported.status();
 }
 
-// Issue 20: a self-supervised session's metric scale lives with its recurrent state.
+// A self-supervised session's metric scale lives with its recurrent state.
 TEST(Session, TheMetricScaleIsSavedRestoredAndResetWithTheState) {
   auto a = NewSession();
   EXPECT_EQ(a->UpdateScale(a->ReadState().generation, std::nullopt).weight, 0) << "no scale before any measurement";
@@ -224,7 +224,7 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   EXPECT_FALSE((*moved)->ReadState().previous.has_value());
 }
 
-// Issue 17: a snapshot signed by our own key is still checked as an open message is (found by
+// A snapshot signed by our own key is still checked as an open message is (found by
 // tests/fuzz/fuzz_snapshot_import.cc's reasoning: a buggy or older server's snapshot must not
 // become a session that fails on its next frame).
 TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
@@ -269,7 +269,7 @@ TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
   EXPECT_TRUE(sessions.Import(good.SerializeAsString(), registry, "a").ok()) << "the unedited snapshot imports";
 }
 
-// Issue 17, found by fuzz_snapshot_import: a signed state tensor whose dimensions multiply past
+// Found by fuzz_snapshot_import: a signed state tensor whose dimensions multiply past
 // int64 once wrapped to 0 elements, passed the size check with no data and aborted the server in
 // from_blob. Every such tensor is now DATA_LOSS naming it.
 TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash) {
@@ -301,7 +301,7 @@ TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash)
       << "the unedited snapshot imports";
 }
 
-// Issue 17 (RSS creep): why a session went is remembered for the newest sessions only, so a server
+// Why a session went is remembered for the newest sessions only, so a server
 // that opens and closes sessions for months holds a bounded table.
 TEST(SessionManager, RemembersWhyOnlyTheNewestGoneSessionsWent) {
   SessionLimits limits;

@@ -1,4 +1,4 @@
-// Data-parallel training (issue 21): the process group's collectives, the sharded plan, and
+// Data-parallel training: the process group's collectives, the sharded plan, and
 // depth_trainer run as 2 ranks against 1 process on the same samples, resumed, and with a rank that
 // is missing or dies. Loopback only; every wait is bounded.
 #include <arpa/inet.h>
