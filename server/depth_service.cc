@@ -127,10 +127,7 @@ absl::StatusOr<std::shared_ptr<Session>> DepthServiceImpl::OpenFromOptions(const
   if (draining_) return absl::UnavailableError("server is draining: not accepting new sessions");
   DEPTH_RETURN_IF_ERROR(ValidateSessionOptions(o, options_.limits));
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<const ServedModel> model, registry_.Latest(o.model()));
-  SessionCamera camera{o.camera().fx_norm(), o.camera().fy_norm(), o.camera().cx_norm(), o.camera().cy_norm()};
-  for (int i = 0; i < o.camera().distortion_size(); ++i)
-    camera.distortion[static_cast<size_t>(i)] = o.camera().distortion(i);
-  camera.ignore_bottom_norm = o.camera().ignore_bottom_norm();
+  const SessionCamera camera = ClientCameraOf(o.camera());
   StreamSettings settings;
   const v1::QueuePolicy policy =
       o.queue_policy() == v1::QUEUE_POLICY_UNSPECIFIED ? options_.default_policy : o.queue_policy();
@@ -197,8 +194,7 @@ absl::StatusOr<DepthServiceImpl::Prepared> DepthServiceImpl::PrepareUnguarded(co
     const cv::Size answer(settings.output_width > 0 ? settings.output_width : image.width,
                           settings.output_height > 0 ? settings.output_height : image.height);
     DEPTH_ASSIGN_OR_RETURN(
-        p.view,
-        session->CanonicalViewFor(rgb.cols, rgb.rows, static_cast<double>(model.width()) / model.height(), answer));
+        p.view, session->CanonicalViewFor(rgb.cols, rgb.rows, cv::Size(model.width(), model.height()), answer));
   }
   if (p.view) {
     rgb = p.view->rectifier.Apply(rgb);
@@ -548,10 +544,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
     const int out_h = settings.output_height > 0 ? settings.output_height : height;
     cv::Mat depth = TensorToMap(r->depth);
     // Through the model's own camera: back onto the frame's pixels, NaN where the model saw nothing.
-    if (view != nullptr) {
-      const CameraIntrinsics& crop = view->rectifier.output_camera();
-      depth = FrameRectifier::MapBack(depth, view->back_map, cv::Size(crop.width, crop.height));
-    }
+    if (view != nullptr) depth = FrameRectifier::MapBack(depth, view->answer_map);
     absl::Status s = service_->Encode(depth, out_w, out_h, static_cast<v1::DepthFormat>(settings.depth_format), out);
     if (!s.ok()) {
       stream_->Commit("");  // the state has advanced: so must the session's frame counter

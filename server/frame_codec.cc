@@ -248,6 +248,16 @@ absl::Status CheckAnswerFits(v1::DepthFormat format, int width, int height, cons
       ": ask for a smaller options.output_width/output_height or a smaller format (DEPTH_FLOAT16, DEPTH_KITTI_PNG)"));
 }
 
+ClientCamera ClientCameraOf(const v1::CameraIntrinsics& c) {
+  ClientCamera camera{c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()};
+  // Coefficients beyond the fifth are refused by ValidateSessionOptions before this matters.
+  for (int i = 0; i < c.distortion_size() && i < static_cast<int>(camera.distortion.size()); ++i) {
+    camera.distortion[static_cast<size_t>(i)] = c.distortion(i);
+  }
+  camera.ignore_bottom_norm = c.ignore_bottom_norm();
+  return camera;
+}
+
 absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimits& limits) {
   const int max = limits.max_image_dimension;
   if (o.output_width() < 0 || o.output_width() > max) {
@@ -280,10 +290,7 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
     return absl::InvalidArgumentError(absl::StrCat("options.camera.distortion has ", c.distortion_size(),
                                                    " coefficients; at most 5 (k1, k2, p1, p2, k3)"));
   }
-  ClientCamera camera{c.fx_norm(), c.fy_norm(), c.cx_norm(), c.cy_norm()};
-  for (int i = 0; i < c.distortion_size(); ++i) camera.distortion[static_cast<size_t>(i)] = c.distortion(i);
-  camera.ignore_bottom_norm = c.ignore_bottom_norm();
-  if (absl::Status s = ValidateClientCamera(camera); !s.ok()) {
+  if (absl::Status s = ValidateClientCamera(ClientCameraOf(c)); !s.ok()) {
     return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
   }
   return absl::OkStatus();

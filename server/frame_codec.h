@@ -8,6 +8,7 @@
 #include <string>
 
 #include "absl/status/statusor.h"
+#include "core/data/client_camera.h"
 #include "core/geometry/metric_scale.h"
 #include "depth/v1/depth_service.pb.h"
 
@@ -55,6 +56,9 @@ absl::StatusOr<std::optional<OdometryReading>> ReadOdometry(const v1::Frame& fra
 // 0..max_image_dimension, known format and queue policy, usable camera (all zero = the model's;
 // otherwise finite, fx and fy > 0, principal point inside the image). INVALID_ARGUMENT naming the field.
 absl::Status ValidateSessionOptions(const v1::SessionOptions& options, const CodecLimits& limits);
+// The wire's camera as core declares it (distortion coefficients beyond the fifth are dropped:
+// ValidateSessionOptions refuses them).
+ClientCamera ClientCameraOf(const v1::CameraIntrinsics& camera);
 // The most bytes an answer of width x height in `format` can take on the wire (the encoded map and
 // the message around it), and INVALID_ARGUMENT when that cannot fit limits.max_message_bytes: an
 // answer that cannot be sent must be refused before the session's state advances.

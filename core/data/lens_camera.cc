@@ -10,10 +10,10 @@
 #include <cmath>
 #include <fstream>
 #include <limits>
-#include <sstream>
 
 #include "absl/strings/str_cat.h"
 #include "core/data/sources.h"
+#include "core/util/files.h"
 
 namespace depth {
 
@@ -71,13 +71,22 @@ absl::StatusOr<LensCamera> LensCameraFromProto(const v1::LensCamera& c) {
   return out;
 }
 
+LensCamera LensCameraOf(const ClientCamera& c) {
+  LensCamera lens;
+  lens.fx_norm = c.fx_norm;
+  lens.fy_norm = c.fy_norm;
+  lens.cx_norm = c.cx_norm;
+  lens.cy_norm = c.cy_norm;
+  for (size_t i = 0; i < lens.distortion.size(); ++i) lens.distortion[i] = c.distortion[i];
+  lens.ignore_bottom_norm = c.ignore_bottom_norm;
+  return lens;
+}
+
 absl::StatusOr<v1::LensCamera> ReadLensCameraFile(const std::string& path) {
-  std::ifstream in(path);
-  if (!in) return absl::NotFoundError(absl::StrCat("cannot read camera file ", path));
-  std::stringstream text;
-  text << in.rdbuf();
+  absl::StatusOr<std::string> text = ReadFile(path);
+  if (!text.ok()) return text.status();
   v1::LensCamera camera;
-  if (!google::protobuf::TextFormat::ParseFromString(text.str(), &camera)) {
+  if (!google::protobuf::TextFormat::ParseFromString(*text, &camera)) {
     return absl::InvalidArgumentError(absl::StrCat(path, " is not a depth.v1.LensCamera text proto"));
   }
   if (absl::Status s = ValidateLensCamera(camera); !s.ok()) {
@@ -296,29 +305,31 @@ cv::Mat FrameRectifier::BackMap(cv::Size size) const {
   return map;
 }
 
-cv::Mat FrameRectifier::MapBack(const cv::Mat& depth, const cv::Mat& back_map, cv::Size crop_size) {
-  CV_Assert(depth.type() == CV_32FC1 && back_map.type() == CV_32FC2);
-  // Output pixels to `depth` pixels (depth may be the crop at the network's resolution).
-  const float sx = static_cast<float>(depth.cols) / crop_size.width,
-              sy = static_cast<float>(depth.rows) / crop_size.height;
-  cv::Mat map(back_map.size(), CV_32FC2);
-  for (int v = 0; v < map.rows; ++v) {
+FrameRectifier::AnswerMap FrameRectifier::AnswerMapFor(const cv::Mat& back_map, cv::Size depth_size) const {
+  CV_Assert(back_map.type() == CV_32FC2);
+  const float sx = static_cast<float>(depth_size.width) / crop_.width;
+  const float sy = static_cast<float>(depth_size.height) / crop_.height;
+  AnswerMap m;
+  m.depth_size = depth_size;
+  m.sample.create(back_map.size(), CV_32FC2);
+  m.unseen.create(back_map.size(), CV_8UC1);
+  for (int v = 0; v < back_map.rows; ++v) {
     const cv::Vec2f* in = back_map.ptr<cv::Vec2f>(v);
-    cv::Vec2f* out = map.ptr<cv::Vec2f>(v);
-    for (int u = 0; u < map.cols; ++u) {
-      out[u] = in[u][0] < 0 ? cv::Vec2f(-1e6f, -1e6f)
-                            : cv::Vec2f((in[u][0] + 0.5f) * sx - 0.5f, (in[u][1] + 0.5f) * sy - 0.5f);
+    cv::Vec2f* out = m.sample.ptr<cv::Vec2f>(v);
+    uchar* unseen = m.unseen.ptr<uchar>(v);
+    for (int u = 0; u < back_map.cols; ++u) {
+      unseen[u] = in[u][0] < 0 ? 255 : 0;
+      out[u] = in[u][0] < 0 ? cv::Vec2f(0, 0) : cv::Vec2f((in[u][0] + 0.5f) * sx - 0.5f, (in[u][1] + 0.5f) * sy - 0.5f);
     }
   }
+  return m;
+}
+
+cv::Mat FrameRectifier::MapBack(const cv::Mat& depth, const AnswerMap& map) {
+  CV_Assert(depth.type() == CV_32FC1 && depth.size() == map.depth_size);
   cv::Mat result;
-  cv::remap(depth, result, map, cv::noArray(), cv::INTER_LINEAR, cv::BORDER_REPLICATE);
-  for (int v = 0; v < map.rows; ++v) {
-    const cv::Vec2f* in = back_map.ptr<cv::Vec2f>(v);
-    float* r = result.ptr<float>(v);
-    for (int u = 0; u < map.cols; ++u) {
-      if (in[u][0] < 0) r[u] = std::numeric_limits<float>::quiet_NaN();
-    }
-  }
+  cv::remap(depth, result, map.sample, cv::noArray(), cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+  result.setTo(std::numeric_limits<float>::quiet_NaN(), map.unseen);
   return result;
 }
 

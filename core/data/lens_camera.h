@@ -13,6 +13,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "core/data/client_camera.h"
 #include "core/data/frame.h"
 #include "depth/v1/camera.pb.h"
 
@@ -27,6 +28,9 @@ struct LensCamera {
   // The pinhole part in pixels of a width x height image.
   CameraIntrinsics At(int width, int height) const;
 };
+
+// The lens of a camera as a client declares it.
+LensCamera LensCameraOf(const ClientCamera& camera);
 
 // Finite focal lengths in (0, 10), principal point inside the image, |distortion| < 10, at most 5
 // coefficients, hood fraction in [0, 0.5). The message names the field.
@@ -61,9 +65,16 @@ class FrameRectifier {
   // `size`), where it lies in the output (CV_32FC2, output pixels; -1, -1 where the output does not
   // see it: the hood, the cropped rows or columns). Computed once per session and size.
   cv::Mat BackMap(cv::Size size) const;
-  // `depth` (the output's view, at any resolution) sampled through a BackMap: NaN where unseen.
-  // `crop_size`: output_camera()'s width and height, the units of the BackMap.
-  static cv::Mat MapBack(const cv::Mat& depth, const cv::Mat& back_map, cv::Size crop_size);
+  // A BackMap turned into where to sample a depth map of the output's view at `depth_size` (the
+  // network's resolution): built once per session, so that MapBack is one remap per answer.
+  struct AnswerMap {
+    cv::Size depth_size;
+    cv::Mat sample;  // CV_32FC2, pixels of the depth map
+    cv::Mat unseen;  // CV_8UC1, 255 where the view does not see the answer's pixel
+  };
+  AnswerMap AnswerMapFor(const cv::Mat& back_map, cv::Size depth_size) const;
+  // `depth` (the map's depth_size) on the answer's pixels: NaN where unseen.
+  static cv::Mat MapBack(const cv::Mat& depth, const AnswerMap& map);
   const CameraIntrinsics& output_camera() const { return output_; }
   cv::Size input_size() const { return {width_, height_}; }
   // The output's rectangle in the undistorted full frame (same focal length as the input).

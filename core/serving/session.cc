@@ -73,26 +73,22 @@ Session::Progress Session::progress() const {
 }
 
 absl::StatusOr<std::shared_ptr<const Session::CanonicalView>> Session::CanonicalViewFor(int width, int height,
-                                                                                        double model_aspect,
+                                                                                        cv::Size model_input,
                                                                                         cv::Size answer) {
   if (!camera_.given()) return std::shared_ptr<const CanonicalView>();
   absl::MutexLock lock(&view_mutex_);
-  if (view_ && view_->rectifier.input_size() == cv::Size(width, height) && view_->back_map.size() == answer)
+  if (view_ && view_->rectifier.input_size() == cv::Size(width, height) && view_->answer_map.sample.size() == answer &&
+      view_->answer_map.depth_size == model_input) {
     return view_;
-  LensCamera lens;
-  lens.fx_norm = camera_.fx_norm;
-  lens.fy_norm = camera_.fy_norm;
-  lens.cx_norm = camera_.cx_norm;
-  lens.cy_norm = camera_.cy_norm;
-  for (size_t i = 0; i < lens.distortion.size(); ++i) lens.distortion[i] = camera_.distortion[i];
-  lens.ignore_bottom_norm = camera_.ignore_bottom_norm;
-  absl::StatusOr<FrameRectifier> rectifier = FrameRectifier::Create(lens, width, height, model_aspect);
+  }
+  const double model_aspect = static_cast<double>(model_input.width) / model_input.height;
+  absl::StatusOr<FrameRectifier> rectifier = FrameRectifier::Create(LensCameraOf(camera_), width, height, model_aspect);
   if (!rectifier.ok()) {
     return absl::InvalidArgumentError(
         absl::StrCat("frames of ", width, "x", height, " and this session's camera: ", rectifier.status().message()));
   }
-  auto view = std::make_shared<CanonicalView>(CanonicalView{*std::move(rectifier), cv::Mat(), camera_});
-  view->back_map = view->rectifier.BackMap(answer);
+  auto view = std::make_shared<CanonicalView>(CanonicalView{*std::move(rectifier), {}, camera_});
+  view->answer_map = view->rectifier.AnswerMapFor(view->rectifier.BackMap(answer), model_input);
   const CameraIntrinsics& k = view->rectifier.output_camera();
   view->model_camera.fx_norm = static_cast<float>(k.fx_norm());
   view->model_camera.fy_norm = static_cast<float>(k.fy_norm());

@@ -73,10 +73,10 @@ class Session {
   // answer's size). Built for the first frame's size (then pinned), or null without a camera.
   struct CanonicalView {
     FrameRectifier rectifier;
-    cv::Mat back_map;
-    SessionCamera model_camera;  // the network input's camera, normalised by the crop
+    FrameRectifier::AnswerMap answer_map;  // the network's depth map -> the answer's pixels
+    SessionCamera model_camera;            // the network input's camera, normalised by the crop
   };
-  absl::StatusOr<std::shared_ptr<const CanonicalView>> CanonicalViewFor(int width, int height, double model_aspect,
+  absl::StatusOr<std::shared_ptr<const CanonicalView>> CanonicalViewFor(int width, int height, cv::Size model_input,
                                                                         cv::Size answer)
       ABSL_LOCKS_EXCLUDED(view_mutex_);
   // The camera the network's input shows: the canonical view's once built, else the client's.

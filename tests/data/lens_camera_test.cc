@@ -106,13 +106,13 @@ TEST(FrameRectifier, AnswersGoBackToThePixelsTheyCameFrom) {
   cv::split(r->Apply(CoordinateImage(1280, 720)), xy);  // the frame's u and v seen at each view pixel
   const cv::Size crop(r->output_camera().width, r->output_camera().height);
   const cv::Mat back = r->BackMap(cv::Size(1280, 720));
-  const cv::Mat u = FrameRectifier::MapBack(xy[0], back, crop);
+  const cv::Mat u = FrameRectifier::MapBack(xy[0], r->AnswerMapFor(back, crop));
   for (const auto& [pu, pv] : std::vector<std::pair<int, int>>{{640, 390}, {100, 250}, {1200, 500}, {700, 560}}) {
     EXPECT_NEAR(u.at<float>(pv, pu), pu, 0.5) << pu << "," << pv;
   }
   cv::Mat small;  // the same view at the network's resolution
   cv::resize(xy[1], small, cv::Size(320, 96), 0, 0, cv::INTER_AREA);
-  const cv::Mat v = FrameRectifier::MapBack(small, back, crop);
+  const cv::Mat v = FrameRectifier::MapBack(small, r->AnswerMapFor(back, small.size()));
   EXPECT_NEAR(v.at<float>(390, 640), 390, 3.0);
   EXPECT_TRUE(std::isnan(u.at<float>(700, 640))) << "the hood";
   EXPECT_TRUE(std::isnan(u.at<float>(20, 640))) << "rows above the crop";
