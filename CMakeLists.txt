@@ -15,9 +15,9 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
 endif()
 set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
 
-# <torch/torch.h> costs ~22 s of GCC time per file (17 s with clang); precompiled once into
-# depth_core's header and reused by every target built on depth_core, a file takes ~9.5 s (clang
-# ~6 s), which takes about a quarter off a build from nothing (README, "The two commands").
+# <torch/torch.h> dominates the compile time of every file that includes it; precompiled once into
+# depth_core's header and reused by every target built on depth_core, it is parsed once, which
+# shortens a build from nothing markedly (README, "The two commands").
 option(DEPTH_PRECOMPILE_TORCH "Precompile <torch/torch.h> once for all targets on depth_core" ON)
 # Targets on depth_core reuse its precompiled <torch/torch.h> (same compiler flags: no own copy).
 function(depth_reuse_torch_pch target)
@@ -26,7 +26,7 @@ function(depth_reuse_torch_pch target)
   endif()
 endfunction()
 
-# A warm ccache hit is ~0.1 s against ~17 s for each file that includes <torch/torch.h>. With the
+# A warm ccache hit costs almost nothing next to compiling a file that includes <torch/torch.h>. With the
 # precompiled header ccache needs to be told that its definitions and timestamps are part of the
 # key it hashes (sloppiness), or it compiles every such file afresh.
 find_program(CCACHE_PROGRAM ccache)

@@ -7,10 +7,14 @@ target_link_libraries(depth_client_lib PUBLIC depth::grpc_proto gRPC::grpc++ Ope
   PRIVATE depth::data depth::options)
 
 add_executable(depth_client client_main.cc)
-# tcmalloc: each float32 answer is megabytes, and glibc maps and faults in fresh pages for every one
-# (measured: round trip p50 33.8 -> 25.7 ms for 960x540 answers on loopback).
+# tcmalloc: each float32 answer is megabytes, and glibc maps and faults in fresh pages for every one,
+# which lengthens every round trip (docs/PERFORMANCE.md).
 target_link_libraries(depth_client PRIVATE depth::client depth::data OpenCV::opencv depth::options depth::tcmalloc
   absl::flags absl::flags_parse absl::flags_usage absl::str_format)
+
+# The README's C++ example (tests/docs/readme_test.sh checks that the README shows this file).
+add_executable(stream_video_example examples/stream_video.cc)
+target_link_libraries(stream_video_example PRIVATE depth::client OpenCV::opencv depth::options depth::tcmalloc)
 
 # Python stubs for client/python (Debian's grpc_python_plugin; runtime: python3-grpcio, python3-protobuf).
 find_program(GRPC_PYTHON_PLUGIN grpc_python_plugin)

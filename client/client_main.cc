@@ -3,7 +3,7 @@
 //                       [--sparse=lines:64|lines:8|rand:500] [--odometry | --speed_mps=V] [--camera_height_m=M]
 //                       [--camera_pitch_deg=D] [--camera=FILE] [--max_frames=N] [--realtime]
 //                       [--reconnect_timeout_s=60]
-//   depth_client health --server=HOST:PORT
+//   depth_client health --server=HOST:PORT [--wait_s=30]
 //   depth_client models --server=HOST:PORT
 //   depth_client bench  --server=HOST:PORT --input=VIDEO --sessions=N --frames=M
 // Options for every command: --token, --tls_ca, --tls_cert, --tls_key, --tls_server_name.
@@ -14,6 +14,7 @@
 #include <grpcpp/generic/generic_stub.h>
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <condition_variable>
 #include <cstdio>
 #include <filesystem>
@@ -68,6 +69,8 @@ ABSL_FLAG(std::string, tls_server_name, "", "Name to expect in the server certif
 ABSL_FLAG(std::string, camera, "",
           "stream: the input's camera (a depth.v1.LensCamera text proto, as `depth_data calibrate` writes): the "
           "server maps frames into the model's own camera and the answers back; pixels it did not see are 0");
+ABSL_FLAG(double, wait_s, 0,
+          "health: keep asking for this many seconds until the server answers SERVING (a server starting)");
 ABSL_FLAG(double, reconnect_timeout_s, 60,
           "stream, bench: after a broken stream, reconnect and resume for this many seconds before giving up");
 
@@ -316,7 +319,15 @@ int Stream() {
 int Health() {
   auto channel = depth::client::MakeChannel(Connection());
   if (!channel.ok()) return Fail(channel.status());
+  const double wait_s = absl::GetFlag(FLAGS_wait_s);
+  if (wait_s < 0 || !std::isfinite(wait_s)) return Usage("--wait_s must be >= 0");
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(wait_s);
   absl::StatusOr<int> code = depth::client::CheckHealth(*channel, Connection());
+  // A server that is still loading its models refuses connections or answers NOT_SERVING.
+  while ((!code.ok() || *code != 1) && std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    code = depth::client::CheckHealth(*channel, Connection());
+  }
   if (!code.ok()) return Fail(code.status());
   std::printf("%s\n", *code == 1 ? "SERVING" : *code == 2 ? "NOT_SERVING" : "UNKNOWN");
   return *code == 1 ? 0 : 1;

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Latency of the control plane (GetSession, a /metrics scrape) while streams keep the batcher busy.
 
-The measurement: with one mutex per session, a GetSession or a scrape could wait for a forward
-pass. Starts nothing itself; point it at a running depth_server:
+What it checks: a GetSession or a scrape must not wait for a forward pass (as it would if a session
+had a single mutex). Starts nothing itself; point it at a running depth_server:
 
     PYTHONPATH=build/python /usr/bin/python3 scripts/control_plane_latency.py \
         --server 127.0.0.1:50051 --metrics 127.0.0.1:9090 --frames DIR [--streams 4] [--probes 200] [--interval_ms 100]

@@ -6,7 +6,7 @@ set -euo pipefail
 PACKAGES=(
   build-essential cmake ccache pkg-config git
   # LibTorch, with OpenBLAS built for OpenMP: without it Debian's LibTorch falls back to the
-  # reference BLAS and small convolutions become ~10x slower.
+  # reference BLAS and small convolutions become many times slower.
   libtorch-dev libopenblas0-openmp
   # tcmalloc: glibc malloc makes LibTorch erratic and several times slower on this machine.
   libtcmalloc-minimal4

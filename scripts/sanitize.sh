@@ -6,11 +6,11 @@
 # Debian's, not instrumented: ASan still catches our out-of-bounds and use-after-free, TSan sees our
 # threads' accesses; abseil's mutexes get their happens-before edges from tests/sanitizer/
 # tsan_absl_sync.cc (suppressions and why: tests/sanitizer/). `make sanitize` runs both, whole;
-# `make test` runs both too (ctest asan_suite, SANITIZE_BUILD=build/asan, about 7 min from nothing,
-# whose folder the five fuzz targets of ctest fuzz_smoke then share; ctest tsan_serving,
-# SANITIZE_QUICK=1, SANITIZE_BUILD=build/tsan, about 5 min).
+# `make test` runs both too (ctest asan_suite, SANITIZE_BUILD=build/asan, whose folder the five fuzz
+# targets of ctest fuzz_smoke then share; ctest tsan_serving, SANITIZE_QUICK=1,
+# SANITIZE_BUILD=build/tsan).
 #   scripts/sanitize.sh address|thread [test ...]      default tests: the lists below
-#   SANITIZE_QUICK=1 (thread only): server_test and client_test run only their concurrency cases
+#   SANITIZE_QUICK=1 (thread only): the server and client tests run only their concurrency cases
 #   (streams, resume, drain, reload, eviction), as CI does.
 #   The tests run in two lanes (2 cores), split by their times (the lists below).
 #   scripts/sanitize.sh --configure address|thread DIR  (configure only; scripts/fuzz.sh uses it)
@@ -45,33 +45,37 @@ shift
 case "$kind" in
   # Every C++ test but those whose work is LibTorch's rather than ours (trainer_test and
   # distributed_test train for minutes, reproducibility_test and precision_test run a real model for
-  # hundreds of frames: 20x slower under ASan's allocator, and the batcher they drive is in batcher_test).
+  # hundreds of frames: far slower under ASan's allocator, and the batcher they drive is in batcher_test).
   # The first `first_lane` tests run in one lane, the rest beside them in another (balanced by their
-  # times in CI, 2026-12-22: server_test 194 s + checkpoint_test 56 s against client_test 93 s + the
-  # rest 159 s).
+  # run times in CI: the server tests + checkpoint_test take about as long as client_test + the rest).
   address) dir=${SANITIZE_BUILD:-build-asan}
-    tests=(server_test checkpoint_test client_test model_test conv_lstm_test geometry_test metric_scale_test
+    tests=(server_sessions_test server_inputs_test server_scale_test server_security_test server_operations_test
+      checkpoint_test client_test model_test conv_lstm_test geometry_test metric_scale_test
       losses_test metrics_test kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test
       state_contraction_test session_test session_store_test session_stream_test batcher_test serving_metrics_test)
     # The fuzz targets share this folder (scripts/fuzz.sh): built here, where they fill the second
     # core while the large test binaries link, rather than in a build of their own afterwards.
     also_build=(fuzz_image_decode fuzz_sparse_decode fuzz_stream_request fuzz_checkpoint_parse fuzz_snapshot_import)
-    first_lane=2 ;;
+    first_lane=6 ;;
   # The threaded code of core/serving (sessions, session streams, the store, the batcher's workers)
   # and the gRPC layer over it (server/ and client/: reactors, drain, resume). gRPC's own hand-offs
   # inside Debian's uninstrumented libgrpc are suppressed in tests/sanitizer/tsan.supp, each pattern
   # justified there; our code's accesses stay checked (docs/RELIABILITY.md).
   thread) dir=${SANITIZE_BUILD:-build-tsan}
-    tests=(server_test session_test session_store_test session_stream_test batcher_test client_test)
+    tests=(server_sessions_test server_operations_test server_inputs_test server_scale_test server_security_test
+      session_test session_store_test session_stream_test batcher_test client_test)
+    # SANITIZE_QUICK: the gRPC tests' cases where threads meet (quick_filter below) and the serving tests.
+    [ "${SANITIZE_QUICK:-0}" = 1 ] && tests=(server_sessions_test server_operations_test server_inputs_test
+      session_test session_store_test session_stream_test batcher_test client_test)
     also_build=(depth_server_lib depth_client tsan_absl_sync_check tsan_grpc_check)
-    first_lane=1 ;;
+    first_lane=$([ "${SANITIZE_QUICK:-0}" = 1 ] && echo 3 || echo 5) ;;
   *) echo "sanitize: address or thread, not '$kind'" >&2; exit 2 ;;
 esac
 [ $# -gt 0 ] && tests=("$@")
 configure "$kind" "$dir"
 echo "sanitize: building ${#tests[@]} tests with $kind sanitizer in $dir (log: $dir.build.log)"
-# The build's lines go to its log, not to CI's output, where they pushed a failure's report out of
-# what CI keeps (2026-12-24); a failed build prints its last lines.
+# The build's lines go to its log, not to CI's output, where they would push a failure's report out
+# of what CI keeps; a failed build prints its last lines.
 build_start=$(date +%s)
 cmake --build "$dir" -j "$(nproc)" --target "${tests[@]}" "${also_build[@]}" > "$dir.build.log" 2>&1 ||
   { tail -40 "$dir.build.log" >&2; echo "sanitize: the $kind build failed ($dir.build.log)" >&2; exit 1; }
@@ -120,7 +124,9 @@ fi
 # What CI runs of the gRPC tests under TSan (SANITIZE_QUICK=1): the cases where threads meet.
 quick_filter() {
   case "$1" in
-    server_test) echo "--gtest_filter=*OpenStreamCloseAndStateContinuity:*ResumeAfterDroppedStream*:*AResumeWhileTheDroppedFrame*:*HealthModelsAndDrainWithSnapshotAndRestore:*DrainWithoutAStore*:*DropOldest*:*HotReload*:*EvictionAndCap:*BadInputsGiveClearErrors*" ;;
+    server_sessions_test) echo "--gtest_filter=*OpenStreamCloseAndStateContinuity:*ResumeAfterDroppedStream*:*AResumeWhileTheDroppedFrame*:*DropOldest*:*EvictionAndCap" ;;
+    server_operations_test) echo "--gtest_filter=*HealthModelsAndDrainWithSnapshotAndRestore:*DrainWithoutAStore*:*HotReload*" ;;
+    server_inputs_test) echo "--gtest_filter=*BadInputsGiveClearErrors*" ;;
     client_test) echo "--gtest_filter=*ServerRestartMidStream*:*SessionLostWithTheServer*" ;;
   esac
 }
@@ -145,7 +151,7 @@ run_test() {  # test
 }
 
 if [ ${#tests[@]} -gt "$first_lane" ]; then
-  # Two lanes, one after another in each: the first `first_lane` tests (led by server_test, the
+  # Two lanes, one after another in each: the first `first_lane` tests (led by the server tests, the
   # longest) beside the rest; two fill 2 cores.
   (status=0; for t in "${tests[@]:0:$first_lane}"; do run_test "$t" || status=1; done; exit $status) &
   first=$!

@@ -2,14 +2,13 @@
 # Trains the real-data models of docs/RESULTS.md "Real frames" (configs/real/*.textproto: KITTI drive
 # 0005 + synthetic scenes, validated on drive 0009), one after another, resuming any run that was
 # interrupted (out/train/real/<name>/last.ckpt) and skipping finished ones (final.ckpt).
-# Usage: scripts/train_real.sh [name ...]   (default: all of configs/real in the order below)
+# Usage: scripts/train_real.sh [name ...]   (default: the shipped models' runs, in the order below)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD=${BUILD:-build}
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(completion_recurrent supervised_image supervised_recurrent selfsup_image_gtpose
-                                 selfsup_image_posenet completion_recurrent_scaled completion_image
-                                 selfsup_recurrent_posenet)
+[ ${#names[@]} -eq 0 ] && names=(selfsup_recurrent_contraction_e1 completion_recurrent_640_scattered
+                                 selfsup_recurrent_allvideo supervised_recurrent_allvideo_ft)
 mkdir -p out/train/real
 for n in "${names[@]}"; do
   dir="out/train/real/$n"

@@ -238,7 +238,8 @@ absl::Status WaitForFramesToSettle(const Session& session, absl::string_view wha
 // the model-resolution float32 depth it was encoded from and `format` is left unset (a sent answer
 // always has one). 123 KB instead of 1.9 MB for a 1242x375 float32 answer from a 320x96 model, in
 // memory and in snapshots; ExpandAnswer re-encodes it to the same bytes (the encoding is
-// deterministic). Answers kept whole (snapshots of earlier versions) pass through unchanged.
+// deterministic). An answer kept whole (its format set, as a snapshot may hold it) passes through
+// unchanged.
 std::string CompactAnswer(v1::DepthFrame& sent, const torch::Tensor& depth_at_model) {
   std::string encoded = std::move(*sent.mutable_data());
   const v1::DepthFormat format = sent.format();

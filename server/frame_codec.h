@@ -39,8 +39,7 @@ struct DecodedImage {
 // the header before decoding. `at_least`: the network input size the image is for (empty: any).
 // A JPEG at least twice as large in both directions is decoded at 1/2, 1/4 or 1/8 of its size
 // (libjpeg's DCT-domain scaling; the smallest that still covers `at_least`), since the network
-// sees it shrunk anyway: a 960x540 frame for a 320x96 input took 1.5 ms instead of 2.6 (decode,
-// colour order and resize; docs/PERFORMANCE.md).
+// sees it shrunk anyway: decode, colour order and resize cost much less (docs/PERFORMANCE.md).
 absl::StatusOr<DecodedImage> DecodeImage(const v1::Image& image, const CodecLimits& limits,
                                          cv::Size at_least = cv::Size());
 // The 1, 2, 4 or 8 a JPEG of width x height decodes reduced by for a network input of `at_least`.

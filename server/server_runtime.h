@@ -83,7 +83,7 @@ class DepthServer {
   absl::Mutex server_mu_;
   std::unique_ptr<grpc::Server> server_ ABSL_GUARDED_BY(server_mu_);
   // Listeners the watchdog replaced, shut down but destroyed only with this object: destroying one
-  // right after its Shutdown, while its successor serves the same service, corrupted the heap here.
+  // right after its Shutdown, while its successor serves the same service, corrupts the heap.
   std::vector<std::unique_ptr<grpc::Server>> retired_ ABSL_GUARDED_BY(server_mu_);
   std::unique_ptr<ListenerWatchdog> watchdog_;
   std::unique_ptr<MetricsHttpServer> metrics_;

@@ -11,7 +11,7 @@ function(depth_add_test name)
   target_link_libraries(${name} PRIVATE depth_test_main depth::options depth::tcmalloc)
   depth_reuse_torch_pch(${name})
   # Test code does little work itself (the libraries it calls keep -O3): -O1 compiles the large
-  # test files about a third faster (server_test.cc 37 -> 24 s), which CI's budget notices.
+  # test files markedly faster.
   if(CMAKE_BUILD_TYPE STREQUAL "Release")
     target_compile_options(${name} PRIVATE -O1)
   endif()
@@ -53,9 +53,12 @@ depth_add_test(batcher_test serving/batcher_test.cc)
 target_link_libraries(batcher_test PRIVATE depth::serving)
 depth_add_test(serving_metrics_test serving/metrics_test.cc)
 target_link_libraries(serving_metrics_test PRIVATE depth::serving)
-depth_add_test(server_test server/server_test.cc)
-target_link_libraries(server_test PRIVATE depth::server depth::client)
-target_compile_definitions(server_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+# The gRPC server in process, one binary per subject.
+foreach(subject IN ITEMS sessions inputs scale security operations)
+  depth_add_test(server_${subject}_test server/server_${subject}_test.cc)
+  target_link_libraries(server_${subject}_test PRIVATE depth::server depth::client)
+  target_compile_definitions(server_${subject}_test PRIVATE DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+endforeach()
 depth_add_test(reliability_test server/reliability_test.cc)
 target_link_libraries(reliability_test PRIVATE depth::server depth::client)
 depth_add_test(canonical_camera_test server/canonical_camera_test.cc)
@@ -70,18 +73,18 @@ add_test(NAME python_client_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/client/pyt
 set_tests_properties(python_client_test PROPERTIES TIMEOUT 300)
 
 
-# make demo with the shipped models (deploy/models): server, synthetic clip, both streams.
+# make demo with the shipped models (deploy/models): server, the demo clip and a synthetic drive.
 add_test(NAME demo_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/demo_test.sh" "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}")
 set_tests_properties(demo_test PROPERTIES TIMEOUT 300)
 
 # Two replicas behind nginx sharing a real redis-server: SIGTERM and SIGKILL mid-stream (deploy/proxy).
-# About 45 s here; exits 77 (skipped) without redis-server or nginx.
+# Exits 77 (skipped) without redis-server or nginx.
 add_test(NAME failover_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/failover_test.sh" "${CMAKE_BINARY_DIR}")
 set_tests_properties(failover_test PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)
 
 # Faults, scripted (scripts/faults.py, `make faults`): client SIGKILL and resume, server SIGTERM drain
 # and restart, server SIGKILL under depth_client, bad checkpoints offered for hot reload; real
-# servers on loopback, every answer compared with an uninterrupted session. About a minute.
+# servers on loopback, every answer compared with an uninterrupted session.
 add_test(NAME faults_script COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/faults.py"
          --build "${CMAKE_BINARY_DIR}" --out "${CMAKE_BINARY_DIR}/faults")
 set_tests_properties(faults_script PROPERTIES TIMEOUT 600 ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python")
@@ -90,6 +93,12 @@ add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}
          "${PROJECT_SOURCE_DIR}/deploy/k8s")
 # Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)
+# The README's commands run as written (the demo, a server, the CLI, the C++ and Python examples);
+# no history (work sessions, issue numbers, dates) in the repository's code and docs.
+add_test(NAME readme_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/docs/readme_test.sh" "${CMAKE_BINARY_DIR}"
+         "${PROJECT_SOURCE_DIR}")
+set_tests_properties(readme_test PROPERTIES TIMEOUT 900)
+add_test(NAME history_check COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/docs/history_check.sh" "${PROJECT_SOURCE_DIR}")
 
 # Answers independent of thread count and batch company over 300 frames.
 depth_add_test(reproducibility_test serving/reproducibility_test.cc)
@@ -111,16 +120,15 @@ if(DEPTH_SANITIZE STREQUAL "thread")
   target_link_libraries(tsan_grpc_check PRIVATE gRPC::grpc++ absl::synchronization depth::options)
 endif()
 
-# Sanitizers in `make test` (docs/RELIABILITY.md has what runs where, and the times):
+# Sanitizers in `make check` (docs/RELIABILITY.md has what runs where, and the times):
 #  - asan_suite: every C++ test but those whose work is LibTorch's (trainer_test, distributed_test,
 #    reproducibility_test, precision_test) under AddressSanitizer + UBSan, clang-14, in <build>/asan
-#    (about 7 min from nothing: a second build of core/, server/ and client/, and the fuzz targets);
+#    (a second build of core/, server/ and client/, and the fuzz targets);
 #  - fuzz_smoke: the five libFuzzer targets (wire decoding, model files, session snapshots), 10 s each
 #    from the seed corpora, in the same folder (built by asan_suite);
 #  - tsan_serving: the core/serving tests (sessions, streams, store, batcher) and the concurrency
-#    cases of server_test and client_test (SANITIZE_QUICK: streams, resume, drain, reload, eviction;
-#    `make sanitize` runs them whole) under ThreadSanitizer in <build>/tsan (about 5 min from
-#    nothing), whose build also runs clang's thread-safety analysis (-Werror=thread-safety) over
+#    cases of the server and client tests (SANITIZE_QUICK: streams, resume, drain, reload, eviction;
+#    `make sanitize` runs them whole) under ThreadSanitizer in <build>/tsan, whose build also runs clang's thread-safety analysis (-Werror=thread-safety) over
 #    core/serving and server/.
 # Any report fails the test.
 add_test(NAME asan_suite COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/asan"
@@ -132,20 +140,44 @@ add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan"
          bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
 set_tests_properties(asan_suite fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
 
-# Two lanes for `make test` (ctest -j 2): the sanitizer builds and runs above (asan_suite,
-# tsan_serving: they keep both cores busy) beside the other tests one after another (on average
-# those keep 1.1 of the 2 cores busy: 449 CPU-s in 401 s, 2026-12-22; fuzz_smoke, one core, is one
-# of them, once asan_suite has built its folder). 22 min of tests became 17. A lock per lane
-# keeps each lane serial, so no two tests of one lane meet; the sanitizer lane starts first (COST),
-# being the longer. OpenMP threads that wait sleep instead of spinning: with the other lane's work on
-# the same cores, a spinning LibTorch thread holds a core its partner needs (measured: 40 frames of
-# reproducibility_test beside one busy process 28.1 s, passive 13.8 s; alone 11.4 s either way).
+# Labels: `make test` runs `unit` and `integration`; `make check` (what .ci/run calls) runs every
+# test, `slow` and `sanitizer` included.
+#  - unit: one component in process, no network, no shipped model;
+#  - integration: servers on loopback, real clients, scripts, the shipped models;
+#  - slow: the long reproducibility run and data-parallel training;
+#  - sanitizer: the clang builds and runs above (their own build folders).
+set(depth_slow_tests reproducibility_test distributed_test)
+set(depth_sanitizer_tests asan_suite fuzz_smoke tsan_serving)
+set(depth_integration_tests
+    server_sessions_test server_inputs_test server_scale_test server_security_test
+    server_operations_test reliability_test canonical_camera_test client_test python_client_test
+    demo_test readme_test failover_test faults_script trainer_test precision_test)
+# Tests that start servers on loopback (or the demo, on a fixed port) run one at a time; their
+# timeouts and latency bounds assume the other core is free of another server.
+set(depth_network_tests
+    server_sessions_test server_inputs_test server_scale_test server_security_test
+    server_operations_test reliability_test canonical_camera_test client_test python_client_test
+    demo_test readme_test failover_test faults_script)
 get_property(depth_all_tests DIRECTORY PROPERTY TESTS)
 foreach(t IN LISTS depth_all_tests)
+  # OpenMP threads that wait sleep instead of spinning: with another test's work on the same
+  # cores, a spinning LibTorch thread holds a core its partner needs (docs/RELIABILITY.md).
   set_property(TEST ${t} APPEND PROPERTY ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE")
+  if(t IN_LIST depth_sanitizer_tests)
+    set(label sanitizer)
+  elseif(t IN_LIST depth_slow_tests)
+    set(label slow)
+  elseif(t IN_LIST depth_integration_tests)
+    set(label integration)
+  else()
+    set(label unit)
+  endif()
+  set_tests_properties(${t} PROPERTIES LABELS ${label})
+  # `make check` runs two lanes (ctest -j 2): the sanitizer builds (each keeps both cores busy)
+  # one after another, beside the rest; the sanitizer lane starts first (COST), being the longer.
   if(t MATCHES "^(asan_suite|tsan_serving)$")
     set_tests_properties(${t} PROPERTIES RESOURCE_LOCK sanitizer_lane COST 1000)
-  else()
-    set_tests_properties(${t} PROPERTIES RESOURCE_LOCK main_lane)
+  elseif(t IN_LIST depth_network_tests)
+    set_tests_properties(${t} PROPERTIES RESOURCE_LOCK network)
   endif()
 endforeach()

@@ -32,7 +32,7 @@ AugmentParams DrawAugmentParams(const AugmentOptions& options, uint64_t seed) {
     p.hue = static_cast<float>(g.Uniform(-options.hue, options.hue));
   }
   if (options.zoom_probability > 0) {
-    // Its own stream, so that runs without zoom draw exactly what they drew before it existed.
+    // Its own stream, so that the other draws do not depend on whether zoom is configured.
     SplitMix64 z{MixSeed(seed, 0x200e)};
     if (z.Chance(options.zoom_probability)) p.zoom = static_cast<float>(z.Uniform(1, options.zoom_max));
   }

@@ -19,7 +19,7 @@ struct ClassicalFillOptions {
   double max_interpolated_gap = 0.25;
   bool median_blur = true;
   // Scattered points (not LooksLikeScanLines): nearest fill, then the median blur. Off: the line
-  // pipeline for every input (the prior of completion models trained before this existed).
+  // pipeline for every input (the prior of completion models whose config does not ask for this).
   bool nearest_for_scattered_points = true;
 };
 

@@ -304,7 +304,7 @@ cv::Mat KittiGroundTruth(const std::vector<LidarPoint>& scan, const KittiCalibra
     const cv::Vec3d uvw = p * cv::Vec4d(pt.x, pt.y, pt.z, 1.0);
     const double uf = uvw[0] / uvw[2], vf = uvw[1] / uvw[2];
     // A point near the camera plane projects far outside any image; converting that to int is
-    // undefined behaviour (found by UBSan, scripts/sanitize.sh).
+    // undefined behaviour (UBSan reports it: scripts/sanitize.sh).
     if (!(std::abs(uf) < 1e6 && std::abs(vf) < 1e6)) continue;
     const int u = static_cast<int>(std::nearbyint(uf)) - 1;
     const int v = static_cast<int>(std::nearbyint(vf)) - 1;

@@ -287,8 +287,8 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
       const float height = static_cast<float>(rng.Uniform(5, 18));
       const float xa = s * (kRoadHalfWidth + sw + setback), xb = s * (kRoadHalfWidth + sw + setback + depth_m);
       // One draw per statement: the order of a call's arguments is unspecified and clang's differs
-      // from GCC's (found by scripts/sanitize.sh), so scenes differed by compiler. These are the draws
-      // in GCC's former order (right to left), so scenes stay as they were.
+      // from GCC's, so scenes would differ by compiler. The draws follow GCC's order (right to left),
+      // so that every build renders a seed's scene as GCC builds do.
       const auto facade_seed = static_cast<uint32_t>(rng.Next());
       const V3 facade = kFacades[rng.Next() % 6];
       AddBox(&objs, Material::kBuilding, {std::min(xa, xb), -height, z}, {std::max(xa, xb), 0.0f, z + len}, facade,
@@ -347,7 +347,7 @@ std::unique_ptr<Scene> GenerateScene(const SyntheticOptions& opt, SyntheticScene
   // and oncoming traffic in the other lane.
   std::vector<Object>& movers = scene->movers;
   if (rng.Chance(opt.lead_car_probability)) {
-    // Draws in GCC's former argument order (right to left; see the facades above).
+    // Draws in GCC's argument order (right to left; see the facades above).
     const auto lead_speed = static_cast<float>(scene->speed * rng.Uniform(1.0, 1.15));
     const auto lead_z = static_cast<float>(rng.Uniform(opt.lead_car_min_m, opt.lead_car_max_m));
     AddCar(&movers, rng, kLaneX, lead_z, lead_speed);

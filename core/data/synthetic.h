@@ -27,7 +27,7 @@ struct SyntheticOptions {
   int num_frames = 60;
   uint64_t seed = 1;
   double fps = 10.0;
-  bool lidar = true;               // simulate the 64-beam scan (about a third of the render time)
+  bool lidar = true;               // simulate the 64-beam scan (a sizeable part of the render time)
   int lidar_azimuth_steps = 1800;  // returns per ring over 360 degrees (KITTI: about 1,750)
   // Focal length relative to the KITTI-like default (fx 0.58 w, fy 1.92 h): 1.5 = a longer lens.
   double focal_scale = 1.0;

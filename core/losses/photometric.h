@@ -11,8 +11,9 @@ namespace depth {
 
 // The mean of each 3x3 window ("valid": [B, C, H, W] -> [B, C, H-2, W-2]), equal to
 // avg_pool2d(x, 3, 1) up to rounding. Computed as two separable sums of shifted views, with a
-// backward of its own (the same sums over the zero-padded gradient): about 10x faster than
-// LibTorch's avg_pool2d forward and backward on CPU, where it was 15-20 % of a training step.
+// backward of its own (the same sums over the zero-padded gradient): much faster than LibTorch's
+// avg_pool2d forward and backward on CPU, which would be a large share of a training step
+// (docs/PERFORMANCE.md).
 torch::Tensor BoxMean3(const torch::Tensor& x);
 
 // A frame every warped source is compared with, and the SSIM statistics of it that each comparison

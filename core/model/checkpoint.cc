@@ -143,7 +143,7 @@ absl::StatusOr<torch::Tensor> ReadTensor(const std::string& path, const v1::Tens
   }
   torch::Tensor t = torch::empty(shape, torch::TensorOptions().dtype(dtype));
   // An empty tensor has no storage (data_ptr null), and memcpy from or to null is undefined even
-  // for zero bytes (found by fuzz_checkpoint_parse).
+  // for zero bytes (fuzz_checkpoint_parse's corpus keeps such a file).
   if (rec.size_bytes() > 0) std::memcpy(t.data_ptr(), bytes.data() + payload_offset + rec.offset(), rec.size_bytes());
   if (dtype == torch::kInt8) {
     const auto bad_scale = [](float s) { return !(s > 0) || !std::isfinite(s); };

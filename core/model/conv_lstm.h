@@ -59,8 +59,8 @@ class ConvLstmCellImpl : public torch::nn::Module {
   const torch::nn::Conv2d& gate_conv() const { return conv_; }
 
   // Inference only: the gate convolution as a PackedConv for inputs of `dtype`, so that a step does
-  // not reorder its weights (at paper size 19 M weights, read once per frame: the reorder was a
-  // quarter of the ConvLSTM's time). Training must not follow.
+  // not reorder its weights (at paper size 19 M weights, read once per frame: reordering them every
+  // step costs a large part of the ConvLSTM's time). Training must not follow.
   void PackForInference(torch::ScalarType dtype);
 
  private:

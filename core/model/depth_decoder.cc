@@ -21,7 +21,7 @@ namespace {
 
 // ReflectBorder for a dense channels_last tensor outside autograd, by pointer: each border pixel is
 // C contiguous values. At the shipped size the generic version's 4 copies and 12 views per tensor
-// cost more in dispatch than in bytes (about 0.5 ms of a 7 ms step, in 11 calls).
+// cost more in dispatch than in bytes, a noticeable part of the step (docs/PERFORMANCE.md).
 bool ReflectBorderChannelsLast(torch::Tensor& padded) {
   if (padded.requires_grad() || !padded.is_contiguous(torch::MemoryFormat::ChannelsLast)) return false;
   const int64_t batch = padded.size(0), rows = padded.size(2), cols = padded.size(3);
@@ -75,8 +75,7 @@ namespace {
 
 // UpsampleConcatPad's interior for dense channels_last tensors outside autograd, by pointer: each
 // output pixel is its input pixel's channels then its skip pixel's, written once. LibTorch's
-// broadcast copy through a 6-d view ran at a quarter of memory speed (0.5 ms for the paper size's
-// last 16x192x640 upsampling).
+// broadcast copy through a 6-d view runs far below memory speed (docs/PERFORMANCE.md).
 bool UpsampleConcatChannelsLast(const torch::Tensor& x, const torch::Tensor& skip, torch::Tensor& out) {
   const auto cl = torch::MemoryFormat::ChannelsLast;
   if (x.requires_grad() || !x.is_contiguous(cl) || !out.is_contiguous(cl) ||
@@ -197,8 +196,8 @@ DepthDecoderImpl::DepthDecoderImpl(std::array<int64_t, 5> enc) {
   }
   // Initialisation as Monodepth2's decoder (PyTorch's default: Kaiming-uniform with a = sqrt(5),
   // i.e. bound 1/sqrt(fan_in)). Full He initialisation here makes the ELU stack's activations grow so
-  // that the sigmoid heads start saturated (measured: 40-60 % of pixels at disparity < 0.01 or > 0.99),
-  // which starves the photometric loss of gradient and let self-supervised training collapse to a
+  // that the sigmoid heads start saturated (a large share of pixels at disparity near 0 or 1), which
+  // starves the photometric loss of gradient and lets self-supervised training collapse to a
   // constant disparity.
   torch::NoGradGuard no_grad;
   for (auto& p : named_parameters()) {

@@ -55,7 +55,7 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
   if (bn != nullptr) std::tie(weight, bias) = FoldBatchNorm(conv, *bn);
 
   // The planned input size only picks oneDNN's weight layout, which at these shapes does not depend
-  // on the image size (measured: a 16x16 plan ran as fast as planning the real 3x10 ... 96x320 input).
+  // on the image size (a 16x16 plan runs as fast as one for the real 3x10 ... 96x320 input).
   const int64_t plan = 32;
   torch::jit::Stack stack;
   stack.emplace_back(weight.to(dtype).contiguous(torch::MemoryFormat::ChannelsLast));
@@ -78,7 +78,7 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
 torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
   TORCH_CHECK(Accepts(x), "PackedConv for ", dtype_, " got a ", x.scalar_type(), " input");
   // LibTorch's NCHW branch of this operator runs oneDNN in its blocked layout and converts back:
-  // measured 20x slower than one copy to channels_last first (3-channel 96x320 input: 2.5 ms against 0.12).
+  // far slower than one copy to channels_last first (docs/PERFORMANCE.md).
   torch::jit::Stack stack{x.contiguous(torch::MemoryFormat::ChannelsLast), context_};
   RunOp().callBoxed(&stack);
   return stack.at(0).toTensor();

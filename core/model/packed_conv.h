@@ -1,7 +1,7 @@
 // A convolution prepared once for inference through LibTorch's oneDNN prepacked operators
 // (mkldnn_prepacked::conv2d_prepack / conv2d_run): its weights are reordered into oneDNN's blocked
-// layout at load instead of at every call (at 96x320 the ResNet-18 encoder's late layers spent more
-// time reordering weights than computing), a batch norm that follows it is folded into its weight
+// layout at load instead of at every call (at 96x320 the ResNet-18 encoder's late layers would spend
+// more time reordering weights than computing), a batch norm that follows it is folded into its weight
 // and bias, and a ReLU that follows it runs inside the convolution. Inference only: no autograd.
 #pragma once
 

@@ -187,7 +187,7 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
         batch[i].session->WriteState(reads[i].generation, {next.h.to(torch::kFloat32), next.c.to(torch::kFloat32)});
       }
     }
-    // The forward pass and the sessions' online scale (an odometry frame's alignment takes ~7 ms).
+    // The forward pass and the sessions' online scale (an odometry frame's alignment is a sizeable part).
     const int64_t infer_us =
         std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - start).count();
     for (InferenceResult& r : results) r.infer_us = infer_us;

@@ -549,8 +549,8 @@ absl::StatusOr<v1::SessionState> DecodeSnapshot(const SnapshotKeys& keys, const 
   }
   v1::SessionState st;
   if (!st.ParseFromString(blob.state())) return absl::DataLossError("session snapshot state does not parse");
-  // Fields this server does not know (the unnamed ConvLSTM layout of older servers, or a newer
-  // format): refuse rather than silently import the session at its initial state.
+  // Fields this server does not know (the reserved unnamed ConvLSTM layout, or a newer format):
+  // refuse rather than silently import the session at its initial state.
   if (!st.GetReflection()->GetUnknownFields(st).empty()) {
     return absl::FailedPreconditionError(
         "session snapshot has fields this server does not know (written by an older or newer server); not imported");
@@ -574,8 +574,8 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
     std::vector<StateTensor> tensors;
     for (const v1::StateTensor& t : st.state()) {
       const std::vector<int64_t> shape(t.shape().begin(), t.shape().end());
-      // The element count is bounded as it is formed: dimensions that multiply past int64 once
-      // wrapped to 0 and passed the size check with no data (found by fuzz_snapshot_import).
+      // The element count is bounded as it is formed: dimensions that multiply past int64 would wrap
+      // (to 0, say) and pass the size check with no data (fuzz_snapshot_import's corpus keeps a case).
       int64_t n = shape.size() <= kMaxStateTensorDims ? 1 : -1;
       for (int64_t d : shape) n = (n < 0 || d < 0 || (d > 0 && n > kMaxStateTensorElements / d)) ? -1 : n * d;
       if (n < 0 || t.data().size() != static_cast<size_t>(n) * 4) {

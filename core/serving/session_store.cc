@@ -18,8 +18,8 @@ namespace {
 
 namespace fs = std::filesystem;
 
-// Store keys are session ids (32 hex digits) or, in a directory written by an older server, other
-// plain names: letters and digits only, so no key can name a path outside the store.
+// Store keys are session ids (32 hex digits) or other plain names a directory may hold: letters and
+// digits only, so no key can name a path outside the store.
 absl::Status CheckKey(const std::string& id) {
   if (id.empty() || id.size() > 64) return absl::InvalidArgumentError("session store key must be 1-64 characters");
   for (char c : id) {

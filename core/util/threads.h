@@ -14,8 +14,9 @@ int ConfigureTorchThreads(int n);
 // or training steps (request workers, model loading, data loaders). libgomp keeps a thread pool for
 // each thread that ever ran a parallel kernel; once its pools hold more threads than the machine has
 // CPUs, it stops spinning between parallel regions, and every region of a forward pass then wakes
-// its worker through the kernel. Measured on 2 cores: the shipped model's step 7.2 ms alone, 8.2 ms
-// with one more pool in the process (27,000 context switches in 300 steps against 8).
+// its worker through the kernel: on a machine with few cores one more pool in the process makes the
+// shipped model's step markedly slower, with thousands of context switches where there were a
+// handful (docs/PERFORMANCE.md).
 void RunTorchSeriallyOnThisThread();
 
 // Runs body(begin, end) over disjoint chunks covering [0, n) on this thread's LibTorch intra-op threads

@@ -82,8 +82,8 @@ spec:
               # SIGTERM follows and starts the drain (hand sessions off to Redis, finish in-flight frames).
               exec:
                 command: ["sleep", "5"]
-          # Measured (docs/DEPLOYMENT.md): RSS about 0.5 GiB with both shipped models and a few sessions;
-          # one 96x320 frame takes about 45 ms of 2 cores.
+          # Sized from docs/DEPLOYMENT.md's measurements: the RSS of both shipped models with a few
+          # sessions, and the CPU time of a frame.
           resources:
             requests:
               cpu: "2"

@@ -246,10 +246,10 @@ v1::CheckpointHeader SmallHeader() {
   return header;
 }
 
-// Hostile tensor tables found by tests/fuzz/fuzz_checkpoint_parse.cc, each refused or read
-// without undefined behaviour.
+// Hostile tensor tables of the kind tests/fuzz/fuzz_checkpoint_parse.cc feeds the parser, each
+// refused or read without undefined behaviour.
 TEST(ParseCheckpoint, EmptyHugeAndNonFiniteTensorsAreHandled) {
-  {  // an empty tensor (no storage): read as empty, not a memcpy to null (UBSan report before)
+  {  // an empty tensor (no storage): read as empty, not a memcpy to null (which UBSan reports)
     v1::CheckpointHeader header = SmallHeader();
     v1::TensorRecord* rec = header.add_tensors();
     rec->set_name("extra.empty");

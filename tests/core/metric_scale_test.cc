@@ -120,7 +120,7 @@ TEST(ScaleFromCameraHeight, ALevelRoadToleratesARoadThatRecedesTooSlowly) {
 // road, so the rows where a level road lies 8-20 m ahead show the truck, not the road (as on the
 // evaluation drive). Its pixels stand (their depth does not recede up the column) and are not road;
 // the road is then found in the nearer rows. Counting the truck as road takes its distance for the
-// road's and overestimates the scale (measured: 1.102; the road below the truck: 0.989).
+// road's and overestimates the scale (the test prints both).
 TEST(ScaleFromCameraHeight, ALevelRoadIsFoundBelowTheVehicleAhead) {
   auto scene = Scene(302, 6);
   auto frame = scene->LoadFrame(0);
@@ -171,9 +171,9 @@ TEST(ScaleFromCameraHeight, APitchedCameraIsMeasuredWithItsPitch) {
 
 // On real data: drive 0005's projected LiDAR (metres) divided by a known factor, with KITTI's stated
 // camera height of 1.65 m. This checks the estimator on a real street (camber, kerbs, cars in the
-// searched rows), not a network's prediction. Measured: the fitted road lies 1.73-1.86 m below the
-// camera (the level road: about 7 % low on average; the fitted plane: 6 %), so the stated 1.65 m is itself a few % off
-// for this data; the test bounds each frame at 12 % and the mean at 8 %.
+// searched rows), not a network's prediction. The road of this data lies somewhat lower than the
+// stated 1.65 m below the camera, so the estimates come out a little low; the test bounds each frame
+// at 12 % and the mean at 8 %.
 TEST(ScaleFromCameraHeight, RecoversTheScaleOfRealLidarDepth) {
   auto drive = KittiDrive::Open(testing_data::TrainingDriveDir());
   ASSERT_TRUE(drive.ok()) << drive.status();
@@ -251,8 +251,8 @@ TEST(ScaleFromOdometry, RecoversTheScaleFromSpeedsOnASyntheticSequence) {
 
 // The same integration on a real drive: drive 0005's OXTS forward speeds between frames against the
 // distance along its OXTS trajectory (both from the GPS/IMU, one from velocities, one from positions).
-// Measured: 71.3 m against 69.4 m over the drive (2.7 %); per frame the position differences jitter by
-// +-15 % (0.26-0.43 m at a steady 3.3 m/s), which is why sessions use speeds or an odometer, not GPS fixes.
+// Over the drive the two agree within a few per cent; per frame the position differences jitter far
+// more, which is why sessions use speeds or an odometer, not GPS fixes.
 TEST(ScaleFromOdometry, OxtsSpeedsMatchTheOxtsTrajectoryOfARealDrive) {
   auto drive = KittiDrive::Open(testing_data::TrainingDriveDir());
   ASSERT_TRUE(drive.ok()) << drive.status();

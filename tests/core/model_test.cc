@@ -470,7 +470,7 @@ TEST(DepthNet, RejectsWrongResolutionAndMissingInputs) {
 
 // The prior follows the fill version the model names: with scattered_points_nearest_fill an untrained
 // network answers the fill that treats scattered points as such (nearest fill, median-blurred);
-// without it, the line pipeline it was trained with before that existed. The two differ.
+// without it, the line pipeline for every input. The two differ.
 TEST(DepthNet, CompletionPriorOnScatteredPointsIsTheVersionTheModelNames) {
   cv::Mat sparse(64, 128, CV_32FC1, cv::Scalar(0));
   cv::RNG rng(4);
@@ -590,7 +590,7 @@ TEST(Threads, ASerialThreadRunsKernelsAloneAndLeavesTheOthersParallel) {
 
 // Our own loops on LibTorch's threads: every index once, on two threads where the thread has two. The
 // project's GCC build compiles with OpenMP, without which at::parallel_for (a header template) would
-// run everything on the caller (it did, until 2026-12-24); the clang sanitizer builds keep it serial.
+// run everything on the caller; the clang sanitizer builds keep it serial.
 TEST(Threads, OurParallelLoopsRunOnLibTorchsThreads) {
   ASSERT_EQ(ConfigureTorchThreads(2), 2);
   std::vector<int> visits(64, 0);

@@ -105,7 +105,7 @@ TEST(AlignForwardMotion, FramesKeptAsAlignmentImagesGiveTheSameMotion) {
   const cv::Mat small_a = AlignmentImage(a->rgb), small_b = AlignmentImage(b->rgb);
   EXPECT_EQ(small_a.type(), CV_32FC1);
   EXPECT_EQ(small_a.size(), cv::Size(160, 48));
-  cv::Mat rgb_float;  // the frame as a session kept it before
+  cv::Mat rgb_float;  // the colour frame a session would otherwise keep
   a->rgb.convertTo(rgb_float, CV_32FC3, 1.0 / 255);
   EXPECT_LT(small_a.total() * small_a.elemSize(), rgb_float.total() * rgb_float.elemSize() / 10);
   EXPECT_EQ(cv::norm(AlignmentImage(rgb_float), small_a, cv::NORM_INF), 0) << "uint8 or float [0, 1] alike";

@@ -103,9 +103,8 @@ TEST(ClassicalFill, BeatsNearestFillOnTheValidationDrive) {
   EXPECT_LT(e.classical, e.nearest);
 }
 
-// Scattered points: the column step of the line pipeline made the fill three times worse than
-// nearest fill at 500 points (0.356 against 0.103 on this drive at 640x192); now it is nearest
-// fill, median-blurred, within a few per cent of it.
+// Scattered points: the column step of the line pipeline would make the fill far worse than nearest
+// fill; they get nearest fill, median-blurred, within a few per cent of it.
 TEST(ClassicalFill, ScatteredPointsAreFilledAsWellAsByNearestFill) {
   for (const char* pattern : {"rand100", "rand500", "rand2000"}) {
     const FillErrors e = FillErrorsOnTheValidationDrive(pattern);

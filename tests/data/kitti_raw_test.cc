@@ -227,7 +227,7 @@ TEST_F(BrokenDrive, JpegFramesReadLikeTheirPngs) {
     ASSERT_TRUE(f.ok()) << f.status();
     cv::Mat rgb;
     cv::cvtColor(png[static_cast<size_t>(i)], rgb, cv::COLOR_BGR2RGB);
-    // JPEG quality 92 stays within a few grey levels of the original on average (3.4 measured).
+    // JPEG quality 92 stays within a few grey levels of the original on average.
     EXPECT_LT(cv::norm(f->rgb, rgb, cv::NORM_L1) / static_cast<double>(rgb.total() * 3), 5.0);
     EXPECT_GT(cv::countNonZero(f->depth), 14000);
   }

@@ -119,8 +119,8 @@ TEST(Augment, ParametersFollowMonodepth2Ranges) {
   EXPECT_NEAR(cyan[2], 200, 1);
 }
 
-// Scale augmentation: drawn on its own stream (runs without it draw what they drew before), the factor
-// in [1, zoom_max] with the given probability.
+// Scale augmentation: drawn on its own stream (the other draws are the same with and without it), the
+// factor in [1, zoom_max] with the given probability.
 TEST(Augment, ZoomIsDrawnInItsRangeWithoutChangingTheOtherDraws) {
   AugmentOptions plain, zoomed;
   zoomed.zoom_probability = 0.5;

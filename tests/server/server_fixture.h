@@ -10,7 +10,9 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstring>
 #include <filesystem>
 #include <memory>
@@ -29,6 +31,13 @@ namespace fs = std::filesystem;
 
 inline void WriteModel(const fs::path& dir, const std::string& name, v1::Setting setting, const std::string& version) {
   testing_util::WriteTinyModel(dir, name, setting, version, 3);
+}
+
+// Largest absolute difference between two depth maps of the same size.
+inline double MaxDiff(const std::vector<float>& a, const std::vector<float>& b) {
+  double m = 0;
+  for (size_t i = 0; i < a.size(); ++i) m = std::max(m, static_cast<double>(std::abs(a[i] - b[i])));
+  return m;
 }
 
 inline std::string Png(const cv::Mat& rgb) {

@@ -1,4 +1,4 @@
-// core/serving/metrics.h: prometheus-cpp families with the names /metrics has always served, and
+// core/serving/metrics.h: prometheus-cpp families under the stable names /metrics serves, and
 // session gauges read at scrape time.
 #include "core/serving/metrics.h"
 

@@ -5,11 +5,11 @@
 // streaming other scenes.
 //
 // Asserted: over a 300-frame stream the answers agree to 1e-5 (relative, every pixel): only
-// summation order differs (about 3e-7), no session's state leaks into another's, and the recurrence
-// does not grow those differences. The last holds because the shipped models were trained with the
-// stage-2 contraction penalty (TrainingConfig.contraction_weight); the self-supervised model shipped
-// before grew them about 1.25x per frame, to 2-6 % in the median pixel after ~75 frames
-// (docs/RELIABILITY.md; REPRO_MODEL=<checkpoint> measures another model, REPRO_FRAMES=N another length).
+// summation order differs (float32 rounding), no session's state leaks into another's, and the
+// recurrence does not grow those differences. The last holds because the shipped models were trained
+// with the stage-2 contraction penalty (TrainingConfig.contraction_weight); a recurrence trained
+// without it can grow them frame by frame into visibly different answers (docs/RELIABILITY.md;
+// REPRO_MODEL=<checkpoint> measures another model, REPRO_FRAMES=N another length).
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 

@@ -149,7 +149,7 @@ TEST(SessionManager, ASnapshotWithFieldsThisServerDoesNotKnowIsRefusedNotImporte
   v1::SessionState state;
   ASSERT_TRUE(state.ParseFromString(blob.state()));
   EXPECT_EQ(state.state_size(), 2) << "hidden and cell, by name";
-  // What an older server wrote: the state in field 12/13 instead of named tensors.
+  // The reserved unnamed layout: the state in field 12/13 instead of named tensors.
   state.clear_state();
   state.GetReflection()->MutableUnknownFields(&state)->AddLengthDelimited(12, std::string(64, '\0'));
   ASSERT_TRUE(server.sessions.Close(id, "a").value());
@@ -178,7 +178,7 @@ TEST(Session, TheMetricScaleIsSavedRestoredAndResetWithTheState) {
   EXPECT_EQ(b->UpdateScale(before_reset, ScaleMeasurement{ScaleSource::kSparse, 3.0, 1.0, 100}).weight, 0);
 }
 
-// The road-plane scale back-projects with these (a shadowed, all-zero copy once reached the estimator).
+// The road-plane scale back-projects with these (not a shadowed, all-zero copy).
 TEST(Session, IntrinsicsAreTheClientsCameraElseTheModelsTrainingCamera) {
   const CameraIntrinsics trained = SessionIntrinsics(*TinyModel(), SessionCamera{}, 96, 64);
   EXPECT_NEAR(trained.fx, 0.58 * 96, 1e-4);
@@ -224,9 +224,9 @@ TEST(SessionManager, ExportAndImportCarryTheMetricScaleAndTheCameraHeight) {
   EXPECT_FALSE((*moved)->ReadState().previous.has_value());
 }
 
-// A snapshot signed by our own key is still checked as an open message is (found by
-// tests/fuzz/fuzz_snapshot_import.cc's reasoning: a buggy or older server's snapshot must not
-// become a session that fails on its next frame).
+// A snapshot signed by our own key is still checked as an open message is (the reasoning of
+// tests/fuzz/fuzz_snapshot_import.cc: a buggy or older server's snapshot must not become a session
+// that fails on its next frame).
 TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
   const std::string key(40, 'k');
   SessionLimits limits;
@@ -269,9 +269,9 @@ TEST(SessionManager, ASignedSnapshotWithOutOfRangeSettingsIsRefused) {
   EXPECT_TRUE(sessions.Import(good.SerializeAsString(), registry, "a").ok()) << "the unedited snapshot imports";
 }
 
-// Found by fuzz_snapshot_import: a signed state tensor whose dimensions multiply past
-// int64 once wrapped to 0 elements, passed the size check with no data and aborted the server in
-// from_blob. Every such tensor is now DATA_LOSS naming it.
+// A signed state tensor whose dimensions multiply past int64 (a fuzz_snapshot_import case) would
+// wrap to 0 elements, pass the size check with no data and abort the server in from_blob: every
+// such tensor is DATA_LOSS naming it.
 TEST(SessionManager, ASignedStateTensorWithAnImpossibleShapeIsDataLossNotACrash) {
   SigningServer server;
   std::string id;

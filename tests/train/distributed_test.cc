@@ -277,9 +277,10 @@ class DistributedTrainer : public ::testing::Test {
 fs::path* DistributedTrainer::dir_ = nullptr;
 std::vector<int> DistributedTrainer::two_codes_;
 
-// The acceptance test: 2 ranks of batch 2 = 1 process of batch 4 on the same samples. BatchNorm
-// normalises over each rank's batch (as in PyTorch DDP without SyncBatchNorm), so the single process
-// runs its batch of 4 as micro-batches of 2: the same samples, statistics and averaged gradient.
+// Data-parallel training's acceptance test: 2 ranks of batch 2 = 1 process of batch 4 on the same
+// samples. BatchNorm normalises over each rank's batch (as in PyTorch DDP without SyncBatchNorm), so the
+// single process runs its batch of 4 as micro-batches of 2: the same samples, statistics and averaged
+// gradient.
 TEST_F(DistributedTrainer, TwoRanksMatchOneProcessWithTheDoubleBatch) {
   const fs::path& dir = *dir_;
   ASSERT_EQ(

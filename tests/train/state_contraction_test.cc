@@ -69,8 +69,8 @@ TEST(ContractionPenalty, CountsOnlyTheGainAboveTheTarget) {
 }
 
 TEST(ContractionPenalty, GradientDescentMakesAnExpandingCellContract) {
-  // A random cell with large weights amplifies differences (gain 1.6); the penalty alone makes it
-  // contract, most of the way to its target of 0.5 in 200 Adam steps (measured 0.66).
+  // A random cell with large weights amplifies differences (gain above 1); the penalty alone makes it
+  // contract, most of the way to its target of 0.5 in 200 Adam steps (below 0.75).
   torch::manual_seed(5);
   ConvLstmCell cell(3, kHidden, 3, v1::LSTM_ELU);
   {
