@@ -5,7 +5,8 @@
 //                       [--reconnect_timeout_s=60]
 //   depth_client health --server=HOST:PORT [--wait_s=30]
 //   depth_client models --server=HOST:PORT
-//   depth_client bench  --server=HOST:PORT --input=VIDEO --sessions=N --frames=M
+//   depth_client bench  --server=HOST:PORT --input=VIDEO|KITTI_DRIVE [--sparse=lines:8] --sessions=N --frames=M
+//   [--fps=10]
 // Options for every command: --token, --tls_ca, --tls_cert, --tls_key, --tls_server_name.
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -60,6 +61,9 @@ ABSL_FLAG(int, max_frames, 0, "Stop after this many frames (0 = all)");
 ABSL_FLAG(bool, realtime, false, "Pace frames at the input's frame rate");
 ABSL_FLAG(int, sessions, 4, "bench: concurrent sessions");
 ABSL_FLAG(int, frames, 50, "bench: frames per session");
+ABSL_FLAG(double, fps, 0,
+          "bench: each session sends a frame every 1/fps seconds (a camera's rate; late frames go at once); "
+          "0 = as fast as answers come");
 ABSL_FLAG(std::string, depth_format, "float32", "bench: answer format, float32 | float16 | kitti_png");
 ABSL_FLAG(std::string, token, "", "Bearer token");
 ABSL_FLAG(std::string, tls_ca, "", "PEM file of the server's CA (enables TLS)");
@@ -356,6 +360,8 @@ int Bench() {
   if (input_path.empty()) return Usage("bench needs --input (a video or image folder)");
   const int sessions = absl::GetFlag(FLAGS_sessions), frames = absl::GetFlag(FLAGS_frames);
   if (sessions < 1 || frames < 1) return Usage("--sessions and --frames must be >= 1");
+  const double fps = absl::GetFlag(FLAGS_fps);
+  if (!(fps >= 0) || !std::isfinite(fps)) return Usage("--fps must be >= 0");
   const std::string format_name = absl::GetFlag(FLAGS_depth_format);
   depth::v1::DepthFormat format = depth::v1::DEPTH_FLOAT32;
   if (format_name == "float16") {
@@ -365,9 +371,10 @@ int Bench() {
   } else if (format_name != "float32") {
     return Usage("--depth_format must be float32, float16 or kitti_png");
   }
-  auto input = Input::Open(input_path, "", false);
+  auto input = Input::Open(input_path, absl::GetFlag(FLAGS_sparse), false);
   if (!input.ok()) return Fail(input.status());
-  std::vector<std::string> jpegs;
+  // Frames encoded once (JPEG, and with --sparse the scan as a KITTI PNG), then sent in a loop.
+  std::vector<std::string> jpegs, sparse_pngs;
   cv::Mat bgr, sparse;
   depth::v1::Frame unused;
   while (static_cast<int>(jpegs.size()) < frames) {
@@ -375,6 +382,11 @@ int Bench() {
     if (!more.ok()) return Fail(more.status());
     if (!*more) break;
     jpegs.push_back(Encode(bgr, ".jpg"));
+    if (!sparse.empty()) {
+      cv::Mat u16;
+      sparse.convertTo(u16, CV_16UC1, 256.0);
+      sparse_pngs.push_back(Encode(u16, ".png"));
+    }
   }
   if (jpegs.empty()) return Fail(absl::DataLossError("no frames in the input"));
   auto channel = depth::client::MakeChannel(Connection());
@@ -385,7 +397,7 @@ int Bench() {
   const auto start = std::chrono::steady_clock::now();
   std::vector<std::thread> threads;
   for (int k = 0; k < sessions; ++k) {
-    threads.emplace_back([&] {
+    threads.emplace_back([&, k] {
       DepthStream stream(*channel, Connection());
       depth::v1::SessionOptions o;
       o.set_model(absl::GetFlag(FLAGS_model));
@@ -395,10 +407,20 @@ int Bench() {
         error = std::string(info.status().message());
         return;
       }
+      // Paced sessions start spread over one frame interval, as independent cameras would.
+      const auto paced_start =
+          std::chrono::steady_clock::now() + std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+                                                 std::chrono::duration<double>(fps > 0 ? k / (fps * sessions) : 0.0));
       for (int i = 0; i < frames; ++i) {
+        if (fps > 0) {
+          std::this_thread::sleep_until(paced_start + std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+                                                          std::chrono::duration<double>(i / fps)));
+        }
         depth::v1::Frame f;
         f.set_frame_index(i);
         f.mutable_image()->set_jpeg(jpegs[static_cast<size_t>(i) % jpegs.size()]);
+        if (!sparse_pngs.empty())
+          f.mutable_sparse()->set_kitti_png(sparse_pngs[static_cast<size_t>(i) % sparse_pngs.size()]);
         const auto t0 = std::chrono::steady_clock::now();
         auto d = stream.Send(f);
         const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
@@ -434,6 +456,13 @@ int Bench() {
       "round trip p50 / (decode + forward + encode) = %.2f\n",
       Percentile(queue_ms, 50), Percentile(decode_ms, 50), Percentile(infer_ms, 50), Percentile(encode_ms, 50),
       Percentile(latencies, 50) / work);
+  // One line for scripts (scripts/capacity_bench.py, scripts/contention_bench.py).
+  std::printf(
+      "bench: sessions=%d frames=%d fps=%.1f frames_per_s=%.2f p50_ms=%.2f p95_ms=%.2f p99_ms=%.2f "
+      "infer_p50_ms=%.2f infer_p95_ms=%.2f mean_batch=%.2f\n",
+      sessions, frames, fps, static_cast<double>(latencies.size()) / elapsed, Percentile(latencies, 50),
+      Percentile(latencies, 95), Percentile(latencies, 99), Percentile(infer_ms, 50), Percentile(infer_ms, 95),
+      mean_batch);
   return 0;
 }
 

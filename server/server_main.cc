@@ -5,6 +5,7 @@
 // drain_deadline_s.
 #include <csignal>
 #include <cstdio>
+#include <cstdlib>
 #include <iostream>
 #include <string>
 
@@ -61,6 +62,10 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "depth_server: config: %s\n", std::string(s.message()).c_str());
     return 2;
   }
+  if (absl::Status s = depth::ReexecWithOmpWaitPolicy(config.omp_wait_policy(), argv); !s.ok()) {
+    std::fprintf(stderr, "depth_server: %s\n", std::string(s.message()).c_str());
+    return 2;
+  }
   const int threads = depth::ConfigureTorchThreads(config.threads());
   depth::RunTorchSeriallyOnThisThread();  // model loading; the batcher's thread runs the forward passes
   std::signal(SIGTERM, OnSignal);
@@ -71,8 +76,11 @@ int main(int argc, char** argv) {
     return 1;
   }
   std::fprintf(stderr,
-               "depth_server: listening on port %d (%d LibTorch threads, max_batch %d), models:", (*server)->port(),
-               threads, config.max_batch());
+               "depth_server: listening on port %d (%d LibTorch threads of %d usable CPUs, OpenMP waits %s, "
+               "max_batch %d), models:",
+               (*server)->port(), threads, depth::UsableCpus(),
+               std::getenv("OMP_WAIT_POLICY") != nullptr ? std::getenv("OMP_WAIT_POLICY") : "as libgomp's default",
+               config.max_batch());
   for (const auto& m : (*server)->registry().LatestOfEach())
     std::fprintf(stderr, " %s@%s", m->name.c_str(), m->version.c_str());
   std::fprintf(stderr, "\n");

@@ -97,6 +97,7 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.session_store_ttl_s() == 0) c.set_session_store_ttl_s(3600);
   if (c.listener_stall_ms() == 0) c.set_listener_stall_ms(1500);
   if (c.sessions_reserved_for_new_identities() == 0) c.set_sessions_reserved_for_new_identities(c.max_sessions() / 16);
+  if (c.omp_wait_policy().empty()) c.set_omp_wait_policy("passive");
   return c;
 }
 
@@ -171,6 +172,10 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
   if (c.default_queue_policy() != "block" && c.default_queue_policy() != "drop_oldest") {
     return absl::InvalidArgumentError(
         absl::StrCat("default_queue_policy '", c.default_queue_policy(), "' (block or drop_oldest)"));
+  }
+  if (c.omp_wait_policy() != "passive" && c.omp_wait_policy() != "active" && c.omp_wait_policy() != "inherit") {
+    return absl::InvalidArgumentError(
+        absl::StrCat("omp_wait_policy must be passive, active or inherit, not '", c.omp_wait_policy(), "'"));
   }
   if (c.precision() != "auto") {
     DEPTH_ASSIGN_OR_RETURN(InferencePrecision p, ParseInferencePrecision(c.precision()));

@@ -30,6 +30,7 @@ depth_add_test(metric_scale_test core/metric_scale_test.cc)
 depth_add_test(motion_alignment_test core/motion_alignment_test.cc)
 depth_add_test(losses_test core/losses_test.cc)
 depth_add_test(metrics_test core/metrics_test.cc)
+depth_add_test(threads_test core/threads_test.cc)
 depth_add_test(kitti_raw_test data/kitti_raw_test.cc)
 depth_add_test(depth_fill_test data/depth_fill_test.cc)
 depth_add_test(tensors_test data/tensors_test.cc)
@@ -93,6 +94,10 @@ add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}
          "${PROJECT_SOURCE_DIR}/deploy/k8s")
 # Every C++ file is formatted with .clang-format (scripts/format.sh formats them all).
 add_test(NAME format_check COMMAND bash "${PROJECT_SOURCE_DIR}/scripts/format.sh" --check)
+# The server's OpenMP wait policy from its config, and the environment's winning over it.
+add_test(NAME wait_policy_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/server/wait_policy_test.sh" "${CMAKE_BINARY_DIR}"
+         "${PROJECT_SOURCE_DIR}")
+set_tests_properties(wait_policy_test PROPERTIES TIMEOUT 300)
 # The README's commands run as written (the demo, a server, the CLI, the C++ and Python examples);
 # no history (work sessions, issue numbers, dates) in the repository's code and docs.
 add_test(NAME readme_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/docs/readme_test.sh" "${CMAKE_BINARY_DIR}"
@@ -151,13 +156,13 @@ set(depth_sanitizer_tests asan_suite fuzz_smoke tsan_serving)
 set(depth_integration_tests
     server_sessions_test server_inputs_test server_scale_test server_security_test
     server_operations_test reliability_test canonical_camera_test client_test python_client_test
-    demo_test readme_test failover_test faults_script trainer_test precision_test)
+    demo_test readme_test failover_test faults_script trainer_test precision_test wait_policy_test)
 # Tests that start servers on loopback (or the demo, on a fixed port) run one at a time; their
 # timeouts and latency bounds assume the other core is free of another server.
 set(depth_network_tests
     server_sessions_test server_inputs_test server_scale_test server_security_test
     server_operations_test reliability_test canonical_camera_test client_test python_client_test
-    demo_test readme_test failover_test faults_script)
+    demo_test readme_test failover_test faults_script wait_policy_test)
 get_property(depth_all_tests DIRECTORY PROPERTY TESTS)
 foreach(t IN LISTS depth_all_tests)
   # OpenMP threads that wait sleep instead of spinning: with another test's work on the same

@@ -1,0 +1,95 @@
+"""Capacity: how many concurrent 10 Hz sessions one depth_server on this machine serves with a
+round-trip p99 at most --p99_ms, for each shipped model (camera-only on the demo clip, completion
+with 8 LiDAR lines of a KITTI drive). The load generator (`depth_client bench --fps`) runs on the
+same machine, so the figure is what the machine does for server and clients together.
+
+    /usr/bin/python3 scripts/capacity_bench.py [--build build] [--frames 80] [--out out/bench]
+
+For each model: sessions are doubled from --start until p99 exceeds the bound, then the largest
+passing count is found by bisection. Prints each try and writes out/bench/capacity.md.
+"""
+import argparse
+import os
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from contention_bench import ROOT, Server, bench  # noqa: E402
+
+DRIVE = os.path.join(os.environ.get("DEPTH_SHARED_DATA", os.path.join(ROOT, "..", "shared", "data")),
+                     "kitti_raw", "2011_09_26", "2011_09_26_drive_0009_sync")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--build", default=os.path.join(ROOT, "build"))
+    ap.add_argument("--models", default="selfsup-recurrent,supervised-recurrent,completion-recurrent")
+    ap.add_argument("--clip", default=os.path.join(ROOT, "demo", "solid_white_right_tail.mp4"))
+    ap.add_argument("--drive", default=DRIVE, help="KITTI raw drive for models that take LiDAR")
+    ap.add_argument("--fps", type=float, default=10)
+    ap.add_argument("--frames", type=int, default=80, help="frames per session per try")
+    ap.add_argument("--p99_ms", type=float, default=100)
+    ap.add_argument("--start", type=int, default=4)
+    ap.add_argument("--max", type=int, default=128)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--policy", default="passive")
+    ap.add_argument("--out", default=os.path.join(ROOT, "out", "bench"))
+    a = ap.parse_args()
+    os.makedirs(a.out, exist_ok=True)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="capacity_bench.") as work:
+        for model in a.models.split(","):
+            lidar = model.startswith("completion")
+            if lidar and not os.path.isdir(os.path.join(a.drive, "velodyne_points")):
+                print(f"capacity_bench: {model}: skipped, no KITTI drive with LiDAR at {a.drive}")
+                continue
+            source = [f"--input={a.drive}", "--sparse=lines:8"] if lidar else [f"--input={a.clip}"]
+            tries = {}
+
+            def passes(n):
+                with Server(a.build, work, "server", a.policy, a.threads) as server:
+                    r = bench(a.build, server.port, [*source, f"--model={model}", f"--sessions={n}",
+                                                     f"--frames={a.frames}", f"--fps={a.fps}"])
+                tries[n] = r
+                ok = r["p99_ms"] <= a.p99_ms and r["frames_per_s"] >= 0.9 * n * a.fps
+                print(f"{model}: {n:3d} sessions: {r['frames_per_s']:6.1f} frames/s, round trip p50 "
+                      f"{r['p50_ms']:6.1f} p99 {r['p99_ms']:6.1f} ms, mean batch {r['mean_batch']:.2f}: "
+                      f"{'pass' if ok else 'FAIL'}", flush=True)
+                return ok
+
+            good, bad = 0, None
+            n = a.start
+            while n <= a.max:
+                if passes(n):
+                    good, n = n, n * 2
+                else:
+                    bad = n
+                    break
+            if bad is None:
+                bad = a.max + 1
+            while bad - good > 1:
+                mid = (good + bad) // 2
+                if passes(mid):
+                    good = mid
+                else:
+                    bad = mid
+            best = tries.get(good)
+            results.append((model, "camera + 8 LiDAR lines" if lidar else "camera", good, best))
+            print(f"capacity_bench: {model}: {good} sessions at {a.fps:g} Hz with p99 <= {a.p99_ms:g} ms", flush=True)
+
+    with open(os.path.join(a.out, "capacity.md"), "w") as f:
+        f.write(f"Concurrent {a.fps:g} Hz sessions with round-trip p99 <= {a.p99_ms:g} ms ({a.threads} LibTorch "
+                f"threads, OpenMP {a.policy}, client on the same machine).\n\n")
+        f.write("| model | input | sessions | frames/s | round trip p50 (ms) | p99 (ms) | mean batch |\n"
+                "|---|---|---|---|---|---|---|\n")
+        for model, kind, good, r in results:
+            if r:
+                f.write(f"| {model} | {kind} | {good} | {r['frames_per_s']:.1f} | {r['p50_ms']:.1f} | "
+                        f"{r['p99_ms']:.1f} | {r['mean_batch']:.2f} |\n")
+            else:
+                f.write(f"| {model} | {kind} | 0 | - | - | - | - |\n")
+    print(f"capacity_bench: wrote {a.out}/capacity.md")
+
+
+if __name__ == "__main__":
+    main()
