@@ -25,6 +25,7 @@ target_link_libraries(depth_data_lib PUBLIC depth::proto OpenCV::opencv absl::st
 # serving follow). No gRPC here.
 add_library(depth_core STATIC
   util/threads.cc
+  util/thread_count_chooser.cc
   model/model_config.cc
   model/resnet_encoder.cc
   model/conv_lstm.cc

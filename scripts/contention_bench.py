@@ -4,7 +4,8 @@ OpenMP wait policy and LibTorch thread count; then two servers on one machine, e
 out, against one alone. Prints a table and writes it (markdown and CSV) under --out.
 
     /usr/bin/python3 scripts/contention_bench.py [--build build] [--frames 100] [--out out/bench]
-        [--policies passive,active] [--threads 2,1] [--loads none,busy1,busy2,server]
+        [--policies inherit,inherit+adaptive,passive,active,spin=10000] [--threads 2,1]
+        [--loads none,busy1,busy2,server]
 
 Each row: the server's forward pass (`infer_us` p50, p95) and the client's round trip (p50, p99) as
 `depth_client bench --fps` measures them, and their ratio to the same configuration alone.
@@ -40,20 +41,31 @@ def bench(build, port, args, timeout_s=600):
 
 
 class Server:
-    """A depth_server with the shipped models, a given OpenMP wait policy and thread count."""
+    """A depth_server with the shipped models, a given OpenMP wait policy and thread count. A policy
+    `spin=N` is libgomp's default policy with GOMP_SPINCOUNT=N in the server's environment; a suffix
+    `+adaptive` turns on adaptive_threads."""
 
     def __init__(self, build, workdir, name, policy, threads):
         config = os.path.join(workdir, f"{name}.textproto")
+        adaptive = policy.endswith("+adaptive")
+        policy = policy[:-len("+adaptive")] if adaptive else policy
+        spin = policy[len("spin="):] if policy.startswith("spin=") else None
         with open(config, "w") as f:
-            f.write(f'model_dir: "{ROOT}/deploy/models"\nthreads: {threads}\nmax_batch: 8\n'
-                    f'max_queue_delay_us: 2000\nomp_wait_policy: "{policy}"\n')
-        saved = os.environ.pop("OMP_WAIT_POLICY", None)  # the config's policy, not the caller's
+            f.write(f'model_dir: "{ROOT}/deploy/models"\ndefault_model: "selfsup-recurrent"\nthreads: {threads}\n'
+                    f'max_batch: 8\nmax_queue_delay_us: 2000\n'
+                    f'omp_wait_policy: "{"inherit" if spin else policy}"\nadaptive_threads: {str(adaptive).lower()}\n')
+        # The config's policy, not the caller's environment.
+        saved = {k: os.environ.pop(k, None) for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+        if spin:
+            os.environ["GOMP_SPINCOUNT"] = spin
         try:
             self.server = LocalServer(build, [f"--config={config}", f"--state_dir={workdir}/{name}_state"],
                                       os.path.join(workdir, f"{name}.log"))
         finally:
-            if saved is not None:
-                os.environ["OMP_WAIT_POLICY"] = saved
+            os.environ.pop("GOMP_SPINCOUNT", None)
+            for k, v in saved.items():
+                if v is not None:
+                    os.environ[k] = v
 
     def __enter__(self):
         return self.server
@@ -98,7 +110,7 @@ def main():
     ap.add_argument("--model", default="selfsup-recurrent")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--fps", type=float, default=10)
-    ap.add_argument("--policies", default="passive,active")
+    ap.add_argument("--policies", default="inherit,inherit+adaptive,passive")
     ap.add_argument("--threads", default="2,1")
     ap.add_argument("--loads", default="none,busy1,busy2,server")
     ap.add_argument("--two_servers_frames", type=int, default=150, help="0: skip the two-server throughput run")

@@ -97,7 +97,7 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.session_store_ttl_s() == 0) c.set_session_store_ttl_s(3600);
   if (c.listener_stall_ms() == 0) c.set_listener_stall_ms(1500);
   if (c.sessions_reserved_for_new_identities() == 0) c.set_sessions_reserved_for_new_identities(c.max_sessions() / 16);
-  if (c.omp_wait_policy().empty()) c.set_omp_wait_policy("passive");
+  if (c.omp_wait_policy().empty()) c.set_omp_wait_policy("inherit");
   return c;
 }
 
@@ -136,6 +136,7 @@ ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
   o.batcher.max_batch = c.max_batch();
   o.batcher.max_queue_delay = absl::Microseconds(c.max_queue_delay_us());
   o.batcher.workers = c.inference_workers();
+  if (c.adaptive_threads()) o.batcher.choose_threads_up_to = c.threads() > 0 ? c.threads() : UsableCpus();
   o.service.limits.max_image_dimension = c.max_image_dimension();
   o.service.limits.max_sparse_points = c.max_sparse_points();
   o.service.limits.max_message_bytes = c.max_message_bytes();

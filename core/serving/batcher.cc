@@ -61,6 +61,9 @@ const ServedModel* ModelOf(const InferenceRequest& r) { return r.session ? r.ses
 }  // namespace
 
 Batcher::Batcher(BatcherOptions options) : options_(std::move(options)) {
+  if (options_.choose_threads_up_to > 1) {
+    threads_ = std::make_unique<ThreadCountChooser>(UsableCpus(), options_.choose_threads_up_to);
+  }
   for (int i = 0; i < std::max(1, options_.workers); ++i) workers_.emplace_back([this] { Work(); });
 }
 
@@ -152,6 +155,8 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     if (batch[i].session) reads[i] = batch[i].session->ReadState();
     states.push_back(reads[i].state);
   }
+  const int threads = threads_ ? threads_->Next() : 0;
+  if (threads > 0) SetTorchThreadsOfThisThread(threads);
   const auto start = std::chrono::steady_clock::now();
   std::vector<InferenceResult> results(batch.size());
   try {

@@ -23,6 +23,7 @@
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "core/serving/session.h"
+#include "core/util/thread_count_chooser.h"
 
 namespace depth {
 
@@ -36,6 +37,9 @@ struct BatcherOptions {
   // goes as soon as that many are queued, so a lone stream never waits max_queue_delay for company
   // that cannot come. Unset: always wait up to max_queue_delay for a full batch.
   std::function<int()> concurrency;
+  // Size each pass's thread team, up to choose_threads_up_to, to the CPUs other processes leave
+  // free (core/util/thread_count_chooser.h); 0 or 1: every pass runs on the worker thread's count.
+  int choose_threads_up_to = 0;
 };
 
 struct InferenceResult {
@@ -90,6 +94,7 @@ class Batcher {
   std::set<const Session*> busy_ ABSL_GUARDED_BY(mutex_);  // sessions with a request queued or running
   bool stopping_ ABSL_GUARDED_BY(mutex_) = false;
   std::vector<std::thread> workers_;
+  std::unique_ptr<ThreadCountChooser> threads_;  // null: no choice
   std::atomic<int64_t> batches_{0}, frames_{0};
 };
 

@@ -96,6 +96,11 @@ void RunTorchSeriallyOnThisThread() {
   omp_set_num_threads(1);
 }
 
+void SetTorchThreadsOfThisThread(int n) {
+  at::internal::lazy_init_num_threads();
+  omp_set_num_threads(std::max(1, n));
+}
+
 void ParallelForOnTorchThreads(int n, const std::function<void(int begin, int end)>& body) {
   at::parallel_for(0, n, 1, [&](int64_t begin, int64_t end) { body(static_cast<int>(begin), static_cast<int>(end)); });
 }

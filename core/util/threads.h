@@ -37,6 +37,10 @@ absl::Status ReexecWithOmpWaitPolicy(const std::string& policy, char** argv);
 // handful (docs/PERFORMANCE.md).
 void RunTorchSeriallyOnThisThread();
 
+// LibTorch kernels called from this thread from now on run on n threads (this thread's OpenMP
+// team; the process's count and other threads' stay as they are).
+void SetTorchThreadsOfThisThread(int n);
+
 // Runs body(begin, end) over disjoint chunks covering [0, n) on this thread's LibTorch intra-op threads
 // (its OpenMP pool; serially where it has one thread, or inside a parallel region), returning when all
 // are done: for work of our own between forward passes, on the threads that would spin idle then.

@@ -1,6 +1,9 @@
 // Thread counts sized from the CPUs the process may use, not from the machine's core count.
 #include "core/util/threads.h"
 
+#include "absl/synchronization/mutex.h"
+#include "core/util/thread_count_chooser.h"
+
 #include <gtest/gtest.h>
 #include <sched.h>
 #include <unistd.h>
@@ -69,6 +72,63 @@ TEST(OmpWaitPolicy, UnknownPoliciesAreRefusedAndInheritChangesNothing) {
   EXPECT_EQ(ReexecWithOmpWaitPolicy("sleepy", argv).code(), absl::StatusCode::kInvalidArgument);
   EXPECT_TRUE(ReexecWithOmpWaitPolicy("inherit", argv).ok());
 }
+
+// The chooser with a made-up count of other processes' runnable tasks, sampled by the test: all
+// threads on an idle machine, one once neighbours keep the CPUs busy (within a few samples, not at
+// one sample's blip), all again after they leave.
+TEST(ThreadCountChooser, LeavesTheCpusThatNeighboursUse) {
+  int others = 0;
+  ThreadCountChooser chooser(/*cpus=*/2, /*max_threads=*/2, [&] { return others; }, absl::ZeroDuration());
+  auto sample = [&](int n) {
+    others = n;
+    chooser.Sample();
+    return chooser.Next();
+  };
+  for (int i = 0; i < 5; ++i) EXPECT_EQ(sample(0), 2) << "an idle machine";
+  EXPECT_EQ(sample(2), 2) << "one sample is not yet a neighbour";
+  EXPECT_EQ(sample(0), 2);
+  int samples = 0;
+  while (sample(2) == 2 && samples < 20) ++samples;
+  EXPECT_LE(samples, 3) << "two busy neighbours take the team down to one thread within a few samples";
+  for (int i = 0; i < 10; ++i) EXPECT_EQ(sample(1), 1) << "one busy neighbour leaves one CPU";
+  samples = 0;
+  while (sample(0) == 1 && samples < 20) ++samples;
+  EXPECT_LE(samples, 6) << "the team grows back once they leave";
+  EXPECT_EQ(chooser.Next(), 2);
+}
+
+TEST(ThreadCountChooser, KeepsItsCountWhenTheSamplerFailsAndSamplesOnItsOwnThread) {
+  int others = 5;
+  ThreadCountChooser chooser(
+      8, 8, [&] { return others; }, absl::ZeroDuration());
+  for (int i = 0; i < 40; ++i) chooser.Sample();
+  EXPECT_EQ(chooser.Next(), 3) << "8 CPUs less 5 busy neighbours";
+  others = -1;  // /proc unreadable: the last estimate stands
+  for (int i = 0; i < 40; ++i) chooser.Sample();
+  EXPECT_EQ(chooser.Next(), 3);
+  EXPECT_EQ(ThreadCountChooser(2, 1, [] { return 0; }).Next(), 1) << "one thread: nothing to choose";
+
+  absl::Mutex m;
+  int asked = 0;
+  {
+    ThreadCountChooser sampled(
+        2, 2,
+        [&] {
+          absl::MutexLock l(&m);
+          ++asked;
+          return 0;
+        },
+        absl::Milliseconds(1));
+    absl::MutexLock l(&m);
+    m.Await(absl::Condition(
+        +[](int* n) { return *n >= 3; }, &asked));
+  }
+  absl::MutexLock l(&m);
+  EXPECT_GE(asked, 3) << "its own thread samples, and stops with the chooser";
+}
+
+// The real sampler on this machine: a count, not an error (its value depends on what else runs).
+TEST(ThreadCountChooser, RunnableTasksOfOtherProcessesReadsProc) { EXPECT_GE(RunnableTasksOfOtherProcesses(), 0); }
 
 }  // namespace
 }  // namespace depth

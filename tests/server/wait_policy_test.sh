@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# depth_server's OpenMP wait policy: the config's omp_wait_policy (default passive) reaches libgomp
+# depth_server's OpenMP wait policy: the config's omp_wait_policy (default inherit) reaches libgomp
 # by starting again with OMP_WAIT_POLICY set (it reads it only when it loads), and an
-# OMP_WAIT_POLICY from the environment wins. Real servers on loopback with the shipped models.
+# OMP_WAIT_POLICY from the environment wins; a server with adaptive_threads answers. Real servers on
+# loopback with the shipped models.
 # Usage: wait_policy_test.sh BUILD_DIR SOURCE_DIR
 set -euo pipefail
 build=$(realpath "$1")
@@ -15,8 +16,8 @@ cleanup() {
 trap cleanup EXIT
 fail() { echo "wait_policy_test: FAIL: $*" >&2; exit 1; }
 
-# check NAME EXPECTED_POLICY [ENV...] -- [CONFIG LINE]: starts a server, reads its start line and
-# its environment, stops it.
+# check NAME EXPECTED_POLICY CONFIG_LINE ENV_POLICY: starts a server with that config line (and
+# OMP_WAIT_POLICY=ENV_POLICY when given), reads its start line and its environment, stops it.
 check() {
   local name=$1 expect=$2 config_line=$3 env_policy=$4
   printf 'listen: "127.0.0.1:0"\nmodel_dir: "%s/deploy/models"\nmetrics_listen: ""\n%s\n' "$src" "$config_line" \
@@ -36,7 +37,9 @@ check() {
   grep -q "listening on port" "$work/$name.log" || fail "$name: no start line in 30 s"
   local seen
   seen=$(tr '\0' '\n' < "/proc/$pid/environ" | sed -n 's/^OMP_WAIT_POLICY=//p')
-  grep -q "OpenMP waits $expect" "$work/$name.log" || { cat "$work/$name.log" >&2; fail "$name: start line does not say $expect"; }
+  local said="as libgomp's default"
+  [ -n "$expect" ] && said=$expect
+  grep -q "OpenMP waits $said" "$work/$name.log" || { cat "$work/$name.log" >&2; fail "$name: start line does not say $said"; }
   [ "$seen" = "$expect" ] || fail "$name: the server runs with OMP_WAIT_POLICY='$seen', expected $expect"
   kill "$pid"
   wait "$pid" || true
@@ -44,9 +47,30 @@ check() {
   echo "wait_policy_test: $name: OMP_WAIT_POLICY=$seen"
 }
 
-check default PASSIVE "" ""
+check default "" "" ""
+check passive_config PASSIVE 'omp_wait_policy: "passive"' ""
 check active_config ACTIVE 'omp_wait_policy: "active"' ""
 check environment_wins ACTIVE 'omp_wait_policy: "passive"' ACTIVE
+
+# adaptive_threads: a server that sizes its passes to the free CPUs answers every frame.
+printf 'listen: "127.0.0.1:0"\nmodel_dir: "%s/deploy/models"\nmetrics_listen: ""\ndefault_model: "selfsup-recurrent"\nadaptive_threads: true\n' \
+  "$src" > "$work/adaptive.textproto"
+"$build/server/depth_server" --config="$work/adaptive.textproto" > "$work/adaptive.log" 2>&1 &
+pid=$!
+port=
+for _ in $(seq 1 300); do
+  port=$(sed -n 's/.*listening on port \([0-9]*\).*/\1/p' "$work/adaptive.log")
+  [ -n "$port" ] && break
+  sleep 0.1
+done
+[ -n "$port" ] || { cat "$work/adaptive.log" >&2; fail "adaptive: no start line in 30 s"; }
+"$build/client/depth_client" bench --server="127.0.0.1:$port" --input="$src/demo/solid_white_right_tail.mp4" \
+  --sessions=2 --frames=10 > "$work/adaptive_bench.log" 2>&1 || { cat "$work/adaptive_bench.log" >&2; fail "adaptive: bench failed"; }
+grep -q "^bench: sessions=2 frames=10 " "$work/adaptive_bench.log" || fail "adaptive: no bench summary"
+kill "$pid"
+wait "$pid" || true
+pid=
+echo "wait_policy_test: adaptive_threads: $(grep '^bench:' "$work/adaptive_bench.log")"
 
 # An unknown policy is refused with the field's name, before anything starts.
 printf 'listen: "127.0.0.1:0"\nmodel_dir: "%s/deploy/models"\nomp_wait_policy: "sleepy"\n' "$src" > "$work/bad.textproto"
