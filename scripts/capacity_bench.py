@@ -5,7 +5,8 @@ same machine, so the figure is what the machine does for server and clients toge
 
     /usr/bin/python3 scripts/capacity_bench.py [--build build] [--frames 80] [--out out/bench]
 
-For each model: sessions are doubled from --start until p99 exceeds the bound, then the largest
+For each model: one server, run flat out for a moment first; then sessions are doubled from --start
+until p99 exceeds the bound (or fewer than 90 % of the frames asked for are answered), and the largest
 passing count is found by bisection. Prints each try and writes out/bench/capacity.md.
 """
 import argparse
@@ -45,11 +46,15 @@ def main():
                 continue
             source = [f"--input={a.drive}", "--sparse=lines:8"] if lidar else [f"--input={a.clip}"]
             tries = {}
+            server_context = Server(a.build, work, "server", a.policy, a.threads)
+            server = server_context.server
+            # A server that has run a while: its first seconds (first passes on each thread, buffers
+            # growing) are not what it serves at for hours.
+            bench(a.build, server.port, [*source, f"--model={model}", "--sessions=8", "--frames=30"])
 
             def passes(n):
-                with Server(a.build, work, "server", a.policy, a.threads) as server:
-                    r = bench(a.build, server.port, [*source, f"--model={model}", f"--sessions={n}",
-                                                     f"--frames={a.frames}", f"--fps={a.fps}"])
+                r = bench(a.build, server.port, [*source, f"--model={model}", f"--sessions={n}",
+                                                 f"--frames={a.frames}", f"--fps={a.fps}"])
                 tries[n] = r
                 ok = r["p99_ms"] <= a.p99_ms and r["frames_per_s"] >= 0.9 * n * a.fps
                 print(f"{model}: {n:3d} sessions: {r['frames_per_s']:6.1f} frames/s, round trip p50 "
@@ -73,6 +78,7 @@ def main():
                     good = mid
                 else:
                     bad = mid
+            server_context.__exit__(None, None, None)
             best = tries.get(good)
             results.append((model, "camera + 8 LiDAR lines" if lidar else "camera", good, best))
             print(f"capacity_bench: {model}: {good} sessions at {a.fps:g} Hz with p99 <= {a.p99_ms:g} ms", flush=True)

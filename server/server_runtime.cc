@@ -227,7 +227,7 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
       config.precision() == "auto" ? FastestPrecision() : *ParseInferencePrecision(config.precision());
   std::cerr << "depth_server: inference precision " << PrecisionName(precision)
             << (config.precision() == "auto" ? " (auto: the fastest this CPU supports)" : "") << "\n";
-  s->registry_ = std::make_unique<ModelRegistry>(config.model_dir(), device, precision);
+  s->registry_ = std::make_unique<ModelRegistry>(config.model_dir(), device, precision, config.max_batch());
   DEPTH_RETURN_IF_ERROR(s->registry_->Rescan().status());
   if (!config.default_model().empty()) {
     DEPTH_RETURN_IF_ERROR(s->registry_->Latest(config.default_model()).status());

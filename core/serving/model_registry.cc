@@ -5,10 +5,26 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/model/checkpoint.h"
+#include "core/model/inference_precision.h"
 #include "core/util/status.h"
 
 namespace depth {
 namespace fs = std::filesystem;
+namespace {
+
+// One forward pass at each batch size up to `batch` on blank input (and blank sparse depth for
+// completion models), from the learned initial state.
+void WarmUp(const ServedModel& m, int batch) {
+  torch::NoGradGuard no_grad;
+  const bool completion = m.header.model().setting() == v1::COMPLETION;
+  for (int b = 1; b <= batch; ++b) {
+    torch::Tensor x = PrepareInput(torch::zeros({b, 3, m.height(), m.width()}).to(m.device), m.precision);
+    torch::Tensor s = completion ? torch::zeros({b, 1, m.height(), m.width()}).to(m.device) : torch::Tensor();
+    (void)m.net->forward(x, s, m.net->InitialState(b));
+  }
+}
+
+}  // namespace
 
 absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::string& path, const std::string& name,
                                                                    torch::Device device, InferencePrecision precision) {
@@ -53,6 +69,7 @@ absl::StatusOr<int> ModelRegistry::Rescan() {
     std::string name = f.stem().string();
     if (size_t at = name.find('@'); at != std::string::npos) name = name.substr(0, at);
     absl::StatusOr<std::shared_ptr<const ServedModel>> m = LoadServedModel(f.string(), name, device_, precision_);
+    if (m.ok() && warm_up_batch_ > 0) WarmUp(**m, warm_up_batch_);
     std::lock_guard<std::mutex> lock(mutex_);
     seen_[f.string()] = mtime;
     if (!m.ok()) {

@@ -37,9 +37,11 @@ struct ServedModel {
 
 class ModelRegistry {
  public:
+  // warm_up_batch: each model loaded runs one forward pass at every batch size up to this (0: none),
+  // so that no client's frame pays for the first pass at a size (allocations, kernel set-up).
   ModelRegistry(std::string directory, torch::Device device,
-                InferencePrecision precision = InferencePrecision::kFloat32)
-      : directory_(std::move(directory)), device_(device), precision_(precision) {}
+                InferencePrecision precision = InferencePrecision::kFloat32, int warm_up_batch = 0)
+      : directory_(std::move(directory)), device_(device), precision_(precision), warm_up_batch_(warm_up_batch) {}
 
   // Loads checkpoints not seen before (by path and modification time). Returns how many were added.
   // A file that fails to load is reported and skipped, unless nothing at all is loadable.
@@ -64,6 +66,7 @@ class ModelRegistry {
   std::string directory_;
   torch::Device device_;
   InferencePrecision precision_;
+  int warm_up_batch_ = 0;
   mutable std::mutex mutex_;
   std::map<std::string, std::vector<std::shared_ptr<const ServedModel>>> models_;  // name -> versions, oldest first
   std::map<std::string, int64_t> seen_;                                            // path -> mtime
