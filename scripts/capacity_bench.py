@@ -33,7 +33,7 @@ def main():
     ap.add_argument("--start", type=int, default=4)
     ap.add_argument("--max", type=int, default=128)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--policy", default="passive")
+    ap.add_argument("--policy", default="inherit", help="omp_wait_policy (the server default: inherit)")
     ap.add_argument("--out", default=os.path.join(ROOT, "out", "bench"))
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
