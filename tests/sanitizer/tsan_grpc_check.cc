@@ -1,5 +1,5 @@
 // Checks the gRPC suppressions of tests/sanitizer/tsan.supp (scripts/sanitize.sh thread runs it
-// before server_test and client_test): a callback server on loopback whose handler counts the
+// before the server tests and client_test): a callback server on loopback whose handler counts the
 // calls it gets, and two client threads calling it. With the count under a std::mutex, TSan must
 // stay silent: gRPC's own hand-offs between its threads (invisible to TSan: libgrpc is not
 // instrumented) are suppressed. With "racy" the handler counts without the lock: TSan must report
