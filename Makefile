@@ -23,10 +23,11 @@ build: deps configure
 test: build
 	cd $(BUILD_DIR) && ctest --output-on-failure -j 2 -L '^(unit|integration)$$'
 
-# Every test: also the slow ones (reproducibility over 300 frames, data-parallel training) and the
-# sanitizer builds (ASan + UBSan suite, fuzzing smoke, TSan serving), in two lanes. CI runs this.
-check: build
-	cd $(BUILD_DIR) && ctest --output-on-failure -j 2
+# Every test: `make test`, then the slow ones (reproducibility over 300 frames, data-parallel
+# training) and the sanitizer builds (ASan + UBSan suite, fuzzing smoke, TSan serving) in two lanes.
+# CI runs `make test check` (.ci/run): the README's test command, then the rest.
+check: test
+	cd $(BUILD_DIR) && ctest --output-on-failure -j 2 -L '^(slow|sanitizer)$$'
 
 # Starts the server with the shipped models, streams a clip (VIDEO=path or KITTI=drive to choose),
 # writes out/demo and stops the server.

@@ -145,8 +145,8 @@ add_test(NAME tsan_serving COMMAND env "SANITIZE_BUILD=${CMAKE_BINARY_DIR}/tsan"
          bash "${PROJECT_SOURCE_DIR}/scripts/sanitize.sh" thread)
 set_tests_properties(asan_suite fuzz_smoke tsan_serving PROPERTIES TIMEOUT 1800)
 
-# Labels: `make test` runs `unit` and `integration`; `make check` (what .ci/run calls) runs every
-# test, `slow` and `sanitizer` included.
+# Labels: `make test` runs `unit` and `integration`; `make check` runs `make test`, then `slow` and
+# `sanitizer` (.ci/run: `make test check`).
 #  - unit: one component in process, no network, no shipped model;
 #  - integration: servers on loopback, real clients, scripts, the shipped models;
 #  - slow: the long reproducibility run and data-parallel training;

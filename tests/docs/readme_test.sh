@@ -32,33 +32,39 @@ for port in 50051 9090; do
   fi
 done
 
-work=$(mktemp -d "${TMPDIR:-/tmp}/readme_test.XXXXXX")
-trap 'rm -rf "$work"' EXIT
+readme_scratch=$(mktemp -d "${TMPDIR:-/tmp}/readme_test.XXXXXX")
+# Only the folder mktemp made above (its links are removed, not what they point to).
+remove_scratch() {
+  case "$readme_scratch" in
+    */readme_test.??????) rm -rf -- "$readme_scratch" ;;
+  esac
+}
+trap remove_scratch EXIT
 for entry in "$src"/* "$src"/.clang-format; do
   name=$(basename "$entry")
   case "$name" in build|out) continue ;; esac
-  [ -e "$entry" ] && ln -s "$entry" "$work/$name"
+  [ -e "$entry" ] && ln -s "$entry" "$readme_scratch/$name"
 done
-ln -s "$build" "$work/build"
+ln -s "$build" "$readme_scratch/build"
 
 blocks=$(awk '/^```sh$/{on=1; n++; next} /^```$/{on=0} END{print n+0}' "$readme")
 [ "$blocks" -gt 0 ] || fail "no \`\`\`sh block in README.md"
 for ((b = 1; b <= blocks; ++b)); do
-  awk -v want="$b" '/^```sh$/{on=1; n++; next} /^```$/{on=0} on && n==want' "$readme" > "$work/block_$b.sh"
+  awk -v want="$b" '/^```sh$/{on=1; n++; next} /^```$/{on=0} on && n==want' "$readme" > "$readme_scratch/block_$b.sh"
   echo "readme_test: block $b of $blocks:"
-  sed 's/^/  | /' "$work/block_$b.sh"
+  sed 's/^/  | /' "$readme_scratch/block_$b.sh"
   # `wait`: a server the block started in the background and then stopped has exited.
   rc=0
-  (cd "$work" && timeout 900 bash -euo pipefail -c "$(cat "block_$b.sh"); wait") > "$work/block_$b.log" 2>&1 || rc=$?
+  (cd "$readme_scratch" && timeout 900 bash -euo pipefail -c "$(cat "block_$b.sh"); wait") > "$readme_scratch/block_$b.log" 2>&1 || rc=$?
   if [ "$rc" -ne 0 ]; then
-    tail -n 40 "$work/block_$b.log" >&2
+    tail -n 40 "$readme_scratch/block_$b.log" >&2
     fail "block $b exited with $rc"
   fi
-  tail -n 5 "$work/block_$b.log" | sed 's/^/  > /'
+  tail -n 5 "$readme_scratch/block_$b.log" | sed 's/^/  > /'
 done
 
 # What the blocks promise to write.
-[ -f "$work/out/demo/selfsup/depth_video.avi" ] || fail "make demo wrote no out/demo/selfsup/depth_video.avi"
-[ -f "$work/out/client/frames.csv" ] || fail "depth_client stream wrote no out/client/frames.csv"
-[ -n "$(ls -A "$work/out/py_depth" 2>/dev/null)" ] || fail "the Python example wrote nothing in out/py_depth"
+[ -f "$readme_scratch/out/demo/selfsup/depth_video.avi" ] || fail "make demo wrote no out/demo/selfsup/depth_video.avi"
+[ -f "$readme_scratch/out/client/frames.csv" ] || fail "depth_client stream wrote no out/client/frames.csv"
+[ -n "$(ls -A "$readme_scratch/out/py_depth" 2>/dev/null)" ] || fail "the Python example wrote nothing in out/py_depth"
 echo "readme_test: PASS ($blocks blocks, README.md $lines lines)"
