@@ -194,6 +194,13 @@ std::string Encode(const cv::Mat& image, const char* ext) {
   return std::string(out.begin(), out.end());
 }
 
+// Sparse depth in metres as the wire's KITTI PNG (uint16, metres x 256, 0 = no point).
+std::string EncodeSparse(const cv::Mat& sparse_m) {
+  cv::Mat u16;
+  sparse_m.convertTo(u16, CV_16UC1, 256.0);
+  return Encode(u16, ".png");
+}
+
 double Percentile(std::vector<double> v, double p) {
   if (v.empty()) return 0;
   std::sort(v.begin(), v.end());
@@ -260,11 +267,7 @@ int Stream() {
                                     std::chrono::microseconds(static_cast<int64_t>(1e6 * sent / (*input)->fps())));
     }
     frame.mutable_image()->set_jpeg(Encode(bgr, ".jpg"));
-    if (!sparse.empty()) {
-      cv::Mat u16;
-      sparse.convertTo(u16, CV_16UC1, 256.0);
-      frame.mutable_sparse()->set_kitti_png(Encode(u16, ".png"));
-    }
+    if (!sparse.empty()) frame.mutable_sparse()->set_kitti_png(EncodeSparse(sparse));
     const auto t0 = std::chrono::steady_clock::now();
     const int lost_before = stream.lost_sessions(), restores_before = stream.store_restores();
     auto depth = stream.Send(frame);
@@ -382,11 +385,7 @@ int Bench() {
     if (!more.ok()) return Fail(more.status());
     if (!*more) break;
     jpegs.push_back(Encode(bgr, ".jpg"));
-    if (!sparse.empty()) {
-      cv::Mat u16;
-      sparse.convertTo(u16, CV_16UC1, 256.0);
-      sparse_pngs.push_back(Encode(u16, ".png"));
-    }
+    if (!sparse.empty()) sparse_pngs.push_back(EncodeSparse(sparse));
   }
   if (jpegs.empty()) return Fail(absl::DataLossError("no frames in the input"));
   auto channel = depth::client::MakeChannel(Connection());

@@ -21,6 +21,36 @@ DRIVE = os.path.join(os.environ.get("DEPTH_SHARED_DATA", os.path.join(ROOT, ".."
                      "kitti_raw", "2011_09_26", "2011_09_26_drive_0009_sync")
 
 
+def largest_passing(a, model, source, port, tries):
+    """The most sessions that pass, doubling from a.start and then bisecting; each try's summary in tries."""
+    # A server that has run a while: its first seconds (first passes on each thread, buffers
+    # growing) are not what it serves at for hours.
+    bench(a.build, port, [*source, f"--model={model}", "--sessions=8", "--frames=30"])
+
+    def passes(n):
+        r = bench(a.build, port, [*source, f"--model={model}", f"--sessions={n}", f"--frames={a.frames}",
+                                  f"--fps={a.fps}"])
+        tries[n] = r
+        ok = r["p99_ms"] <= a.p99_ms and r["frames_per_s"] >= 0.9 * n * a.fps
+        print(f"{model}: {n:3d} sessions: {r['frames_per_s']:6.1f} frames/s, round trip p50 {r['p50_ms']:6.1f} "
+              f"p99 {r['p99_ms']:6.1f} ms, mean batch {r['mean_batch']:.2f}: {'pass' if ok else 'FAIL'}", flush=True)
+        return ok
+
+    good, bad, n = 0, a.max + 1, a.start
+    while n <= a.max:
+        if not passes(n):
+            bad = n
+            break
+        good, n = n, n * 2
+    while bad - good > 1:
+        mid = (good + bad) // 2
+        if passes(mid):
+            good = mid
+        else:
+            bad = mid
+    return good
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--build", default=os.path.join(ROOT, "build"))
@@ -46,41 +76,9 @@ def main():
                 continue
             source = [f"--input={a.drive}", "--sparse=lines:8"] if lidar else [f"--input={a.clip}"]
             tries = {}
-            server_context = Server(a.build, work, "server", a.policy, a.threads)
-            server = server_context.server
-            # A server that has run a while: its first seconds (first passes on each thread, buffers
-            # growing) are not what it serves at for hours.
-            bench(a.build, server.port, [*source, f"--model={model}", "--sessions=8", "--frames=30"])
-
-            def passes(n):
-                r = bench(a.build, server.port, [*source, f"--model={model}", f"--sessions={n}",
-                                                 f"--frames={a.frames}", f"--fps={a.fps}"])
-                tries[n] = r
-                ok = r["p99_ms"] <= a.p99_ms and r["frames_per_s"] >= 0.9 * n * a.fps
-                print(f"{model}: {n:3d} sessions: {r['frames_per_s']:6.1f} frames/s, round trip p50 "
-                      f"{r['p50_ms']:6.1f} p99 {r['p99_ms']:6.1f} ms, mean batch {r['mean_batch']:.2f}: "
-                      f"{'pass' if ok else 'FAIL'}", flush=True)
-                return ok
-
-            good, bad = 0, None
-            n = a.start
-            while n <= a.max:
-                if passes(n):
-                    good, n = n, n * 2
-                else:
-                    bad = n
-                    break
-            if bad is None:
-                bad = a.max + 1
-            while bad - good > 1:
-                mid = (good + bad) // 2
-                if passes(mid):
-                    good = mid
-                else:
-                    bad = mid
-            server_context.__exit__(None, None, None)
-            best = tries.get(good)
-            results.append((model, "camera + 8 LiDAR lines" if lidar else "camera", good, best))
+            with Server(a.build, work, "server", a.policy, a.threads) as server:
+                good = largest_passing(a, model, source, server.port, tries)
+            results.append((model, "camera + 8 LiDAR lines" if lidar else "camera", good, tries.get(good)))
             print(f"capacity_bench: {model}: {good} sessions at {a.fps:g} Hz with p99 <= {a.p99_ms:g} ms", flush=True)
 
     with open(os.path.join(a.out, "capacity.md"), "w") as f:

@@ -174,10 +174,8 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
     return absl::InvalidArgumentError(
         absl::StrCat("default_queue_policy '", c.default_queue_policy(), "' (block or drop_oldest)"));
   }
-  if (c.omp_wait_policy() != "passive" && c.omp_wait_policy() != "active" && c.omp_wait_policy() != "inherit") {
-    return absl::InvalidArgumentError(
-        absl::StrCat("omp_wait_policy must be passive, active or inherit, not '", c.omp_wait_policy(), "'"));
-  }
+  DEPTH_RETURN_IF_ERROR(CheckOmpWaitPolicy(c.omp_wait_policy()));
+
   if (c.precision() != "auto") {
     DEPTH_ASSIGN_OR_RETURN(InferencePrecision p, ParseInferencePrecision(c.precision()));
     DEPTH_RETURN_IF_ERROR(CheckPrecisionSupported(p));

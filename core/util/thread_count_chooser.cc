@@ -54,13 +54,12 @@ ThreadCountChooser::ThreadCountChooser(int cpus, int max_threads, std::function<
     : cpus_(std::max(1, cpus)), max_threads_(std::max(1, max_threads)), others_(std::move(others)) {
   if (max_threads_ == 1 || sample_period <= absl::ZeroDuration()) return;
   sampler_ = std::thread([this, sample_period] {
-    absl::MutexLock lock(&mutex_);
-    while (!stopping_) {
-      mutex_.AwaitWithTimeout(absl::Condition(&stopping_), sample_period);
-      if (stopping_) break;
-      mutex_.Unlock();  // reading /proc takes a while: Next() must not wait for it
-      Sample();
-      mutex_.Lock();
+    for (;;) {
+      {
+        absl::MutexLock lock(&mutex_);
+        if (mutex_.AwaitWithTimeout(absl::Condition(&stopping_), sample_period)) return;
+      }
+      Sample();  // outside the lock: reading /proc takes a while, and Next() must not wait for it
     }
   });
 }

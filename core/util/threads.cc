@@ -78,11 +78,15 @@ int ConfigureTorchThreads(int n) {
   return at::get_num_threads();
 }
 
+absl::Status CheckOmpWaitPolicy(const std::string& policy) {
+  if (policy == "passive" || policy == "active" || policy == "inherit") return absl::OkStatus();
+  return absl::InvalidArgumentError(
+      absl::StrCat("omp_wait_policy must be passive, active or inherit, not '", policy, "'"));
+}
+
 absl::Status ReexecWithOmpWaitPolicy(const std::string& policy, char** argv) {
+  if (absl::Status s = CheckOmpWaitPolicy(policy); !s.ok()) return s;
   if (policy == "inherit") return absl::OkStatus();
-  if (policy != "passive" && policy != "active") {
-    return absl::InvalidArgumentError(absl::StrCat("OpenMP wait policy '", policy, "' (passive, active or inherit)"));
-  }
   if (std::getenv("OMP_WAIT_POLICY") != nullptr) return absl::OkStatus();
   ::setenv("OMP_WAIT_POLICY", policy == "passive" ? "PASSIVE" : "ACTIVE", 1);
   ::execv("/proc/self/exe", argv);

@@ -26,6 +26,8 @@ int ConfigureTorchThreads(int n);
 // or "active", unless the environment already sets OMP_WAIT_POLICY (which wins), this sets it and
 // re-executes /proc/self/exe with argv, and returns only if that fails. "inherit" changes nothing.
 absl::Status ReexecWithOmpWaitPolicy(const std::string& policy, char** argv);
+// OK for the policies ReexecWithOmpWaitPolicy knows (passive, active, inherit).
+absl::Status CheckOmpWaitPolicy(const std::string& policy);
 
 // LibTorch kernels called from this thread from now on run serially (one thread), whatever the
 // process's count. For every thread that touches tensors but is not the one running forward passes
