@@ -32,6 +32,33 @@ void CopyWeights(const torch::nn::Module& from, torch::nn::Module& to) {
   for (auto& b : to.named_buffers()) b.value().copy_(buffers[b.key()]);
 }
 
+// A camera-only network starts a completion one: every tensor of `from` must exist in `to` with the
+// same shape or, where completion gives part of the image stem's channels to the sparse stem, a
+// smaller one (its leading slice is copied). The layers only completion has (the sparse-depth stem,
+// the fill prior's) keep their initialisation. Returns how many tensors were copied.
+absl::StatusOr<int> CopySharedWeights(const torch::nn::Module& from, torch::nn::Module& to) {
+  torch::NoGradGuard no_grad;
+  auto params = to.named_parameters(), buffers = to.named_buffers();
+  int copied = 0;
+  for (const auto& dict : {from.named_parameters(), from.named_buffers()}) {
+    for (const auto& item : dict) {
+      torch::Tensor* target = params.find(item.key());
+      if (target == nullptr) target = buffers.find(item.key());
+      bool fits = target != nullptr && target->dim() == item.value().dim();
+      for (int64_t d = 0; fits && d < target->dim(); ++d) fits = target->size(d) <= item.value().size(d);
+      if (!fits) {
+        return absl::FailedPreconditionError(
+            absl::StrCat("the checkpoint's tensor ", item.key(), " has no tensor of its shape in the new network"));
+      }
+      torch::Tensor source = item.value();
+      for (int64_t d = 0; d < target->dim(); ++d) source = source.narrow(d, 0, target->size(d));
+      target->copy_(source);
+      ++copied;
+    }
+  }
+  return copied;
+}
+
 std::string UtcNow() {
   const std::time_t t = std::time(nullptr);
   char buf[32];
@@ -136,7 +163,15 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
   if (!config.init_checkpoint().empty()) {
     const std::string& path = config.init_checkpoint();
     DEPTH_ASSIGN_OR_RETURN(LoadedCheckpoint ck, LoadCheckpoint(path, t->device_));
-    if (!SameDepthNetwork(ck.header.model(), config.model())) {
+    // A camera-only pre-training may start a completion model with the same layers otherwise.
+    v1::ModelConfig as_camera_only = config.model();
+    as_camera_only.set_setting(ck.header.model().setting());
+    for (auto clear : {&v1::ModelConfig::clear_classical_fill_prior, &v1::ModelConfig::clear_fill_correction_scale,
+                       &v1::ModelConfig::clear_scattered_points_nearest_fill})
+      (as_camera_only.*clear)();
+    const bool camera_to_completion = TakesSparseDepth(config.model()) && !TakesSparseDepth(ck.header.model()) &&
+                                      SameDepthNetwork(ck.header.model(), as_camera_only);
+    if (!SameDepthNetwork(ck.header.model(), config.model()) && !camera_to_completion) {
       return absl::FailedPreconditionError(
           absl::StrCat("init_checkpoint ", path, " holds a different depth network than the config: {",
                        ck.header.model().ShortDebugString(), "} against {", config.model().ShortDebugString(), "}"));
@@ -146,7 +181,13 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
           "init_checkpoint ", path, " has no pose network (a serving export?): use a training checkpoint"));
     }
     // Copied into the network built above, which keeps this config's setting for its checkpoints.
-    CopyWeights(*ck.net, *t->net_);
+    if (camera_to_completion) {
+      DEPTH_ASSIGN_OR_RETURN(int copied, CopySharedWeights(*ck.net, *t->net_));
+      std::printf("init_checkpoint %s: %d of %zu tensors copied; the completion-only layers start fresh\n",
+                  path.c_str(), copied, t->net_->named_parameters().size() + t->net_->named_buffers().size());
+    } else {
+      CopyWeights(*ck.net, *t->net_);
+    }
     if (!t->pose_.is_empty()) t->pose_ = ck.pose;
   }
   t->loss_options_.ssim_weight = config.ssim_weight();
