@@ -89,6 +89,10 @@ add_library(depth_serving STATIC
   serving/batcher.cc
   serving/metrics.cc
   serving/session_store.cc
+  serving/snapshot_writer.cc
+  serving/frame_codec.cc
+  serving/serving_core.cc
+  util/work_pool.cc
   util/hmac.cc
   util/heap_stats.cc
 )

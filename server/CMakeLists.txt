@@ -1,5 +1,5 @@
 # The gRPC layer: a thin service over core/serving, and the depth_server binary.
-add_library(depth_server_lib STATIC depth_service.cc frame_codec.cc server_runtime.cc metrics_http.cc
+add_library(depth_server_lib STATIC depth_service.cc stream_reactor.cc server_runtime.cc metrics_http.cc
   listener_watchdog.cc)
 add_library(depth::server ALIAS depth_server_lib)
 depth_thread_safety_analysis(depth_server_lib)

@@ -122,8 +122,10 @@ absl::Status AddTokensFromFile(const std::string& path, v1::ServerConfig* config
   return absl::OkStatus();
 }
 
-ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
-  ServingOptions o;
+namespace {
+ServingCoreOptions CoreOptionsFromConfig(const v1::ServerConfig& c) {
+  ServingCoreOptions options;
+  ServingCoreOptions& o = options;
   o.sessions.max_sessions = c.max_sessions();
   o.sessions.max_output_dimension = c.max_image_dimension();
   o.sessions.max_depth_format = v1::DepthFormat_MAX;
@@ -137,15 +139,24 @@ ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
   o.batcher.max_queue_delay = absl::Microseconds(c.max_queue_delay_us());
   o.batcher.workers = c.inference_workers();
   if (c.adaptive_threads()) o.batcher.choose_threads_up_to = c.threads() > 0 ? c.threads() : UsableCpus();
-  o.service.limits.max_image_dimension = c.max_image_dimension();
-  o.service.limits.max_sparse_points = c.max_sparse_points();
-  o.service.limits.max_message_bytes = c.max_message_bytes();
-  o.service.default_policy = c.default_queue_policy() == "drop_oldest" ? v1::DROP_OLDEST : v1::BLOCK;
-  o.service.drop_queue_frames = c.drop_queue_frames();
-  o.service.decode_threads = c.decode_threads();
-  o.service.reduced_jpeg_decode = !c.full_size_jpeg_decode();
-  for (const auto& t : c.tokens()) o.service.tokens[t.token()] = t.identity();
-  return o;
+  o.limits.max_image_dimension = c.max_image_dimension();
+  o.limits.max_sparse_points = c.max_sparse_points();
+  o.limits.max_message_bytes = c.max_message_bytes();
+  o.default_policy = c.default_queue_policy() == "drop_oldest" ? QueuePolicy::kDropOldest : QueuePolicy::kBlock;
+  o.drop_queue_frames = c.drop_queue_frames();
+  o.decode_threads = c.decode_threads();
+  o.reduced_jpeg_decode = !c.full_size_jpeg_decode();
+  o.snapshot_every_frames = c.snapshot_every_frames();
+  o.reload_every = absl::Seconds(c.reload_interval_s());
+  return options;
+}
+}  // namespace
+
+ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& c) {
+  ServingOptions options;
+  options.core = CoreOptionsFromConfig(c);
+  for (const auto& t : c.tokens()) options.tokens[t.token()] = t.identity();
+  return options;
 }
 
 bool IsLoopbackAddress(const std::string& listen) {
@@ -225,22 +236,15 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
       config.precision() == "auto" ? FastestPrecision() : *ParseInferencePrecision(config.precision());
   std::cerr << "depth_server: inference precision " << PrecisionName(precision)
             << (config.precision() == "auto" ? " (auto: the fastest this CPU supports)" : "") << "\n";
-  s->registry_ = std::make_unique<ModelRegistry>(config.model_dir(), device, precision, config.max_batch());
-  DEPTH_RETURN_IF_ERROR(s->registry_->Rescan().status());
+  auto registry = std::make_unique<ModelRegistry>(config.model_dir(), device, precision, config.max_batch());
+  DEPTH_RETURN_IF_ERROR(registry->Rescan().status());
   if (!config.default_model().empty()) {
-    DEPTH_RETURN_IF_ERROR(s->registry_->Latest(config.default_model()).status());
-    s->registry_->SetDefault(config.default_model());
+    DEPTH_RETURN_IF_ERROR(registry->Latest(config.default_model()).status());
+    registry->SetDefault(config.default_model());
   }
   ServingOptions options = ServingOptionsFromConfig(config);
   DEPTH_ASSIGN_OR_RETURN(SnapshotKeys keys, LoadSnapshotKeys(config));
-  s->sessions_ = std::make_unique<SessionManager>(
-      options.sessions, [] { return absl::Now(); }, std::move(keys));
-  // Streams are the only source of waiting company (Predict calls are one-off): the batcher goes
-  // as soon as every open stream has a frame queued. The service exists by the time frames arrive.
-  options.batcher.concurrency = [srv = s.get()] { return srv->service_ ? srv->service_->active_streams() : 1; };
-  s->batcher_ = std::make_unique<Batcher>(options.batcher);
-  s->service_ = std::make_unique<DepthServiceImpl>(*s->registry_, *s->sessions_, *s->batcher_, options.service);
-
+  std::unique_ptr<SessionStore> store, fallback;
   if (!config.session_store().empty()) {
     SessionStoreOptions store_options;
     store_options.ttl_s = config.session_store_ttl_s();
@@ -248,28 +252,24 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
       DEPTH_ASSIGN_OR_RETURN(std::string password, ReadFile(config.session_store_password_file()));
       store_options.password = password.substr(0, password.find_first_of("\r\n"));
     }
-    DEPTH_ASSIGN_OR_RETURN(s->store_, OpenSessionStore(config.session_store(), store_options));
-    s->sessions_->UseStore(s->store_.get(), s->registry_.get(), config.snapshot_every_frames());
-    std::cerr << "depth_server: session store: " << s->store_->Describe()
+    DEPTH_ASSIGN_OR_RETURN(store, OpenSessionStore(config.session_store(), store_options));
+    std::cerr << "depth_server: session store: " << store->Describe()
               << (config.snapshot_every_frames() > 0
                       ? absl::StrCat(", a snapshot every ", config.snapshot_every_frames(), " frames")
                       : std::string(", snapshots on drain"))
               << "\n";
     // With a shared store, the state_dir takes what a drain cannot hand to it (the store is down).
-    if (s->store_->shared() && !config.state_dir().empty()) {
-      DEPTH_ASSIGN_OR_RETURN(s->fallback_store_, OpenSessionStore("dir:" + config.state_dir(), store_options));
-      s->sessions_->UseFallbackStore(s->fallback_store_.get());
-      std::cerr << "depth_server: fallback for hand-offs: " << s->fallback_store_->Describe() << "\n";
-    }
-    // A private store (and the fallback) holds what this server left at its last drain (or crash):
-    // all of it comes back.
-    {
-      std::vector<std::string> problems;
-      DEPTH_ASSIGN_OR_RETURN(int restored, s->sessions_->RestoreAll(&problems));
-      for (const std::string& p : problems) std::cerr << "depth_server: cannot restore session " << p << "\n";
-      if (restored > 0) std::cerr << "depth_server: restored " << restored << " sessions from the session store\n";
+    if (store->shared() && !config.state_dir().empty()) {
+      DEPTH_ASSIGN_OR_RETURN(fallback, OpenSessionStore("dir:" + config.state_dir(), store_options));
+      std::cerr << "depth_server: fallback for hand-offs: " << fallback->Describe() << "\n";
     }
   }
+  std::vector<std::string> problems;
+  DEPTH_ASSIGN_OR_RETURN(s->core_, ServingCore::Create(
+                                       options.core, std::move(registry), std::move(keys), std::move(store),
+                                       std::move(fallback), [] { return absl::Now(); }, &problems));
+  for (const std::string& p : problems) std::cerr << "depth_server: cannot restore session " << p << "\n";
+  s->service_ = std::make_unique<DepthServiceImpl>(*s->core_, options.tokens);
 
   if (!IsLoopbackAddress(config.listen()) && config.tokens().empty() && config.tls_cert().empty()) {
     std::cerr << "depth_server: WARNING: insecure: true: " << config.listen()
@@ -307,25 +307,10 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
     // start threads in a process with LibTorch loaded here (its fixed thread stack is smaller than
     // the static TLS of OpenBLAS, glog and LibTorch: "Cannot create threads").
     DEPTH_ASSIGN_OR_RETURN(s->metrics_, MetricsHttpServer::Start(config.metrics_listen(), [srv = s.get()] {
-                             return srv->service_->metrics().Render();
+                             return srv->core_->metrics().Render();
                            }));
   }
 
-  // Housekeeping: evict expired sessions every second, rescan models when configured.
-  s->housekeeping_ = std::thread([srv = s.get()] {
-    RunTorchSeriallyOnThisThread();  // model reloads
-    auto last_reload = std::chrono::steady_clock::now();
-    while (!srv->stop_housekeeping_) {
-      std::this_thread::sleep_for(std::chrono::milliseconds(200));
-      srv->sessions_->EvictExpired();
-      const int every = srv->config_.reload_interval_s();
-      if (every > 0 && std::chrono::steady_clock::now() - last_reload > std::chrono::seconds(every)) {
-        last_reload = std::chrono::steady_clock::now();
-        absl::StatusOr<int> added = srv->registry_->Rescan();
-        if (added.ok() && *added > 0) std::cerr << "depth_server: loaded " << *added << " new model version(s)\n";
-      }
-    }
-  });
   return s;
 }
 
@@ -374,7 +359,7 @@ void DepthServer::RestartListener() {
   fresh->GetHealthCheckService()->SetServingStatus(true);
   retired_.push_back(std::move(server_));
   server_ = std::move(fresh);
-  service_->metrics().CountListenerRestart();
+  core_->metrics().CountListenerRestart();
   std::cerr << "depth_server: listening on port " << port_ << " again\n";
 }
 
@@ -384,33 +369,27 @@ absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
   if (drained_) return 0;
   drained_ = true;
   const absl::Time until = absl::Now() + deadline;
-  service_->StartDraining();
+  core_->StartDraining();
   server_->GetHealthCheckService()->SetServingStatus(false);
   // Let open streams finish their in-flight frames; clients see the stream end and resume elsewhere.
-  while (service_->active_streams() > 0 && absl::Now() < until)
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  core_->WaitForStreamsToEnd(until);
   server_->Shutdown(std::chrono::system_clock::now() +
                     std::chrono::milliseconds(std::max<int64_t>(0, absl::ToInt64Milliseconds(until - absl::Now()))));
   // Streams handed their sessions off as they ended; the detached ones follow.
-  const int saved = sessions_->has_store() ? service_->handed_off() + sessions_->HandOffAll() : 0;
-  return saved;
+  return core_->FinishDrain();
 }
 
 DepthServer::~DepthServer() {
   watchdog_.reset();
   metrics_.reset();
-  stop_housekeeping_ = true;
-  if (housekeeping_.joinable()) housekeeping_.join();
   {
     absl::MutexLock lock(&server_mu_);
     if (server_ && !drained_) server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
   }
-  batcher_.reset();
-  // Shutdown returns after every stream's OnDone, whose last touch of the service is this counter:
-  // waiting for it here makes that order visible to ThreadSanitizer (the hand-off is inside
-  // libgrpc, which is not instrumented) and keeps the service alive should a reactor lag.
-  for (int i = 0; service_ && service_->active_streams() > 0 && i < 200; ++i)
-    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  // Shutdown returns after every stream's OnDone; a stream's last frame task may still run on the
+  // core's threads, which the core joins before the service (which the reactors never touch) goes.
+  if (core_) core_->WaitForStreamsToEnd(absl::Now() + absl::Seconds(2));
+  core_.reset();
 }
 
 }  // namespace depth::server

@@ -1,22 +1,19 @@
-// A running depth server: configuration, model registry, sessions, batcher, the gRPC service with
-// health checking and reflection, optional TLS/mTLS and bearer tokens, periodic model reload and
-// eviction, and the SIGTERM drain (refuse new sessions, finish in-flight frames, snapshot sessions).
+// A running depth server: configuration, the serving core (models, sessions, store, batcher,
+// housekeeping), the gRPC service over it with health checking and reflection, optional TLS/mTLS
+// and bearer tokens, the listener watchdog, /metrics, and the SIGTERM drain (refuse new sessions,
+// finish in-flight frames, hand sessions off to the store).
 #pragma once
 
 #include <grpcpp/grpcpp.h>
 
-#include <atomic>
+#include <map>
 #include <memory>
 #include <string>
-#include <thread>
 
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
-#include "core/serving/batcher.h"
-#include "core/serving/model_registry.h"
-#include "core/serving/session.h"
-#include "core/serving/session_store.h"
+#include "core/serving/serving_core.h"
 #include "depth/v1/server_config.pb.h"
 #include "server/depth_service.h"
 #include "server/listener_watchdog.h"
@@ -35,9 +32,8 @@ v1::ServerConfig WithDefaults(v1::ServerConfig config);
 // What the serving engine is configured with, built from a ServerConfig (after WithDefaults) by
 // ServingOptionsFromConfig only; the structs' own defaults serve tests and embedders.
 struct ServingOptions {
-  SessionLimits sessions;
-  BatcherOptions batcher;  // concurrency: wired by DepthServer to the open-stream count
-  ServiceOptions service;
+  ServingCoreOptions core;
+  std::map<std::string, std::string> tokens;  // bearer token -> identity; empty = no auth
 };
 ServingOptions ServingOptionsFromConfig(const v1::ServerConfig& config);
 // Also refuses a non-loopback listen address without tokens or TLS unless config.insecure.
@@ -53,7 +49,7 @@ class DepthServer {
 
   int port() const { return port_; }
   int metrics_port() const { return metrics_ ? metrics_->port() : 0; }
-  const DepthServiceImpl& service() const { return *service_; }
+  ServingCore& core() { return *core_; }
   // Refuses new sessions, marks health NOT_SERVING; with a session store, hands every session off
   // to it (streams as soon as their in-flight frame is answered, then the detached ones), else waits
   // for streams to end (up to the deadline); shuts down. Returns how many sessions were stored.
@@ -61,9 +57,8 @@ class DepthServer {
   // How often the listener watchdog rebuilt the gRPC listener (server/listener_watchdog.h).
   int listener_restarts() const { return watchdog_ ? watchdog_->restarts() : 0; }
 
-  SessionManager& sessions() { return *sessions_; }
-  ModelRegistry& registry() { return *registry_; }
-  Batcher& batcher() { return *batcher_; }
+  SessionManager& sessions() { return core_->sessions(); }
+  ModelRegistry& registry() { return core_->registry(); }
 
  private:
   DepthServer() = default;
@@ -73,11 +68,7 @@ class DepthServer {
   void RestartListener();
 
   v1::ServerConfig config_;
-  std::unique_ptr<ModelRegistry> registry_;
-  std::unique_ptr<SessionStore> store_;           // before sessions_, which points to them
-  std::unique_ptr<SessionStore> fallback_store_;  // state_dir beside a shared store
-  std::unique_ptr<SessionManager> sessions_;
-  std::unique_ptr<Batcher> batcher_;
+  std::unique_ptr<ServingCore> core_;
   std::unique_ptr<DepthServiceImpl> service_;
   std::shared_ptr<grpc::ServerCredentials> credentials_;
   absl::Mutex server_mu_;
@@ -88,8 +79,6 @@ class DepthServer {
   std::unique_ptr<ListenerWatchdog> watchdog_;
   std::unique_ptr<MetricsHttpServer> metrics_;
   int port_ = 0;
-  std::atomic<bool> stop_housekeeping_{false};
-  std::thread housekeeping_;
   bool drained_ ABSL_GUARDED_BY(server_mu_) = false;
 };
 

@@ -137,20 +137,26 @@ void Session::FrameStarted() {
 }
 
 void Session::FrameEnded() {
-  absl::MutexLock lock(&progress_mutex_);
-  if (--frames_in_progress_ <= 0) {
-    frames_in_progress_ = 0;
-    frames_settled_.SignalAll();
+  std::vector<std::function<void()>> settled;
+  {
+    absl::MutexLock lock(&progress_mutex_);
+    if (--frames_in_progress_ <= 0) {
+      frames_in_progress_ = 0;
+      settled.swap(settle_waiters_);
+    }
   }
+  for (std::function<void()>& then : settled) then();
 }
 
-bool Session::FramesSettled(absl::Duration timeout) const {
-  absl::MutexLock lock(&progress_mutex_);
-  const absl::Time deadline = absl::Now() + timeout;
-  while (frames_in_progress_ > 0) {
-    if (frames_settled_.WaitWithDeadline(&progress_mutex_, deadline)) break;  // timed out
+void Session::WhenSettled(std::function<void()> then) {
+  {
+    absl::MutexLock lock(&progress_mutex_);
+    if (frames_in_progress_ > 0) {
+      settle_waiters_.push_back(std::move(then));
+      return;
+    }
   }
-  return frames_in_progress_ == 0;
+  then();
 }
 
 absl::Status Session::AdmitOdometry(const OdometryReading& reading) {
@@ -712,7 +718,7 @@ absl::StatusOr<bool> SessionManager::CloseInStore(const std::string& id, const s
   return true;
 }
 
-absl::Status SessionManager::HandOff(const std::string& id) {
+absl::StatusOr<std::string> SessionManager::HandOffSnapshot(const std::string& id) {
   if (store_ == nullptr) return absl::FailedPreconditionError("no session store to hand the session off to");
   std::shared_ptr<Session> s;
   {
@@ -721,20 +727,38 @@ absl::Status SessionManager::HandOff(const std::string& id) {
     if (it == sessions_.end()) return absl::NotFoundError(absl::StrCat("unknown session ", ShortId(id)));
     s = it->second.session;
   }
-  DEPTH_ASSIGN_OR_RETURN(std::string blob, Export(id, s->owner(), /*with_resume_token=*/true));
-  if (absl::Status put = store_->Put(id, blob); !put.ok()) {
-    if (fallback_ == nullptr) return put;
-    if (absl::Status local = fallback_->Put(id, blob); !local.ok()) {
-      return absl::UnavailableError(
-          absl::StrCat(put.message(), "; the fallback ", fallback_->Describe(), " refused it too: ", local.message()));
-    }
-    ++fallback_handoffs_;
+  return Export(id, s->owner(), /*with_resume_token=*/true);
+}
+
+absl::Status SessionManager::StoreHandOff(const std::string& id, const std::string& blob) {
+  if (store_ == nullptr) return absl::FailedPreconditionError("no session store to hand the session off to");
+  absl::Status put = store_->Put(id, blob);
+  if (put.ok() || fallback_ == nullptr) return put;
+  if (absl::Status local = fallback_->Put(id, blob); !local.ok()) {
+    return absl::UnavailableError(
+        absl::StrCat(put.message(), "; the fallback ", fallback_->Describe(), " refused it too: ", local.message()));
   }
+  ++fallback_handoffs_;
+  return absl::OkStatus();
+}
+
+void SessionManager::ReleaseHandedOff(const std::string& id, const Session* session) {
   absl::MutexLock lock(&mutex_);
-  if (auto it = sessions_.find(id); it != sessions_.end() && it->second.session == s) {
+  if (auto it = sessions_.find(id); it != sessions_.end() && it->second.session.get() == session) {
     sessions_.erase(it);
     MarkGoneLocked(id, kHandedOff);
   }
+}
+
+absl::Status SessionManager::HandOff(const std::string& id) {
+  std::shared_ptr<Session> s;
+  {
+    absl::MutexLock lock(&mutex_);
+    if (auto it = sessions_.find(id); it != sessions_.end()) s = it->second.session;
+  }
+  DEPTH_ASSIGN_OR_RETURN(std::string blob, HandOffSnapshot(id));
+  DEPTH_RETURN_IF_ERROR(StoreHandOff(id, blob));
+  ReleaseHandedOff(id, s.get());
   return absl::OkStatus();
 }
 
@@ -744,12 +768,17 @@ int SessionManager::HandOffAll() {
   return written;
 }
 
-absl::Status SessionManager::CheckpointIfDue(const Session& session) {
-  if (store_ == nullptr || checkpoint_every_frames_ <= 0) return absl::OkStatus();
+absl::StatusOr<std::optional<std::string>> SessionManager::SnapshotIfDue(const Session& session) {
+  if (store_ == nullptr || checkpoint_every_frames_ <= 0) return std::optional<std::string>();
   const int64_t n = session.progress().frames_processed;
-  if (n == 0 || n % checkpoint_every_frames_ != 0) return absl::OkStatus();
+  if (n == 0 || n % checkpoint_every_frames_ != 0) return std::optional<std::string>();
   DEPTH_ASSIGN_OR_RETURN(std::string blob, Export(session.id(), session.owner(), /*with_resume_token=*/true));
-  return store_->Put(session.id(), blob);
+  return std::optional<std::string>(std::move(blob));
+}
+
+absl::Status SessionManager::StoreCheckpoint(const std::string& id, const std::string& blob) {
+  if (store_ == nullptr) return absl::FailedPreconditionError("no session store");
+  return store_->Put(id, blob);
 }
 
 bool SessionManager::store_shared() const { return store_ != nullptr && store_->shared(); }

@@ -96,13 +96,14 @@ class Session {
   // The kept answer if it is the one for `frame_index`.
   std::optional<std::string> AnswerFor(int64_t frame_index) const ABSL_LOCKS_EXCLUDED(progress_mutex_);
   // Frames between the start of their work (decode, forward pass, encode) and their committed or
-  // failed answer. A stream that resumes the session waits until none is left (FramesSettled), so
+  // failed answer. A stream that resumes the session continues once none is left (WhenSettled), so
   // that the next_frame_index it reports and the answer it replays match the recurrent state: a
   // client that dropped while its frame was in the forward pass gets that answer, not a refusal.
   void FrameStarted() ABSL_LOCKS_EXCLUDED(progress_mutex_);
   void FrameEnded() ABSL_LOCKS_EXCLUDED(progress_mutex_);
-  // Whether no frame is in progress, after waiting up to `timeout` for them.
-  bool FramesSettled(absl::Duration timeout) const ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  // Runs `then` once no frame is in progress: at once on this thread when none is, else on the
+  // thread whose FrameEnded settles the session (after its locks are released). Never blocks.
+  void WhenSettled(std::function<void()> then) ABSL_LOCKS_EXCLUDED(progress_mutex_);
 
   // A frame's odometry reading must be able to follow the last admitted one (CheckOdometryFollows):
   // INVALID_ARGUMENT naming the field otherwise. Checked when the frame starts, before inference.
@@ -164,7 +165,7 @@ class Session {
   int64_t last_answered_index_ ABSL_GUARDED_BY(progress_mutex_) = -1;
   std::optional<OdometryReading> last_reading_ ABSL_GUARDED_BY(progress_mutex_);
   int frames_in_progress_ ABSL_GUARDED_BY(progress_mutex_) = 0;
-  mutable absl::CondVar frames_settled_;
+  std::vector<std::function<void()>> settle_waiters_ ABSL_GUARDED_BY(progress_mutex_);
 
   mutable absl::Mutex state_mutex_ ABSL_ACQUIRED_AFTER(progress_mutex_);
   LstmState state_ ABSL_GUARDED_BY(state_mutex_);
@@ -253,12 +254,20 @@ class SessionManager {
   // Hand-offs the fallback store took (the shared store had refused them).
   int64_t fallback_handoffs() const;
   // Writes the session (state, resume token, last answer) to the store and lets it go here: the
-  // next Resume, on any replica sharing the store, continues it.
+  // next Resume, on any replica sharing the store, continues it. Blocks on the store.
   absl::Status HandOff(const std::string& id);
+  // The same in three steps, for callers that must not block (ServingCore's snapshot writer): the
+  // snapshot in memory, its write (the store, else the fallback; blocks), and the release here.
+  absl::StatusOr<std::string> HandOffSnapshot(const std::string& id);
+  absl::Status StoreHandOff(const std::string& id, const std::string& blob);
+  void ReleaseHandedOff(const std::string& id, const Session* session);
   // Every live session handed off (drain); returns how many were written.
   int HandOffAll();
-  // A copy in the store when the session's answered-frame count is a multiple of the interval.
-  absl::Status CheckpointIfDue(const Session& session);
+  // The snapshot to copy to the store when the session's answered-frame count is a multiple of the
+  // interval (nullopt when none is due). In memory: the caller writes it where it may block.
+  absl::StatusOr<std::optional<std::string>> SnapshotIfDue(const Session& session);
+  // The store: periodic copies go straight to it (no fallback).
+  absl::Status StoreCheckpoint(const std::string& id, const std::string& blob);
   // Loads every snapshot of a store private to this server (start-up after a drain or crash; the
   // fallback store, if any, too) and removes it from there; returns how many, and what could not be
   // restored in `problems`.

@@ -7,7 +7,8 @@
 //                     at most `max_queued` waiting, drop the oldest and report them)
 //   CheckImageSize    the session's first frame fixes its size
 //   TakeDropped       the frames dropped since the last answer, reported in the next one
-//   Commit(answer)    the session's counters advance and the answer is kept for replay
+//   Commit(answer)    the session's counters advance and the answer is kept for replay (compact:
+//                     CommitAnswer keeps the model-resolution depth; ReplayFor re-encodes it)
 //   AnswerWritten()   the in-flight frame is done; the next queued one starts
 //   Abandon()         the in-flight frame failed (the stream ends)
 //
@@ -28,6 +29,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/time/time.h"
 #include "core/serving/session.h"
+#include "depth/v1/depth_service.pb.h"
 
 namespace depth {
 
@@ -35,6 +37,14 @@ namespace depth {
 // Python clients) and a session can always take one more frame (5e8 years at 10 Hz).
 inline constexpr int64_t kMaxFrameIndex = (int64_t{1} << 53) - 1;
 absl::Status ValidateFrameIndex(int64_t index);
+
+// The answer a session keeps for replay, compact: the DepthFrame as sent, except that `data` holds
+// the model-resolution float32 depth it was encoded from and `format` is left unset (a sent answer
+// always has one). 123 KB instead of 1.9 MB for a 1242x375 float32 answer from a 320x96 model, in
+// memory and in snapshots; ExpandAnswer re-encodes it to the same bytes (the encoding is
+// deterministic). An answer kept whole (its format set, as a snapshot may hold it) passes through.
+std::string CompactAnswer(v1::DepthFrame& sent, const cv::Mat& depth_at_model);
+absl::Status ExpandAnswer(const Session& session, v1::DepthFrame* kept);
 
 template <typename Frame>
 class SessionStream {
@@ -94,6 +104,11 @@ class SessionStream {
     return clock_() - in_flight_received_;
   }
 
+  // Commit with the replay copy in its compact form (`sent` is left as it was).
+  absl::Duration CommitAnswer(v1::DepthFrame& sent, const cv::Mat& depth_at_model) {
+    return Commit(CompactAnswer(sent, depth_at_model));
+  }
+
   // The in-flight frame's answer has been written: the next queued frame, if any, starts now.
   std::optional<Frame> AnswerWritten() {
     in_flight_ = false;
@@ -110,10 +125,15 @@ class SessionStream {
   bool idle() const { return !in_flight_ && queued_.empty(); }
   bool in_flight() const { return in_flight_; }
 
-  // The answer to replay for a client resuming while it waited for `awaiting_index`.
-  std::optional<std::string> ReplayFor(std::optional<int64_t> awaiting_index) const {
-    if (!awaiting_index) return std::nullopt;
-    return session_->AnswerFor(*awaiting_index);
+  // The answer to replay, as it was sent, for a client resuming while it waited for `awaiting_index`.
+  absl::StatusOr<std::optional<v1::DepthFrame>> ReplayFor(std::optional<int64_t> awaiting_index) const {
+    if (!awaiting_index) return std::optional<v1::DepthFrame>();
+    std::optional<std::string> kept = session_->AnswerFor(*awaiting_index);
+    if (!kept) return std::optional<v1::DepthFrame>();
+    v1::DepthFrame answer;
+    if (!answer.ParseFromString(*kept)) return absl::DataLossError("the kept answer does not parse");
+    if (absl::Status expanded = ExpandAnswer(*session_, &answer); !expanded.ok()) return expanded;
+    return std::optional<v1::DepthFrame>(std::move(answer));
   }
 
  private:

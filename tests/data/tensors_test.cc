@@ -39,7 +39,7 @@ TEST(PrepareModelInput, SparseDepthIsReRasterisedAsTrainingDoes) {
   EXPECT_FALSE(camera_only.sparse.defined());
 }
 
-// A JPEG decoded at half size (server/frame_codec.h) comes with sparse depth at the camera's full
+// A JPEG decoded at half size (core/serving/frame_codec.h) comes with sparse depth at the camera's full
 // size: the points are rasterised from their own size, the colour resized from the smaller image.
 TEST(PrepareModelInput, AnImageSmallerThanItsSparseDepthGivesTheSameSparseInput) {
   cv::Mat rgb(40, 80, CV_8UC3);

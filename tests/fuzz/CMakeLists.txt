@@ -14,7 +14,7 @@ function(depth_add_fuzzer target covered_source)
 endfunction()
 # The server's wire decoding: images, sparse depth, whole StreamRequests.
 foreach(target fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
-  depth_add_fuzzer(${target} server/frame_codec.cc depth::data depth::grpc_proto absl::status absl::statusor
+  depth_add_fuzzer(${target} core/serving/frame_codec.cc depth::data depth::grpc_proto absl::status absl::statusor
                    absl::strings OpenCV::opencv)
 endforeach()
 # Model files (hot reload takes whatever lands in the model directory) and session snapshots

@@ -5,21 +5,21 @@
 #include <cstdint>
 #include <string>
 
-#include "server/frame_codec.h"
+#include "core/serving/frame_codec.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   if (size < 1) return 0;
   const std::string payload(reinterpret_cast<const char*>(data) + 1, size - 1);
-  depth::server::CodecLimits limits;
+  depth::CodecLimits limits;
   limits.max_image_dimension = 512;  // keeps each run fast; the checks are the same at any limit
   depth::v1::Image image;
   switch (data[0] % 3) {
     case 0:
-      (void)depth::server::ReadPngHeader(payload);
+      (void)depth::ReadPngHeader(payload);
       image.set_png(payload);
       break;
     case 1:
-      (void)depth::server::ReadJpegHeader(payload);
+      (void)depth::ReadJpegHeader(payload);
       image.set_jpeg(payload);
       break;
     default: {
@@ -30,7 +30,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
       raw->set_rgb(payload.substr(4));
     }
   }
-  (void)depth::server::DecodeImage(image, limits);
-  (void)depth::server::DecodeImage(image, limits, cv::Size(1, 1));  // a JPEG decodes at 1/8 of its size
+  (void)depth::DecodeImage(image, limits);
+  (void)depth::DecodeImage(image, limits, cv::Size(1, 1));  // a JPEG decodes at 1/8 of its size
   return 0;
 }

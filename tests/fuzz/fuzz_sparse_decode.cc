@@ -6,14 +6,14 @@
 #include <cstring>
 #include <string>
 
-#include "server/frame_codec.h"
+#include "core/serving/frame_codec.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   if (size < 5) return 0;
   const int width = 1 + data[1], height = 1 + data[3];  // bytes 2 and 4 reserved
   const uint8_t* rest = data + 5;
   const size_t n = size - 5;
-  depth::server::CodecLimits limits;
+  depth::CodecLimits limits;
   limits.max_image_dimension = 512;
   limits.max_sparse_points = 4096;
   depth::v1::SparseDepth sparse;
@@ -30,6 +30,6 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
       p->set_depth_m(f[2]);
     }
   }
-  (void)depth::server::DecodeSparse(sparse, width, height, limits);
+  (void)depth::DecodeSparse(sparse, width, height, limits);
   return 0;
 }

@@ -34,12 +34,12 @@
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
 #include "core/serving/batcher.h"
+#include "core/serving/frame_codec.h"
 #include "core/serving/session.h"
 #include "core/util/crc32.h"
 #include "core/util/hmac.h"
 #include "depth/v1/depth_service.grpc.pb.h"
 #include "depth/v1/session_state.pb.h"
-#include "server/frame_codec.h"
 #include "server/server_runtime.h"
 #include "tests/server/server_fixture.h"
 #include "tests/serving_test_util.h"
@@ -312,7 +312,7 @@ TEST_F(ServerTest, OversizedMessageIsRefused) {
   EXPECT_EQ(s->Finish().error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
 }
 
-// A JPEG four times the model's 96x64 input decodes at 1/4 (server/frame_codec.h) unless the
+// A JPEG four times the model's 96x64 input decodes at 1/4 (core/serving/frame_codec.h) unless the
 // config asks for whole decoding; either way the answer has the frame's own size and nearly the
 // same depth.
 TEST_F(ServerTest, AJpegFourTimesTheModelInputDecodesReducedAndIsAnsweredAtItsOwnSize) {
@@ -356,12 +356,12 @@ TEST_F(ServerTest, AJpegFourTimesTheModelInputDecodesReducedAndIsAnsweredAtItsOw
 }
 
 TEST(FrameCodec, JpegReductionIsTheSmallestScaleThatStillCoversTheNetworkInput) {
-  EXPECT_EQ(server::JpegReduction(1242, 375, cv::Size(320, 96)), 2);  // 311 columns at 1/4 would not do
-  EXPECT_EQ(server::JpegReduction(1242, 375, cv::Size(640, 192)), 1);
-  EXPECT_EQ(server::JpegReduction(639, 192, cv::Size(320, 96)), 2) << "libjpeg rounds up: 320 columns";
-  EXPECT_EQ(server::JpegReduction(637, 192, cv::Size(320, 96)), 1);
-  EXPECT_EQ(server::JpegReduction(2560, 768, cv::Size(320, 96)), 8);
-  EXPECT_EQ(server::JpegReduction(2560, 768, cv::Size()), 1) << "no network size: the whole image";
+  EXPECT_EQ(depth::JpegReduction(1242, 375, cv::Size(320, 96)), 2);  // 311 columns at 1/4 would not do
+  EXPECT_EQ(depth::JpegReduction(1242, 375, cv::Size(640, 192)), 1);
+  EXPECT_EQ(depth::JpegReduction(639, 192, cv::Size(320, 96)), 2) << "libjpeg rounds up: 320 columns";
+  EXPECT_EQ(depth::JpegReduction(637, 192, cv::Size(320, 96)), 1);
+  EXPECT_EQ(depth::JpegReduction(2560, 768, cv::Size(320, 96)), 8);
+  EXPECT_EQ(depth::JpegReduction(2560, 768, cv::Size()), 1) << "no network size: the whole image";
 }
 
 // A real KITTI JPEG frame (1242x375) for the shipped 320x96 input decodes at half size: the model
@@ -371,9 +371,9 @@ TEST(FrameCodec, AJpegTwiceTheNetworkInputDecodesAtHalfSizeAndKeepsItsOwnSize) {
   ASSERT_TRUE(file) << "needs the shared KITTI drive 0005";
   v1::Image jpeg;
   jpeg.set_jpeg(std::string(std::istreambuf_iterator<char>(file), {}));
-  const server::CodecLimits limits;
-  auto whole = server::DecodeImage(jpeg, limits);
-  auto reduced = server::DecodeImage(jpeg, limits, cv::Size(320, 96));
+  const depth::CodecLimits limits;
+  auto whole = depth::DecodeImage(jpeg, limits);
+  auto reduced = depth::DecodeImage(jpeg, limits, cv::Size(320, 96));
   ASSERT_TRUE(whole.ok() && reduced.ok()) << whole.status() << reduced.status();
   EXPECT_EQ(whole->rgb.size(), cv::Size(1242, 375));
   EXPECT_EQ(reduced->rgb.size(), cv::Size(621, 188));
@@ -387,7 +387,7 @@ TEST(FrameCodec, AJpegTwiceTheNetworkInputDecodesAtHalfSizeAndKeepsItsOwnSize) {
   ASSERT_TRUE(cv::imencode(".png", whole->rgb, png));
   v1::Image as_png;
   as_png.set_png(std::string(png.begin(), png.end()));
-  auto png_decoded = server::DecodeImage(as_png, limits, cv::Size(320, 96));
+  auto png_decoded = depth::DecodeImage(as_png, limits, cv::Size(320, 96));
   ASSERT_TRUE(png_decoded.ok()) << png_decoded.status();
   EXPECT_EQ(png_decoded->rgb.size(), cv::Size(1242, 375)) << "a PNG does not scale while decoding";
 }

@@ -218,6 +218,13 @@ TEST(SessionManager, AHandedOffSessionResumesOnAnotherReplicaWithItsStateTokenAn
   EXPECT_FALSE(origin.from_store);
 }
 
+// The periodic snapshot as the serving core takes and writes it (there, on its snapshot writer).
+absl::Status CheckpointIfDue(SessionManager& sessions, const Session& s) {
+  absl::StatusOr<std::optional<std::string>> blob = sessions.SnapshotIfDue(s);
+  if (!blob.ok()) return blob.status();
+  return *blob ? sessions.StoreCheckpoint(s.id(), **blob) : absl::OkStatus();
+}
+
 TEST(SessionManager, PeriodicSnapshotsBoundTheLossAndCloseRemovesTheStoredCopy) {
   TempDir dir;
   auto store = OpenSessionStore((dir.path() / "store").string()).value();
@@ -225,7 +232,7 @@ TEST(SessionManager, PeriodicSnapshotsBoundTheLossAndCloseRemovesTheStoredCopy) 
   auto s = r.a.Create(TinyModel(), "owner").value();
   for (int i = 0; i < 7; ++i) {
     s->CommitAnswer(i, "a" + std::to_string(i));
-    ASSERT_TRUE(r.a.CheckpointIfDue(*s).ok());
+    ASSERT_TRUE(CheckpointIfDue(r.a, *s).ok());
   }
   // Replica A "dies" holding the session (no hand-off): B resumes from the snapshot after frame 5.
   SessionManager::ResumeOrigin origin;
@@ -245,7 +252,7 @@ TEST(SessionManager, AClosedSessionIsNotResurrectedFromTheStoreOnTheReplicaThatC
   Replicas r(store.get(), 1);
   auto s = r.a.Create(TinyModel(), "owner").value();
   s->CommitAnswer(0, "a0");
-  ASSERT_TRUE(r.a.CheckpointIfDue(*s).ok());
+  ASSERT_TRUE(CheckpointIfDue(r.a, *s).ok());
   ASSERT_TRUE(store->Get(s->id()).ok());
   // Someone else cannot remove the stored copy through a replica that does not hold it.
   EXPECT_TRUE(absl::IsPermissionDenied(r.b.Close(s->id(), "intruder").status()));

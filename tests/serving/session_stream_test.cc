@@ -94,11 +94,23 @@ TEST(SessionStream, ImageSizeIsPinnedByTheFirstFrameAndReplayNeedsTheAwaitedInde
   EXPECT_EQ(other.code(), absl::StatusCode::kInvalidArgument);
   EXPECT_NE(other.message().find("640x192"), std::string::npos) << other;
 
+  // An answer kept whole (its format set) replays as it was kept.
+  v1::DepthFrame sent;
+  sent.set_frame_index(7);
+  sent.set_format(v1::DEPTH_KITTI_PNG);
+  sent.set_data("encoded 7");
   ASSERT_TRUE(stream.Admit(7, "f").ok());
-  stream.Commit("answer 7");
-  EXPECT_EQ(stream.ReplayFor(7), std::optional<std::string>("answer 7"));
-  EXPECT_FALSE(stream.ReplayFor(6).has_value()) << "not the frame the client waits for";
-  EXPECT_FALSE(stream.ReplayFor(std::nullopt).has_value());
+  stream.Commit(sent.SerializeAsString());
+  absl::StatusOr<std::optional<v1::DepthFrame>> replay = stream.ReplayFor(7);
+  ASSERT_TRUE(replay.ok()) << replay.status();
+  ASSERT_TRUE(replay->has_value());
+  EXPECT_EQ((*replay)->data(), "encoded 7");
+  EXPECT_FALSE(stream.ReplayFor(6)->has_value()) << "not the frame the client waits for";
+  EXPECT_FALSE(stream.ReplayFor(std::nullopt)->has_value());
+  stream.AnswerWritten();
+  ASSERT_TRUE(stream.Admit(8, "f").ok());
+  stream.Commit("\xff not a DepthFrame");
+  EXPECT_EQ(stream.ReplayFor(8).status().code(), absl::StatusCode::kDataLoss);
 }
 
 }  // namespace

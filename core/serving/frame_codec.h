@@ -12,7 +12,7 @@
 #include "core/geometry/metric_scale.h"
 #include "depth/v1/depth_service.pb.h"
 
-namespace depth::server {
+namespace depth {
 
 struct CodecLimits {
   int max_image_dimension = 4096;
@@ -67,4 +67,4 @@ absl::Status CheckAnswerFits(v1::DepthFormat format, int width, int height, cons
 // Depth (CV_32FC1 metres) at `size` (bilinear when it is not the map's own) in the requested format.
 absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, cv::Size size, v1::DepthFormat format);
 
-}  // namespace depth::server
+}  // namespace depth

@@ -1,4 +1,4 @@
-#include "server/frame_codec.h"
+#include "core/serving/frame_codec.h"
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -12,7 +12,7 @@
 #include "core/data/depth_io.h"
 #include "core/util/status.h"
 
-namespace depth::server {
+namespace depth {
 namespace {
 
 constexpr double kMaxSpeedMps = 150;  // 540 km/h: anything faster is a unit or encoding mistake
@@ -339,4 +339,4 @@ absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth_map, cv::Size size,
   }
 }
 
-}  // namespace depth::server
+}  // namespace depth
