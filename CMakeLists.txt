@@ -73,7 +73,8 @@ elseif(DEPTH_SANITIZE AND NOT DEPTH_SANITIZE STREQUAL "OFF")
 endif()
 # Clang's static thread-safety analysis of the lock annotations (ABSL_GUARDED_BY and friends) over
 # the serving code; `depth_thread_safety_analysis(target)` in a TSan build, where clang compiles it
-# anyway (the GCC build has no such analysis).
+# anyway. The GCC build has no such analysis: ctest thread_safety_check runs clang's over the same
+# sources with this build's flags (tests/thread_safety_check.py).
 function(depth_thread_safety_analysis target)
   if(DEPTH_SANITIZE STREQUAL "thread")
     target_compile_options(${target} PRIVATE -Wthread-safety -Werror=thread-safety)

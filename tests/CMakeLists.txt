@@ -105,6 +105,9 @@ set_tests_properties(wait_policy_test PROPERTIES TIMEOUT 300)
 add_test(NAME readme_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/docs/readme_test.sh" "${CMAKE_BINARY_DIR}"
          "${PROJECT_SOURCE_DIR}")
 set_tests_properties(readme_test PROPERTIES TIMEOUT 900)
+# clang's thread-safety analysis of the serving and server sources, in the regular build's flags.
+add_test(NAME thread_safety_check COMMAND /usr/bin/python3 "${CMAKE_CURRENT_SOURCE_DIR}/thread_safety_check.py"
+         "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}")
 add_test(NAME history_check COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/docs/history_check.sh" "${PROJECT_SOURCE_DIR}")
 
 # Answers independent of thread count and batch company over 300 frames.
@@ -158,7 +161,8 @@ set(depth_sanitizer_tests asan_suite fuzz_smoke tsan_serving)
 set(depth_integration_tests
     server_sessions_test server_inputs_test server_scale_test server_security_test
     server_operations_test reliability_test canonical_camera_test client_test python_client_test
-    demo_test readme_test failover_test faults_script trainer_test precision_test wait_policy_test)
+    demo_test readme_test failover_test faults_script trainer_test precision_test wait_policy_test
+    thread_safety_check)
 # Tests that start servers on loopback (or the demo, on a fixed port) run one at a time; their
 # timeouts and latency bounds assume the other core is free of another server.
 set(depth_network_tests

@@ -45,7 +45,7 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::st
 }
 
 std::map<std::string, std::string> ModelRegistry::LoadErrors() const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   return load_errors_;
 }
 
@@ -63,14 +63,14 @@ absl::StatusOr<int> ModelRegistry::Rescan() {
   for (const fs::path& f : files) {
     const int64_t mtime = static_cast<int64_t>(fs::last_write_time(f, ec).time_since_epoch().count());
     {
-      std::lock_guard<std::mutex> lock(mutex_);
+      absl::MutexLock lock(&mutex_);
       if (auto it = seen_.find(f.string()); it != seen_.end() && it->second == mtime) continue;
     }
     std::string name = f.stem().string();
     if (size_t at = name.find('@'); at != std::string::npos) name = name.substr(0, at);
     absl::StatusOr<std::shared_ptr<const ServedModel>> m = LoadServedModel(f.string(), name, device_, precision_);
     if (m.ok() && warm_up_batch_ > 0) WarmUp(**m, warm_up_batch_);
-    std::lock_guard<std::mutex> lock(mutex_);
+    absl::MutexLock lock(&mutex_);
     seen_[f.string()] = mtime;
     if (!m.ok()) {
       last_error = std::string(m.status().message());
@@ -82,7 +82,7 @@ absl::StatusOr<int> ModelRegistry::Rescan() {
     models_[name].push_back(*m);
     ++added;
   }
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   if (models_.empty()) {
     return absl::NotFoundError(absl::StrCat("no loadable .ckpt model in ", directory_,
                                             last_error.empty() ? "" : absl::StrCat(" (last error: ", last_error, ")")));
@@ -91,24 +91,24 @@ absl::StatusOr<int> ModelRegistry::Rescan() {
 }
 
 void ModelRegistry::Add(std::shared_ptr<const ServedModel> model) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   models_[model->name].push_back(std::move(model));
 }
 
 void ModelRegistry::SetDefault(const std::string& name) {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   default_ = name;
 }
 
 std::string ModelRegistry::DefaultName() const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   if (!default_.empty()) return default_;
   return models_.empty() ? "" : models_.begin()->first;
 }
 
 absl::StatusOr<std::shared_ptr<const ServedModel>> ModelRegistry::Latest(const std::string& name) const {
   const std::string key = name.empty() ? DefaultName() : name;
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   auto it = models_.find(key);
   if (it == models_.end() || it->second.empty()) return absl::NotFoundError(absl::StrCat("unknown model '", key, "'"));
   return it->second.back();
@@ -116,7 +116,7 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> ModelRegistry::Latest(const s
 
 absl::StatusOr<std::shared_ptr<const ServedModel>> ModelRegistry::Find(const std::string& name,
                                                                        const std::string& version) const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   auto it = models_.find(name);
   if (it != models_.end()) {
     for (const auto& m : it->second)
@@ -126,14 +126,14 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> ModelRegistry::Find(const std
 }
 
 std::vector<std::shared_ptr<const ServedModel>> ModelRegistry::LatestOfEach() const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   std::vector<std::shared_ptr<const ServedModel>> out;
   for (const auto& [name, versions] : models_) out.push_back(versions.back());
   return out;
 }
 
 std::vector<std::string> ModelRegistry::Versions(const std::string& name) const {
-  std::lock_guard<std::mutex> lock(mutex_);
+  absl::MutexLock lock(&mutex_);
   std::vector<std::string> out;
   if (auto it = models_.find(name); it != models_.end())
     for (const auto& m : it->second) out.push_back(m->version);

@@ -8,11 +8,12 @@
 
 #include <map>
 #include <memory>
-#include <mutex>
 #include <string>
 #include <vector>
 
+#include "absl/base/thread_annotations.h"
 #include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "depth/v1/checkpoint.pb.h"
@@ -67,11 +68,12 @@ class ModelRegistry {
   torch::Device device_;
   InferencePrecision precision_;
   int warm_up_batch_ = 0;
-  mutable std::mutex mutex_;
-  std::map<std::string, std::vector<std::shared_ptr<const ServedModel>>> models_;  // name -> versions, oldest first
-  std::map<std::string, int64_t> seen_;                                            // path -> mtime
-  std::map<std::string, std::string> load_errors_;                                 // path -> why it was skipped
-  std::string default_;
+  mutable absl::Mutex mutex_;  // never held while a model loads
+  // name -> versions, oldest first
+  std::map<std::string, std::vector<std::shared_ptr<const ServedModel>>> models_ ABSL_GUARDED_BY(mutex_);
+  std::map<std::string, int64_t> seen_ ABSL_GUARDED_BY(mutex_);             // path -> mtime
+  std::map<std::string, std::string> load_errors_ ABSL_GUARDED_BY(mutex_);  // path -> why it was skipped
+  std::string default_ ABSL_GUARDED_BY(mutex_);
 };
 
 // Loads one checkpoint as a served model.

@@ -5,12 +5,13 @@
 #include <cerrno>
 #include <cstring>
 #include <filesystem>
-#include <mutex>
 
+#include "absl/base/thread_annotations.h"
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
+#include "absl/synchronization/mutex.h"
 #include "core/util/files.h"
 
 namespace depth {
@@ -96,7 +97,7 @@ class RedisStore final : public SessionStore {
   bool shared() const override { return true; }
 
   absl::Status Connect() {
-    std::lock_guard<std::mutex> lock(mutex_);
+    absl::MutexLock lock(&mutex_);
     return ConnectLocked();
   }
 
@@ -151,7 +152,7 @@ class RedisStore final : public SessionStore {
  private:
   std::string KeyOf(const std::string& id) const { return absl::StrCat(prefix_, ":", id); }
 
-  absl::Status ConnectLocked() {
+  absl::Status ConnectLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_) {
     if (ctx_) {
       redisFree(ctx_);
       ctx_ = nullptr;
@@ -178,7 +179,7 @@ class RedisStore final : public SessionStore {
   }
 
   // One command on the connection, as binary-safe arguments; redis errors are statuses.
-  absl::StatusOr<Reply> CommandLocked(const std::vector<std::string>& args) {
+  absl::StatusOr<Reply> CommandLocked(const std::vector<std::string>& args) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_) {
     std::vector<const char*> argv;
     std::vector<size_t> lens;
     for (const std::string& a : args) {
@@ -199,7 +200,7 @@ class RedisStore final : public SessionStore {
 
   // Reconnects once when the connection broke (a restarted redis, an idle timeout).
   absl::StatusOr<Reply> Command(const std::vector<std::string>& args) {
-    std::lock_guard<std::mutex> lock(mutex_);
+    absl::MutexLock lock(&mutex_);
     if (ctx_ == nullptr || ctx_->err) {
       if (absl::Status s = ConnectLocked(); !s.ok()) return s;
     }
@@ -213,8 +214,9 @@ class RedisStore final : public SessionStore {
   const int port_;
   const std::string prefix_;
   const SessionStoreOptions options_;
-  std::mutex mutex_;
-  redisContext* ctx_ = nullptr;  // guarded by mutex_
+  // One connection; a command waits for the one before it (callers are the core's store threads).
+  absl::Mutex mutex_;
+  redisContext* ctx_ ABSL_GUARDED_BY(mutex_) = nullptr;
 };
 
 }  // namespace
