@@ -7,7 +7,7 @@ lockstep and one stateless Predict client at 5 Hz, through three phases:
   sleep      `redis-cli DEBUG SLEEP 5`: Redis blocks every command for 5 s
   sigstop    Redis stopped with SIGSTOP for 8 s (its socket accepts, nothing answers), then SIGCONT
 
-Prints per phase the round trip of the streams' frames and of Predict (p50, p99, max, count) and
+Prints per phase (by when each call started) the round trip of the streams' frames and of Predict (p50, p99, max, count) and
 their p99 against the baseline's, and the server's snapshot failures; writes the table to
 OUT/store_stall.md. Exits 1 when a phase's stream p99 exceeds 1.5x the baseline's or Predict's p99
 exceeds 1.5x its own. Bounded: every phase and call has a timeout.
@@ -46,16 +46,17 @@ def percentile(values, q):
 
 
 class Recorder:
-    """Round trips (ms) by client kind, stamped with the phase they ended in."""
+    """Round trips (ms) by client kind, stamped with the phase they started in (a call that a stall
+    holds is counted where it began, however long it takes)."""
 
     def __init__(self):
         self.phase = "warmup"
         self.samples = []  # (kind, phase, ms)
         self.lock = threading.Lock()
 
-    def add(self, kind, ms):
+    def add(self, kind, phase, ms):
         with self.lock:
-            self.samples.append((kind, self.phase, ms))
+            self.samples.append((kind, phase, ms))
 
     def values(self, kind, phase):
         with self.lock:
@@ -70,10 +71,10 @@ def stream_client(channel, jpegs, rec, stop, errors):
         next(call)
         index, tick = 0, time.monotonic()
         while not stop.is_set():
-            start = time.monotonic()
+            start, phase = time.monotonic(), rec.phase
             requests.put(pb.StreamRequest(frame=pb.Frame(frame_index=index, image=pb.Image(jpeg=jpegs[index % len(jpegs)]))))
             answer = next(call).depth
-            rec.add("stream", (time.monotonic() - start) * 1000)
+            rec.add("stream", phase, (time.monotonic() - start) * 1000)
             if answer.frame_index != index:
                 raise RuntimeError(f"frame {index} answered as {answer.frame_index}")
             index += 1
@@ -91,10 +92,10 @@ def predict_client(channel, jpegs, rec, stop, errors):
     tick = time.monotonic()
     try:
         while not stop.is_set():
-            start = time.monotonic()
+            start, phase = time.monotonic(), rec.phase
             stub.Predict(pb.PredictRequest(model=MODEL, format=pb.DEPTH_FLOAT16, frame=pb.Frame(image=pb.Image(jpeg=jpegs[0]))),
                          timeout=30)
-            rec.add("predict", (time.monotonic() - start) * 1000)
+            rec.add("predict", phase, (time.monotonic() - start) * 1000)
             tick += 1.0 / PREDICT_HZ
             time.sleep(max(0.0, tick - time.monotonic()))
     except Exception as e:  # noqa: BLE001
