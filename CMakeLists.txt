@@ -16,13 +16,13 @@ endif()
 set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
 
 # <torch/torch.h> dominates the compile time of every file that includes it; precompiled once into
-# depth_core's header and reused by every target built on depth_core, it is parsed once, which
-# shortens a build from nothing markedly (README, "The two commands").
-option(DEPTH_PRECOMPILE_TORCH "Precompile <torch/torch.h> once for all targets on depth_core" ON)
-# Targets on depth_core reuse its precompiled <torch/torch.h> (same compiler flags: no own copy).
+# depth_geometry_lib's header (the first library with LibTorch, core/CMakeLists.txt) and reused by every
+# target built on it, it is parsed once, which shortens a build from nothing markedly.
+option(DEPTH_PRECOMPILE_TORCH "Precompile <torch/torch.h> once for all targets with LibTorch" ON)
+# Targets with LibTorch reuse its precompiled <torch/torch.h> (same compiler flags: no own copy).
 function(depth_reuse_torch_pch target)
   if(DEPTH_PRECOMPILE_TORCH)
-    target_precompile_headers(${target} REUSE_FROM depth_core)
+    target_precompile_headers(${target} REUSE_FROM depth_geometry_lib)
   endif()
 endfunction()
 
@@ -61,7 +61,7 @@ add_library(depth_options INTERFACE)
 add_library(depth::options ALIAS depth_options)
 target_compile_features(depth_options INTERFACE cxx_std_17)
 # -pthread for every target of ours (gRPC's add it anyway): one set of flags, so that all of them can
-# reuse depth_core's precompiled header (GCC refuses it where _REENTRANT differs).
+# reuse the precompiled header (GCC refuses it where _REENTRANT differs).
 target_compile_options(depth_options INTERFACE -Wall -Wextra -Wno-unused-parameter -pthread)
 if(DEPTH_SANITIZE STREQUAL "address" OR DEPTH_SANITIZE STREQUAL "ON")
   # Any undefined behaviour stops the test that hit it (no recovery), so a report cannot scroll by.

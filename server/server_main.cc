@@ -12,6 +12,7 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "core/model/torch_threads.h"
 #include "core/util/threads.h"
 #include "server/server_runtime.h"
 

@@ -225,7 +225,7 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
   return absl::OkStatus();
 }
 
-absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::ServerConfig& raw) {
+absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::ServerConfig& raw, ServingCore::Clock clock) {
   const v1::ServerConfig config = WithDefaults(raw);
   DEPTH_RETURN_IF_ERROR(ValidateServerConfig(config));
   std::unique_ptr<DepthServer> s(new DepthServer());
@@ -265,9 +265,9 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const v1::Server
     }
   }
   std::vector<std::string> problems;
-  DEPTH_ASSIGN_OR_RETURN(s->core_, ServingCore::Create(
-                                       options.core, std::move(registry), std::move(keys), std::move(store),
-                                       std::move(fallback), [] { return absl::Now(); }, &problems));
+  DEPTH_ASSIGN_OR_RETURN(s->core_,
+                         ServingCore::Create(options.core, std::move(registry), std::move(keys), std::move(store),
+                                             std::move(fallback), std::move(clock), &problems));
   for (const std::string& p : problems) std::cerr << "depth_server: cannot restore session " << p << "\n";
   s->service_ = std::make_unique<DepthServiceImpl>(*s->core_, options.tokens);
 
@@ -369,8 +369,8 @@ absl::StatusOr<int> DepthServer::Drain(absl::Duration deadline) {
   if (drained_) return 0;
   drained_ = true;
   const absl::Time until = absl::Now() + deadline;
+  server_->GetHealthCheckService()->SetServingStatus(false);  // first: a draining core is seen NOT_SERVING
   core_->StartDraining();
-  server_->GetHealthCheckService()->SetServingStatus(false);
   // Let open streams finish their in-flight frames; clients see the stream end and resume elsewhere.
   core_->WaitForStreamsToEnd(until);
   server_->Shutdown(std::chrono::system_clock::now() +

@@ -44,7 +44,9 @@ bool IsLoopbackAddress(const std::string& listen);
 class DepthServer {
  public:
   // Loads models (and session snapshots from state_dir), binds, starts serving.
-  static absl::StatusOr<std::unique_ptr<DepthServer>> Start(const v1::ServerConfig& config);
+  // `clock`: the serving core's (ServingCore::Create; tests: a fake clock).
+  static absl::StatusOr<std::unique_ptr<DepthServer>> Start(
+      const v1::ServerConfig& config, ServingCore::Clock clock = [] { return absl::Now(); });
   ~DepthServer();
 
   int port() const { return port_; }

@@ -105,6 +105,8 @@ set_tests_properties(wait_policy_test PROPERTIES TIMEOUT 300)
 add_test(NAME readme_test COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/docs/readme_test.sh" "${CMAKE_BINARY_DIR}"
          "${PROJECT_SOURCE_DIR}")
 set_tests_properties(readme_test PROPERTIES TIMEOUT 900)
+# depth_server links neither the trainer nor Gloo (link line and symbols).
+add_test(NAME server_link_check COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/server/link_check.sh" "${CMAKE_BINARY_DIR}")
 # clang's thread-safety analysis of the serving and server sources, in the regular build's flags.
 add_test(NAME thread_safety_check COMMAND /usr/bin/python3 "${CMAKE_CURRENT_SOURCE_DIR}/thread_safety_check.py"
          "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}")

@@ -3,6 +3,7 @@
 #pragma once
 
 #include <cstdlib>
+#include <filesystem>
 #include <string>
 
 namespace depth::testing_data {
@@ -18,3 +19,13 @@ inline std::string SharedDriveDir() { return KittiRawRoot() + "/2011_09_26/2011_
 inline std::string TrainingDriveDir() { return KittiRawRoot() + "/2011_09_26/2011_09_26_drive_0005_sync"; }
 
 }  // namespace depth::testing_data
+
+// Skips the running test (or, in SetUpTestSuite, the suite) with a message when the shared real
+// data is not there (a machine without ../shared/data): its tests cannot say anything then.
+#define DEPTH_SKIP_WITHOUT_SHARED_DATA()                                               \
+  do {                                                                                 \
+    if (!std::filesystem::exists(::depth::testing_data::KittiRawRoot())) {             \
+      GTEST_SKIP() << "shared data missing: " << ::depth::testing_data::KittiRawRoot() \
+                   << " (the project's ../shared/data, or set DEPTH_SHARED_DATA)";     \
+    }                                                                                  \
+  } while (0)

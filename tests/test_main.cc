@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include "core/model/torch_threads.h"
 #include "core/util/threads.h"
 
 int main(int argc, char** argv) {

@@ -9,9 +9,10 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
-#include "core/data/batch_loader.h"
 #include "core/data/kitti_raw.h"
 #include "core/data/synthetic.h"
+#include "core/model/torch_threads.h"
+#include "core/train/batch_loader.h"
 #include "core/util/threads.h"
 
 ABSL_FLAG(int, width, 640, "synthetic render width");

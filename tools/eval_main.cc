@@ -29,6 +29,7 @@
 #include "core/model/checkpoint.h"
 #include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
+#include "core/model/torch_threads.h"
 #include "core/util/threads.h"
 
 ABSL_FLAG(std::string, checkpoints, "", "Comma-separated checkpoints to evaluate");

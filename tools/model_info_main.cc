@@ -14,6 +14,7 @@
 #include "core/model/depth_net.h"
 #include "core/model/model_config.h"
 #include "core/model/pose_net.h"
+#include "core/model/torch_threads.h"
 #include "core/util/threads.h"
 
 ABSL_FLAG(std::string, checkpoint, "", "Describe this checkpoint instead of a model built from flags");

@@ -14,6 +14,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "core/data/synthetic.h"
+#include "core/model/torch_threads.h"
 #include "core/train/trainer.h"
 #include "core/train/training_config.h"
 #include "core/util/threads.h"

@@ -1,6 +1,6 @@
 // What every data source yields: one camera frame with its ground truth, LiDAR points, camera
 // and pose. Torch-free (OpenCV matrices), so readers, generators and the CLI stay cheap to build;
-// core/data/batch_loader.h turns frames into tensors.
+// core/train/batch_loader.h turns frames into tensors.
 #pragma once
 
 #include <opencv2/core.hpp>

@@ -7,9 +7,10 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/data/depth_fill.h"
-#include "core/data/tensors.h"
 #include "core/geometry/motion_alignment.h"
 #include "core/model/model_config.h"
+#include "core/model/tensors.h"
+#include "core/model/torch_threads.h"
 #include "core/util/status.h"
 #include "core/util/threads.h"
 

@@ -1,9 +1,9 @@
 #include "core/model/depth_net.h"
 
 #include "core/data/depth_fill.h"
-#include "core/data/tensors.h"
 #include "core/geometry/camera.h"
 #include "core/model/model_config.h"
+#include "core/model/tensors.h"
 
 namespace depth {
 

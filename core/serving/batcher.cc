@@ -6,6 +6,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/geometry/metric_scale.h"
 #include "core/geometry/motion_alignment.h"
+#include "core/model/torch_threads.h"
 #include "core/util/threads.h"
 
 namespace depth {
@@ -80,7 +81,7 @@ void Batcher::Submit(InferenceRequest request) {
   {
     absl::MutexLock lock(&mutex_);
     if (!request.session || busy_.insert(request.session.get()).second) {
-      queue_.push_back({std::move(request), absl::Now()});
+      queue_.push_back({std::move(request), Now()});
       wake_.Signal();
       return;
     }
@@ -118,11 +119,15 @@ void Batcher::Work() {
         const int possible = options_.concurrency ? std::max(1, options_.concurrency()) : options_.max_batch;
         return static_cast<int>(queue_.size()) >= std::min(options_.max_batch, possible);
       };
-      while (!stopping_ && !enough() && absl::Now() < deadline) wake_.WaitWithDeadline(&mutex_, deadline);
+      // Woken by Submit; re-reads the clock at least every kClockPoll (a test's clock moves on its own).
+      constexpr absl::Duration kClockPoll = absl::Milliseconds(5);
+      for (absl::Time now = Now(); !stopping_ && !enough() && now < deadline; now = Now()) {
+        wake_.WaitWithTimeout(&mutex_, std::min(deadline - now, kClockPoll));
+      }
       if (queue_.empty()) continue;
       batch = TakeBatchLocked();
     }
-    const absl::Time start = absl::Now();
+    const absl::Time start = Now();
     std::vector<InferenceRequest> requests;
     for (Pending& p : batch) {
       // Queue time is known here; RunBatch reports the forward pass.

@@ -40,6 +40,8 @@ struct BatcherOptions {
   // Size each pass's thread team, up to choose_threads_up_to, to the CPUs other processes leave
   // free (core/util/thread_count_chooser.h); 0 or 1: every pass runs on the worker thread's count.
   int choose_threads_up_to = 0;
+  // What queue times are measured on (tests: a fake clock; the forward pass is timed on real time).
+  std::function<absl::Time()> clock = [] { return absl::Now(); };
 };
 
 struct InferenceResult {
@@ -82,6 +84,7 @@ class Batcher {
     absl::Time enqueued;
   };
   void Work();
+  absl::Time Now() const { return options_.clock ? options_.clock() : absl::Now(); }
   // Takes the next batch: the oldest request and whatever queued requests can join it.
   std::vector<Pending> TakeBatchLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   // The batch's sessions may submit again.

@@ -7,8 +7,9 @@
 #include <utility>
 
 #include "absl/strings/str_cat.h"
-#include "core/data/tensors.h"
 #include "core/model/model_config.h"
+#include "core/model/tensors.h"
+#include "core/model/torch_threads.h"
 #include "core/util/status.h"
 #include "core/util/threads.h"
 
@@ -55,7 +56,7 @@ class ServingCore::Registration {
 };
 
 struct ServingCore::Prepared {
-  ModelInput input;           // at the model's resolution (core/data/tensors.h, shared with training)
+  ModelInput input;           // at the model's resolution (core/model/tensors.h, shared with training)
   int width = 0, height = 0;  // the decoded image
   int64_t decode_us = 0;
   std::optional<OdometryReading> odometry;             // Frame.odometer_m / speed_mps, checked
@@ -109,6 +110,7 @@ absl::StatusOr<std::unique_ptr<ServingCore>> ServingCore::Create(ServingCoreOpti
   // Streams are the only source of waiting company (Predict calls are one-off): the batcher goes
   // as soon as every open stream has a frame queued.
   batcher.concurrency = [c] { return std::max(1, c->active_streams()); };
+  batcher.clock = clock;
   c->batcher_ = std::make_unique<Batcher>(batcher);
   c->last_reload_ = clock();
   if (c->options_.housekeeping_every > absl::ZeroDuration()) {

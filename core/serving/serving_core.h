@@ -33,8 +33,8 @@
 #include "core/serving/session.h"
 #include "core/serving/session_store.h"
 #include "core/serving/snapshot_writer.h"
+#include "core/serving/work_pool.h"
 #include "core/util/log_limiter.h"
-#include "core/util/work_pool.h"
 #include "depth/v1/depth_service.pb.h"
 
 namespace depth {
@@ -67,7 +67,8 @@ class ServingCore {
  public:
   using Clock = std::function<absl::Time()>;
   // `registry` scanned; `store` (and `fallback`, beside a shared store) may be null. Restores what
-  // a private store holds (`problems` lists what it could not).
+  // a private store holds (`problems` lists what it could not). `clock`: sessions' idle and resume
+  // times, the batcher's queue times, model rescans (tests: a fake clock).
   static absl::StatusOr<std::unique_ptr<ServingCore>> Create(
       ServingCoreOptions options, std::unique_ptr<ModelRegistry> registry, SnapshotKeys keys,
       std::unique_ptr<SessionStore> store = nullptr, std::unique_ptr<SessionStore> fallback = nullptr,

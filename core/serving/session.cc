@@ -148,6 +148,11 @@ void Session::FrameEnded() {
   for (std::function<void()>& then : settled) then();
 }
 
+int Session::frames_in_progress() const {
+  absl::MutexLock lock(&progress_mutex_);
+  return frames_in_progress_;
+}
+
 void Session::WhenSettled(std::function<void()> then) {
   {
     absl::MutexLock lock(&progress_mutex_);
@@ -460,6 +465,12 @@ void SessionManager::Touch(const std::string& id) {
 int SessionManager::size() const {
   absl::MutexLock lock(&mutex_);
   return static_cast<int>(sessions_.size());
+}
+
+std::shared_ptr<Session> SessionManager::Find(const std::string& id) const {
+  absl::MutexLock lock(&mutex_);
+  auto it = sessions_.find(id);
+  return it == sessions_.end() ? nullptr : it->second.session;
 }
 
 std::vector<std::string> SessionManager::Ids() const {

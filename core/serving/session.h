@@ -104,6 +104,7 @@ class Session {
   // Runs `then` once no frame is in progress: at once on this thread when none is, else on the
   // thread whose FrameEnded settles the session (after its locks are released). Never blocks.
   void WhenSettled(std::function<void()> then) ABSL_LOCKS_EXCLUDED(progress_mutex_);
+  int frames_in_progress() const ABSL_LOCKS_EXCLUDED(progress_mutex_);
 
   // A frame's odometry reading must be able to follow the last admitted one (CheckOdometryFollows):
   // INVALID_ARGUMENT naming the field otherwise. Checked when the frame starts, before inference.
@@ -277,6 +278,8 @@ class SessionManager {
   int EvictExpired();
   int size() const;
   std::vector<std::string> Ids() const;
+  // The session held under `id`, whoever owns it, or null (operations and tests; RPCs use Get).
+  std::shared_ptr<Session> Find(const std::string& id) const;
   std::map<std::string, int64_t> EvictionCounts() const;  // by reason
   int64_t StateBytes() const;                             // recurrent state held, all sessions
 

@@ -24,11 +24,11 @@
 #include <string>
 
 #include "absl/status/statusor.h"
-#include "core/data/batch_loader.h"
 #include "core/eval/metrics.h"
 #include "core/losses/objectives.h"
 #include "core/model/depth_net.h"
 #include "core/model/pose_net.h"
+#include "core/train/batch_loader.h"
 #include "core/train/distributed.h"
 #include "core/train/training_config.h"
 #include "depth/v1/training.pb.h"

@@ -1,7 +1,5 @@
 #include "core/util/threads.h"
 
-#include <ATen/Parallel.h>
-#include <omp.h>
 #include <sched.h>
 #include <unistd.h>
 
@@ -72,12 +70,6 @@ int UsableCpus() {
   return cpus;
 }
 
-int ConfigureTorchThreads(int n) {
-  if (n <= 0) n = UsableCpus();
-  at::set_num_threads(n);
-  return at::get_num_threads();
-}
-
 absl::Status CheckOmpWaitPolicy(const std::string& policy) {
   if (policy == "passive" || policy == "active" || policy == "inherit") return absl::OkStatus();
   return absl::InvalidArgumentError(
@@ -91,22 +83,6 @@ absl::Status ReexecWithOmpWaitPolicy(const std::string& policy, char** argv) {
   ::setenv("OMP_WAIT_POLICY", policy == "passive" ? "PASSIVE" : "ACTIVE", 1);
   ::execv("/proc/self/exe", argv);
   return absl::InternalError(absl::StrCat("could not start again with OMP_WAIT_POLICY set: ", std::strerror(errno)));
-}
-
-void RunTorchSeriallyOnThisThread() {
-  // LibTorch sets the thread's OpenMP thread count from the process's at its first kernel on each
-  // thread; do that first, so that it cannot undo the count of one set after it.
-  at::internal::lazy_init_num_threads();
-  omp_set_num_threads(1);
-}
-
-void SetTorchThreadsOfThisThread(int n) {
-  at::internal::lazy_init_num_threads();
-  omp_set_num_threads(std::max(1, n));
-}
-
-void ParallelForOnTorchThreads(int n, const std::function<void(int begin, int end)>& body) {
-  at::parallel_for(0, n, 1, [&](int64_t begin, int64_t end) { body(static_cast<int>(begin), static_cast<int>(end)); });
 }
 
 }  // namespace depth

@@ -91,6 +91,7 @@ class ClientTest : public ::testing::Test {
 };
 
 TEST_F(ClientTest, StreamsTheDashcamClipToPngsAndAVideo) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   Start();
   std::string out;
   const fs::path o = dir_ / "dashcam";
@@ -120,6 +121,7 @@ TEST_F(ClientTest, StreamsTheDashcamClipToPngsAndAVideo) {
 }
 
 TEST_F(ClientTest, KittiDriveWithLinePatternSendsSparseDepthToACompletionModel) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   Start();
   std::string out;
   // A completion model refuses frames without sparse depth, so success means it was sent.
@@ -140,6 +142,7 @@ TEST_F(ClientTest, KittiDriveWithLinePatternSendsSparseDepthToACompletionModel) 
 // model then answers metric depth from the second frame on (the motion between frames found by
 // aligning them through its depth), and frames.csv says so.
 TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromTheAlignedMotion) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt",
                 dir_ / "models" / "odometry.ckpt");
   Start();
@@ -167,6 +170,7 @@ TEST_F(ClientTest, KittiDriveWithOdometryGetsMetricDepthFromTheAlignedMotion) {
 // frames, which moves at 3-6 m/s) gets metric depth from the aligned motion; a negative speed is the
 // server's INVALID_ARGUMENT naming the field, and --odometry with it is a usage error.
 TEST_F(ClientTest, AConstantSpeedGetsMetricDepthForAnyInput) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt",
                 dir_ / "models" / "speed.ckpt");
   Start();
@@ -198,6 +202,7 @@ TEST_F(ClientTest, AConstantSpeedGetsMetricDepthForAnyInput) {
 // scaled from the road (SCALE_CAMERA_HEIGHT in frames.csv); an unusable height is the server's
 // INVALID_ARGUMENT naming the field, printed by the CLI.
 TEST_F(ClientTest, CameraHeightGetsMetricDepthFromTheRoad) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt",
                 dir_ / "models" / "shipped.ckpt");
   Start();
@@ -363,6 +368,7 @@ TEST_F(ClientTest, SessionLostWithTheServerContinuesOnAFreshSession) {
 }
 
 TEST_F(ClientTest, BadArgumentsGiveClearUsageErrors) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   std::string out;
   EXPECT_EQ(Run("", &out), 2);
   EXPECT_NE(out.find("usage"), std::string::npos);

@@ -175,6 +175,7 @@ TEST(ScaleFromCameraHeight, APitchedCameraIsMeasuredWithItsPitch) {
 // stated 1.65 m below the camera, so the estimates come out a little low; the test bounds each frame
 // at 12 % and the mean at 8 %.
 TEST(ScaleFromCameraHeight, RecoversTheScaleOfRealLidarDepth) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   auto drive = KittiDrive::Open(testing_data::TrainingDriveDir());
   ASSERT_TRUE(drive.ok()) << drive.status();
   int measured = 0;
@@ -254,6 +255,7 @@ TEST(ScaleFromOdometry, RecoversTheScaleFromSpeedsOnASyntheticSequence) {
 // Over the drive the two agree within a few per cent; per frame the position differences jitter far
 // more, which is why sessions use speeds or an odometer, not GPS fixes.
 TEST(ScaleFromOdometry, OxtsSpeedsMatchTheOxtsTrajectoryOfARealDrive) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   auto drive = KittiDrive::Open(testing_data::TrainingDriveDir());
   ASSERT_TRUE(drive.ok()) << drive.status();
   std::optional<Frame> previous;

@@ -14,7 +14,6 @@
 #include <vector>
 
 #include "core/data/depth_fill.h"
-#include "core/data/tensors.h"
 #include "core/model/depth_decoder.h"
 #include "core/model/depth_net.h"
 #include "core/model/fast_kernels.h"
@@ -23,6 +22,8 @@
 #include "core/model/packed_conv.h"
 #include "core/model/pose_net.h"
 #include "core/model/resnet_encoder.h"
+#include "core/model/tensors.h"
+#include "core/model/torch_threads.h"
 #include "core/util/threads.h"
 
 namespace depth {

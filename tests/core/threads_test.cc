@@ -1,5 +1,6 @@
 // Thread counts sized from the CPUs the process may use, not from the machine's core count.
 #include "core/util/threads.h"
+#include "core/model/torch_threads.h"
 
 #include "absl/synchronization/mutex.h"
 #include "core/util/thread_count_chooser.h"

@@ -98,6 +98,7 @@ FillErrors FillErrorsOnTheValidationDrive(const std::string& pattern) {
 
 // Scan lines: the classical fill beats nearest fill.
 TEST(ClassicalFill, BeatsNearestFillOnTheValidationDrive) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   const FillErrors e = FillErrorsOnTheValidationDrive("lines8");
   ASSERT_GT(e.pixels, 1000);
   EXPECT_LT(e.classical, e.nearest);
@@ -106,6 +107,7 @@ TEST(ClassicalFill, BeatsNearestFillOnTheValidationDrive) {
 // Scattered points: the column step of the line pipeline would make the fill far worse than nearest
 // fill; they get nearest fill, median-blurred, within a few per cent of it.
 TEST(ClassicalFill, ScatteredPointsAreFilledAsWellAsByNearestFill) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   for (const char* pattern : {"rand100", "rand500", "rand2000"}) {
     const FillErrors e = FillErrorsOnTheValidationDrive(pattern);
     ASSERT_GT(e.pixels, 1000) << pattern;
@@ -116,6 +118,7 @@ TEST(ClassicalFill, ScatteredPointsAreFilledAsWellAsByNearestFill) {
 // Which pipeline a map gets: every line pattern reads as lines and every random one as scattered,
 // at the network sizes, on real LiDAR of the validation drive.
 TEST(ClassicalFill, TellsScanLinesFromScatteredPoints) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   auto drive = KittiDrive::Open(testing_data::KittiRawRoot() + "/2011_09_26/2011_09_26_drive_0009_sync");
   ASSERT_TRUE(drive.ok()) << drive.status();
   for (int i : {0, 25, 50}) {

@@ -12,8 +12,8 @@
 #include "core/data/depth_io.h"
 #include "core/data/kitti_raw.h"
 #include "core/data/sparse_pattern.h"
-#include "core/data/tensors.h"
 #include "core/geometry/camera.h"
+#include "core/model/tensors.h"
 #include "tests/test_data.h"
 
 namespace depth {
@@ -24,6 +24,7 @@ using testing_data::SharedDriveDir;
 class SharedDrive : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
+    DEPTH_SKIP_WITHOUT_SHARED_DATA();
     auto d = KittiDrive::Open(SharedDriveDir());
     ASSERT_TRUE(d.ok()) << d.status();
     drive_ = std::move(d).value().release();
@@ -167,7 +168,9 @@ class BrokenDrive : public ::testing::Test {
                     drive_ / "velodyne_points" / "data" / (std::string(stem) + ".bin"));
     }
   }
-  void TearDown() override { fs::remove_all(root_); }
+  void TearDown() override {
+    if (!root_.empty()) fs::remove_all(root_);
+  }
   fs::path root_, drive_;
 };
 
@@ -239,6 +242,7 @@ TEST_F(BrokenDrive, JpegFramesReadLikeTheirPngs) {
 }
 
 TEST(TrainingDrive, SharedJpegDriveLoadsWithOxtsPosesAndGroundTruth) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   auto d = KittiDrive::Open(testing_data::TrainingDriveDir());
   ASSERT_TRUE(d.ok()) << d.status();
   ASSERT_EQ((*d)->num_frames(), 154);
@@ -387,6 +391,7 @@ namespace {
 // with the LiDAR depth and the OXTS motion (target -> source) reproduces frame t at the LiDAR pixels
 // better than not warping and than the reversed motion.
 TEST(TrainingDrive, OxtsMotionWarpsTheNextFrameOntoTheCurrentOne) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   auto d = KittiDrive::Open(testing_data::TrainingDriveDir());
   ASSERT_TRUE(d.ok()) << d.status();
   for (int t : {30, 100}) {

@@ -5,11 +5,11 @@
 #include <set>
 
 #include "core/data/augment.h"
-#include "core/data/batch_loader.h"
 #include "core/data/sampler.h"
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/geometry/camera.h"
+#include "core/model/tensors.h"
+#include "core/train/batch_loader.h"
 
 namespace depth {
 namespace {

@@ -8,8 +8,8 @@
 #include "core/data/kitti_raw.h"
 #include "core/data/sparse_pattern.h"
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/geometry/camera.h"
+#include "core/model/tensors.h"
 
 namespace depth {
 namespace {

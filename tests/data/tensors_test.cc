@@ -1,6 +1,6 @@
-// core/data/tensors.h PrepareModelInput: the one model-input path of training, evaluation and
+// core/model/tensors.h PrepareModelInput: the one model-input path of training, evaluation and
 // serving resizes sparse depth as training does (nearest point wins, RasterizePoints rounding).
-#include "core/data/tensors.h"
+#include "core/model/tensors.h"
 
 #include <gtest/gtest.h>
 

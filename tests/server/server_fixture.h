@@ -118,18 +118,37 @@ class ServerTest : public ::testing::Test {
     delete frames_;
   }
 
-  void StartServer(v1::ServerConfig extra = {}) {
+  // `clock`: the server's (a fake one for tests of idle times).
+  void StartServer(
+      v1::ServerConfig extra = {}, ServingCore::Clock clock = [] { return absl::Now(); }) {
     v1::ServerConfig c = extra;
     c.set_listen("127.0.0.1:0");
     if (c.model_dir().empty()) c.set_model_dir((*dir_ / "models").string());
     c.set_default_model("selfsup");
-    auto s = server::DepthServer::Start(c);
+    auto s = server::DepthServer::Start(c, std::move(clock));
     ASSERT_TRUE(s.ok()) << s.status();
     server_ = std::move(s).value();
     channel_ = grpc::CreateChannel("127.0.0.1:" + std::to_string(server_->port()), grpc::InsecureChannelCredentials());
     stub_ = v1::DepthService::NewStub(channel_);
   }
   void TearDown() override { server_.reset(); }
+
+  // Waits until session `id` has a frame between decode and answer (at most 20 s): a state of the
+  // server's, read, instead of a sleep that hopes it has come.
+  bool WaitForFrameInFlight(const std::string& id) {
+    return WaitUntil([&] {
+      std::shared_ptr<Session> s = server_->sessions().Find(id);
+      return s && s->frames_in_progress() > 0;
+    });
+  }
+  // Waits until `state` holds (at most 20 s), reading it every 2 ms.
+  static bool WaitUntil(const std::function<bool()>& state) {
+    for (const absl::Time until = absl::Now() + absl::Seconds(20); absl::Now() < until;) {
+      if (state()) return true;
+      absl::SleepFor(absl::Milliseconds(2));
+    }
+    return state();
+  }
 
   using Stream = grpc::ClientReaderWriter<v1::StreamRequest, v1::StreamResponse>;
 

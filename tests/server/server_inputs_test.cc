@@ -30,9 +30,9 @@
 #include "absl/strings/str_format.h"
 #include "client/depth_stream.h"
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
+#include "core/model/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/frame_codec.h"
 #include "core/serving/session.h"
@@ -367,6 +367,7 @@ TEST(FrameCodec, JpegReductionIsTheSmallestScaleThatStillCoversTheNetworkInput) 
 // A real KITTI JPEG frame (1242x375) for the shipped 320x96 input decodes at half size: the model
 // sees nearly the same input, and the answer keeps the frame's own size.
 TEST(FrameCodec, AJpegTwiceTheNetworkInputDecodesAtHalfSizeAndKeepsItsOwnSize) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   std::ifstream file(testing_data::TrainingDriveDir() + "/image_02/data/0000000000.jpg", std::ios::binary);
   ASSERT_TRUE(file) << "needs the shared KITTI drive 0005";
   v1::Image jpeg;

@@ -30,9 +30,9 @@
 #include "absl/strings/str_format.h"
 #include "client/depth_stream.h"
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
+#include "core/model/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/frame_codec.h"
 #include "core/serving/session.h"
@@ -125,7 +125,7 @@ TEST_F(ServerTest, DrainWithoutAStoreRefusesNewSessionsAndLetsOpenStreamsFinish)
   auto open_stream = OpenStream(&open_ctx, &info);
   absl::StatusOr<int> saved;
   std::thread drain([&] { saved = server_->Drain(absl::Seconds(10)); });
-  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  ASSERT_TRUE(WaitUntil([&] { return server_->core().draining(); }));
   client::ConnectionOptions co;
   EXPECT_EQ(client::CheckHealth(channel_, co).value_or(-1), 2) << "NOT_SERVING while draining";
   grpc::ClientContext refused;

@@ -30,9 +30,9 @@
 #include "absl/strings/str_format.h"
 #include "client/depth_stream.h"
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
+#include "core/model/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/frame_codec.h"
 #include "core/serving/session.h"
@@ -189,6 +189,7 @@ TEST_F(ServerTest, SelfSupervisedSessionsGetAMetricScaleFromOdometry) {
 // 78 of this drive's); from the first of them on, answers are metric from SCALE_CAMERA_HEIGHT with a
 // plausible scale, before it they say no source and not metric.
 TEST_F(ServerTest, ACameraHeightSessionOnRealFramesGetsAScaleFromTheRoad) {
+  DEPTH_SKIP_WITHOUT_SHARED_DATA();
   const fs::path models = *dir_ / "models_shipped";
   fs::create_directories(models);
   fs::copy_file(fs::path(DEPTH_SOURCE_DIR) / "deploy" / "models" / "selfsup-recurrent.ckpt", models / "selfsup.ckpt");

@@ -30,9 +30,9 @@
 #include "absl/strings/str_format.h"
 #include "client/depth_stream.h"
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
+#include "core/model/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/frame_codec.h"
 #include "core/serving/session.h"
@@ -157,7 +157,7 @@ TEST_F(ServerTest, AResumeWhileTheDroppedFrameIsInTheForwardPassGetsItsAnswer) {
     idle = OpenStream(&idle_ctx, &idle_info);
     ASSERT_TRUE(s->Write(FrameRequest(2, (*frames_)[2])));
     // Frame 2 is read at once and then held for company for 1.5 s: drop the stream inside that time.
-    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    ASSERT_TRUE(WaitForFrameInFlight(info.session_id()));
     ctx.TryCancel();
     s->Finish();
   }
@@ -197,7 +197,7 @@ TEST_F(ServerTest, AnExportWhileAFrameIsInTheForwardPassWaitsForItsAnswer) {
   Send(s.get(), 0, 2);
   auto idle = OpenStream(&idle_ctx, &idle_info);  // the company the batcher waits for
   ASSERT_TRUE(s->Write(FrameRequest(2, (*frames_)[2])));
-  std::this_thread::sleep_for(std::chrono::milliseconds(300));  // frame 2 is read, then held
+  ASSERT_TRUE(WaitForFrameInFlight(info.session_id()));  // frame 2 is read, then held
   v1::SessionSnapshot snap;
   ASSERT_TRUE(Export(info.session_id(), &snap).ok());
   v1::SessionSnapshotBlob blob;
@@ -252,7 +252,12 @@ TEST_F(ServerTest, EvictionAndCap) {
   c.set_idle_timeout_s(1);
   c.set_max_sessions(2);
   c.set_max_sessions_per_identity(2);
-  StartServer(c);
+  absl::Mutex clock_mu;
+  absl::Time now = absl::FromUnixSeconds(1000);
+  StartServer(c, [&] {
+    absl::MutexLock l(&clock_mu);
+    return now;
+  });
   v1::CreateSessionRequest create;
   v1::SessionInfo a, b, x;
   grpc::ClientContext c1, c2, c3;
@@ -260,7 +265,10 @@ TEST_F(ServerTest, EvictionAndCap) {
   ASSERT_TRUE(stub_->CreateSession(&c2, create, &b).ok());
   grpc::Status st = stub_->CreateSession(&c3, create, &x);
   EXPECT_EQ(st.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << st.error_message();
-  std::this_thread::sleep_for(std::chrono::milliseconds(1600));
+  {
+    absl::MutexLock l(&clock_mu);
+    now += absl::Milliseconds(1600);  // past the idle timeout
+  }
   grpc::ClientContext g;
   v1::GetSessionRequest get;
   get.set_session_id(a.session_id());

@@ -15,8 +15,8 @@
 #include <vector>
 
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/geometry/motion_alignment.h"
+#include "core/model/tensors.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"
 #include "tests/serving_test_util.h"
@@ -100,16 +100,27 @@ TEST(Batcher, OneModelVersionPerForwardPassAndOneRequestPerSession) {
   }
 }
 
-// The delay bound and the lone-frame rule: with a 200 ms max_queue_delay, a lone request whose
-// batcher knows only one stream is open goes at once; with 3 streams open, 2 queued requests wait
-// for the third up to the delay, and 3 queued go together as one batch.
+// The delay bound and the lone-frame rule, on a fake clock (queue times are exact, whatever else
+// runs on the machine): with a 200 ms max_queue_delay, a lone request whose batcher knows only one
+// stream is open goes at once; with 3 streams open, 2 queued requests wait for the third until the
+// clock has moved by the delay, and 3 queued go together as one batch.
 TEST(Batcher, LoneFrameGoesAtOnceAndBatchesFillUpToTheDelay) {
   auto model = Model("v");
   SessionManager sessions({});
   std::atomic<int> streams{1};
+  absl::Mutex clock_mu;
+  absl::Time now = absl::FromUnixSeconds(100);
   BatcherOptions bo;
   bo.max_queue_delay = absl::Milliseconds(200);
   bo.concurrency = [&] { return streams.load(); };
+  bo.clock = [&] {
+    absl::MutexLock l(&clock_mu);
+    return now;
+  };
+  auto advance = [&](absl::Duration d) {
+    absl::MutexLock l(&clock_mu);
+    now += d;
+  };
   Batcher batcher(bo);
   struct Answer {
     std::mutex m;
@@ -127,26 +138,30 @@ TEST(Batcher, LoneFrameGoesAtOnceAndBatchesFillUpToTheDelay) {
     };
     batcher.Submit(std::move(r));
   };
-  auto wait_for = [&](size_t n) {
+  // Whether n answers arrived within `within` of real time.
+  auto wait_for = [&](size_t n, std::chrono::milliseconds within) {
     std::unique_lock<std::mutex> l(answer.m);
-    answer.cv.wait(l, [&] { return answer.got.size() >= n; });
+    return answer.cv.wait_for(l, within, [&] { return answer.got.size() >= n; });
   };
+  constexpr std::chrono::seconds kBound(60);  // a failure, not a timing
   submit();
-  wait_for(1);
-  EXPECT_LT(answer.got[0].queue_us, 50000) << "a lone stream's frame waited for company";
+  ASSERT_TRUE(wait_for(1, kBound)) << "a lone stream's frame waited for company";
+  EXPECT_EQ(answer.got[0].queue_us, 0);
   EXPECT_EQ(answer.got[0].batch_size, 1);
   streams = 3;
   submit();
   submit();
-  wait_for(3);
-  EXPECT_GE(answer.got[1].queue_us, 150000) << "two of three streams: waits up to the delay";
+  EXPECT_FALSE(wait_for(2, std::chrono::milliseconds(200))) << "two of three streams went before the delay";
+  advance(absl::Milliseconds(200));
+  ASSERT_TRUE(wait_for(3, kBound));
+  EXPECT_EQ(answer.got[1].queue_us, 200000) << "two of three streams: they wait for the delay";
   EXPECT_EQ(answer.got[1].batch_size, 2);
   submit();
   submit();
   submit();
-  wait_for(6);
+  ASSERT_TRUE(wait_for(6, kBound)) << "a full set of streams waited on a clock that stands still";
   EXPECT_EQ(answer.got[5].batch_size, 3);
-  EXPECT_LT(answer.got[5].queue_us, 150000) << "a full set of streams goes without waiting out the delay";
+  EXPECT_EQ(answer.got[5].queue_us, 0);
 }
 
 TEST(Batcher, BatchedEqualsUnbatched) {

@@ -20,8 +20,8 @@
 
 #include "core/data/sparse_pattern.h"
 #include "core/data/synthetic.h"
-#include "core/data/tensors.h"
 #include "core/model/inference_precision.h"
+#include "core/model/tensors.h"
 #include "core/serving/batcher.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"

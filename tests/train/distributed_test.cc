@@ -19,8 +19,8 @@
 #include <sstream>
 #include <thread>
 
-#include "core/data/batch_loader.h"
 #include "core/model/checkpoint.h"
+#include "core/train/batch_loader.h"
 #include "core/train/distributed.h"
 
 extern char** environ;

@@ -236,8 +236,9 @@ TEST(Trainer, InitCheckpointStartsFromAnotherRunsNetworks) {
   fs::remove_all(tune.out_dir());
 }
 
-TEST(Trainer, ASupervisedRunMayStartFromASelfSupervisedDepthNetworkNotACompletionOne) {
-  // One depth network serves both settings, so self-supervised geometry can warm-start supervision.
+TEST(Trainer, SupervisedAndCompletionRunsMayStartFromASelfSupervisedDepthNetwork) {
+  // One depth network serves both camera-only settings, so self-supervised geometry can warm-start
+  // supervision; a completion network has the same layers and a sparse stem besides.
   v1::TrainingConfig c = TinyConfig(v1::SELF_SUPERVISED, v1::IMAGE_BASED, Scratch("warm_a"));
   c.set_max_steps_per_epoch(2);
   auto first = MakeTrainer(c);
@@ -260,9 +261,26 @@ TEST(Trainer, ASupervisedRunMayStartFromASelfSupervisedDepthNetworkNotACompletio
   completion.set_init_checkpoint(ckpt);
   auto train = OpenSources(completion.train(), completion.model());
   ASSERT_TRUE(train.ok());
-  auto refused = Trainer::Create(completion, *train, {});
-  ASSERT_FALSE(refused.ok());
-  EXPECT_NE(refused.status().ToString().find("different depth network"), std::string::npos) << refused.status();
+  auto warm = Trainer::Create(completion, *train, {});
+  ASSERT_TRUE(warm.ok()) << warm.status();
+  const auto c_params = (*warm)->net()->named_parameters();
+  int copied = 0, fresh = 0;
+  for (const auto& p : c_params) {
+    const torch::Tensor* from = a.find(p.key());
+    if (from == nullptr) {
+      ++fresh;  // the sparse stem and the fill prior's layers
+      continue;
+    }
+    // Where completion gives part of the image stem's channels to the sparse stem, the leading ones.
+    torch::Tensor lead = *from;
+    for (int64_t d = 0; d < p.value().dim(); ++d) lead = lead.narrow(d, 0, p.value().size(d));
+    EXPECT_TRUE(torch::equal(p.value(), lead)) << p.key();
+    ++copied;
+  }
+  EXPECT_GT(copied, fresh) << "the encoder, ConvLSTM and decoder carry over";
+  EXPECT_GT(fresh, 0) << "the sparse stem starts fresh";
+  EXPECT_LT(c_params.find("encoder.conv1.weight")->size(0), a.find("encoder.conv1.weight")->size(0))
+      << "the completion image stem is narrower (its channels shared with the sparse stem)";
   fs::remove_all(c.out_dir());
   fs::remove_all(tune.out_dir());
   fs::remove_all(completion.out_dir());

@@ -1,9 +1,10 @@
-#include "core/data/batch_loader.h"
+#include "core/train/batch_loader.h"
 
 #include <algorithm>
 
 #include "absl/strings/str_cat.h"
-#include "core/data/tensors.h"
+#include "core/model/tensors.h"
+#include "core/model/torch_threads.h"
 #include "core/util/status.h"
 #include "core/util/threads.h"
 

@@ -1,4 +1,4 @@
-#include "core/data/tensors.h"
+#include "core/model/tensors.h"
 
 #include <opencv2/imgproc.hpp>
 

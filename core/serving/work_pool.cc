@@ -1,10 +1,11 @@
-#include "core/util/work_pool.h"
+#include "core/serving/work_pool.h"
 
 #include <algorithm>
 #include <exception>
 #include <iostream>
 #include <utility>
 
+#include "core/model/torch_threads.h"
 #include "core/util/threads.h"
 
 namespace depth {
