@@ -3,7 +3,8 @@
 // SIGTERM / SIGINT drain: stop accepting sessions, hand every session off to the session store
 // (state_dir or Redis; streams as soon as their in-flight frame is answered), exit before
 // drain_deadline_s.
-#include <csignal>
+#include <pthread.h>
+#include <signal.h>
 #include <cstdio>
 #include <cstdlib>
 #include <iostream>
@@ -26,12 +27,14 @@ ABSL_FLAG(std::string, metrics_listen, "", "Override metrics_listen (host:port, 
 ABSL_FLAG(std::string, precision, "", "Override precision (auto, fp32, bf16)");
 ABSL_FLAG(std::string, tokens_file, "", "Add bearer tokens from a file of 'TOKEN IDENTITY' lines (a mounted secret)");
 
-namespace {
-volatile std::sig_atomic_t g_stop = 0;
-void OnSignal(int) { g_stop = 1; }
-}  // namespace
-
 int main(int argc, char** argv) {
+  // SIGTERM and SIGINT are taken by sigwait below, never by a handler: blocked here, before any
+  // thread exists, so that every thread inherits the mask and none is interrupted by them.
+  sigset_t stop_signals;
+  sigemptyset(&stop_signals);
+  sigaddset(&stop_signals, SIGTERM);
+  sigaddset(&stop_signals, SIGINT);
+  pthread_sigmask(SIG_BLOCK, &stop_signals, nullptr);
   absl::SetProgramUsageMessage("depth_server --config=FILE [overrides]; see README.md");
   absl::ParseCommandLine(argc, argv);
   depth::v1::ServerConfig config;
@@ -69,8 +72,6 @@ int main(int argc, char** argv) {
   }
   const int threads = depth::ConfigureTorchThreads(config.threads());
   depth::RunTorchSeriallyOnThisThread();  // model loading; the batcher's thread runs the forward passes
-  std::signal(SIGTERM, OnSignal);
-  std::signal(SIGINT, OnSignal);
   auto server = depth::server::DepthServer::Start(config);
   if (!server.ok()) {
     std::fprintf(stderr, "depth_server: %s\n", std::string(server.status().message()).c_str());
@@ -85,7 +86,8 @@ int main(int argc, char** argv) {
   for (const auto& m : (*server)->registry().LatestOfEach())
     std::fprintf(stderr, " %s@%s", m->name.c_str(), m->version.c_str());
   std::fprintf(stderr, "\n");
-  while (!g_stop) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  int signal = 0;
+  sigwait(&stop_signals, &signal);
   std::fprintf(stderr, "depth_server: draining (deadline %d s)\n", config.drain_deadline_s());
   auto saved = (*server)->Drain(absl::Seconds(config.drain_deadline_s()));
   if (saved.ok()) std::fprintf(stderr, "depth_server: snapshotted %d sessions; bye\n", *saved);
