@@ -48,6 +48,9 @@ OPTIONS = pb.SessionOptions(model=MODEL, format=pb.DEPTH_FLOAT32)
 
 
 def frames(n):
+    if not os.path.isdir(DRIVE):
+        print(f"faults: skipped: shared data missing ({DRIVE})")
+        sys.exit(77)  # ctest's SKIP_RETURN_CODE
     paths = sorted(glob.glob(os.path.join(DRIVE, "image_02", "data", "*.jpg")))[:n]
     if len(paths) < n:
         sys.exit(f"faults: need {n} frames in {DRIVE}/image_02/data, found {len(paths)}")

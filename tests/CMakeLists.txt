@@ -73,7 +73,7 @@ target_compile_definitions(client_test PRIVATE DEPTH_CLIENT_BINARY="$<TARGET_FIL
 add_dependencies(client_test depth_client)
 add_test(NAME python_client_test COMMAND "${CMAKE_CURRENT_SOURCE_DIR}/client/python_client_test.sh"
          "${CMAKE_BINARY_DIR}" "${PROJECT_SOURCE_DIR}" "${PROJECT_SOURCE_DIR}/../shared/data")
-set_tests_properties(python_client_test PROPERTIES TIMEOUT 300)
+set_tests_properties(python_client_test PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)
 
 
 # make demo with the shipped models (deploy/models): server, the demo clip and a synthetic drive.
@@ -90,7 +90,8 @@ set_tests_properties(failover_test PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)
 # servers on loopback, every answer compared with an uninterrupted session.
 add_test(NAME faults_script COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/faults.py"
          --build "${CMAKE_BINARY_DIR}" --out "${CMAKE_BINARY_DIR}/faults")
-set_tests_properties(faults_script PROPERTIES TIMEOUT 600 ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python")
+set_tests_properties(faults_script PROPERTIES TIMEOUT 600 SKIP_RETURN_CODE 77
+                     ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python")
 
 add_test(NAME k8s_manifest_check COMMAND /usr/bin/python3 "${PROJECT_SOURCE_DIR}/scripts/check_k8s.py"
          "${PROJECT_SOURCE_DIR}/deploy/k8s")

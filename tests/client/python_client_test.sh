@@ -3,6 +3,8 @@
 # Args: BUILD_DIR SOURCE_DIR [SHARED_DATA_DIR]
 set -euo pipefail
 build=$1 src=$2 shared=${3:-${DEPTH_SHARED_DATA:-$2/../shared/data}}
+# exit 77 = skipped (ctest SKIP_RETURN_CODE): its video is the shared data's.
+[ -f "$shared/video/solidWhiteRight.mp4" ] || { echo "python_client_test: skipped: shared data missing ($shared/video)"; exit 77; }
 tmp=$(mktemp -d)
 server=""
 trap '[ -n "$server" ] && kill $server 2>/dev/null; rm -rf "$tmp"' EXIT

@@ -24,12 +24,13 @@ using testing_data::SharedDriveDir;
 class SharedDrive : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    DEPTH_SKIP_WITHOUT_SHARED_DATA();
+    if (!fs::exists(SharedDriveDir())) return;  // each test skips (SetUp)
     auto d = KittiDrive::Open(SharedDriveDir());
     ASSERT_TRUE(d.ok()) << d.status();
     drive_ = std::move(d).value().release();
   }
   static void TearDownTestSuite() { delete drive_; }
+  void SetUp() override { DEPTH_SKIP_WITHOUT_SHARED_DATA(); }
   static KittiDrive* drive_;
 };
 KittiDrive* SharedDrive::drive_ = nullptr;
@@ -151,6 +152,7 @@ TEST(SparsePattern, ParsesAndRejects) {
 class BrokenDrive : public ::testing::Test {
  protected:
   void SetUp() override {
+    DEPTH_SKIP_WITHOUT_SHARED_DATA();  // its files are copies of the shared drive's
     root_ = fs::temp_directory_path() / ("broken_drive_" + std::to_string(::getpid()) + "_" +
                                          ::testing::UnitTest::GetInstance()->current_test_info()->name());
     fs::remove_all(root_);
@@ -277,6 +279,7 @@ class OxtsDrive : public BrokenDrive {
  protected:
   void SetUp() override {
     BrokenDrive::SetUp();
+    if (IsSkipped()) return;
     std::ofstream(root_ / "2011_09_26" / "calib_imu_to_velo.txt")
         << "calib_time: 25-May-2012 16:47:16\n"
         << "R: 9.999976e-01 7.553071e-04 -2.035826e-03 -7.854027e-04 9.998898e-01 -1.482298e-02 "

@@ -9,11 +9,12 @@
 #     the last snapshot, is told how many answered frames the state lacks (at most N), and every frame
 #     is still answered exactly once.
 # Everything on loopback, free ports, a temporary directory this script creates and removes.
-# Usage: failover_test.sh BUILD_DIR   (exit 77 = skipped: redis-server or nginx not installed)
+# Usage: failover_test.sh BUILD_DIR   (exit 77 = skipped: redis-server or nginx not installed, or no shared data)
 set -euo pipefail
 build=$(cd "${1:?usage: $0 BUILD_DIR}" && pwd)
 root=$(cd "$(dirname "$0")/../.." && pwd)
 clip="$root/../shared/data/video/solidWhiteRight.mp4"
+[ -f "$clip" ] || { echo "failover_test: skipped: shared data missing ($clip)"; exit 77; }
 frames=${FAILOVER_FRAMES:-90}
 kill_after=${FAILOVER_KILL_AFTER:-30}
 every=${FAILOVER_SNAPSHOT_EVERY:-5}
