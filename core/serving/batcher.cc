@@ -122,7 +122,7 @@ void Batcher::Work() {
       // Woken by Submit; re-reads the clock at least every kClockPoll (a test's clock moves on its own).
       constexpr absl::Duration kClockPoll = absl::Milliseconds(5);
       for (absl::Time now = Now(); !stopping_ && !enough() && now < deadline; now = Now()) {
-        wake_.WaitWithTimeout(&mutex_, std::min(deadline - now, kClockPoll));
+        wake_.WaitWithDeadline(&mutex_, absl::Now() + std::min(deadline - now, kClockPoll));
       }
       if (queue_.empty()) continue;
       batch = TakeBatchLocked();

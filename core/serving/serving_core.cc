@@ -416,7 +416,7 @@ void ServingCore::StreamOpened() {
 
 void ServingCore::StreamClosed() {
   absl::MutexLock lock(&count_mutex_);
-  --active_streams_;
+  if (--active_streams_ <= 0) streams_ended_.SignalAll();
 }
 
 int ServingCore::active_streams() const {
@@ -426,7 +426,10 @@ int ServingCore::active_streams() const {
 
 bool ServingCore::WaitForStreamsToEnd(absl::Time deadline) {
   absl::MutexLock lock(&count_mutex_);
-  return count_mutex_.AwaitWithDeadline(absl::Condition(this, &ServingCore::NoStreams), deadline);
+  while (active_streams_ > 0) {
+    if (streams_ended_.WaitWithDeadline(&count_mutex_, deadline)) break;  // the deadline passed
+  }
+  return active_streams_ <= 0;
 }
 
 std::shared_ptr<ServingCore::Registration> ServingCore::Register(Drainable* stream) {

@@ -175,7 +175,7 @@ class ServingCore {
   std::atomic<bool> draining_{false};
   mutable absl::Mutex count_mutex_;
   int active_streams_ ABSL_GUARDED_BY(count_mutex_) = 0;
-  bool NoStreams() const ABSL_EXCLUSIVE_LOCKS_REQUIRED(count_mutex_) { return active_streams_ <= 0; }
+  absl::CondVar streams_ended_;  // signalled when the last stream closes
   std::atomic<int> handed_off_{0};
   absl::Mutex streams_mutex_;  // the registrations; never held while calling into a stream
   std::set<std::shared_ptr<Registration>> streams_ ABSL_GUARDED_BY(streams_mutex_);

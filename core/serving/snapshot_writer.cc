@@ -17,6 +17,7 @@ SnapshotWriter::~SnapshotWriter() {
   {
     absl::MutexLock lock(&mutex_);
     stopping_ = true;
+    wake_.SignalAll();
   }
   thread_.join();
 }
@@ -34,6 +35,7 @@ void SnapshotWriter::Checkpoint(const std::string& id, std::string blob) {
     if (static_cast<int>(order_.size()) < max_queued_) {
       pending_[id].blob = std::move(blob);
       order_.push_back(id);
+      wake_.Signal();
       return;
     }
     ++dropped_;
@@ -52,11 +54,12 @@ void SnapshotWriter::HandOff(const std::string& id, std::string blob, Done done)
   it->second.hand_off = true;
   it->second.done.push_back(std::move(done));
   if (added) order_.push_back(id);
+  wake_.Signal();
 }
 
 void SnapshotWriter::Flush() {
   absl::MutexLock lock(&mutex_);
-  mutex_.Await(absl::Condition(this, &SnapshotWriter::Idle));
+  while (!Idle()) idle_.Wait(&mutex_);
 }
 
 void SnapshotWriter::Work() {
@@ -65,7 +68,7 @@ void SnapshotWriter::Work() {
     Pending next;
     {
       absl::MutexLock lock(&mutex_);
-      mutex_.Await(absl::Condition(this, &SnapshotWriter::HasWorkOrStops));
+      while (!stopping_ && order_.empty()) wake_.Wait(&mutex_);
       if (order_.empty()) return;  // stopping, and everything is written
       id = std::move(order_.front());
       order_.pop_front();
@@ -80,6 +83,7 @@ void SnapshotWriter::Work() {
     absl::MutexLock lock(&mutex_);
     ++(status.ok() ? written_ : failed_);
     writing_ = false;
+    idle_.SignalAll();
   }
 }
 

@@ -53,13 +53,14 @@ class SnapshotWriter {
     std::vector<Done> done;
   };
   void Work() ABSL_LOCKS_EXCLUDED(mutex_);
-  bool HasWorkOrStops() const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_) { return stopping_ || !order_.empty(); }
   bool Idle() const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_) { return order_.empty() && !writing_; }
 
   const Write write_;
   const int max_queued_;
   const std::function<void(const std::string&, const absl::Status&)> on_checkpoint_error_;
   mutable absl::Mutex mutex_;
+  absl::CondVar wake_;  // something to write, or stopping (CondVars: see core/serving/work_pool.h)
+  absl::CondVar idle_;  // Idle() may have become true
   std::map<std::string, Pending> pending_ ABSL_GUARDED_BY(mutex_);  // by session id
   std::deque<std::string> order_ ABSL_GUARDED_BY(mutex_);           // pending_'s ids, oldest first
   bool writing_ ABSL_GUARDED_BY(mutex_) = false;

@@ -18,6 +18,7 @@ WorkPool::~WorkPool() {
   {
     absl::MutexLock lock(&mutex_);
     stopping_ = true;
+    wake_.SignalAll();
   }
   for (std::thread& t : threads_) t.join();
 }
@@ -25,6 +26,7 @@ WorkPool::~WorkPool() {
 void WorkPool::Post(std::function<void()> task) {
   absl::MutexLock lock(&mutex_);
   tasks_.push_back(std::move(task));
+  wake_.Signal();
 }
 
 void WorkPool::Work() {
@@ -33,7 +35,7 @@ void WorkPool::Work() {
     std::function<void()> task;
     {
       absl::MutexLock lock(&mutex_);
-      mutex_.Await(absl::Condition(this, &WorkPool::HasWorkOrStops));
+      while (!stopping_ && tasks_.empty()) wake_.Wait(&mutex_);
       if (tasks_.empty()) return;
       task = std::move(tasks_.front());
       tasks_.pop_front();

@@ -22,10 +22,12 @@ class WorkPool {
 
  private:
   void Work() ABSL_LOCKS_EXCLUDED(mutex_);
-  bool HasWorkOrStops() const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_) { return stopping_ || !tasks_.empty(); }
 
   const std::string name_;
-  mutable absl::Mutex mutex_;
+  // A CondVar, not Mutex::Await: the sanitizer build's abseil shim makes Lock, Unlock and CondVar
+  // waits visible to ThreadSanitizer, not Await's internal re-locking.
+  absl::Mutex mutex_;
+  absl::CondVar wake_;
   std::deque<std::function<void()>> tasks_ ABSL_GUARDED_BY(mutex_);
   bool stopping_ ABSL_GUARDED_BY(mutex_) = false;
   std::vector<std::thread> threads_;

@@ -135,10 +135,14 @@ class ServerTest : public ::testing::Test {
 
   // Waits until session `id` has a frame between decode and answer (at most 20 s): a state of the
   // server's, read, instead of a sleep that hopes it has come.
-  bool WaitForFrameInFlight(const std::string& id) {
+  bool WaitForFrameInFlight(const std::string& id) { return WaitForFramesInProgress(id, true); }
+  // Waits until the session has no frame in progress: a client has an answer before the server's
+  // frame task has ended, so a test that sends the next frame waits for this first.
+  bool WaitForFramesSettled(const std::string& id) { return WaitForFramesInProgress(id, false); }
+  bool WaitForFramesInProgress(const std::string& id, bool some) {
     return WaitUntil([&] {
       std::shared_ptr<Session> s = server_->sessions().Find(id);
-      return s && s->frames_in_progress() > 0;
+      return s && (s->frames_in_progress() > 0) == some;
     });
   }
   // Waits until `state` holds (at most 20 s), reading it every 2 ms.

@@ -153,6 +153,7 @@ TEST_F(ServerTest, AResumeWhileTheDroppedFrameIsInTheForwardPassGetsItsAnswer) {
     grpc::ClientContext ctx;
     auto s = OpenStream(&ctx, &info);
     Send(s.get(), 0, 2);
+    ASSERT_TRUE(WaitForFramesSettled(info.session_id()));  // frame 1's task has ended too
     v1::SessionInfo idle_info;
     idle = OpenStream(&idle_ctx, &idle_info);
     ASSERT_TRUE(s->Write(FrameRequest(2, (*frames_)[2])));
@@ -195,7 +196,8 @@ TEST_F(ServerTest, AnExportWhileAFrameIsInTheForwardPassWaitsForItsAnswer) {
   v1::SessionInfo info, idle_info;
   auto s = OpenStream(&ctx, &info);
   Send(s.get(), 0, 2);
-  auto idle = OpenStream(&idle_ctx, &idle_info);  // the company the batcher waits for
+  ASSERT_TRUE(WaitForFramesSettled(info.session_id()));  // frame 1's task has ended too
+  auto idle = OpenStream(&idle_ctx, &idle_info);         // the company the batcher waits for
   ASSERT_TRUE(s->Write(FrameRequest(2, (*frames_)[2])));
   ASSERT_TRUE(WaitForFrameInFlight(info.session_id()));  // frame 2 is read, then held
   v1::SessionSnapshot snap;

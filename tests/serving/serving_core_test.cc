@@ -29,8 +29,8 @@ class FakeStore final : public SessionStore {
   absl::Status Put(const std::string& id, const std::string& blob) override {
     absl::MutexLock lock(&mu_);
     ++puts_started_;
-    mu_.Await(absl::Condition(
-        +[](bool* held) { return !*held; }, &held_));
+    started_.SignalAll();
+    while (held_) released_.Wait(&mu_);
     blobs_[id] = blob;
     return fail_ ? absl::UnavailableError("fake store refuses") : absl::OkStatus();
   }
@@ -54,6 +54,7 @@ class FakeStore final : public SessionStore {
   void Hold(bool held) {
     absl::MutexLock lock(&mu_);
     held_ = held;
+    released_.SignalAll();
   }
   void Fail(bool fail) {
     absl::MutexLock lock(&mu_);
@@ -66,13 +67,11 @@ class FakeStore final : public SessionStore {
   // Whether `n` writes have reached the store within the wait (an event, not a sleep).
   bool WaitForPutsStarted(int n) {
     absl::MutexLock lock(&mu_);
-    std::pair<FakeStore*, int> arg{this, n};
-    return mu_.AwaitWithTimeout(absl::Condition(
-                                    +[](std::pair<FakeStore*, int>* a) ABSL_NO_THREAD_SAFETY_ANALYSIS {
-                                      return a->first->puts_started_ >= a->second;
-                                    },
-                                    &arg),
-                                kWait);
+    const absl::Time until = absl::Now() + kWait;
+    while (puts_started_ < n) {
+      if (started_.WaitWithDeadline(&mu_, until)) break;
+    }
+    return puts_started_ >= n;
   }
   bool Holds(const std::string& id) {
     absl::MutexLock lock(&mu_);
@@ -81,6 +80,7 @@ class FakeStore final : public SessionStore {
 
  private:
   absl::Mutex mu_;
+  absl::CondVar started_, released_;  // CondVars: the sanitizer build's abseil shim sees them
   bool held_ ABSL_GUARDED_BY(mu_) = false;
   bool fail_ ABSL_GUARDED_BY(mu_) = false;
   int puts_started_ ABSL_GUARDED_BY(mu_) = 0;
