@@ -195,8 +195,7 @@ class StreamReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
                 << origin.snapshot_next_frame_index << " (" << info->frames_not_in_state()
                 << " answered frames not in its state)\n";
     }
-    StartWriteLocked();
-    if (handoff_requested_ && !finished_) StartHandOffLocked();  // a drain asked while it opened
+    StartWriteLocked();  // OnWriteDone hands off if a drain asked while the session opened
   }
 
   void AdmitFrameLocked(v1::Frame frame) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_) {

@@ -16,13 +16,13 @@ import sys
 
 # Sources whose locking the analysis checks: the serving engine, the gRPC layer, the thread pool.
 CHECKED = ("core/serving/", "server/", "core/util/work_pool.cc", "core/util/thread_count_chooser.cc")
-DROPPED_PREFIXES = ("-fopenmp", "-Winvalid-pch", "-O", "-o", "-c", "-W")
+DROPPED_PREFIXES = ("-fopenmp", "-O", "-W")  # GCC-only, optimisation, warnings (ours are added)
 
 
 def clang_command(entry, source_dir):
     args = shlex.split(entry["command"])[1:]
     keep, skip_next = [], False
-    for i, a in enumerate(args):
+    for a in args:
         if skip_next:
             skip_next = False
             continue

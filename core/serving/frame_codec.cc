@@ -339,4 +339,17 @@ absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth_map, cv::Size size,
   }
 }
 
+absl::Status EncodeAnswer(const cv::Mat& depth, int width, int height, v1::DepthFormat format, v1::DepthFrame* out) {
+  std::string data;
+  DEPTH_RETURN_IF_ERROR(CallGuarded("encoding the depth map", [&]() -> absl::Status {
+    DEPTH_ASSIGN_OR_RETURN(data, EncodeDepth(depth, cv::Size(width, height), format));
+    return absl::OkStatus();
+  }));
+  out->set_width(width);
+  out->set_height(height);
+  out->set_format(format == v1::DEPTH_FORMAT_UNSPECIFIED ? v1::DEPTH_FLOAT32 : format);
+  out->set_data(std::move(data));
+  return absl::OkStatus();
+}
+
 }  // namespace depth

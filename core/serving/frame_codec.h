@@ -66,5 +66,8 @@ absl::Status CheckAnswerFits(v1::DepthFormat format, int width, int height, cons
 
 // Depth (CV_32FC1 metres) at `size` (bilinear when it is not the map's own) in the requested format.
 absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth, cv::Size size, v1::DepthFormat format);
+// The same into an answer: its data, size and format (UNSPECIFIED answered as DEPTH_FLOAT32); an
+// exception while encoding becomes INTERNAL for this answer only.
+absl::Status EncodeAnswer(const cv::Mat& depth, int width, int height, v1::DepthFormat format, v1::DepthFrame* out);
 
 }  // namespace depth

@@ -20,20 +20,6 @@ int64_t MicrosSince(std::chrono::steady_clock::time_point t) {
   return std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - t).count();
 }
 
-// The depth map (CV_32FC1 metres) at out_w x out_h in `format`, into `out`.
-absl::Status Encode(const cv::Mat& depth, int out_w, int out_h, v1::DepthFormat format, v1::DepthFrame* out) {
-  std::string data;
-  DEPTH_RETURN_IF_ERROR(CallGuarded("encoding the depth map", [&]() -> absl::Status {
-    DEPTH_ASSIGN_OR_RETURN(data, EncodeDepth(depth, cv::Size(out_w, out_h), format));
-    return absl::OkStatus();
-  }));
-  out->set_width(out_w);
-  out->set_height(out_h);
-  out->set_format(format == v1::DEPTH_FORMAT_UNSPECIFIED ? v1::DEPTH_FLOAT32 : format);
-  out->set_data(std::move(data));
-  return absl::OkStatus();
-}
-
 }  // namespace
 
 // A stream's registration: a drain calls the stream through it, and Unregister clears it, so a
@@ -380,7 +366,7 @@ void ServingCore::Answer(const Job& job, const Prepared& p, absl::StatusOr<Infer
   // Through the model's own camera: back onto the frame's pixels, NaN where the model saw nothing.
   const cv::Mat depth =
       p.view ? FrameRectifier::MapBack(result.depth_at_model, p.view->answer_map) : result.depth_at_model;
-  result.status = Encode(depth, out_w, out_h, job.format, &out);
+  result.status = EncodeAnswer(depth, out_w, out_h, job.format, &out);
   if (!result.status.ok()) return job.done(std::move(result));
   out.set_frame_index(job.frame->frame_index());
   // A self-supervised session (r->scale) is metric only where a source backs its scale.

@@ -731,13 +731,8 @@ absl::StatusOr<bool> SessionManager::CloseInStore(const std::string& id, const s
 
 absl::StatusOr<std::string> SessionManager::HandOffSnapshot(const std::string& id) {
   if (store_ == nullptr) return absl::FailedPreconditionError("no session store to hand the session off to");
-  std::shared_ptr<Session> s;
-  {
-    absl::MutexLock lock(&mutex_);
-    auto it = sessions_.find(id);
-    if (it == sessions_.end()) return absl::NotFoundError(absl::StrCat("unknown session ", ShortId(id)));
-    s = it->second.session;
-  }
+  std::shared_ptr<Session> s = Find(id);
+  if (s == nullptr) return absl::NotFoundError(absl::StrCat("unknown session ", ShortId(id)));
   return Export(id, s->owner(), /*with_resume_token=*/true);
 }
 
@@ -762,11 +757,7 @@ void SessionManager::ReleaseHandedOff(const std::string& id, const Session* sess
 }
 
 absl::Status SessionManager::HandOff(const std::string& id) {
-  std::shared_ptr<Session> s;
-  {
-    absl::MutexLock lock(&mutex_);
-    if (auto it = sessions_.find(id); it != sessions_.end()) s = it->second.session;
-  }
+  const std::shared_ptr<Session> s = Find(id);
   DEPTH_ASSIGN_OR_RETURN(std::string blob, HandOffSnapshot(id));
   DEPTH_RETURN_IF_ERROR(StoreHandOff(id, blob));
   ReleaseHandedOff(id, s.get());

@@ -3,7 +3,6 @@
 #include <limits>
 
 #include "core/serving/frame_codec.h"
-#include "core/util/status.h"
 
 namespace depth {
 
@@ -17,8 +16,8 @@ absl::Status ValidateFrameIndex(int64_t index) {
 std::string CompactAnswer(v1::DepthFrame& sent, const cv::Mat& depth_at_model) {
   std::string encoded = std::move(*sent.mutable_data());
   const v1::DepthFormat format = sent.format();
-  cv::Mat d;
-  depth_at_model.convertTo(d, CV_32FC1);
+  cv::Mat d = depth_at_model;  // float32 from the pipeline: copied only if it is not
+  if (d.type() != CV_32FC1) d.convertTo(d, CV_32FC1);
   if (!d.isContinuous()) d = d.clone();
   sent.set_data(std::string(reinterpret_cast<const char*>(d.data), d.total() * sizeof(float)));
   sent.clear_format();
@@ -35,15 +34,8 @@ absl::Status ExpandAnswer(const Session& session, v1::DepthFrame* kept) {
     return absl::DataLossError("the kept answer does not hold this model's depth");
   }
   const cv::Mat depth = cv::Mat(h, w, CV_32FC1, const_cast<char*>(kept->data().data())).clone();
-  const auto format = static_cast<v1::DepthFormat>(session.settings().depth_format);
-  std::string data;
-  DEPTH_RETURN_IF_ERROR(CallGuarded("encoding the depth map", [&]() -> absl::Status {
-    DEPTH_ASSIGN_OR_RETURN(data, EncodeDepth(depth, cv::Size(kept->width(), kept->height()), format));
-    return absl::OkStatus();
-  }));
-  kept->set_format(format == v1::DEPTH_FORMAT_UNSPECIFIED ? v1::DEPTH_FLOAT32 : format);
-  kept->set_data(std::move(data));
-  return absl::OkStatus();
+  return EncodeAnswer(depth, kept->width(), kept->height(),
+                      static_cast<v1::DepthFormat>(session.settings().depth_format), kept);
 }
 
 }  // namespace depth

@@ -24,18 +24,11 @@ namespace depth {
 namespace fs = std::filesystem;
 namespace {
 
-// Copies `from`'s parameters and buffers into `to`, a module with the same layers.
-void CopyWeights(const torch::nn::Module& from, torch::nn::Module& to) {
-  torch::NoGradGuard no_grad;
-  const auto params = from.named_parameters(), buffers = from.named_buffers();
-  for (auto& p : to.named_parameters()) p.value().copy_(params[p.key()]);
-  for (auto& b : to.named_buffers()) b.value().copy_(buffers[b.key()]);
-}
-
-// A camera-only network starts a completion one: every tensor of `from` must exist in `to` with the
-// same shape or, where completion gives part of the image stem's channels to the sparse stem, a
-// smaller one (its leading slice is copied). The layers only completion has (the sparse-depth stem,
-// the fill prior's) keep their initialisation. Returns how many tensors were copied.
+// Copies `from`'s parameters and buffers into `to`: a network with the same layers, or a completion
+// network started from a camera-only one, where every tensor of `from` exists in `to` with the same
+// shape or, where completion gives part of the image stem's channels to the sparse stem, a smaller
+// one (its leading slice is copied); the layers only completion has (the sparse-depth stem, the
+// fill prior's) keep their initialisation. Returns how many tensors were copied.
 absl::StatusOr<int> CopySharedWeights(const torch::nn::Module& from, torch::nn::Module& to) {
   torch::NoGradGuard no_grad;
   auto params = to.named_parameters(), buffers = to.named_buffers();
@@ -181,12 +174,10 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
           "init_checkpoint ", path, " has no pose network (a serving export?): use a training checkpoint"));
     }
     // Copied into the network built above, which keeps this config's setting for its checkpoints.
+    DEPTH_ASSIGN_OR_RETURN(int copied, CopySharedWeights(*ck.net, *t->net_));
     if (camera_to_completion) {
-      DEPTH_ASSIGN_OR_RETURN(int copied, CopySharedWeights(*ck.net, *t->net_));
       std::printf("init_checkpoint %s: %d of %zu tensors copied; the completion-only layers start fresh\n",
                   path.c_str(), copied, t->net_->named_parameters().size() + t->net_->named_buffers().size());
-    } else {
-      CopyWeights(*ck.net, *t->net_);
     }
     if (!t->pose_.is_empty()) t->pose_ = ck.pose;
   }
