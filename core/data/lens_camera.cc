@@ -177,25 +177,18 @@ absl::StatusOr<FrameRectifier> FrameRectifier::Create(const LensCamera& camera, 
   }
   const CameraIntrinsics k = camera.At(width, height);
   const cv::Matx33d K(k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1);
-  cv::Mat full_x, full_y;
+  cv::Mat full_y;  // the source row of every undistorted pixel, to find the hood's first row
   if (camera.distorted()) {
     const cv::Mat D(1, 5, CV_64F, const_cast<double*>(camera.distortion.data()));
+    cv::Mat full_x;
     cv::initUndistortRectifyMap(K, D, cv::noArray(), K, cv::Size(width, height), CV_32FC1, full_x, full_y);
-  } else {
-    full_x.create(height, width, CV_32FC1);
-    full_y.create(height, width, CV_32FC1);
-    for (int v = 0; v < height; ++v) {
-      for (int u = 0; u < width; ++u) {
-        full_x.at<float>(v, u) = static_cast<float>(u);
-        full_y.at<float>(v, u) = static_cast<float>(v);
-      }
-    }
   }
   // The hood: the first undistorted row (from the top) any of whose pixels comes from a hood row.
   const double hood_row = (1.0 - camera.ignore_bottom_norm) * height;
   int bottom = height;
   if (camera.ignore_bottom_norm > 0) {
-    for (int v = 0; v < height && bottom == height; ++v) {
+    if (full_y.empty()) bottom = static_cast<int>(std::ceil(hood_row));
+    for (int v = 0; v < full_y.rows && bottom == height; ++v) {
       const float* y = full_y.ptr<float>(v);
       for (int u = 0; u < width; ++u) {
         if (y[u] >= hood_row) {
@@ -221,18 +214,76 @@ absl::StatusOr<FrameRectifier> FrameRectifier::Create(const LensCamera& camera, 
     return absl::InvalidArgumentError(
         absl::StrCat("the camera leaves a ", crop.width, "x", crop.height, " picture after its hood and crop"));
   }
+  CameraIntrinsics output = k;
+  output.cx -= crop.x;
+  output.cy -= crop.y;
+  output.width = crop.width;
+  output.height = crop.height;
+  return Build(camera, width, height, output);
+}
+
+absl::StatusOr<FrameRectifier> FrameRectifier::ToCamera(const LensCamera& camera, int width, int height,
+                                                        const CameraIntrinsics& target) {
+  if (width < 8 || height < 8)
+    return absl::InvalidArgumentError(absl::StrCat("frame ", width, "x", height, " too small"));
+  if (!(target.fx > 0 && target.fy > 0 && target.width >= 8 && target.height >= 8 && std::isfinite(target.cx) &&
+        std::isfinite(target.cy))) {
+    return absl::InvalidArgumentError(absl::StrCat("target camera fx ", target.fx, " fy ", target.fy, " at ",
+                                                   target.width, "x", target.height, " is not a camera"));
+  }
+  const CameraIntrinsics k = camera.At(width, height);
+  // The view at the frame's own pixel scale: the remap neither magnifies nor thins the frame out,
+  // and the network's resize then averages (INTER_AREA). A long lens (a view many times the frame)
+  // is bounded at four times the frame's area.
+  double scale = k.fx / target.fx;
+  scale = std::min(scale, std::sqrt(4.0 * width * height / (static_cast<double>(target.width) * target.height)));
+  const int w = std::max(8, static_cast<int>(std::lround(target.width * scale)));
+  const int h = std::max(8, static_cast<int>(std::lround(target.height * scale)));
+  return Build(camera, width, height, target.Resized(w, h));
+}
+
+absl::StatusOr<FrameRectifier> FrameRectifier::Build(const LensCamera& camera, int width, int height,
+                                                     const CameraIntrinsics& output) {
   FrameRectifier r;
   r.width_ = width;
   r.height_ = height;
   r.camera_ = camera;
-  r.map_x_ = full_x(crop).clone();
-  r.map_y_ = full_y(crop).clone();
-  r.crop_ = crop;
-  r.output_ = k;
-  r.output_.cx -= crop.x;
-  r.output_.cy -= crop.y;
-  r.output_.width = crop.width;
-  r.output_.height = crop.height;
+  r.output_ = output;
+  const CameraIntrinsics k = camera.At(width, height);
+  const cv::Size size(output.width, output.height);
+  if (camera.distorted()) {
+    const cv::Matx33d K(k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1);
+    const cv::Matx33d O(output.fx, 0, output.cx, 0, output.fy, output.cy, 0, 0, 1);
+    const cv::Mat D(1, 5, CV_64F, const_cast<double*>(camera.distortion.data()));
+    cv::initUndistortRectifyMap(K, D, cv::noArray(), O, size, CV_32FC1, r.map_x_, r.map_y_);
+  } else {
+    r.map_x_.create(size, CV_32FC1);
+    r.map_y_.create(size, CV_32FC1);
+    for (int v = 0; v < size.height; ++v) {
+      float* x = r.map_x_.ptr<float>(v);
+      float* y = r.map_y_.ptr<float>(v);
+      const float sy = static_cast<float>((v - output.cy) * k.fy / output.fy + k.cy);
+      for (int u = 0; u < size.width; ++u) {
+        x[u] = static_cast<float>((u - output.cx) * k.fx / output.fx + k.cx);
+        y[u] = sy;
+      }
+    }
+  }
+  // Where the view looks past the frame's edge or into the hood it shows the nearest frame pixel
+  // above the hood (a padding the answer marks unseen), never the hood itself.
+  const float last_row =
+      static_cast<float>(std::min<double>(height - 1, (1.0 - camera.ignore_bottom_norm) * height - 1));
+  r.seen_.create(size, CV_8UC1);
+  for (int v = 0; v < size.height; ++v) {
+    const float* x = r.map_x_.ptr<float>(v);
+    float* y = r.map_y_.ptr<float>(v);
+    uchar* seen = r.seen_.ptr<uchar>(v);
+    for (int u = 0; u < size.width; ++u) {
+      const bool inside = x[u] >= -0.5f && x[u] <= width - 0.5f && y[u] >= -0.5f && y[u] <= last_row + 0.5f;
+      seen[u] = inside ? 255 : 0;
+      if (y[u] > last_row) y[u] = last_row;
+    }
+  }
   return r;
 }
 
@@ -243,47 +294,84 @@ cv::Mat FrameRectifier::Apply(const cv::Mat& image) const {
   return out;
 }
 
-std::vector<cv::Point2f> FrameRectifier::Undistort(const std::vector<cv::Point2f>& pixels) const {
-  if (!camera_.distorted() || pixels.empty()) return pixels;
+double FrameRectifier::seen_fraction() const {
+  return static_cast<double>(cv::countNonZero(seen_)) / static_cast<double>(seen_.total());
+}
+
+std::vector<cv::Point2f> FrameRectifier::ToOutput(const std::vector<cv::Point2f>& pixels) const {
+  std::vector<cv::Point2f> out = pixels;
   const CameraIntrinsics k = camera_.At(width_, height_);
-  const cv::Matx33d K(k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1);
-  const cv::Mat D(1, 5, CV_64F, const_cast<double*>(camera_.distortion.data()));
-  std::vector<cv::Point2f> out;
-  cv::undistortPoints(pixels, out, K, D, cv::noArray(), K);
+  if (camera_.distorted() && !pixels.empty()) {
+    const cv::Matx33d K(k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1);
+    const cv::Matx33d O(output_.fx, 0, output_.cx, 0, output_.fy, output_.cy, 0, 0, 1);
+    const cv::Mat D(1, 5, CV_64F, const_cast<double*>(camera_.distortion.data()));
+    cv::undistortPoints(pixels, out, K, D, cv::noArray(), O);
+    return out;
+  }
+  for (cv::Point2f& p : out) {
+    p.x = static_cast<float>((p.x - k.cx) * output_.fx / k.fx + output_.cx);
+    p.y = static_cast<float>((p.y - k.cy) * output_.fy / k.fy + output_.cy);
+  }
+  return out;
+}
+
+bool FrameRectifier::Sees(const cv::Point2f& input, const cv::Point2f& output) const {
+  if (input.y >= (1.0 - camera_.ignore_bottom_norm) * height_) return false;  // the hood
+  if (!(output.x >= -0.5f && output.y >= -0.5f && output.x <= output_.width - 0.5f &&
+        output.y <= output_.height - 0.5f)) {
+    return false;
+  }
+  const int u = std::clamp(static_cast<int>(std::lround(output.x)), 0, output_.width - 1);
+  const int v = std::clamp(static_cast<int>(std::lround(output.y)), 0, output_.height - 1);
+  return seen_.at<uchar>(v, u) != 0;
+}
+
+std::vector<ProjectedPoint> FrameRectifier::MapPoints(const std::vector<ProjectedPoint>& points,
+                                                      const CameraIntrinsics& native) const {
+  const double sx = static_cast<double>(width_) / native.width, sy = static_cast<double>(height_) / native.height;
+  std::vector<cv::Point2f> pixels;
+  pixels.reserve(points.size());
+  for (const ProjectedPoint& p : points) {
+    pixels.emplace_back(static_cast<float>((p.u + 0.5) * sx - 0.5), static_cast<float>((p.v + 0.5) * sy - 0.5));
+  }
+  const std::vector<cv::Point2f> moved = ToOutput(pixels);
+  std::vector<ProjectedPoint> out;
+  out.reserve(points.size());
+  for (size_t i = 0; i < points.size(); ++i) {
+    if (!Sees(pixels[i], moved[i])) continue;
+    ProjectedPoint p = points[i];
+    p.u = moved[i].x;
+    p.v = moved[i].y;
+    out.push_back(p);
+  }
   return out;
 }
 
 cv::Mat FrameRectifier::MapSparse(const cv::Mat& sparse) const {
   CV_Assert(sparse.type() == CV_32FC1);
   // The sparse map may be at the frame's full size while this rectifier is for a reduced decode.
-  const double sx = static_cast<double>(width_) / sparse.cols, sy = static_cast<double>(height_) / sparse.rows;
-  const double hood_row = (1.0 - camera_.ignore_bottom_norm) * height_;
-  std::vector<cv::Point2f> pixels;
-  std::vector<float> depths;
-  for (int v = 0; v < sparse.rows && (v + 0.5) * sy - 0.5 < hood_row; ++v) {
+  CameraIntrinsics native;
+  native.width = sparse.cols;
+  native.height = sparse.rows;
+  std::vector<ProjectedPoint> points;
+  for (int v = 0; v < sparse.rows; ++v) {
     const float* row = sparse.ptr<float>(v);
     for (int u = 0; u < sparse.cols; ++u) {
-      if (row[u] > 0) {
-        pixels.emplace_back(static_cast<float>((u + 0.5) * sx - 0.5), static_cast<float>((v + 0.5) * sy - 0.5));
-        depths.push_back(row[u]);
-      }
+      if (row[u] > 0) points.push_back({static_cast<float>(u), static_cast<float>(v), row[u]});
     }
   }
-  const std::vector<cv::Point2f> undistorted = Undistort(pixels);
-  cv::Mat out(crop_.height, crop_.width, CV_32FC1, cv::Scalar(0));
-  for (size_t i = 0; i < undistorted.size(); ++i) {
-    const int u = static_cast<int>(std::lround(undistorted[i].x)) - crop_.x;
-    const int v = static_cast<int>(std::lround(undistorted[i].y)) - crop_.y;
-    if (u < 0 || v < 0 || u >= out.cols || v >= out.rows) continue;
+  cv::Mat out(output_.height, output_.width, CV_32FC1, cv::Scalar(0));
+  for (const ProjectedPoint& p : MapPoints(points, native)) {
+    const int u = std::clamp(static_cast<int>(std::lround(p.u)), 0, out.cols - 1);
+    const int v = std::clamp(static_cast<int>(std::lround(p.v)), 0, out.rows - 1);
     float& d = out.at<float>(v, u);
-    if (d == 0 || depths[i] < d) d = depths[i];
+    if (d == 0 || p.depth < d) d = p.depth;
   }
   return out;
 }
 
 cv::Mat FrameRectifier::BackMap(cv::Size size) const {
   const double sx = static_cast<double>(width_) / size.width, sy = static_cast<double>(height_) / size.height;
-  const double hood_row = (1.0 - camera_.ignore_bottom_norm) * height_;
   std::vector<cv::Point2f> pixels;
   pixels.reserve(static_cast<size_t>(size.area()));
   for (int v = 0; v < size.height; ++v) {
@@ -291,15 +379,12 @@ cv::Mat FrameRectifier::BackMap(cv::Size size) const {
       pixels.emplace_back(static_cast<float>((u + 0.5) * sx - 0.5), static_cast<float>((v + 0.5) * sy - 0.5));
     }
   }
-  const std::vector<cv::Point2f> undistorted = Undistort(pixels);
+  const std::vector<cv::Point2f> moved = ToOutput(pixels);
   cv::Mat map(size, CV_32FC2);
   for (int v = 0; v < size.height; ++v) {
     for (int u = 0; u < size.width; ++u) {
       const size_t i = static_cast<size_t>(v) * size.width + u;
-      const cv::Point2f p = undistorted[i] - cv::Point2f(static_cast<float>(crop_.x), static_cast<float>(crop_.y));
-      const bool seen = pixels[i].y < hood_row && p.x >= -0.5f && p.y >= -0.5f && p.x <= crop_.width - 0.5f &&
-                        p.y <= crop_.height - 0.5f;
-      map.at<cv::Vec2f>(v, u) = seen ? cv::Vec2f(p.x, p.y) : cv::Vec2f(-1, -1);
+      map.at<cv::Vec2f>(v, u) = Sees(pixels[i], moved[i]) ? cv::Vec2f(moved[i].x, moved[i].y) : cv::Vec2f(-1, -1);
     }
   }
   return map;
@@ -307,8 +392,8 @@ cv::Mat FrameRectifier::BackMap(cv::Size size) const {
 
 FrameRectifier::AnswerMap FrameRectifier::AnswerMapFor(const cv::Mat& back_map, cv::Size depth_size) const {
   CV_Assert(back_map.type() == CV_32FC2);
-  const float sx = static_cast<float>(depth_size.width) / crop_.width;
-  const float sy = static_cast<float>(depth_size.height) / crop_.height;
+  const float sx = static_cast<float>(depth_size.width) / output_.width;
+  const float sy = static_cast<float>(depth_size.height) / output_.height;
   AnswerMap m;
   m.depth_size = depth_size;
   m.sample.create(back_map.size(), CV_32FC2);

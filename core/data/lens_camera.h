@@ -51,19 +51,34 @@ absl::StatusOr<v1::LensCamera> CalibrateFromChessboards(
     const std::function<void(const std::string& file, bool found)>& progress = {});
 
 // Maps width x height frames of `camera` into the pinhole camera output_camera(): one remap per
-// frame (undistortion, hood cut and crop precomputed).
+// frame (undistortion, hood and the view's geometry precomputed).
 class FrameRectifier {
  public:
-  // target_aspect: output width / height (0: keep every row above the hood and every column).
+  // A crop: the frame undistorted at its own focal length, the hood cut off, cropped about the
+  // principal point to target_aspect (output width / height; 0: every row above the hood and every
+  // column). What the trainer's video sources feed a network: the clip's shape, its own camera.
   static absl::StatusOr<FrameRectifier> Create(const LensCamera& camera, int width, int height, double target_aspect);
+  // The model's own camera ("canonical camera"): the view `target` (a pinhole camera at the
+  // network's input size, the one it trained with) would see, at the frame's pixel scale (a view
+  // of target's aspect whose focal length in pixels is the frame's). Where the view looks beyond the
+  // frame or into the hood it is padded with the nearest pixel and marked unseen (seen()).
+  static absl::StatusOr<FrameRectifier> ToCamera(const LensCamera& camera, int width, int height,
+                                                 const CameraIntrinsics& target);
 
   cv::Mat Apply(const cv::Mat& image) const;
+  // CV_8UC1 at the output's size: 255 where the output shows the frame, 0 on padding.
+  const cv::Mat& seen() const { return seen_; }
+  double seen_fraction() const;
   // A sparse depth map of the input's camera, at any size (CV_32F metres, 0 = no point), moved point by point into
-  // the output's pixels (the nearest point wins a pixel); points in the hood or outside are dropped.
+  // the output's pixels (the nearest point wins a pixel); points in the hood or outside the view are dropped.
   cv::Mat MapSparse(const cv::Mat& sparse) const;
+  // Points given in the pixels of `native` (the input camera at any resolution) in the output's
+  // pixels; those the view does not see are dropped.
+  std::vector<ProjectedPoint> MapPoints(const std::vector<ProjectedPoint>& points,
+                                        const CameraIntrinsics& native) const;
   // For each pixel of an answer of `size` in the input camera's pixels (the frame, resized to
   // `size`), where it lies in the output (CV_32FC2, output pixels; -1, -1 where the output does not
-  // see it: the hood, the cropped rows or columns). Computed once per session and size.
+  // see it: the hood, rows or columns outside the view). Computed once per session and size.
   cv::Mat BackMap(cv::Size size) const;
   // A BackMap turned into where to sample a depth map of the output's view at `depth_size` (the
   // network's resolution): built once per session, so that MapBack is one remap per answer.
@@ -77,18 +92,20 @@ class FrameRectifier {
   static cv::Mat MapBack(const cv::Mat& depth, const AnswerMap& map);
   const CameraIntrinsics& output_camera() const { return output_; }
   cv::Size input_size() const { return {width_, height_}; }
-  // The output's rectangle in the undistorted full frame (same focal length as the input).
-  const cv::Rect& crop() const { return crop_; }
 
  private:
-  // Undistorted pixel coordinates (same focal length as the input) of input pixels.
-  std::vector<cv::Point2f> Undistort(const std::vector<cv::Point2f>& pixels) const;
+  static absl::StatusOr<FrameRectifier> Build(const LensCamera& camera, int width, int height,
+                                              const CameraIntrinsics& output);
+  // Output pixel coordinates of input pixels (undistorted, then into the output's pinhole).
+  std::vector<cv::Point2f> ToOutput(const std::vector<cv::Point2f>& pixels) const;
+  // Whether the output sees the input pixel `input`, which ToOutput sent to `output`.
+  bool Sees(const cv::Point2f& input, const cv::Point2f& output) const;
 
   int width_ = 0, height_ = 0;
   LensCamera camera_;
-  cv::Mat map_x_, map_y_;  // output pixel -> input pixel (CV_32F), crop-sized
+  cv::Mat map_x_, map_y_;  // output pixel -> input pixel (CV_32F), output-sized
+  cv::Mat seen_;           // CV_8UC1, output-sized
   CameraIntrinsics output_;
-  cv::Rect crop_;
 };
 
 }  // namespace depth

@@ -67,14 +67,15 @@ class Session {
   const SessionCamera& camera() const { return camera_; }
   const StreamSettings& settings() const { return settings_; }
 
-  // Where a client gave its camera, frames reach the network through the model's own camera: the
-  // lens undistorted, the hood cut off, the frame cropped about the principal point to the model's
-  // aspect (FrameRectifier), and answers go back onto the frame's pixels through back_map (for the
-  // answer's size). Built for the first frame's size (then pinned), or null without a camera.
+  // Where a client gave its camera, frames reach the network through the model's own camera
+  // (FrameRectifier::ToCamera): the lens undistorted, the frame resampled to the focal length the
+  // model trained with, cropped or padded to its field of view, the hood never shown; answers go
+  // back onto the frame's pixels through answer_map (for the answer's size), NaN where the view
+  // does not see them. Built for the first frame's size (then pinned), or null without a camera.
   struct CanonicalView {
     FrameRectifier rectifier;
     FrameRectifier::AnswerMap answer_map;  // the network's depth map -> the answer's pixels
-    SessionCamera model_camera;            // the network input's camera, normalised by the crop
+    SessionCamera model_camera;            // the network input's camera (the trained one), normalised
   };
   absl::StatusOr<std::shared_ptr<const CanonicalView>> CanonicalViewFor(int width, int height, cv::Size model_input,
                                                                         cv::Size answer)

@@ -56,8 +56,10 @@ TEST(FrameRectifier, SamplesWhereTheLensModelSendsEachPinholePixel) {
   ASSERT_TRUE(r.ok()) << r.status();
   const cv::Mat sampled = r->Apply(CoordinateImage(1280, 720));
   ASSERT_EQ(sampled.cols, r->output_camera().width);
+  const CameraIntrinsics k = camera.At(1280, 720), out = r->output_camera();
   for (const auto& [u, v] : std::vector<std::pair<int, int>>{{0, 0}, {640, 190}, {1279, 383}, {100, 300}, {900, 20}}) {
-    const cv::Point2d want = Distort(camera, 1280, 720, u + r->crop().x, v + r->crop().y);
+    // A crop: the output's pixel (u, v) is the undistorted frame's pixel shifted by the crop's corner.
+    const cv::Point2d want = Distort(camera, 1280, 720, u + k.cx - out.cx, v + k.cy - out.cy);
     const cv::Vec2f got = sampled.at<cv::Vec2f>(v, u);
     EXPECT_NEAR(got[0], want.x, 0.05) << u << "," << v;
     EXPECT_NEAR(got[1], want.y, 0.05) << u << "," << v;
@@ -140,6 +142,89 @@ TEST(FrameRectifier, SparsePointsMoveWithTheirPixels) {
   cv::Point at_half;
   cv::minMaxLoc(r->MapSparse(small), nullptr, nullptr, nullptr, &at_half);
   EXPECT_LE(std::abs(at_half.x - at.x) + std::abs(at_half.y - at.y), 3);
+}
+
+// The camera a network trained with, at its input size (KITTI's, as the shipped models').
+CameraIntrinsics TrainedCamera() {
+  CameraIntrinsics k;
+  k.width = 320;
+  k.height = 96;
+  k.fx = 0.58 * 320;
+  k.fy = 1.92 * 96;
+  k.cx = 0.5 * 320;
+  k.cy = 0.5 * 96;
+  return k;
+}
+
+// A 16:9 pinhole camera with a longer lens than the trained one: its view of the model's camera
+// holds the frame in the middle, at the same angles, and pads the sides.
+TEST(FrameRectifier, TheModelsCameraSeesEachRayWhereTheTrainedCameraWould) {
+  LensCamera tele;
+  tele.fx_norm = 1.08;  // 1382 px at 1280
+  tele.fy_norm = 1.92;
+  tele.cx_norm = 0.5;
+  tele.cy_norm = 0.5;
+  absl::StatusOr<FrameRectifier> r = FrameRectifier::ToCamera(tele, 1280, 720, TrainedCamera());
+  ASSERT_TRUE(r.ok()) << r.status();
+  const CameraIntrinsics& out = r->output_camera();
+  // The trained camera's normalised intrinsics, at the frame's pixel scale (its focal length in pixels).
+  EXPECT_NEAR(out.fx_norm(), 0.58, 0.002);
+  EXPECT_NEAR(out.fy_norm(), 1.92, 0.02);
+  EXPECT_NEAR(out.fx, 1.08 * 1280, 1.0);
+  EXPECT_NEAR(static_cast<double>(out.width) / out.height, 320.0 / 96, 0.01);
+  const cv::Mat sampled = r->Apply(CoordinateImage(1280, 720));
+  const CameraIntrinsics k = tele.At(1280, 720);
+  for (const auto& [u, v] :
+       std::vector<std::pair<int, int>>{{out.width / 2, out.height / 2}, {900, 100}, {1500, 600}}) {
+    // The ray through the output pixel, and where the frame's camera images it.
+    const double x = (u - out.cx) / out.fx, y = (v - out.cy) / out.fy;
+    const cv::Vec2f got = sampled.at<cv::Vec2f>(v, u);
+    EXPECT_NEAR(got[0], x * k.fx + k.cx, 0.05) << u << "," << v;
+    EXPECT_NEAR(got[1], y * k.fy + k.cy, 0.05) << u << "," << v;
+    EXPECT_EQ(r->seen().at<uchar>(v, u), 255);
+  }
+  // The frame's 1280 columns cover 0.58 / 1.08 of the view's width: the rest is padding, unseen.
+  EXPECT_NEAR(r->seen_fraction(), 0.58 / 1.08, 0.01);
+  EXPECT_EQ(r->seen().at<uchar>(out.height / 2, 5), 0);
+  EXPECT_EQ(r->seen().at<uchar>(out.height / 2, out.width - 5), 0);
+  // Answers go back: a frame pixel finds the view pixel that showed it; none is unseen.
+  const cv::Mat back = r->BackMap(cv::Size(1280, 720));
+  std::vector<cv::Mat> xy;
+  cv::split(r->Apply(CoordinateImage(1280, 720)), xy);
+  cv::Mat small;
+  cv::resize(xy[0], small, cv::Size(320, 96), 0, 0, cv::INTER_AREA);
+  const cv::Mat u = FrameRectifier::MapBack(small, r->AnswerMapFor(back, small.size()));
+  EXPECT_NEAR(u.at<float>(360, 640), 640, 4.0);
+  EXPECT_NEAR(u.at<float>(100, 300), 300, 4.0);
+  EXPECT_EQ(cv::countNonZero(u != u), 0) << "a frame pixel the view does not see";
+}
+
+// A wide lens with a hood: the view crops the sides and never shows the hood; the hood's pixels and
+// points are unseen.
+TEST(FrameRectifier, TheModelsCameraOfALensWithAHoodShowsNoHood) {
+  const LensCamera camera = Udacity();
+  absl::StatusOr<FrameRectifier> r = FrameRectifier::ToCamera(camera, 1280, 720, TrainedCamera());
+  ASSERT_TRUE(r.ok()) << r.status();
+  const cv::Mat sampled = r->Apply(CoordinateImage(1280, 720));
+  double lowest = 0;
+  for (int v = 0; v < sampled.rows; ++v)
+    for (int u = 0; u < sampled.cols; ++u) lowest = std::max<double>(lowest, sampled.at<cv::Vec2f>(v, u)[1]);
+  EXPECT_LE(lowest, 720 - 65) << "the view shows the hood";
+  cv::Mat sparse(720, 1280, CV_32FC1, cv::Scalar(0));
+  sparse.at<float>(300, 640) = 20.0f;
+  sparse.at<float>(700, 640) = 3.0f;  // in the hood
+  EXPECT_EQ(cv::countNonZero(r->MapSparse(sparse)), 1);
+  const cv::Mat back = r->BackMap(cv::Size(1280, 720));
+  EXPECT_LT(back.at<cv::Vec2f>(700, 640)[0], 0) << "the hood's answer is unseen";
+  EXPECT_GE(back.at<cv::Vec2f>(300, 640)[0], 0);
+}
+
+TEST(FrameRectifier, TheModelsCameraRefusesANonCamera) {
+  CameraIntrinsics bad = TrainedCamera();
+  bad.fx = 0;
+  EXPECT_EQ(FrameRectifier::ToCamera(Udacity(), 1280, 720, bad).status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(FrameRectifier::ToCamera(Udacity(), 4, 720, TrainedCamera()).status().code(),
+            absl::StatusCode::kInvalidArgument);
 }
 
 TEST(LensCameraFile, RejectsImplausibleCamerasNamingTheField) {

@@ -1,6 +1,6 @@
 // Sessions with a camera: frames reach the network through the model's own camera (undistorted,
-// hood cut off, cropped to the model's aspect) and answers come back on the frame's pixels, NaN
-// where the network saw nothing.
+// resampled to the focal length it trained with, cropped or padded to its field of view, the hood
+// never shown) and answers come back on the frame's pixels, NaN where the network saw nothing.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -62,17 +62,19 @@ TEST_F(CanonicalCameraTest, ACameraSessionSeesItsFrameUnsquashedAndIsAnsweredOnT
   ASSERT_EQ(answer.depth().width(), 384);
   ASSERT_EQ(answer.depth().height(), 216);
   auto at = [&](int u, int v) { return depth[static_cast<size_t>(v) * 384 + u]; };
-  // Aspect 1.5 at full width is 256 rows: more than the 194 above the hood, so the columns are
-  // cropped instead (194 x 1.5 = 291 of 384): the left and right margins are unseen, as the hood is.
+  // The model trained with KITTI's camera (fx_norm 0.58, fy_norm 1.92 at its 96x64 input): at this
+  // lens's focal length its view is wider than the frame (every column seen, padded beyond them) and
+  // narrower in height (the top rows unseen), and it never looks into the hood.
   EXPECT_TRUE(std::isnan(at(192, 210))) << "the hood";
-  EXPECT_TRUE(std::isnan(at(5, 100))) << "a cropped column";
-  EXPECT_TRUE(std::isnan(at(378, 100))) << "a cropped column";
+  EXPECT_TRUE(std::isnan(at(192, 2))) << "a row above the model's field of view";
+  EXPECT_TRUE(std::isfinite(at(5, 100))) << "a column inside the model's wider view";
+  EXPECT_TRUE(std::isfinite(at(378, 100))) << "a column inside the model's wider view";
   EXPECT_TRUE(std::isfinite(at(192, 100))) << "the centre";
   int seen = 0;
   for (float d : depth) seen += std::isfinite(d) ? 1 : 0;
   const double fraction = static_cast<double>(seen) / depth.size();
-  EXPECT_GT(fraction, 0.55);
-  EXPECT_LT(fraction, 0.75);
+  EXPECT_GT(fraction, 0.7);
+  EXPECT_LT(fraction, 0.9);
 }
 
 TEST_F(CanonicalCameraTest, ACameraWithLensButNoIntrinsicsIsRefusedNamingTheField) {
