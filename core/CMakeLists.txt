@@ -92,6 +92,7 @@ target_link_libraries(depth_losses_lib PUBLIC depth::geometry PRIVATE depth::opt
 add_library(depth_eval_lib STATIC
   eval/metrics.cc
   eval/evaluator.cc
+  eval/cropped_camera_source.cc
   eval/plot.cc
 )
 add_library(depth::eval ALIAS depth_eval_lib)

@@ -24,6 +24,7 @@
 #include "core/data/depth_io.h"
 #include "core/data/kitti_raw.h"
 #include "core/data/synthetic.h"
+#include "core/eval/cropped_camera_source.h"
 #include "core/eval/evaluator.h"
 #include "core/eval/plot.h"
 #include "core/model/checkpoint.h"
@@ -64,6 +65,14 @@ ABSL_FLAG(double, camera_pitch_deg, 0,
 ABSL_FLAG(std::string, ground_model, "level",
           "The 'camera_height' source's road: level (normal = the camera's down axis, as sessions use) | fitted "
           "(RANSAC over the normal too)");
+ABSL_FLAG(std::string, view, "squash",
+          "How a frame reaches the network: squash (resized to its input, as a session without a camera) | "
+          "canonical (through the model's own camera: resampled to the focal length it trained with, cropped or "
+          "padded to its field of view, as a session with a camera; ground truth it does not see is not scored)");
+ABSL_FLAG(std::string, camera_crop, "",
+          "WxH: score the drive as another camera would have filmed it: each frame cropped to WxH's aspect about "
+          "its principal point and resized to WxH (another focal length and field of view; ground truth and LiDAR "
+          "points move with their pixels, the Garg crop is applied in the original frame first)");
 ABSL_FLAG(bool, rescale_to_camera, false,
           "Scale each prediction for the test frame's camera as the server does for a session camera");
 
@@ -79,7 +88,8 @@ int Fail(const absl::Status& s) {
 struct Model {
   std::string label, path;
   std::unique_ptr<depth::Predictor> predictor;
-  depth::PoseNet pose{nullptr};  // when the checkpoint holds one (--online_scale=odometry)
+  depth::PoseNet pose{nullptr};                           // when the checkpoint holds one (--online_scale=odometry)
+  std::optional<depth::CameraIntrinsics> trained_camera;  // at the input size, when the checkpoint names it
   depth::v1::Setting setting = depth::v1::SELF_SUPERVISED;
   bool baseline = false;
 };
@@ -87,6 +97,7 @@ struct Model {
 struct Test {
   std::shared_ptr<const depth::SequenceSource> source;
   bool kitti = false;
+  bool garg_cropped = false;  // the source applied the Garg crop already
 };
 
 void PrintHeader() {
@@ -119,12 +130,32 @@ int main(int argc, char** argv) {
     return Fail(absl::InvalidArgumentError(e.what()));
   }
 
+  const std::string view = absl::GetFlag(FLAGS_view);
+  if (view != "squash" && view != "canonical") {
+    return Fail(absl::InvalidArgumentError(absl::StrCat("--view=", view, ": squash | canonical")));
+  }
+  int crop_width = 0, crop_height = 0;
+  if (const std::string c = absl::GetFlag(FLAGS_camera_crop); !c.empty()) {
+    std::vector<std::string> wh = absl::StrSplit(c, 'x');
+    if (wh.size() != 2 || !absl::SimpleAtoi(wh[0], &crop_width) || !absl::SimpleAtoi(wh[1], &crop_height)) {
+      return Fail(absl::InvalidArgumentError(absl::StrCat("--camera_crop=", c, " must be WxH, e.g. 1280x720")));
+    }
+  }
+
   // Test sequences.
   std::vector<Test> tests;
   if (const std::string d = absl::GetFlag(FLAGS_kitti_drive); !d.empty()) {
     auto drive = depth::KittiDrive::Open(d);
     if (!drive.ok()) return Fail(drive.status());
-    tests.push_back({std::shared_ptr<const depth::SequenceSource>(std::move(drive).value()), true});
+    std::shared_ptr<const depth::SequenceSource> source = std::move(drive).value();
+    if (crop_width > 0) {
+      const std::string gc = absl::GetFlag(FLAGS_garg_crop);
+      auto cropped = depth::CroppedCameraSource::Create(source, crop_width, crop_height, gc == "on" || gc == "auto");
+      if (!cropped.ok()) return Fail(cropped.status());
+      source = std::move(cropped).value();
+    }
+    // A cropped drive's Garg crop was applied in its original frames.
+    tests.push_back({std::move(source), true, crop_width > 0});
   }
   std::vector<std::string> seed_list;
   if (!absl::GetFlag(FLAGS_synthetic_seeds).empty())
@@ -152,6 +183,19 @@ int main(int argc, char** argv) {
     height = ck->header.model().input_height();
     any_completion |= m.setting == depth::v1::COMPLETION;
     m.pose = ck->pose;
+    if (const auto& t = ck->header.training(); t.fx_norm() > 0 && t.fy_norm() > 0) {
+      depth::CameraIntrinsics k;
+      k.width = width;
+      k.height = height;
+      k.fx = t.fx_norm() * width;
+      k.fy = t.fy_norm() * height;
+      k.cx = t.cx_norm() * width;
+      k.cy = t.cy_norm() * height;
+      m.trained_camera = k;
+    } else if (view == "canonical") {
+      return Fail(absl::FailedPreconditionError(
+          absl::StrCat("--view=canonical: ", paths[i], " does not name the camera it trained with")));
+    }
     auto predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
     predictor->SetPrecision(*precision);
     if (absl::GetFlag(FLAGS_rescale_to_camera)) predictor->RescaleToFrameCamera(ck->header.training());
@@ -252,6 +296,11 @@ int main(int argc, char** argv) {
   if (!out_dir.empty()) fs::create_directories(fs::path(out_dir) / "previews");
   const std::string ms = absl::GetFlag(FLAGS_median_scaling);
 
+  // --view=canonical: each model's own camera (a baseline takes the first model's).
+  auto view_camera = [&](const Model& m) -> std::optional<depth::CameraIntrinsics> {
+    if (view != "canonical") return std::nullopt;
+    return m.trained_camera ? m.trained_camera : models[0].trained_camera;
+  };
   for (const Test& test : tests) {
     std::printf("\n== %s (%s ground truth, %d frames%s%s) ==\n", test.source->name().c_str(),
                 test.kitti ? "LiDAR" : "dense synthetic", test.source->num_frames(),
@@ -259,7 +308,7 @@ int main(int argc, char** argv) {
     std::printf("ARTE: the project's convention (docs/EVALUATION.md); ARTE_lit: the literal per-pixel mean.\n");
     PrintHeader();
     const std::string gc = absl::GetFlag(FLAGS_garg_crop);
-    const bool garg_crop = gc == "on" || (gc == "auto" && test.kitti);
+    const bool garg_crop = !test.garg_cropped && (gc == "on" || (gc == "auto" && test.kitti));
     std::vector<depth::PlotSeries> curves, scale_errors;
     for (Model& m : models) {
       std::vector<double> oracle_scales;  // per-frame median-GT scale of this model (the paper's protocol)
@@ -278,6 +327,7 @@ int main(int argc, char** argv) {
         depth::EvalOptions eo = base;
         eo.metrics.median_scaling = scaling;
         eo.metrics.garg_crop = garg_crop;
+        eo.model_camera = view_camera(m);
         if (m.setting == depth::v1::COMPLETION) eo.sparse = *pattern;
         const std::string label =
             m.label + (scalings.size() > 1 || scaling ? (scaling ? " (median)" : " (no scaling)") : "");
@@ -293,8 +343,10 @@ int main(int argc, char** argv) {
         int frame_count = 0;
         auto report = depth::EvaluateSequence(
             *m.predictor, *test.source, eo,
-            [&](const depth::FrameResult& r, const depth::Frame& native, const cv::Mat& pred) {
+            [&](const depth::FrameResult& r, const depth::Frame& native, const cv::Mat& answer) {
               ++frame_count;
+              cv::Mat pred = answer.clone();  // 0 where the model's view saw nothing: "no depth" in KITTI PNGs
+              pred.setTo(0, answer != answer);
               if (scaling) oracle_scales.push_back(r.metrics.scale);
               if (csv.is_open()) {
                 csv << absl::StrFormat("%s,%d,%.5f,%.5f,%.4f,%.5f,%.4f,%.4f,%.4f,%.4f,%s,%s,%.4f,%s,%.4f\n", r.id,
@@ -333,6 +385,10 @@ int main(int argc, char** argv) {
         std::fprintf(stderr, "\r%80s\r", "");
         if (!report.ok()) return Fail(report.status());
         PrintRow(label, "all", report->mean, &report->arte, report->frames.size());
+        if (eo.model_camera) {
+          std::printf("%-36s the model's view saw %.1f %% of the ground truth\n", label.c_str(),
+                      100.0 * report->seen_fraction);
+        }
         if (report->mean_held_out) PrintRow(label, "held-out", *report->mean_held_out, nullptr, report->frames.size());
         curves.push_back({label, report->accumulated_rmse});
       }
@@ -349,6 +405,7 @@ int main(int argc, char** argv) {
                                             online_source.pose_network ? m.pose : depth::PoseNet(nullptr));
         depth::EvalOptions eo = base;
         eo.metrics.garg_crop = garg_crop;
+        eo.model_camera = view_camera(m);
         if (source == depth::ScaleSource::kSparse) eo.sparse = *scale_pattern;
         const std::string label =
             absl::StrCat(m.label, " (online ", source_name,

@@ -294,6 +294,26 @@ cv::Mat FrameRectifier::Apply(const cv::Mat& image) const {
   return out;
 }
 
+Frame FrameRectifier::View(const Frame& frame) const {
+  Frame out;
+  out.id = frame.id;
+  out.index = frame.index;
+  out.timestamp_s = frame.timestamp_s;
+  out.camera_to_world = frame.camera_to_world;
+  out.speed_mps = frame.speed_mps;
+  out.dense_depth = frame.dense_depth;
+  out.rgb = frame.rgb.size() == input_size() ? Apply(frame.rgb) : cv::Mat();
+  if (out.rgb.empty()) {
+    cv::Mat sized;
+    cv::resize(frame.rgb, sized, input_size(), 0, 0, cv::INTER_AREA);
+    out.rgb = Apply(sized);
+  }
+  if (!frame.depth.empty()) out.depth = MapSparse(frame.depth);
+  out.lidar = MapPoints(frame.lidar, frame.camera);
+  out.camera = output_;
+  return out;
+}
+
 double FrameRectifier::seen_fraction() const {
   return static_cast<double>(cv::countNonZero(seen_)) / static_cast<double>(seen_.total());
 }

@@ -66,6 +66,9 @@ class FrameRectifier {
                                                  const CameraIntrinsics& target);
 
   cv::Mat Apply(const cv::Mat& image) const;
+  // A whole frame of the input camera (any resolution) as the output sees it: colour remapped,
+  // ground truth and LiDAR points moved point by point, the output's camera; no moving mask.
+  Frame View(const Frame& frame) const;
   // CV_8UC1 at the output's size: 255 where the output shows the frame, 0 on padding.
   const cv::Mat& seen() const { return seen_; }
   double seen_fraction() const;

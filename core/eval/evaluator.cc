@@ -7,6 +7,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/data/depth_fill.h"
+#include "core/data/lens_camera.h"
 #include "core/geometry/motion_alignment.h"
 #include "core/model/model_config.h"
 #include "core/model/tensors.h"
@@ -168,10 +169,25 @@ absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const Sequ
   SequenceReport report;
   report.name = source.name();
   predictor.Reset();
+  std::optional<FrameRectifier> view;  // the model's own camera, for the drive's frame size
+  FrameRectifier::AnswerMap answer_map;
+  const cv::Size input_size(predictor.width(), predictor.height());
+  double seen_sum = 0;
   for (int i = options.first_frame; i < last; ++i) {
     DEPTH_ASSIGN_OR_RETURN(Frame native, source.LoadFrame(i));
     if (native.depth.empty()) return absl::FailedPreconditionError(absl::StrCat(native.id, " has no ground truth"));
-    const Frame input = ResizeFrame(native, predictor.width(), predictor.height());
+    if (options.model_camera && (!view || view->input_size() != native.rgb.size())) {
+      LensCamera lens;  // a test frame's camera: a pinhole
+      lens.fx_norm = native.camera.fx_norm();
+      lens.fy_norm = native.camera.fy_norm();
+      lens.cx_norm = native.camera.cx_norm();
+      lens.cy_norm = native.camera.cy_norm();
+      DEPTH_ASSIGN_OR_RETURN(
+          view, FrameRectifier::ToCamera(lens, native.rgb.cols, native.rgb.rows,
+                                         options.model_camera->Resized(input_size.width, input_size.height)));
+      answer_map = view->AnswerMapFor(view->BackMap(native.depth.size()), input_size);
+    }
+    const Frame input = ResizeFrame(view ? view->View(native) : native, input_size.width, input_size.height);
     cv::Mat sparse;
     if (options.sparse) {
       DEPTH_ASSIGN_OR_RETURN(sparse, MakeSparseDepth(input, *options.sparse, options.seed + static_cast<uint64_t>(i)));
@@ -180,19 +196,38 @@ absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const Sequ
     DEPTH_ASSIGN_OR_RETURN(cv::Mat depth, predictor.Predict(input, sparse));
     FrameResult r;
     r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-    cv::Mat prediction;
-    cv::resize(depth, prediction, native.depth.size(), 0, 0, cv::INTER_LINEAR);
+    cv::Mat prediction, gt_map = native.depth, scored;
+    if (view) {
+      prediction = FrameRectifier::MapBack(depth, answer_map);
+      // Only what the view saw is scored; the rest of the answer is NaN, as a session's.
+      gt_map = native.depth.clone();
+      gt_map.setTo(0, answer_map.unseen);
+      r.seen_fraction =
+          static_cast<double>(cv::countNonZero(gt_map > 0)) / std::max(1, cv::countNonZero(native.depth > 0));
+      scored = prediction.clone();
+      scored.setTo(1.0f, answer_map.unseen);
+    } else {
+      cv::resize(depth, prediction, native.depth.size(), 0, 0, cv::INTER_LINEAR);
+      scored = prediction;
+    }
+    seen_sum += r.seen_fraction;
     r.id = native.id;
     r.index = i;
-    const DepthView gt{native.depth.ptr<float>(), native.depth.rows, native.depth.cols};
-    const DepthView pred{prediction.ptr<float>(), prediction.rows, prediction.cols};
+    const DepthView gt{gt_map.ptr<float>(), gt_map.rows, gt_map.cols};
+    const DepthView pred{scored.ptr<float>(), scored.rows, scored.cols};
     DEPTH_ASSIGN_OR_RETURN(r.metrics, all.AddFrame(gt, pred));
     if (!all.arte_pairs().empty() && i > options.first_frame) r.arte = all.arte_pairs().back();
     r.accumulated_rmse = all.accumulated_rmse().back();
     if (options.sparse) {
       cv::Mat sparse_native;
-      cv::resize(sparse, sparse_native, native.depth.size(), 0, 0, cv::INTER_NEAREST);
+      if (view) {
+        cv::remap(sparse, sparse_native, answer_map.sample, cv::noArray(), cv::INTER_NEAREST);
+        sparse_native.setTo(0, answer_map.unseen);
+      } else {
+        cv::resize(sparse, sparse_native, native.depth.size(), 0, 0, cv::INTER_NEAREST);
+      }
       cv::Mat held_gt = HeldOutGroundTruth(native, *options.sparse, sparse_native);
+      if (view) held_gt.setTo(0, answer_map.unseen);
       if (cv::countNonZero(held_gt) > 0) {
         DEPTH_ASSIGN_OR_RETURN(DepthMetrics h, held.AddFrame({held_gt.ptr<float>(), held_gt.rows, held_gt.cols}, pred));
         r.held_out = h;
@@ -201,6 +236,7 @@ absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const Sequ
     report.frames.push_back(r);
     if (callback) callback(r, native, prediction);
   }
+  report.seen_fraction = seen_sum / static_cast<double>(report.frames.size());
   report.mean = all.Mean();
   if (!held.per_frame().empty()) report.mean_held_out = held.Mean();
   report.arte = all.MeanArte();

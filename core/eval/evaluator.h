@@ -131,6 +131,12 @@ struct EvalOptions {
   std::optional<SparsePattern> sparse;  // completion input (required for completion models)
   uint64_t seed = 0;                    // for rand-N inputs
   int first_frame = 0, last_frame = 0;  // [first, last); last 0 = to the end
+  // Set: each frame reaches the predictor through the model's own camera (FrameRectifier::ToCamera
+  // to this camera, the one the model trained with, at the predictor's input size), as it reaches a
+  // serving session with a camera, and the answer comes back onto the frame's pixels; ground truth the
+  // view does not see is not scored (FrameResult::seen_fraction). Unset: the frame is resized to
+  // the input (squashed where its aspect differs), as for a session without a camera.
+  std::optional<CameraIntrinsics> model_camera;
 };
 
 struct FrameResult {
@@ -140,7 +146,8 @@ struct FrameResult {
   std::optional<DepthMetrics> held_out;  // completion: on ground truth not in the input
   std::optional<ArtePair> arte;          // with the previous frame
   double accumulated_rmse = 0;
-  double seconds = 0;  // inference time
+  double seconds = 0;          // inference time
+  double seen_fraction = 1.0;  // of the ground-truth pixels, those the model's view saw (and scored)
 };
 
 struct SequenceReport {
@@ -150,9 +157,11 @@ struct SequenceReport {
   std::optional<DepthMetrics> mean_held_out;
   ArtePair arte;
   std::vector<double> accumulated_rmse;
+  double seen_fraction = 1.0;  // mean over frames
 };
 
-// Called after each frame with the result, the native frame and the prediction at its resolution.
+// Called after each frame with the result, the native frame and the prediction at its resolution
+// (NaN where the model's view did not see the frame).
 using FrameCallback = std::function<void(const FrameResult&, const Frame&, const cv::Mat& prediction)>;
 
 absl::StatusOr<SequenceReport> EvaluateSequence(Predictor& predictor, const SequenceSource& source,

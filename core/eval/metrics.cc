@@ -17,15 +17,29 @@ absl::Status CheckView(const DepthView& v, const char* what) {
   return absl::OkStatus();
 }
 
+}  // namespace
+
+CropBounds GargCrop(int width, int height) {
+  CropBounds b;
+  b.row_begin = static_cast<int>(0.40810811 * height);
+  b.row_end = static_cast<int>(0.99189189 * height);
+  b.col_begin = static_cast<int>(0.03594771 * width);
+  b.col_end = static_cast<int>(0.96405229 * width);
+  return b;
+}
+
+namespace {
+
 // Evaluation mask: valid ground truth inside the optional Garg crop.
 std::vector<uint8_t> ValidMask(const DepthView& gt, const MetricsOptions& o) {
   std::vector<uint8_t> mask(static_cast<size_t>(gt.height) * gt.width, 0);
   int r0 = 0, r1 = gt.height, c0 = 0, c1 = gt.width;
   if (o.garg_crop) {
-    r0 = static_cast<int>(0.40810811 * gt.height);
-    r1 = static_cast<int>(0.99189189 * gt.height);
-    c0 = static_cast<int>(0.03594771 * gt.width);
-    c1 = static_cast<int>(0.96405229 * gt.width);
+    const CropBounds crop = GargCrop(gt.width, gt.height);
+    r0 = crop.row_begin;
+    r1 = crop.row_end;
+    c0 = crop.col_begin;
+    c1 = crop.col_end;
   }
   for (int r = r0; r < r1; ++r) {
     for (int c = c0; c < c1; ++c) {

@@ -25,6 +25,12 @@ struct MetricsOptions {
   bool garg_crop = false;       // Garg/Eigen crop: rows 40.8-99.2 %, columns 3.6-96.4 %
 };
 
+// The rows and columns [begin, end) of a width x height map that the Garg/Eigen crop keeps.
+struct CropBounds {
+  int row_begin = 0, row_end = 0, col_begin = 0, col_end = 0;
+};
+CropBounds GargCrop(int width, int height);
+
 struct DepthMetrics {
   double abs_rel = 0, sq_rel = 0, rmse = 0, rmse_log = 0;
   double a1 = 0, a2 = 0, a3 = 0;  // fraction with max(gt/pred, pred/gt) < 1.25, 1.25^2, 1.25^3
