@@ -71,6 +71,7 @@ add_library(depth_model_lib STATIC
   model/checkpoint.cc
   model/inference_precision.cc
   model/packed_conv.cc
+  model/int8_conv.cc
   model/tensors.cc
   model/torch_threads.cc
 )
@@ -78,7 +79,11 @@ add_library(depth::model ALIAS depth_model_lib)
 depth_reuse_torch_pch(depth_model_lib)
 # omp_set_num_threads (model/torch_threads.cc): the OpenMP runtime LibTorch runs its kernels on.
 find_library(GOMP_LIBRARY NAMES gomp libgomp.so.1 REQUIRED)
-target_link_libraries(depth_model_lib PUBLIC depth::geometry ${GOMP_LIBRARY} PRIVATE depth::options)
+# oneDNN (libdnnl-dev): the library LibTorch itself runs on, called directly for int8 convolutions.
+find_library(DNNL_LIBRARY NAMES dnnl REQUIRED)
+find_path(DNNL_INCLUDE_DIR oneapi/dnnl/dnnl.hpp REQUIRED)
+target_include_directories(depth_model_lib PRIVATE ${DNNL_INCLUDE_DIR})
+target_link_libraries(depth_model_lib PUBLIC depth::geometry ${GOMP_LIBRARY} PRIVATE ${DNNL_LIBRARY} depth::options)
 
 add_library(depth_losses_lib STATIC
   losses/photometric.cc

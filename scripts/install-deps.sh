@@ -8,6 +8,8 @@ PACKAGES=(
   # LibTorch, with OpenBLAS built for OpenMP: without it Debian's LibTorch falls back to the
   # reference BLAS and small convolutions become many times slower.
   libtorch-dev libopenblas0-openmp
+  # oneDNN's headers (the library is the one LibTorch runs on): int8 convolutions on VNNI.
+  libdnnl-dev
   # tcmalloc: glibc malloc makes LibTorch erratic and several times slower on this machine.
   libtcmalloc-minimal4
   # RPC and serialisation.

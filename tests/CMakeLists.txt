@@ -24,6 +24,7 @@ endfunction()
 
 depth_add_test(model_test core/model_test.cc)
 depth_add_test(conv_lstm_test core/conv_lstm_test.cc)
+depth_add_test(int8_conv_test core/int8_conv_test.cc)
 depth_add_test(checkpoint_test core/checkpoint_test.cc)
 depth_add_test(geometry_test core/geometry_test.cc)
 depth_add_test(metric_scale_test core/metric_scale_test.cc)

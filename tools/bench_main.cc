@@ -88,7 +88,8 @@ double CeilingGflops(depth::InferencePrecision precision, int steps) {
   torch::NoGradGuard no_grad;
   torch::nn::Conv2d conv(torch::nn::Conv2dOptions(256, 256, 3).padding(1));
   const torch::Tensor x = depth::PrepareInput(torch::rand({1, 256, 48, 160}), precision);
-  const depth::PackedConv packed = depth::PackedConv::Pack(*conv, nullptr, /*relu=*/false, x.scalar_type());
+  const depth::PackedConv packed = depth::PackedConv::Pack(
+      *conv, nullptr, /*relu=*/false, {x.scalar_type(), precision == depth::InferencePrecision::kInt8});
   const double flop = 2.0 * 256 * 256 * 9 * 48 * 160;
   const double ms = TimeMs(steps, [&] { packed(x); });
   return flop / (ms * 1e6);

@@ -56,8 +56,8 @@ torch::Tensor ConvLstmCellImpl::Activate(const torch::Tensor& x) const {
   }
 }
 
-void ConvLstmCellImpl::PackForInference(torch::ScalarType dtype) {
-  packed_gates_ = PackedConv::Pack(*conv_, nullptr, /*relu=*/false, dtype);
+void ConvLstmCellImpl::PackForInference(PackTarget target) {
+  packed_gates_ = PackedConv::Pack(*conv_, nullptr, /*relu=*/false, target);
 }
 
 torch::Tensor ConvLstmCellImpl::Gates(const torch::Tensor& input) {

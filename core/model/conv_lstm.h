@@ -61,7 +61,7 @@ class ConvLstmCellImpl : public torch::nn::Module {
   // Inference only: the gate convolution as a PackedConv for inputs of `dtype`, so that a step does
   // not reorder its weights (at paper size 19 M weights, read once per frame: reordering them every
   // step costs a large part of the ConvLSTM's time). Training must not follow.
-  void PackForInference(torch::ScalarType dtype);
+  void PackForInference(PackTarget target);
 
  private:
   torch::Tensor Activate(const torch::Tensor& x) const;

@@ -158,9 +158,9 @@ torch::Tensor EluPad(const torch::Tensor& x) {
 
 torch::Tensor ConvBlockImpl::forward(const torch::Tensor& x) { return ForwardPadded(ReflectionPad1(x)); }
 
-void ConvBlockImpl::PackForInference(torch::ScalarType dtype) {
-  packed_ = PackedConv::Pack(*conv_, nullptr, /*relu=*/false, dtype);
-  head_ = dtype == torch::kBFloat16 ? HeadWeights::Pack(conv_->weight, conv_->bias) : std::nullopt;
+void ConvBlockImpl::PackForInference(PackTarget target) {
+  packed_ = PackedConv::Pack(*conv_, nullptr, /*relu=*/false, target);
+  head_ = target.dtype == torch::kBFloat16 ? HeadWeights::Pack(conv_->weight, conv_->bias) : std::nullopt;
 }
 
 torch::Tensor ConvBlockImpl::Convolve(const torch::Tensor& padded) {

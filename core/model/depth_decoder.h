@@ -35,7 +35,7 @@ class ConvBlockImpl : public torch::nn::Module {
   int64_t Macs(int64_t h, int64_t w) const { return conv_->weight.numel() * h * w; }
   const torch::Tensor& weight() const { return conv_->weight; }
   // Inference only: the convolution as a PackedConv for inputs of `dtype` (eval mode runs it).
-  void PackForInference(torch::ScalarType dtype);
+  void PackForInference(PackTarget target);
 
  private:
   torch::Tensor Convolve(const torch::Tensor& padded);

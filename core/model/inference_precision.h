@@ -3,7 +3,9 @@
 //   bf16  bfloat16 convolutions (oneDNN's), needs the CPU's AVX512-BF16 instructions (detected at
 //         run time). Batch norm statistics, the recurrent state and the disparity heads' sigmoid
 //         stay float32.
-// Both run channels_last activations through convolutions packed once at load (PackedConv).
+//   int8  int8 convolutions (oneDNN's, on AVX512-VNNI: core/model/int8_conv.h), everything else as bf16
+//         (needs AVX512-BF16 too); the disparity heads stay bf16.
+// All run channels_last activations through convolutions packed once at load (PackedConv).
 #pragma once
 
 #include <torch/torch.h>
@@ -11,25 +13,27 @@
 #include <string>
 
 #include "absl/status/statusor.h"
+#include "core/model/packed_conv.h"
 
 namespace depth {
 
-enum class InferencePrecision { kFloat32, kBFloat16 };
+enum class InferencePrecision { kFloat32, kBFloat16, kInt8 };
 
-absl::StatusOr<InferencePrecision> ParseInferencePrecision(const std::string& name);  // "fp32", "bf16"
+absl::StatusOr<InferencePrecision> ParseInferencePrecision(const std::string& name);  // "fp32", "bf16", "int8"
 std::string PrecisionName(InferencePrecision precision);
 // FAILED_PRECONDITION when this CPU cannot run `precision` fast.
 absl::Status CheckPrecisionSupported(InferencePrecision precision);
-// The fastest precision this CPU supports.
+// The precision `auto` chooses: bf16 where the CPU supports it (int8, faster, is not chosen: it
+// misses the accuracy bound, docs/PERFORMANCE.md), else fp32.
 InferencePrecision FastestPrecision();
 
-// Packs the module's convolutions for the precision (PackForInference) and, for bf16, casts the
+// Packs the module's convolutions for the precision (PackForInference) and, for bf16 and int8, casts the
 // rest to bf16 once, so that no forward pass converts or reorders weights. An inference-only
 // change: do not train the module after it (eval mode would keep answering with the packed weights).
 void PrepareModule(torch::nn::Module& module, InferencePrecision precision);
 // Every encoder block, stem, decoder block and ConvLSTM in `module` packs its convolutions for
 // eval-mode inputs of `dtype` in channels_last layout (core/model/packed_conv.h).
-void PackForInference(torch::nn::Module& module, torch::ScalarType dtype);
+void PackForInference(torch::nn::Module& module, PackTarget target);
 // An input batch [B, C, H, W] in the precision's dtype and layout.
 torch::Tensor PrepareInput(const torch::Tensor& x, InferencePrecision precision);
 

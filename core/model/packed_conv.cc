@@ -2,6 +2,8 @@
 
 #include <ATen/core/dispatch/Dispatcher.h>
 
+#include "core/model/int8_conv.h"
+
 #include <string>
 #include <utility>
 #include <vector>
@@ -44,7 +46,8 @@ std::pair<torch::Tensor, torch::Tensor> FoldBatchNorm(const torch::nn::Conv2dImp
 }  // namespace
 
 PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::BatchNorm2dImpl* bn, bool relu,
-                            torch::ScalarType dtype) {
+                            PackTarget target) {
+  const torch::ScalarType dtype = target.dtype;
   torch::NoGradGuard no_grad;
   const torch::nn::detail::ConvNdOptions<2>& o = conv.options;
   TORCH_CHECK(!o.transposed() && c10::holds_alternative<torch::enumtype::kZeros>(o.padding_mode()) &&
@@ -54,6 +57,28 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
   torch::Tensor bias = conv.bias.defined() ? conv.bias.detach().to(torch::kFloat32) : torch::Tensor();
   if (bn != nullptr) std::tie(weight, bias) = FoldBatchNorm(conv, *bn);
 
+  if (target.int8) {
+    TORCH_CHECK(dtype == torch::kBFloat16 && o.groups() == 1, "int8 convolutions take bf16 inputs, no groups");
+    Int8Conv::Geometry g;
+    g.out_channels = o.out_channels();
+    g.in_channels = o.in_channels();
+    g.kernel_h = (*o.kernel_size())[0];
+    g.kernel_w = (*o.kernel_size())[1];
+    g.stride_h = (*o.stride())[0];
+    g.stride_w = (*o.stride())[1];
+    const auto& padding = c10::get<torch::ExpandingArray<2>>(o.padding());
+    g.pad_h = (*padding)[0];
+    g.pad_w = (*padding)[1];
+    g.dilation_h = (*o.dilation())[0];
+    g.dilation_w = (*o.dilation())[1];
+    const torch::Tensor w = weight.contiguous();
+    const torch::Tensor b = bias.defined() ? bias.contiguous() : torch::Tensor();
+    // The bf16 convolution too, for a shape oneDNN has no int8 kernel for.
+    PackedConv packed = Pack(conv, bn, relu, {dtype, false});
+    packed.int8_ =
+        std::make_shared<const Int8Conv>(g, w.data_ptr<float>(), b.defined() ? b.data_ptr<float>() : nullptr, relu);
+    return packed;
+  }
   // The planned input size only picks oneDNN's weight layout, which at these shapes does not depend
   // on the image size (a 16x16 plan runs as fast as one for the real 3x10 ... 96x320 input).
   const int64_t plan = 32;
@@ -77,6 +102,21 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
 
 torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
   TORCH_CHECK(Accepts(x), "PackedConv for ", dtype_, " got a ", x.scalar_type(), " input");
+  if (int8_ && int8_->geometry().in_channels == x.size(1)) {
+    const torch::Tensor in = x.contiguous(torch::MemoryFormat::ChannelsLast);
+    const int64_t n = in.size(0), h = in.size(2), w = in.size(3);
+    const auto [oh, ow] = int8_->OutputSize(h, w);
+    torch::Tensor out = torch::empty({n, int8_->geometry().out_channels, oh, ow},
+                                     in.options().memory_format(torch::MemoryFormat::ChannelsLast));
+    const auto* src = reinterpret_cast<const uint16_t*>(in.data_ptr<at::BFloat16>());
+    auto* dst = reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>());
+    // One image at a time: each has its own input scale, whatever the batch holds.
+    bool ran = true;
+    for (int64_t i = 0; i < n && ran; ++i) {
+      ran = int8_->Run(src + i * h * w * in.size(1), h, w, dst + i * oh * ow * int8_->geometry().out_channels);
+    }
+    if (ran) return out;
+  }
   // LibTorch's NCHW branch of this operator runs oneDNN in its blocked layout and converts back:
   // far slower than one copy to channels_last first (docs/PERFORMANCE.md).
   torch::jit::Stack stack{x.contiguous(torch::MemoryFormat::ChannelsLast), context_};

@@ -34,12 +34,12 @@ BasicBlockImpl::BasicBlockImpl(int64_t in_channels, int64_t out_channels, int64_
   }
 }
 
-void BasicBlockImpl::PackForInference(torch::ScalarType dtype) {
-  packed1_ = PackedConv::Pack(*conv1_, bn1_.get(), /*relu=*/true, dtype);
-  packed2_ = PackedConv::Pack(*conv2_, bn2_.get(), /*relu=*/false, dtype);
+void BasicBlockImpl::PackForInference(PackTarget target) {
+  packed1_ = PackedConv::Pack(*conv1_, bn1_.get(), /*relu=*/true, target);
+  packed2_ = PackedConv::Pack(*conv2_, bn2_.get(), /*relu=*/false, target);
   if (downsample_) {
     packed_downsample_ = PackedConv::Pack(*downsample_->ptr(0)->as<nn::Conv2d>(),
-                                          downsample_->ptr(1)->as<nn::BatchNorm2d>(), /*relu=*/false, dtype);
+                                          downsample_->ptr(1)->as<nn::BatchNorm2d>(), /*relu=*/false, target);
   }
 }
 
@@ -113,11 +113,11 @@ torch::Tensor ResNetEncoderImpl::Stem(const torch::Tensor& x, const PackedConv& 
   return torch::relu(bn(conv(x)));
 }
 
-void ResNetEncoderImpl::PackForInference(torch::ScalarType dtype) {
-  packed_stem_ = PackedConv::Pack(*conv1_, bn1_.get(), /*relu=*/true, dtype);
+void ResNetEncoderImpl::PackForInference(PackTarget target) {
+  packed_stem_ = PackedConv::Pack(*conv1_, bn1_.get(), /*relu=*/true, target);
   if (has_sparse_stem()) {
-    packed_sparse1_ = PackedConv::Pack(*sparse_conv1_, sparse_bn1_.get(), /*relu=*/true, dtype);
-    packed_sparse2_ = PackedConv::Pack(*sparse_conv2_, sparse_bn2_.get(), /*relu=*/true, dtype);
+    packed_sparse1_ = PackedConv::Pack(*sparse_conv1_, sparse_bn1_.get(), /*relu=*/true, target);
+    packed_sparse2_ = PackedConv::Pack(*sparse_conv2_, sparse_bn2_.get(), /*relu=*/true, target);
   }
 }
 

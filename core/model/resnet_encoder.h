@@ -21,7 +21,7 @@ class BasicBlockImpl : public torch::nn::Module {
   int64_t Macs(int64_t h, int64_t w) const;
   // Inference only: each convolution with its batch norm (and ReLU) as one PackedConv for inputs of
   // `dtype`; forward in eval mode then runs those. Training must not follow.
-  void PackForInference(torch::ScalarType dtype);
+  void PackForInference(PackTarget target);
 
  private:
   int64_t stride_;
@@ -49,7 +49,7 @@ class ResNetEncoderImpl : public torch::nn::Module {
   int64_t Macs(int64_t h, int64_t w) const;
   bool has_sparse_stem() const { return !sparse_conv1_.is_empty(); }
   // Inference only: the stems as PackedConvs (the blocks pack themselves; see BasicBlockImpl).
-  void PackForInference(torch::ScalarType dtype);
+  void PackForInference(PackTarget target);
 
  private:
   // conv + bn + ReLU of a stem, packed or not.
