@@ -38,6 +38,7 @@ absl::Status CheckPrecisionSupported(InferencePrecision precision) {
 }
 
 InferencePrecision FastestPrecision() {
+  if (CheckPrecisionSupported(InferencePrecision::kInt8).ok()) return InferencePrecision::kInt8;
   return CpuHasAvx512Bf16() ? InferencePrecision::kBFloat16 : InferencePrecision::kFloat32;
 }
 

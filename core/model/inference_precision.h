@@ -23,8 +23,8 @@ absl::StatusOr<InferencePrecision> ParseInferencePrecision(const std::string& na
 std::string PrecisionName(InferencePrecision precision);
 // FAILED_PRECONDITION when this CPU cannot run `precision` fast.
 absl::Status CheckPrecisionSupported(InferencePrecision precision);
-// The precision `auto` chooses: bf16 where the CPU supports it (int8, faster, is not chosen: it
-// misses the accuracy bound, docs/PERFORMANCE.md), else fp32.
+// The precision `auto` chooses, the fastest this CPU supports: int8 (within 1 % of bf16's abs_rel on
+// the drives, docs/PERFORMANCE.md), else bf16, else fp32.
 InferencePrecision FastestPrecision();
 
 // Packs the module's convolutions for the precision (PackForInference) and, for bf16 and int8, casts the

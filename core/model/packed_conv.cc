@@ -73,8 +73,16 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
     g.dilation_w = (*o.dilation())[1];
     const torch::Tensor w = weight.contiguous();
     const torch::Tensor b = bias.defined() ? bias.contiguous() : torch::Tensor();
-    // The bf16 convolution too, for a shape oneDNN has no int8 kernel for.
-    PackedConv packed = Pack(conv, bn, relu, {dtype, false});
+    // For a shape oneDNN has no int8 kernel for: LibTorch's bf16 convolution (not prepacked: a
+    // second packed copy of every convolution measurably slows the int8 ones down).
+    PackedConv packed;
+    packed.dtype_ = dtype;
+    packed.fallback_weight_ = w.to(dtype);
+    packed.fallback_bias_ = b.defined() ? b.to(dtype) : torch::Tensor();
+    packed.stride_ = Pair(o.stride());
+    packed.padding_ = Pair(padding);
+    packed.dilation_ = Pair(o.dilation());
+    packed.relu_ = relu;
     packed.int8_ =
         std::make_shared<const Int8Conv>(g, w.data_ptr<float>(), b.defined() ? b.data_ptr<float>() : nullptr, relu);
     return packed;
@@ -116,6 +124,8 @@ torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
       ran = int8_->Run(src + i * h * w * in.size(1), h, w, dst + i * oh * ow * int8_->geometry().out_channels);
     }
     if (ran) return out;
+    torch::Tensor y = torch::conv2d(in, fallback_weight_, fallback_bias_, stride_, padding_, dilation_);
+    return relu_ ? torch::relu(y) : y;
   }
   // LibTorch's NCHW branch of this operator runs oneDNN in its blocked layout and converts back:
   // far slower than one copy to channels_last first (docs/PERFORMANCE.md).

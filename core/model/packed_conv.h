@@ -9,6 +9,7 @@
 #include <torch/torch.h>
 
 #include <memory>
+#include <vector>
 
 namespace depth {
 
@@ -40,6 +41,9 @@ class PackedConv {
  private:
   c10::IValue context_;  // a torch.classes.mkldnn.ConvOpContext
   std::shared_ptr<const Int8Conv> int8_;
+  torch::Tensor fallback_weight_, fallback_bias_;  // int8: for shapes without an int8 kernel
+  std::vector<int64_t> stride_, padding_, dilation_;
+  bool relu_ = false;
   torch::ScalarType dtype_ = torch::kFloat32;
 };
 

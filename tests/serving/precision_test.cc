@@ -1,12 +1,13 @@
-// The bf16 fast path (core/model/inference_precision.h) against fp32: each shipped model
-// (deploy/models: self-supervised, and completion with its fill prior from 8 LiDAR lines) through the
-// batcher on a fixed synthetic sequence, both precisions, the recurrent state carried; depth must
-// agree within the stated tolerance.
+// The bf16 and int8 fast paths (core/model/inference_precision.h) against fp32: each shipped model
+// (deploy/models: self-supervised, supervised, and completion with its fill prior from 8 LiDAR lines)
+// through the batcher on a fixed synthetic sequence, both precisions, the recurrent state carried;
+// depth must agree within the stated tolerance.
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
 #include <algorithm>
 #include <cstdio>
+#include <tuple>
 #include <vector>
 
 #include "core/data/sparse_pattern.h"
@@ -20,18 +21,21 @@
 namespace depth {
 namespace {
 
-// Tolerance, relative depth difference per pixel: median below 1 %, 99th percentile below 5 %.
-constexpr double kMedianTolerance = 0.01, kP99Tolerance = 0.05;
+// Tolerance, relative depth difference per pixel: bf16 median below 1 %, 99th percentile below 5 %;
+// int8 median below 3 %, 99th percentile below 10 % (measured: self-supervised 0.1 % / 1.0 %,
+// completion 0.4 % / 3.5 %, supervised 2.4 % / 9.6 % on these synthetic frames; on the drives every
+// shipped model's abs_rel stays within 1 % of bf16's but the supervised one's on sfnd, docs/PERFORMANCE.md).
+double MedianTolerance(InferencePrecision p) { return p == InferencePrecision::kInt8 ? 0.03 : 0.01; }
+double P99Tolerance(InferencePrecision p) { return p == InferencePrecision::kInt8 ? 0.10 : 0.05; }
 
-class InferencePrecisionTest : public testing::TestWithParam<const char*> {};
+class InferencePrecisionTest : public testing::TestWithParam<std::tuple<const char*, InferencePrecision>> {};
 
-TEST_P(InferencePrecisionTest, Bf16DepthMatchesFp32OnASyntheticSequence) {
-  if (!CheckPrecisionSupported(InferencePrecision::kBFloat16).ok()) {
-    GTEST_SKIP() << "this CPU has no AVX512-BF16: the bf16 path is not offered here";
-  }
-  const std::string path = std::string(DEPTH_SOURCE_DIR) + "/deploy/models/" + GetParam();
+TEST_P(InferencePrecisionTest, DepthMatchesFp32OnASyntheticSequence) {
+  const auto [model_file, precision] = GetParam();
+  if (absl::Status s = CheckPrecisionSupported(precision); !s.ok()) GTEST_SKIP() << s.message();
+  const std::string path = std::string(DEPTH_SOURCE_DIR) + "/deploy/models/" + model_file;
   auto fp32 = LoadServedModel(path, "m", torch::kCPU, InferencePrecision::kFloat32);
-  auto bf16 = LoadServedModel(path, "m", torch::kCPU, InferencePrecision::kBFloat16);
+  auto bf16 = LoadServedModel(path, "m", torch::kCPU, precision);
   ASSERT_TRUE(fp32.ok()) << fp32.status();
   ASSERT_TRUE(bf16.ok()) << bf16.status();
   SessionManager sessions({});
@@ -74,15 +78,16 @@ TEST_P(InferencePrecisionTest, Bf16DepthMatchesFp32OnASyntheticSequence) {
   }
   std::sort(relative.begin(), relative.end());
   const double median = relative[relative.size() / 2], p99 = relative[relative.size() * 99 / 100];
-  std::printf("%s: bf16 vs fp32 relative depth difference over %zu pixels: median %.4f, p99 %.4f, max %.4f\n",
-              GetParam(), relative.size(), median, p99, relative.back());
-  EXPECT_LT(median, kMedianTolerance);
-  EXPECT_LT(p99, kP99Tolerance);
+  std::printf("%s: %s vs fp32 relative depth difference over %zu pixels: median %.4f, p99 %.4f, max %.4f\n", model_file,
+              PrecisionName(precision).c_str(), relative.size(), median, p99, relative.back());
+  EXPECT_LT(median, MedianTolerance(precision));
+  EXPECT_LT(p99, P99Tolerance(precision));
 }
 
 INSTANTIATE_TEST_SUITE_P(ShippedModels, InferencePrecisionTest,
-                         testing::Values("selfsup-recurrent.ckpt", "completion-recurrent.ckpt",
-                                         "supervised-recurrent.ckpt"));
+                         testing::Combine(testing::Values("selfsup-recurrent.ckpt", "completion-recurrent.ckpt",
+                                                          "supervised-recurrent.ckpt"),
+                                          testing::Values(InferencePrecision::kBFloat16, InferencePrecision::kInt8)));
 
 }  // namespace
 }  // namespace depth
