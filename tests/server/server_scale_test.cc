@@ -29,6 +29,7 @@
 
 #include "absl/strings/str_format.h"
 #include "client/depth_stream.h"
+#include "core/data/lens_camera.h"
 #include "core/data/synthetic.h"
 #include "core/model/checkpoint.h"
 #include "core/model/model_config.h"
@@ -50,19 +51,27 @@ namespace {
 namespace fs = std::filesystem;
 
 // SessionOptions.camera is used: a supervised (metric, monocular) model answering for a camera with
-// twice the training focal length in x and 1.5 times in y scales its depth by sqrt(2 * 1.5); the
-// completion model (scale from its sparse input) and the model's own camera leave depth unchanged.
-TEST_F(ServerTest, ClientCameraRescalesMonocularMetricDepth) {
+// twice the training focal length in x and 1.5 times in y sees the frame through its own camera (the
+// frame resampled to the trained focal length, padded to the trained field of view), exactly as it
+// answers that view sent without a camera, mapped back onto the frame's pixels; the model's own
+// camera changes nothing.
+TEST_F(ServerTest, ClientCameraIsSeenThroughTheModelsOwnCamera) {
   const fs::path models = *dir_ / "models_camera";
   fs::create_directories(models);
-  WriteModel(models, "selfsup", v1::SELF_SUPERVISED, "v1");
-  WriteModel(models, "completion", v1::COMPLETION, "c1");
+  WriteModel(models, "selfsup", v1::SELF_SUPERVISED, "v1");  // the fixture's default model
   WriteModel(models, "supervised", v1::SUPERVISED, "s1");
   v1::ServerConfig config;
   config.set_model_dir(models.string());
   StartServer(config);
-  auto depth_for = [&](const std::string& model, float fx, float fy, bool sparse) {
-    v1::StreamRequest open = Open(model);
+  cv::Mat rgb = cv::imdecode(std::vector<uchar>((*frames_)[0].begin(), (*frames_)[0].end()), cv::IMREAD_COLOR);
+  cv::resize(rgb, rgb, cv::Size(96, 64), 0, 0, cv::INTER_AREA);  // the model's aspect
+  auto png_of = [](const cv::Mat& image) {
+    std::vector<uchar> png;
+    cv::imencode(".png", image, png);
+    return std::string(png.begin(), png.end());
+  };
+  auto depth_for = [&](const std::string& png, float fx, float fy) {
+    v1::StreamRequest open = Open("supervised");
     if (fx > 0) {
       auto* cam = open.mutable_open()->mutable_options()->mutable_camera();
       cam->set_fx_norm(fx);
@@ -73,38 +82,45 @@ TEST_F(ServerTest, ClientCameraRescalesMonocularMetricDepth) {
     grpc::ClientContext ctx;
     v1::SessionInfo info;
     auto s = OpenStream(&ctx, &info, open);
-    // A frame of the model's aspect (96x64): the session's camera view then crops nothing, and only
-    // the focal length differs between the sessions compared.
-    cv::Mat rgb = cv::imdecode(std::vector<uchar>((*frames_)[0].begin(), (*frames_)[0].end()), cv::IMREAD_COLOR);
-    cv::resize(rgb, rgb, cv::Size(96, 64), 0, 0, cv::INTER_AREA);
-    std::vector<uchar> png;
-    cv::imencode(".png", rgb, png);
-    v1::StreamRequest frame = FrameRequest(0, std::string(png.begin(), png.end()));
-    if (sparse) {
-      auto* p = frame.mutable_frame()->mutable_sparse()->mutable_points()->add_points();
-      p->set_u(20);
-      p->set_v(30);
-      p->set_depth_m(7);
-    }
-    EXPECT_TRUE(s->Write(frame));
+    EXPECT_TRUE(s->Write(FrameRequest(0, png)));
     v1::StreamResponse r;
     EXPECT_TRUE(s->Read(&r));
     s->WritesDone();
     EXPECT_TRUE(s->Finish().ok());
     return Floats(r.depth());
   };
-  const std::vector<float> own = depth_for("supervised", 0, 0, false);
-  const std::vector<float> same = depth_for("supervised", 0.58f, 1.92f, false);
-  const std::vector<float> longer = depth_for("supervised", 1.16f, 2.88f, false);
+  const std::vector<float> own = depth_for(png_of(rgb), 0, 0);
+  const std::vector<float> same = depth_for(png_of(rgb), 0.58f, 1.92f);
+  const std::vector<float> longer = depth_for(png_of(rgb), 1.16f, 2.88f);
   ASSERT_EQ(own.size(), longer.size());
   EXPECT_LT(MaxDiff(own, same), 1e-5);
-  const double k = std::sqrt(2.0 * 1.5);
+  // The view the server builds, built here and sent without a camera.
+  LensCamera lens;
+  lens.fx_norm = 1.16;
+  lens.fy_norm = 2.88;
+  lens.cx_norm = 0.5;
+  lens.cy_norm = 0.5;
+  CameraIntrinsics trained;
+  trained.width = 96;
+  trained.height = 64;
+  trained.fx = 0.58 * 96;
+  trained.fy = 1.92 * 64;
+  trained.cx = 0.5 * 96;
+  trained.cy = 0.5 * 64;
+  absl::StatusOr<FrameRectifier> view = FrameRectifier::ToCamera(lens, 96, 64, trained);
+  ASSERT_TRUE(view.ok()) << view.status();
+  cv::Mat canonical;
+  cv::resize(view->Apply(rgb), canonical, cv::Size(96, 64), 0, 0, cv::INTER_AREA);
+  const std::vector<float> seen = depth_for(png_of(canonical), 0, 0);
+  const cv::Mat back = FrameRectifier::MapBack(cv::Mat(64, 96, CV_32FC1, const_cast<float*>(seen.data())).clone(),
+                                               view->AnswerMapFor(view->BackMap(cv::Size(96, 64)), {96, 64}));
   double worst = 0;
-  for (size_t i = 0; i < own.size(); ++i) worst = std::max(worst, std::abs(longer[i] / (k * own[i]) - 1.0));
+  for (size_t i = 0; i < longer.size(); ++i) {
+    ASSERT_TRUE(std::isfinite(longer[i])) << "a longer lens's frame lies inside the model's view: all seen";
+    worst = std::max<double>(worst, std::abs(longer[i] - back.at<float>(static_cast<int>(i))));
+  }
   EXPECT_LT(worst, 1e-5);
-  const std::vector<float> completion_own = depth_for("completion", 0, 0, true);
-  const std::vector<float> completion_longer = depth_for("completion", 1.16f, 2.88f, true);
-  EXPECT_LT(MaxDiff(completion_own, completion_longer), 1e-5);
+  EXPECT_GT(MaxDiff(own, longer), 1e-3) << "the longer lens was not seen differently";
 }
 
 // A self-supervised session that sends sparse depth answers metric depth and says how;
