@@ -64,6 +64,7 @@ def main():
     ap.add_argument("--max", type=int, default=128)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--policy", default="inherit", help="omp_wait_policy (the server default: inherit)")
+    ap.add_argument("--precision", default="auto", help="the server's precision: auto (its default), int8, bf16, fp32")
     ap.add_argument("--out", default=os.path.join(ROOT, "out", "bench"))
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
@@ -76,7 +77,7 @@ def main():
                 continue
             source = [f"--input={a.drive}", "--sparse=lines:8"] if lidar else [f"--input={a.clip}"]
             tries = {}
-            with Server(a.build, work, "server", a.policy, a.threads) as server:
+            with Server(a.build, work, "server", a.policy, a.threads, a.precision) as server:
                 good = largest_passing(a, model, source, server.port, tries)
             results.append((model, "camera + 8 LiDAR lines" if lidar else "camera", good, tries.get(good)))
             print(f"capacity_bench: {model}: {good} sessions at {a.fps:g} Hz with p99 <= {a.p99_ms:g} ms", flush=True)

@@ -102,12 +102,22 @@ struct Int8Conv::Impl {
   mutable std::mutex mutex;
   mutable std::map<std::tuple<int64_t, int64_t, bool>, std::shared_ptr<const Plan>> plans;
 
+  // Both signs' plans for a new size at once: building one (a JIT kernel, the weights reordered)
+  // takes milliseconds, which a frame whose input first turns negative must not wait for.
   std::shared_ptr<const Plan> PlanFor(const Geometry& g, int64_t h, int64_t w, int64_t oh, int64_t ow,
                                       bool negative) const {
     std::lock_guard<std::mutex> lock(mutex);
     const auto key = std::make_tuple(h, w, negative);
     if (auto found = plans.find(key); found != plans.end()) return found->second;
-    auto& slot = plans[key];
+    Build(g, h, w, oh, ow, !negative);
+    return Build(g, h, w, oh, ow, negative);
+  }
+
+  // Under `mutex`.
+  std::shared_ptr<const Plan> Build(const Geometry& g, int64_t h, int64_t w, int64_t oh, int64_t ow,
+                                    bool negative) const {
+    auto& slot = plans[std::make_tuple(h, w, negative)];
+    if (slot) return slot;
     auto plan = std::make_shared<Plan>();
     const dt q = negative ? dt::s8 : dt::u8;
     plan->src_bf16 = dnnl::memory::desc({1, g.in_channels, h, w}, dt::bf16, tag::nhwc);
