@@ -14,11 +14,11 @@ RUN cmake -S /src -B /build -DCMAKE_BUILD_TYPE=Release -DDEPTH_BUILD_TESTS=OFF \
 
 FROM debian:bookworm AS runtime
 # What the two binaries link (readelf -d): LibTorch with OpenMP OpenBLAS (without it Debian's
-# LibTorch falls back to the reference BLAS), tcmalloc, gRPC, protobuf, five OpenCV modules,
-# abseil, prometheus-cpp, hiredis, libcrypto.
+# LibTorch falls back to the reference BLAS), oneDNN (the int8 convolutions; LibTorch's own),
+# tcmalloc, gRPC, protobuf, five OpenCV modules, abseil, prometheus-cpp, hiredis, libcrypto.
 RUN apt-get update -q \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
-      libtorch1.13 libopenblas0-openmp libtcmalloc-minimal4 libgrpc++1.51 libprotobuf32 \
+      libtorch1.13 libdnnl2 libopenblas0-openmp libtcmalloc-minimal4 libgrpc++1.51 libprotobuf32 \
       libopencv-core406 libopencv-imgproc406 libopencv-imgcodecs406 libopencv-videoio406 libopencv-calib3d406 \
       libabsl20220623 libprometheus-cpp-core1.0 libhiredis0.14 libssl3 \
  && rm -rf /var/lib/apt/lists/* /var/cache/apt/archives/*.deb \
