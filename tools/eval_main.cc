@@ -183,16 +183,8 @@ int main(int argc, char** argv) {
     height = ck->header.model().input_height();
     any_completion |= m.setting == depth::v1::COMPLETION;
     m.pose = ck->pose;
-    if (const auto& t = ck->header.training(); t.fx_norm() > 0 && t.fy_norm() > 0) {
-      depth::CameraIntrinsics k;
-      k.width = width;
-      k.height = height;
-      k.fx = t.fx_norm() * width;
-      k.fy = t.fy_norm() * height;
-      k.cx = t.cx_norm() * width;
-      k.cy = t.cy_norm() * height;
-      m.trained_camera = k;
-    } else if (view == "canonical") {
+    m.trained_camera = depth::TrainedCamera(ck->header.training(), width, height);
+    if (!m.trained_camera && view == "canonical") {
       return Fail(absl::FailedPreconditionError(
           absl::StrCat("--view=canonical: ", paths[i], " does not name the camera it trained with")));
     }

@@ -67,6 +67,18 @@ absl::Status ValidateModelConfig(const v1::ModelConfig& c) {
   return absl::OkStatus();
 }
 
+std::optional<CameraIntrinsics> TrainedCamera(const v1::TrainingMetadata& trained, int width, int height) {
+  if (!(trained.fx_norm() > 0 && trained.fy_norm() > 0)) return std::nullopt;
+  CameraIntrinsics k;
+  k.width = width;
+  k.height = height;
+  k.fx = trained.fx_norm() * width;
+  k.fy = trained.fy_norm() * height;
+  k.cx = trained.cx_norm() * width;
+  k.cy = trained.cy_norm() * height;
+  return k;
+}
+
 double CameraDepthScale(const v1::ModelConfig& model, const v1::TrainingMetadata& trained, double fx_norm,
                         double fy_norm) {
   if (model.setting() != v1::SUPERVISED) return 1.0;

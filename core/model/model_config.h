@@ -2,9 +2,11 @@
 // so tools and the server can reason about a model without compiling LibTorch headers.
 #pragma once
 
+#include <optional>
 #include <string>
 
 #include "absl/status/status.h"
+#include "core/data/frame.h"
 #include "depth/v1/model.pb.h"
 
 namespace depth {
@@ -29,6 +31,10 @@ absl::Status ValidateModelConfig(const v1::ModelConfig& config);
 // none: 1 for them, for an unset camera (0) and for models that do not record their training camera.
 double CameraDepthScale(const v1::ModelConfig& model, const v1::TrainingMetadata& trained, double fx_norm,
                         double fy_norm);
+
+// The camera a model trained with, at width x height (its input size, usually); nullopt for a
+// model file that does not record it.
+std::optional<CameraIntrinsics> TrainedCamera(const v1::TrainingMetadata& trained, int width, int height);
 
 bool IsRecurrent(const v1::ModelConfig& config);
 bool TakesSparseDepth(const v1::ModelConfig& config);

@@ -81,13 +81,13 @@ absl::StatusOr<std::shared_ptr<const Session::CanonicalView>> Session::Canonical
       view_->answer_map.depth_size == model_input) {
     return view_;
   }
-  const CameraIntrinsics trained = SessionIntrinsics(*model_, SessionCamera{}, model_input.width, model_input.height);
+  const std::optional<CameraIntrinsics> trained =
+      TrainedCamera(model_->header.training(), model_input.width, model_input.height);
   // A model file that does not name its training camera gets a crop to its aspect at the frame's focal length.
   absl::StatusOr<FrameRectifier> rectifier =
-      trained.fx > 0 && trained.fy > 0
-          ? FrameRectifier::ToCamera(LensCameraOf(camera_), width, height, trained)
-          : FrameRectifier::Create(LensCameraOf(camera_), width, height,
-                                   static_cast<double>(model_input.width) / model_input.height);
+      trained ? FrameRectifier::ToCamera(LensCameraOf(camera_), width, height, *trained)
+              : FrameRectifier::Create(LensCameraOf(camera_), width, height,
+                                       static_cast<double>(model_input.width) / model_input.height);
   if (!rectifier.ok()) {
     return absl::InvalidArgumentError(
         absl::StrCat("frames of ", width, "x", height, " and this session's camera: ", rectifier.status().message()));

@@ -145,16 +145,7 @@ TEST(FrameRectifier, SparsePointsMoveWithTheirPixels) {
 }
 
 // The camera a network trained with, at its input size (KITTI's, as the shipped models').
-CameraIntrinsics TrainedCamera() {
-  CameraIntrinsics k;
-  k.width = 320;
-  k.height = 96;
-  k.fx = 0.58 * 320;
-  k.fy = 1.92 * 96;
-  k.cx = 0.5 * 320;
-  k.cy = 0.5 * 96;
-  return k;
-}
+CameraIntrinsics TrainedCamera() { return LensCamera{0.58, 1.92, 0.5, 0.5}.At(320, 96); }
 
 // A 16:9 pinhole camera with a longer lens than the trained one: its view of the model's camera
 // holds the frame in the middle, at the same angles, and pads the sides.

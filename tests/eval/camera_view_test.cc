@@ -12,6 +12,7 @@
 #include "core/eval/cropped_camera_source.h"
 #include "core/eval/evaluator.h"
 #include "core/model/checkpoint.h"
+#include "core/model/model_config.h"
 #include "tests/test_data.h"
 
 namespace depth {
@@ -79,20 +80,14 @@ TEST(ModelCamera, AnotherCamerasViewOfTheValidationDriveScoresAsTheOriginal) {
   auto ck = LoadCheckpoint(std::string(DEPTH_SOURCE_DIR) + "/deploy/models/supervised-recurrent.ckpt", torch::kCPU);
   ASSERT_TRUE(ck.ok()) << ck.status();
   DepthPredictor predictor(ck->net, torch::kCPU);
-  const v1::TrainingMetadata& t = ck->header.training();
-  CameraIntrinsics trained;
-  trained.width = predictor.width();
-  trained.height = predictor.height();
-  trained.fx = t.fx_norm() * trained.width;
-  trained.fy = t.fy_norm() * trained.height;
-  trained.cx = t.cx_norm() * trained.width;
-  trained.cy = t.cy_norm() * trained.height;
-  ASSERT_GT(trained.fx, 0) << "the shipped model names its camera";
+  const std::optional<CameraIntrinsics> trained =
+      TrainedCamera(ck->header.training(), predictor.width(), predictor.height());
+  ASSERT_TRUE(trained) << "the shipped model names its camera";
 
   auto score = [&](const SequenceSource& source, bool canonical, bool garg_crop) {
     EvalOptions o;
     o.metrics.garg_crop = garg_crop;
-    if (canonical) o.model_camera = trained;
+    if (canonical) o.model_camera = *trained;
     absl::StatusOr<SequenceReport> r = EvaluateSequence(predictor, source, o);
     EXPECT_TRUE(r.ok()) << r.status();
     return r.ok() ? *r : SequenceReport{};

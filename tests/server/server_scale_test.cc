@@ -95,18 +95,8 @@ TEST_F(ServerTest, ClientCameraIsSeenThroughTheModelsOwnCamera) {
   ASSERT_EQ(own.size(), longer.size());
   EXPECT_LT(MaxDiff(own, same), 1e-5);
   // The view the server builds, built here and sent without a camera.
-  LensCamera lens;
-  lens.fx_norm = 1.16;
-  lens.fy_norm = 2.88;
-  lens.cx_norm = 0.5;
-  lens.cy_norm = 0.5;
-  CameraIntrinsics trained;
-  trained.width = 96;
-  trained.height = 64;
-  trained.fx = 0.58 * 96;
-  trained.fy = 1.92 * 64;
-  trained.cx = 0.5 * 96;
-  trained.cy = 0.5 * 64;
+  const LensCamera lens{1.16, 2.88, 0.5, 0.5};
+  const CameraIntrinsics trained = LensCamera{0.58, 1.92, 0.5, 0.5}.At(96, 64);
   absl::StatusOr<FrameRectifier> view = FrameRectifier::ToCamera(lens, 96, 64, trained);
   ASSERT_TRUE(view.ok()) << view.status();
   cv::Mat canonical;
