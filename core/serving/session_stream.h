@@ -104,8 +104,11 @@ class SessionStream {
     return clock_() - in_flight_received_;
   }
 
-  // Commit with the replay copy in its compact form (`sent` is left as it was).
+  // Commit with the replay copy in its compact form (`sent` is left as it was). A session with a
+  // camera keeps the answer whole: its depth went through the camera's view, which a replica that
+  // imports the session rebuilds only from the next frame's size.
   absl::Duration CommitAnswer(v1::DepthFrame& sent, const cv::Mat& depth_at_model) {
+    if (session_->camera().given()) return Commit(sent.SerializeAsString());
     return Commit(CompactAnswer(sent, depth_at_model));
   }
 

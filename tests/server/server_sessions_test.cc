@@ -325,6 +325,45 @@ TEST_F(ServerTest, AReplayedAnswerIsTheSentOneByteForByteAndIsKeptCompact) {
   }
 }
 
+// A session with a camera: its answers go through the camera's view (NaN where the model saw
+// nothing), and its replay is the sent answer byte for byte too.
+TEST_F(ServerTest, ACameraSessionsReplayIsTheSentAnswer) {
+  StartServer(v1::ServerConfig());
+  v1::StreamRequest open = Open();
+  v1::CameraIntrinsics* camera = open.mutable_open()->mutable_options()->mutable_camera();
+  camera->set_fx_norm(0.9f);
+  camera->set_fy_norm(1.6f);
+  camera->set_cx_norm(0.5f);
+  camera->set_cy_norm(0.5f);
+  camera->set_ignore_bottom_norm(0.1f);
+  grpc::ClientContext ctx;
+  v1::SessionInfo info;
+  auto s = OpenStream(&ctx, &info, open);
+  v1::StreamResponse sent;
+  for (int i = 0; i < 2; ++i) {
+    ASSERT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i)])));
+    ASSERT_TRUE(s->Read(&sent));
+  }
+  s->WritesDone();
+  s->Finish();
+  const std::vector<float> depth = Floats(sent.depth());
+  ASSERT_TRUE(std::any_of(depth.begin(), depth.end(), [](float d) { return std::isnan(d); }))
+      << "the hood is not seen: the answer went through the camera's view";
+  grpc::ClientContext rc;
+  rc.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
+  v1::StreamRequest resume;
+  resume.mutable_resume()->set_session_id(info.session_id());
+  resume.mutable_resume()->set_resume_token(info.resume_token());
+  resume.mutable_resume()->set_awaiting_frame_index(1);
+  v1::SessionInfo resumed;
+  auto rs = OpenStream(&rc, &resumed, resume);
+  v1::StreamResponse replay;
+  ASSERT_TRUE(rs->Read(&replay));
+  EXPECT_EQ(replay.SerializeAsString(), sent.SerializeAsString()) << "the same bytes as the lost answer";
+  rs->WritesDone();
+  EXPECT_TRUE(rs->Finish().ok());
+}
+
 // Two replicas sharing a session store (a directory here; Redis behind nginx in
 // tests/deploy/failover_test.sh). The second replica never held the session: a resume there loads it
 // from the store, continues with the same depth as an uninterrupted stream and says where the state
