@@ -48,7 +48,8 @@ ABSL_FLAG(std::string, settings, "selfsup",
 ABSL_FLAG(std::string, batches, "1,8", "batch sizes");
 ABSL_FLAG(std::string, threads, "1,2", "LibTorch intra-op thread counts");
 ABSL_FLAG(std::string, precisions, "fp32,bf16",
-          "fp32, bf16 (bf16 convolution weights + channels_last; needs AVX512-BF16)");
+          "fp32, bf16 (bf16 convolution weights + channels_last; needs AVX512-BF16), int8 (int8 convolutions; "
+          "needs AVX512-VNNI too)");
 ABSL_FLAG(bool, breakdown, false, "also time the encoder, ConvLSTM and decoder separately");
 ABSL_FLAG(std::string, profile, "",
           "write a Chrome trace (LibTorch's profiler) of the timed steps of each configuration to "

@@ -49,7 +49,7 @@ ABSL_FLAG(int, preview_every, 10, "Write a preview every N frames (0 = none)");
 ABSL_FLAG(std::string, export_depth, "", "Write predicted depth as KITTI uint16 PNGs under DIR/<label>/");
 ABSL_FLAG(std::string, device, "cpu", "cpu | cuda | cuda:N");
 ABSL_FLAG(int, threads, 0, "LibTorch intra-op threads (0 = all cores)");
-ABSL_FLAG(std::string, precision, "fp32", "Inference precision, as the server runs it: fp32 | bf16");
+ABSL_FLAG(std::string, precision, "fp32", "Inference precision, as the server runs it: fp32 | bf16 | int8");
 ABSL_FLAG(uint64_t, seed, 0, "Seed for rand-N sparse inputs");
 ABSL_FLAG(double, synthetic_focal_scale, 1.0, "Render the synthetic test sequences with this focal length factor");
 ABSL_FLAG(
