@@ -302,12 +302,9 @@ Frame FrameRectifier::View(const Frame& frame) const {
   out.camera_to_world = frame.camera_to_world;
   out.speed_mps = frame.speed_mps;
   out.dense_depth = frame.dense_depth;
-  out.rgb = frame.rgb.size() == input_size() ? Apply(frame.rgb) : cv::Mat();
-  if (out.rgb.empty()) {
-    cv::Mat sized;
-    cv::resize(frame.rgb, sized, input_size(), 0, 0, cv::INTER_AREA);
-    out.rgb = Apply(sized);
-  }
+  cv::Mat rgb = frame.rgb;
+  if (rgb.size() != input_size()) cv::resize(frame.rgb, rgb, input_size(), 0, 0, cv::INTER_AREA);
+  out.rgb = Apply(rgb);
   if (!frame.depth.empty()) out.depth = MapSparse(frame.depth);
   out.lidar = MapPoints(frame.lidar, frame.camera);
   out.camera = output_;

@@ -110,7 +110,9 @@ PackedConv PackedConv::Pack(const torch::nn::Conv2dImpl& conv, const torch::nn::
 
 torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
   TORCH_CHECK(Accepts(x), "PackedConv for ", dtype_, " got a ", x.scalar_type(), " input");
-  if (int8_ && int8_->geometry().in_channels == x.size(1)) {
+  if (int8_) {
+    TORCH_CHECK(x.size(1) == int8_->geometry().in_channels, "int8 convolution of ", int8_->geometry().in_channels,
+                " channels got ", x.size(1));
     const torch::Tensor in = x.contiguous(torch::MemoryFormat::ChannelsLast);
     const int64_t n = in.size(0), h = in.size(2), w = in.size(3);
     const auto [oh, ow] = int8_->OutputSize(h, w);

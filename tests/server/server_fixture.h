@@ -225,6 +225,32 @@ class ServerTest : public ::testing::Test {
     return s;
   }
 
+  // Streams the first `frames` frames on a session opened by `open`, drops the stream, resumes it
+  // awaiting the last frame's answer and reads the replay: `sent` is the last answer as it came,
+  // `replay` the resumed stream's first message. The session's info in `info`.
+  void StreamThenReplay(const v1::StreamRequest& open, int frames, v1::SessionInfo* info, v1::StreamResponse* sent,
+                        v1::StreamResponse* replay) {
+    grpc::ClientContext ctx;
+    auto s = OpenStream(&ctx, info, open);
+    for (int i = 0; i < frames; ++i) {
+      ASSERT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i)])));
+      ASSERT_TRUE(s->Read(sent));
+    }
+    s->WritesDone();
+    s->Finish();
+    grpc::ClientContext rc;
+    rc.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
+    v1::StreamRequest resume;
+    resume.mutable_resume()->set_session_id(info->session_id());
+    resume.mutable_resume()->set_resume_token(info->resume_token());
+    resume.mutable_resume()->set_awaiting_frame_index(frames - 1);
+    v1::SessionInfo resumed;
+    auto rs = OpenStream(&rc, &resumed, resume);
+    ASSERT_TRUE(rs->Read(replay));
+    rs->WritesDone();
+    EXPECT_TRUE(rs->Finish().ok());
+  }
+
   // Expects the stream to end with `code` and a message containing `text` after writing `bad`.
   void ExpectStreamError(Stream* s, grpc::ClientContext*, const v1::StreamRequest& bad, grpc::StatusCode code,
                          const std::string& text) {

@@ -291,37 +291,18 @@ TEST_F(ServerTest, AReplayedAnswerIsTheSentOneByteForByteAndIsKeptCompact) {
     open.mutable_open()->mutable_options()->set_format(format);
     open.mutable_open()->mutable_options()->set_output_width(1242);
     open.mutable_open()->mutable_options()->set_output_height(375);
-    grpc::ClientContext ctx;
     v1::SessionInfo info;
-    auto s = OpenStream(&ctx, &info, open);
-    v1::StreamResponse sent;
-    for (int i = 0; i < 3; ++i) {
-      ASSERT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i)])));
-      ASSERT_TRUE(s->Read(&sent));
-    }
-    s->WritesDone();
-    s->Finish();
+    v1::StreamResponse sent, replay;
+    StreamThenReplay(open, 3, &info, &sent, &replay);
     ASSERT_EQ(sent.depth().frame_index(), 2);
-    // Kept compact: the snapshot (which carries the kept answer) is far smaller than a float32 answer.
-    v1::SessionSnapshot snap;
-    ASSERT_TRUE(Export(info.session_id(), &snap).ok());
-    EXPECT_LT(snap.blob().size(), size_t{1242} * 375 * 4 / 4) << "the kept answer is not the full-size map";
-    grpc::ClientContext rc;
-    rc.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
-    v1::StreamRequest resume;
-    resume.mutable_resume()->set_session_id(info.session_id());
-    resume.mutable_resume()->set_resume_token(info.resume_token());
-    resume.mutable_resume()->set_awaiting_frame_index(2);
-    v1::SessionInfo resumed;
-    auto rs = OpenStream(&rc, &resumed, resume);
-    v1::StreamResponse replay;
-    ASSERT_TRUE(rs->Read(&replay));
     EXPECT_EQ(replay.depth().format(), format);
     EXPECT_EQ(replay.depth().width(), 1242);
     EXPECT_EQ(replay.depth().height(), 375);
     EXPECT_EQ(replay.SerializeAsString(), sent.SerializeAsString()) << "the same bytes as the lost answer";
-    rs->WritesDone();
-    EXPECT_TRUE(rs->Finish().ok());
+    // Kept compact: the snapshot (which carries the kept answer) is far smaller than a float32 answer.
+    v1::SessionSnapshot snap;
+    ASSERT_TRUE(Export(info.session_id(), &snap).ok());
+    EXPECT_LT(snap.blob().size(), size_t{1242} * 375 * 4 / 4) << "the kept answer is not the full-size map";
   }
 }
 
@@ -336,32 +317,13 @@ TEST_F(ServerTest, ACameraSessionsReplayIsTheSentAnswer) {
   camera->set_cx_norm(0.5f);
   camera->set_cy_norm(0.5f);
   camera->set_ignore_bottom_norm(0.1f);
-  grpc::ClientContext ctx;
   v1::SessionInfo info;
-  auto s = OpenStream(&ctx, &info, open);
-  v1::StreamResponse sent;
-  for (int i = 0; i < 2; ++i) {
-    ASSERT_TRUE(s->Write(FrameRequest(i, (*frames_)[static_cast<size_t>(i)])));
-    ASSERT_TRUE(s->Read(&sent));
-  }
-  s->WritesDone();
-  s->Finish();
+  v1::StreamResponse sent, replay;
+  StreamThenReplay(open, 2, &info, &sent, &replay);
   const std::vector<float> depth = Floats(sent.depth());
   ASSERT_TRUE(std::any_of(depth.begin(), depth.end(), [](float d) { return std::isnan(d); }))
       << "the hood is not seen: the answer went through the camera's view";
-  grpc::ClientContext rc;
-  rc.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
-  v1::StreamRequest resume;
-  resume.mutable_resume()->set_session_id(info.session_id());
-  resume.mutable_resume()->set_resume_token(info.resume_token());
-  resume.mutable_resume()->set_awaiting_frame_index(1);
-  v1::SessionInfo resumed;
-  auto rs = OpenStream(&rc, &resumed, resume);
-  v1::StreamResponse replay;
-  ASSERT_TRUE(rs->Read(&replay));
   EXPECT_EQ(replay.SerializeAsString(), sent.SerializeAsString()) << "the same bytes as the lost answer";
-  rs->WritesDone();
-  EXPECT_TRUE(rs->Finish().ok());
 }
 
 // Two replicas sharing a session store (a directory here; Redis behind nginx in
