@@ -1,9 +1,10 @@
 # One library per folder of core/, each depending only on libraries listed before it:
 #
 #   depth::util                            depth::losses   geometry
-#   depth::data      util                  depth::eval     model
-#   depth::geometry  data                  depth::train    eval, losses
-#   depth::model     geometry              depth::serving  model
+#   depth::data      util                  depth::adapt    model, losses
+#   depth::geometry  data                  depth::eval     model, adapt
+#   depth::model     geometry              depth::train    eval, losses
+#                                          depth::serving  model, adapt
 #
 # util and data have no LibTorch (the client and the data tools link them alone); the rest do.
 # depth::core is every library but serving, for the tools and tests that train or evaluate.
@@ -94,6 +95,14 @@ add_library(depth::losses ALIAS depth_losses_lib)
 depth_reuse_torch_pch(depth_losses_lib)
 target_link_libraries(depth_losses_lib PUBLIC depth::geometry PRIVATE depth::options)
 
+# Online adaptation of a stream's decoder (sessions, depth_eval --adapt).
+add_library(depth_adapt_lib STATIC
+  adapt/online_adapter.cc
+)
+add_library(depth::adapt ALIAS depth_adapt_lib)
+depth_reuse_torch_pch(depth_adapt_lib)
+target_link_libraries(depth_adapt_lib PUBLIC depth::model depth::losses PRIVATE depth::options)
+
 add_library(depth_eval_lib STATIC
   eval/metrics.cc
   eval/evaluator.cc
@@ -102,7 +111,7 @@ add_library(depth_eval_lib STATIC
 )
 add_library(depth::eval ALIAS depth_eval_lib)
 depth_reuse_torch_pch(depth_eval_lib)
-target_link_libraries(depth_eval_lib PUBLIC depth::model PRIVATE depth::options)
+target_link_libraries(depth_eval_lib PUBLIC depth::adapt depth::model PRIVATE depth::options)
 
 # The trainer, with data-parallel training over LibTorch's c10d Gloo process group.
 add_library(depth_train_lib STATIC
@@ -118,7 +127,7 @@ target_link_libraries(depth_train_lib PUBLIC depth::eval depth::losses depth::mo
 
 add_library(depth_core_lib INTERFACE)
 add_library(depth::core ALIAS depth_core_lib)
-target_link_libraries(depth_core_lib INTERFACE depth::train depth::eval depth::losses depth::model depth::geometry
+target_link_libraries(depth_core_lib INTERFACE depth::train depth::eval depth::adapt depth::losses depth::model depth::geometry
   depth::data depth::util)
 
 # Serving: the serving core, sessions, model registry, batching, the session store (no gRPC:

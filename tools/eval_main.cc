@@ -76,6 +76,20 @@ ABSL_FLAG(std::string, camera_crop, "",
 ABSL_FLAG(bool, rescale_to_camera, false,
           "Scale each prediction for the test frame's camera as the server does for a session camera");
 
+ABSL_FLAG(std::string, adapt, "off",
+          "Online adaptation as an adapting session runs it: off | on | both (each model frozen and adapted)");
+ABSL_FLAG(int, adapt_every_n_frames, 4, "Adaptation: a step after every n-th frame");
+ABSL_FLAG(int, adapt_window_frames, 3, "Adaptation: a step learns from the last this-many frames");
+ABSL_FLAG(int, adapt_levels, 5, "Adaptation: the decoder's finest levels that adapt (5: all)");
+ABSL_FLAG(int, adapt_lag_frames, 4, "Adaptation: a step's weights answer from its newest frame + this");
+ABSL_FLAG(double, adapt_learning_rate, 1e-4, "Adaptation: Adam's learning rate");
+ABSL_FLAG(double, adapt_anchor_weight, 1.0, "Adaptation: pull towards the shared weights");
+ABSL_FLAG(double, adapt_sparse_weight, 0.1, "Adaptation: berHu on held-out sparse points beside view synthesis");
+ABSL_FLAG(std::string, adapt_pose_checkpoint, "",
+          "Adaptation: take the pose network from this checkpoint (default: the model's own)");
+ABSL_FLAG(std::string, adapt_warmup_drive, "",
+          "Adaptation: first stream this KITTI drive (unscored), then score the test drive with what was learned");
+
 namespace fs = std::filesystem;
 
 namespace {
@@ -88,6 +102,7 @@ int Fail(const absl::Status& s) {
 struct Model {
   std::string label, path;
   std::unique_ptr<depth::Predictor> predictor;
+  depth::DepthPredictor* adapting = nullptr;  // the predictor, when it adapts online (--adapt)
   depth::PoseNet pose{nullptr};                           // when the checkpoint holds one (--online_scale=odometry)
   std::optional<depth::CameraIntrinsics> trained_camera;  // at the input size, when the checkpoint names it
   depth::v1::Setting setting = depth::v1::SELF_SUPERVISED;
@@ -172,12 +187,47 @@ int main(int argc, char** argv) {
   int width = 0, height = 0;
   bool any_completion = false;
   std::string trained_pattern = "lines8";
+  const std::string adapt = absl::GetFlag(FLAGS_adapt);
+  if (adapt != "off" && adapt != "on" && adapt != "both") {
+    return Fail(absl::InvalidArgumentError(absl::StrCat("--adapt=", adapt, ": off | on | both")));
+  }
+  depth::AdaptationOptions adaptation;
+  adaptation.every_n_frames = absl::GetFlag(FLAGS_adapt_every_n_frames);
+  adaptation.lag_frames = absl::GetFlag(FLAGS_adapt_lag_frames);
+  adaptation.window_frames = absl::GetFlag(FLAGS_adapt_window_frames);
+  adaptation.adapted_levels = absl::GetFlag(FLAGS_adapt_levels);
+  adaptation.learning_rate = absl::GetFlag(FLAGS_adapt_learning_rate);
+  adaptation.anchor_weight = absl::GetFlag(FLAGS_adapt_anchor_weight);
+  adaptation.sparse_weight = absl::GetFlag(FLAGS_adapt_sparse_weight);
+  if (adapt != "off") {
+    if (absl::Status valid = depth::ValidateAdaptationOptions(adaptation); !valid.ok()) return Fail(valid);
+  }
+  depth::PoseNet adapt_pose{nullptr};
+  if (const std::string p = absl::GetFlag(FLAGS_adapt_pose_checkpoint); !p.empty()) {
+    auto ck = depth::LoadCheckpoint(p, device);
+    if (!ck.ok()) return Fail(ck.status());
+    if (ck->pose.is_empty()) return Fail(absl::InvalidArgumentError(absl::StrCat(p, " holds no pose network")));
+    adapt_pose = ck->pose;
+  }
+  std::shared_ptr<const depth::SequenceSource> warmup;
+  if (const std::string d = absl::GetFlag(FLAGS_adapt_warmup_drive); !d.empty()) {
+    auto drive = depth::KittiDrive::Open(d);
+    if (!drive.ok()) return Fail(drive.status());
+    warmup = std::move(drive).value();
+  }
+  // Each checkpoint frozen (unless --adapt=on), then adapted (unless --adapt=off).
+  std::vector<std::pair<size_t, bool>> runs;
   for (size_t i = 0; i < paths.size(); ++i) {
+    if (adapt != "on") runs.push_back({i, false});
+    if (adapt != "off") runs.push_back({i, true});
+  }
+  for (const auto& [i, adapted] : runs) {
     auto ck = depth::LoadCheckpoint(paths[i], device);
     if (!ck.ok()) return Fail(ck.status());
     Model m;
     m.path = paths[i];
     m.label = i < labels.size() ? labels[i] : fs::path(paths[i]).stem().string();
+    if (adapted) m.label += " adapted";
     m.setting = ck->header.model().setting();
     width = ck->header.model().input_width();
     height = ck->header.model().input_height();
@@ -189,6 +239,11 @@ int main(int argc, char** argv) {
           absl::StrCat("--view=canonical: ", paths[i], " does not name the camera it trained with")));
     }
     auto predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
+    if (adapted) {
+      depth::PoseNet pose = adapt_pose.is_empty() ? ck->pose : adapt_pose;
+      if (absl::Status on = predictor->EnableAdaptation(pose, adaptation, warmup != nullptr); !on.ok()) return Fail(on);
+      m.adapting = predictor.get();
+    }
     predictor->SetPrecision(*precision);
     if (absl::GetFlag(FLAGS_rescale_to_camera)) predictor->RescaleToFrameCamera(ck->header.training());
     m.predictor = std::move(predictor);
@@ -301,7 +356,7 @@ int main(int argc, char** argv) {
     PrintHeader();
     const std::string gc = absl::GetFlag(FLAGS_garg_crop);
     const bool garg_crop = !test.garg_cropped && (gc == "on" || (gc == "auto" && test.kitti));
-    std::vector<depth::PlotSeries> curves, scale_errors;
+    std::vector<depth::PlotSeries> curves, frame_curves, scale_errors;
     for (Model& m : models) {
       std::vector<double> oracle_scales;  // per-frame median-GT scale of this model (the paper's protocol)
       std::vector<bool> scalings;
@@ -332,11 +387,24 @@ int main(int argc, char** argv) {
           csv << "frame,index,abs_rel,sq_rel,rmse,rmse_log,a1,a2,a3,scale,arte,arte_literal,accumulated_rmse,held_out_"
                  "rmse,seconds\n";
         }
+        if (m.adapting != nullptr) {
+          m.adapting->ResetAdaptation();
+          if (warmup != nullptr) {
+            depth::EvalOptions warm = eo;
+            warm.first_frame = warm.last_frame = 0;
+            auto warmed = depth::EvaluateSequence(*m.predictor, *warmup, warm);
+            if (!warmed.ok()) return Fail(warmed.status());
+            std::printf("%-36s adapted on %s first (%zu frames, abs_rel there %.4f)\n", label.c_str(),
+                        warmup->name().c_str(), warmed->frames.size(), warmed->mean.abs_rel);
+          }
+        }
+        depth::PlotSeries frame_curve{label, {}};
         int frame_count = 0;
         auto report = depth::EvaluateSequence(
             *m.predictor, *test.source, eo,
             [&](const depth::FrameResult& r, const depth::Frame& native, const cv::Mat& answer) {
               ++frame_count;
+              frame_curve.y.push_back(r.metrics.abs_rel);
               cv::Mat pred = answer.clone();  // 0 where the model's view saw nothing: "no depth" in KITTI PNGs
               pred.setTo(0, answer != answer);
               if (scaling) oracle_scales.push_back(r.metrics.scale);
@@ -382,7 +450,13 @@ int main(int argc, char** argv) {
                       100.0 * report->seen_fraction);
         }
         if (report->mean_held_out) PrintRow(label, "held-out", *report->mean_held_out, nullptr, report->frames.size());
+        if (m.adapting != nullptr && m.adapting->adapter() != nullptr) {
+          const depth::OnlineAdapter& a = *m.adapting->adapter();
+          std::printf("%-36s %lld adaptation steps, last loss %.4f, %.1f MB held\n", label.c_str(),
+                      static_cast<long long>(a.steps()), a.last_loss(), a.Bytes() / 1e6);
+        }
         curves.push_back({label, report->accumulated_rmse});
+        frame_curves.push_back(std::move(frame_curve));
       }
       if (m.setting != depth::v1::SELF_SUPERVISED || m.baseline) continue;
       for (const OnlineSource& online_source : online_sources) {
@@ -433,7 +507,11 @@ int main(int argc, char** argv) {
       cv::Mat plot = depth::LinePlot(curves, "Accumulated average RMSE: " + test.source->name(), "frame", "RMSE (m)");
       const std::string path = (fs::path(out_dir) / (test.source->name() + "__accumulated_rmse.png")).string();
       cv::imwrite(path, plot);
-      std::printf("wrote %s and per-frame CSVs to %s\n", path.c_str(), out_dir.c_str());
+      cv::Mat per_frame =
+          depth::LinePlot(frame_curves, "Per-frame abs_rel: " + test.source->name(), "frame", "abs_rel");
+      const std::string frames_path = (fs::path(out_dir) / (test.source->name() + "__abs_rel.png")).string();
+      cv::imwrite(frames_path, per_frame);
+      std::printf("wrote %s, %s and per-frame CSVs to %s\n", path.c_str(), frames_path.c_str(), out_dir.c_str());
     }
   }
   return 0;

@@ -27,6 +27,23 @@ void DepthPredictor::SetPrecision(InferencePrecision precision) {
   PrepareModule(*net_, precision);
 }
 
+absl::Status DepthPredictor::EnableAdaptation(PoseNet pose, const AdaptationOptions& options, bool keep_on_reset) {
+  DEPTH_RETURN_IF_ERROR(ValidateAdaptationOptions(options));
+  if (net_->ComputeDtype() != torch::kFloat32) {
+    return absl::FailedPreconditionError("EnableAdaptation before SetPrecision: it needs the float32 decoder");
+  }
+  if (!pose.is_empty()) pose->to(device_);
+  adaptation_ = Adaptation{std::move(pose), options, keep_on_reset,
+                           std::make_shared<const DecoderWeights>(CopyDecoderWeights(*net_))};
+  adapter_.reset();
+  return absl::OkStatus();
+}
+
+void DepthPredictor::Reset() {
+  state_ = {};
+  if (adaptation_ && !adaptation_->keep_on_reset) adapter_.reset();
+}
+
 absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Mat& sparse) {
   const v1::ModelConfig& config = net_->config();
   if (frame.rgb.cols != config.input_width() || frame.rgb.rows != config.input_height()) {
@@ -37,16 +54,36 @@ absl::StatusOr<cv::Mat> DepthPredictor::Predict(const Frame& frame, const cv::Ma
   if (config.setting() == v1::COMPLETION && sparse.empty()) {
     return absl::InvalidArgumentError("a completion model needs sparse depth");
   }
+  if (adaptation_ && adapter_ == nullptr) {
+    DEPTH_ASSIGN_OR_RETURN(adapter_, OnlineAdapter::Create(net_, adaptation_->initial, adaptation_->pose, precision_,
+                                                           adaptation_->options));
+  }
+  OnlineAdapter::Answering adapted;
+  if (adapter_ != nullptr) {
+    const int64_t index = adapter_->next_index();
+    while (!adapter_->ReadyFor(index)) DEPTH_RETURN_IF_ERROR(adapter_->RunStep());
+    DEPTH_ASSIGN_OR_RETURN(adapted, adapter_->DecoderFor(index));
+  }
   cv::Mat out;
+  AdaptationFrame seen;
   DEPTH_RETURN_IF_ERROR(CallGuarded("depth inference", [&] {
     torch::NoGradGuard no_grad;
     const ModelInput input = PrepareModelInput(frame.rgb, sparse, frame.rgb.cols, frame.rgb.rows);
     torch::Tensor image = PrepareInput(input.image.unsqueeze(0).to(device_), precision_);
     torch::Tensor sparse_t = input.sparse.defined() ? input.sparse.unsqueeze(0).to(device_) : torch::Tensor();
-    DepthNetOutput o = net_->forward(image, sparse_t, net_->StateOrInitial(state_));
-    state_ = o.state;
-    out = TensorToMap(net_->ToDepth(o.disparities[0])[0].to(torch::kFloat32));
+    const LstmState before = net_->StateOrInitial(state_);
+    EncodedFrame encoded = net_->Encode(image, sparse_t, before);
+    const std::vector<torch::Tensor> disparities = net_->Decode(encoded, adapted.decoder.get());
+    state_ = encoded.state;
+    out = TensorToMap(net_->ToDepth(disparities[0])[0].to(torch::kFloat32));
+    if (adapter_ != nullptr) {
+      seen = AdaptationFrame{0, input.image.unsqueeze(0).to(device_, torch::kFloat32), sparse_t, before, frame.camera};
+    }
   }));
+  // Learned from only after its own answer: the step's weights answer later frames.
+  if (adapter_ != nullptr && adapter_->Observe(std::move(seen), adapted.generation)) {
+    DEPTH_RETURN_IF_ERROR(adapter_->RunStep());
+  }
   if (trained_camera_) {
     out *= CameraDepthScale(config, *trained_camera_, frame.camera.fx_norm(), frame.camera.fy_norm());
   }

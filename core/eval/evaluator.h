@@ -8,11 +8,13 @@
 #include <opencv2/core.hpp>
 
 #include <functional>
+#include <memory>
 #include <optional>
 #include <string>
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "core/adapt/online_adapter.h"
 #include "core/data/frame.h"
 #include "core/data/sparse_pattern.h"
 #include "core/eval/metrics.h"
@@ -41,7 +43,7 @@ class Predictor {
 class DepthPredictor final : public Predictor {
  public:
   DepthPredictor(DepthNet net, torch::Device device);
-  void Reset() override { state_ = {}; }
+  void Reset() override;
   absl::StatusOr<cv::Mat> Predict(const Frame& frame, const cv::Mat& sparse) override;
   int width() const override { return net_->config().input_width(); }
   int height() const override { return net_->config().input_height(); }
@@ -52,6 +54,14 @@ class DepthPredictor final : public Predictor {
   void RescaleToFrameCamera(const v1::TrainingMetadata& trained) { trained_camera_ = trained; }
   // Run as the server does at `precision` (core/model/inference_precision.h); default fp32.
   void SetPrecision(InferencePrecision precision);
+  // Adapt online as an adapting session does (core/adapt/online_adapter.h): each frame is answered
+  // from the weights before it was used, then learned from. Call before SetPrecision (the decoder's
+  // float32 weights are copied here). `pose`: the pose network (null: completion models only).
+  // Reset drops what was learned unless keep_on_reset (a stream that goes on across sequences).
+  absl::Status EnableAdaptation(PoseNet pose, const AdaptationOptions& options, bool keep_on_reset = false);
+  const OnlineAdapter* adapter() const { return adapter_.get(); }
+  // Drops what was learned, keep_on_reset or not: the next frame starts a fresh adaptation.
+  void ResetAdaptation() { adapter_.reset(); }
 
  private:
   DepthNet net_;
@@ -59,6 +69,14 @@ class DepthPredictor final : public Predictor {
   LstmState state_;
   std::optional<v1::TrainingMetadata> trained_camera_;
   InferencePrecision precision_ = InferencePrecision::kFloat32;
+  struct Adaptation {
+    PoseNet pose;
+    AdaptationOptions options;
+    bool keep_on_reset = false;
+    std::shared_ptr<const DecoderWeights> initial;
+  };
+  std::optional<Adaptation> adaptation_;
+  std::unique_ptr<OnlineAdapter> adapter_;  // built at the first frame, in the final precision
 };
 
 // Baseline: a constant depth, the frame's median ground truth (an oracle for scale, not for shape).

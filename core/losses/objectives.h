@@ -22,6 +22,7 @@ struct LossOptions {
   double ssim_weight = 0.85;        // alpha of the photometric error
   double smoothness_weight = 1e-3;  // nu
   bool automask = true;             // Monodepth2's auto-masking (mu)
+  bool automask_tie_noise = true;   // off: no random draw (MinReprojectionError's tie_noise)
   double min_depth = 0.1;           // disparity-to-depth range, metres
   double max_depth = 100.0;
   int64_t sparse_ramp_steps = 1000;  // completion: lambda reaches 1e-2 after this many iterations

@@ -69,12 +69,13 @@ std::vector<torch::Tensor> IdentityErrors(const PhotometricTarget& target,
 }
 
 MinReprojection MinReprojectionError(const PhotometricTarget& target, const std::vector<torch::Tensor>& warped_sources,
-                                     const std::vector<torch::Tensor>& identity_errors, double alpha) {
+                                     const std::vector<torch::Tensor>& identity_errors, double alpha,
+                                     bool tie_noise) {
   TORCH_CHECK(!warped_sources.empty(), "MinReprojectionError needs at least one source");
   std::vector<torch::Tensor> errors;
   for (const auto& identity : identity_errors) {
     // Noise breaks ties with the warped error (Monodepth2's choice of scale).
-    errors.push_back(identity + torch::randn_like(identity) * 1e-5);
+    errors.push_back(tie_noise ? identity + torch::randn_like(identity) * 1e-5 : identity);
   }
   const int64_t num_identity = static_cast<int64_t>(errors.size());
   for (const auto& warped : warped_sources) errors.push_back(PhotometricError(warped, target, alpha));

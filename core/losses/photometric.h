@@ -49,8 +49,11 @@ std::vector<torch::Tensor> IdentityErrors(const PhotometricTarget& target,
 // (`identity_errors` not empty), the errors of the unwarped sources, plus tiny noise drawn here to
 // break ties, join the minimum, so pixels that do not change between frames (static camera,
 // objects moving with it) drop out.
+// tie_noise false: ties go to the unwarped sources, with no random draw (answers that must not depend
+// on a shared random generator: online adaptation).
 MinReprojection MinReprojectionError(const PhotometricTarget& target, const std::vector<torch::Tensor>& warped_sources,
-                                     const std::vector<torch::Tensor>& identity_errors, double alpha = 0.85);
+                                     const std::vector<torch::Tensor>& identity_errors, double alpha = 0.85,
+                                     bool tie_noise = true);
 MinReprojection MinReprojectionError(const torch::Tensor& target, const std::vector<torch::Tensor>& warped_sources,
                                      const std::vector<torch::Tensor>& raw_sources, bool automask, double alpha = 0.85);
 

@@ -49,13 +49,24 @@ torch::Tensor DepthNetImpl::DepthToLogit(const torch::Tensor& depth) const {
 
 DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Tensor& sparse_depth,
                                      const LstmState& state) {
+  EncodedFrame encoded = Encode(image, sparse_depth, state);
+  DepthNetOutput out;
+  out.disparities = Decode(encoded);
+  out.state = std::move(encoded.state);
+  out.bottleneck = std::move(encoded.bottleneck);
+  return out;
+}
+
+EncodedFrame DepthNetImpl::Encode(const torch::Tensor& image, const torch::Tensor& sparse_depth,
+                                  const LstmState& state) {
   TORCH_CHECK(image.dim() == 4 && image.size(1) == 3, "DepthNet expects [B, 3, H, W] images, got ", image.sizes());
   TORCH_CHECK(image.size(2) == config_.input_height() && image.size(3) == config_.input_width(), "DepthNet expects ",
               config_.input_height(), "x", config_.input_width(), " input, got ", image.size(2), "x", image.size(3));
   // The convolutions' dtype: float32 in training, bfloat16 after PrepareModule for bf16 serving.
   // The sparse branch and the fill prior are computed in float32 and only their network input is cast.
   const torch::ScalarType dtype = ComputeDtype();
-  torch::Tensor sparse, prior_logit;
+  EncodedFrame out;
+  torch::Tensor sparse;
   if (TakesSparseDepth(config_)) {
     TORCH_CHECK(sparse_depth.defined(), "the completion setting needs sparse depth");
     TORCH_CHECK(sparse_depth.dim() == 4 && sparse_depth.size(1) == 1, "sparse depth must be [B, 1, H, W], got ",
@@ -65,24 +76,39 @@ DepthNetOutput DepthNetImpl::forward(const torch::Tensor& image, const torch::Te
     const torch::Tensor scaled = metres / config_.sparse_depth_scale_m() * valid;
     if (config_.classical_fill_prior()) {
       const torch::Tensor fill = ClassicalFillPrior(metres);
-      prior_logit = DepthToLogit(fill);
+      out.prior_logit = DepthToLogit(fill);
       sparse = torch::cat({scaled, valid, fill / config_.sparse_depth_scale_m()}, 1).to(dtype);
     } else {
       sparse = torch::cat({scaled, valid}, 1).to(dtype);
     }
   }
-  std::vector<torch::Tensor> features = encoder_->forward(image.to(dtype), sparse);
-  DepthNetOutput out;
+  out.features = encoder_->forward(image.to(dtype), sparse);
   if (recurrent()) {
     TORCH_CHECK(state.defined(), "a recurrent DepthNet needs a state: pass InitialState(batch) for a new sequence");
-    out.bottleneck = features[4];
-    auto [h, new_state] = lstm_->forward(features[4], state);
-    features[4] = h.to(dtype);
+    out.bottleneck = out.features[4];
+    auto [h, new_state] = lstm_->forward(out.features[4], state);
+    out.features[4] = h.to(dtype);
     out.state = std::move(new_state);
   }
-  const double correction_scale = config_.fill_correction_scale() > 0 ? config_.fill_correction_scale() : 1.0;
-  out.disparities = decoder_->forward(features, prior_logit, correction_scale);
   return out;
+}
+
+std::vector<torch::Tensor> DepthNetImpl::Decode(const EncodedFrame& encoded, DepthDecoderImpl* decoder) {
+  const double correction_scale = config_.fill_correction_scale() > 0 ? config_.fill_correction_scale() : 1.0;
+  DepthDecoderImpl& d = decoder != nullptr ? *decoder : *decoder_;
+  if (decoder == nullptr || d.ComputeDtype() == ComputeDtype()) {
+    return d.forward(encoded.features, encoded.prior_logit, correction_scale);
+  }
+  std::vector<torch::Tensor> features;
+  for (const torch::Tensor& f : encoded.features) features.push_back(f.to(d.ComputeDtype()));
+  return d.forward(features, encoded.prior_logit, correction_scale);
+}
+
+std::array<int64_t, 5> DepthNetImpl::DecoderChannels() const {
+  std::array<int64_t, 5> channels{};
+  for (int i = 0; i < 5; ++i) channels[i] = kEncoderChannels[i];
+  if (recurrent()) channels[4] = config_.lstm_hidden_channels();
+  return channels;
 }
 
 torch::ScalarType DepthNetImpl::ComputeDtype() const { return decoder_->ComputeDtype(); }

@@ -27,6 +27,14 @@ struct DepthNetOutput {
   torch::Tensor bottleneck;
 };
 
+// A frame through the encoder (and the ConvLSTM): what the decoder reads.
+struct EncodedFrame {
+  std::vector<torch::Tensor> features;  // five levels, finest first; the ConvLSTM's output last (recurrent)
+  torch::Tensor prior_logit;            // completion with a classical-fill prior, else undefined
+  LstmState state;                      // after this frame; undefined for image-based models
+  torch::Tensor bottleneck;             // what the ConvLSTM read; undefined for image-based models
+};
+
 class DepthNetImpl : public torch::nn::Module {
  public:
   // `config` must have passed ValidateModelConfig (after WithDefaults).
@@ -41,6 +49,13 @@ class DepthNetImpl : public torch::nn::Module {
   // The learned initial state (H0, C0) broadcast to a batch of `batch` sequences. Gradients flow
   // into H0/C0 (training stage 1). Undefined for image-based models.
   LstmState InitialState(int64_t batch) const;
+  // forward in its two halves, so that a decoder of the same shape (a session's adapted copy,
+  // core/adapt/online_adapter.h) can answer from this network's encoder: forward(...) is
+  // Decode(Encode(...)). decoder null: this network's own.
+  EncodedFrame Encode(const torch::Tensor& image, const torch::Tensor& sparse_depth, const LstmState& state);
+  std::vector<torch::Tensor> Decode(const EncodedFrame& encoded, DepthDecoderImpl* decoder = nullptr);
+  // The channels of the five levels the decoder reads (DepthDecoder's constructor argument).
+  std::array<int64_t, 5> DecoderChannels() const;
   // `state` itself, or the learned initial state where it is undefined (a new or reset sequence):
   // the one place that decides what "no state yet" means.
   LstmState StateOrInitial(const LstmState& state, int64_t batch = 1) const;

@@ -169,7 +169,7 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
           absl::StrCat("init_checkpoint ", path, " holds a different depth network than the config: {",
                        ck.header.model().ShortDebugString(), "} against {", config.model().ShortDebugString(), "}"));
     }
-    if (!t->pose_.is_empty() && ck.pose.is_empty()) {
+    if (!t->pose_.is_empty() && ck.pose.is_empty() && !config.pose_only()) {
       return absl::FailedPreconditionError(absl::StrCat(
           "init_checkpoint ", path, " has no pose network (a serving export?): use a training checkpoint"));
     }
@@ -179,7 +179,11 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
       std::printf("init_checkpoint %s: %d of %zu tensors copied; the completion-only layers start fresh\n",
                   path.c_str(), copied, t->net_->named_parameters().size() + t->net_->named_buffers().size());
     }
-    if (!t->pose_.is_empty()) t->pose_ = ck.pose;
+    if (!t->pose_.is_empty() && !ck.pose.is_empty()) t->pose_ = ck.pose;
+  }
+  if (config.pose_only()) {
+    // The depth network is fixed: no gradient, and its batch norm keeps the statistics it had.
+    for (torch::Tensor& p : t->net_->parameters()) p.set_requires_grad(false);
   }
   t->loss_options_.ssim_weight = config.ssim_weight();
   t->loss_options_.smoothness_weight = config.smoothness_weight();
@@ -205,7 +209,8 @@ absl::StatusOr<std::unique_ptr<Trainer>> Trainer::Create(const v1::TrainingConfi
 }
 
 std::vector<torch::Tensor> Trainer::TrainedParameters() const {
-  std::vector<torch::Tensor> params = net_->parameters();
+  std::vector<torch::Tensor> params;
+  if (!config_.pose_only()) params = net_->parameters();
   if (!pose_.is_empty()) {
     for (const torch::Tensor& p : pose_->parameters()) params.push_back(p);
   }
@@ -243,7 +248,7 @@ void Trainer::BuildOptimizer() {
 }
 
 void Trainer::SetInitialStateTrainable(bool trainable) {
-  if (!net_->recurrent()) return;
+  if (!net_->recurrent() || config_.pose_only()) return;
   for (torch::Tensor* p : {&net_->initial_hidden(), &net_->initial_cell()}) {
     p->set_requires_grad(trainable);
     // No gradient at all (not a zero one): Adam would otherwise keep moving it on stage-1 momentum.
@@ -336,6 +341,10 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
     AutocastScope autocast(bf16);
     out = net_->forward(image, sparse, state);
   }
+  if (config_.pose_only()) {
+    // The fixed depth network runs in eval mode, which answers the full-resolution scale only.
+    out.disparities.resize(1);
+  }
   if (bf16) {
     for (torch::Tensor& d : out.disparities) d = Float32(d);
     out.bottleneck = Float32(out.bottleneck);
@@ -405,7 +414,7 @@ absl::StatusOr<LossBreakdown> Trainer::Step(const Batch& batch, int stage) {
   const int64_t parts = b / micro;
   LossBreakdown mean;
   DEPTH_RETURN_IF_ERROR(CallGuarded("training step", [&] {
-    net_->train();
+    net_->train(!config_.pose_only());
     if (!pose_.is_empty()) pose_->train();
     optimizer_->zero_grad();
     const bool carried_fits = carried_.defined() && carried_.h.size(0) == b;
@@ -595,7 +604,7 @@ absl::StatusOr<ValidationSummary> Trainer::Validate() {
   }
   summary.metrics = MeanMetrics(per_frame);
   summary.frames = static_cast<int>(per_frame.size());
-  net_->train();
+  net_->train(!config_.pose_only());
   return summary;
 }
 
