@@ -98,6 +98,9 @@ v1::ServerConfig WithDefaults(v1::ServerConfig c) {
   if (c.listener_stall_ms() == 0) c.set_listener_stall_ms(1500);
   if (c.sessions_reserved_for_new_identities() == 0) c.set_sessions_reserved_for_new_identities(c.max_sessions() / 16);
   if (c.omp_wait_policy().empty()) c.set_omp_wait_policy("inherit");
+  if (!c.has_max_adapting_sessions()) c.set_max_adapting_sessions(2);
+  if (c.adaptation_threads() == 0) c.set_adaptation_threads(1);
+  if (c.adaptation_cpu_share() == 0) c.set_adaptation_cpu_share(0.5);
   return c;
 }
 
@@ -148,6 +151,9 @@ ServingCoreOptions CoreOptionsFromConfig(const v1::ServerConfig& c) {
   o.reduced_jpeg_decode = !c.full_size_jpeg_decode();
   o.snapshot_every_frames = c.snapshot_every_frames();
   o.reload_every = absl::Seconds(c.reload_interval_s());
+  o.sessions.max_adapting_sessions = c.max_adapting_sessions();
+  o.adaptation.threads = c.adaptation_threads();
+  o.adaptation.cpu_share = c.adaptation_cpu_share();
   return options;
 }
 }  // namespace
@@ -210,6 +216,12 @@ absl::Status ValidateServerConfig(const v1::ServerConfig& c) {
     return absl::InvalidArgumentError(absl::StrCat("sessions_reserved_for_new_identities ",
                                                    c.sessions_reserved_for_new_identities(), " must be in 0..",
                                                    c.max_sessions() - 1, " (below max_sessions)"));
+  }
+  if (c.max_adapting_sessions() < 0 || c.max_adapting_sessions() > c.max_sessions() || c.adaptation_threads() < 1 ||
+      !(c.adaptation_cpu_share() > 0 && c.adaptation_cpu_share() <= 1)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "max_adapting_sessions ", c.max_adapting_sessions(), " must be in 0..max_sessions, adaptation_threads ",
+        c.adaptation_threads(), " >= 1 and adaptation_cpu_share ", c.adaptation_cpu_share(), " in (0, 1]"));
   }
   if (c.snapshot_every_frames() < 0 || c.session_store_ttl_s() < 0) {
     return absl::InvalidArgumentError("snapshot_every_frames and session_store_ttl_s must be >= 0");

@@ -18,8 +18,9 @@
 namespace depth::testing_util {
 
 // The training camera is KITTI's (fx 0.58, fy 1.92 of the image size; principal point centred).
+// with_pose: the file holds a pose network too (what online adaptation of a self-supervised model needs).
 inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& name, v1::Setting setting,
-                           const std::string& version, uint64_t seed) {
+                           const std::string& version, uint64_t seed, bool with_pose = false) {
   v1::ModelConfig c;
   c.set_setting(setting);
   c.set_variant(v1::RECURRENT);
@@ -39,7 +40,13 @@ inline void WriteTinyModel(const std::filesystem::path& dir, const std::string& 
   meta.set_fy_norm(1.92f);
   meta.set_cx_norm(0.5f);
   meta.set_cy_norm(0.5f);
-  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta).ok());
+  CheckpointWriteOptions options;
+  PoseNet pose{nullptr};
+  if (with_pose) {
+    pose = PoseNet();
+    options.pose = &pose;
+  }
+  ASSERT_TRUE(SaveCheckpoint((dir / (name + ".ckpt")).string(), net, meta, options).ok());
 }
 
 // A folder of its own (under the temp directory, removed at the end) holding the tiny

@@ -78,11 +78,11 @@ ABSL_FLAG(bool, rescale_to_camera, false,
 
 ABSL_FLAG(std::string, adapt, "off",
           "Online adaptation as an adapting session runs it: off | on | both (each model frozen and adapted)");
-ABSL_FLAG(int, adapt_every_n_frames, 4, "Adaptation: a step after every n-th frame");
+ABSL_FLAG(int, adapt_every_n_frames, 2, "Adaptation: a step after every n-th frame");
 ABSL_FLAG(int, adapt_window_frames, 3, "Adaptation: a step learns from the last this-many frames");
-ABSL_FLAG(int, adapt_levels, 5, "Adaptation: the decoder's finest levels that adapt (5: all)");
-ABSL_FLAG(int, adapt_lag_frames, 4, "Adaptation: a step's weights answer from its newest frame + this");
-ABSL_FLAG(double, adapt_learning_rate, 1e-4, "Adaptation: Adam's learning rate");
+ABSL_FLAG(int, adapt_levels, 2, "Adaptation: the decoder's finest levels that adapt (5: all)");
+ABSL_FLAG(int, adapt_lag_frames, 2, "Adaptation: a step's weights answer from its newest frame + this");
+ABSL_FLAG(double, adapt_learning_rate, 3e-5, "Adaptation: Adam's learning rate");
 ABSL_FLAG(double, adapt_anchor_weight, 1.0, "Adaptation: pull towards the shared weights");
 ABSL_FLAG(double, adapt_sparse_weight, 0.1, "Adaptation: berHu on held-out sparse points beside view synthesis");
 ABSL_FLAG(std::string, adapt_pose_checkpoint, "",

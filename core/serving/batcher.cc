@@ -149,6 +149,47 @@ void Batcher::Release(const std::vector<InferenceRequest>& batch) {
     if (r.session) busy_.erase(r.session.get());
 }
 
+OnlineAdapter::Answering Batcher::AdaptedDecoder(const InferenceRequest& request) {
+  if (!request.session || request.session->adapter() == nullptr) return {};
+  OnlineAdapter& adapter = *request.session->adapter();
+  // The serving core waited for the step before the frame came here; a reset in between can only
+  // make it ready sooner. Bounded all the same, so that a stuck worker fails the frame.
+  const int64_t index = adapter.next_index();
+  if (!adapter.WaitReady(index, absl::Seconds(30))) {
+    throw std::runtime_error("the adaptation step that answers this frame did not finish within 30 s");
+  }
+  absl::StatusOr<OnlineAdapter::Answering> answering = adapter.DecoderFor(index);
+  if (!answering.ok()) throw std::runtime_error(std::string(answering.status().message()));
+  return *std::move(answering);
+}
+
+torch::Tensor Batcher::DecodeRows(DepthNetImpl& net, const EncodedFrame& encoded,
+                                  const std::vector<OnlineAdapter::Answering>& adapted) {
+  std::vector<int64_t> shared;
+  for (size_t i = 0; i < adapted.size(); ++i)
+    if (adapted[i].decoder == nullptr) shared.push_back(static_cast<int64_t>(i));
+  if (shared.size() == adapted.size()) return net.Decode(encoded)[0];
+  auto rows = [&](const std::vector<int64_t>& index) {
+    const torch::Tensor idx = torch::tensor(index, torch::kLong);
+    EncodedFrame part;
+    for (const torch::Tensor& f : encoded.features) part.features.push_back(f.index_select(0, idx));
+    if (encoded.prior_logit.defined()) part.prior_logit = encoded.prior_logit.index_select(0, idx);
+    return part;
+  };
+  std::vector<torch::Tensor> out(adapted.size());
+  if (!shared.empty()) {
+    const torch::Tensor d = net.Decode(rows(shared))[0];
+    for (size_t k = 0; k < shared.size(); ++k) out[static_cast<size_t>(shared[k])] = d[static_cast<int64_t>(k)];
+  }
+  for (size_t i = 0; i < adapted.size(); ++i) {
+    if (adapted[i].decoder != nullptr) {
+      out[i] = net.Decode(rows({static_cast<int64_t>(i)}), adapted[i].decoder.get())[0][0].to(torch::kFloat32);
+    }
+  }
+  for (torch::Tensor& d : out) d = d.to(torch::kFloat32);
+  return torch::stack(out);
+}
+
 void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
   if (batch.empty()) return;
   const std::shared_ptr<const ServedModel>& model = batch[0].session ? batch[0].session->model() : batch[0].model;
@@ -177,8 +218,15 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
     torch::Tensor s = sparse.empty() ? torch::Tensor() : torch::stack(sparse).to(device);
     LstmState state = model->net->StackStates(states);
     if (state.defined()) state = {state.h.to(device), state.c.to(device)};
-    DepthNetOutput out = model->net->forward(x, s, state);
-    torch::Tensor depth = model->net->ToDepth(out.disparities[0]).to(torch::kCPU, torch::kFloat32);
+    // Adapting sessions answer from the decoder their adaptation holds at this frame: the encoder
+    // (and ConvLSTM) pass stays one batch, the decoders split by session.
+    std::vector<OnlineAdapter::Answering> adapted(batch.size());
+    for (size_t i = 0; i < batch.size(); ++i) adapted[i] = AdaptedDecoder(batch[i]);
+    EncodedFrame encoded = model->net->Encode(x, s, state);
+    const torch::Tensor disparity = DecodeRows(*model->net, encoded, adapted);
+    DepthNetOutput out;
+    out.state = encoded.state;
+    torch::Tensor depth = model->net->ToDepth(disparity).to(torch::kCPU, torch::kFloat32);
     for (size_t i = 0; i < batch.size(); ++i) {
       const int64_t row = static_cast<int64_t>(i);
       const double scale = batch[i].session ? CameraDepthScale(*model, batch[i].session->model_camera()) : 1.0;
@@ -195,6 +243,18 @@ void Batcher::RunBatch(std::vector<InferenceRequest> batch) {
         // Sessions keep float32 state whatever precision computed it.
         const LstmState next = out.state.Row(row);
         batch[i].session->WriteState(reads[i].generation, {next.h.to(torch::kFloat32), next.c.to(torch::kFloat32)});
+      }
+      if (batch[i].session && batch[i].session->adapter() != nullptr) {
+        // Learned from only now that it is answered: the step's weights answer later frames.
+        Session& session = *batch[i].session;
+        AdaptationFrame frame;
+        frame.image = batch[i].image.unsqueeze(0).to(torch::kCPU, torch::kFloat32);
+        if (batch[i].sparse.defined()) frame.sparse = batch[i].sparse.unsqueeze(0).to(torch::kCPU, torch::kFloat32);
+        frame.state_before = reads[i].state;
+        frame.camera = SessionIntrinsics(*model, session.model_camera(), model->width(), model->height());
+        if (session.adapter()->Observe(std::move(frame), adapted[i].generation) && options_.adaptation_due) {
+          options_.adaptation_due(batch[i].session);
+        }
       }
     }
     // The forward pass and the sessions' online scale (an odometry frame's alignment is a sizeable part).

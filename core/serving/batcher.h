@@ -40,6 +40,9 @@ struct BatcherOptions {
   // Size each pass's thread team, up to choose_threads_up_to, to the CPUs other processes leave
   // free (core/util/thread_count_chooser.h); 0 or 1: every pass runs on the worker thread's count.
   int choose_threads_up_to = 0;
+  // An adapting session's step became due with the frame just answered (the serving core hands it
+  // to its adaptation worker). Unset: due steps wait for whoever runs them.
+  std::function<void(std::shared_ptr<Session>)> adaptation_due;
   // What queue times are measured on (tests: a fake clock; the forward pass is timed on real time).
   std::function<absl::Time()> clock = [] { return absl::Now(); };
 };
@@ -89,6 +92,11 @@ class Batcher {
   std::vector<Pending> TakeBatchLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   // The batch's sessions may submit again.
   void Release(const std::vector<InferenceRequest>& batch) ABSL_LOCKS_EXCLUDED(mutex_);
+  // An adapting session's decoder for its frame (null: the shared one); throws if it cannot be had.
+  static OnlineAdapter::Answering AdaptedDecoder(const InferenceRequest& request);
+  // The full-resolution disparity [B, 1, H, W] of each row, through its session's decoder.
+  static torch::Tensor DecodeRows(DepthNetImpl& net, const EncodedFrame& encoded,
+                                  const std::vector<OnlineAdapter::Answering>& adapted);
 
   const BatcherOptions options_;
   absl::Mutex mutex_;

@@ -293,7 +293,26 @@ absl::Status ValidateSessionOptions(const v1::SessionOptions& o, const CodecLimi
   if (absl::Status s = ValidateClientCamera(ClientCameraOf(c)); !s.ok()) {
     return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
   }
-  return absl::OkStatus();
+  return SessionAdaptation(o).status();
+}
+
+absl::StatusOr<std::optional<AdaptationOptions>> SessionAdaptation(const v1::SessionOptions& o) {
+  const v1::AdaptationOptions& a = o.adaptation();
+  if (!a.enabled()) {
+    if (a.ByteSizeLong() > 0) {
+      return absl::InvalidArgumentError("options.adaptation has settings but enabled is false: set enabled: true");
+    }
+    return std::nullopt;
+  }
+  AdaptationOptions out;
+  if (a.every_n_frames() != 0) out.every_n_frames = a.every_n_frames();
+  if (a.lag_frames() != 0) out.lag_frames = a.lag_frames();
+  if (a.window_frames() != 0) out.window_frames = a.window_frames();
+  if (a.learning_rate() != 0) out.learning_rate = a.learning_rate();
+  if (absl::Status s = ValidateAdaptationOptions(out); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+  }
+  return out;
 }
 
 absl::StatusOr<std::string> EncodeDepth(const cv::Mat& depth_map, cv::Size size, v1::DepthFormat format) {

@@ -8,6 +8,7 @@
 #include <string>
 
 #include "absl/status/statusor.h"
+#include "core/adapt/online_adapter.h"
 #include "core/data/client_camera.h"
 #include "core/geometry/metric_scale.h"
 #include "depth/v1/depth_service.pb.h"
@@ -55,6 +56,9 @@ absl::StatusOr<std::optional<OdometryReading>> ReadOdometry(const v1::Frame& fra
 // 0..max_image_dimension, known format and queue policy, usable camera (all zero = the model's;
 // otherwise finite, fx and fy > 0, principal point inside the image). INVALID_ARGUMENT naming the field.
 absl::Status ValidateSessionOptions(const v1::SessionOptions& options, const CodecLimits& limits);
+// The session's online adaptation (nullopt: frozen), zero fields at the defaults (AdaptationOptions).
+// INVALID_ARGUMENT naming the field ("options.adaptation.<field>") when a value is out of range.
+absl::StatusOr<std::optional<AdaptationOptions>> SessionAdaptation(const v1::SessionOptions& options);
 // The wire's camera as core declares it (distortion coefficients beyond the fifth are dropped:
 // ValidateSessionOptions refuses them).
 ClientCamera ClientCameraOf(const v1::CameraIntrinsics& camera);

@@ -40,6 +40,11 @@ class ServingCollectable : public prometheus::Collectable {
     out.push_back(Gauge("depth_active_sessions", "Sessions currently held.", sessions_.size()));
     out.push_back(Gauge("depth_session_state_bytes", "Bytes of recurrent state held over all sessions.",
                         static_cast<double>(sessions_.StateBytes())));
+    out.push_back(Gauge("depth_adapting_sessions", "Sessions adapting online.",
+                        static_cast<double>(sessions_.AdaptingSessions())));
+    out.push_back(Gauge("depth_adaptation_bytes",
+                        "Bytes the adapting sessions' adaptation holds (weights, optimiser state, frames).",
+                        static_cast<double>(sessions_.AdaptationBytes())));
     out.push_back(Gauge("depth_store_fallback_handoffs",
                         "Sessions handed off to the local state_dir because the "
                         "session store refused them (read back at the next start).",
@@ -88,6 +93,11 @@ ServingMetrics::ServingMetrics(const SessionManager& sessions) {
   store_errors_ = AddCounter(r, "depth_store_errors_total", "Periodic snapshots the session store refused.");
   listener_restarts_ = AddCounter(r, "depth_listener_restarts_total",
                                   "gRPC listeners rebuilt after they stopped accepting connections.");
+  adaptation_steps_ = AddCounter(r, "depth_adaptation_steps_total", "Online adaptation steps run.");
+  adaptation_failures_ = AddCounter(r, "depth_adaptation_failures_total", "Online adaptation steps that failed.");
+  adaptation_waits_ = AddCounter(r, "depth_adaptation_waits_total",
+                                 "Frames that waited for the adaptation step whose weights answer them "
+                                 "(the worker fell behind its budget).");
   frame_latency_ms_ = AddHistogram(r, "depth_frame_latency_ms", "Frame received to answer ready, milliseconds.",
                                    {1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000});
   infer_ms_ = AddHistogram(r, "depth_infer_ms", "Forward pass per batch, milliseconds.",

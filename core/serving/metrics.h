@@ -32,6 +32,10 @@ class ServingMetrics {
   void CountDropped(int frames) {
     if (frames > 0) dropped_frames_->Increment(frames);
   }
+  // Online adaptation: a step that ran (or failed), and a frame that waited for the step whose
+  // weights answer it.
+  void CountAdaptationStep(bool ok) { (ok ? adaptation_steps_ : adaptation_failures_)->Increment(); }
+  void CountAdaptationWait() { adaptation_waits_->Increment(); }
   // One answered frame: receive -> answer ready, the forward pass, the batch wait, the batch size.
   void ObserveFrame(double latency_ms, double infer_ms, double queue_ms, int batch_size);
 
@@ -51,6 +55,9 @@ class ServingMetrics {
   prometheus::Counter* store_frames_not_in_state_;
   prometheus::Counter* store_errors_;
   prometheus::Counter* listener_restarts_;
+  prometheus::Counter* adaptation_steps_;
+  prometheus::Counter* adaptation_failures_;
+  prometheus::Counter* adaptation_waits_;
   prometheus::Histogram* frame_latency_ms_;
   prometheus::Histogram* infer_ms_;
   prometheus::Histogram* queue_ms_;

@@ -40,6 +40,15 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::st
   m->net->eval();
   for (torch::Tensor& p : m->net->parameters()) p.set_requires_grad(false);
   m->precision = precision;
+  const v1::Setting setting = ck.header.model().setting();
+  if (setting == v1::COMPLETION || (setting == v1::SELF_SUPERVISED && !ck.pose.is_empty())) {
+    m->adaptation_weights = std::make_shared<const DecoderWeights>(CopyDecoderWeights(*m->net));
+    if (!ck.pose.is_empty()) {
+      m->pose = ck.pose;
+      m->pose->eval();
+      for (torch::Tensor& p : m->pose->parameters()) p.set_requires_grad(false);
+    }
+  }
   PrepareModule(*m->net, precision);
   return m;
 }

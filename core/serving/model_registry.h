@@ -14,6 +14,7 @@
 #include "absl/base/thread_annotations.h"
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
+#include "core/adapt/online_adapter.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "depth/v1/checkpoint.pb.h"
@@ -34,6 +35,13 @@ struct ServedModel {
   bool odometry() const { return !metric(); }
   int width() const { return header.model().input_width(); }
   int height() const { return header.model().input_height(); }
+  // Online adaptation (core/adapt/online_adapter.h): the decoder's float32 weights every adapting
+  // session starts from, and the float32 pose network its view synthesis needs (null for a
+  // completion model without one: it adapts on its sparse input alone). Null weights: the model
+  // does not support adaptation (a self-supervised file without a pose network, a supervised model).
+  std::shared_ptr<const DecoderWeights> adaptation_weights;
+  mutable PoseNet pose{nullptr};
+  bool adapts() const { return adaptation_weights != nullptr; }
 };
 
 class ModelRegistry {

@@ -97,6 +97,12 @@ absl::StatusOr<std::unique_ptr<ServingCore>> ServingCore::Create(ServingCoreOpti
   // as soon as every open stream has a frame queued.
   batcher.concurrency = [c] { return std::max(1, c->active_streams()); };
   batcher.clock = clock;
+  if (c->options_.sessions.max_adapting_sessions > 0) {
+    AdaptationWorkerOptions adaptation = c->options_.adaptation;
+    adaptation.on_step = [c](bool ok) { c->metrics_->CountAdaptationStep(ok); };
+    c->adaptation_ = std::make_unique<AdaptationWorker>(adaptation);
+    batcher.adaptation_due = [c](std::shared_ptr<Session> s) { c->adaptation_->Schedule(std::move(s)); };
+  }
   c->batcher_ = std::make_unique<Batcher>(batcher);
   c->last_reload_ = clock();
   if (c->options_.housekeeping_every > absl::ZeroDuration()) {
@@ -113,6 +119,7 @@ ServingCore::~ServingCore() {
   if (housekeeping_.joinable()) housekeeping_.join();
   batcher_.reset();  // answers what is queued: the answers go to the frame pool
   frame_pool_.reset();
+  adaptation_.reset();  // after the pools: a frame waiting for a step must get it
   store_pool_.reset();
   writer_.reset();  // writes what is queued
 }
@@ -151,6 +158,10 @@ absl::StatusOr<std::shared_ptr<Session>> ServingCore::Open(const v1::SessionOpti
   settings.depth_format = o.format();
   settings.camera_height_m = o.has_camera_height_m() ? o.camera_height_m() : 0;
   settings.camera_pitch_deg = o.camera_pitch_deg();
+  DEPTH_ASSIGN_OR_RETURN(settings.adaptation, SessionAdaptation(o));
+  if (settings.adaptation && options_.sessions.max_adapting_sessions == 0) {
+    return absl::FailedPreconditionError("options.adaptation: this server adapts no sessions (max_adapting_sessions 0)");
+  }
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_->Create(model, owner, ClientCameraOf(o.camera()), settings);
   if (s.ok()) {
     metrics_->CountSessionOpened();
@@ -213,6 +224,10 @@ void ServingCore::Describe(const Session& s, bool with_token, v1::SessionInfo* i
   info->set_metric(s.model()->metric());
   info->set_input_width(s.model()->width());
   info->set_input_height(s.model()->height());
+  if (const OnlineAdapter* a = s.adapter(); a != nullptr) {
+    info->set_adaptation_steps(a->steps());
+    info->set_adaptation_bytes(a->Bytes());
+  }
 }
 
 void ServingCore::Describe(const ServedModel& m, v1::ModelInfo* info) const {
@@ -229,6 +244,7 @@ void ServingCore::Describe(const ServedModel& m, v1::ModelInfo* info) const {
   info->mutable_camera()->set_cy_norm(m.header.training().cy_norm());
   info->set_data_licence(m.header.training().data_licence());
   info->set_odometry(m.odometry());
+  info->set_adaptation(m.adapts());
   for (const std::string& v : registry_->Versions(m.name)) info->add_loaded_versions(v);
 }
 
@@ -330,6 +346,15 @@ void ServingCore::RunFrame(Job job) {
       job.done(std::move(failed));
       if (job.session) job.session->FrameEnded();
       return;
+    }
+    if (job.session && job.session->adapter() != nullptr) {
+      // The step whose weights answer this frame (a fixed index) must have run: waiting here, on a
+      // frame-pool thread, keeps the batcher free for other sessions' frames.
+      OnlineAdapter& adapter = *job.session->adapter();
+      if (!adapter.ReadyFor(adapter.next_index())) {
+        metrics_->CountAdaptationWait();
+        (void)adapter.WaitReady(adapter.next_index(), absl::Seconds(30));
+      }
     }
     InferenceRequest request;
     request.session = job.session;

@@ -26,6 +26,7 @@
 #include "absl/synchronization/mutex.h"
 #include "absl/synchronization/notification.h"
 #include "absl/time/time.h"
+#include "core/serving/adaptation_worker.h"
 #include "core/serving/batcher.h"
 #include "core/serving/frame_codec.h"
 #include "core/serving/metrics.h"
@@ -51,6 +52,7 @@ struct ServingCoreOptions {
   int max_queued_snapshots = 256;                               // the snapshot writer's bound
   absl::Duration housekeeping_every = absl::Milliseconds(200);  // 0: no housekeeping thread (tests)
   absl::Duration reload_every = absl::ZeroDuration();           // model rescans (0: never)
+  AdaptationWorkerOptions adaptation;  // the worker adapting sessions' steps run on (sessions.max_adapting_sessions)
 };
 
 // What a stream's frame came to. The forward pass may have run (state_advanced) even where the
@@ -171,6 +173,7 @@ class ServingCore {
   std::unique_ptr<SnapshotWriter> writer_;         // null without a store
   std::unique_ptr<WorkPool> store_pool_;
   std::unique_ptr<WorkPool> frame_pool_;
+  std::unique_ptr<AdaptationWorker> adaptation_;  // null when no session may adapt
   std::unique_ptr<Batcher> batcher_;
   std::atomic<bool> draining_{false};
   mutable absl::Mutex count_mutex_;

@@ -59,13 +59,14 @@ std::string RandomHex128() {
 }
 
 Session::Session(std::string id, std::string resume_token, std::string owner, std::shared_ptr<const ServedModel> model,
-                 SessionCamera camera, StreamSettings settings)
+                 SessionCamera camera, StreamSettings settings, std::unique_ptr<OnlineAdapter> adapter)
     : id_(std::move(id)),
       resume_token_(std::move(resume_token)),
       owner_(std::move(owner)),
       model_(std::move(model)),
       camera_(camera),
-      settings_(settings) {}
+      settings_(std::move(settings)),
+      adapter_(std::move(adapter)) {}
 
 Session::Progress Session::progress() const {
   absl::MutexLock lock(&progress_mutex_);
@@ -215,6 +216,7 @@ ScaleTracker::State Session::UpdateScale(uint64_t generation, const std::optiona
 }
 
 void Session::ResetState() {
+  if (adapter_ != nullptr) adapter_->Reset();
   absl::MutexLock lock(&state_mutex_);
   state_ = {};
   scale_ = ScaleTracker();
@@ -231,13 +233,18 @@ Session::Saved Session::Save() const {
     saved.last_answer = last_answer_;
     saved.last_answered_index = last_answered_index_;
   }
+  if (adapter_ != nullptr) saved.adaptation = adapter_->Save();
   absl::MutexLock lock(&state_mutex_);
   saved.state = state_;
   saved.scale = scale_.state();
   return saved;
 }
 
-void Session::Restore(Saved saved) {
+absl::Status Session::Restore(Saved saved) {
+  if (saved.adaptation.has_value() != (adapter_ != nullptr)) {
+    return absl::InvalidArgumentError("the saved state's adaptation does not match the session's");
+  }
+  if (adapter_ != nullptr) DEPTH_RETURN_IF_ERROR(adapter_->Restore(*saved.adaptation));
   {
     absl::MutexLock lock(&progress_mutex_);
     progress_ = saved.progress;
@@ -250,6 +257,7 @@ void Session::Restore(Saved saved) {
   previous_.reset();
   ++generation_;
   CountBytesLocked();
+  return absl::OkStatus();
 }
 
 SessionManager::SessionManager(SessionLimits limits, Clock clock, SnapshotKeys keys)
@@ -358,14 +366,62 @@ absl::Status SessionManager::AdmitLocked(const std::string& owner, absl::Time no
   return absl::OkStatus();
 }
 
+namespace {
+// The session's adapter when its settings ask for adaptation (null otherwise).
+absl::StatusOr<std::unique_ptr<OnlineAdapter>> AdapterFor(const ServedModel& model, const StreamSettings& settings) {
+  if (!settings.adaptation) return nullptr;
+  if (!model.adapts()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "options.adaptation: model ", model.name, "@", model.version,
+        " does not support online adaptation (ModelInfo.adaptation: a self-supervised model needs its pose network "
+        "in the model file; supervised models do not adapt)"));
+  }
+  return OnlineAdapter::Create(model.net, model.adaptation_weights, model.pose, model.precision, *settings.adaptation);
+}
+}  // namespace
+
+absl::Status SessionManager::AdmitAdaptingLocked() const {
+  int adapting = 0;
+  for (const auto& [id, e] : sessions_) adapting += e.session->adapter() != nullptr ? 1 : 0;
+  if (adapting >= limits_.max_adapting_sessions) {
+    return absl::ResourceExhaustedError(absl::StrCat(
+        "options.adaptation: all ", limits_.max_adapting_sessions,
+        " adapting-session slots are in use (server config max_adapting_sessions); open the session without "
+        "adaptation, or retry when one closes"));
+  }
+  return absl::OkStatus();
+}
+
+int SessionManager::AdaptingSessions() const {
+  absl::MutexLock lock(&mutex_);
+  int n = 0;
+  for (const auto& [id, e] : sessions_) n += e.session->adapter() != nullptr ? 1 : 0;
+  return n;
+}
+
+int64_t SessionManager::AdaptationBytes() const {
+  absl::MutexLock lock(&mutex_);
+  int64_t bytes = 0;
+  for (const auto& [id, e] : sessions_)
+    if (e.session->adapter() != nullptr) bytes += e.session->adapter()->Bytes();  // lock-free
+  return bytes;
+}
+
 absl::StatusOr<std::shared_ptr<Session>> SessionManager::Create(std::shared_ptr<const ServedModel> model,
                                                                 const std::string& owner, SessionCamera camera,
                                                                 StreamSettings settings) {
+  {
+    absl::MutexLock lock(&mutex_);
+    if (settings.adaptation) DEPTH_RETURN_IF_ERROR(AdmitAdaptingLocked());  // before building what it would hold
+  }
+  DEPTH_ASSIGN_OR_RETURN(std::unique_ptr<OnlineAdapter> adapter, AdapterFor(*model, settings));
   absl::MutexLock lock(&mutex_);
   const absl::Time now = clock_();
   EvictExpiredLocked(now);
   DEPTH_RETURN_IF_ERROR(AdmitLocked(owner, now));
-  auto s = std::make_shared<Session>(NewId(), RandomHex128(), owner, std::move(model), camera, settings);
+  if (settings.adaptation) DEPTH_RETURN_IF_ERROR(AdmitAdaptingLocked());
+  auto s = std::make_shared<Session>(NewId(), RandomHex128(), owner, std::move(model), camera, std::move(settings),
+                                     std::move(adapter));
   sessions_[s->id()] = Entry{s, now, 0, false, now};
   return s;
 }
@@ -497,6 +553,122 @@ int64_t SessionManager::StateBytes() const {
   return bytes;
 }
 
+namespace {
+// A ConvLSTM state tensor is 4-D and at paper size holds 61 k floats; these bounds leave room for
+// any model this server could load (and an adapting session's weights and frames) and keep a
+// signed-but-wrong snapshot from asking for gigabytes.
+constexpr size_t kMaxStateTensorDims = 8;
+constexpr int64_t kMaxStateTensorElements = int64_t{1} << 26;
+
+void WriteStateTensor(const StateTensor& t, v1::StateTensor* out) {
+  const torch::Tensor v = t.value.to(torch::kCPU, torch::kFloat32).contiguous();
+  out->set_name(t.name);
+  for (int64_t d : v.sizes()) out->add_shape(d);
+  out->set_data(std::string(static_cast<const char*>(v.data_ptr()), static_cast<size_t>(v.numel()) * 4));
+}
+
+absl::StatusOr<StateTensor> ReadStateTensor(const v1::StateTensor& t) {
+  const std::vector<int64_t> shape(t.shape().begin(), t.shape().end());
+  // The element count is bounded as it is formed: dimensions that multiply past int64 would wrap
+  // (to 0, say) and pass the size check with no data (fuzz_snapshot_import's corpus keeps a case).
+  int64_t n = shape.size() <= kMaxStateTensorDims ? 1 : -1;
+  for (int64_t d : shape) n = (n < 0 || d < 0 || (d > 0 && n > kMaxStateTensorElements / d)) ? -1 : n * d;
+  if (n < 0 || t.data().size() != static_cast<size_t>(n) * 4) {
+    return absl::DataLossError(
+        absl::StrCat("session snapshot state tensor '", t.name(), "' has inconsistent shape and size"));
+  }
+  try {
+    return StateTensor{t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()};
+  } catch (const std::exception& e) {
+    return absl::DataLossError(absl::StrCat("session snapshot state tensor '", t.name(), "' does not load: ", e.what()));
+  }
+}
+
+void WriteAdaptation(const AdaptationSnapshot& a, v1::AdaptationState* out) {
+  out->set_enabled(true);
+  out->set_every_n_frames(a.options.every_n_frames);
+  out->set_lag_frames(a.options.lag_frames);
+  out->set_window_frames(a.options.window_frames);
+  out->set_adapted_levels(a.options.adapted_levels);
+  out->set_learning_rate(a.options.learning_rate);
+  out->set_anchor_weight(a.options.anchor_weight);
+  out->set_sparse_weight(a.options.sparse_weight);
+  out->set_next_index(a.next_index);
+  out->set_frames_seen(a.frames_seen);
+  out->set_steps(a.steps);
+  out->set_adam_step(a.adam_step);
+  for (const StateTensor& t : a.tensors) WriteStateTensor(t, out->add_tensors());
+  for (const AdaptationSnapshot::FrameMeta& f : a.frames) {
+    v1::AdaptationFrameMeta* m = out->add_frames();
+    m->set_index(f.index);
+    m->set_fx(f.camera.fx);
+    m->set_fy(f.camera.fy);
+    m->set_cx(f.camera.cx);
+    m->set_cy(f.camera.cy);
+    m->set_width(f.camera.width);
+    m->set_height(f.camera.height);
+  }
+  for (const AdaptationSnapshot::StepMeta& q : a.queued) {
+    v1::AdaptationStepMeta* m = out->add_queued();
+    m->set_effect_index(q.effect_index);
+    for (int64_t i : q.frame_indices) m->add_frame_indices(i);
+    m->set_ran(q.ran);
+  }
+  for (int64_t i : a.window) out->add_window(i);
+  out->set_answering(a.answering);
+}
+
+AdaptationOptions AdaptationOptionsOf(const v1::AdaptationState& a) {
+  AdaptationOptions o;
+  o.every_n_frames = a.every_n_frames();
+  o.lag_frames = a.lag_frames();
+  o.window_frames = a.window_frames();
+  o.adapted_levels = a.adapted_levels();
+  o.learning_rate = a.learning_rate();
+  o.anchor_weight = a.anchor_weight();
+  o.sparse_weight = a.sparse_weight();
+  return o;
+}
+
+absl::StatusOr<AdaptationSnapshot> ReadAdaptation(const v1::AdaptationState& a) {
+  AdaptationSnapshot out;
+  out.options = AdaptationOptionsOf(a);
+  if (absl::Status s = ValidateAdaptationOptions(out.options); !s.ok()) {
+    return absl::DataLossError(absl::StrCat("session snapshot ", s.message()));
+  }
+  if (a.next_index() < 0 || a.frames_seen() < 0 || a.steps() < 0 || a.adam_step() < 0) {
+    return absl::DataLossError("session snapshot adaptation counters are negative");
+  }
+  out.next_index = a.next_index();
+  out.frames_seen = a.frames_seen();
+  out.steps = a.steps();
+  out.adam_step = a.adam_step();
+  for (const v1::StateTensor& t : a.tensors()) {
+    DEPTH_ASSIGN_OR_RETURN(StateTensor tensor, ReadStateTensor(t));
+    out.tensors.push_back(std::move(tensor));
+  }
+  for (const v1::AdaptationFrameMeta& f : a.frames()) {
+    CameraIntrinsics k;
+    k.fx = f.fx();
+    k.fy = f.fy();
+    k.cx = f.cx();
+    k.cy = f.cy();
+    k.width = f.width();
+    k.height = f.height();
+    if (!(k.fx > 0 && k.fy > 0 && k.width > 0 && k.height > 0 && std::isfinite(k.cx) && std::isfinite(k.cy))) {
+      return absl::DataLossError("session snapshot adaptation frame camera is out of range");
+    }
+    out.frames.push_back({f.index(), k});
+  }
+  for (const v1::AdaptationStepMeta& q : a.queued()) {
+    out.queued.push_back({q.effect_index(), {q.frame_indices().begin(), q.frame_indices().end()}, q.ran()});
+  }
+  out.window.assign(a.window().begin(), a.window().end());
+  out.answering = a.answering();
+  return out;
+}
+}  // namespace
+
 absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const std::string& owner,
                                                    bool with_resume_token) {
   DEPTH_ASSIGN_OR_RETURN(std::shared_ptr<Session> s, Get(id, owner));
@@ -533,12 +705,8 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
     st.set_last_response(saved.last_answer);
     st.set_last_answered_index(saved.last_answered_index);
   }
-  for (const StateTensor& t : s->model()->net->StateTensors(saved.state)) {
-    v1::StateTensor* out = st.add_state();
-    out->set_name(t.name);
-    for (int64_t d : t.value.sizes()) out->add_shape(d);
-    out->set_data(std::string(static_cast<const char*>(t.value.data_ptr()), static_cast<size_t>(t.value.numel()) * 4));
-  }
+  for (const StateTensor& t : s->model()->net->StateTensors(saved.state)) WriteStateTensor(t, st.add_state());
+  if (saved.adaptation) WriteAdaptation(*saved.adaptation, st.mutable_adaptation());
   v1::SessionSnapshotBlob blob;
   blob.set_state(st.SerializeAsString());
   blob.set_crc32(Crc32(blob.state().data(), blob.state().size()));
@@ -548,11 +716,6 @@ absl::StatusOr<std::string> SessionManager::Export(const std::string& id, const 
 }
 
 namespace {
-// A ConvLSTM state tensor is 4-D and at paper size holds 61 k floats; these bounds leave room for
-// any model this server could load and keep a signed-but-wrong snapshot from asking for gigabytes.
-constexpr size_t kMaxStateTensorDims = 8;
-constexpr int64_t kMaxStateTensorElements = int64_t{1} << 26;
-
 // Parses a snapshot and checks its checksum, signature, known fields and id.
 absl::StatusOr<v1::SessionState> DecodeSnapshot(const SnapshotKeys& keys, const std::string& bytes) {
   v1::SessionSnapshotBlob blob;
@@ -595,22 +758,8 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   if (st.state_size() > 0) {
     std::vector<StateTensor> tensors;
     for (const v1::StateTensor& t : st.state()) {
-      const std::vector<int64_t> shape(t.shape().begin(), t.shape().end());
-      // The element count is bounded as it is formed: dimensions that multiply past int64 would wrap
-      // (to 0, say) and pass the size check with no data (fuzz_snapshot_import's corpus keeps a case).
-      int64_t n = shape.size() <= kMaxStateTensorDims ? 1 : -1;
-      for (int64_t d : shape) n = (n < 0 || d < 0 || (d > 0 && n > kMaxStateTensorElements / d)) ? -1 : n * d;
-      if (n < 0 || t.data().size() != static_cast<size_t>(n) * 4) {
-        return absl::DataLossError(
-            absl::StrCat("session snapshot state tensor '", t.name(), "' has inconsistent shape and size"));
-      }
-      try {
-        tensors.push_back(
-            {t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()});
-      } catch (const std::exception& e) {
-        return absl::DataLossError(
-            absl::StrCat("session snapshot state tensor '", t.name(), "' does not load: ", e.what()));
-      }
+      DEPTH_ASSIGN_OR_RETURN(StateTensor tensor, ReadStateTensor(t));
+      tensors.push_back(std::move(tensor));
     }
     absl::StatusOr<LstmState> state = model->net->StateFromTensors(tensors, model->device);
     if (!state.ok()) {
@@ -668,16 +817,32 @@ absl::StatusOr<std::shared_ptr<Session>> SessionManager::Import(const std::strin
   }
   saved.scale = {scale.log_scale(), scale.weight(), static_cast<ScaleSource>(scale.source()), scale.confidence(),
                  scale.measurements()};
+  std::unique_ptr<OnlineAdapter> adapter;
+  if (st.adaptation().enabled()) {
+    DEPTH_ASSIGN_OR_RETURN(saved.adaptation, ReadAdaptation(st.adaptation()));
+    settings.adaptation = saved.adaptation->options;
+    absl::StatusOr<std::unique_ptr<OnlineAdapter>> made = AdapterFor(*model, settings);
+    if (!made.ok()) {
+      return absl::FailedPreconditionError(
+          absl::StrCat("session snapshot adapts, but here: ", made.status().message()));
+    }
+    adapter = *std::move(made);
+  }
+  // A trusted snapshot (the server's own, from a drain) keeps the token its client holds.
+  const std::string token = !owner_opt && !st.resume_token().empty() ? st.resume_token() : RandomHex128();
+  const bool adapting = adapter != nullptr;
+  auto s = std::make_shared<Session>(st.session_id(), token, owner, model, camera, settings, std::move(adapter));
+  // Before the table lock: restoring an adaptation packs its decoders.
+  if (absl::Status restored = s->Restore(std::move(saved)); !restored.ok()) {
+    return absl::DataLossError(absl::StrCat("session snapshot adaptation does not load: ", restored.message()));
+  }
   absl::MutexLock lock(&mutex_);
   EvictExpiredLocked(clock_());
   if (sessions_.count(st.session_id())) {
     return absl::AlreadyExistsError(absl::StrCat("session ", ShortId(st.session_id()), " is already live here"));
   }
   DEPTH_RETURN_IF_ERROR(AdmitLocked(owner, clock_()));
-  // A trusted snapshot (the server's own, from a drain) keeps the token its client holds.
-  const std::string token = !owner_opt && !st.resume_token().empty() ? st.resume_token() : RandomHex128();
-  auto s = std::make_shared<Session>(st.session_id(), token, owner, model, camera, settings);
-  s->Restore(std::move(saved));
+  if (adapting) DEPTH_RETURN_IF_ERROR(AdmitAdaptingLocked());
   gone_.erase(st.session_id());
   sessions_[s->id()] = Entry{s, clock_(), 0, false, clock_()};
   return s;

@@ -21,6 +21,7 @@
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
+#include "core/adapt/online_adapter.h"
 #include "core/data/client_camera.h"
 #include "core/data/lens_camera.h"
 #include "core/geometry/metric_scale.h"
@@ -48,6 +49,7 @@ struct StreamSettings {
   int depth_format = 0;                     // the wire's DepthFormat number (server/ encodes answers)
   double camera_height_m = 0;               // self-supervised: the camera above the road (0: not given)
   double camera_pitch_deg = 0;              // and its optical axis below the horizon (degrees)
+  std::optional<AdaptationOptions> adaptation;  // set: the session adapts online (core/adapt/online_adapter.h)
 };
 
 // One client's session. Two locks, for two jobs that must not wait for each other:
@@ -57,8 +59,9 @@ struct StreamSettings {
 //    batcher; held only to copy tensor handles, never during the pass itself.
 class Session {
  public:
+  // `adapter`: the session's online adaptation, required when settings.adaptation is set.
   Session(std::string id, std::string resume_token, std::string owner, std::shared_ptr<const ServedModel> model,
-          SessionCamera camera, StreamSettings settings = {});
+          SessionCamera camera, StreamSettings settings = {}, std::unique_ptr<OnlineAdapter> adapter = nullptr);
 
   const std::string& id() const { return id_; }
   const std::string& resume_token() const { return resume_token_; }
@@ -66,6 +69,9 @@ class Session {
   const std::shared_ptr<const ServedModel>& model() const { return model_; }
   const SessionCamera& camera() const { return camera_; }
   const StreamSettings& settings() const { return settings_; }
+  // Adapting sessions: the decoder copy that learns from the stream (thread-safe itself); null when
+  // the session is frozen. ResetState resets it; Save and Restore carry it.
+  OnlineAdapter* adapter() const { return adapter_.get(); }
 
   // Where a client gave its camera, frames reach the network through the model's own camera
   // (FrameRectifier::ToCamera): the lens undistorted, the frame resampled to the focal length the
@@ -146,15 +152,18 @@ class Session {
     std::string last_answer;
     int64_t last_answered_index = -1;
     ScaleTracker::State scale;
+    std::optional<AdaptationSnapshot> adaptation;  // adapting sessions
   };
   Saved Save() const ABSL_LOCKS_EXCLUDED(progress_mutex_, state_mutex_);
-  void Restore(Saved saved) ABSL_LOCKS_EXCLUDED(progress_mutex_, state_mutex_);
+  // INVALID_ARGUMENT when saved.adaptation does not fit the session's adapter (nothing restored).
+  absl::Status Restore(Saved saved) ABSL_LOCKS_EXCLUDED(progress_mutex_, state_mutex_);
 
  private:
   const std::string id_, resume_token_, owner_;
   const std::shared_ptr<const ServedModel> model_;
   const SessionCamera camera_;
   const StreamSettings settings_;
+  const std::unique_ptr<OnlineAdapter> adapter_;
 
   mutable absl::Mutex view_mutex_;
   std::shared_ptr<const CanonicalView> view_ ABSL_GUARDED_BY(view_mutex_);
@@ -194,6 +203,8 @@ struct SessionLimits {
   int max_output_dimension = 4096;
   // Largest answer format number an imported snapshot may ask for (the server: the wire's DepthFormat_MAX).
   int max_depth_format = std::numeric_limits<int>::max();
+  // Sessions that adapt online at once (their steps share one background worker).
+  int max_adapting_sessions = 2;
 };
 
 // Secrets that sign session snapshots (HMAC-SHA256). The first signs; every one verifies, so a key
@@ -283,6 +294,8 @@ class SessionManager {
   std::shared_ptr<Session> Find(const std::string& id) const;
   std::map<std::string, int64_t> EvictionCounts() const;  // by reason
   int64_t StateBytes() const;                             // recurrent state held, all sessions
+  int AdaptingSessions() const;                           // sessions with an adapter
+  int64_t AdaptationBytes() const;                        // what their adaptation holds, all sessions
 
  private:
   struct Entry {
@@ -305,6 +318,8 @@ class SessionManager {
   // rate). An owner at its quota or at the cap first gives up its own oldest session waiting for a
   // resume (ReapOwnDetachedLocked).
   absl::Status AdmitLocked(const std::string& owner, absl::Time now) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
+  // RESOURCE_EXHAUSTED when max_adapting_sessions already adapt.
+  absl::Status AdmitAdaptingLocked() const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   absl::StatusOr<std::shared_ptr<Session>> GetLocked(const std::string& id, const std::string& owner)
       ABSL_EXCLUSIVE_LOCKS_REQUIRED(mutex_);
   absl::StatusOr<std::shared_ptr<Session>> ResumeHeld(const std::string& id, const std::string& token,

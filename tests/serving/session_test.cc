@@ -77,7 +77,7 @@ TEST(Session, SaveAndRestoreCarryStateProgressAndTheKeptAnswer) {
   a->WriteState(a->ReadState().generation, {initial.h * 3, initial.c * 3});
   a->CommitAnswer(4, "answer 4");
   auto b = NewSession(QueuePolicy::kBlock);
-  b->Restore(a->Save());
+  ASSERT_TRUE(b->Restore(a->Save()).ok());
   EXPECT_EQ(b->progress().next_frame_index, 5);
   EXPECT_EQ(b->progress().frames_processed, 1);
   EXPECT_EQ(b->AnswerFor(4), std::optional<std::string>("answer 4"));
@@ -165,7 +165,7 @@ TEST(Session, TheMetricScaleIsSavedRestoredAndResetWithTheState) {
   for (int i = 0; i < 5; ++i)
     a->UpdateScale(a->ReadState().generation, ScaleMeasurement{ScaleSource::kSparse, 7.5, 1.0, 100});
   auto b = NewSession();
-  b->Restore(a->Save());
+  ASSERT_TRUE(b->Restore(a->Save()).ok());
   const ScaleTracker::State restored =
       b->UpdateScale(b->ReadState().generation, std::nullopt);  // a frame without evidence
   EXPECT_NEAR(std::exp(restored.log_scale), 7.5, 1e-9);
