@@ -57,6 +57,8 @@ ABSL_FLAG(double, camera_height_m, 0,
           "server scales depth to metres from the road (0 = not given)");
 ABSL_FLAG(double, camera_pitch_deg, 0,
           "stream, with --camera_height_m: the camera's optical axis below the horizon in degrees (0 = level)");
+ABSL_FLAG(bool, adapt, false,
+          "stream, bench: open the session with online adaptation (the server's defaults; ModelInfo.adaptation)");
 ABSL_FLAG(int, max_frames, 0, "Stop after this many frames (0 = all)");
 ABSL_FLAG(bool, realtime, false, "Pace frames at the input's frame rate");
 ABSL_FLAG(int, sessions, 4, "bench: concurrent sessions");
@@ -224,6 +226,7 @@ int Stream() {
   // Any value but 0 goes to the server, whose INVALID_ARGUMENT names the field when it is unusable.
   if (absl::GetFlag(FLAGS_camera_height_m) != 0) options.set_camera_height_m(absl::GetFlag(FLAGS_camera_height_m));
   options.set_camera_pitch_deg(absl::GetFlag(FLAGS_camera_pitch_deg));
+  if (absl::GetFlag(FLAGS_adapt)) options.mutable_adaptation()->set_enabled(true);
   if (const std::string file = absl::GetFlag(FLAGS_camera); !file.empty()) {
     absl::StatusOr<depth::v1::LensCamera> camera = depth::ReadLensCameraFile(file);
     if (!camera.ok()) return Fail(camera.status());
@@ -401,6 +404,7 @@ int Bench() {
       depth::v1::SessionOptions o;
       o.set_model(absl::GetFlag(FLAGS_model));
       o.set_format(format);
+      if (absl::GetFlag(FLAGS_adapt)) o.mutable_adaptation()->set_enabled(true);
       if (auto info = stream.Open(o); !info.ok()) {
         std::lock_guard<std::mutex> l(m);
         error = std::string(info.status().message());

@@ -78,10 +78,10 @@ ABSL_FLAG(bool, rescale_to_camera, false,
 
 ABSL_FLAG(std::string, adapt, "off",
           "Online adaptation as an adapting session runs it: off | on | both (each model frozen and adapted)");
-ABSL_FLAG(int, adapt_every_n_frames, 2, "Adaptation: a step after every n-th frame");
+ABSL_FLAG(int, adapt_every_n_frames, 5, "Adaptation: a step after every n-th frame");
 ABSL_FLAG(int, adapt_window_frames, 3, "Adaptation: a step learns from the last this-many frames");
 ABSL_FLAG(int, adapt_levels, 2, "Adaptation: the decoder's finest levels that adapt (5: all)");
-ABSL_FLAG(int, adapt_lag_frames, 2, "Adaptation: a step's weights answer from its newest frame + this");
+ABSL_FLAG(int, adapt_lag_frames, 5, "Adaptation: a step's weights answer from its newest frame + this");
 ABSL_FLAG(double, adapt_learning_rate, 3e-5, "Adaptation: Adam's learning rate");
 ABSL_FLAG(double, adapt_anchor_weight, 1.0, "Adaptation: pull towards the shared weights");
 ABSL_FLAG(double, adapt_sparse_weight, 0.1, "Adaptation: berHu on held-out sparse points beside view synthesis");
@@ -102,7 +102,7 @@ int Fail(const absl::Status& s) {
 struct Model {
   std::string label, path;
   std::unique_ptr<depth::Predictor> predictor;
-  depth::DepthPredictor* adapting = nullptr;  // the predictor, when it adapts online (--adapt)
+  depth::DepthPredictor* adapting = nullptr;              // the predictor, when it adapts online (--adapt)
   depth::PoseNet pose{nullptr};                           // when the checkpoint holds one (--online_scale=odometry)
   std::optional<depth::CameraIntrinsics> trained_camera;  // at the input size, when the checkpoint names it
   depth::v1::Setting setting = depth::v1::SELF_SUPERVISED;
@@ -202,13 +202,6 @@ int main(int argc, char** argv) {
   if (adapt != "off") {
     if (absl::Status valid = depth::ValidateAdaptationOptions(adaptation); !valid.ok()) return Fail(valid);
   }
-  depth::PoseNet adapt_pose{nullptr};
-  if (const std::string p = absl::GetFlag(FLAGS_adapt_pose_checkpoint); !p.empty()) {
-    auto ck = depth::LoadCheckpoint(p, device);
-    if (!ck.ok()) return Fail(ck.status());
-    if (ck->pose.is_empty()) return Fail(absl::InvalidArgumentError(absl::StrCat(p, " holds no pose network")));
-    adapt_pose = ck->pose;
-  }
   std::shared_ptr<const depth::SequenceSource> warmup;
   if (const std::string d = absl::GetFlag(FLAGS_adapt_warmup_drive); !d.empty()) {
     auto drive = depth::KittiDrive::Open(d);
@@ -240,7 +233,12 @@ int main(int argc, char** argv) {
     }
     auto predictor = std::make_unique<depth::DepthPredictor>(ck->net, device);
     if (adapted) {
-      depth::PoseNet pose = adapt_pose.is_empty() ? ck->pose : adapt_pose;
+      // A pose network of its own: SetPrecision prepares it for this precision.
+      const std::string pose_path =
+          absl::GetFlag(FLAGS_adapt_pose_checkpoint).empty() ? paths[i] : absl::GetFlag(FLAGS_adapt_pose_checkpoint);
+      auto with_pose = depth::LoadCheckpoint(pose_path, device);
+      if (!with_pose.ok()) return Fail(with_pose.status());
+      depth::PoseNet pose = with_pose->pose;
       if (absl::Status on = predictor->EnableAdaptation(pose, adaptation, warmup != nullptr); !on.ok()) return Fail(on);
       m.adapting = predictor.get();
     }

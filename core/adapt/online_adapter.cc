@@ -277,7 +277,9 @@ torch::Tensor OnlineAdapter::StepLoss(const std::vector<AdaptationFrame>& window
     batch.sources = {prev, nxt};
     {
       torch::NoGradGuard no_grad;
-      batch.target_to_source = {pose_->TargetToSource(target, prev, -1), pose_->TargetToSource(target, nxt, +1)};
+      const torch::Tensor t = PrepareInput(target, precision_);
+      batch.target_to_source = {pose_->TargetToSource(t, PrepareInput(prev, precision_), -1),
+                                pose_->TargetToSource(t, PrepareInput(nxt, precision_), +1)};
     }
     batch.K = torch::cat(K);
     batch.inv_K = torch::inverse(batch.K);
@@ -382,8 +384,8 @@ void OnlineAdapter::CountBytesLocked() {
   std::set<int64_t> frames;
   auto frame = [&](const AdaptationFrame& f) {
     if (!frames.insert(f.index).second) return;
-    bytes += TensorBytes(f.image) + TensorBytes(f.sparse) + TensorBytes(f.state_before.h) +
-             TensorBytes(f.state_before.c);
+    bytes +=
+        TensorBytes(f.image) + TensorBytes(f.sparse) + TensorBytes(f.state_before.h) + TensorBytes(f.state_before.c);
   };
   for (const AdaptationFrame& f : window_) frame(f);
   for (const Step& s : queued_) {

@@ -35,8 +35,8 @@
 namespace depth {
 
 struct AdaptationOptions {
-  int every_n_frames = 2;  // a step after every n-th answered frame
-  int lag_frames = 2;      // a step's weights answer from its newest frame + this (>= 1)
+  int every_n_frames = 5;  // a step after every n-th answered frame
+  int lag_frames = 5;      // a step's weights answer from its newest frame + this (>= 1)
   // A step learns from the last this-many answered frames (>= 3): each with both neighbours among
   // them is a target, in one batch.
   int window_frames = 3;
@@ -93,9 +93,11 @@ struct AdaptationSnapshot {
 class OnlineAdapter {
  public:
   // `net`: the shared network, in its serving precision (`precision`), only read. `initial`: its
-  // decoder's float32 weights. `pose`: a float32 pose network trained with the depth network (null:
-  // no view synthesis; then only a completion model adapts, from its sparse input).
-  static absl::StatusOr<std::unique_ptr<OnlineAdapter>> Create(DepthNet net, std::shared_ptr<const DecoderWeights> initial,
+  // decoder's float32 weights. `pose`: the pose network trained with the depth network, prepared
+  // for `precision` too (PrepareModule), only read (null: no view synthesis; then only a completion
+  // model adapts, from its sparse input).
+  static absl::StatusOr<std::unique_ptr<OnlineAdapter>> Create(DepthNet net,
+                                                               std::shared_ptr<const DecoderWeights> initial,
                                                                PoseNet pose, InferencePrecision precision,
                                                                const AdaptationOptions& options);
 
@@ -142,13 +144,13 @@ class OnlineAdapter {
   using Weights = std::map<std::string, torch::Tensor>;  // the adapted weights only, by name
   struct Step {
     int64_t effect_index = 0;
-    std::vector<AdaptationFrame> frames;  // the window it learns from, in order
-    std::optional<Weights> weights;       // after it ran
+    std::vector<AdaptationFrame> frames;        // the window it learns from, in order
+    std::optional<Weights> weights;             // after it ran
     std::shared_ptr<DepthDecoderImpl> decoder;  // and packed, ready to answer
   };
 
-  OnlineAdapter(DepthNet net, std::shared_ptr<const DecoderWeights> initial, PoseNet pose,
-                InferencePrecision precision, const AdaptationOptions& options);
+  OnlineAdapter(DepthNet net, std::shared_ptr<const DecoderWeights> initial, PoseNet pose, InferencePrecision precision,
+                const AdaptationOptions& options);
   torch::Tensor StepLoss(const std::vector<AdaptationFrame>& window) ABSL_EXCLUSIVE_LOCKS_REQUIRED(step_mutex_);
   void BuildWorkLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(step_mutex_);
   // A decoder of the shared shape with `adapted` over the initial weights, packed for answers.

@@ -25,6 +25,7 @@ DepthPredictor::DepthPredictor(DepthNet net, torch::Device device) : net_(std::m
 void DepthPredictor::SetPrecision(InferencePrecision precision) {
   precision_ = precision;
   PrepareModule(*net_, precision);
+  if (adaptation_ && !adaptation_->pose.is_empty()) PrepareModule(*adaptation_->pose, precision);
 }
 
 absl::Status DepthPredictor::EnableAdaptation(PoseNet pose, const AdaptationOptions& options, bool keep_on_reset) {

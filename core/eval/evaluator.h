@@ -56,7 +56,8 @@ class DepthPredictor final : public Predictor {
   void SetPrecision(InferencePrecision precision);
   // Adapt online as an adapting session does (core/adapt/online_adapter.h): each frame is answered
   // from the weights before it was used, then learned from. Call before SetPrecision (the decoder's
-  // float32 weights are copied here). `pose`: the pose network (null: completion models only).
+  // float32 weights are copied here). `pose`: the pose network, float32 (null: completion models
+  // only); SetPrecision prepares it as the network, so pass one nothing else uses.
   // Reset drops what was learned unless keep_on_reset (a stream that goes on across sequences).
   absl::Status EnableAdaptation(PoseNet pose, const AdaptationOptions& options, bool keep_on_reset = false);
   const OnlineAdapter* adapter() const { return adapter_.get(); }

@@ -55,7 +55,8 @@ LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, 
     for (size_t s = 0; s < batch.sources.size(); ++s) {
       warped.push_back(WarpWithDepth(batch.sources[s], depth, batch.K, batch.inv_K, batch.target_to_source[s]));
     }
-    const MinReprojection reprojection = MinReprojectionError(target, warped, identity, options.ssim_weight, options.automask_tie_noise);
+    const MinReprojection reprojection =
+        MinReprojectionError(target, warped, identity, options.ssim_weight, options.automask_tie_noise);
     const torch::Tensor vs = reprojection.loss.mean();
     const torch::Tensor image = ResizeBilinear(batch.target, disp.size(2), disp.size(3));
     const torch::Tensor smooth = EdgeAwareSmoothness(disp, image) * (options.smoothness_weight / double(1 << scale));

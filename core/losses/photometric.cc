@@ -69,8 +69,7 @@ std::vector<torch::Tensor> IdentityErrors(const PhotometricTarget& target,
 }
 
 MinReprojection MinReprojectionError(const PhotometricTarget& target, const std::vector<torch::Tensor>& warped_sources,
-                                     const std::vector<torch::Tensor>& identity_errors, double alpha,
-                                     bool tie_noise) {
+                                     const std::vector<torch::Tensor>& identity_errors, double alpha, bool tie_noise) {
   TORCH_CHECK(!warped_sources.empty(), "MinReprojectionError needs at least one source");
   std::vector<torch::Tensor> errors;
   for (const auto& identity : identity_errors) {

@@ -21,7 +21,8 @@ std::pair<torch::Tensor, torch::Tensor> PoseNetImpl::forward(const torch::Tensor
   x = torch::relu(pose0_(x));
   x = torch::relu(pose1_(x));
   // The x0.01 keeps initial motions small, so early training sees near-identity warps.
-  const torch::Tensor out = 0.01 * pose2_(x).mean({2, 3});  // [B, 6]
+  // Float32 whatever the network runs in (a bf16 pose would round the motion).
+  const torch::Tensor out = 0.01 * pose2_(x).mean({2, 3}).to(torch::kFloat32);  // [B, 6]
   return {out.narrow(1, 0, 3), out.narrow(1, 3, 3)};
 }
 

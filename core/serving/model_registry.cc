@@ -47,6 +47,7 @@ absl::StatusOr<std::shared_ptr<const ServedModel>> LoadServedModel(const std::st
       m->pose = ck.pose;
       m->pose->eval();
       for (torch::Tensor& p : m->pose->parameters()) p.set_requires_grad(false);
+      PrepareModule(*m->pose, precision);
     }
   }
   PrepareModule(*m->net, precision);

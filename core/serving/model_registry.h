@@ -36,7 +36,7 @@ struct ServedModel {
   int width() const { return header.model().input_width(); }
   int height() const { return header.model().input_height(); }
   // Online adaptation (core/adapt/online_adapter.h): the decoder's float32 weights every adapting
-  // session starts from, and the float32 pose network its view synthesis needs (null for a
+  // session starts from, and the pose network its view synthesis needs (prepared as net; null for a
   // completion model without one: it adapts on its sparse input alone). Null weights: the model
   // does not support adaptation (a self-supervised file without a pose network, a supervised model).
   std::shared_ptr<const DecoderWeights> adaptation_weights;

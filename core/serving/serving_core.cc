@@ -160,7 +160,8 @@ absl::StatusOr<std::shared_ptr<Session>> ServingCore::Open(const v1::SessionOpti
   settings.camera_pitch_deg = o.camera_pitch_deg();
   DEPTH_ASSIGN_OR_RETURN(settings.adaptation, SessionAdaptation(o));
   if (settings.adaptation && options_.sessions.max_adapting_sessions == 0) {
-    return absl::FailedPreconditionError("options.adaptation: this server adapts no sessions (max_adapting_sessions 0)");
+    return absl::FailedPreconditionError(
+        "options.adaptation: this server adapts no sessions (max_adapting_sessions 0)");
   }
   absl::StatusOr<std::shared_ptr<Session>> s = sessions_->Create(model, owner, ClientCameraOf(o.camera()), settings);
   if (s.ok()) {

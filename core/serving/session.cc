@@ -580,7 +580,8 @@ absl::StatusOr<StateTensor> ReadStateTensor(const v1::StateTensor& t) {
   try {
     return StateTensor{t.name(), torch::from_blob(const_cast<char*>(t.data().data()), shape, torch::kFloat32).clone()};
   } catch (const std::exception& e) {
-    return absl::DataLossError(absl::StrCat("session snapshot state tensor '", t.name(), "' does not load: ", e.what()));
+    return absl::DataLossError(
+        absl::StrCat("session snapshot state tensor '", t.name(), "' does not load: ", e.what()));
   }
 }
 

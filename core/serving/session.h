@@ -45,10 +45,10 @@ CameraIntrinsics SessionIntrinsics(const ServedModel& model, const SessionCamera
 enum class QueuePolicy { kBlock, kDropOldest };
 struct StreamSettings {
   QueuePolicy queue_policy = QueuePolicy::kBlock;
-  int output_width = 0, output_height = 0;  // 0: the input image's size
-  int depth_format = 0;                     // the wire's DepthFormat number (server/ encodes answers)
-  double camera_height_m = 0;               // self-supervised: the camera above the road (0: not given)
-  double camera_pitch_deg = 0;              // and its optical axis below the horizon (degrees)
+  int output_width = 0, output_height = 0;      // 0: the input image's size
+  int depth_format = 0;                         // the wire's DepthFormat number (server/ encodes answers)
+  double camera_height_m = 0;                   // self-supervised: the camera above the road (0: not given)
+  double camera_pitch_deg = 0;                  // and its optical axis below the horizon (degrees)
   std::optional<AdaptationOptions> adaptation;  // set: the session adapts online (core/adapt/online_adapter.h)
 };
 

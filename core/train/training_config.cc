@@ -169,8 +169,8 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
     return absl::InvalidArgumentError("stage2_epochs applies to recurrent models only");
   }
   if (c.sparse_ramp_steps() < 0) return absl::InvalidArgumentError("sparse_ramp_steps must be >= 0");
-  if (c.pose_only() && (c.model().setting() == v1::SUPERVISED || c.init_checkpoint().empty() ||
-                        c.ground_truth_pose())) {
+  if (c.pose_only() &&
+      (c.model().setting() == v1::SUPERVISED || c.init_checkpoint().empty() || c.ground_truth_pose())) {
     return absl::InvalidArgumentError(
         "pose_only trains a pose network beside init_checkpoint's depth network: self-supervised or completion, "
         "with init_checkpoint, without ground_truth_pose");

@@ -2,8 +2,8 @@
 // options, the cap, what a step changes and when, reset, and a session that moves (export, import)
 // answering exactly as one that never moved.
 #include <gtest/gtest.h>
-#include <opencv2/imgcodecs.hpp>
 #include <torch/torch.h>
+#include <opencv2/imgcodecs.hpp>
 
 #include <unistd.h>
 
