@@ -210,7 +210,9 @@ TEST_F(AdaptationTest, ACompletionSessionLearnsFromItsSparseInputAlone) {
   bool differs = false;
   for (int i = 0; i < 10; ++i) {
     const std::vector<float> a = Answer(core, frozen, i, true), b = Answer(core, adapting, i, true);
-    if (i < 5) EXPECT_EQ(a, b) << "frame " << i << ": no step is in effect yet";
+    if (i < 5) {
+      EXPECT_EQ(a, b) << "frame " << i << ": no step is in effect yet";
+    }
     differs |= a != b;
   }
   EXPECT_TRUE(differs);
