@@ -224,7 +224,7 @@ bool OnlineAdapter::StepDue() const {
   return false;
 }
 
-torch::Tensor OnlineAdapter::StepLoss(const std::vector<AdaptationFrame>& window) {
+torch::Tensor OnlineAdapter::StepLoss(const std::vector<AdaptationFrame>& window, EncodedFrame* encoded_out) {
   const v1::ModelConfig& config = net_->config();
   LossOptions loss_options;
   loss_options.min_depth = config.min_depth_m();
@@ -268,6 +268,7 @@ torch::Tensor OnlineAdapter::StepLoss(const std::vector<AdaptationFrame>& window
     encoded = net_->Encode(PrepareInput(target, precision_), input_sparse, net_->StackStates(states));
   }
   const std::vector<torch::Tensor> disparities = net_->Decode(encoded, work_.get());
+  *encoded_out = encoded;
 
   torch::Tensor loss = torch::zeros({}, torch::kFloat32);
   if (!pose_.is_empty()) {
@@ -336,7 +337,8 @@ absl::Status OnlineAdapter::RunStep() {
       w.mutable_grad() = torch::Tensor();
       params.push_back(w);
     }
-    const torch::Tensor loss = StepLoss(frames);
+    EncodedFrame encoded;
+    const torch::Tensor loss = StepLoss(frames, &encoded);
     const std::vector<torch::Tensor> grads = torch::autograd::grad({loss}, params, {}, false, false, true);
     loss_value = loss.item<double>();
     // Adam (Kingma & Ba), written out so that its state is plain tensors a snapshot carries.
@@ -356,6 +358,12 @@ absl::Status OnlineAdapter::RunStep() {
     }
     for (const auto& [name, w] : trainable_) after[name] = w.detach().clone();
     decoder = AnsweringDecoder(after);
+    // One pass here, on a frame of the step's size: its kernels' first-use set-up (the int8
+    // convolutions' plans) happens on the worker, not in a session's frame.
+    EncodedFrame one;
+    for (const torch::Tensor& f : encoded.features) one.features.push_back(f.narrow(0, 0, 1));
+    if (encoded.prior_logit.defined()) one.prior_logit = encoded.prior_logit.narrow(0, 0, 1);
+    (void)net_->Decode(one, decoder.get());
   }));
   absl::MutexLock lock(&mutex_);
   if (generation != generation_) return absl::OkStatus();  // reset meanwhile: Reset rebuilt the weights

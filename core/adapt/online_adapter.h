@@ -151,7 +151,9 @@ class OnlineAdapter {
 
   OnlineAdapter(DepthNet net, std::shared_ptr<const DecoderWeights> initial, PoseNet pose, InferencePrecision precision,
                 const AdaptationOptions& options);
-  torch::Tensor StepLoss(const std::vector<AdaptationFrame>& window) ABSL_EXCLUSIVE_LOCKS_REQUIRED(step_mutex_);
+  // The step's loss; `encoded`: the window's targets through the shared encoder.
+  torch::Tensor StepLoss(const std::vector<AdaptationFrame>& window, EncodedFrame* encoded)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(step_mutex_);
   void BuildWorkLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(step_mutex_);
   // A decoder of the shared shape with `adapted` over the initial weights, packed for answers.
   std::shared_ptr<DepthDecoderImpl> AnsweringDecoder(const Weights& adapted);

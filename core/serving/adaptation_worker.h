@@ -20,7 +20,7 @@ namespace depth {
 struct AdaptationWorkerOptions {
   int threads = 1;         // LibTorch intra-op threads of a step
   double cpu_share = 0.5;  // of the worker's time at most busy: after a step of t, it rests t (1 / share - 1)
-  int nice = 10;           // the worker thread's niceness (Linux: per thread), above the frames' 0
+  int nice = 19;           // the worker thread's niceness (Linux: per thread), above the frames' 0
   std::function<void(bool ok)> on_step;  // after each step (metrics)
 };
 
