@@ -53,7 +53,7 @@ case "$kind" in
       checkpoint_test client_test model_test conv_lstm_test geometry_test metric_scale_test
       losses_test metrics_test kitti_raw_test depth_fill_test tensors_test synthetic_test sampler_test
       state_contraction_test session_test session_store_test session_stream_test batcher_test serving_metrics_test
-      serving_core_test)
+      serving_core_test adaptation_test)
     # The fuzz targets share this folder (scripts/fuzz.sh): built here, where they fill the second
     # core while the large test binaries link, rather than in a build of their own afterwards.
     also_build=(fuzz_image_decode fuzz_sparse_decode fuzz_stream_request fuzz_checkpoint_parse fuzz_snapshot_import)
@@ -65,10 +65,10 @@ case "$kind" in
   # justified there; our code's accesses stay checked (docs/RELIABILITY.md).
   thread) dir=${SANITIZE_BUILD:-build-tsan}
     tests=(server_sessions_test server_operations_test server_inputs_test server_scale_test server_security_test
-      session_test session_store_test session_stream_test batcher_test serving_core_test client_test)
+      session_test session_store_test session_stream_test batcher_test serving_core_test adaptation_test client_test)
     # SANITIZE_QUICK: the gRPC tests' cases where threads meet (quick_filter below) and the serving tests.
     [ "${SANITIZE_QUICK:-0}" = 1 ] && tests=(server_sessions_test server_operations_test server_inputs_test
-      session_test session_store_test session_stream_test batcher_test serving_core_test client_test)
+      session_test session_store_test session_stream_test batcher_test serving_core_test adaptation_test client_test)
     also_build=(depth_server_lib depth_client tsan_absl_sync_check tsan_grpc_check)
     first_lane=$([ "${SANITIZE_QUICK:-0}" = 1 ] && echo 3 || echo 5) ;;
   *) echo "sanitize: address or thread, not '$kind'" >&2; exit 2 ;;
