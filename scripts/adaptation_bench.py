@@ -17,7 +17,7 @@ import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from contention_bench import ROOT, Server, bench  # noqa: E402
-from capacity_bench import DRIVE  # noqa: E402
+from capacity_bench import DRIVE, model_source  # noqa: E402
 
 
 def snapshot_size(build, port, model, clip, frames=30):
@@ -70,11 +70,10 @@ def main():
     rows = []
     with tempfile.TemporaryDirectory(prefix="adaptation_bench.") as work:
         for model in a.models.split(","):
-            lidar = model.startswith("completion")
-            if lidar and not os.path.isdir(os.path.join(a.drive, "velodyne_points")):
-                print(f"adaptation_bench: {model}: skipped, no KITTI drive with LiDAR at {a.drive}")
+            source = model_source(model, a.drive, a.clip)
+            if source is None:
                 continue
-            source = [f"--input={a.drive}", "--sparse=lines:8"] if lidar else [f"--input={a.clip}"]
+            lidar = len(source) > 1
             with Server(a.build, work, "server", "inherit", a.threads) as server:
                 bench(a.build, server.port, [*source, f"--model={model}", "--sessions=2", "--frames=30"])
                 runs = {}

@@ -21,6 +21,17 @@ DRIVE = os.path.join(os.environ.get("DEPTH_SHARED_DATA", os.path.join(ROOT, ".."
                      "kitti_raw", "2011_09_26", "2011_09_26_drive_0009_sync")
 
 
+def model_source(model, drive, clip):
+    """depth_client's input flags for a shipped model: completion models stream the KITTI drive with 8
+    LiDAR lines, the others the clip; None (with a line saying why) when the drive has no LiDAR."""
+    if not model.startswith("completion"):
+        return [f"--input={clip}"]
+    if not os.path.isdir(os.path.join(drive, "velodyne_points")):
+        print(f"{os.path.basename(sys.argv[0])}: {model}: skipped, no KITTI drive with LiDAR at {drive}")
+        return None
+    return [f"--input={drive}", "--sparse=lines:8"]
+
+
 def largest_passing(a, model, source, port, tries):
     """The most sessions that pass, doubling from a.start and then bisecting; each try's summary in tries."""
     # A server that has run a while: its first seconds (first passes on each thread, buffers
@@ -71,11 +82,10 @@ def main():
     results = []
     with tempfile.TemporaryDirectory(prefix="capacity_bench.") as work:
         for model in a.models.split(","):
-            lidar = model.startswith("completion")
-            if lidar and not os.path.isdir(os.path.join(a.drive, "velodyne_points")):
-                print(f"capacity_bench: {model}: skipped, no KITTI drive with LiDAR at {a.drive}")
+            source = model_source(model, a.drive, a.clip)
+            if source is None:
                 continue
-            source = [f"--input={a.drive}", "--sparse=lines:8"] if lidar else [f"--input={a.clip}"]
+            lidar = len(source) > 1
             tries = {}
             with Server(a.build, work, "server", a.policy, a.threads, a.precision) as server:
                 good = largest_passing(a, model, source, server.port, tries)
