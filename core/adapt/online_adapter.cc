@@ -15,20 +15,6 @@
 
 namespace depth {
 
-absl::Status ValidateAdaptationOptions(const AdaptationOptions& o) {
-  auto bad = [](const char* field, auto value, const char* range) {
-    return absl::InvalidArgumentError(absl::StrCat("adaptation.", field, " ", value, " must be ", range));
-  };
-  if (o.every_n_frames < 1 || o.every_n_frames > 1000) return bad("every_n_frames", o.every_n_frames, "in 1..1000");
-  if (o.lag_frames < 1 || o.lag_frames > 1000) return bad("lag_frames", o.lag_frames, "in 1..1000");
-  if (o.window_frames < 3 || o.window_frames > 16) return bad("window_frames", o.window_frames, "in 3..16");
-  if (o.adapted_levels < 1 || o.adapted_levels > 5) return bad("adapted_levels", o.adapted_levels, "in 1..5");
-  if (!(o.learning_rate > 0 && o.learning_rate <= 1e-2)) return bad("learning_rate", o.learning_rate, "in (0, 0.01]");
-  if (!(o.anchor_weight >= 0 && o.anchor_weight <= 1e6)) return bad("anchor_weight", o.anchor_weight, "in [0, 1e6]");
-  if (!(o.sparse_weight >= 0 && o.sparse_weight <= 1e3)) return bad("sparse_weight", o.sparse_weight, "in [0, 1000]");
-  return absl::OkStatus();
-}
-
 DecoderWeights CopyDecoderWeights(DepthNetImpl& net) {
   torch::NoGradGuard no_grad;
   DecoderWeights out;

@@ -27,32 +27,13 @@
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
+#include "core/adapt/adaptation_options.h"
 #include "core/data/frame.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "core/model/pose_net.h"
 
 namespace depth {
-
-struct AdaptationOptions {
-  int every_n_frames = 5;  // a step after every n-th answered frame
-  int lag_frames = 5;      // a step's weights answer from its newest frame + this (>= 1)
-  // A step learns from the last this-many answered frames (>= 3): each with both neighbours among
-  // them is a target, in one batch.
-  int window_frames = 3;
-  // The decoder's finest levels that adapt (5: the whole decoder; 2: the full- and half-resolution
-  // stages and their heads). Fewer: less memory, smaller snapshots, cheaper steps.
-  int adapted_levels = 2;
-  double learning_rate = 3e-5;  // Adam
-  // Pull towards the shared weights (mean squared difference over the adapted weights): bounds drift.
-  double anchor_weight = 1.0;
-  // Streams that send sparse depth: every other point down each image column is kept out of a step's
-  // input and learned (berHu), so that a completion model learns to fill, not to copy.
-  double sparse_weight = 0.1;  // the berHu term's weight beside view synthesis (1 without a pose network)
-};
-
-// INVALID_ARGUMENT naming the field ("adaptation.<field>") that is out of range.
-absl::Status ValidateAdaptationOptions(const AdaptationOptions& options);
 
 // The decoder's float32 weights by parameter name: what every session's adaptation starts from and
 // is anchored to. Taken from a network before PrepareModule casts or packs it.

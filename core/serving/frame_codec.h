@@ -8,7 +8,7 @@
 #include <string>
 
 #include "absl/status/statusor.h"
-#include "core/adapt/online_adapter.h"
+#include "core/adapt/adaptation_options.h"
 #include "core/data/client_camera.h"
 #include "core/geometry/metric_scale.h"
 #include "depth/v1/depth_service.pb.h"

@@ -8,7 +8,8 @@
 // session whose settings obey the open message's rules and that exports again.
 //
 // Seeds: DEPTH_FUZZ_WRITE_SEEDS=<dir> makes the harness write a signed state and a whole blob of a
-// real session to <dir> at start-up (tests/fuzz/corpus/fuzz_snapshot_import was made so).
+// real session, and a signed state of an adapting one, to <dir> at start-up
+// (tests/fuzz/corpus/fuzz_snapshot_import was made so).
 #include <torch/torch.h>
 
 #include <cstddef>
@@ -19,6 +20,7 @@
 #include <optional>
 #include <string>
 
+#include "core/adapt/online_adapter.h"
 #include "core/model/model_config.h"
 #include "core/serving/model_registry.h"
 #include "core/serving/session.h"
@@ -53,6 +55,11 @@ Harness* MakeHarness() {
   model->header.mutable_training()->set_model_version("v1");
   model->net = depth::DepthNet(model->header.model());
   model->net->eval();
+  // It adapts online too (a pose network and the decoder's weights), so that snapshots of adapting
+  // sessions are imported and checked as well.
+  model->adaptation_weights = std::make_shared<const depth::DecoderWeights>(depth::CopyDecoderWeights(*model->net));
+  model->pose = depth::PoseNet();
+  model->pose->eval();
   h->registry.Add(model);
   depth::SessionLimits limits;
   limits.max_sessions = 4;
@@ -74,10 +81,33 @@ Harness* MakeHarness() {
   if (!blob_bytes.ok() || !blob.ParseFromString(*blob_bytes)) std::abort();
   h->key_id = blob.key_id();
   (void)h->sessions->Close((*s)->id(), "owner");
+
+  // An adapting session with every part of its adaptation in the snapshot: a window of frames, a
+  // step in effect and one that ran but waits for its frame.
+  depth::StreamSettings adapting = settings;
+  adapting.adaptation = depth::AdaptationOptions{};
+  adapting.adaptation->every_n_frames = 1;
+  adapting.adaptation->lag_frames = 2;
+  auto a = h->sessions->Create(model, "owner", depth::SessionCamera{}, adapting);
+  if (!a.ok()) std::abort();
+  depth::OnlineAdapter& adapter = *(*a)->adapter();
+  for (int i = 0; i < 5; ++i) {
+    depth::AdaptationFrame f;
+    f.image = torch::rand({1, 3, 64, 96});
+    f.state_before = initial;
+    f.camera = depth::CameraIntrinsics{55.7, 122.9, 48, 32, 96, 64};
+    if (!adapter.DecoderFor(adapter.next_index()).ok()) std::abort();
+    if (adapter.Observe(f, 0) && !adapter.RunStep().ok()) std::abort();
+  }
+  auto adapting_bytes = h->sessions->Export((*a)->id(), "owner", /*with_resume_token=*/true);
+  depth::v1::SessionSnapshotBlob adapting_blob;
+  if (!adapting_bytes.ok() || !adapting_blob.ParseFromString(*adapting_bytes)) std::abort();
+  (void)h->sessions->Close((*a)->id(), "owner");
   if (const char* dir = std::getenv("DEPTH_FUZZ_WRITE_SEEDS")) {
     std::ofstream(std::string(dir) + "/signed_state", std::ios::binary) << '\x01' << blob.state();
     std::ofstream(std::string(dir) + "/signed_state_trusted", std::ios::binary) << '\x03' << blob.state();
     std::ofstream(std::string(dir) + "/whole_blob", std::ios::binary) << '\x00' << *blob_bytes;
+    std::ofstream(std::string(dir) + "/signed_adapting_state", std::ios::binary) << '\x01' << adapting_blob.state();
   }
   return h;
 }
