@@ -24,7 +24,6 @@ struct AdaptationOptions {
   double sparse_weight = 0.1;  // the berHu term's weight beside view synthesis (1 without a pose network)
 };
 
-
 // INVALID_ARGUMENT naming the field ("adaptation.<field>") that is out of range.
 inline absl::Status ValidateAdaptationOptions(const AdaptationOptions& o) {
   auto bad = [](const char* field, auto value, const char* range) {

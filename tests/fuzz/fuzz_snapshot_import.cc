@@ -88,6 +88,7 @@ Harness* MakeHarness() {
   adapting.adaptation = depth::AdaptationOptions{};
   adapting.adaptation->every_n_frames = 1;
   adapting.adaptation->lag_frames = 2;
+  adapting.adaptation->adapted_levels = 1;  // a seed under libFuzzer's 1 MB input limit
   auto a = h->sessions->Create(model, "owner", depth::SessionCamera{}, adapting);
   if (!a.ok()) std::abort();
   depth::OnlineAdapter& adapter = *(*a)->adapter();
