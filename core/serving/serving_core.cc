@@ -354,6 +354,9 @@ void ServingCore::RunFrame(Job job) {
       OnlineAdapter& adapter = *job.session->adapter();
       if (!adapter.ReadyFor(adapter.next_index())) {
         metrics_->CountAdaptationWait();
+        // The step may have come with the session (an import, a resume from the store) and never
+        // been handed to the worker: hand it over (a second hand-over of a step finds it done).
+        if (adaptation_ != nullptr) adaptation_->Schedule(job.session);
         (void)adapter.WaitReady(adapter.next_index(), absl::Seconds(30));
       }
     }

@@ -35,13 +35,13 @@ class AdaptationTest : public ::testing::Test {
     std::filesystem::remove_all(dir_);
   }
 
-  ServingCore& StartCore(int max_adapting = 2) {
+  ServingCore& StartCore(int max_adapting = 2, double cpu_share = 1.0) {
     auto registry = std::make_unique<ModelRegistry>(dir_.string(), torch::kCPU);
     EXPECT_TRUE(registry->Rescan().ok());
     ServingCoreOptions options;
     options.housekeeping_every = absl::ZeroDuration();
     options.sessions.max_adapting_sessions = max_adapting;
-    options.adaptation.cpu_share = 1.0;  // no rests: the test's frames wait for steps anyway
+    options.adaptation.cpu_share = cpu_share;  // 1: no rests (the test's frames wait for steps anyway)
     auto core = ServingCore::Create(options, std::move(registry), SnapshotKeys{{std::string(40, 'k')}});
     EXPECT_TRUE(core.ok()) << core.status();
     cores_.push_back(std::move(*core));
@@ -179,12 +179,15 @@ TEST_F(AdaptationTest, StepsTakeEffectAtTheirFrameAndAMovedSessionAnswersBitIden
   EXPECT_GT(info.adaptation_bytes(), 0);
   EXPECT_NE(core.metrics().Render().find("depth_adapting_sessions 1"), std::string::npos);
 
-  // The same stream, moved to another server after frame 5 (a step ran, another is due but not yet
-  // in effect): the answers go on exactly as the session's that never moved.
-  auto moving = core.Open(Options("posed", true), "owner").value();
-  for (int i = 0; i < 6; ++i) ASSERT_EQ(Answer(core, moving, i), adapted_answers[i]) << "frame " << i;
+  // The same stream, moved to another server after frame 5: the step due after frame 3 answers
+  // there, the one due after frame 5 has not run yet (this server's worker rests 99 times as long as
+  // a step took) and goes with the session. The answers go on exactly as the session's that never moved.
+  ServingCore& slow = StartCore(/*max_adapting=*/2, /*cpu_share=*/0.01);
+  auto moving = slow.Open(Options("posed", true), "owner").value();
+  for (int i = 0; i < 6; ++i) ASSERT_EQ(Answer(slow, moving, i), adapted_answers[i]) << "frame " << i;
+  EXPECT_TRUE(moving->adapter()->StepDue()) << "the step due after frame 5 waits for the resting worker";
   std::promise<absl::StatusOr<v1::SessionSnapshot>> exported;
-  core.Export(moving->id(), "owner", [&](absl::StatusOr<v1::SessionSnapshot> s) { exported.set_value(std::move(s)); });
+  slow.Export(moving->id(), "owner", [&](absl::StatusOr<v1::SessionSnapshot> s) { exported.set_value(std::move(s)); });
   absl::StatusOr<v1::SessionSnapshot> snapshot = exported.get_future().get();
   ASSERT_TRUE(snapshot.ok()) << snapshot.status();
   ServingCore& other = StartCore();
