@@ -58,7 +58,8 @@ def snapshot_size(build, port, model, clip, frames=30):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--build", default=os.path.join(ROOT, "build"))
-    ap.add_argument("--models", default="selfsup-recurrent,completion-recurrent")
+    # selfsup-recurrent adapts once its file carries its pose network (docs/SERVING.md, "Online adaptation").
+    ap.add_argument("--models", default="completion-recurrent")
     ap.add_argument("--clip", default=os.path.join(ROOT, "demo", "solid_white_right_tail.mp4"))
     ap.add_argument("--drive", default=DRIVE, help="KITTI raw drive for models that take LiDAR")
     ap.add_argument("--fps", type=float, default=10)
