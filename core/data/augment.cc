@@ -76,6 +76,7 @@ Frame ZoomFrame(const Frame& frame, double zoom) {
   out.rgb = cv::Mat();  // fresh buffers (the copy shares pixels with `frame`)
   out.depth = cv::Mat();
   out.moving_mask = cv::Mat();
+  out.seen = cv::Mat();
   const double cx = frame.camera.cx, cy = frame.camera.cy;
   // Output pixel p' = zoom * (p - c) + c.
   const cv::Matx23d to_zoomed(zoom, 0, cx * (1 - zoom), 0, zoom, cy * (1 - zoom));
@@ -83,6 +84,10 @@ Frame ZoomFrame(const Frame& frame, double zoom) {
   cv::warpAffine(frame.rgb, out.rgb, to_zoomed, size, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
   if (!frame.moving_mask.empty())
     cv::warpAffine(frame.moving_mask, out.moving_mask, to_zoomed, size, cv::INTER_NEAREST);
+  // Zooming out shows replicated border: unseen.
+  const cv::Mat seen = frame.seen.empty() ? cv::Mat(size, CV_8UC1, cv::Scalar(255)) : frame.seen;
+  cv::warpAffine(seen, out.seen, to_zoomed, size, cv::INTER_NEAREST, cv::BORDER_CONSTANT, cv::Scalar(0));
+  if (frame.seen.empty() && cv::countNonZero(out.seen) == static_cast<int>(out.seen.total())) out.seen = cv::Mat();
   out.lidar.clear();
   const float z = static_cast<float>(zoom);
   for (ProjectedPoint p : frame.lidar) {
@@ -115,7 +120,9 @@ Frame FlipFrame(const Frame& frame) {
   out.rgb = cv::Mat();
   out.depth = cv::Mat();
   out.moving_mask = cv::Mat();
+  out.seen = cv::Mat();
   cv::flip(frame.rgb, out.rgb, 1);
+  if (!frame.seen.empty()) cv::flip(frame.seen, out.seen, 1);
   if (!frame.depth.empty()) cv::flip(frame.depth, out.depth, 1);
   if (!frame.moving_mask.empty()) cv::flip(frame.moving_mask, out.moving_mask, 1);
   const float w1 = static_cast<float>(frame.rgb.cols - 1);

@@ -38,7 +38,12 @@ Frame ResizeFrame(const Frame& frame, int width, int height) {
   out.rgb = cv::Mat();  // fresh buffers (the copy shares pixels with `frame`)
   out.depth = cv::Mat();
   out.moving_mask = cv::Mat();
+  out.seen = cv::Mat();
   cv::resize(frame.rgb, out.rgb, cv::Size(width, height), 0, 0, cv::INTER_AREA);
+  if (!frame.seen.empty()) {
+    cv::resize(frame.seen, out.seen, cv::Size(width, height), 0, 0, cv::INTER_AREA);
+    cv::threshold(out.seen, out.seen, 254, 255, cv::THRESH_BINARY);
+  }
   out.camera = frame.camera.Resized(width, height);
   if (!frame.moving_mask.empty()) {
     cv::resize(frame.moving_mask, out.moving_mask, cv::Size(width, height), 0, 0, cv::INTER_NEAREST);

@@ -45,6 +45,7 @@ struct Frame {
   cv::Mat depth;                      // CV_32FC1 ground truth in metres, 0 = missing; may be empty
   bool dense_depth = false;           // true for rendered (synthetic) ground truth
   cv::Mat moving_mask;                // CV_8UC1, 255 on independently moving objects (synthetic only)
+  cv::Mat seen;                       // CV_8UC1, 0 where the view shows padding, not the scene; empty: all seen
   std::vector<ProjectedPoint> lidar;  // points in front of the camera, inside the image
   CameraIntrinsics camera;
   std::optional<cv::Matx44d> camera_to_world;  // when the source knows the trajectory
@@ -67,7 +68,8 @@ cv::Mat RasterizePoints(const std::vector<ProjectedPoint>& points, const CameraI
                         int height, int pixel_offset = 0);
 
 // The frame at another resolution: RGB area-resampled, intrinsics scaled, dense depth and the
-// moving mask nearest-resampled, LiDAR ground truth re-rasterised from the points, points scaled.
+// moving mask nearest-resampled, a pixel seen only where all it covers was seen, LiDAR ground truth re-rasterised from
+// the points, points scaled.
 Frame ResizeFrame(const Frame& frame, int width, int height);
 
 }  // namespace depth

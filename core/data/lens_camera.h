@@ -56,7 +56,7 @@ class FrameRectifier {
  public:
   // A crop: the frame undistorted at its own focal length, the hood cut off, cropped about the
   // principal point to target_aspect (output width / height; 0: every row above the hood and every
-  // column). What the trainer's video sources feed a network: the clip's shape, its own camera.
+  // column). A trainer's video source without model_camera: the clip's shape, its own camera.
   static absl::StatusOr<FrameRectifier> Create(const LensCamera& camera, int width, int height, double target_aspect);
   // The model's own camera ("canonical camera"): the view `target` (a pinhole camera at the
   // network's input size, the one it trained with) would see, at the frame's pixel scale (a view

@@ -42,7 +42,8 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
     if (options.has_lens) {
       if (!rectifier) {
         absl::StatusOr<FrameRectifier> r =
-            FrameRectifier::Create(options.lens, rgb.cols, rgb.rows, options.target_aspect);
+            options.model_camera ? FrameRectifier::ToCamera(options.lens, rgb.cols, rgb.rows, *options.model_camera)
+                                 : FrameRectifier::Create(options.lens, rgb.cols, rgb.rows, options.target_aspect);
         if (!r.ok()) {
           status = r.status();
           return;
@@ -100,6 +101,11 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
   const cv::Mat& first = source->frames_[0];
   if (rectifier) {
     source->camera_ = rectifier->output_camera().Resized(first.cols, first.rows);
+    if (rectifier->seen_fraction() < 1) {
+      // A frame pixel counts as seen only where every view pixel it averages was.
+      cv::resize(rectifier->seen(), source->seen_, first.size(), 0, 0, cv::INTER_AREA);
+      cv::threshold(source->seen_, source->seen_, 254, 255, cv::THRESH_BINARY);
+    }
     return source;
   }
   source->camera_.width = first.cols;
@@ -121,6 +127,7 @@ absl::StatusOr<Frame> VideoSource::LoadFrame(int index) const {
   f.timestamp_s = decoded_index_[static_cast<size_t>(index)] / fps_;
   f.rgb = frames_[static_cast<size_t>(index)];
   f.camera = camera_;
+  f.seen = seen_;
   return f;
 }
 

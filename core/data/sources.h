@@ -3,6 +3,7 @@
 #pragma once
 
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -28,6 +29,10 @@ struct VideoSourceOptions {
   bool has_lens = false;
   LensCamera lens;
   double target_aspect = 0;
+  // With a lens: the view of this camera instead of the crop (FrameRectifier::ToCamera, the model's
+  // own camera, as serving and depth_eval map a client's frames): the trained focal length and field
+  // of view; where it looks past the frame or into the hood the frame's `seen` mask is 0.
+  std::optional<CameraIntrinsics> model_camera;
   // Skip frames whose mean absolute grey difference to the last kept one is below this (0-255).
   double min_frame_difference = 0;
 };
@@ -47,6 +52,7 @@ class VideoSource final : public SequenceSource {
   std::string name_;
   std::vector<cv::Mat> frames_;     // RGB
   std::vector<int> decoded_index_;  // each kept frame's index in the clip (timestamps)
+  cv::Mat seen_;                    // the view's seen mask at the frames' size; empty: all seen
   int skipped_still_ = 0;
   CameraIntrinsics camera_;
   double fps_ = 10;

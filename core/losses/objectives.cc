@@ -29,6 +29,9 @@ torch::Tensor MultiScaleDepthError(const std::vector<torch::Tensor>& disparities
   return total / static_cast<double>(disparities.size());
 }
 
+// A mask grown by one pixel: SSIM compares 3x3 windows, so a pixel next to padding sees it too.
+torch::Tensor GrowBy3x3(const torch::Tensor& mask) { return torch::max_pool2d(mask, {3, 3}, {1, 1}, {1, 1}); }
+
 }  // namespace
 
 LossBreakdown SupervisedLoss(const std::vector<torch::Tensor>& disparities, const torch::Tensor& ground_truth,
@@ -51,13 +54,29 @@ LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, 
   for (size_t scale = 0; scale < disparities.size(); ++scale) {
     const torch::Tensor& disp = disparities[scale];
     const torch::Tensor depth = DisparityToDepth(ResizeBilinear(disp, h, w), options.min_depth, options.max_depth);
-    std::vector<torch::Tensor> warped;
+    std::vector<torch::Tensor> warped, unseen;
     for (size_t s = 0; s < batch.sources.size(); ++s) {
-      warped.push_back(WarpWithDepth(batch.sources[s], depth, batch.K, batch.inv_K, batch.target_to_source[s]));
+      if (!batch.seen.defined()) {
+        warped.push_back(WarpWithDepth(batch.sources[s], depth, batch.K, batch.inv_K, batch.target_to_source[s]));
+        continue;
+      }
+      // The seen mask travels as a fourth channel: one warp; a sample touching padding is unseen.
+      const torch::Tensor both = WarpWithDepth(torch::cat({batch.sources[s], batch.seen}, 1), depth, batch.K,
+                                               batch.inv_K, batch.target_to_source[s]);
+      warped.push_back(both.narrow(1, 0, 3));
+      unseen.push_back(GrowBy3x3((both.narrow(1, 3, 1) < 0.999).to(both.scalar_type())).detach());
     }
     const MinReprojection reprojection =
-        MinReprojectionError(target, warped, identity, options.ssim_weight, options.automask_tie_noise);
-    const torch::Tensor vs = reprojection.loss.mean();
+        MinReprojectionError(target, warped, identity, options.ssim_weight, options.automask_tie_noise, unseen);
+    torch::Tensor vs;
+    if (batch.seen.defined()) {
+      // The mean over target pixels that show the scene and have a seen sample (or an unwarped one).
+      const torch::Tensor weight =
+          ((1 - GrowBy3x3(1 - batch.seen)) * (reprojection.loss < kUnseenSampleError)).detach();
+      vs = (reprojection.loss * weight).sum() / weight.sum().clamp_min(1);
+    } else {
+      vs = reprojection.loss.mean();
+    }
     const torch::Tensor image = ResizeBilinear(batch.target, disp.size(2), disp.size(3));
     const torch::Tensor smooth = EdgeAwareSmoothness(disp, image) * (options.smoothness_weight / double(1 << scale));
     photometric = photometric.defined() ? photometric + vs : vs;

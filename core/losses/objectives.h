@@ -49,6 +49,10 @@ struct ViewSynthesisBatch {
   std::vector<torch::Tensor> target_to_source;  // [B, 4, 4] per source (pose network output)
   torch::Tensor K;                              // [B, 4, 4] at the input resolution
   torch::Tensor inv_K;
+  // [B, 1, H, W] 1 where the frames show the scene, 0 on a view's padding (the same for the target
+  // and its sources: one camera, one augmentation); undefined: seen everywhere. Padding, and source
+  // samples taken from it, stay out of the photometric term.
+  torch::Tensor seen;
 };
 
 // disparities: the decoder's sigmoid outputs, index = scale. ground_truth: [B, 1, H, W] metres,

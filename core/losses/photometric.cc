@@ -69,15 +69,22 @@ std::vector<torch::Tensor> IdentityErrors(const PhotometricTarget& target,
 }
 
 MinReprojection MinReprojectionError(const PhotometricTarget& target, const std::vector<torch::Tensor>& warped_sources,
-                                     const std::vector<torch::Tensor>& identity_errors, double alpha, bool tie_noise) {
+                                     const std::vector<torch::Tensor>& identity_errors, double alpha, bool tie_noise,
+                                     const std::vector<torch::Tensor>& unseen_samples) {
   TORCH_CHECK(!warped_sources.empty(), "MinReprojectionError needs at least one source");
+  TORCH_CHECK(unseen_samples.empty() || unseen_samples.size() == warped_sources.size(),
+              "MinReprojectionError: one unseen-sample mask per warped source");
   std::vector<torch::Tensor> errors;
   for (const auto& identity : identity_errors) {
     // Noise breaks ties with the warped error (Monodepth2's choice of scale).
     errors.push_back(tie_noise ? identity + torch::randn_like(identity) * 1e-5 : identity);
   }
   const int64_t num_identity = static_cast<int64_t>(errors.size());
-  for (const auto& warped : warped_sources) errors.push_back(PhotometricError(warped, target, alpha));
+  for (size_t s = 0; s < warped_sources.size(); ++s) {
+    torch::Tensor error = PhotometricError(warped_sources[s], target, alpha);
+    if (!unseen_samples.empty()) error = error + (unseen_samples[s] > 0).to(error.scalar_type()) * kUnseenSampleError;
+    errors.push_back(error);
+  }
   const auto [loss, index] = torch::cat(errors, 1).min(1, /*keepdim=*/true);
   MinReprojection out;
   out.loss = loss;

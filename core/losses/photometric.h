@@ -51,9 +51,13 @@ std::vector<torch::Tensor> IdentityErrors(const PhotometricTarget& target,
 // objects moving with it) drop out.
 // tie_noise false: ties go to the unwarped sources, with no random draw (answers that must not depend
 // on a shared random generator: online adaptation).
+// unseen_samples (empty, or one per warped source): [B, 1, H, W], > 0 where the warped sample came from
+// padding (a view's unseen pixels); such a sample loses to any other (kUnseenSampleError is added).
 MinReprojection MinReprojectionError(const PhotometricTarget& target, const std::vector<torch::Tensor>& warped_sources,
                                      const std::vector<torch::Tensor>& identity_errors, double alpha = 0.85,
-                                     bool tie_noise = true);
+                                     bool tie_noise = true, const std::vector<torch::Tensor>& unseen_samples = {});
+// Larger than any photometric error (SSIM and L1 terms are each at most 1).
+inline constexpr double kUnseenSampleError = 10;
 MinReprojection MinReprojectionError(const torch::Tensor& target, const std::vector<torch::Tensor>& warped_sources,
                                      const std::vector<torch::Tensor>& raw_sources, bool automask, double alpha = 0.85);
 

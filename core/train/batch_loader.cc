@@ -201,7 +201,8 @@ absl::StatusOr<std::shared_ptr<const Frame>> BatchLoader::LoadAugmented(FrameRef
 }
 
 absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
-  std::vector<torch::Tensor> image, target, prev, next, prev_t, next_t, depth, sparse, moving, K;
+  std::vector<torch::Tensor> image, target, prev, next, prev_t, next_t, depth, sparse, moving, seen, K;
+  bool any_unseen = false;
   std::vector<torch::Tensor> to_prev, to_next;
   bool all_posed = options_.neighbours;
   Batch batch;
@@ -224,6 +225,9 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
     image_pair(f, item.augment, &image, &target);
     depth.push_back(f.depth.empty() ? torch::zeros({1, h, w}) : MapToTensor(f.depth));
     moving.push_back(f.moving_mask.empty() ? torch::zeros({1, h, w}) : MapToTensor(f.moving_mask));
+    // One mask for the frame and its neighbours: one source, one camera, one augmentation.
+    any_unseen = any_unseen || !f.seen.empty();
+    seen.push_back(f.seen.empty() ? torch::ones({1, h, w}) : MapToTensor(f.seen));
     K.push_back(IntrinsicsTensor(f.camera));
     if (options_.sparse) {
       DEPTH_ASSIGN_OR_RETURN(cv::Mat s, MakeSparseDepth(f, *options_.sparse, item.sparse_seed));
@@ -256,6 +260,7 @@ absl::StatusOr<Batch> BatchLoader::Build(const BatchSpec& spec) {
   batch.target = torch::stack(target);
   batch.depth = torch::stack(depth);
   batch.moving = torch::stack(moving);
+  if (any_unseen) batch.seen = torch::stack(seen);
   batch.K = torch::stack(K);
   if (!sparse.empty()) batch.sparse = torch::stack(sparse);
   if (options_.neighbours) {

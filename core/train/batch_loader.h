@@ -59,6 +59,7 @@ struct Batch {
   torch::Tensor depth;                     // [B, 1, H, W] ground truth, metres, 0 = missing
   torch::Tensor sparse;                    // [B, 1, H, W] sparse input, when configured
   torch::Tensor moving;                    // [B, 1, H, W] 1 on independently moving objects (synthetic only)
+  torch::Tensor seen;                      // [B, 1, H, W] 0 on a view's padding (Frame::seen); undefined: all seen
   torch::Tensor K;                         // [B, 4, 4] intrinsics at the network resolution
   // [B, 4, 4] known target-to-neighbour camera motions (target camera coordinates -> neighbour's),
   // mirrored for flipped samples; undefined unless every frame of the batch has a pose.

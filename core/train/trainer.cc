@@ -380,6 +380,7 @@ LossBreakdown Trainer::Forward(const Batch& batch, int stage, const LstmState& c
     }
     vs.K = batch.K.to(device_);
     vs.inv_K = torch::inverse(vs.K);
+    if (batch.seen.defined()) vs.seen = batch.seen.to(device_);
     if (setting == v1::SUPERVISED) {
       // Semi-supervised: the ground-truth term plus the weighted view-synthesis objective.
       const LossBreakdown frames = SelfSupervisedLoss(out.disparities, vs, loss_options_);

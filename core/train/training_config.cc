@@ -4,6 +4,7 @@
 #include <google/protobuf/text_format.h>
 
 #include <fstream>
+#include <optional>
 #include <sstream>
 
 #include "absl/strings/match.h"
@@ -223,6 +224,7 @@ absl::Status ValidateTrainingConfig(const v1::TrainingConfig& c) {
 absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<v1::DataSource>& sources,
                                        const v1::ModelConfig& model) {
   SourceList out;
+  std::optional<CameraIntrinsics> model_camera;  // the first source's, at the model's resolution
   for (const v1::DataSource& s : sources) {
     SourceList opened;
     if (s.has_synthetic()) {
@@ -255,6 +257,18 @@ absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<
         DEPTH_ASSIGN_OR_RETURN(o.lens, LensCameraFromProto(lens));
         o.has_lens = true;
         o.target_aspect = static_cast<double>(model.input_width()) / model.input_height();
+        if (s.video().model_camera()) {
+          if (!model_camera) {
+            return absl::InvalidArgumentError(absl::StrCat(
+                "video ", s.video().path(),
+                ": model_camera needs an earlier source (a KITTI drive or synthetic scenes) whose camera the "
+                "model trains with"));
+          }
+          o.model_camera = model_camera;
+        }
+      } else if (s.video().model_camera()) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("video ", s.video().path(), ": model_camera needs its camera (camera or camera_file)"));
       }
       o.min_frame_difference = s.video().min_frame_difference();
       o.resize_width = model.input_width();
@@ -265,6 +279,10 @@ absl::StatusOr<SourceList> OpenSources(const google::protobuf::RepeatedPtrField<
     } else {
       DEPTH_ASSIGN_OR_RETURN(auto drive, KittiDrive::Open(s.kitti_drive()));
       opened.push_back(std::move(drive));
+    }
+    if (!model_camera && !opened.empty() && !s.has_video()) {
+      DEPTH_ASSIGN_OR_RETURN(const Frame first, opened.front()->LoadFrame(0));
+      model_camera = first.camera.Resized(model.input_width(), model.input_height());
     }
     for (auto& source : opened) {
       if (s.first_frame() > 0 || s.last_frame() > 0) {

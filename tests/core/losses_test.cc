@@ -148,7 +148,7 @@ TEST(Objectives, SelfSupervisedLossPrefersTheTrueDepth) {
   T[0][0][3] = 0.3;  // source camera displaced sideways
   // The target is the source seen through the true geometry.
   const torch::Tensor target = WarpWithDepth(texture, true_depth, K, torch::inverse(K), T);
-  ViewSynthesisBatch batch{target, {texture}, {T}, K, torch::inverse(K)};
+  ViewSynthesisBatch batch{target, {texture}, {T}, K, torch::inverse(K), {}};
   LossOptions options;
   options.automask = false;
   auto loss_at = [&](double depth_m) {
@@ -159,6 +159,35 @@ TEST(Objectives, SelfSupervisedLossPrefersTheTrueDepth) {
   EXPECT_LT(loss_at(6.0), 1e-3);
   EXPECT_LT(loss_at(6.0), loss_at(3.0));
   EXPECT_LT(loss_at(6.0), loss_at(12.0));
+}
+
+TEST(Objectives, PaddingAndSamplesFromItStayOutOfTheViewSynthesisTerm) {
+  constexpr int64_t h = 32, w = 64;
+  const torch::Tensor K = IntrinsicsMatrix({0.6f, 1.2f, 0.5f, 0.5f}, w, h).unsqueeze(0);
+  const torch::Tensor texture = torch::upsample_bilinear2d(torch::rand({1, 3, 8, 16}), {h, w}, false);
+  torch::Tensor T = torch::eye(4).unsqueeze(0).clone();
+  T[0][0][3] = 0.3;
+  const torch::Tensor target = WarpWithDepth(texture, torch::full({1, 1, h, w}, 6.0), K, torch::inverse(K), T);
+  torch::Tensor seen = torch::ones({1, 1, h, w});
+  seen.narrow(3, 0, 12).zero_();  // the left 12 columns are padding
+  LossOptions options;
+  options.automask = false;
+  std::vector<torch::Tensor> disps;
+  for (int s = 0; s < 4; ++s) disps.push_back(DispFor(torch::full({1, 1, h >> s, w >> s}, 6.0), 0.1, 100));
+  auto photometric = [&](const torch::Tensor& tgt, const torch::Tensor& source, const torch::Tensor& mask) {
+    ViewSynthesisBatch batch{tgt, {source}, {T}, K, torch::inverse(K), mask};
+    return SelfSupervisedLoss(disps, batch, options).photometric.item<double>();
+  };
+  // Noise in the padding of the target and of the source changes nothing once it is masked.
+  torch::Tensor noisy_target = target.clone(), noisy_source = texture.clone();
+  noisy_target.narrow(3, 0, 12).copy_(torch::rand({1, 3, h, 12}));
+  noisy_source.narrow(3, 0, 12).copy_(torch::rand({1, 3, h, 12}));
+  const double masked = photometric(target, texture, seen);
+  EXPECT_NEAR(photometric(noisy_target, noisy_source, seen), masked, 1e-6);
+  EXPECT_GT(photometric(noisy_target, noisy_source, torch::Tensor()), masked + 1e-3);  // unmasked it counts
+  // Seen everywhere is the plain mean.
+  EXPECT_NEAR(photometric(noisy_target, noisy_source, torch::ones({1, 1, h, w})),
+              photometric(noisy_target, noisy_source, torch::Tensor()), 1e-6);
 }
 
 TEST(Objectives, SupervisedIsZeroForAPerfectPredictionAndCompletionRampsTheSparseTerm) {
@@ -174,7 +203,7 @@ TEST(Objectives, SupervisedIsZeroForAPerfectPredictionAndCompletionRampsTheSpars
 
   const torch::Tensor K = IntrinsicsMatrix({0.6f, 1.2f, 0.5f, 0.5f}, w, h).unsqueeze(0).expand({2, 4, 4});
   const torch::Tensor frame = torch::rand({2, 3, h, w});
-  ViewSynthesisBatch batch{frame, {frame}, {torch::eye(4).expand({2, 4, 4})}, K, torch::inverse(K)};
+  ViewSynthesisBatch batch{frame, {frame}, {torch::eye(4).expand({2, 4, 4})}, K, torch::inverse(K), {}};
   std::vector<torch::Tensor> off;
   for (int s = 0; s < 4; ++s) off.push_back(DispFor(torch::full({2, 1, h >> s, w >> s}, 10.0), 0.1, 100));
   const LossBreakdown early = CompletionLoss(off, batch, gt_sparse, 0, LossOptions{});

@@ -11,6 +11,7 @@
 #include <filesystem>
 
 #include "core/data/sources.h"
+#include "core/train/training_config.h"
 #include "tests/test_data.h"
 
 namespace depth {
@@ -325,6 +326,79 @@ TEST(VideoSource, SkipsFramesOfAVehicleStandingStill) {
   ASSERT_TRUE(last.ok());
   EXPECT_NEAR(last->timestamp_s, 5 / 10.0, 1e-9);  // its own time in the clip, not its kept index
   for (size_t i = 0; i < frames.size(); ++i) fs::remove(dir / ("f" + std::to_string(i) + ".png"));
+  fs::remove(dir);
+}
+
+TEST(VideoSource, ThroughTheModelsCameraAClipHasTheTrainedFocalLengthAndItsPaddingIsUnseen) {
+  const std::string clip = UdacityDir() + "/segment_a.mp4";
+  if (!fs::exists(clip)) GTEST_SKIP() << clip << " missing";
+  VideoSourceOptions o;
+  o.has_lens = true;
+  o.lens = Udacity();
+  o.resize_width = 320;
+  o.resize_height = 96;
+  o.max_frames = 3;
+  CameraIntrinsics kitti;  // drive 0005's camera at the model's resolution
+  kitti.width = 320;
+  kitti.height = 96;
+  kitti.fx = 721.5377 / 1242 * 320;
+  kitti.fy = 721.5377 / 375 * 96;
+  kitti.cx = 609.5593 / 1242 * 320;
+  kitti.cy = 172.854 / 375 * 96;
+  o.model_camera = kitti;
+  absl::StatusOr<std::unique_ptr<VideoSource>> v = VideoSource::Open(clip, o);
+  ASSERT_TRUE(v.ok()) << v.status();
+  absl::StatusOr<Frame> f = (*v)->LoadFrame(1);
+  ASSERT_TRUE(f.ok());
+  ASSERT_EQ(f->rgb.size(), cv::Size(320, 96));
+  EXPECT_NEAR(f->camera.fx, kitti.fx, 0.05);
+  EXPECT_NEAR(f->camera.fy, kitti.fy, 0.05);
+  EXPECT_NEAR(f->camera.cx, kitti.cx, 0.05);
+  ASSERT_EQ(f->seen.size(), f->rgb.size());
+  // KITTI's view is wider than the highway camera's (81 against 58 degrees): about a third of the
+  // columns are padding, split left and right; the centre and the principal point's row are seen.
+  EXPECT_EQ(f->seen.at<uchar>(48, 0), 0);
+  EXPECT_EQ(f->seen.at<uchar>(48, 319), 0);
+  EXPECT_EQ(f->seen.at<uchar>(40, 160), 255);
+  const double seen = cv::countNonZero(f->seen) / 30720.0;
+  EXPECT_GT(seen, 0.5);
+  EXPECT_LT(seen, 0.75);
+}
+
+TEST(TrainingSources, AVideoThroughTheModelsCameraTakesTheFirstSourcesCamera) {
+  const fs::path dir = fs::temp_directory_path() / ("lens_camera_test_model_camera_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  cv::Mat frame(180, 320, CV_8UC3);
+  for (int i = 0; i < 3; ++i) {
+    cv::randu(frame, cv::Scalar::all(0), cv::Scalar::all(255));
+    cv::imwrite((dir / ("f" + std::to_string(i) + ".png")).string(), frame);
+  }
+  const std::string video = "video { path: '" + dir.string() +
+                            "' camera { fx_norm: 1.2 fy_norm: 2.1 cx_norm: 0.5 cy_norm: 0.5 } model_camera: true }";
+  absl::StatusOr<v1::TrainingConfig> c = ParseTrainingConfig(
+      "model { input_height: 64 input_width: 96 } train { synthetic { sequences: 1 frames: 4 seed: 3 } } train { " +
+      video + " }");
+  ASSERT_TRUE(c.ok()) << c.status();
+  absl::StatusOr<SourceList> sources = OpenSources(c->train(), c->model());
+  ASSERT_TRUE(sources.ok()) << sources.status();
+  ASSERT_EQ(sources->size(), 2u);
+  absl::StatusOr<Frame> scene = (*sources)[0]->LoadFrame(0), clip = (*sources)[1]->LoadFrame(0);
+  ASSERT_TRUE(scene.ok() && clip.ok());
+  EXPECT_EQ(clip->rgb.size(), cv::Size(96, 64));
+  EXPECT_NEAR(clip->camera.fx_norm(), scene->camera.fx_norm(), 1e-3);
+  EXPECT_NEAR(clip->camera.fy_norm(), scene->camera.fy_norm(), 1e-3);
+  // A long lens seen through a wider camera: padding at both sides.
+  ASSERT_FALSE(clip->seen.empty());
+  EXPECT_EQ(clip->seen.at<uchar>(32, 0), 0);
+  EXPECT_EQ(clip->seen.at<uchar>(32, 48), 255);
+
+  absl::StatusOr<v1::TrainingConfig> first =
+      ParseTrainingConfig("model { input_height: 64 input_width: 96 } train { " + video + " }");
+  ASSERT_TRUE(first.ok());
+  absl::StatusOr<SourceList> refused = OpenSources(first->train(), first->model());
+  EXPECT_EQ(refused.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(refused.status().message().find("earlier source"), std::string::npos) << refused.status();
+  for (int i = 0; i < 3; ++i) fs::remove(dir / ("f" + std::to_string(i) + ".png"));
   fs::remove(dir);
 }
 
