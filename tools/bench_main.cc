@@ -20,6 +20,7 @@
 #include <chrono>
 #include <cstdio>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <torch/csrc/autograd/profiler_legacy.h>
@@ -31,6 +32,7 @@
 #include "absl/strings/str_split.h"
 #include "core/data/sources.h"
 #include "core/geometry/camera.h"
+#include "core/model/checkpoint.h"
 #include "core/model/depth_net.h"
 #include "core/model/inference_precision.h"
 #include "core/model/model_config.h"
@@ -54,6 +56,12 @@ ABSL_FLAG(bool, breakdown, false, "also time the encoder, ConvLSTM and decoder s
 ABSL_FLAG(std::string, profile, "",
           "write a Chrome trace (LibTorch's profiler) of the timed steps of each configuration to "
           "<this>.<size>.<variant>.b<batch>.t<threads>.<precision>.json; scripts/profile_summary.py sums it by op");
+ABSL_FLAG(std::string, checkpoint, "",
+          "time this model file's network (its trained weights and configuration) instead of a freshly initialised "
+          "one of --sizes (then give one size and variant: the rows are labelled with them)");
+ABSL_FLAG(int, gap_us, 0,
+          "idle this long before each timed step (a server between frames: OpenMP's threads stop spinning, caches "
+          "go cold)");
 ABSL_FLAG(int, steps, 20, "timed steps per configuration (after 3 warm-up steps)");
 ABSL_FLAG(bool, train, false,
           "time a stage-2 training step (self-supervised, recurrent, depth + pose networks, Adam) per size, batch "
@@ -74,7 +82,9 @@ template <typename Fn>
 double TimeMs(int steps, Fn&& fn) {
   for (int i = 0; i < 3; ++i) fn();
   std::vector<double> ms;
+  const int gap_us = absl::GetFlag(FLAGS_gap_us);
   for (int i = 0; i < steps; ++i) {
+    if (gap_us > 0) std::this_thread::sleep_for(std::chrono::microseconds(gap_us));
     const auto t = Clock::now();
     fn();
     ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t).count());
@@ -192,6 +202,15 @@ int BenchNetwork(bool completion, const std::string& size, const std::string& va
   c.set_input_width(paper ? 640 : 320);
   c.set_lstm_hidden_channels(paper ? 512 : 128);
   depth::DepthNet net(depth::WithDefaults(c));
+  if (const std::string file = absl::GetFlag(FLAGS_checkpoint); !file.empty()) {
+    absl::StatusOr<depth::LoadedCheckpoint> loaded = depth::LoadCheckpoint(file);
+    if (!loaded.ok()) {
+      std::fprintf(stderr, "depth_bench: %s\n", std::string(loaded.status().message()).c_str());
+      return 2;
+    }
+    net = loaded->net;
+    c = net->config();
+  }
   net->eval();
   torch::NoGradGuard no_grad;
   depth::PrepareModule(*net, precision);

@@ -1,6 +1,7 @@
 #include "core/model/int8_conv.h"
 
 #include <immintrin.h>
+#include <omp.h>
 #include <oneapi/dnnl/dnnl.hpp>
 
 #include <algorithm>
@@ -62,18 +63,36 @@ __attribute__((target("avx512f,avx512bw"))) std::pair<float, bool> MagnitudeAndS
 // Where an image's quantised copy goes: a buffer per thread, kept between calls.
 // Aligned to a page: the kernels read it in 64-byte lines, and a buffer that straddles them costs
 // up to 10 % of the step.
-uint8_t* Scratch(size_t bytes) {
+class ThreadBuffer {
+ public:
+  uint8_t* Get(size_t bytes) {
+    if (capacity_ < bytes) {
+      capacity_ = (bytes + 4095) / 4096 * 4096;
+      buffer_.reset(static_cast<uint8_t*>(std::aligned_alloc(4096, capacity_)));
+      if (!buffer_) throw std::bad_alloc();
+    }
+    return buffer_.get();
+  }
+
+ private:
   struct Free {
     void operator()(uint8_t* p) const { std::free(p); }
   };
-  thread_local std::unique_ptr<uint8_t, Free> buffer;
-  thread_local size_t capacity = 0;
-  if (capacity < bytes) {
-    capacity = (bytes + 4095) / 4096 * 4096;
-    buffer.reset(static_cast<uint8_t*>(std::aligned_alloc(4096, capacity)));
-    if (!buffer) throw std::bad_alloc();
-  }
-  return buffer.get();
+  std::unique_ptr<uint8_t, Free> buffer_;
+  size_t capacity_ = 0;
+};
+
+uint8_t* Scratch(size_t bytes) {
+  thread_local ThreadBuffer buffer;
+  return buffer.Get(bytes);
+}
+
+// The kernels' own working memory, per calling thread: oneDNN's library-managed scratchpad is one per
+// primitive, and two threads running one primitive at once (a batch's images on their own threads,
+// or two inference workers) would share it.
+uint8_t* KernelScratchpad(size_t bytes) {
+  thread_local ThreadBuffer buffer;
+  return buffer.Get(std::max<size_t>(bytes, 1));
 }
 
 }  // namespace
@@ -89,7 +108,9 @@ struct Int8Conv::Impl {
   std::vector<int8_t> weight;  // [out, in, kh, kw], quantised
   std::vector<float> weight_scale, bias;
 
-  // Primitives for one input size and input sign, built on first use. oneDNN 2.6 takes an int8
+  // Primitives for one input size, input sign and thread count, built on first use. oneDNN fixes a
+  // primitive's thread count when it is built (the calling thread's OpenMP count then): one built on
+  // a serial thread (a model loading) would run serially on the batcher's threads. oneDNN 2.6 takes an int8
   // convolution's output scales when it is built, so they are the weights' (per output channel);
   // the image's own scale comes in at run time as a binary multiplication, and the bias (which
   // oneDNN adds to the int32 sum) divided by both.
@@ -97,26 +118,28 @@ struct Int8Conv::Impl {
     dnnl::reorder quantize;
     dnnl::convolution_forward conv;
     dnnl::memory::desc src_bf16, src_q, dst;
+    dnnl::memory::desc quantize_scratchpad, conv_scratchpad;  // user-managed: one per calling thread
     dnnl::memory weights;  // in the convolution's own layout (with its s8 compensation)
   };
   mutable std::mutex mutex;
-  mutable std::map<std::tuple<int64_t, int64_t, bool>, std::shared_ptr<const Plan>> plans;
+  mutable std::map<std::tuple<int64_t, int64_t, bool, int>, std::shared_ptr<const Plan>> plans;
 
   // Both signs' plans for a new size at once: building one (a JIT kernel, the weights reordered)
   // takes milliseconds, which a frame whose input first turns negative must not wait for.
   std::shared_ptr<const Plan> PlanFor(const Geometry& g, int64_t h, int64_t w, int64_t oh, int64_t ow,
                                       bool negative) const {
+    const int threads = omp_in_parallel() ? 1 : omp_get_max_threads();
     std::lock_guard<std::mutex> lock(mutex);
-    const auto key = std::make_tuple(h, w, negative);
+    const auto key = std::make_tuple(h, w, negative, threads);
     if (auto found = plans.find(key); found != plans.end()) return found->second;
-    Build(g, h, w, oh, ow, !negative);
-    return Build(g, h, w, oh, ow, negative);
+    Build(g, h, w, oh, ow, !negative, threads);
+    return Build(g, h, w, oh, ow, negative, threads);
   }
 
   // Under `mutex`.
-  std::shared_ptr<const Plan> Build(const Geometry& g, int64_t h, int64_t w, int64_t oh, int64_t ow,
-                                    bool negative) const {
-    auto& slot = plans[std::make_tuple(h, w, negative)];
+  std::shared_ptr<const Plan> Build(const Geometry& g, int64_t h, int64_t w, int64_t oh, int64_t ow, bool negative,
+                                    int threads) const {
+    auto& slot = plans[std::make_tuple(h, w, negative, threads)];
     if (slot) return slot;
     auto plan = std::make_shared<Plan>();
     const dt q = negative ? dt::s8 : dt::u8;
@@ -125,8 +148,10 @@ struct Int8Conv::Impl {
     plan->dst = dnnl::memory::desc({1, g.out_channels, oh, ow}, dt::bf16, tag::nhwc);
     dnnl::primitive_attr quantize_attr;
     quantize_attr.set_output_scales(0, {DNNL_RUNTIME_F32_VAL});
-    plan->quantize =
-        dnnl::reorder(dnnl::reorder::primitive_desc(Engine(), plan->src_bf16, Engine(), plan->src_q, quantize_attr));
+    quantize_attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+    const dnnl::reorder::primitive_desc quantize_pd(Engine(), plan->src_bf16, Engine(), plan->src_q, quantize_attr);
+    plan->quantize = dnnl::reorder(quantize_pd);
+    plan->quantize_scratchpad = quantize_pd.scratchpad_desc();
     const dnnl::memory::desc any_weights({g.out_channels, g.in_channels, g.kernel_h, g.kernel_w}, dt::s8, tag::any);
     const dnnl::memory::desc bias_md({g.out_channels}, dt::f32, tag::a);
     const dnnl::convolution_forward::desc desc(dnnl::prop_kind::forward_inference, dnnl::algorithm::convolution_direct,
@@ -134,6 +159,7 @@ struct Int8Conv::Impl {
                                                {g.dilation_h - 1, g.dilation_w - 1}, {g.pad_h, g.pad_w},
                                                {g.pad_h, g.pad_w});
     dnnl::primitive_attr attr;
+    attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
     attr.set_output_scales(1 << 1, weight_scale);
     dnnl::post_ops ops;
     ops.append_binary(dnnl::algorithm::binary_mul, dnnl::memory::desc({1, 1, 1, 1}, dt::f32, tag::nchw));
@@ -146,6 +172,7 @@ struct Int8Conv::Impl {
       return nullptr;  // kept null: this shape is computed elsewhere from now on
     }
     plan->conv = dnnl::convolution_forward(pd);
+    plan->conv_scratchpad = pd.scratchpad_desc();
     // The plain weights into the kernel's layout (which adds the compensation s8 inputs need), once
     // per layout.
     for (const auto& [key, other] : plans) {
@@ -187,6 +214,15 @@ Int8Conv::Int8Conv(const Geometry& geometry, const float* weight, const float* b
 
 Int8Conv::~Int8Conv() = default;
 
+std::vector<int> Int8Conv::built_thread_counts() const {
+  std::lock_guard<std::mutex> lock(impl_->mutex);
+  std::vector<int> counts;
+  for (const auto& [key, plan] : impl_->plans) counts.push_back(std::get<3>(key));
+  std::sort(counts.begin(), counts.end());
+  counts.erase(std::unique(counts.begin(), counts.end()), counts.end());
+  return counts;
+}
+
 std::pair<int64_t, int64_t> Int8Conv::OutputSize(int64_t height, int64_t width) const {
   const Geometry& g = geometry_;
   const int64_t oh = (height + 2 * g.pad_h - g.dilation_h * (g.kernel_h - 1) - 1) / g.stride_h + 1;
@@ -210,8 +246,13 @@ bool Int8Conv::Run(const uint16_t* x, int64_t height, int64_t width, uint16_t* o
   dnnl::memory quantised(plan->src_q, Engine(), Scratch(plan->src_q.get_size()));
   float inverse = 1.0f / input_scale;
   dnnl::memory inverse_scale({{1}, dt::f32, tag::x}, Engine(), &inverse);
-  plan->quantize.execute(
-      stream, {{DNNL_ARG_FROM, src}, {DNNL_ARG_TO, quantised}, {DNNL_ARG_ATTR_OUTPUT_SCALES, inverse_scale}});
+  const size_t scratchpad_bytes = std::max(plan->quantize_scratchpad.get_size(), plan->conv_scratchpad.get_size());
+  uint8_t* const scratchpad = KernelScratchpad(scratchpad_bytes);
+  plan->quantize.execute(stream,
+                         {{DNNL_ARG_FROM, src},
+                          {DNNL_ARG_TO, quantised},
+                          {DNNL_ARG_ATTR_OUTPUT_SCALES, inverse_scale},
+                          {DNNL_ARG_SCRATCHPAD, dnnl::memory(plan->quantize_scratchpad, Engine(), scratchpad)}});
   thread_local std::vector<float> bias;
   bias.resize(static_cast<size_t>(g.out_channels));
   for (int64_t o = 0; o < g.out_channels; ++o) bias[o] = impl_->bias[o] / (input_scale * impl_->weight_scale[o]);
@@ -222,6 +263,7 @@ bool Int8Conv::Run(const uint16_t* x, int64_t height, int64_t width, uint16_t* o
                               {DNNL_ARG_WEIGHTS, plan->weights},
                               {DNNL_ARG_BIAS, bias_memory},
                               {DNNL_ARG_DST, dst},
+                              {DNNL_ARG_SCRATCHPAD, dnnl::memory(plan->conv_scratchpad, Engine(), scratchpad)},
                               {DNNL_ARG_ATTR_MULTIPLE_POST_OP(0) | DNNL_ARG_SRC_1, image_scale}});
   stream.wait();
   return true;

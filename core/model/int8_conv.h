@@ -9,6 +9,7 @@
 #include <cstdint>
 #include <memory>
 #include <utility>
+#include <vector>
 
 namespace depth {
 
@@ -30,6 +31,9 @@ class Int8Conv {
   // another way.
   bool Run(const uint16_t* x, int64_t height, int64_t width, uint16_t* out) const;
   const Geometry& geometry() const { return geometry_; }
+  // The thread counts kernels were built for so far (oneDNN fixes a kernel's count when it is built:
+  // each caller's count gets its own), ascending.
+  std::vector<int> built_thread_counts() const;
 
  private:
   struct Impl;

@@ -1,9 +1,12 @@
 #include "core/model/packed_conv.h"
 
+#include <ATen/Parallel.h>
 #include <ATen/core/dispatch/Dispatcher.h>
+#include <omp.h>
 
 #include "core/model/int8_conv.h"
 
+#include <atomic>
 #include <string>
 #include <utility>
 #include <vector>
@@ -120,10 +123,23 @@ torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
                                      in.options().memory_format(torch::MemoryFormat::ChannelsLast));
     const auto* src = reinterpret_cast<const uint16_t*>(in.data_ptr<at::BFloat16>());
     auto* dst = reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>());
-    // One image at a time: each has its own input scale, whatever the batch holds.
-    bool ran = true;
-    for (int64_t i = 0; i < n && ran; ++i) {
-      ran = int8_->Run(src + i * h * w * in.size(1), h, w, dst + i * oh * ow * int8_->geometry().out_channels);
+    // One image at a time: each has its own input scale, whatever the batch holds. A batch runs a
+    // whole image on each thread (one-thread kernels: no barrier inside a convolution, which costs
+    // more than the small layers' work), the remainder that does not fill every thread on all of them.
+    const int64_t in_size = h * w * in.size(1), out_size = oh * ow * int8_->geometry().out_channels;
+    const int threads = omp_in_parallel() ? 1 : omp_get_max_threads();
+    const int64_t apart = threads > 1 ? n / threads * threads : 0;
+    std::atomic<bool> ran{true};
+    if (apart > 0) {
+      at::parallel_for(0, apart, 1, [&](int64_t begin, int64_t end) {
+        omp_set_num_threads(1);  // this thread's task only: oneDNN builds and runs one-thread kernels here
+        for (int64_t i = begin; i < end && ran; ++i) {
+          if (!int8_->Run(src + i * in_size, h, w, dst + i * out_size)) ran = false;
+        }
+      });
+    }
+    for (int64_t i = apart; i < n && ran; ++i) {
+      if (!int8_->Run(src + i * in_size, h, w, dst + i * out_size)) ran = false;
     }
     if (ran) return out;
     torch::Tensor y = torch::conv2d(in, fallback_weight_, fallback_bias_, stride_, padding_, dilation_);

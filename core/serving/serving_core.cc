@@ -104,6 +104,7 @@ absl::StatusOr<std::unique_ptr<ServingCore>> ServingCore::Create(ServingCoreOpti
     batcher.adaptation_due = [c](std::shared_ptr<Session> s) { c->adaptation_->Schedule(std::move(s)); };
   }
   c->batcher_ = std::make_unique<Batcher>(batcher);
+  c->WarmUpOnBatcher();
   c->last_reload_ = clock();
   if (c->options_.housekeeping_every > absl::ZeroDuration()) {
     c->housekeeping_ = std::thread([c] {
@@ -129,7 +130,25 @@ void ServingCore::Housekeep() {
   if (options_.reload_every > absl::ZeroDuration() && clock_() - last_reload_ >= options_.reload_every) {
     last_reload_ = clock_();
     absl::StatusOr<int> added = registry_->Rescan();
-    if (added.ok() && *added > 0) std::cerr << "depth_server: loaded " << *added << " new model version(s)\n";
+    if (added.ok() && *added > 0) {
+      std::cerr << "depth_server: loaded " << *added << " new model version(s)\n";
+      WarmUpOnBatcher();
+    }
+  }
+}
+
+void ServingCore::WarmUpOnBatcher() {
+  for (const std::shared_ptr<const ServedModel>& model : registry_->LatestOfEach()) {
+    auto done = std::make_shared<absl::Notification>();
+    InferenceRequest r;
+    r.model = model;
+    r.image = torch::zeros({3, model->height(), model->width()});
+    if (model->header.model().setting() == v1::COMPLETION)
+      r.sparse = torch::zeros({1, model->height(), model->width()});
+    r.done = [done](absl::StatusOr<InferenceResult>) { done->Notify(); };
+    batcher_->Submit(std::move(r));
+    // Bounded: a stuck pass must not hold the server's start; the frames after it would build the kernels.
+    (void)done->WaitForNotificationWithTimeout(absl::Seconds(60));
   }
 }
 

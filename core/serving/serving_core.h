@@ -159,6 +159,10 @@ class ServingCore {
   void RunFrame(Job job);
   void Answer(const Job& job, const Prepared& prepared, absl::StatusOr<InferenceResult> result);
   void LogStoreError(const std::string& id, const absl::Status& status);
+  // One blank frame of each model's newest version through the batcher, on its threads: kernels that
+  // fix their thread count when first built (oneDNN's int8 convolutions) are built for the count that
+  // serves, before any client's frame (the registry's own warm-up runs on a serial loading thread).
+  void WarmUpOnBatcher();
 
   const ServingCoreOptions options_;
   const Clock clock_;

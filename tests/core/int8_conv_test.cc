@@ -5,6 +5,8 @@
 #include <gtest/gtest.h>
 #include <torch/torch.h>
 
+#include <omp.h>
+
 #include <cmath>
 #include <vector>
 
@@ -52,6 +54,43 @@ TEST(Int8Conv, AConvolutionIsWithinOneAndAHalfPercentOfFloat32) {
 
 // Each image carries its own input scale: an image's answer is the same alone and beside others of
 // a very different range, and at one thread or two.
+// oneDNN fixes a kernel's thread count when it builds it: one built on a serial thread (a model
+// loading) must not serve a two-thread caller (the batcher) serially. Each count gets its own kernels,
+// a thread inside a parallel region (a batch's images split over threads) one-thread ones, and every
+// count answers alike.
+TEST(Int8Conv, KernelsAreBuiltForTheCallingThreadsCount) {
+  if (!Int8Runs()) GTEST_SKIP() << "this CPU has no AVX512-VNNI";
+  Int8Conv::Geometry g;
+  g.out_channels = 32;
+  g.in_channels = 32;
+  g.kernel_h = g.kernel_w = 3;
+  g.pad_h = g.pad_w = 1;
+  torch::manual_seed(9);
+  const torch::Tensor weight = torch::randn({32, 32, 3, 3}).contiguous();
+  const Int8Conv conv(g, weight.data_ptr<float>(), nullptr, /*relu=*/false);
+  const torch::Tensor x = torch::randn({24, 40, 32}).to(torch::kBFloat16).contiguous();
+  const auto* in = reinterpret_cast<const uint16_t*>(x.data_ptr<at::BFloat16>());
+  auto run = [&] {
+    torch::Tensor out = torch::empty({24, 40, 32}, torch::kBFloat16);
+    EXPECT_TRUE(conv.Run(in, 24, 40, reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>())));
+    return out;
+  };
+  const int own = omp_get_max_threads();
+  omp_set_num_threads(1);
+  const torch::Tensor serial = run();
+  EXPECT_EQ(conv.built_thread_counts(), std::vector<int>({1}));
+  omp_set_num_threads(2);
+  EXPECT_TRUE(torch::equal(run(), serial));
+  EXPECT_EQ(conv.built_thread_counts(), std::vector<int>({1, 2}));
+  std::vector<torch::Tensor> in_region(2);
+  at::parallel_for(0, 2, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) in_region[static_cast<size_t>(i)] = run();
+  });
+  for (const torch::Tensor& t : in_region) EXPECT_TRUE(torch::equal(t, serial));
+  EXPECT_EQ(conv.built_thread_counts(), std::vector<int>({1, 2}));
+  omp_set_num_threads(own);
+}
+
 TEST(Int8Conv, AnImagesAnswerIsItsOwnWhateverTheBatchAndTheThreads) {
   if (!Int8Runs()) GTEST_SKIP() << "this CPU has no AVX512-VNNI";
   torch::NoGradGuard no_grad;
