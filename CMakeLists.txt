@@ -40,6 +40,7 @@ list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
 # ---------------------------------------------------------------------------------------------
 # Dependencies (all from Debian 12's archive; scripts/install-deps.sh installs them)
 find_package(Threads REQUIRED)
+find_package(JPEG REQUIRED)             # libjpeg-turbo: frames decoded scaled, straight to RGB (core/serving/frame_codec.cc)
 find_package(OpenSSL REQUIRED)           # libcrypto: HMAC-SHA256 of session snapshots (core/util/hmac.h)
 find_package(Torch REQUIRED)
 # LibTorch's c10d Gloo process group (core/train/distributed.cc) includes Gloo's headers.

@@ -149,7 +149,7 @@ add_library(depth::serving ALIAS depth_serving_lib)
 depth_reuse_torch_pch(depth_serving_lib)
 depth_thread_safety_analysis(depth_serving_lib)
 target_link_libraries(depth_serving_lib PUBLIC depth::adapt depth::model absl::time absl::synchronization prometheus-cpp::core
-  PRIVATE OpenSSL::Crypto ${HIREDIS_LINK_LIBRARIES} depth::options)
+  PRIVATE OpenSSL::Crypto JPEG::JPEG ${HIREDIS_LINK_LIBRARIES} depth::options)
 # hiredis's headers without its pkg-config -D_FILE_OFFSET_BITS=64 (a no-op on 64-bit Linux, but a
 # macro that would keep these files from reusing the precompiled header).
 target_include_directories(depth_serving_lib SYSTEM PRIVATE ${HIREDIS_INCLUDE_DIRS})

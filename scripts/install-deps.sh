@@ -25,6 +25,8 @@ PACKAGES=(
   prometheus-cpp-dev
   # Test-time certificates for the TLS tests; libcrypto signs session snapshots (HMAC-SHA256).
   openssl libssl-dev
+  # JPEG frames decoded by libjpeg-turbo directly (core/serving/frame_codec.cc).
+  libjpeg-dev
   # The Python example client and its test.
   python3-grpcio python3-protobuf python3-opencv
   # Data-parallel training: the Gloo headers LibTorch's c10d process group includes.

@@ -1,9 +1,12 @@
 #include "core/serving/frame_codec.h"
 
+#include <jpeglib.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include <cmath>
+#include <csetjmp>
+#include <cstdio>
 #include <cstring>
 #include <limits>
 
@@ -42,6 +45,52 @@ cv::Mat DecodeBytes(const std::string& bytes, int flags) {
   } catch (const cv::Exception&) {
     return cv::Mat();
   }
+}
+
+// libjpeg's error handler: back to DecodeJpegRgb's setjmp instead of exit(); warnings (corrupt
+// but decodable data) stay quiet, as OpenCV's.
+struct JpegErrors {
+  jpeg_error_mgr manager;
+  std::jmp_buf back;
+};
+[[noreturn]] void JpegErrorExit(j_common_ptr c) { std::longjmp(reinterpret_cast<JpegErrors*>(c->err)->back, 1); }
+void JpegQuiet(j_common_ptr, int) {}
+
+// A JPEG decoded by libjpeg itself into `rgb` (allocated by the caller at the expected size), scaled
+// by 1/reduction while decoding (the IDCT computes the smaller picture), straight to RGB: OpenCV's
+// reduced decode of a 960x540 frame takes 2.7x as long with its colour conversion. False where
+// libjpeg refuses the data or its size is not rgb's (the caller then tries OpenCV, which also reads
+// what libjpeg's RGB output cannot, such as CMYK). Only libjpeg's own C structs live across setjmp.
+bool DecodeJpegRgb(const std::string& bytes, int reduction, cv::Mat* rgb) {
+  jpeg_decompress_struct c;
+  JpegErrors errors;
+  c.err = jpeg_std_error(&errors.manager);
+  errors.manager.error_exit = JpegErrorExit;
+  errors.manager.emit_message = JpegQuiet;
+  jpeg_create_decompress(&c);
+  if (setjmp(errors.back) != 0) {
+    jpeg_destroy_decompress(&c);
+    return false;
+  }
+  jpeg_mem_src(&c, reinterpret_cast<const unsigned char*>(bytes.data()), static_cast<unsigned long>(bytes.size()));
+  jpeg_read_header(&c, TRUE);
+  c.scale_num = 1;
+  c.scale_denom = static_cast<unsigned int>(reduction);
+  c.out_color_space = JCS_RGB;
+  jpeg_calc_output_dimensions(&c);
+  if (static_cast<int>(c.output_width) != rgb->cols || static_cast<int>(c.output_height) != rgb->rows ||
+      c.output_components != 3) {
+    jpeg_destroy_decompress(&c);
+    return false;
+  }
+  jpeg_start_decompress(&c);
+  while (c.output_scanline < c.output_height) {
+    JSAMPROW row = rgb->ptr(static_cast<int>(c.output_scanline));
+    jpeg_read_scanlines(&c, &row, 1);
+  }
+  jpeg_finish_decompress(&c);
+  jpeg_destroy_decompress(&c);
+  return true;
 }
 
 }  // namespace
@@ -129,14 +178,22 @@ absl::StatusOr<DecodedImage> DecodeImage(const v1::Image& image, const CodecLimi
   DEPTH_RETURN_IF_ERROR(CheckDimensions(*header, kind, limits));
   // Only JPEG scales while decoding; OpenCV would decode a PNG whole and then resize it.
   const int reduction = image.has_jpeg() ? JpegReduction(header->width, header->height, at_least) : 1;
+  const int expected_w = (header->width + reduction - 1) / reduction,
+            expected_h = (header->height + reduction - 1) / reduction;
+  if (image.has_jpeg()) {
+    out.rgb.create(expected_h, expected_w, CV_8UC3);
+    if (DecodeJpegRgb(*bytes, reduction, &out.rgb)) {
+      out.width = header->width;
+      out.height = header->height;
+      return out;
+    }
+  }
   const int flags = reduction == 8   ? cv::IMREAD_REDUCED_COLOR_8
                     : reduction == 4 ? cv::IMREAD_REDUCED_COLOR_4
                     : reduction == 2 ? cv::IMREAD_REDUCED_COLOR_2
                                      : cv::IMREAD_COLOR;
   cv::Mat bgr = DecodeBytes(*bytes, flags);
   if (bgr.empty()) return absl::InvalidArgumentError(absl::StrCat("cannot decode the ", kind));
-  const int expected_w = (header->width + reduction - 1) / reduction,
-            expected_h = (header->height + reduction - 1) / reduction;
   if (bgr.cols != expected_w || bgr.rows != expected_h) {
     return absl::InvalidArgumentError(absl::StrCat(kind, " decodes to ", bgr.cols * reduction, "x",
                                                    bgr.rows * reduction, " but its header says ", header->width, "x",

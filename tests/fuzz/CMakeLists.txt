@@ -15,7 +15,7 @@ endfunction()
 # The server's wire decoding: images, sparse depth, whole StreamRequests.
 foreach(target fuzz_image_decode fuzz_sparse_decode fuzz_stream_request)
   depth_add_fuzzer(${target} core/serving/frame_codec.cc depth::data depth::grpc_proto absl::status absl::statusor
-                   absl::strings OpenCV::opencv)
+                   absl::strings OpenCV::opencv JPEG::JPEG)
 endforeach()
 # Model files (hot reload takes whatever lands in the model directory) and session snapshots
 # (ImportSession, state_dir, the Redis store).

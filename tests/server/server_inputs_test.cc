@@ -355,6 +355,52 @@ TEST_F(ServerTest, AJpegFourTimesTheModelInputDecodesReducedAndIsAnsweredAtItsOw
   EXPECT_LT(relative[relative.size() / 2], 0.02) << "median relative difference";
 }
 
+// JPEG frames decode through libjpeg straight to RGB at the reduced scale: the pixels OpenCV's
+// reduced decode gives (the same library underneath), grey JPEGs as RGB, and a truncated or
+// corrupted file is an answer (libjpeg's fill or INVALID_ARGUMENT), never a crash.
+TEST(FrameCodec, JpegFramesDecodeToOpenCvsPixelsAndBadOnesAreAnAnswer) {
+  cv::Mat bgr(270, 480, CV_8UC3);
+  cv::randu(bgr, cv::Scalar::all(0), cv::Scalar::all(255));
+  cv::GaussianBlur(bgr, bgr, cv::Size(7, 7), 2);
+  std::vector<uchar> bytes;
+  ASSERT_TRUE(cv::imencode(".jpg", bgr, bytes, {cv::IMWRITE_JPEG_QUALITY, 95}));
+  v1::Image jpeg;
+  jpeg.set_jpeg(std::string(bytes.begin(), bytes.end()));
+  const depth::CodecLimits limits;
+  absl::StatusOr<depth::DecodedImage> reduced = depth::DecodeImage(jpeg, limits, cv::Size(120, 60));
+  ASSERT_TRUE(reduced.ok()) << reduced.status();
+  ASSERT_EQ(reduced->rgb.size(), cv::Size(120, 68));  // a quarter, rounded up
+  EXPECT_EQ(reduced->width, 480);
+  cv::Mat want;
+  cv::cvtColor(cv::imdecode(bytes, cv::IMREAD_REDUCED_COLOR_4), want, cv::COLOR_BGR2RGB);
+  EXPECT_EQ(cv::norm(reduced->rgb, want, cv::NORM_INF), 0);
+
+  cv::Mat grey;
+  cv::cvtColor(bgr, grey, cv::COLOR_BGR2GRAY);
+  std::vector<uchar> grey_bytes;
+  ASSERT_TRUE(cv::imencode(".jpg", grey, grey_bytes));
+  jpeg.set_jpeg(std::string(grey_bytes.begin(), grey_bytes.end()));
+  absl::StatusOr<depth::DecodedImage> from_grey = depth::DecodeImage(jpeg, limits);
+  ASSERT_TRUE(from_grey.ok()) << from_grey.status();
+  EXPECT_EQ(from_grey->rgb.type(), CV_8UC3);
+  EXPECT_EQ(from_grey->rgb.size(), cv::Size(480, 270));
+
+  for (const size_t keep : {bytes.size() / 2, size_t{400}}) {
+    jpeg.set_jpeg(std::string(bytes.begin(), bytes.begin() + static_cast<std::ptrdiff_t>(keep)));
+    absl::StatusOr<depth::DecodedImage> truncated = depth::DecodeImage(jpeg, limits, cv::Size(120, 60));
+    if (truncated.ok()) {
+      EXPECT_EQ(truncated->rgb.size(), cv::Size(120, 68));
+    } else {
+      EXPECT_EQ(truncated.status().code(), absl::StatusCode::kInvalidArgument);
+    }
+  }
+  std::string scrambled(bytes.begin(), bytes.end());
+  for (size_t i = 700; i < scrambled.size(); i += 37) scrambled[i] = static_cast<char>(scrambled[i] ^ 0x5A);
+  jpeg.set_jpeg(scrambled);
+  absl::StatusOr<depth::DecodedImage> corrupted = depth::DecodeImage(jpeg, limits);
+  EXPECT_TRUE(corrupted.ok() || corrupted.status().code() == absl::StatusCode::kInvalidArgument) << corrupted.status();
+}
+
 TEST(FrameCodec, JpegReductionIsTheSmallestScaleThatStillCoversTheNetworkInput) {
   EXPECT_EQ(depth::JpegReduction(1242, 375, cv::Size(320, 96)), 2);  // 311 columns at 1/4 would not do
   EXPECT_EQ(depth::JpegReduction(1242, 375, cv::Size(640, 192)), 1);
