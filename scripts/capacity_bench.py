@@ -4,10 +4,10 @@ with 8 LiDAR lines of a KITTI drive). The load generator (`depth_client bench --
 same machine, so the figure is what the machine does for server and clients together.
 
     /usr/bin/python3 scripts/capacity_bench.py [--build build] [--frames 80] [--out out/bench]
-        [--threads 2] [--workers 1] [--depth_format float32]
+        [--threads 2] [--workers 1] [--max_batch 8] [--depth_format float32]
 
---threads and --workers are the server's `threads` and `inference_workers` (forward passes in parallel,
-each on `threads`); --depth_format the answers' encoding (float32, float16, kitti_png), at the frame's size.
+--threads, --workers and --max_batch are the server's `threads`, `inference_workers` (forward passes in
+parallel, each on `threads`) and `max_batch`; --depth_format the answers' encoding (float32, float16, kitti_png), at the frame's size.
 
 For each model: one server, run flat out for a moment first; then sessions are doubled from --start
 until p99 exceeds the bound (or fewer than 90 % of the frames asked for are answered), and the largest
@@ -79,6 +79,7 @@ def main():
     ap.add_argument("--max", type=int, default=128)
     ap.add_argument("--threads", type=int, default=2, help="the server's LibTorch threads per forward pass")
     ap.add_argument("--workers", type=int, default=1, help="the server's inference_workers")
+    ap.add_argument("--max_batch", type=int, default=8, help="the server's max_batch")
     ap.add_argument("--depth_format", default="float32", help="answer encoding: float32, float16, kitti_png")
     ap.add_argument("--policy", default="inherit", help="omp_wait_policy (the server default: inherit)")
     ap.add_argument("--precision", default="auto", help="the server's precision: auto (its default), int8, bf16, fp32")
@@ -93,15 +94,15 @@ def main():
                 continue
             lidar = len(source) > 1
             tries = {}
-            with Server(a.build, work, "server", a.policy, a.threads, a.precision, a.workers) as server:
+            with Server(a.build, work, "server", a.policy, a.threads, a.precision, a.workers, a.max_batch) as server:
                 good = largest_passing(a, model, source, server.port, tries)
             results.append((model, "camera + 8 LiDAR lines" if lidar else "camera", good, tries.get(good)))
             print(f"capacity_bench: {model}: {good} sessions at {a.fps:g} Hz with p99 <= {a.p99_ms:g} ms", flush=True)
 
     with open(os.path.join(a.out, "capacity.md"), "w") as f:
         f.write(f"Concurrent {a.fps:g} Hz sessions with round-trip p99 <= {a.p99_ms:g} ms ({a.workers} inference "
-                f"worker(s) of {a.threads} LibTorch threads, OpenMP {a.policy}, {a.depth_format} answers at the "
-                f"frame's size, client on the same machine).\n\n")
+                f"worker(s) of {a.threads} LibTorch threads, max_batch {a.max_batch}, OpenMP {a.policy}, "
+                f"{a.depth_format} answers at the frame's size, client on the same machine).\n\n")
         f.write("| model | input | sessions | frames/s | round trip p50 (ms) | p99 (ms) | mean batch |\n"
                 "|---|---|---|---|---|---|---|\n")
         for model, kind, good, r in results:

@@ -45,14 +45,14 @@ class Server:
     `spin=N` is libgomp's default policy with GOMP_SPINCOUNT=N in the server's environment; a suffix
     `+adaptive` turns on adaptive_threads."""
 
-    def __init__(self, build, workdir, name, policy, threads, precision="auto", workers=1):
+    def __init__(self, build, workdir, name, policy, threads, precision="auto", workers=1, max_batch=8):
         config = os.path.join(workdir, f"{name}.textproto")
         adaptive = policy.endswith("+adaptive")
         policy = policy[:-len("+adaptive")] if adaptive else policy
         spin = policy[len("spin="):] if policy.startswith("spin=") else None
         with open(config, "w") as f:
             f.write(f'model_dir: "{ROOT}/deploy/models"\ndefault_model: "selfsup-recurrent"\nthreads: {threads}\n'
-                    f'max_batch: 8\nmax_queue_delay_us: 2000\nprecision: "{precision}"\n'
+                    f'max_batch: {max_batch}\nmax_queue_delay_us: 2000\nprecision: "{precision}"\n'
                     f'omp_wait_policy: "{"inherit" if spin else policy}"\nadaptive_threads: {str(adaptive).lower()}\n'
                     f'inference_workers: {workers}\n')
         # The config's policy, not the caller's environment.
