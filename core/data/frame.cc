@@ -32,6 +32,13 @@ cv::Mat RasterizePoints(const std::vector<ProjectedPoint>& points, const CameraI
   return depth;
 }
 
+cv::Mat ResizeSeenMask(const cv::Mat& seen, cv::Size size) {
+  cv::Mat out;
+  cv::resize(seen, out, size, 0, 0, cv::INTER_AREA);
+  cv::threshold(out, out, 254, 255, cv::THRESH_BINARY);
+  return out;
+}
+
 Frame ResizeFrame(const Frame& frame, int width, int height) {
   if (frame.rgb.cols == width && frame.rgb.rows == height) return frame;
   Frame out = frame;
@@ -40,10 +47,7 @@ Frame ResizeFrame(const Frame& frame, int width, int height) {
   out.moving_mask = cv::Mat();
   out.seen = cv::Mat();
   cv::resize(frame.rgb, out.rgb, cv::Size(width, height), 0, 0, cv::INTER_AREA);
-  if (!frame.seen.empty()) {
-    cv::resize(frame.seen, out.seen, cv::Size(width, height), 0, 0, cv::INTER_AREA);
-    cv::threshold(out.seen, out.seen, 254, 255, cv::THRESH_BINARY);
-  }
+  if (!frame.seen.empty()) out.seen = ResizeSeenMask(frame.seen, cv::Size(width, height));
   out.camera = frame.camera.Resized(width, height);
   if (!frame.moving_mask.empty()) {
     cv::resize(frame.moving_mask, out.moving_mask, cv::Size(width, height), 0, 0, cv::INTER_NEAREST);

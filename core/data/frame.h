@@ -67,6 +67,9 @@ class SequenceSource {
 cv::Mat RasterizePoints(const std::vector<ProjectedPoint>& points, const CameraIntrinsics& native, int width,
                         int height, int pixel_offset = 0);
 
+// A seen mask (Frame::seen) at another size: a pixel is seen only where everything it covers was.
+cv::Mat ResizeSeenMask(const cv::Mat& seen, cv::Size size);
+
 // The frame at another resolution: RGB area-resampled, intrinsics scaled, dense depth and the
 // moving mask nearest-resampled, a pixel seen only where all it covers was seen, LiDAR ground truth re-rasterised from
 // the points, points scaled.

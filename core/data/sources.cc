@@ -101,11 +101,7 @@ absl::StatusOr<std::unique_ptr<VideoSource>> VideoSource::Open(const std::string
   const cv::Mat& first = source->frames_[0];
   if (rectifier) {
     source->camera_ = rectifier->output_camera().Resized(first.cols, first.rows);
-    if (rectifier->seen_fraction() < 1) {
-      // A frame pixel counts as seen only where every view pixel it averages was.
-      cv::resize(rectifier->seen(), source->seen_, first.size(), 0, 0, cv::INTER_AREA);
-      cv::threshold(source->seen_, source->seen_, 254, 255, cv::THRESH_BINARY);
-    }
+    if (rectifier->seen_fraction() < 1) source->seen_ = ResizeSeenMask(rectifier->seen(), first.size());
     return source;
   }
   source->camera_.width = first.cols;

@@ -49,6 +49,8 @@ LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, 
   const int64_t h = batch.target.size(2), w = batch.target.size(3);
   torch::Tensor photometric, smoothness, automask;
   const PhotometricTarget target(batch.target);
+  // Target pixels whose SSIM window shows no padding (the same at every scale).
+  const torch::Tensor target_seen = batch.seen.defined() ? (1 - GrowBy3x3(1 - batch.seen)).detach() : torch::Tensor();
   const std::vector<torch::Tensor> identity =
       options.automask ? IdentityErrors(target, batch.sources, options.ssim_weight) : std::vector<torch::Tensor>{};
   for (size_t scale = 0; scale < disparities.size(); ++scale) {
@@ -71,8 +73,7 @@ LossBreakdown SelfSupervisedLoss(const std::vector<torch::Tensor>& disparities, 
     torch::Tensor vs;
     if (batch.seen.defined()) {
       // The mean over target pixels that show the scene and have a seen sample (or an unwarped one).
-      const torch::Tensor weight =
-          ((1 - GrowBy3x3(1 - batch.seen)) * (reprojection.loss < kUnseenSampleError)).detach();
+      const torch::Tensor weight = (target_seen * (reprojection.loss < kUnseenSampleError)).detach();
       vs = (reprojection.loss * weight).sum() / weight.sum().clamp_min(1);
     } else {
       vs = reprojection.loss.mean();

@@ -97,6 +97,8 @@ uint8_t* KernelScratchpad(size_t bytes) {
 
 }  // namespace
 
+int Int8ThreadsOfThisThread() { return omp_in_parallel() ? 1 : omp_get_max_threads(); }
+
 bool CpuHasAvx512Vnni() {
   static const bool has = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
                           __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512vnni");
@@ -128,7 +130,7 @@ struct Int8Conv::Impl {
   // takes milliseconds, which a frame whose input first turns negative must not wait for.
   std::shared_ptr<const Plan> PlanFor(const Geometry& g, int64_t h, int64_t w, int64_t oh, int64_t ow,
                                       bool negative) const {
-    const int threads = omp_in_parallel() ? 1 : omp_get_max_threads();
+    const int threads = Int8ThreadsOfThisThread();
     std::lock_guard<std::mutex> lock(mutex);
     const auto key = std::make_tuple(h, w, negative, threads);
     if (auto found = plans.find(key); found != plans.end()) return found->second;

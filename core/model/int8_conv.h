@@ -41,6 +41,10 @@ class Int8Conv {
   std::unique_ptr<Impl> impl_;
 };
 
+// The thread count an int8 kernel called from this thread runs on: the thread's OpenMP count, 1
+// inside a parallel region (oneDNN runs nested calls serially).
+int Int8ThreadsOfThisThread();
+
 // Whether this CPU runs oneDNN's int8 convolutions on VNNI (AVX512-VNNI).
 bool CpuHasAvx512Vnni();
 

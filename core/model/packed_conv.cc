@@ -127,7 +127,7 @@ torch::Tensor PackedConv::operator()(const torch::Tensor& x) const {
     // whole image on each thread (one-thread kernels: no barrier inside a convolution, which costs
     // more than the small layers' work), the remainder that does not fill every thread on all of them.
     const int64_t in_size = h * w * in.size(1), out_size = oh * ow * int8_->geometry().out_channels;
-    const int threads = omp_in_parallel() ? 1 : omp_get_max_threads();
+    const int threads = Int8ThreadsOfThisThread();
     const int64_t apart = threads > 1 ? n / threads * threads : 0;
     std::atomic<bool> ran{true};
     if (apart > 0) {

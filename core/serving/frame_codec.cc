@@ -57,8 +57,8 @@ struct JpegErrors {
 void JpegQuiet(j_common_ptr, int) {}
 
 // A JPEG decoded by libjpeg itself into `rgb` (allocated by the caller at the expected size), scaled
-// by 1/reduction while decoding (the IDCT computes the smaller picture), straight to RGB: OpenCV's
-// reduced decode of a 960x540 frame takes 2.7x as long with its colour conversion. False where
+// by 1/reduction while decoding (the IDCT computes the smaller picture), straight to RGB: the same
+// pixels as OpenCV's reduced decode without its separate colour-conversion pass. False where
 // libjpeg refuses the data or its size is not rgb's (the caller then tries OpenCV, which also reads
 // what libjpeg's RGB output cannot, such as CMYK). Only libjpeg's own C structs live across setjmp.
 bool DecodeJpegRgb(const std::string& bytes, int reduction, cv::Mat* rgb) {
